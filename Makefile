@@ -1,0 +1,40 @@
+# `make demo` and `make test` install whatever is missing first (see README).
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+CGAL_ARCHIVE := /usr/share/doc/libcgal-dev/data.tar.gz
+DEBIAN_PACKAGES := libcgal-demo
+TORCH := torch==2.13.0
+
+.PHONY: install debian demo test sweep clean-cache
+
+install: debian $(STAMP)
+
+# Debian data packages: installed through apt-get when root or sudo is available.
+debian:
+	@if [ ! -f $(CGAL_ARCHIVE) ]; then \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; elif command -v sudo >/dev/null; then SUDO=sudo; \
+	  else echo "missing $(CGAL_ARCHIVE): run 'apt-get install $(DEBIAN_PACKAGES)' as root" >&2; exit 1; fi; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $(DEBIAN_PACKAGES); \
+	fi
+
+# torch first and pinned: an unpinned torch would pull a multi-GB CUDA build.
+$(STAMP): pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q $(TORCH)
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+demo: install
+	$(PY) -m sn.run task=temporal model=dirac experiment=quick
+
+test: install
+	$(PY) -m pytest -q
+
+sweep: install
+	$(PY) -m sn.run --multirun --config-dir sweeps --config-name temporal_models experiment=quick
+
+clean-cache:
+	rm -rf .cache/sn

@@ -1,0 +1,25 @@
+_target_: sn.data.temporal.TemporalDataModule
+# Real meshes from Debian's libcgal-demo (closed, manifold, organic). Train and test
+# are disjoint source meshes, as the paper split FAUST by subject.
+train_sources: [man, armadillo, camel, bear, bunny00, refined_elephant, triceratops]
+test_sources: [homer, bull, dino]
+# A folder of OBJ/PLY/OFF/STL meshes (e.g. MPI-FAUST registrations) to use instead of
+# the CGAL archive; the source lists then name files by stem.
+source_folder: null
+cgal_archive: /usr/share/doc/libcgal-dev/data.tar.gz
+source_vertices: 6890      # sources are decimated to about FAUST's resolution
+train_sequences: 8000      # paper: 10k sequences, 80/20 by subject
+test_sequences: 2000
+val_fraction: 0.05
+rings: 15
+patch_vertices: 500
+min_patch_vertices: 300
+simulation: {}             # overrides of sn.geometry.simulate.FallParams
+condition_frames: 2
+predict_frames: 40
+batch_size: 32
+num_workers: 2
+generation_workers: null   # null: all cores
+cache_dir: .cache/sn
+seed: ${seed}
+verify_cache: true

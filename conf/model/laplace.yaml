@@ -1,0 +1,4 @@
+_target_: sn.nn.SurfaceNetwork
+name: laplace
+depth: 15
+width: 128

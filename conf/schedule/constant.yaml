@@ -1,0 +1,2 @@
+_target_: sn.tasks.schedules.constant
+_partial_: true

@@ -1,0 +1,113 @@
+"""Packed mesh batches: meshes concatenated along the vertex/face axis, operators
+block-diagonal, no padding. Torch only, so that `sn.nn` can consume it."""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import torch
+
+
+@dataclass
+class SparseOperator:
+    """A sparse CSR matrix kept with its transpose, so both the forward product and
+    the backward product (gradient w.r.t. the dense input) are plain CSR matmuls."""
+
+    matrix: torch.Tensor
+    transpose: torch.Tensor
+
+    @property
+    def shape(self) -> torch.Size:
+        return self.matrix.shape
+
+    def to(self, *args, **kwargs) -> "SparseOperator":
+        return SparseOperator(self.matrix.to(*args, **kwargs), self.transpose.to(*args, **kwargs))
+
+    def pin_memory(self) -> "SparseOperator":
+        # torch has no pin_memory for sparse CSR: pin its three component arrays.
+        return SparseOperator(_pin_csr(self.matrix), _pin_csr(self.transpose))
+
+    def dense(self) -> torch.Tensor:
+        return self.matrix.to_dense()
+
+
+def _pin_csr(m: torch.Tensor) -> torch.Tensor:
+    return torch.sparse_csr_tensor(m.crow_indices().pin_memory(), m.col_indices().pin_memory(),
+                                   m.values().pin_memory(), m.shape)
+
+
+class _TensorFields:
+    """`to`/`pin_memory` over every tensor-like dataclass field (Lightning moves
+    any object with a `to` method)."""
+
+    def to(self, *args, **kwargs):
+        return replace(self, **{f.name: _move(getattr(self, f.name), "to", *args, **kwargs) for f in fields(self)})
+
+    def pin_memory(self):
+        return replace(self, **{f.name: _move(getattr(self, f.name), "pin_memory") for f in fields(self)})
+
+
+def _move(value, method, *args, **kwargs):
+    if isinstance(value, (torch.Tensor, SparseOperator, _TensorFields)):
+        return getattr(value, method)(*args, **kwargs)
+    return value
+
+
+@dataclass
+class MeshBatch(_TensorFields):
+    """Several meshes packed into one graph.
+
+    Mesh k owns a contiguous range of vertices and of faces; the counts are kept
+    as Python tuples so pooling needs no device sync. vertex_mesh[i] is the mesh
+    of packed vertex i, face_mesh likewise; `faces` index the packed vertices.
+    Operators are block-diagonal over meshes; those a model does not need are None.
+    """
+
+    vertex_counts: tuple[int, ...]
+    face_counts: tuple[int, ...]
+    vertex_mesh: torch.Tensor
+    face_mesh: torch.Tensor
+    faces: torch.Tensor
+    laplacian: SparseOperator | None = None
+    dirac: SparseOperator | None = None
+    dirac_adj: SparseOperator | None = None
+
+    @property
+    def num_meshes(self) -> int:
+        return len(self.vertex_counts)
+
+    @property
+    def num_vertices(self) -> int:
+        return sum(self.vertex_counts)
+
+    @property
+    def num_faces(self) -> int:
+        return sum(self.face_counts)
+
+    # Per-mesh reductions split the contiguous ranges: on CPU this measured ~10x
+    # faster forward+backward than index_add_ (whose backward contends on few rows).
+    def vertex_mean(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-mesh mean of vertex features, (num_meshes, C), over real vertices only."""
+        return torch.stack([part.mean(0) for part in torch.split(x, self.vertex_counts)])
+
+    def vertex_sum(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-mesh sum of vertex features, (num_meshes, C)."""
+        return torch.stack([part.sum(0) for part in torch.split(x, self.vertex_counts)])
+
+    def broadcast(self, per_mesh: torch.Tensor) -> torch.Tensor:
+        """Repeat per-mesh rows (num_meshes, C) onto their vertices (num_vertices, C)."""
+        counts = torch.tensor(self.vertex_counts, device=per_mesh.device)
+        return torch.repeat_interleave(per_mesh, counts, dim=0, output_size=self.num_vertices)
+
+
+@dataclass
+class TemporalBatch(_TensorFields):
+    """Inputs (N, 3·conditioned frames), targets (N, 3·predicted frames) as offsets
+    from the last conditioning frame, and the packed meshes they live on."""
+
+    meshes: MeshBatch
+    inputs: torch.Tensor
+    targets: torch.Tensor
+    last_frame: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.meshes.num_meshes

@@ -1,0 +1,61 @@
+"""Packing per-mesh numpy/scipy data into a MeshBatch (runs in DataLoader workers)."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from sn.data.batch import MeshBatch, SparseOperator
+from sn.geometry import dirac, laplacian
+
+OPERATOR_NAMES = ("laplacian", "dirac", "dirac_adj")
+
+
+def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[str, sp.csr_matrix]:
+    """The named operators of one mesh, computed in float64 and stored float32."""
+    unknown = set(names) - set(OPERATOR_NAMES)
+    if unknown:
+        raise ValueError(f"unknown operators {sorted(unknown)}; known: {OPERATOR_NAMES}")
+    ops = {}
+    if "laplacian" in names:
+        ops["laplacian"] = laplacian(V, F).astype(np.float32)
+    if "dirac" in names or "dirac_adj" in names:
+        D, D_adj = dirac(V, F)
+        ops["dirac"], ops["dirac_adj"] = D.astype(np.float32), D_adj.astype(np.float32)
+    return {name: ops[name] for name in names}
+
+
+def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
+    matrix = sp.csr_matrix(matrix)
+    matrix.sort_indices()
+    return torch.sparse_csr_tensor(torch.from_numpy(matrix.indptr.astype(np.int64)),
+                                   torch.from_numpy(matrix.indices.astype(np.int64)),
+                                   torch.from_numpy(matrix.data.astype(np.float32)),
+                                   size=matrix.shape)
+
+
+def block_operator(blocks: Sequence[sp.spmatrix]) -> SparseOperator:
+    packed = sp.block_diag(blocks, format="csr")
+    return SparseOperator(csr_tensor(packed), csr_tensor(packed.T))
+
+
+def pack_meshes(faces: Sequence[np.ndarray], vertex_counts: Sequence[int],
+                operators: Sequence[dict[str, sp.spmatrix]] = ()) -> MeshBatch:
+    """Concatenate meshes: faces are offset into the packed vertex range and every
+    operator becomes block-diagonal in the meshes' order."""
+    vertex_counts = np.asarray(vertex_counts, dtype=np.int64)
+    face_counts = np.array([len(f) for f in faces], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(vertex_counts)[:-1]])
+    packed_faces = np.concatenate([f + o for f, o in zip(faces, offsets)])
+    names = operators[0].keys() if len(operators) else ()
+    ops = {name: block_operator([per_mesh[name] for per_mesh in operators]) for name in names}
+    return MeshBatch(
+        vertex_counts=tuple(int(n) for n in vertex_counts),
+        face_counts=tuple(int(n) for n in face_counts),
+        vertex_mesh=torch.from_numpy(np.repeat(np.arange(len(vertex_counts)), vertex_counts)),
+        face_mesh=torch.from_numpy(np.repeat(np.arange(len(face_counts)), face_counts)),
+        faces=torch.from_numpy(packed_faces.astype(np.int64)),
+        **ops,
+    )

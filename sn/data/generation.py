@@ -1,0 +1,83 @@
+"""Parallel generation of falling-patch sequences into a content-keyed store.
+
+Kept free of torch so the spawned generator processes start quickly.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sn.data.cache import content_key, write_store
+from sn.geometry.simulate import FallParams, fall_sequence
+
+# Bump when the stored layout or the generator's semantics change: it is part of
+# every cache key, so old stores are never reused by new code.
+FORMAT_VERSION = 1
+
+_SOURCES: list[tuple[np.ndarray, np.ndarray]] = []
+
+
+def _init_worker(sources):
+    global _SOURCES
+    _SOURCES = sources
+
+
+def _simulate(task):
+    source_index, seed, patch, params = task
+    V, F = _SOURCES[source_index]
+    frames, faces = fall_sequence(V, F, seed, params=params, **patch)
+    return source_index, frames, faces
+
+
+def sequence_seeds(seed: int, split: str, count: int) -> np.ndarray:
+    """Independent per-sequence seeds, stable under changes of `count`."""
+    root = np.random.SeedSequence([seed, sum(map(ord, split))])
+    return np.array([s.generate_state(1, np.uint32)[0] for s in root.spawn(count)], dtype=np.int64)
+
+
+def store_key(split: str, count: int, seed: int, patch: dict, params: FallParams,
+              sources: list[tuple[str, np.ndarray, np.ndarray]]) -> str:
+    config = {"split": split, "count": count, "seed": seed, "patch": patch, "simulation": asdict(params),
+              "sources": [name for name, _, _ in sources]}
+    arrays = [a for _, V, F in sources for a in (V, F)]
+    return content_key(FORMAT_VERSION, config, *arrays)
+
+
+def generate_split(path: Path, split: str, count: int, seed: int, patch: dict, params: FallParams,
+                   sources: list[tuple[str, np.ndarray, np.ndarray]], workers: int | None = None) -> None:
+    """Simulate `count` sequences, cycling over `sources` so each contributes
+    equally, and publish them atomically at `path`.
+
+    Stored arrays (sequences packed back to back, no padding):
+      frames (sum n, T, 3) float32, faces (sum m, 3) int32 (local indices),
+      vertex_offsets / face_offsets (count + 1,), source (count,), seeds (count,).
+    """
+    seeds = sequence_seeds(seed, split, count)
+    tasks = [(i % len(sources), int(s), patch, params) for i, s in enumerate(seeds)]
+    workers = workers or os.cpu_count() or 1
+    meshes = [(V, F) for _, V, F in sources]
+    results = []
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_init_worker, initargs=(meshes,)) as pool:
+        progress = tqdm(pool.map(_simulate, tasks, chunksize=max(1, min(16, count // (4 * workers)))),
+                        total=count, desc=f"simulating {split} sequences", unit="seq")
+        results.extend(progress)
+    frames = [f for _, f, _ in results]
+    faces = [f for _, _, f in results]
+    arrays = {
+        "frames": np.concatenate([f.transpose(1, 0, 2) for f in frames]).astype(np.float32),
+        "faces": np.concatenate(faces).astype(np.int32),
+        "vertex_offsets": np.concatenate([[0], np.cumsum([f.shape[1] for f in frames])]).astype(np.int64),
+        "face_offsets": np.concatenate([[0], np.cumsum([len(f) for f in faces])]).astype(np.int64),
+        "source": np.array([s for s, _, _ in results], dtype=np.int64),
+        "seeds": seeds,
+    }
+    meta = {"format_version": FORMAT_VERSION, "split": split, "count": count, "seed": seed, "patch": patch,
+            "simulation": asdict(params), "sources": [name for name, _, _ in sources]}
+    write_store(path, arrays, meta)

@@ -1,0 +1,78 @@
+"""Triangle mesh I/O, validation and normalisation (numpy only)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
+
+
+class MeshError(ValueError):
+    """A mesh that cannot be used; the message names the mesh and the fix."""
+
+
+def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read an OBJ/PLY/OFF/STL triangle mesh as (V float64 (n,3), F int64 (m,3)).
+
+    Vertices are kept in file order (no merging), so per-vertex labels such as
+    FAUST registrations stay aligned with the file.
+    """
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError(f"mesh file {path} does not exist; check the path in your config")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MeshError(f"mesh file {path} has unsupported suffix; use one of {MESH_SUFFIXES}")
+    try:
+        # maintain_order stops trimesh from splitting OBJ vertices at texture/normal seams.
+        mesh = trimesh.load(path, process=False, force="mesh", maintain_order=True)
+    except Exception as err:  # trimesh raises many types for malformed files
+        raise MeshError(f"mesh file {path} could not be parsed: {err}") from err
+    if path.suffix.lower() == ".stl":
+        mesh.merge_vertices()  # STL stores every triangle's corners separately; weld them into one surface
+    V = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    F = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    validate_mesh(V, F, name=str(path))
+    return V, F
+
+
+def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: float = 0.0) -> None:
+    """Raise MeshError unless (V, F) is a finite, edge-manifold triangle mesh without
+    degenerate faces or unreferenced vertices."""
+    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
+        raise MeshError(f"{name}: vertices must be a non-empty (n, 3) array, got shape {V.shape}")
+    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise MeshError(f"{name}: faces must be a non-empty (m, 3) triangle array, got shape {F.shape}; "
+                        "triangulate quads or polygons first")
+    if not np.isfinite(V).all():
+        raise MeshError(f"{name}: {int((~np.isfinite(V)).any(1).sum())} vertices have NaN/inf coordinates")
+    if F.min() < 0 or F.max() >= len(V):
+        raise MeshError(f"{name}: face indices must lie in [0, {len(V)}), found [{F.min()}, {F.max()}]")
+    if (F[:, 0] == F[:, 1]).any() or (F[:, 1] == F[:, 2]).any() or (F[:, 0] == F[:, 2]).any():
+        raise MeshError(f"{name}: faces repeat a vertex; remove degenerate faces")
+    areas = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    tiny = areas <= max(min_area, 1e-14 * float(np.ptp(V, axis=0).max()) ** 2)
+    if tiny.any():
+        raise MeshError(f"{name}: {int(tiny.sum())} faces have zero area (first: face {int(np.argmax(tiny))}); "
+                        "remove or collapse degenerate triangles")
+    used = np.zeros(len(V), dtype=bool)
+    used[F.ravel()] = True
+    if not used.all():
+        raise MeshError(f"{name}: {int((~used).sum())} vertices are not referenced by any face; "
+                        "remove unreferenced vertices")
+    edges = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    if (counts > 2).any():
+        raise MeshError(f"{name}: {int((counts > 2).sum())} edges are shared by more than two faces "
+                        "(non-manifold); the operators need an edge-manifold mesh")
+
+
+def normalise(V: np.ndarray, F: np.ndarray, diagonal: float = 1.0) -> np.ndarray:
+    """Centre on the area-weighted centroid and scale the bounding-box diagonal to `diagonal`."""
+    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+    areas = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    centroid = (areas[:, None] * V[F].mean(axis=1)).sum(0) / areas.sum()
+    extent = np.linalg.norm(V.max(0) - V.min(0))
+    return (V - centroid) * (diagonal / extent)

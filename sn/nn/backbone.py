@@ -1,0 +1,68 @@
+"""The four backbones of Sec. 6, all built from `SurfaceBlock`."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from sn.data.batch import MeshBatch
+from sn.nn.blocks import OPERATORS, SurfaceBlock
+
+# Which operator each block uses. Laplace and Dirac blocks alternate with average
+# pooling blocks, starting and ending with the local operator (Sec. 6.2); with 15
+# blocks that is 8 local blocks, giving Table 1's receptive fields 16 and 8.
+PATTERNS = {
+    "mlp": ("identity",),
+    "pointcloud": ("average",),
+    "laplace": ("laplace", "average"),
+    "dirac": ("dirac", "average"),
+}
+
+
+class SurfaceNetwork(nn.Module):
+    """Linear(in -> width), `depth` ResNet-v2 blocks, then ELU -> BatchNorm -> Linear(width -> out).
+
+    At depth 15, width 128, 6 inputs and 120 outputs this has Table 1's parameter
+    counts: 519,672 (mlp) and 1,018,872 (pointcloud, laplace, dirac).
+    """
+
+    def __init__(self, name: str, in_channels: int, out_channels: int, depth: int = 15, width: int = 128):
+        super().__init__()
+        if name not in PATTERNS:
+            raise ValueError(f"unknown model {name!r}; choose one of {sorted(PATTERNS)}")
+        if depth < 1 or width < 1:
+            raise ValueError(f"model.depth and model.width must be positive, got depth={depth}, width={width}")
+        pattern = PATTERNS[name]
+        operators = [OPERATORS[pattern[i % len(pattern)]] for i in range(depth)]
+        if any(op.carries_faces for op in operators) and width % 4:
+            raise ValueError(f"model.width={width}: the Dirac model splits features into quaternions, "
+                             "so the width must be a multiple of 4 (the paper uses 128)")
+        self.name = name
+        self.width = width
+        self.input = nn.Linear(in_channels, width)
+        self.blocks = nn.ModuleList(SurfaceBlock(width, op) for op in operators)
+        self.head_norm = nn.BatchNorm1d(width)
+        self.head = nn.Linear(width, out_channels)
+        self.required_operators = tuple(sorted({name for op in operators for name in op.needs}))
+        self.carries_faces = any(op.carries_faces for op in operators)
+
+    @property
+    def receptive_field(self) -> int | None:
+        """Table 1's receptive field: rings reached by the local operators, 1 for the
+        per-vertex MLP, None ('-') for PointCloud whose context is global pooling only."""
+        if self.name == "pointcloud":
+            return None
+        return max(1, sum(block.operator.rings for block in self.blocks))
+
+    def forward(self, inputs: torch.Tensor, meshes: MeshBatch) -> torch.Tensor:
+        x = self.input(inputs)
+        # Eq. 3 needs face features before the first Dirac layer; the paper is
+        # silent, so they start at zero and are built up by the blocks.
+        faces = x.new_zeros(meshes.num_faces, self.width) if self.carries_faces else None
+        for block in self.blocks:
+            x, faces = block(x, faces, meshes)
+        return self.head(self.head_norm(F.elu(x)))
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)

@@ -1,0 +1,40 @@
+"""Products of packed sparse operators with dense features."""
+from __future__ import annotations
+
+import torch
+
+from sn.data.batch import SparseOperator
+
+
+class _SparseProduct(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, matrix, transpose):
+        ctx.save_for_backward(transpose)
+        return matrix @ x
+
+    @staticmethod
+    def backward(ctx, grad):
+        (transpose,) = ctx.saved_tensors
+        return transpose @ grad.contiguous(), None, None
+
+
+def apply_operator(op: SparseOperator, x: torch.Tensor) -> torch.Tensor:
+    """op.matrix @ x with the gradient taken through the stored transpose (the
+    operators are constants; only x receives a gradient)."""
+    return _SparseProduct.apply(x.contiguous(), op.matrix, op.transpose)
+
+
+def apply_quaternion_operator(op: SparseOperator, x: torch.Tensor) -> torch.Tensor:
+    """Apply a (4R, 4C) real-block quaternion operator to features x of shape (C, 4q).
+
+    Channels are read component-major: channel a·q + k is component a of quaternion
+    k. Then the row-major view (4C, q) has row 4j + a = component a at element j,
+    exactly the layout of the 4×4 blocks, so no copy is needed; the learned linear
+    layers make the choice of channel-to-quaternion assignment immaterial.
+    """
+    rows, channels = x.shape
+    if channels % 4:
+        raise ValueError(f"quaternion features need a multiple of 4 channels, got {channels}")
+    q = channels // 4
+    out = apply_operator(op, x.reshape(rows * 4, q))
+    return out.reshape(op.shape[0] // 4, channels)

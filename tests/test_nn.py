@@ -1,0 +1,118 @@
+import numpy as np
+import pytest
+import torch
+
+from sn.data.collate import block_operator, mesh_operators, pack_meshes
+from sn.geometry import dirac
+from sn.nn import PATTERNS, SurfaceNetwork, count_parameters
+from sn.nn.sparse import apply_operator, apply_quaternion_operator
+
+
+def _batch(patches, operators):
+    return pack_meshes([F for _, F in patches], [len(V) for V, _ in patches],
+                       [mesh_operators(V, F, operators) for V, F in patches])
+
+
+@pytest.mark.parametrize("name,expected", [("mlp", 519_672), ("pointcloud", 1_018_872),
+                                           ("laplace", 1_018_872), ("dirac", 1_018_872)])
+def test_parameter_counts_match_table_1(name, expected):
+    assert count_parameters(SurfaceNetwork(name, 6, 120, depth=15, width=128)) == expected
+
+
+@pytest.mark.parametrize("name,expected", [("mlp", 1), ("pointcloud", None), ("laplace", 16), ("dirac", 8)])
+def test_receptive_fields_match_table_1(name, expected):
+    assert SurfaceNetwork(name, 6, 120, depth=15, width=128).receptive_field == expected
+
+
+def test_backbone_patterns_alternate_with_average_pooling():
+    ops = lambda name: [b.operator.name for b in SurfaceNetwork(name, 6, 120, depth=5, width=8).blocks]  # noqa: E731
+    assert ops("mlp") == ["identity"] * 5
+    assert ops("pointcloud") == ["average"] * 5
+    assert ops("laplace") == ["laplace", "average", "laplace", "average", "laplace"]
+    assert ops("dirac") == ["dirac", "average", "dirac", "average", "dirac"]
+    assert set(PATTERNS) == {"mlp", "pointcloud", "laplace", "dirac"}
+
+
+def test_dirac_width_must_be_multiple_of_four():
+    with pytest.raises(ValueError, match="multiple of 4"):
+        SurfaceNetwork("dirac", 6, 120, depth=3, width=30)
+    SurfaceNetwork("laplace", 6, 120, depth=3, width=30)  # only Dirac needs quaternions
+
+
+def test_unknown_model_is_refused():
+    with pytest.raises(ValueError, match="choose one of"):
+        SurfaceNetwork("gcn", 6, 120)
+
+
+@pytest.mark.parametrize("name", ["mlp", "pointcloud", "laplace", "dirac"])
+def test_packed_forward_equals_per_mesh_forwards(name, patches):
+    torch.manual_seed(0)
+    net = SurfaceNetwork(name, 6, 12, depth=4, width=16)
+    operators = net.required_operators
+    # Train one step on the packed batch so BatchNorm running stats are not trivial.
+    packed = _batch(patches, operators)
+    inputs = [torch.randn(len(V), 6) for V, _ in patches]
+    net.train()
+    net(torch.cat(inputs), packed).square().mean().backward()
+    net.eval()
+    with torch.no_grad():
+        together = net(torch.cat(inputs), packed)
+        alone = torch.cat([net(x, _batch([p], operators)) for x, p in zip(inputs, patches)])
+    torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-5)
+
+
+def test_batchnorm_statistics_cover_exactly_the_real_vertices(patches):
+    """The first BatchNorm sees [x, mean_mesh(x)] over the packed vertices: its batch
+    mean must be the mean over all real vertices (there are no padding rows)."""
+    torch.manual_seed(0)
+    net = SurfaceNetwork("pointcloud", 6, 3, depth=1, width=8)
+    packed = _batch(patches, ())
+    inputs = torch.randn(packed.num_vertices, 6)
+    block = net.blocks[0]
+    block.norm1.momentum = 1.0  # running stats become this batch's stats
+    net.train()
+    net(inputs, packed)
+    a = torch.nn.functional.elu(net.input(inputs))
+    per_mesh = torch.stack([part.mean(0) for part in torch.split(a, [len(V) for V, _ in patches])])
+    expected = torch.cat([a.mean(0), (per_mesh * torch.tensor([len(V) for V, _ in patches])[:, None]).sum(0)
+                          / packed.num_vertices])
+    torch.testing.assert_close(block.norm1.running_mean, expected.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_quaternion_operator_is_the_hamilton_product(patches):
+    """apply_quaternion_operator with D equals sum_j D_fj * x_j in quaternion algebra,
+    with channel a*q + k holding component a of quaternion k."""
+    V, F = patches[0]
+    D, _ = dirac(V, F)
+    q = 3
+    x = np.random.default_rng(0).standard_normal((len(V), 4 * q))
+    op = block_operator([D])
+    op_double = type(op)(op.matrix.to(torch.float64), op.transpose.to(torch.float64))
+    got = apply_quaternion_operator(op_double, torch.from_numpy(x)).numpy()
+
+    def hamilton(p, r):
+        a1, b1, c1, d1 = p
+        a2, b2, c2, d2 = r
+        return np.array([a1 * a2 - b1 * b2 - c1 * c2 - d1 * d2, a1 * b2 + b1 * a2 + c1 * d2 - d1 * c2,
+                         a1 * c2 - b1 * d2 + c1 * a2 + d1 * b2, a1 * d2 + b1 * c2 - c1 * b2 + d1 * a2])
+
+    Dd = D.toarray()
+    for f in (0, len(F) // 2, len(F) - 1):
+        for k in range(q):
+            total = np.zeros(4)
+            for j in F[f]:
+                entry = Dd[4 * f:4 * f + 4, 4 * j]  # first column of the block is the quaternion
+                total += hamilton(entry, x[j, k::q])
+            # The packed operator stores float32 values, hence the tolerance.
+            np.testing.assert_allclose(got[f, k::q], total, rtol=1e-5, atol=1e-4)
+
+
+def test_sparse_operator_gradient_matches_dense(patches):
+    V, F = patches[1]
+    L = mesh_operators(V, F, ("laplacian",))["laplacian"]
+    op = block_operator([L])
+    x = torch.randn(len(V), 5, requires_grad=True)
+    w = torch.randn(len(V), 5)
+    (apply_operator(op, x) * w).sum().backward()
+    dense = torch.from_numpy(L.toarray())
+    torch.testing.assert_close(x.grad, dense.T @ w, rtol=1e-4, atol=1e-5)

@@ -7,12 +7,24 @@ import time
 from pathlib import Path
 
 import lightning as L
-from hydra.utils import instantiate
+from hydra.errors import InstantiationException
+from hydra.utils import instantiate as hydra_instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 
 from sn.nn import count_parameters
+
+
+def instantiate(node, **kwargs):
+    """hydra.utils.instantiate, re-raising a constructor's own error (which names the
+    config key and the fix) instead of Hydra's wrapper around it."""
+    try:
+        return hydra_instantiate(node, **kwargs)
+    except InstantiationException as err:
+        if isinstance(err.__cause__, (ValueError, TypeError, OSError)):
+            raise err.__cause__ from None
+        raise
 
 
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:

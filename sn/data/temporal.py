@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import lightning as L
@@ -10,9 +11,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from sn.data.batch import TemporalBatch
-from sn.data.cache import read_store
+from sn.data.cache import content_key, file_sha256, read_store, write_store
 from sn.data.collate import mesh_operators, pack_meshes
-from sn.data.generation import FORMAT_VERSION, generate_split, store_key
+from sn.data.generation import FORMAT_VERSION, SplitRequest, generate_splits
 from sn.geometry import MeshError, load_mesh
 from sn.geometry.simulate import FallParams
 from sn.geometry.sources import list_mesh_folder, load_cgal_mesh, prepare_source
@@ -112,38 +113,49 @@ class TemporalDataModule(L.LightningDataModule):
     def out_channels(self) -> int:
         return 3 * self.predict
 
-    def _load_source(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+    def _source_file(self, name: str) -> Path:
         if self.source_folder is None:
-            return load_cgal_mesh(name, self.cgal_archive)
+            return Path(self.cgal_archive)
         matches = [p for p in list_mesh_folder(self.source_folder) if p.stem == name]
         if not matches:
             raise MeshError(f"data.source_folder={self.source_folder} has no mesh named {name!r} "
-                            "(listed in data.train_sources/test_sources by file stem)")
-        return load_mesh(matches[0])
+                            "(data.train_sources/test_sources name files by stem)")
+        return matches[0]
 
     def _sources(self, split: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
-        if split not in self._prepared_sources:
-            names = self.train_sources if split == "train" else self.test_sources
-            self._prepared_sources[split] = [
-                (name, *prepare_source(*self._load_source(name), max_vertices=self.source_vertices))
-                for name in names]
+        """The split's source meshes, normalised and decimated; cached on disk under a
+        key of the source files' bytes, since reading and decimating takes seconds."""
+        if split in self._prepared_sources:
+            return self._prepared_sources[split]
+        names = self.train_sources if split == "train" else self.test_sources
+        files = [self._source_file(name) for name in names]
+        key = content_key(FORMAT_VERSION, "sources", names, self.source_vertices,
+                          sorted({file_sha256(f) for f in files if f.is_file()}))
+        path = self.cache_dir / "temporal" / f"sources-{key}"
+        if not path.exists():
+            meshes = {}
+            for i, (name, file) in enumerate(zip(names, files)):
+                raw = load_cgal_mesh(name, file) if self.source_folder is None else load_mesh(file)
+                meshes[f"V{i}"], meshes[f"F{i}"] = prepare_source(*raw, max_vertices=self.source_vertices)
+            write_store(path, meshes, {"format_version": FORMAT_VERSION, "sources": names})
+        arrays, _ = read_store(path, FORMAT_VERSION, self.verify_cache)
+        self._prepared_sources[split] = [(name, np.asarray(arrays[f"V{i}"]), np.asarray(arrays[f"F{i}"]))
+                                         for i, name in enumerate(names)]
         return self._prepared_sources[split]
 
-    def _store_path(self, split: str, sources) -> Path:
-        key = store_key(split, self.counts[split], self.seed, self.patch, self.params, sources)
-        return self.cache_dir / "temporal" / f"{split}-{key}"
+    def _request(self, split: str) -> SplitRequest:
+        request = SplitRequest(Path(), split, self.counts[split], self.seed, self.patch, self.params,
+                               self._sources(split))
+        return replace(request, path=self.cache_dir / "temporal" / f"{split}-{request.key}")
 
     def prepare_data(self) -> None:
-        for split in ("train", "test"):
-            sources = self._sources(split)
-            path = self._store_path(split, sources)
-            if not path.exists():
-                generate_split(path, split, self.counts[split], self.seed, self.patch, self.params, sources,
-                               self.generation_workers)
+        missing = [r for r in map(self._request, ("train", "test")) if not r.path.exists()]
+        if missing:
+            generate_splits(missing, self.generation_workers)
 
     def setup(self, stage: str | None = None) -> None:
         for split in ("train", "test"):
-            arrays, _ = read_store(self._store_path(split, self._sources(split)), FORMAT_VERSION, self.verify_cache)
+            arrays, _ = read_store(self._request(split).path, FORMAT_VERSION, self.verify_cache)
             count = len(arrays["seeds"])
             if split == "test":
                 self.datasets["test"] = self._dataset(arrays, np.arange(count))

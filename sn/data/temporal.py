@@ -16,7 +16,7 @@ from sn.data.collate import mesh_operators, pack_meshes
 from sn.data.generation import FORMAT_VERSION, SplitRequest, generate_splits
 from sn.geometry import MeshError, load_mesh
 from sn.geometry.simulate import FallParams
-from sn.geometry.sources import list_mesh_folder, load_cgal_mesh, prepare_source
+from sn.geometry.sources import list_mesh_folder, load_cgal_meshes, prepare_source
 
 
 class TemporalSequences(Dataset):
@@ -133,10 +133,11 @@ class TemporalDataModule(L.LightningDataModule):
                           sorted({file_sha256(f) for f in files if f.is_file()}))
         path = self.cache_dir / "temporal" / f"sources-{key}"
         if not path.exists():
+            raw = (load_cgal_meshes(names, self.cgal_archive) if self.source_folder is None
+                   else {name: load_mesh(file) for name, file in zip(names, files)})
             meshes = {}
-            for i, (name, file) in enumerate(zip(names, files)):
-                raw = load_cgal_mesh(name, file) if self.source_folder is None else load_mesh(file)
-                meshes[f"V{i}"], meshes[f"F{i}"] = prepare_source(*raw, max_vertices=self.source_vertices)
+            for i, name in enumerate(names):
+                meshes[f"V{i}"], meshes[f"F{i}"] = prepare_source(*raw[name], max_vertices=self.source_vertices)
             write_store(path, meshes, {"format_version": FORMAT_VERSION, "sources": names})
         arrays, _ = read_store(path, FORMAT_VERSION, self.verify_cache)
         self._prepared_sources[split] = [(name, np.asarray(arrays[f"V{i}"]), np.asarray(arrays[f"F{i}"]))

@@ -1,0 +1,20 @@
+# @package _global_
+# CPU-sized preset (`make demo`): ≤ 15 min on 2 cores, data generation included.
+# Keeps the paper's depth (so Table 1's receptive fields hold) at half the width,
+# and the paper's schedule shape (constant for 60/110 of the steps, then halving
+# every 10/110).
+model:
+  width: 64
+data:
+  train_sequences: 1000
+  test_sequences: 200
+  val_fraction: 0.05
+  batch_size: 16
+  num_workers: 1
+trainer:
+  max_steps: 900
+  val_check_interval: 300
+  log_every_n_steps: 10
+schedule:
+  constant_steps: 490
+  every: 82

@@ -5,6 +5,7 @@ import torch
 from sn.data.collate import block_operator, mesh_operators, pack_meshes
 from sn.geometry import dirac
 from sn.nn import PATTERNS, SurfaceNetwork, count_parameters
+from sn.nn.blocks import NormLinear
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
 
 
@@ -69,14 +70,14 @@ def test_batchnorm_statistics_cover_exactly_the_real_vertices(patches):
     packed = _batch(patches, ())
     inputs = torch.randn(packed.num_vertices, 6)
     block = net.blocks[0]
-    block.norm1.momentum = 1.0  # running stats become this batch's stats
+    block.half1.norm.momentum = 1.0  # running stats become this batch's stats
     net.train()
     net(inputs, packed)
     a = torch.nn.functional.elu(net.input(inputs))
     per_mesh = torch.stack([part.mean(0) for part in torch.split(a, [len(V) for V, _ in patches])])
     expected = torch.cat([a.mean(0), (per_mesh * torch.tensor([len(V) for V, _ in patches])[:, None]).sum(0)
                           / packed.num_vertices])
-    torch.testing.assert_close(block.norm1.running_mean, expected.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(block.half1.norm.running_mean, expected.detach(), rtol=1e-5, atol=1e-6)
 
 
 def test_quaternion_operator_is_the_hamilton_product(patches):
@@ -116,3 +117,36 @@ def test_sparse_operator_gradient_matches_dense(patches):
     (apply_operator(op, x) * w).sum().backward()
     dense = torch.from_numpy(L.toarray())
     torch.testing.assert_close(x.grad, dense.T @ w, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("split", [[7], [3, 4], [2, 2, 3]])
+def test_norm_linear_equals_batchnorm_then_linear_on_the_concatenation(split):
+    """The fused layer against the straightforward reference: outputs, gradients of
+    inputs and parameters, and running statistics, in train and eval mode."""
+    torch.manual_seed(0)
+    fused = NormLinear(sum(split), 5)
+    reference_norm, reference_linear = torch.nn.BatchNorm1d(sum(split)), torch.nn.Linear(sum(split), 5)
+    reference_linear.load_state_dict(fused.linear.state_dict())
+    with torch.no_grad():
+        fused.norm.weight.uniform_(0.5, 1.5)
+        fused.norm.bias.uniform_(-0.5, 0.5)
+    reference_norm.load_state_dict(fused.norm.state_dict())
+    parts = [torch.randn(50, c, dtype=torch.float32, requires_grad=True) for c in split]
+    ref_parts = [p.detach().clone().requires_grad_() for p in parts]
+    out = fused(parts)
+    ref = reference_linear(reference_norm(torch.cat(ref_parts, dim=1)))
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    grad = torch.randn_like(out)
+    out.backward(grad)
+    ref.backward(grad)
+    for p, r in zip(parts, ref_parts):
+        torch.testing.assert_close(p.grad, r.grad, rtol=1e-5, atol=1e-5)
+    for (name, p), r in zip(fused.named_parameters(), [reference_norm.weight, reference_norm.bias,
+                                                       reference_linear.weight, reference_linear.bias]):
+        torch.testing.assert_close(p.grad, r.grad, rtol=1e-5, atol=1e-5, msg=name)
+    for key, value in reference_norm.state_dict().items():
+        torch.testing.assert_close(fused.norm.state_dict()[key], value, msg=key)
+    fused.eval()
+    reference_norm.eval()
+    torch.testing.assert_close(fused(parts), reference_linear(reference_norm(torch.cat(parts, dim=1))),
+                               rtol=1e-5, atol=1e-5)

@@ -12,9 +12,9 @@ data:
   batch_size: 16
   num_workers: 1
 trainer:
-  max_steps: 900
-  val_check_interval: 300
+  max_steps: 800
+  val_check_interval: 200
   log_every_n_steps: 10
 schedule:
-  constant_steps: 490
-  every: 82
+  constant_steps: 436
+  every: 73

@@ -1,0 +1,227 @@
+"""Benchmarks: `python -m sn.bench {step,operators,data} [--json]`.
+
+Every figure that is compared is measured side by side in the same process, with
+the measurements interleaved, because absolute times on shared machines drift.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from sn.data.collate import mesh_operators, pack_meshes
+from sn.geometry import dirac, laplacian
+from sn.geometry.patches import random_patch
+from sn.geometry.simulate import FallParams, fall_sequence
+from sn.geometry.sources import load_cgal_meshes, prepare_source
+from sn.nn import SurfaceNetwork
+from sn.nn.blocks import NormLinear
+
+BENCH_SOURCES = ("camel", "man", "armadillo", "bear")
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def real_patches(count: int, vertices: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`count` 15-ring patches of CGAL meshes resampled to about `vertices` vertices."""
+    sources = [prepare_source(*mesh) for mesh in load_cgal_meshes(list(BENCH_SOURCES)).values()]
+    rng = np.random.default_rng(seed)
+    return [random_patch(*sources[i % len(sources)], rng, target_vertices=vertices,
+                         min_vertices=int(0.8 * vertices)) for i in range(count)]
+
+
+def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
+    """(rows, in, out) of every Linear layer applied by `run()`: plain nn.Linear calls
+    and the linear inside each NormLinear (which applies it in column slices)."""
+    shapes = []
+
+    def record(module, args, out):
+        linear = module.linear if isinstance(module, NormLinear) else module
+        shapes.append((out.shape[0], linear.in_features, linear.out_features))
+
+    fused = {id(m.linear) for m in model.modules() if isinstance(m, NormLinear)}
+    hooks = [m.register_forward_hook(record) for m in model.modules()
+             if isinstance(m, NormLinear) or (isinstance(m, torch.nn.Linear) and id(m) not in fused)]
+    run()
+    for hook in hooks:
+        hook.remove()
+    return shapes
+
+
+def bench_step(model: str, batch: int, vertices: int, depth: int, width: int, device: str,
+               repeats: int, warmup: int) -> dict:
+    device = torch.device(device)
+    torch.manual_seed(0)
+    patches = real_patches(batch, vertices)
+    net = SurfaceNetwork(model, 6, 120, depth=depth, width=width).to(device)
+    ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
+    meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops).to(device)
+    inputs = torch.randn(meshes.num_vertices, 6, device=device)
+    targets = torch.randn(meshes.num_vertices, 120, device=device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-5)
+
+    def step():
+        loss = torch.nn.functional.smooth_l1_loss(net(inputs, meshes), targets, reduction="sum")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    shapes = _linear_shapes(net, step)
+    weights = [(torch.randn(n, i, device=device, requires_grad=True),
+                torch.nn.Linear(i, o, device=device), torch.randn(n, o, device=device)) for n, i, o in shapes]
+
+    def linears_only():
+        for x, linear, grad in weights:
+            linear(x).backward(grad)
+
+    def timed(fn) -> float:
+        _sync(device)
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        return time.perf_counter() - start
+
+    for _ in range(warmup):
+        step()
+        linears_only()
+    step_times, bound_times = [], []
+    for _ in range(repeats):  # interleaved, so drift hits both alike
+        step_times.append(timed(step))
+        bound_times.append(timed(linears_only))
+    step_s, bound_s = statistics.median(step_times), statistics.median(bound_times)
+    return {"model": model, "batch": batch, "rows": meshes.num_vertices, "faces": meshes.num_faces,
+            "depth": depth, "width": width, "device": str(device), "threads": torch.get_num_threads(),
+            "step_s": step_s, "gemm_bound_s": bound_s, "ratio": step_s / bound_s,
+            "step_s_all": step_times, "linear_calls": len(shapes)}
+
+
+def grid_mesh(vertices: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """An open, bumpy height-field grid of about `vertices` vertices."""
+    side = max(2, int(round(np.sqrt(vertices))))
+    u, v = np.meshgrid(np.linspace(0, 1, side), np.linspace(0, 1, side), indexing="ij")
+    rng = np.random.default_rng(seed)
+    height = 0.05 * np.sin(6 * u) * np.cos(5 * v) + 0.002 * rng.standard_normal(u.shape)
+    V = np.stack([u.ravel(), v.ravel(), height.ravel()], axis=1)
+    idx = np.arange(side * side).reshape(side, side)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return V, F
+
+
+def bench_operators(vertices: int, repeats: int) -> dict:
+    V, F = grid_mesh(vertices)
+    lap, dir_ = [], []
+    laplacian(V, F), dirac(V, F)  # warm-up
+    for _ in range(repeats):
+        start = time.perf_counter()
+        laplacian(V, F)
+        lap.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        dirac(V, F)
+        dir_.append(time.perf_counter() - start)
+    return {"vertices": len(V), "faces": len(F), "laplacian_s": statistics.median(lap),
+            "dirac_s": statistics.median(dir_)}
+
+
+def bench_data(sequences: int, batch: int, steps: int, model: str, workers: int) -> dict:
+    """Generator throughput on one core, then the training loop's wait for batches."""
+    from sn.data.temporal import TemporalDataModule
+
+    source = prepare_source(*load_cgal_meshes(["camel"])["camel"])
+    params = FallParams()
+    start = time.process_time()
+    for seed in range(sequences):
+        fall_sequence(*source, seed, params=params)
+    per_core = sequences / (time.process_time() - start)
+
+    with tempfile.TemporaryDirectory() as cache:
+        dm = TemporalDataModule(train_sources=["camel", "man"], test_sources=["dino"],
+                                train_sequences=max(4 * batch, 64), test_sequences=2, val_fraction=0.0,
+                                batch_size=batch, num_workers=workers, cache_dir=cache)
+        net = SurfaceNetwork(model, dm.in_channels, dm.out_channels)
+        dm.operators = net.required_operators
+        dm.prepare_data()
+        dm.setup()
+        optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+        waits, computes = [], []
+        loader = iter(dm.train_dataloader())
+        for i in range(steps + 1):
+            start = time.perf_counter()
+            try:
+                batch_data = next(loader)
+            except StopIteration:
+                loader = iter(dm.train_dataloader())
+                batch_data = next(loader)
+            fetched = time.perf_counter()
+            loss = torch.nn.functional.smooth_l1_loss(net(batch_data.inputs, batch_data.meshes), batch_data.targets)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            if i:  # the first fetch includes starting the workers
+                waits.append(fetched - start)
+                computes.append(time.perf_counter() - fetched)
+    wait, compute = sum(waits), sum(computes)
+    return {"sequences_per_s_per_core": per_core, "frames": params.frames, "model": model, "batch": batch,
+            "workers": workers, "wait_s_per_step": wait / steps, "compute_s_per_step": compute / steps,
+            "wait_fraction": wait / (wait + compute)}
+
+
+def _print(result: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result))
+        return
+    width = max(map(len, result))
+    for key, value in result.items():
+        if isinstance(value, float):
+            value = f"{value:.4g}"
+        elif isinstance(value, list):
+            value = ", ".join(f"{v:.4g}" for v in value)
+        print(f"{key:<{width}}  {value}")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m sn.bench", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    step = sub.add_parser("step", help="training-step time against the Linear layers' GEMM time")
+    step.add_argument("--model", default="dirac", choices=["mlp", "pointcloud", "laplace", "dirac"])
+    step.add_argument("--batch", type=int, default=32)
+    step.add_argument("--vertices", type=int, default=500)
+    step.add_argument("--depth", type=int, default=15)
+    step.add_argument("--width", type=int, default=128)
+    step.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    step.add_argument("--repeats", type=int, default=5)
+    step.add_argument("--warmup", type=int, default=2)
+    ops = sub.add_parser("operators", help="time laplacian() and dirac() on a mesh of about N vertices")
+    ops.add_argument("--vertices", type=int, default=6890)
+    ops.add_argument("--repeats", type=int, default=5)
+    data = sub.add_parser("data", help="generator throughput and the training loop's wait for data")
+    data.add_argument("--sequences", type=int, default=6)
+    data.add_argument("--batch", type=int, default=32)
+    data.add_argument("--steps", type=int, default=6)
+    data.add_argument("--model", default="dirac", choices=["mlp", "pointcloud", "laplace", "dirac"])
+    data.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    for p in (step, ops, data):
+        p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    if args.command == "step":
+        result = bench_step(args.model, args.batch, args.vertices, args.depth, args.width, args.device,
+                            args.repeats, args.warmup)
+    elif args.command == "operators":
+        result = bench_operators(args.vertices, args.repeats)
+    else:
+        result = bench_data(args.sequences, args.batch, args.steps, args.model, args.workers)
+    _print(result, args.json)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -146,7 +146,7 @@ def bench_data(sequences: int, batch: int, steps: int, model: str, workers: int)
 
     with tempfile.TemporaryDirectory() as cache:
         dm = TemporalDataModule(train_sources=["camel", "man"], test_sources=["dino"],
-                                train_sequences=max(4 * batch, 64), test_sequences=2, val_fraction=0.0,
+                                train_sequences=batch * (steps + 2), test_sequences=2, val_fraction=0.0,
                                 batch_size=batch, num_workers=workers, cache_dir=cache)
         net = SurfaceNetwork(model, dm.in_channels, dm.out_channels)
         dm.operators = net.required_operators

@@ -6,15 +6,15 @@
 model:
   width: 64
 data:
-  train_sequences: 1000
-  test_sequences: 200
+  train_sequences: 800
+  test_sequences: 160
   val_fraction: 0.05
   batch_size: 16
   num_workers: 1
 trainer:
-  max_steps: 800
-  val_check_interval: 200
+  max_steps: 700
+  val_check_interval: 175
   log_every_n_steps: 10
 schedule:
-  constant_steps: 436
-  every: 73
+  constant_steps: 382
+  every: 64

@@ -2,9 +2,15 @@
 block-diagonal, no padding. Torch only, so that `sn.nn` can consume it."""
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, fields, replace
 
 import torch
+
+# Torch repeats these on every CSR tensor it builds, including each batch a
+# DataLoader worker hands over; the operators are valid by construction.
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+warnings.filterwarnings("ignore", message="Sparse invariant checks are implicitly disabled")
 
 
 @dataclass

@@ -30,10 +30,11 @@ def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[s
 def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
     matrix = sp.csr_matrix(matrix)
     matrix.sort_indices()
+    # scipy already guarantees a valid CSR layout, so torch's checks are skipped.
     return torch.sparse_csr_tensor(torch.from_numpy(matrix.indptr.astype(np.int64)),
                                    torch.from_numpy(matrix.indices.astype(np.int64)),
                                    torch.from_numpy(matrix.data.astype(np.float32)),
-                                   size=matrix.shape)
+                                   size=matrix.shape, check_invariants=False)
 
 
 def block_operator(blocks: Sequence[sp.spmatrix]) -> SparseOperator:

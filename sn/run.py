@@ -10,8 +10,12 @@ from sn.train import train
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> float:
-    results = train(cfg, HydraConfig.get().runtime.output_dir)
-    return results["test"]["mean"]
+    output_dir = HydraConfig.get().runtime.output_dir
+    results = train(cfg, output_dir)
+    test = results["test"]
+    print(f"{results['model']}: test {test['metric']} = {test['mean']:.4g} (std {test['std']:.4g}) over "
+          f"{test['sequences']} sequences; results in {output_dir}/results.json")
+    return test["mean"]
 
 
 if __name__ == "__main__":

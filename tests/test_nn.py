@@ -150,3 +150,37 @@ def test_norm_linear_equals_batchnorm_then_linear_on_the_concatenation(split):
     reference_norm.eval()
     torch.testing.assert_close(fused(parts), reference_linear(reference_norm(torch.cat(parts, dim=1))),
                                rtol=1e-5, atol=1e-5)
+
+
+def test_norm_linear_on_per_mesh_rows_equals_the_broadcast_reference(patches):
+    """PerMesh parts (average pooling) against BatchNorm + linear on the broadcast rows."""
+    from sn.nn.blocks import PerMesh
+
+    torch.manual_seed(1)
+    meshes = _batch(patches, ())
+    fused = NormLinear(8, 5)
+    reference_norm, reference_linear = torch.nn.BatchNorm1d(8), torch.nn.Linear(8, 5)
+    reference_linear.load_state_dict(fused.linear.state_dict())
+    with torch.no_grad():
+        fused.norm.weight.uniform_(0.5, 1.5)
+        fused.norm.bias.uniform_(-0.5, 0.5)
+    reference_norm.load_state_dict(fused.norm.state_dict())
+    x = torch.randn(meshes.num_vertices, 4, requires_grad=True)
+    x_ref = x.detach().clone().requires_grad_()
+    for step in range(2):  # the second step uses updated running statistics
+        out = fused([x, PerMesh(meshes.vertex_mean(x), meshes)])
+        ref = reference_linear(reference_norm(torch.cat([x_ref, meshes.broadcast(meshes.vertex_mean(x_ref))], 1)))
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+        grad = torch.randn_like(out)
+        out.backward(grad)
+        ref.backward(grad)
+        torch.testing.assert_close(x.grad, x_ref.grad, rtol=1e-4, atol=1e-5)
+        for key, value in reference_norm.state_dict().items():
+            torch.testing.assert_close(fused.norm.state_dict()[key], value, msg=key)
+    fused.eval()
+    reference_norm.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(
+            fused([x, PerMesh(meshes.vertex_mean(x), meshes)]),
+            reference_linear(reference_norm(torch.cat([x, meshes.broadcast(meshes.vertex_mean(x))], 1))),
+            rtol=1e-5, atol=1e-5)

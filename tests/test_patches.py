@@ -5,7 +5,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, shortest_path
 
-from sn.geometry.mesh import MeshError, validate_mesh
+from sn.geometry.mesh import MeshError, triangle_quality, validate_mesh
 from sn.geometry.patches import grow_ring_patch, random_patch
 from sn.geometry.sources import list_mesh_folder, load_cgal_mesh, prepare_source
 
@@ -27,11 +27,6 @@ def boundary_edge_count(F):
 
 def face_set(F):
     return {tuple(f) for f in np.sort(F, axis=1)}
-
-
-@pytest.fixture(scope="module")
-def camel():
-    return prepare_source(*load_cgal_mesh("camel"))
 
 
 def test_load_cgal_mesh_reads_closed_mesh():
@@ -150,3 +145,26 @@ def test_random_patch_fails_clearly_when_impossible(camel):
     V, F = camel
     with pytest.raises(MeshError, match="found no 15-ring patch"):
         random_patch(V, F, np.random.default_rng(0), min_vertices=5000, max_tries=3)
+
+
+def test_triangle_quality_is_one_for_equilateral_and_small_for_slivers():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0.5, np.sqrt(3) / 2, 0], [0.5, 1e-4, 0]], dtype=float)
+    quality = triangle_quality(V, np.array([[0, 1, 2], [0, 1, 3]]))
+    assert quality[0] == pytest.approx(1.0)
+    assert quality[1] < 1e-3
+
+
+def test_random_patch_redraws_slivers_of_the_triceratops():
+    """The CGAL triceratops has slivers (quality 4e-6) whose patches made Δ reach 1e10."""
+    V, F = prepare_source(*load_cgal_mesh("triceratops"))
+    assert triangle_quality(V, F).min() < 1e-4
+    slivers = np.flatnonzero(triangle_quality(V, F) < 1e-3)
+    near = np.unique(F[slivers])
+    # Patches grown right at the slivers: without the check these keep them.
+    Vp, Fp, _ = grow_ring_patch(V, F, int(near[0]), 15)
+    assert triangle_quality(Vp, Fp).min() < 1e-3
+    rng = np.random.default_rng(0)
+    worst = min(triangle_quality(*random_patch(V, F, rng)).min() for _ in range(40))
+    assert worst >= 0.01
+    with pytest.raises(MeshError, match="slivers"):
+        random_patch(V, F, rng, min_quality=0.99, max_tries=5)

@@ -78,3 +78,13 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
         results = json.loads((sweep_dir / run / "results.json").read_text())
         assert results["model"] == run.rsplit("=", 1)[1]
         assert list((sweep_dir / run / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):
+    cmd = [sys.executable, "-m", "sn.run", "--multirun", "--config-dir", str(ROOT / "sweeps"),
+           "--config-name", "temporal_models_slurm", "--cfg", "hydra", "--resolve"]
+    done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher" in done.stdout
+    assert "model: mlp,pointcloud,laplace,dirac" in done.stdout
+    assert "gpus_per_node: 1" in done.stdout

@@ -7,7 +7,7 @@ import pytest
 
 from sn.geometry.patches import random_patch
 from sn.geometry.simulate import FallParams, fall_sequence, random_rotation, simulate_fall
-from sn.geometry.sources import load_cgal_mesh, prepare_source
+
 
 GAP = 0.3
 PARAMS = replace(FallParams(), gap_range=(GAP, GAP))
@@ -23,11 +23,6 @@ def kabsch_residual(X, Y):
 
 def edges(F):
     return np.unique(np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
-
-
-@pytest.fixture(scope="module")
-def camel():
-    return prepare_source(*load_cgal_mesh("camel"))
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ val_fraction: 0.05
 rings: 15
 patch_vertices: 500
 min_patch_vertices: 300
+min_triangle_quality: 0.01 # patches with slivers are redrawn (they make Δ explode)
 simulation: {}             # overrides of sn.geometry.simulate.FallParams
 condition_frames: 2
 predict_frames: 40

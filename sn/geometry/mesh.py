@@ -69,6 +69,14 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
                         "(non-manifold); the operators need an edge-manifold mesh")
 
 
+def triangle_quality(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """4√3·area / (sum of squared edge lengths) per face: 1 for equilateral, → 0 for slivers."""
+    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    squared = (e1 * e1).sum(1) + (e2 * e2).sum(1) + ((e2 - e1) ** 2).sum(1)
+    return 4.0 * np.sqrt(3.0) * area / squared
+
+
 def normalise(V: np.ndarray, F: np.ndarray, diagonal: float = 1.0) -> np.ndarray:
     """Centre on the area-weighted centroid and scale the bounding-box diagonal to `diagonal`."""
     e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]

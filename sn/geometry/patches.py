@@ -5,7 +5,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from sn.geometry.mesh import MeshError, validate_mesh
+from sn.geometry.mesh import MeshError, triangle_quality, validate_mesh
 
 
 def _vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
@@ -92,11 +92,14 @@ def _is_open_manifold(F: np.ndarray) -> bool:
 
 
 def random_patch(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, rings: int = 15,
-                 target_vertices: int = 500, min_vertices: int = 300, max_tries: int = 100
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 target_vertices: int = 500, min_vertices: int = 300, min_quality: float = 0.01,
+                 max_tries: int = 100) -> tuple[np.ndarray, np.ndarray]:
     """A `rings`-ring patch around a random vertex with at least `min_vertices` vertices,
     decimated to about `target_vertices` (at most 5 % more) when larger, as FAUST's 15-ring
-    patches have ~500 vertices. Patches that are closed, non-manifold or degenerate are redrawn."""
+    patches have ~500 vertices. Patches that are closed, non-manifold or degenerate are redrawn,
+    and so are patches with a sliver (triangle_quality below `min_quality`): their cotangent
+    weights and inverse areas explode (|Δ| up to 1e10 on triceratops patches, after which a
+    Laplace model's eval-mode loss reached 1e17)."""
     for _ in range(max_tries):
         Vp, Fp, _ = grow_ring_patch(V, F, int(rng.integers(len(V))), rings)
         if len(Vp) < min_vertices or not _is_open_manifold(Fp):
@@ -110,7 +113,10 @@ def random_patch(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, rings: 
             validate_mesh(Vp, Fp, name="ring patch")
         except MeshError:
             continue
+        if triangle_quality(Vp, Fp).min() < min_quality:
+            continue
         return Vp, Fp
     raise MeshError(f"found no {rings}-ring patch with {min_vertices}-{target_vertices} vertices that is "
-                    f"an open manifold in {max_tries} random tries on a {len(V)}-vertex mesh; use a finer "
-                    "source mesh (see sources.prepare_source), more rings or a smaller min_vertices")
+                    f"an open manifold without slivers (triangle quality < {min_quality}) in {max_tries} "
+                    f"random tries on a {len(V)}-vertex mesh; use a finer or cleaner source mesh (see "
+                    "sources.prepare_source), more rings or a smaller min_vertices")

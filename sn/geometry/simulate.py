@@ -141,10 +141,11 @@ def _ground_contact(U_prev: np.ndarray, U: np.ndarray, mass: np.ndarray, step: f
 
 
 def fall_sequence(V: np.ndarray, F: np.ndarray, seed: int, rings: int = 15, target_vertices: int = 500,
-                  min_vertices: int = 300, params: FallParams = FallParams()
+                  min_vertices: int = 300, min_quality: float = 0.01, params: FallParams = FallParams()
                   ) -> tuple[np.ndarray, np.ndarray]:
     """One dataset sample from a prepared source mesh (see sources.prepare_source): a random ring
     patch and its fall, both drawn from `seed`. Returns (frames (T, n, 3) float32, faces (m, 3) int64)."""
     rng = np.random.default_rng(seed)
-    Vp, Fp = random_patch(V, F, rng, rings=rings, target_vertices=target_vertices, min_vertices=min_vertices)
+    Vp, Fp = random_patch(V, F, rng, rings=rings, target_vertices=target_vertices, min_vertices=min_vertices,
+                          min_quality=min_quality)
     return simulate_fall(Vp, Fp, rng, params).astype(np.float32), Fp

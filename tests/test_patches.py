@@ -165,6 +165,17 @@ def test_random_patch_redraws_slivers_of_the_triceratops():
     assert triangle_quality(Vp, Fp).min() < 1e-3
     rng = np.random.default_rng(0)
     worst = min(triangle_quality(*random_patch(V, F, rng)).min() for _ in range(40))
-    assert worst >= 0.01
+    assert worst >= 0.1
     with pytest.raises(MeshError, match="slivers"):
         random_patch(V, F, rng, min_quality=0.99, max_tries=5)
+
+
+def test_prepare_source_evens_out_uneven_sampling():
+    """dino's shortest edges are 4 % of its median edge; every source is decimated by at
+    least 20 %, which collapses them."""
+    V, F = load_cgal_mesh("dino")
+    Vp, Fp = prepare_source(V, F)
+    assert len(Vp) <= 0.81 * len(V)
+    ratio = lambda V, F: (lambda e: e.min() / np.median(e))(np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2))  # noqa: E731
+    assert ratio(V, F) < 0.05
+    assert ratio(Vp, Fp) > 0.2

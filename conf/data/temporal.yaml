@@ -14,7 +14,7 @@ val_fraction: 0.05
 rings: 15
 patch_vertices: 500
 min_patch_vertices: 300
-min_triangle_quality: 0.01 # patches with slivers are redrawn (they make Δ explode)
+min_triangle_quality: 0.1  # patches with slivers are redrawn: they put D and Δ out of range
 simulation: {}             # overrides of sn.geometry.simulate.FallParams
 condition_frames: 2
 predict_frames: 40

@@ -76,7 +76,7 @@ class TemporalDataModule(L.LightningDataModule):
                  cgal_archive: str = "/usr/share/doc/libcgal-dev/data.tar.gz", source_vertices: int = 6890,
                  train_sequences: int = 8000, test_sequences: int = 2000, val_fraction: float = 0.05,
                  rings: int = 15, patch_vertices: int = 500, min_patch_vertices: int = 300,
-                 min_triangle_quality: float = 0.01,
+                 min_triangle_quality: float = 0.1,
                  simulation: dict | None = None, condition_frames: int = 2, predict_frames: int = 40,
                  batch_size: int = 32, num_workers: int = 2, generation_workers: int | None = None,
                  cache_dir: str = ".cache/sn", seed: int = 0, verify_cache: bool = True,

@@ -141,7 +141,7 @@ def _ground_contact(U_prev: np.ndarray, U: np.ndarray, mass: np.ndarray, step: f
 
 
 def fall_sequence(V: np.ndarray, F: np.ndarray, seed: int, rings: int = 15, target_vertices: int = 500,
-                  min_vertices: int = 300, min_quality: float = 0.01, params: FallParams = FallParams()
+                  min_vertices: int = 300, min_quality: float = 0.1, params: FallParams = FallParams()
                   ) -> tuple[np.ndarray, np.ndarray]:
     """One dataset sample from a prepared source mesh (see sources.prepare_source): a random ring
     patch and its fall, both drawn from `seed`. Returns (frames (T, n, 3) float32, faces (m, 3) int64)."""

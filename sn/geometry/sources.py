@@ -65,15 +65,25 @@ def list_mesh_folder(folder: str | Path) -> list[Path]:
     return paths
 
 
-def prepare_source(V: np.ndarray, F: np.ndarray, max_vertices: int = 6890) -> tuple[np.ndarray, np.ndarray]:
-    """Decimate to about `max_vertices` (FAUST's resolution), so that k-ring patches cover a similar
-    fraction of every source, and scale to a unit bounding-box diagonal."""
+def prepare_source(V: np.ndarray, F: np.ndarray, max_vertices: int = 6890,
+                   keep_fraction: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+    """Decimate to about min(`max_vertices` (FAUST's resolution), `keep_fraction` of the vertices),
+    so that k-ring patches cover a similar fraction of every source, and scale to a unit
+    bounding-box diagonal.
+
+    Every source loses at least 1 - keep_fraction of its vertices because libigl collapses the
+    shortest edges first, which evens out unevenly sampled meshes: dino's shortest edges are 4 %
+    of its median edge, 27 % after. Without this, patches of such regions have D and Δ entries
+    several times beyond the training range, and a Dirac model's test loss reached 1e6 on them.
+    """
     import igl
 
-    if len(V) > max_vertices:
-        # A closed mesh has two faces per vertex, so this face budget lands near max_vertices.
-        V, F, _, _ = igl.decimate(np.asfortranarray(V), np.asfortranarray(F.astype(np.int32)),
-                                  2 * max_vertices)
+    if not 0 < keep_fraction <= 1:
+        raise ValueError(f"keep_fraction must be in (0, 1], got {keep_fraction}")
+    target = min(max_vertices, int(keep_fraction * len(V)))
+    if len(V) > target:
+        # A closed mesh has two faces per vertex, so this face budget lands near the target.
+        V, F, _, _ = igl.decimate(np.asfortranarray(V), np.asfortranarray(F.astype(np.int32)), 2 * target)
     F = np.ascontiguousarray(F, dtype=np.int64)
     # Normalise after decimating, which moves vertices, so the diagonal is exactly 1.
     V = normalise(np.ascontiguousarray(V, dtype=np.float64), F)

@@ -36,6 +36,7 @@ def test_smoke_run_writes_results(tmp_path, cache_dir):
     assert written["test"]["sequences"] == cfg.data.test_sequences
     assert math.isfinite(written["test"]["mean"]) and written["test"]["mean"] > 0
     assert math.isfinite(written["test"]["std"])
+    assert 0 < written["test"]["median"] <= written["test"]["p90"]
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
 
@@ -88,3 +89,18 @@ def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):
     assert "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher" in done.stdout
     assert "model: mlp,pointcloud,laplace,dirac" in done.stdout
     assert "gpus_per_node: 1" in done.stdout
+
+
+@pytest.mark.parametrize("model", ["laplace", "dirac"])
+def test_training_reduces_the_loss(tmp_path, cache_dir, model):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = _cfg(f"model={model}", "model.depth=4", "model.width=32", "experiment=smoke", f"data.cache_dir={cache_dir}",
+               "trainer.max_steps=40", "schedule=constant")
+    train(cfg, tmp_path)
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    losses = [e.value for e in events.Scalars("train/loss")]
+    assert len(losses) == 40
+    assert sum(losses[-5:]) < 0.5 * sum(losses[:5])
+    assert "lr-Adam" in events.Tags()["scalars"]

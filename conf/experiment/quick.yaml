@@ -1,8 +1,8 @@
 # @package _global_
 # CPU-sized preset (`make demo`): ≤ 15 min on 2 cores, data generation included.
-# Keeps the paper's depth (so Table 1's receptive fields hold) at half the width,
-# and the paper's schedule shape (constant for 60/110 of the steps, then halving
-# every 10/110).
+# Keeps the paper's depth (so Table 1's receptive fields hold) at half the width;
+# the schedule keeps its shape (constant for 60/110 of the steps, then halving
+# every 10/110: here 382 and 64 steps).
 model:
   width: 64
 data:
@@ -15,6 +15,3 @@ trainer:
   max_steps: 700
   val_check_interval: 175
   log_every_n_steps: 10
-schedule:
-  constant_steps: 382
-  every: 64

@@ -14,6 +14,3 @@ trainer:
   limit_val_batches: 1
   log_every_n_steps: 1
   enable_model_summary: false
-schedule:
-  constant_steps: 2
-  every: 1

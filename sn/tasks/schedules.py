@@ -13,14 +13,21 @@ def _halving_factor(step: int, constant_steps: int, every: int, factor: float) -
     return factor ** ((step - constant_steps) // every + 1)
 
 
-def step_halving(optimizer: Optimizer, constant_steps: int = 60_000, every: int = 10_000,
-                 factor: float = 0.5) -> LambdaLR:
-    """The paper's schedule: constant for `constant_steps`, then multiplied by
-    `factor` at constant_steps and every `every` steps after (Sec. 6.2)."""
-    if constant_steps < 0 or every <= 0 or not 0 < factor <= 1:
-        raise ValueError(f"schedule needs constant_steps >= 0, every > 0, 0 < factor <= 1; got "
-                         f"{constant_steps}, {every}, {factor}")
-    return LambdaLR(optimizer, partial(_halving_factor, constant_steps=constant_steps, every=every, factor=factor))
+def step_halving(optimizer: Optimizer, total_steps: int, constant_steps: int = 60_000, every: int = 10_000,
+                 factor: float = 0.5, reference_steps: int = 110_000) -> LambdaLR:
+    """The paper's schedule (Sec. 6.2): constant for 60k of 110k steps, then multiplied
+    by `factor` at 60k and every 10k steps after.
+
+    `constant_steps` and `every` are given for a run of `reference_steps` and scaled to
+    `total_steps` (the trainer's max_steps), so shorter presets keep the schedule's
+    shape; at the paper's 110k steps they apply as written.
+    """
+    if min(total_steps, reference_steps) <= 0 or constant_steps < 0 or every <= 0 or not 0 < factor <= 1:
+        raise ValueError("schedule needs total_steps > 0, reference_steps > 0, constant_steps >= 0, every > 0 and "
+                         f"0 < factor <= 1; got {total_steps}, {reference_steps}, {constant_steps}, {every}, {factor}")
+    scale = total_steps / reference_steps
+    return LambdaLR(optimizer, partial(_halving_factor, constant_steps=round(constant_steps * scale),
+                                       every=max(1, round(every * scale)), factor=factor))
 
 
 def constant(optimizer: Optimizer) -> LambdaLR:

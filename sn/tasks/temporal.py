@@ -56,7 +56,10 @@ class TemporalPredictor(L.LightningModule):
     def on_test_epoch_end(self) -> None:
         losses = torch.cat(self._test_losses)
         losses = self.all_gather(losses).reshape(-1)
-        self.test_metric = {"mean": losses.mean().item(), "std": losses.std().item(), "sequences": losses.numel()}
+        # The median and 90th percentile show how heavy the tail of hard sequences is.
+        self.test_metric = {"mean": losses.mean().item(), "std": losses.std().item(),
+                            "median": losses.median().item(), "p90": losses.quantile(0.9).item(),
+                            "sequences": losses.numel()}
         self.log("test/smooth_l1_mean", losses.mean(), rank_zero_only=True)
         self.log("test/smooth_l1_std", losses.std(), rank_zero_only=True)
 

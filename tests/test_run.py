@@ -82,8 +82,8 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
 
 
 def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):
-    cmd = [sys.executable, "-m", "sn.run", "--multirun", "--config-dir", str(ROOT / "sweeps"),
-           "--config-name", "temporal_models_slurm", "--cfg", "hydra", "--resolve"]
+    cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(ROOT / "sweeps"),
+           "--config-name", "temporal_models_slurm", "--cfg", "hydra"]
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher" in done.stdout

@@ -32,10 +32,20 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise MeshError(f"mesh file {path} could not be parsed: {err}") from err
     if path.suffix.lower() == ".stl":
         mesh.merge_vertices()  # STL stores every triangle's corners separately; weld them into one surface
+    return mesh_arrays(mesh, name=str(path))
+
+
+def mesh_arrays(mesh, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(V float64, F int64) of a loaded trimesh.Trimesh, validated under `name`."""
     V = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
     F = np.ascontiguousarray(mesh.faces, dtype=np.int64)
-    validate_mesh(V, F, name=str(path))
+    validate_mesh(V, F, name=name)
     return V, F
+
+
+def _edge_vectors_and_areas(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+    return e1, e2, 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
 
 
 def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: float = 0.0) -> None:
@@ -52,7 +62,7 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
         raise MeshError(f"{name}: face indices must lie in [0, {len(V)}), found [{F.min()}, {F.max()}]")
     if (F[:, 0] == F[:, 1]).any() or (F[:, 1] == F[:, 2]).any() or (F[:, 0] == F[:, 2]).any():
         raise MeshError(f"{name}: faces repeat a vertex; remove degenerate faces")
-    areas = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    areas = _edge_vectors_and_areas(V, F)[2]
     tiny = areas <= max(min_area, 1e-14 * float(np.ptp(V, axis=0).max()) ** 2)
     if tiny.any():
         raise MeshError(f"{name}: {int(tiny.sum())} faces have zero area (first: face {int(np.argmax(tiny))}); "
@@ -71,16 +81,14 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
 
 def triangle_quality(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """4√3·area / (sum of squared edge lengths) per face: 1 for equilateral, → 0 for slivers."""
-    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
-    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    e1, e2, area = _edge_vectors_and_areas(V, F)
     squared = (e1 * e1).sum(1) + (e2 * e2).sum(1) + ((e2 - e1) ** 2).sum(1)
     return 4.0 * np.sqrt(3.0) * area / squared
 
 
 def normalise(V: np.ndarray, F: np.ndarray, diagonal: float = 1.0) -> np.ndarray:
     """Centre on the area-weighted centroid and scale the bounding-box diagonal to `diagonal`."""
-    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
-    areas = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    areas = _edge_vectors_and_areas(V, F)[2]
     centroid = (areas[:, None] * V[F].mean(axis=1)).sum(0) / areas.sum()
     extent = np.linalg.norm(V.max(0) - V.min(0))
     return (V - centroid) * (diagonal / extent)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sn.geometry.mesh import MESH_SUFFIXES, MeshError, normalise, validate_mesh
+from sn.geometry.mesh import MESH_SUFFIXES, MeshError, mesh_arrays, normalise, validate_mesh
 
 CGAL_ARCHIVE = "/usr/share/doc/libcgal-dev/data.tar.gz"
 # Closed manifold meshes of the archive with 2.8k-44k vertices, checked to load and validate.
@@ -35,10 +35,7 @@ def load_cgal_meshes(names: list[str], archive: str | Path = CGAL_ARCHIVE) -> di
             if member.name not in wanted:
                 continue
             mesh = trimesh.load(tar.extractfile(member), file_type="off", process=False, force="mesh")
-            V = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
-            F = np.ascontiguousarray(mesh.faces, dtype=np.int64)
-            validate_mesh(V, F, name=f"{archive}:{member.name}")
-            meshes[wanted[member.name]] = (V, F)
+            meshes[wanted[member.name]] = mesh_arrays(mesh, name=f"{archive}:{member.name}")
     for name in names:
         if name not in meshes:
             closest = difflib.get_close_matches(name, available, n=5)

@@ -43,9 +43,9 @@ def sequence_seeds(seed: int, split: str, count: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SplitRequest:
-    """One split's sequences to simulate and publish at `path`."""
+    """One split's sequences to simulate and publish under `directory`."""
 
-    path: Path
+    directory: Path
     split: str
     count: int
     seed: int
@@ -54,9 +54,11 @@ class SplitRequest:
     sources: list  # [(name, V, F)]
 
     @property
-    def key(self) -> str:
+    def path(self) -> Path:
+        """`<directory>/<split>-<key>`, the key covering the config (with FORMAT_VERSION)
+        and the source meshes' arrays."""
         arrays = [a for _, V, F in self.sources for a in (V, F)]
-        return content_key(FORMAT_VERSION, self._meta(), *arrays)
+        return self.directory / f"{self.split}-{content_key(self._meta(), *arrays)}"
 
     def _meta(self) -> dict:
         return {"format_version": FORMAT_VERSION, "split": self.split, "count": self.count, "seed": self.seed,

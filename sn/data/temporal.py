@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import replace
 from pathlib import Path
 
 import lightning as L
@@ -147,9 +146,8 @@ class TemporalDataModule(L.LightningDataModule):
         return self._prepared_sources[split]
 
     def _request(self, split: str) -> SplitRequest:
-        request = SplitRequest(Path(), split, self.counts[split], self.seed, self.patch, self.params,
-                               self._sources(split))
-        return replace(request, path=self.cache_dir / "temporal" / f"{split}-{request.key}")
+        return SplitRequest(self.cache_dir / "temporal", split, self.counts[split], self.seed, self.patch,
+                            self.params, self._sources(split))
 
     def prepare_data(self) -> None:
         missing = [r for r in map(self._request, ("train", "test")) if not r.path.exists()]
@@ -157,6 +155,8 @@ class TemporalDataModule(L.LightningDataModule):
             generate_splits(missing, self.generation_workers)
 
     def setup(self, stage: str | None = None) -> None:
+        if self.datasets:  # Lightning calls setup again for trainer.test; the stores are verified once
+            return
         for split in ("train", "test"):
             arrays, _ = read_store(self._request(split).path, FORMAT_VERSION, self.verify_cache)
             count = len(arrays["seeds"])

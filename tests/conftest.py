@@ -7,7 +7,7 @@ from sn.geometry.sources import load_cgal_mesh, prepare_source
 
 @pytest.fixture(scope="session")
 def camel():
-    """The CGAL camel, normalised and decimated as a temporal source."""
+    """The CGAL camel, normalised and remeshed as a temporal source."""
     return prepare_source(*load_cgal_mesh("camel"))
 
 

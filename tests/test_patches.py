@@ -5,7 +5,8 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, shortest_path
 
-from sn.geometry.mesh import MeshError, triangle_quality, validate_mesh
+from sn.geometry import dirac
+from sn.geometry.mesh import MeshError, normalise, triangle_quality, validate_mesh
 from sn.geometry.patches import grow_ring_patch, random_patch
 from sn.geometry.sources import list_mesh_folder, load_cgal_mesh, prepare_source
 
@@ -53,12 +54,31 @@ def test_list_mesh_folder(tmp_path):
     assert [p.name for p in list_mesh_folder(tmp_path)] == ["a.ply", "b.OBJ", "c.off", "d.stl"]
 
 
-def test_prepare_source_matches_faust_resolution(camel):
+def edge_lengths(V, F):
+    return np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2).ravel()
+
+
+def test_prepare_source_remeshes_evenly_at_the_edge_length(camel):
     V, F = camel
-    assert 6800 <= len(V) <= 6950
+    edges = edge_lengths(V, F)
+    assert edges.mean() == pytest.approx(0.01, rel=0.05)
+    assert edges.std() / edges.mean() < 0.2  # the CGAL camel's is 0.5
+    assert 5000 <= len(V) <= 11000  # near FAUST's 6,890
     assert np.linalg.norm(V.max(0) - V.min(0)) == pytest.approx(1.0, abs=1e-12)
     assert boundary_edge_count(F) == 0
+    assert triangle_quality(V, F).min() > 0.3
     validate_mesh(V, F)
+    coarse, _ = prepare_source(*load_cgal_mesh("camel"), edge_length=0.02)
+    assert len(coarse) == pytest.approx(len(V) / 4, rel=0.1)  # vertices scale as 1/h²
+
+
+def test_prepare_source_names_a_bad_mesh_and_checks_the_edge_length():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
+    F = np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]])  # edge 0-1 shared by three faces
+    with pytest.raises(MeshError, match="source mesh 'fin'.*non-manifold"):
+        prepare_source(V, F, name="source mesh 'fin'")
+    with pytest.raises(ValueError, match="edge_length"):
+        prepare_source(V, F, edge_length=0.0)
 
 
 def test_ring_patch_is_the_k_ring_around_the_center(camel):
@@ -155,8 +175,10 @@ def test_triangle_quality_is_one_for_equilateral_and_small_for_slivers():
 
 
 def test_random_patch_redraws_slivers_of_the_triceratops():
-    """The CGAL triceratops has slivers (quality 4e-6) whose patches made Δ reach 1e10."""
-    V, F = prepare_source(*load_cgal_mesh("triceratops"))
+    """The CGAL triceratops has slivers (quality 4e-6) whose patches made Δ reach 1e10; a
+    user's source folder may hold such meshes, and remeshing is optional for random_patch."""
+    V, F = load_cgal_mesh("triceratops")
+    V = normalise(V, F)
     assert triangle_quality(V, F).min() < 1e-4
     slivers = np.flatnonzero(triangle_quality(V, F) < 1e-3)
     near = np.unique(F[slivers])
@@ -171,11 +193,21 @@ def test_random_patch_redraws_slivers_of_the_triceratops():
 
 
 def test_prepare_source_evens_out_uneven_sampling():
-    """dino's shortest edges are 4 % of its median edge; every source is decimated by at
-    least 20 %, which collapses them."""
+    """dino's shortest edges are 4 % of its median edge, and patches of unevenly sampled held-out
+    sources had operators far beyond the training sources' range."""
     V, F = load_cgal_mesh("dino")
-    Vp, Fp = prepare_source(V, F)
-    assert len(Vp) <= 0.81 * len(V)
-    ratio = lambda V, F: (lambda e: e.min() / np.median(e))(np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2))  # noqa: E731
+    ratio = lambda V, F: (lambda e: e.min() / np.median(e))(edge_lengths(V, F))  # noqa: E731
     assert ratio(V, F) < 0.05
-    assert ratio(Vp, Fp) > 0.2
+    Vp, Fp = prepare_source(V, F)
+    assert ratio(Vp, Fp) > 0.3
+
+
+def test_patch_operators_of_train_and_test_sources_share_one_range(camel):
+    """The largest |D| entry of 15-ring patches (∝ 1/shortest edge) of the held-out bull, whose
+    raw edge lengths vary most among the CGAL sources, matches the camel's within 25 %."""
+    def median_max_dirac(V, F):
+        rng = np.random.default_rng(0)
+        return np.median([abs(dirac(*random_patch(V, F, rng))[0]).max() for _ in range(8)])
+
+    bull = prepare_source(*load_cgal_mesh("bull"))
+    assert median_max_dirac(*bull) == pytest.approx(median_max_dirac(*camel), rel=0.25)

@@ -18,7 +18,7 @@ from sn.geometry.simulate import FallParams, fall_sequence
 
 # Bump when the stored layout or the generator's semantics change: it is part of
 # every cache key, so old stores are never reused by new code.
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 
 _SOURCES: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
 

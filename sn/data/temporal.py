@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from importlib.metadata import version
 from pathlib import Path
 
 import lightning as L
@@ -72,7 +73,7 @@ class TemporalDataModule(L.LightningDataModule):
     """
 
     def __init__(self, train_sources: Sequence[str], test_sources: Sequence[str], source_folder: str | None = None,
-                 cgal_archive: str = "/usr/share/doc/libcgal-dev/data.tar.gz", source_vertices: int = 6890,
+                 cgal_archive: str = "/usr/share/doc/libcgal-dev/data.tar.gz", source_edge_length: float = 0.01,
                  train_sequences: int = 8000, test_sequences: int = 2000, val_fraction: float = 0.05,
                  rings: int = 15, patch_vertices: int = 500, min_patch_vertices: int = 300,
                  min_triangle_quality: float = 0.1,
@@ -91,7 +92,7 @@ class TemporalDataModule(L.LightningDataModule):
             raise ValueError(f"data.val_fraction must be in [0, 1), got {val_fraction}")
         self.train_sources, self.test_sources = list(train_sources), list(test_sources)
         self.source_folder, self.cgal_archive = source_folder, cgal_archive
-        self.source_vertices = source_vertices
+        self.source_edge_length = source_edge_length
         self.counts = {"train": train_sequences, "test": test_sequences}
         self.val_fraction = val_fraction
         self.patch = {"rings": rings, "target_vertices": patch_vertices, "min_vertices": min_patch_vertices,
@@ -124,13 +125,13 @@ class TemporalDataModule(L.LightningDataModule):
         return matches[0]
 
     def _sources(self, split: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
-        """The split's source meshes, normalised and decimated; cached on disk under a
-        key of the source files' bytes, since reading and decimating takes seconds."""
+        """The split's source meshes, normalised and remeshed; cached on disk under a key of
+        the source files' bytes and the remesher's version, since remeshing takes seconds."""
         if split in self._prepared_sources:
             return self._prepared_sources[split]
         names = self.train_sources if split == "train" else self.test_sources
         files = [self._source_file(name) for name in names]
-        key = content_key(FORMAT_VERSION, "sources", names, self.source_vertices,
+        key = content_key(FORMAT_VERSION, "sources", names, self.source_edge_length, version("gpytoolbox"),
                           sorted({file_sha256(f) for f in files if f.is_file()}))
         path = self.cache_dir / "temporal" / f"sources-{key}"
         if not path.exists():
@@ -138,7 +139,8 @@ class TemporalDataModule(L.LightningDataModule):
                    else {name: load_mesh(file) for name, file in zip(names, files)})
             meshes = {}
             for i, name in enumerate(names):
-                meshes[f"V{i}"], meshes[f"F{i}"] = prepare_source(*raw[name], max_vertices=self.source_vertices)
+                meshes[f"V{i}"], meshes[f"F{i}"] = prepare_source(*raw[name], edge_length=self.source_edge_length,
+                                                                name=f"source mesh {name!r}")
             write_store(path, meshes, {"format_version": FORMAT_VERSION, "sources": names})
         arrays, _ = read_store(path, FORMAT_VERSION, self.verify_cache)
         self._prepared_sources[split] = [(name, np.asarray(arrays[f"V{i}"]), np.asarray(arrays[f"F{i}"]))

@@ -62,27 +62,31 @@ def list_mesh_folder(folder: str | Path) -> list[Path]:
     return paths
 
 
-def prepare_source(V: np.ndarray, F: np.ndarray, max_vertices: int = 6890,
-                   keep_fraction: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
-    """Decimate to about min(`max_vertices` (FAUST's resolution), `keep_fraction` of the vertices),
-    so that k-ring patches cover a similar fraction of every source, and scale to a unit
-    bounding-box diagonal.
+def prepare_source(V: np.ndarray, F: np.ndarray, edge_length: float = 0.01, iterations: int = 10,
+                   name: str = "source mesh") -> tuple[np.ndarray, np.ndarray]:
+    """Scale to a unit bounding-box diagonal and remesh isotropically (Botsch & Kobbelt 2004,
+    gpytoolbox's `remesh_botsch`, projected onto the input) to edges of `edge_length`.
 
-    Every source loses at least 1 - keep_fraction of its vertices because libigl collapses the
-    shortest edges first, which evens out unevenly sampled meshes: dino's shortest edges are 4 %
-    of its median edge, 27 % after. Without this, patches of such regions have D and Δ entries
-    several times beyond the training range, and a Dirac model's test loss reached 1e6 on them.
+    The paper's FAUST meshes are evenly sampled at one resolution; the CGAL meshes are not
+    (edge-length variation 0.2-0.8 of the mean, dino's shortest edges 4 % of its median).
+    Since |D| grows as 1/h and |Δ| as 1/h², uneven sources gave held-out patches whose
+    operators lay beyond the training range, where BatchNorm's running statistics amplified
+    them block after block: a Laplace model's eval-mode test loss reached 1e6 on bull and dino
+    patches. At one edge length the largest |D| entry of patches of every CGAL source lies
+    within 175-215 (median over patches). 0.01 gives 5-11k vertices per CGAL source, near
+    FAUST's 6,890, and 15-ring patches of ~700 vertices before they are decimated to ~500.
     """
-    import igl
+    import gpytoolbox
 
-    if not 0 < keep_fraction <= 1:
-        raise ValueError(f"keep_fraction must be in (0, 1], got {keep_fraction}")
-    target = min(max_vertices, int(keep_fraction * len(V)))
-    if len(V) > target:
-        # A closed mesh has two faces per vertex, so this face budget lands near the target.
-        V, F, _, _ = igl.decimate(np.asfortranarray(V), np.asfortranarray(F.astype(np.int32)), 2 * target)
+    if not 0 < edge_length < 0.5:
+        raise ValueError(f"edge_length is relative to the unit bounding-box diagonal and must be in "
+                         f"(0, 0.5), got {edge_length}")
     F = np.ascontiguousarray(F, dtype=np.int64)
-    # Normalise after decimating, which moves vertices, so the diagonal is exactly 1.
+    # The remesher assumes a valid manifold: check first so a bad file fails with its name.
+    validate_mesh(V, F, name=name)
     V = normalise(np.ascontiguousarray(V, dtype=np.float64), F)
-    validate_mesh(V, F, name="prepared source mesh")
+    V, F = gpytoolbox.remesh_botsch(V, F.astype(np.int32), i=iterations, h=edge_length, project=True)
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    V = normalise(np.ascontiguousarray(V, dtype=np.float64), F)
+    validate_mesh(V, F, name=f"{name} after remeshing")
     return V, F

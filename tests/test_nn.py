@@ -133,13 +133,15 @@ def test_norm_linear_equals_batchnorm_then_linear_on_the_concatenation(split):
     reference_norm.load_state_dict(fused.norm.state_dict())
     parts = [torch.randn(50, c, dtype=torch.float32, requires_grad=True) for c in split]
     ref_parts = [p.detach().clone().requires_grad_() for p in parts]
-    out = fused(parts)
-    ref = reference_linear(reference_norm(torch.cat(ref_parts, dim=1)))
+    residual = torch.randn(50, 5, requires_grad=True)
+    residual_ref = residual.detach().clone().requires_grad_()
+    out = fused(parts, residual=residual)
+    ref = residual_ref + reference_linear(reference_norm(torch.cat(ref_parts, dim=1)))
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
     grad = torch.randn_like(out)
     out.backward(grad)
     ref.backward(grad)
-    for p, r in zip(parts, ref_parts):
+    for p, r in zip(parts + [residual], ref_parts + [residual_ref]):
         torch.testing.assert_close(p.grad, r.grad, rtol=1e-5, atol=1e-5)
     for (name, p), r in zip(fused.named_parameters(), [reference_norm.weight, reference_norm.bias,
                                                        reference_linear.weight, reference_linear.bias]):
@@ -184,3 +186,42 @@ def test_norm_linear_on_per_mesh_rows_equals_the_broadcast_reference(patches):
             fused([x, PerMesh(meshes.vertex_mean(x), meshes)]),
             reference_linear(reference_norm(torch.cat([x, meshes.broadcast(meshes.vertex_mean(x))], 1))),
             rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_folded_norm_linear_passes_gradcheck(training):
+    """The hand-written backward of BatchNorm folded into the GEMM against finite differences
+    in float64, with two dense parts, an input offset that the folding must cancel and a
+    residual added in the accumulator."""
+    from sn.nn.fused import _FoldedNormLinear
+
+    torch.manual_seed(2)
+    double = dict(dtype=torch.float64)
+    weight, bias = torch.randn(3, 5, **double, requires_grad=True), torch.randn(3, **double, requires_grad=True)
+    gamma = (torch.rand(5, **double) + 0.5).requires_grad_()
+    beta = torch.randn(5, **double, requires_grad=True)
+    running_mean, running_var = torch.rand(5, **double) - 0.5, torch.rand(5, **double) + 0.5
+    residual = torch.randn(12, 3, **double, requires_grad=True)
+    parts = ((3 + torch.randn(12, 2, **double)).requires_grad_(), torch.randn(12, 3, **double, requires_grad=True))
+
+    def function(*inputs):
+        # Momentum 0 keeps the running statistics fixed across gradcheck's repeated calls.
+        return _FoldedNormLinear.apply(((0, 2), (2, 5)), training, 0.0, 1e-5, *inputs[:4],
+                                       running_mean, running_var, *inputs[4:])
+
+    assert torch.autograd.gradcheck(function, (weight, bias, gamma, beta, residual, *parts))
+
+
+def test_elu_equals_torch_elu_in_value_and_gradient():
+    from sn.nn.fused import elu
+
+    x = torch.cat([torch.linspace(-30, 30, 2001), torch.tensor([0.0, -1e-8, 1e-8, float("-inf")])])
+    x = x.requires_grad_()
+    x_ref = x.detach().clone().requires_grad_()
+    y, y_ref = elu(x), torch.nn.functional.elu(x_ref)
+    torch.testing.assert_close(y, y_ref, rtol=0, atol=2e-7)
+    grad = torch.randn_like(y)
+    y.backward(grad)
+    y_ref.backward(grad)
+    torch.testing.assert_close(x.grad, x_ref.grad, rtol=1e-6, atol=1e-6)
+    assert elu(torch.tensor([float("nan")])).isnan().all()

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from sn.data.batch import MeshBatch
 from sn.nn.blocks import OPERATORS, SurfaceBlock
+from sn.nn.fused import elu
 
 # Which operator each block uses. Laplace and Dirac blocks alternate with average
 # pooling blocks, starting and ending with the local operator (Sec. 6.2); with 15
@@ -61,7 +61,7 @@ class SurfaceNetwork(nn.Module):
         faces = x.new_zeros(meshes.num_faces, self.width) if self.carries_faces else None
         for block in self.blocks:
             x, faces = block(x, faces, meshes)
-        return self.head(self.head_norm(F.elu(x)))
+        return self.head(self.head_norm(elu(x)))
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from sn.data.batch import MeshBatch
+from sn.nn.fused import elu, folded_norm_linear
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
 
 
@@ -86,7 +86,7 @@ class Dirac(Operator):
     name, rings, needs, carries_faces = "dirac", 1, ("dirac", "dirac_adj"), True
 
     def first(self, a, faces, meshes):
-        return [apply_quaternion_operator(meshes.dirac, a), F.elu(faces)]
+        return [apply_quaternion_operator(meshes.dirac, a), elu(faces)]
 
     def second(self, b, a, meshes):
         return [apply_quaternion_operator(meshes.dirac_adj, b), a]
@@ -94,13 +94,12 @@ class Dirac(Operator):
 
 class NormLinear(nn.Module):
     """BatchNorm -> 1x1 linear over the concatenation of `parts`, without
-    materialising the concatenation.
+    materialising the concatenation or the normalised rows.
 
     BatchNorm is per channel, so each part is normalised with its slice of the
-    statistics and affine parameters, and W·[p1, p2] = W1·p1 + W2·p2. Measured
-    side by side on CPU (15 blocks of 128, batch 32 of ~500 vertices), a training
-    step is 4-10 % faster than concatenating (no copy forward, no split backward);
-    tests/test_nn.py checks it against the concatenated reference.
+    statistics and affine parameters, and W·[p1, p2] = W1·p1 + W2·p2; the
+    normalisation of dense parts is folded into their GEMMs (sn.nn.fused).
+    tests/test_nn.py checks it against BatchNorm1d + Linear on the concatenation.
     """
 
     def __init__(self, in_channels: int, out_channels: int):
@@ -108,26 +107,28 @@ class NormLinear(nn.Module):
         self.norm = nn.BatchNorm1d(in_channels)
         self.linear = nn.Linear(in_channels, out_channels)
 
-    def forward(self, parts: list[torch.Tensor | PerMesh]) -> torch.Tensor:
-        norm, linear = self.norm, self.linear
+    def forward(self, parts: list[torch.Tensor | PerMesh], residual: torch.Tensor | None = None) -> torch.Tensor:
+        """residual + Linear(BatchNorm([parts])); the residual (same shape as the output) is
+        folded into the GEMMs' accumulator."""
+        norm = self.norm
         factor = 0.0
         if norm.training:
             norm.num_batches_tracked.add_(1)
             factor = norm.momentum if norm.momentum is not None else 1.0 / float(norm.num_batches_tracked)
-        out, per_mesh, meshes, start = linear.bias, None, None, 0
+        dense, spans, per_mesh, meshes, start = [], [], None, None, 0
         for part in parts:
             stop = start + part.shape[1]
-            weight = linear.weight[:, start:stop].t()
             if isinstance(part, PerMesh):
-                projected = self._per_mesh_norm(part, slice(start, stop), factor) @ weight
+                projected = self._per_mesh_norm(part, slice(start, stop), factor) @ self.linear.weight[:, start:stop].t()
                 per_mesh = projected if per_mesh is None else per_mesh + projected
                 meshes = part.meshes
             else:
-                normed = F.batch_norm(part, norm.running_mean[start:stop], norm.running_var[start:stop],
-                                      norm.weight[start:stop], norm.bias[start:stop], norm.training, factor, norm.eps)
-                out = torch.addmm(out, normed, weight)
+                dense.append(part)
+                spans.append((start, stop))
             start = stop
-        return out if per_mesh is None else out + meshes.broadcast(per_mesh)
+        out = folded_norm_linear(dense, spans, norm, self.linear, factor, residual)
+        # In place: the folded product's output is not saved for its backward.
+        return out if per_mesh is None else out.add_(meshes.broadcast(per_mesh))
 
     def _per_mesh_norm(self, part: PerMesh, channels: slice, factor: float) -> torch.Tensor:
         """BatchNorm of the broadcast rows, computed on the per-mesh rows."""
@@ -159,9 +160,9 @@ class SurfaceBlock(nn.Module):
         self.half2 = NormLinear(operator.widen * width, width)
 
     def forward(self, x: torch.Tensor, faces: torch.Tensor | None, meshes: MeshBatch):
-        a = F.elu(x)
+        a = elu(x)
         h = self.half1(self.operator.first(a, faces, meshes))
-        x = x + self.half2(self.operator.second(F.elu(h), a, meshes))
+        x = self.half2(self.operator.second(elu(h), a, meshes), residual=x)
         if self.operator.carries_faces:
             faces = faces + h
         return x, faces

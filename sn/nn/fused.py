@@ -1,0 +1,125 @@
+"""Hand-fused forms of the block's elementwise work, each checked in tests/test_nn.py
+against the straightforward torch composition and by gradcheck.
+
+BatchNorm followed by a linear layer has the normalisation folded into the GEMM. On rows
+x (n, k) with per-channel batch statistics μ, s = 1/√(σ² + ε), BatchNorm's affine γ, β
+and the linear layer W (m, k), b:
+
+    W·BN(x) + b = x·(W diag(γs))ᵀ + (b + W(β − μγs))
+
+so the forward pass is one statistics pass and one GEMM on the raw rows, and nothing
+of size (n, k) is written. The backward pass needs xᵀ·dout for the weights (the same
+GEMM as a linear layer's) and gets BatchNorm's input gradient from it with (k, m)
+work, plus one elementwise pass over x for the statistics' share:
+
+    dx = dout·W diag(γs) + x ⊙ α + c,   α = −γs²·Σ(dy x̂)/n,   c = γs·(μ s Σ(dy x̂) − Σdy)/n
+
+where dy = dout·W is the gradient of BN's output and x̂ = (x − μ)s, whose sums over
+rows are Σ dy = (Σ dout)·W and Σ(dy x̂) = Σ_m W ⊙ (s ⊙ (xᵀdout − μ Σdout))ᵀ.
+"""
+from __future__ import annotations
+
+import torch
+
+
+class _FoldedNormLinear(torch.autograd.Function):
+    """out = residual + bias + Σ_p Linear_p(BatchNorm_p(x_p)) over dense parts x_p holding
+    the channel ranges `spans` of one BatchNorm and one linear layer. The residual (or None)
+    starts the GEMMs' accumulator, which saves a pass over the rows to add it afterwards."""
+
+    @staticmethod
+    def forward(ctx, spans, training, momentum, eps, weight, bias, gamma, beta,
+                running_mean, running_var, residual, *parts):
+        shift = bias.clone()
+        scaled_weights, stats = [], []
+        for (start, stop), x in zip(spans, parts):
+            if training:
+                # ATen's fused statistics kernel (CPU and CUDA): the batch mean and biased variance,
+                # with the running statistics updated in place (unbiased variance, as BatchNorm
+                # does). On CPU it is 20x faster than torch.var_mean over dim 0.
+                mean, var = torch.batch_norm_update_stats(x, running_mean[start:stop], running_var[start:stop],
+                                                          momentum)
+            else:
+                mean, var = running_mean[start:stop], running_var[start:stop]
+            invstd = torch.rsqrt(var + eps)
+            scale = gamma[start:stop] * invstd
+            w = weight[:, start:stop]
+            shift += w @ (beta[start:stop] - mean * scale)
+            scaled_weights.append((w * scale).t())
+            stats.append((mean, invstd))
+        out = shift.expand(parts[0].shape[0], -1).clone() if residual is None else residual + shift
+        for x, scaled in zip(parts, scaled_weights):
+            out.addmm_(x, scaled)
+        ctx.spans, ctx.training = spans, training
+        ctx.save_for_backward(weight, gamma, beta, *parts, *(t for pair in stats for t in pair))
+        return out
+
+    @staticmethod
+    def backward(ctx, dout):
+        spans, count = ctx.spans, len(ctx.spans)
+        weight, gamma, beta, *rest = ctx.saved_tensors
+        parts, stats = rest[:count], rest[count:]
+        dout = dout.contiguous()
+        dout_sum = dout.sum(0)
+        # Channels outside `spans` (per-mesh parts) get their gradients through autograd.
+        grad_weight = torch.zeros_like(weight)
+        grad_gamma, grad_beta = torch.zeros_like(gamma), torch.zeros_like(beta)
+        grad_parts = []
+        for i, ((start, stop), x) in enumerate(zip(spans, parts)):
+            mean, invstd = stats[2 * i], stats[2 * i + 1]
+            w = weight[:, start:stop]
+            # x̂ᵀ·dout without centring x: (xᵀdout − μ Σdout) s.
+            xhat_dout = (x.t() @ dout - mean[:, None] * dout_sum) * invstd[:, None]  # (k, m)
+            dy_sum = dout_sum @ w                                                  # Σ dy, (k,)
+            dy_xhat_sum = (xhat_dout * w.t()).sum(1)                              # Σ dy x̂, (k,)
+            grad_gamma[start:stop] = dy_xhat_sum
+            grad_beta[start:stop] = dy_sum
+            g = gamma[start:stop]
+            grad_weight[:, start:stop] = (xhat_dout * g[:, None]).t() + dout_sum[:, None] * beta[start:stop]
+            if not ctx.needs_input_grad[11 + i]:
+                grad_parts.append(None)
+                continue
+            scale = g * invstd
+            dx = dout @ (w * scale)
+            if ctx.training:
+                rows = x.shape[0]
+                alpha = -scale * invstd * dy_xhat_sum / rows
+                offset = scale * (mean * invstd * dy_xhat_sum - dy_sum) / rows
+                dx.addcmul_(x, alpha).add_(offset)
+            grad_parts.append(dx)
+        grad_residual = dout if ctx.needs_input_grad[10] else None
+        return (None, None, None, None, grad_weight, dout_sum, grad_gamma, grad_beta, None, None, grad_residual,
+                *grad_parts)
+
+
+class _ELU(torch.autograd.Function):
+    """ELU(x) = max(exp(min(x, 0)) − 1, x), since exp(x) − 1 ≥ x everywhere. This CPU build's
+    expm1, which F.elu uses, is not vectorised: this form is 2x faster at the block's sizes,
+    with an absolute error below 1.2e-7 near 0⁻. The backward is ATen's, from the output."""
+
+    @staticmethod
+    def forward(ctx, x):
+        y = x.clamp(max=0)
+        y.exp_().sub_(1)
+        y = torch.maximum(y, x, out=y)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.elu_backward(grad, 1.0, 1.0, 1.0, True, y)
+
+
+def elu(x: torch.Tensor) -> torch.Tensor:
+    """F.elu with α = 1 (see _ELU)."""
+    return _ELU.apply(x)
+
+
+def folded_norm_linear(parts: list[torch.Tensor], spans: list[tuple[int, int]], norm: torch.nn.BatchNorm1d,
+                       linear: torch.nn.Linear, momentum: float, residual: torch.Tensor | None = None
+                       ) -> torch.Tensor:
+    """residual + Linear(BatchNorm(concatenation of `parts`)) restricted to the channel ranges
+    `spans` of `norm` and `linear`, updating norm's running statistics in training mode."""
+    return _FoldedNormLinear.apply(tuple(spans), norm.training, momentum, norm.eps, linear.weight, linear.bias,
+                                   norm.weight, norm.bias, norm.running_mean, norm.running_var, residual, *parts)

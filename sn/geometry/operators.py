@@ -37,8 +37,10 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _opposite_edges(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """(m, 3, 3): for corner j of each face, the counter-clockwise edge opposite j (from j+1 to j+2)."""
-    corners = np.asarray(V, dtype=np.float64)[F]  # float64 even for float32 input
-    return np.roll(corners, 1, axis=1) - np.roll(corners, -1, axis=1)
+    V = np.asarray(V, dtype=np.float64)  # float64 even for float32 input
+    # One contiguous (m, 3) gather per corner: np.take is several times faster than V[F].
+    p0, p1, p2 = (np.take(V, F[:, j], axis=0) for j in range(3))
+    return np.stack([p2 - p1, p0 - p2, p1 - p0], axis=1)
 
 
 def _areas_from_edges(edges: np.ndarray) -> np.ndarray:
@@ -70,7 +72,8 @@ def _checked_geometry(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndar
     edges = _opposite_edges(V, F)
     areas = _areas_from_edges(edges)
     # Relative to the mesh size so that nearly collinear faces (area ~1e-20, not exactly 0) are caught too.
-    degenerate = areas <= 1e-14 * float((V.max(axis=0) - V.min(axis=0)).max()) ** 2
+    extent = max(float(np.ptp(V[:, axis])) for axis in range(3))  # per column: 10x faster than axis=0
+    degenerate = areas <= 1e-14 * extent ** 2
     if degenerate.any():
         raise MeshError(f"{int(degenerate.sum())} faces have zero area (first: face {int(np.argmax(degenerate))}); "
                         "the cotangent weights and the Dirac operator are undefined there; remove or collapse them")
@@ -90,9 +93,11 @@ def laplacian(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
     edges, areas, masses = _checked_geometry(V, F)
     # Edge (v_j, v_{j+1}) lies opposite corner j+2, whose angle is spanned by −e_j and e_{j+1}
     # (e_j: the ccw edge opposite v_j), so its weight is ½cot = −(e_j·e_{j+1}) / (4 area).
-    half_cot = (np.einsum("mjk,mjk->mj", edges, np.roll(edges, -1, axis=1)) * (-0.25 / areas)[:, None]).ravel()
+    half_cot = np.einsum("mjk,mjk->mj", edges, edges[:, [1, 2, 0]])
+    half_cot *= (-0.25 / areas)[:, None]
+    half_cot = half_cot.ravel()
     F = F.astype(_index_dtype(6 * len(F) + len(V)))
-    tails, heads = F.ravel(), np.roll(F, -1, axis=1).ravel()
+    tails, heads = F.ravel(), F[:, [1, 2, 0]].ravel()
     degrees = np.bincount(tails, half_cot, len(V)) + np.bincount(heads, half_cot, len(V))  # U = diag(W·1)
     diagonal = np.arange(len(V), dtype=F.dtype)
     rows = np.concatenate([tails, heads, diagonal])
@@ -116,14 +121,19 @@ def dirac(V: np.ndarray, F: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     F = np.stack([lowest, F.sum(axis=1) - lowest - highest, highest], axis=1)
     edges, areas, masses = _checked_geometry(V, F)
     imaginary_parts = (edges * (np.where(reversed_faces, 0.5, -0.5) / areas)[:, None, None]).reshape(len(F), 9)
-    values = np.take(imaginary_parts, _D_SOURCE, axis=1) * _D_SIGN  # (m, 36), already in CSR order
+    values = np.take(imaginary_parts, _D_SOURCE, axis=1)  # (m, 36), already in CSR order
+    values *= _D_SIGN
     index_dtype = _index_dtype(max(values.size, 4 * len(V)))
-    columns = 4 * np.take(F.astype(index_dtype), _D_CORNER, axis=1) + _D_BLOCK_COLUMN.astype(index_dtype)
+    # (block row, corner, entry) = 4·vertex of the corner + the entry's block column; repeat and
+    # tile lay the corners out in that order faster than a fancy take or a 4-D broadcast.
+    columns = np.tile(np.repeat(4 * F.astype(index_dtype), 3, axis=1), 4)
+    columns += _D_BLOCK_COLUMN.astype(index_dtype)
     row_starts = np.arange(0, values.size + 1, 9, dtype=index_dtype)
     shape = (4 * len(F), 4 * len(V))
     D = sp.csr_matrix((values.ravel(), columns.ravel(), row_starts), shape=shape)
     D.has_sorted_indices = True
     # The same layout read column-wise is Dᵀ; scaling by A_f / m_j applies M_F on the right, M_V⁻¹ on the left.
-    adjoint_values = values * np.take(areas[:, None] / masses[F], _D_CORNER, axis=1)
+    # Entries are ordered (block row, corner, entry): broadcast each corner's A_f / m_j over them.
+    adjoint_values = (values.reshape(-1, 4, 3, 3) * (areas[:, None] / masses[F])[:, None, :, None]).reshape(-1, 36)
     D_adj = sp.csc_matrix((adjoint_values.ravel(), columns.ravel(), row_starts), shape=shape[::-1]).tocsr()
     return D, D_adj

@@ -70,6 +70,10 @@ def test_prepare_source_remeshes_evenly_at_the_edge_length(camel):
     validate_mesh(V, F)
     coarse, _ = prepare_source(*load_cgal_mesh("camel"), edge_length=0.02)
     assert len(coarse) == pytest.approx(len(V) / 4, rel=0.1)  # vertices scale as 1/h²
+    raw_V, raw_F = load_cgal_mesh("camel")
+    kept_V, kept_F = prepare_source(raw_V, raw_F, edge_length=None)  # a user's own sampling
+    np.testing.assert_array_equal(kept_F, raw_F)
+    np.testing.assert_allclose(kept_V, normalise(raw_V, raw_F))
 
 
 def test_prepare_source_names_a_bad_mesh_and_checks_the_edge_length():

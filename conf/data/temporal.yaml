@@ -7,7 +7,8 @@ test_sources: [homer, bull, dino]
 # the CGAL archive; the source lists then name files by stem.
 source_folder: null
 cgal_archive: /usr/share/doc/libcgal-dev/data.tar.gz
-source_edge_length: 0.01   # sources are remeshed evenly to this edge (unit diagonal): 5-11k vertices, near FAUST's 6,890
+source_edge_length: 0.01   # sources are remeshed evenly to this edge (unit diagonal): 5-11k vertices,
+                           # near FAUST's 6,890; null keeps each mesh's own sampling
 train_sequences: 8000      # paper: 10k sequences, 80/20 by subject
 test_sequences: 2000
 val_fraction: 0.05

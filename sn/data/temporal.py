@@ -73,7 +73,7 @@ class TemporalDataModule(L.LightningDataModule):
     """
 
     def __init__(self, train_sources: Sequence[str], test_sources: Sequence[str], source_folder: str | None = None,
-                 cgal_archive: str = "/usr/share/doc/libcgal-dev/data.tar.gz", source_edge_length: float = 0.01,
+                 cgal_archive: str = "/usr/share/doc/libcgal-dev/data.tar.gz", source_edge_length: float | None = 0.01,
                  train_sequences: int = 8000, test_sequences: int = 2000, val_fraction: float = 0.05,
                  rings: int = 15, patch_vertices: int = 500, min_patch_vertices: int = 300,
                  min_triangle_quality: float = 0.1,

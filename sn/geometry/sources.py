@@ -62,10 +62,11 @@ def list_mesh_folder(folder: str | Path) -> list[Path]:
     return paths
 
 
-def prepare_source(V: np.ndarray, F: np.ndarray, edge_length: float = 0.01, iterations: int = 10,
+def prepare_source(V: np.ndarray, F: np.ndarray, edge_length: float | None = 0.01, iterations: int = 10,
                    name: str = "source mesh") -> tuple[np.ndarray, np.ndarray]:
     """Scale to a unit bounding-box diagonal and remesh isotropically (Botsch & Kobbelt 2004,
-    gpytoolbox's `remesh_botsch`, projected onto the input) to edges of `edge_length`.
+    gpytoolbox's `remesh_botsch`, projected onto the input) to edges of `edge_length`; with
+    `edge_length=None` the mesh keeps its own sampling (e.g. FAUST's, which is already even).
 
     The paper's FAUST meshes are evenly sampled at one resolution; the CGAL meshes are not
     (edge-length variation 0.2-0.8 of the mean, dino's shortest edges 4 % of its median).
@@ -74,17 +75,20 @@ def prepare_source(V: np.ndarray, F: np.ndarray, edge_length: float = 0.01, iter
     them block after block: a Laplace model's eval-mode test loss reached 1e6 on bull and dino
     patches. At one edge length the largest |D| entry of patches of every CGAL source lies
     within 175-215 (median over patches). 0.01 gives 5-11k vertices per CGAL source, near
-    FAUST's 6,890, and 15-ring patches of ~700 vertices before they are decimated to ~500.
+    FAUST's 6,890, and 15-ring patches of 200-900 vertices (fewer on thin limbs), which
+    random_patch decimates to ~500 or redraws when below its minimum.
     """
-    import gpytoolbox
-
-    if not 0 < edge_length < 0.5:
+    if edge_length is not None and not 0 < edge_length < 0.5:
         raise ValueError(f"edge_length is relative to the unit bounding-box diagonal and must be in "
                          f"(0, 0.5), got {edge_length}")
     F = np.ascontiguousarray(F, dtype=np.int64)
     # The remesher assumes a valid manifold: check first so a bad file fails with its name.
     validate_mesh(V, F, name=name)
     V = normalise(np.ascontiguousarray(V, dtype=np.float64), F)
+    if edge_length is None:
+        return V, F
+    import gpytoolbox
+
     V, F = gpytoolbox.remesh_botsch(V, F.astype(np.int32), i=iterations, h=edge_length, project=True)
     F = np.ascontiguousarray(F, dtype=np.int64)
     V = normalise(np.ascontiguousarray(V, dtype=np.float64), F)

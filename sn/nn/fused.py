@@ -112,8 +112,9 @@ class _ELU(torch.autograd.Function):
 
 
 def elu(x: torch.Tensor) -> torch.Tensor:
-    """F.elu with α = 1 (see _ELU)."""
-    return _ELU.apply(x)
+    """F.elu with α = 1: the exp form on CPU (see _ELU); elsewhere F.elu, which is one fused
+    kernel on CUDA where the exp form would be four."""
+    return _ELU.apply(x) if x.device.type == "cpu" else torch.nn.functional.elu(x)
 
 
 def folded_norm_linear(parts: list[torch.Tensor], spans: list[tuple[int, int]], norm: torch.nn.BatchNorm1d,

@@ -73,7 +73,7 @@ def test_cache_is_reused_and_a_changed_config_never_is(prepared):
     again.prepare_data()
     assert (path / "manifest.json").stat().st_mtime_ns == stamp
     for change in ({"rings": 12}, {"simulation": {"frames": 42, "ym": 1e-3}}, {"train_sequences": 5},
-                   {"seed": 1}, {"train_sources": ["bull"]}):
+                   {"seed": 1}, {"train_sources": ["bull"]}, {"source_edge_length": 0.02}):
         other = _module(cache, **change)
         assert other._request("train").path != path, change
 

@@ -109,6 +109,22 @@ def test_user_mesh_folder_replaces_the_cgal_archive(tmp_path):
                 ).prepare_data()
 
 
+def test_swapping_two_source_files_never_reuses_the_prepared_sources(tmp_path):
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    ball, pill = folder / "ball.obj", folder / "pill.obj"
+    trimesh.creation.icosphere(subdivisions=3).export(ball)
+    trimesh.creation.capsule(height=1.0, radius=0.4, count=[24, 24]).export(pill)
+    trimesh.creation.box().export(folder / "box.obj")
+    settings = dict(source_folder=str(folder), train_sources=["ball", "pill"], test_sources=["box"],
+                    source_edge_length=None)
+    before = _module(tmp_path / "cache", **settings)._request("train").path
+    contents = ball.read_bytes(), pill.read_bytes()
+    ball.write_bytes(contents[1])
+    pill.write_bytes(contents[0])
+    assert _module(tmp_path / "cache", **settings)._request("train").path != before
+
+
 def test_overlapping_sources_are_refused(tmp_path):
     with pytest.raises(ValueError, match="disjoint"):
         _module(tmp_path, train_sources=["camel", "dino"], test_sources=["dino"])

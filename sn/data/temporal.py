@@ -131,8 +131,11 @@ class TemporalDataModule(L.LightningDataModule):
             return self._prepared_sources[split]
         names = self.train_sources if split == "train" else self.test_sources
         files = [self._source_file(name) for name in names]
+        # One hash per distinct file (the CGAL names share one archive), listed per name so that
+        # swapping two files' contents changes the key.
+        hashes = {f: file_sha256(f) for f in set(files) if f.is_file()}
         key = content_key(FORMAT_VERSION, "sources", names, self.source_edge_length, version("gpytoolbox"),
-                          sorted({file_sha256(f) for f in files if f.is_file()}))
+                          [hashes.get(f) for f in files])
         path = self.cache_dir / "temporal" / f"sources-{key}"
         if not path.exists():
             raw = (load_cgal_meshes(names, self.cgal_archive) if self.source_folder is None

@@ -48,6 +48,16 @@ def _edge_vectors_and_areas(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, n
     return e1, e2, 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
 
 
+def face_edges(F: np.ndarray) -> np.ndarray:
+    """(3m, 2): the three edges of each face in turn, each as (lower, higher) vertex index."""
+    return np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+
+
+def edge_face_counts(F: np.ndarray) -> np.ndarray:
+    """How many faces use each distinct edge of F (1: boundary, 2: interior, more: non-manifold)."""
+    return np.unique(face_edges(F), axis=0, return_counts=True)[1]
+
+
 def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: float = 0.0) -> None:
     """Raise MeshError unless (V, F) is a finite, edge-manifold triangle mesh without
     degenerate faces or unreferenced vertices."""
@@ -72,8 +82,7 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
     if not used.all():
         raise MeshError(f"{name}: {int((~used).sum())} vertices are not referenced by any face; "
                         "remove unreferenced vertices")
-    edges = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
+    counts = edge_face_counts(F)
     if (counts > 2).any():
         raise MeshError(f"{name}: {int((counts > 2).sum())} edges are shared by more than two faces "
                         "(non-manifold); the operators need an edge-manifold mesh")

@@ -5,7 +5,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from sn.geometry.mesh import MeshError, triangle_quality, validate_mesh
+from sn.geometry.mesh import MeshError, edge_face_counts, face_edges, triangle_quality, validate_mesh
 
 
 def _vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
@@ -32,8 +32,7 @@ def _within_rings(F: np.ndarray, n: int, center: int, rings: int) -> np.ndarray:
 
 def _edge_connected_components(F: np.ndarray) -> np.ndarray:
     """Component label of each face, faces being linked when they share an edge."""
-    edges = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, edge_ids = np.unique(edges, axis=0, return_inverse=True)
+    _, edge_ids = np.unique(face_edges(F), axis=0, return_inverse=True)
     incidence = sp.csr_matrix((np.ones(len(edge_ids)), (np.repeat(np.arange(len(F)), 3), edge_ids.ravel())))
     return connected_components(incidence @ incidence.T, directed=False)[1]
 
@@ -62,17 +61,11 @@ def grow_ring_patch(V: np.ndarray, F: np.ndarray, center: int, rings: int
     return V[vertex_ids], new_index[faces], vertex_ids
 
 
-def _edge_counts(F: np.ndarray) -> np.ndarray:
-    """How many faces use each distinct edge of F."""
-    edges = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    return np.unique(edges, axis=0, return_counts=True)[1]
-
-
 def _decimate_patch(V: np.ndarray, F: np.ndarray, target_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     """Collapse edges of an open patch until it has about `target_vertices` vertices."""
     import igl
 
-    counts = _edge_counts(F)
+    counts = edge_face_counts(F)
     boundary = int((counts == 1).sum())
     euler = len(V) - len(counts) + len(F)
     # Euler's formula gives faces = 2 (vertices - euler) - boundary edges; the boundary, a curve,
@@ -87,7 +80,7 @@ def _is_open_manifold(F: np.ndarray) -> bool:
     """Edge- and vertex-manifold with at least one boundary edge (a patch, not a closed surface)."""
     import igl
 
-    counts = _edge_counts(F)
+    counts = edge_face_counts(F)
     return bool((counts <= 2).all() and (counts == 1).any() and igl.is_vertex_manifold(F).all())
 
 

@@ -138,8 +138,8 @@ class NormLinear(nn.Module):
             rows = counts.sum()
             mean = (counts * values).sum(0) / rows
             var = (counts * (values - mean).square()).sum(0) / rows
-            # Through .data, like BatchNorm's own update, so the running statistics'
-            # version counter stays as the other parts' saved batch_norm expects.
+            # Through .data, like BatchNorm's own update: the running statistics are
+            # constants of the graph, not results of it.
             norm.running_mean.data[channels].lerp_(mean.detach(), factor)
             norm.running_var.data[channels].lerp_((var * rows / (rows - 1)).detach(), factor)
         else:

@@ -60,8 +60,8 @@ class TemporalPredictor(L.LightningModule):
         self.test_metric = {"mean": losses.mean().item(), "std": losses.std().item(),
                             "median": losses.median().item(), "p90": losses.quantile(0.9).item(),
                             "sequences": losses.numel()}
-        self.log("test/smooth_l1_mean", losses.mean(), rank_zero_only=True)
-        self.log("test/smooth_l1_std", losses.std(), rank_zero_only=True)
+        self.log("test/smooth_l1_mean", self.test_metric["mean"], rank_zero_only=True)
+        self.log("test/smooth_l1_std", self.test_metric["std"], rank_zero_only=True)
 
     def configure_optimizers(self):
         optimizer = self.optimizer_factory(self.parameters())

@@ -3,7 +3,6 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-CGAL_ARCHIVE := /usr/share/doc/libcgal-dev/data.tar.gz
 DEBIAN_PACKAGES := libcgal-demo
 TORCH := torch==2.13.0
 
@@ -13,10 +12,12 @@ install: debian $(STAMP)
 
 # Debian data packages: installed through apt-get when root or sudo is available.
 debian:
-	@if [ ! -f $(CGAL_ARCHIVE) ]; then \
+	@missing=$$(for p in $(DEBIAN_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | \
+	  grep -q "ok installed" || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; elif command -v sudo >/dev/null; then SUDO=sudo; \
-	  else echo "missing $(CGAL_ARCHIVE): run 'apt-get install $(DEBIAN_PACKAGES)' as root" >&2; exit 1; fi; \
-	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $(DEBIAN_PACKAGES); \
+	  else echo "missing Debian packages: run 'apt-get install $$missing' as root" >&2; exit 1; fi; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
 	fi
 
 # torch first and pinned: an unpinned torch would pull a multi-GB CUDA build.

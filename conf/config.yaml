@@ -1,12 +1,12 @@
-# Paper-scale defaults (Sec. 6.2). `experiment=quick` / `experiment=smoke` shrink them.
+# The task's config picks its data and schedule; the experiment (paper, quick or smoke)
+# picks that task's sizes from conf/preset/<task>/<experiment>.yaml.
 defaults:
   - task: temporal
-  - data: ${task}
   - model: dirac
   - optimizer: adam
-  - schedule: paper
   - trainer: default
-  - experiment: null
+  - experiment: paper
+  - preset@_global_: ${task}/${experiment}
   - _self_
 
 seed: 0
@@ -15,9 +15,9 @@ resume: null
 
 hydra:
   run:
-    dir: outputs/${task.name}/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/${hydra:runtime.choices.task}/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
-    dir: outputs/${task.name}/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/${hydra:runtime.choices.task}/multirun/${now:%Y-%m-%d_%H-%M-%S}
     # Sweep runs are named by their overrides (e.g. model=dirac), not job numbers.
     subdir: ${hydra:job.override_dirname}
   job:

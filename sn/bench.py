@@ -18,11 +18,13 @@ import torch
 
 from sn.data.collate import mesh_operators, pack_meshes
 from sn.geometry import dirac, laplacian
-from sn.geometry.patches import random_patch
+from sn.geometry.mesh import grid_mesh
+from sn.geometry.patches import PatchParams, random_patch
 from sn.geometry.simulate import FallParams, fall_sequence
 from sn.geometry.sources import load_cgal_meshes, prepare_source
-from sn.nn import SurfaceNetwork
+from sn.nn import count_parameters
 from sn.nn.blocks import NormLinear
+from sn.train import build_data, build_task, load_config
 
 BENCH_SOURCES = ("camel", "man", "armadillo", "bear")
 
@@ -36,8 +38,8 @@ def real_patches(count: int, vertices: int, seed: int = 0) -> list[tuple[np.ndar
     """`count` 15-ring patches of CGAL meshes resampled to about `vertices` vertices."""
     sources = [prepare_source(*mesh) for mesh in load_cgal_meshes(list(BENCH_SOURCES)).values()]
     rng = np.random.default_rng(seed)
-    return [random_patch(*sources[i % len(sources)], rng, target_vertices=vertices,
-                         min_vertices=int(0.8 * vertices)) for i in range(count)]
+    params = PatchParams(target_vertices=vertices, min_vertices=int(0.8 * vertices))
+    return [random_patch(*sources[i % len(sources)], rng, params) for i in range(count)]
 
 
 def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
@@ -58,20 +60,22 @@ def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
     return shapes
 
 
-def bench_step(model: str, batch: int, vertices: int, depth: int, width: int, device: str,
+def bench_step(task: str, model: str, batch: int, vertices: int, depth: int, width: int, device: str,
                repeats: int, warmup: int) -> dict:
+    """One training step of `task` with `model` (forward, backward, optimiser) on `batch` real
+    patches, built as `python -m sn.run` builds them, against its Linear layers' GEMMs alone."""
     device = torch.device(device)
     torch.manual_seed(0)
     patches = real_patches(batch, vertices)
-    net = SurfaceNetwork(model, 6, 120, depth=depth, width=width).to(device)
+    net = build_task(load_config([f"task={task}", f"model={model}", f"model.depth={depth}",
+                                  f"model.width={width}"])).to(device)
     ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
-    meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops).to(device)
-    inputs = torch.randn(meshes.num_vertices, 6, device=device)
-    targets = torch.randn(meshes.num_vertices, 120, device=device)
-    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-5)
+    meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
+    data = net.random_batch(meshes).to(device)
+    optimizer = net.configure_optimizers()["optimizer"]
 
     def step():
-        loss = torch.nn.functional.smooth_l1_loss(net(inputs, meshes), targets, reduction="sum")
+        loss = net.loss(data).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -99,27 +103,23 @@ def bench_step(model: str, batch: int, vertices: int, depth: int, width: int, de
         step_times.append(timed(step))
         bound_times.append(timed(linears_only))
     step_s, bound_s = statistics.median(step_times), statistics.median(bound_times)
-    return {"model": model, "batch": batch, "rows": meshes.num_vertices, "faces": meshes.num_faces,
+    return {"task": task, "model": model, "params": count_parameters(net), "operators": list(net.required_operators),
+            "batch": batch, "rows": meshes.num_vertices, "faces": meshes.num_faces,
             "depth": depth, "width": width, "device": str(device), "threads": torch.get_num_threads(),
             "step_s": step_s, "gemm_bound_s": bound_s, "ratio": step_s / bound_s,
             "step_s_all": step_times, "linear_calls": len(shapes)}
 
 
-def grid_mesh(vertices: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def bumpy_grid(vertices: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """An open, bumpy height-field grid of about `vertices` vertices."""
     side = max(2, int(round(np.sqrt(vertices))))
     u, v = np.meshgrid(np.linspace(0, 1, side), np.linspace(0, 1, side), indexing="ij")
     rng = np.random.default_rng(seed)
-    height = 0.05 * np.sin(6 * u) * np.cos(5 * v) + 0.002 * rng.standard_normal(u.shape)
-    V = np.stack([u.ravel(), v.ravel(), height.ravel()], axis=1)
-    idx = np.arange(side * side).reshape(side, side)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    return V, F
+    return grid_mesh(side, 0.05 * np.sin(6 * u) * np.cos(5 * v) + 0.002 * rng.standard_normal(u.shape))
 
 
 def bench_operators(vertices: int, repeats: int) -> dict:
-    V, F = grid_mesh(vertices)
+    V, F = bumpy_grid(vertices)
     lap, dir_ = [], []
     laplacian(V, F), dirac(V, F)  # warm-up
     for _ in range(repeats):
@@ -135,8 +135,6 @@ def bench_operators(vertices: int, repeats: int) -> dict:
 
 def bench_data(sequences: int, batch: int, steps: int, model: str, workers: int) -> dict:
     """Generator throughput on one core, then the training loop's wait for batches."""
-    from sn.data.temporal import TemporalDataModule
-
     source = prepare_source(*load_cgal_meshes(["camel"])["camel"])
     params = FallParams()
     start = time.process_time()
@@ -145,14 +143,15 @@ def bench_data(sequences: int, batch: int, steps: int, model: str, workers: int)
     per_core = sequences / (time.process_time() - start)
 
     with tempfile.TemporaryDirectory() as cache:
-        dm = TemporalDataModule(train_sources=["camel", "man"], test_sources=["dino"],
-                                train_sequences=batch * (steps + 2), test_sequences=2, val_fraction=0.0,
-                                batch_size=batch, num_workers=workers, cache_dir=cache)
-        net = SurfaceNetwork(model, dm.in_channels, dm.out_channels)
-        dm.operators = net.required_operators
+        cfg = load_config(["task=temporal", f"model={model}", "data.train_sources=[camel,man]",
+                           "data.test_sources=[dino]", f"data.train_sequences={batch * (steps + 2)}",
+                           "data.test_sequences=2", "data.val_fraction=0.0", f"data.batch_size={batch}",
+                           f"data.num_workers={workers}", f"data.cache_dir={cache}"])
+        task = build_task(cfg)
+        dm = build_data(cfg, task)
         dm.prepare_data()
         dm.setup()
-        optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+        optimizer = task.configure_optimizers()["optimizer"]
         waits, computes = [], []
         loader = iter(dm.train_dataloader())
         for i in range(steps + 1):
@@ -163,7 +162,7 @@ def bench_data(sequences: int, batch: int, steps: int, model: str, workers: int)
                 loader = iter(dm.train_dataloader())
                 batch_data = next(loader)
             fetched = time.perf_counter()
-            loss = torch.nn.functional.smooth_l1_loss(net(batch_data.inputs, batch_data.meshes), batch_data.targets)
+            loss = task.loss(batch_data).mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -185,7 +184,7 @@ def _print(result: dict, as_json: bool) -> None:
         if isinstance(value, float):
             value = f"{value:.4g}"
         elif isinstance(value, list):
-            value = ", ".join(f"{v:.4g}" for v in value)
+            value = ", ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in value)
         print(f"{key:<{width}}  {value}")
 
 
@@ -193,6 +192,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m sn.bench", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     step = sub.add_parser("step", help="training-step time against the Linear layers' GEMM time")
+    step.add_argument("--task", default="temporal", help="a task config of conf/task")
     step.add_argument("--model", default="dirac", choices=["mlp", "pointcloud", "laplace", "dirac"])
     step.add_argument("--batch", type=int, default=32)
     step.add_argument("--vertices", type=int, default=500)
@@ -214,7 +214,7 @@ def main(argv=None) -> None:
         p.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if args.command == "step":
-        result = bench_step(args.model, args.batch, args.vertices, args.depth, args.width, args.device,
+        result = bench_step(args.task, args.model, args.batch, args.vertices, args.depth, args.width, args.device,
                             args.repeats, args.warmup)
     elif args.command == "operators":
         result = bench_operators(args.vertices, args.repeats)

@@ -5,16 +5,16 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from sn.train import train
+from sn.train import CONFIG_MODULE, train
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_MODULE}", config_name="config")
 def main(cfg: DictConfig) -> float:
     output_dir = HydraConfig.get().runtime.output_dir
     results = train(cfg, output_dir)
     test = results["test"]
-    print(f"{results['model']}: test {test['metric']} = {test['mean']:.4g} (std {test['std']:.4g}) over "
-          f"{test['sequences']} sequences; results in {output_dir}/results.json")
+    print(f"{results['task']} / {results['model']}: test {test['metric']} = {test['mean']:.4g} "
+          f"(std {test['std']:.4g}) over {test['count']} samples; results in {output_dir}/results.json")
     return test["mean"]
 
 

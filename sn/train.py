@@ -1,19 +1,31 @@
-"""`train(cfg)`: build data, model and task from a Hydra config, fit, test, and
-write results.json into the run directory."""
+"""`train(cfg)`: build the task (which builds its backbones) and its data module from a
+Hydra config, fit, test, and write results.json into the run directory."""
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import lightning as L
+from hydra import compose, initialize_config_module
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate as hydra_instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 
-from sn.nn import count_parameters
+from sn.data.module import MeshDataModule
+from sn.tasks.base import Task
+
+CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this package
+
+
+def load_config(overrides: Sequence[str] = ()) -> DictConfig:
+    """The composed config for command-line style overrides, as `python -m sn.run` sees it
+    (without the hydra node)."""
+    with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
+        return compose("config", overrides=list(overrides))
 
 
 def instantiate(node, **kwargs):
@@ -27,16 +39,27 @@ def instantiate(node, **kwargs):
         raise
 
 
+def build_task(cfg: DictConfig) -> Task:
+    """The task of cfg.task, given the model, optimiser and schedule groups as plain dicts."""
+    plain = lambda node: OmegaConf.to_container(node, resolve=True)  # noqa: E731
+    return instantiate(cfg.task, model=plain(cfg.model), optimizer=plain(cfg.optimizer),
+                       schedule=plain(cfg.schedule), _recursive_=False, _convert_="all")
+
+
+def build_data(cfg: DictConfig, task: Task) -> MeshDataModule:
+    """The data module of cfg.data, computing the operators that the task's backbones use."""
+    datamodule = instantiate(cfg.data)
+    datamodule.request_operators(task.required_operators)
+    return datamodule
+
+
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     output_dir = Path(output_dir)
     started = time.perf_counter()
     L.seed_everything(cfg.seed, workers=True)
-    datamodule = instantiate(cfg.data)
-    # The model is built before any data work so a bad model config fails at once.
-    backbone = instantiate(cfg.model, in_channels=datamodule.in_channels, out_channels=datamodule.out_channels)
-    datamodule.operators = backbone.required_operators
-    task = instantiate(cfg.task.module, backbone=backbone, optimizer=instantiate(cfg.optimizer),
-                       schedule=instantiate(cfg.schedule))
+    # The task is built before any data work so a bad model config fails at once.
+    task = build_task(cfg)
+    datamodule = build_data(cfg, task)
     # One TensorBoard run per output directory; its path names the task, model
     # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.
     logger = TensorBoardLogger(save_dir=str(output_dir), name="tensorboard", version="", default_hp_metric=False)
@@ -45,17 +68,12 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     trainer = instantiate(cfg.trainer, logger=logger, default_root_dir=str(output_dir),
                           callbacks=[LearningRateMonitor(logging_interval="step"), checkpoints])
     trainer.fit(task, datamodule=datamodule, ckpt_path=cfg.resume)
-    trainer.test(task, datamodule=datamodule, verbose=False)
+    logged = trainer.test(task, datamodule=datamodule, verbose=False)[0]
     results = {
-        "task": cfg.task.name,
-        "model": backbone.name,
-        "params": count_parameters(backbone),
-        "receptive_field": backbone.receptive_field,
-        "depth": len(backbone.blocks),
-        "width": backbone.width,
+        **task.summary(),
         "steps": trainer.global_step,
         "wall_s": round(time.perf_counter() - started, 2),
-        "test": {"metric": cfg.task.metric, **task.test_metric},
+        "test": task.test_report(logged),
         "device": str(trainer.strategy.root_device),
         "output_dir": str(output_dir),
     }

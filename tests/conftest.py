@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sn.geometry.patches import random_patch
+from sn.geometry.patches import PatchParams, random_patch
 from sn.geometry.sources import load_cgal_mesh, prepare_source
 
 
@@ -16,5 +16,5 @@ def patches(camel):
     """Three real open patches of different sizes."""
     rng = np.random.default_rng(3)
     V, F = camel
-    return [random_patch(V, F, rng, rings=rings, target_vertices=target, min_vertices=30)
+    return [random_patch(V, F, rng, PatchParams(rings=rings, target_vertices=target, min_vertices=30))
             for rings, target in ((6, 120), (9, 200), (12, 330))]

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+from quaternions import hamilton
 
 from sn.data.collate import block_operator, mesh_operators, pack_meshes
 from sn.geometry import dirac
@@ -90,12 +91,6 @@ def test_quaternion_operator_is_the_hamilton_product(patches):
     op = block_operator([D])
     op_double = type(op)(op.matrix.to(torch.float64), op.transpose.to(torch.float64))
     got = apply_quaternion_operator(op_double, torch.from_numpy(x)).numpy()
-
-    def hamilton(p, r):
-        a1, b1, c1, d1 = p
-        a2, b2, c2, d2 = r
-        return np.array([a1 * a2 - b1 * b2 - c1 * c2 - d1 * d2, a1 * b2 + b1 * a2 + c1 * d2 - d1 * c2,
-                         a1 * c2 - b1 * d2 + c1 * a2 + d1 * b2, a1 * d2 + b1 * c2 - c1 * b2 + d1 * a2])
 
     Dd = D.toarray()
     for f in (0, len(F) // 2, len(F) - 1):

@@ -1,16 +1,13 @@
 """Cotangent Laplacian and quaternionic Dirac operator (sn.geometry.operators)."""
-import tarfile
-from pathlib import Path
-
 import igl
 import numpy as np
 import pytest
 import scipy.sparse as sp
 import trimesh
 
-from sn.geometry import MeshError, dirac, face_areas, laplacian, validate_mesh, vertex_areas
-
-CGAL_DATA = Path("/usr/share/doc/libcgal-dev/data.tar.gz")
+from quaternions import hamilton
+from sn.geometry import MeshError, dirac, face_areas, laplacian, load_cgal_mesh, vertex_areas
+from sn.geometry.mesh import grid_mesh
 
 
 def _arrays(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
@@ -18,14 +15,8 @@ def _arrays(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _height_field_patch(size: int = 14, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Open, bumpy grid patch; each cell split into two triangles counter-clockwise seen from +z."""
-    x, y = np.meshgrid(np.linspace(0.0, 1.0, size), np.linspace(0.0, 1.0, size), indexing="ij")
-    z = 0.1 * np.random.default_rng(seed).standard_normal(x.shape)
-    V = np.stack([x, y, z], axis=-1).reshape(-1, 3)
-    index = np.arange(size * size).reshape(size, size)
-    a, b, c, d = index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]
-    F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
-    return V, F
+    """Open, bumpy grid patch."""
+    return grid_mesh(size, 0.1 * np.random.default_rng(seed).standard_normal((size, size)))
 
 
 SMALL_MESHES = {
@@ -38,13 +29,8 @@ SMALL_MESHES = {
 
 @pytest.fixture(scope="module")
 def raw_camel() -> tuple[np.ndarray, np.ndarray]:
-    if not CGAL_DATA.is_file():
-        pytest.fail(f"{CGAL_DATA} is missing; install the camel test mesh with `apt-get install libcgal-demo`")
-    with tarfile.open(CGAL_DATA) as archive:
-        mesh = trimesh.load(archive.extractfile("data/meshes/camel.off"), file_type="off", process=False)
-    V, F = _arrays(mesh)
-    validate_mesh(V, F, "camel.off")
-    return V, F
+    """The CGAL camel as stored (uneven sampling), validated on load."""
+    return load_cgal_mesh("camel")
 
 
 @pytest.fixture(params=sorted(SMALL_MESHES))
@@ -58,16 +44,6 @@ def any_mesh(request) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --- quaternion reference, written independently of the implementation -----------------------
-
-def hamilton(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions stored as (a, b, c, d) = a + bi + cj + dk."""
-    a1, b1, c1, d1 = p
-    a2, b2, c2, d2 = q
-    return np.array([a1 * a2 - b1 * b2 - c1 * c2 - d1 * d2,
-                     a1 * b2 + b1 * a2 + c1 * d2 - d1 * c2,
-                     a1 * c2 - b1 * d2 + c1 * a2 + d1 * b2,
-                     a1 * d2 + b1 * c2 - c1 * b2 + d1 * a2])
-
 
 def imaginary(vector: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], vector])

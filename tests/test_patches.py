@@ -7,7 +7,7 @@ from scipy.sparse.csgraph import connected_components, shortest_path
 
 from sn.geometry import dirac
 from sn.geometry.mesh import MeshError, normalise, triangle_quality, validate_mesh
-from sn.geometry.patches import grow_ring_patch, random_patch
+from sn.geometry.patches import PatchParams, grow_ring_patch, random_patch
 from sn.geometry.sources import list_mesh_folder, load_cgal_mesh, prepare_source
 
 
@@ -151,7 +151,7 @@ def test_random_patch_is_an_open_manifold_of_faust_size(camel, seed):
 
 def test_random_patch_decimates_large_rings(camel):
     V, F = camel
-    raw, _ = random_patch(V, F, np.random.default_rng(0), target_vertices=10**6)
+    raw, _ = random_patch(V, F, np.random.default_rng(0), PatchParams(target_vertices=10**6))
     decimated, _ = random_patch(V, F, np.random.default_rng(0))
     assert len(raw) > 600
     assert abs(len(decimated) - 500) <= 25
@@ -168,7 +168,7 @@ def test_random_patch_is_reproducible(camel):
 def test_random_patch_fails_clearly_when_impossible(camel):
     V, F = camel
     with pytest.raises(MeshError, match="found no 15-ring patch"):
-        random_patch(V, F, np.random.default_rng(0), min_vertices=5000, max_tries=3)
+        random_patch(V, F, np.random.default_rng(0), PatchParams(min_vertices=5000), max_tries=3)
 
 
 def test_triangle_quality_is_one_for_equilateral_and_small_for_slivers():
@@ -193,7 +193,7 @@ def test_random_patch_redraws_slivers_of_the_triceratops():
     worst = min(triangle_quality(*random_patch(V, F, rng)).min() for _ in range(40))
     assert worst >= 0.1
     with pytest.raises(MeshError, match="slivers"):
-        random_patch(V, F, rng, min_quality=0.99, max_tries=5)
+        random_patch(V, F, rng, PatchParams(min_quality=0.99), max_tries=5)
 
 
 def test_prepare_source_evens_out_uneven_sampling():

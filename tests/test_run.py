@@ -1,4 +1,5 @@
-"""End-to-end: the Hydra entry point, results.json, TensorBoard layout, sweeps, resume."""
+"""End-to-end: the Hydra entry point, results.json, TensorBoard layout, sweeps, resume,
+checkpoints that rebuild the task, presets per task."""
 import json
 import math
 import subprocess
@@ -6,12 +7,17 @@ import sys
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sn.train import train
+from sn.data.collate import mesh_operators, pack_meshes
+from sn.geometry.patches import PatchParams
+from sn.tasks.temporal import TemporalPredictor
+from sn.train import build_data, build_task, load_config, train
 
 ROOT = Path(__file__).resolve().parents[1]
-REQUIRED = {"task", "model", "params", "receptive_field", "steps", "wall_s", "test"}
+REQUIRED = {"task", "model", "params", "receptive_field", "depth", "width", "backbones", "steps", "wall_s", "test",
+            "device", "output_dir"}
 
 
 @pytest.fixture(scope="module")
@@ -19,51 +25,109 @@ def cache_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("cache")
 
 
-def _cfg(*overrides):
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose("config", overrides=list(overrides))
+def _scalars(run_dir: Path, tag: str) -> list:
+    events = EventAccumulator(str(run_dir / "tensorboard"))
+    events.Reload()
+    return events.Scalars(tag)
 
 
 def test_smoke_run_writes_results(tmp_path, cache_dir):
-    cfg = _cfg("task=temporal", "model=dirac", "experiment=smoke", f"data.cache_dir={cache_dir}")
+    cfg = load_config(["task=temporal", "model=dirac", "experiment=smoke", f"data.cache_dir={cache_dir}"])
     assert (cfg.model.depth, cfg.model.width) == (15, 128), "smoke keeps the configured depth and width"
     results = train(cfg, tmp_path)
     written = json.loads((tmp_path / "results.json").read_text())
     assert written == results
     assert REQUIRED <= set(written)
-    assert written["model"] == "dirac" and written["params"] == 1_018_872 and written["receptive_field"] == 8
+    assert written["task"] == "temporal" and written["model"] == "dirac"
+    assert written["params"] == 1_018_872 and written["backbones"] == {"backbone": 1_018_872}
+    assert (written["receptive_field"], written["depth"], written["width"]) == (8, 15, 128)
     assert written["steps"] == cfg.trainer.max_steps
-    assert written["test"]["sequences"] == cfg.data.test_sequences
-    assert math.isfinite(written["test"]["mean"]) and written["test"]["mean"] > 0
-    assert math.isfinite(written["test"]["std"])
-    assert 0 < written["test"]["median"] <= written["test"]["p90"]
+    test = written["test"]
+    assert test["metric"] == "smooth L1, mean per sequence"
+    assert test["count"] == cfg.data.test_sequences
+    assert math.isfinite(test["mean"]) and test["mean"] > 0 and math.isfinite(test["std"])
+    assert 0 < test["median"] <= test["p90"]
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    assert _scalars(tmp_path, "test/mean")[0].value == pytest.approx(test["mean"], rel=1e-6)
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
 
 
+def test_checkpoint_rebuilds_the_task_without_the_config(tmp_path, cache_dir, patches):
+    cfg = load_config(["model=laplace", "model.depth=3", "model.width=16", "experiment=smoke",
+                       f"data.cache_dir={cache_dir}"])
+    train(cfg, tmp_path)
+    loaded = TemporalPredictor.load_from_checkpoint(tmp_path / "checkpoints" / "last.ckpt")
+    fresh = build_task(cfg)
+    assert loaded.hparams.model["name"] == "laplace" and loaded.required_operators == ("laplacian",)
+    assert loaded.summary() == fresh.summary()
+    trained = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    for key, value in loaded.state_dict().items():
+        torch.testing.assert_close(value, trained[key], msg=key)
+    # The rebuilt task predicts: eval mode, on real patches, differently from an untrained one.
+    meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches],
+                         [mesh_operators(V, F, loaded.required_operators) for V, F in patches])
+    batch = loaded.random_batch(meshes)
+    loaded.eval()
+    fresh.eval()
+    with torch.no_grad():
+        assert torch.isfinite(loaded(batch)).all()
+        assert not torch.allclose(loaded(batch), fresh(batch))
+
+
 def test_resume_continues_from_checkpoint(tmp_path, cache_dir):
-    first = _cfg("model=mlp", "model.depth=2", "model.width=16", "experiment=smoke", f"data.cache_dir={cache_dir}")
-    train(first, tmp_path / "a")
-    resumed = _cfg("model=mlp", "model.depth=2", "model.width=16", "experiment=smoke", f"data.cache_dir={cache_dir}",
-                   "trainer.max_steps=6", f"resume={tmp_path / 'a' / 'checkpoints' / 'last.ckpt'}")
-    assert train(resumed, tmp_path / "b")["steps"] == 6
+    common = ["model=mlp", "model.depth=2", "model.width=16", "experiment=smoke", f"data.cache_dir={cache_dir}",
+              "schedule=constant"]
+    train(load_config(common), tmp_path / "a")
+    checkpoint = tmp_path / "a" / "checkpoints" / "last.ckpt"
+    saved = torch.load(checkpoint, weights_only=True)
+    assert saved["global_step"] == 4
+    results = train(load_config(common + ["trainer.max_steps=6", f"resume={checkpoint}"]), tmp_path / "b")
+    assert results["steps"] == 6
+    # Only two steps ran after resuming, logged right after the first run's last: the step
+    # count came back from the checkpoint (a fresh run would log the first run's first steps).
+    first = [e.step for e in _scalars(tmp_path / "a", "train/loss")]
+    assert len(first) == 4
+    resumed = [e.step for e in _scalars(tmp_path / "b", "train/loss")]
+    assert len(resumed) == 2 and first[-1] < resumed[0] < resumed[1], (first, resumed)
+    # Adam's per-parameter step counts came back too (a fresh optimiser would be at 2).
+    state = torch.load(tmp_path / "b" / "checkpoints" / "last.ckpt", weights_only=True)["optimizer_states"][0]
+    assert {float(s["step"]) for s in state["state"].values()} == {6.0}
 
 
 def test_bad_dirac_width_fails_before_any_data_work(tmp_path):
-    cfg = _cfg("model=dirac", "model.width=30", "experiment=smoke", f"data.cache_dir={tmp_path / 'cache'}")
+    cfg = load_config(["model=dirac", "model.width=30", "experiment=smoke", f"data.cache_dir={tmp_path / 'cache'}"])
     with pytest.raises(ValueError, match="multiple of 4"):
         train(cfg, tmp_path / "run")
     assert not (tmp_path / "cache").exists()
 
 
 def test_paper_defaults_are_composed():
-    cfg = _cfg("task=temporal", "model=dirac")
+    cfg = load_config(["task=temporal", "model=dirac"])
     assert (cfg.model.depth, cfg.model.width) == (15, 128)
     assert (cfg.optimizer.lr, cfg.optimizer.weight_decay) == (1e-3, 1e-5)
     assert (cfg.schedule.constant_steps, cfg.schedule.every, cfg.schedule.factor) == (60_000, 10_000, 0.5)
     assert cfg.trainer.max_steps == 110_000 and cfg.data.batch_size == 32
     assert cfg.data.train_sequences + cfg.data.test_sequences == 10_000
-    assert (cfg.data.condition_frames, cfg.data.predict_frames, cfg.data.rings) == (2, 40, 15)
+    assert (cfg.task.condition_frames, cfg.task.predict_frames) == (2, 40)
+    task = build_task(cfg)
+    datamodule = build_data(cfg, task)
+    assert (datamodule.condition, datamodule.predict) == (2, 40)
+    assert datamodule.patch == PatchParams() and datamodule.patch.rings == 15
+    assert datamodule.operators == ("dirac", "dirac_adj")
+
+
+def test_presets_are_the_tasks_own():
+    quick = load_config(["task=temporal", "experiment=quick"])
+    assert (quick.trainer.max_steps, quick.model.width, quick.data.train_sequences) == (700, 64, 800)
+    # The schedule's halving scales with the preset's length.
+    assert quick.schedule.total_steps == 700
+    with pytest.raises(Exception, match="Could not find 'experiment/fast'"):
+        load_config(["task=temporal", "experiment=fast"])
+    # Every task has its sizes for every experiment, each with a length of its own.
+    for task in sorted(p.stem for p in (ROOT / "conf" / "task").glob("*.yaml")):
+        for experiment in sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml")):
+            assert (ROOT / "conf" / "preset" / task / f"{experiment}.yaml").is_file(), (task, experiment)
+            assert load_config([f"task={task}", f"experiment={experiment}"]).trainer.max_steps > 0
 
 
 def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
@@ -93,14 +157,12 @@ def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):
 
 @pytest.mark.parametrize("model", ["laplace", "dirac"])
 def test_training_reduces_the_loss(tmp_path, cache_dir, model):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    cfg = _cfg(f"model={model}", "model.depth=4", "model.width=32", "experiment=smoke", f"data.cache_dir={cache_dir}",
-               "trainer.max_steps=40", "schedule=constant")
+    cfg = load_config([f"model={model}", "model.depth=4", "model.width=32", "experiment=smoke",
+                       f"data.cache_dir={cache_dir}", "trainer.max_steps=40", "schedule=constant"])
     train(cfg, tmp_path)
-    events = EventAccumulator(str(tmp_path / "tensorboard"))
-    events.Reload()
-    losses = [e.value for e in events.Scalars("train/loss")]
+    losses = [e.value for e in _scalars(tmp_path, "train/loss")]
     assert len(losses) == 40
     assert sum(losses[-5:]) < 0.5 * sum(losses[:5])
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
     assert "lr-Adam" in events.Tags()["scalars"]

@@ -3,17 +3,23 @@ import pytest
 import torch
 import trimesh
 
-from sn.data.cache import CacheError
+import sn.data.falls
+import sn.data.sources
+from sn.data.cache import CacheError, read_store
 from sn.data.temporal import TemporalDataModule
 from sn.geometry import MeshError, dirac, laplacian
+from sn.geometry.patches import PatchParams
+from sn.geometry.simulate import FallParams, fall_sequence
 
 
 def _module(cache_dir, **overrides):
-    settings = dict(train_sources=["camel"], test_sources=["dino"], train_sequences=6, test_sequences=2,
-                    val_fraction=0.34, batch_size=2, num_workers=0, generation_workers=2,
-                    simulation={"frames": 42}, cache_dir=str(cache_dir), operators=("laplacian", "dirac", "dirac_adj"))
+    settings = dict(train_sources=["camel"], test_sources=["dino"], condition_frames=2, predict_frames=40,
+                    train_sequences=6, test_sequences=2, val_fraction=0.34, batch_size=2, num_workers=0,
+                    generation_workers=2, simulation={"frames": 42}, cache_dir=str(cache_dir))
     settings.update(overrides)
-    return TemporalDataModule(**settings)
+    dm = TemporalDataModule(**settings)
+    dm.request_operators(("laplacian", "dirac", "dirac_adj"))
+    return dm
 
 
 @pytest.fixture(scope="module")
@@ -31,9 +37,24 @@ def test_splits_are_disjoint_and_test_uses_held_out_sources(prepared):
     assert len(train) == 4 and len(val) == 2 and len(test) == 2
     assert not set(train.indices) & set(val.indices)
     assert train.arrays is val.arrays and test.arrays is not train.arrays
-    # Each store was generated from its own split's sources only.
-    assert dm._request("train").path.name.startswith("train-")
-    assert [name for name, _, _ in dm._sources("test")] == ["dino"]
+    # Each store holds sequences of its own split's sources only: its manifest names them, and a
+    # stored sequence is the fall of that source's patch drawn from the stored seed.
+    for split, source in (("train", "camel"), ("test", "dino")):
+        arrays, meta = read_store(dm.split(split).path, sn.data.falls.FORMAT_VERSION)
+        assert meta["sources"] == [source] and set(arrays["source"]) == {0}
+        (name, V, F), = dm.sources(split)
+        frames, faces = fall_sequence(V, F, int(arrays["seeds"][-1]), PatchParams(), FallParams(frames=42))
+        v0, f0 = arrays["vertex_offsets"][-2], arrays["face_offsets"][-2]
+        np.testing.assert_array_equal(arrays["faces"][f0:], faces)
+        np.testing.assert_array_equal(arrays["frames"][v0:], frames.transpose(1, 0, 2))
+
+
+def test_operators_are_requested_before_setup(prepared, tmp_path):
+    dm, _ = prepared
+    with pytest.raises(RuntimeError, match="before setup"):
+        dm.request_operators(("laplacian",))
+    with pytest.raises(ValueError, match="unknown operators"):
+        _module(tmp_path).request_operators(("gradient",))
 
 
 def test_batches_pack_inputs_targets_and_operators(prepared):
@@ -67,20 +88,37 @@ def test_batches_pack_inputs_targets_and_operators(prepared):
 
 def test_cache_is_reused_and_a_changed_config_never_is(prepared):
     dm, cache = prepared
-    path = dm._request("train").path
+    path = dm.split("train").path
     stamp = (path / "manifest.json").stat().st_mtime_ns
     again = _module(cache)
     again.prepare_data()
     assert (path / "manifest.json").stat().st_mtime_ns == stamp
-    for change in ({"rings": 12}, {"simulation": {"frames": 42, "ym": 1e-3}}, {"train_sequences": 5},
+    for change in ({"patch": {"rings": 12}}, {"simulation": {"frames": 42, "ym": 1e-3}}, {"train_sequences": 5},
                    {"seed": 1}, {"train_sources": ["bull"]}, {"source_edge_length": 0.02}):
         other = _module(cache, **change)
-        assert other._request("train").path != path, change
+        assert other.split("train").path != path, change
+
+
+def test_each_store_has_its_own_format_version(prepared, monkeypatch):
+    """A new fall generator version regenerates the sequences but keeps the remeshed sources;
+    a new source-preparation version does not reuse them."""
+    dm, cache = prepared
+    sources = sorted((cache / "sources").iterdir())
+    stamps = [(p / "manifest.json").stat().st_mtime_ns for p in sources]
+    path = dm.split("train").path
+    monkeypatch.setattr(sn.data.falls, "FORMAT_VERSION", sn.data.falls.FORMAT_VERSION + 1)
+    bumped = _module(cache)
+    assert bumped.split("train").path != path
+    assert sorted((cache / "sources").iterdir()) == sources
+    assert [(p / "manifest.json").stat().st_mtime_ns for p in sources] == stamps
+    monkeypatch.setattr(sn.data.sources, "FORMAT_VERSION", sn.data.sources.FORMAT_VERSION + 1)
+    _module(cache).sources("test")
+    assert len(list((cache / "sources").iterdir())) == len(sources) + 1
 
 
 def test_corrupted_cache_is_refused_with_the_fix(prepared, tmp_path):
     dm, cache = prepared
-    path = dm._request("test").path
+    path = dm.split("test").path
     frames = path / "frames.npy"
     original = frames.read_bytes()
     try:
@@ -99,7 +137,7 @@ def test_user_mesh_folder_replaces_the_cgal_archive(tmp_path):
     trimesh.creation.icosphere(subdivisions=4).export(folder / "ball.obj")
     trimesh.creation.capsule(height=1.0, radius=0.4, count=[48, 48]).export(folder / "pill.ply")
     dm = _module(tmp_path / "cache", source_folder=str(folder), train_sources=["ball"], test_sources=["pill"],
-                 rings=8, patch_vertices=150, min_patch_vertices=60)
+                 patch={"rings": 8, "target_vertices": 150, "min_vertices": 60})
     dm.prepare_data()
     dm.setup()
     batch = next(iter(dm.test_dataloader()))
@@ -118,11 +156,11 @@ def test_swapping_two_source_files_never_reuses_the_prepared_sources(tmp_path):
     trimesh.creation.box().export(folder / "box.obj")
     settings = dict(source_folder=str(folder), train_sources=["ball", "pill"], test_sources=["box"],
                     source_edge_length=None)
-    before = _module(tmp_path / "cache", **settings)._request("train").path
+    before = _module(tmp_path / "cache", **settings).split("train").path
     contents = ball.read_bytes(), pill.read_bytes()
     ball.write_bytes(contents[1])
     pill.write_bytes(contents[0])
-    assert _module(tmp_path / "cache", **settings)._request("train").path != before
+    assert _module(tmp_path / "cache", **settings).split("train").path != before
 
 
 def test_overlapping_sources_are_refused(tmp_path):

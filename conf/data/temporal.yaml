@@ -4,21 +4,18 @@ _target_: sn.data.temporal.TemporalDataModule
 train_sources: [man, armadillo, camel, bear, bunny00, refined_elephant, triceratops]
 test_sources: [homer, bull, dino]
 # A folder of OBJ/PLY/OFF/STL meshes (e.g. MPI-FAUST registrations) to use instead of
-# the CGAL archive; the source lists then name files by stem.
+# the CGAL archive; the source lists then name files by stem. (+data.cgal_archive=PATH
+# reads the archive from elsewhere.)
 source_folder: null
-cgal_archive: /usr/share/doc/libcgal-dev/data.tar.gz
 source_edge_length: 0.01   # sources are remeshed evenly to this edge (unit diagonal): 5-11k vertices,
                            # near FAUST's 6,890; null keeps each mesh's own sampling
 train_sequences: 8000      # paper: 10k sequences, 80/20 by subject
 test_sequences: 2000
 val_fraction: 0.05
-rings: 15
-patch_vertices: 500
-min_patch_vertices: 300
-min_triangle_quality: 0.1  # patches with slivers are redrawn: they put D and Δ out of range
+patch: {}                  # overrides of sn.geometry.patches.PatchParams (15-ring patches of ~500 vertices)
 simulation: {}             # overrides of sn.geometry.simulate.FallParams
-condition_frames: 2
-predict_frames: 40
+condition_frames: ${task.condition_frames}
+predict_frames: ${task.predict_frames}
 batch_size: 32
 num_workers: 2
 generation_workers: null   # null: all cores

@@ -1,16 +1,3 @@
 # @package _global_
 # Tiny preset for tests: shrinks data and steps, keeps the configured depth and width.
-data:
-  train_sequences: 40
-  test_sequences: 8
-  val_fraction: 0.2
-  batch_size: 4
-  num_workers: 0
-  simulation:
-    frames: 42
-trainer:
-  max_steps: 4
-  val_check_interval: 4
-  limit_val_batches: 1
-  log_every_n_steps: 1
-  enable_model_summary: false
+# Its sizes are the task's own: conf/preset/<task>/smoke.yaml.

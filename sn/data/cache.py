@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -97,3 +98,13 @@ def read_store(path: Path, format_version: int, verify_hashes: bool = True) -> t
             raise CacheError(f"cache {path}: array {name} does not match its checksum (corrupted); {fix}")
         arrays[name] = array
     return arrays, meta
+
+
+def cached_store(path: Path, format_version: int, build: Callable[[], dict[str, np.ndarray]], meta: dict,
+                 verify_hashes: bool = True) -> dict[str, np.ndarray]:
+    """The arrays stored at `path`, first built with `build()` and published with `meta` (which
+    gets the format version) if no store is there yet."""
+    path = Path(path)
+    if not path.exists():
+        write_store(path, build(), {**meta, "format_version": format_version})
+    return read_store(path, format_version, verify_hashes)[0]

@@ -7,7 +7,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from sn.data.batch import MeshBatch, SparseOperator
+from sn.batch import MeshBatch, SparseOperator, quiet_sparse_csr_warnings
 from sn.geometry import dirac, laplacian
 
 OPERATOR_NAMES = ("laplacian", "dirac", "dirac_adj")
@@ -31,10 +31,11 @@ def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
     matrix = sp.csr_matrix(matrix)
     matrix.sort_indices()
     # scipy already guarantees a valid CSR layout, so torch's checks are skipped.
-    return torch.sparse_csr_tensor(torch.from_numpy(matrix.indptr.astype(np.int64)),
-                                   torch.from_numpy(matrix.indices.astype(np.int64)),
-                                   torch.from_numpy(matrix.data.astype(np.float32)),
-                                   size=matrix.shape, check_invariants=False)
+    with quiet_sparse_csr_warnings():
+        return torch.sparse_csr_tensor(torch.from_numpy(matrix.indptr.astype(np.int64)),
+                                       torch.from_numpy(matrix.indices.astype(np.int64)),
+                                       torch.from_numpy(matrix.data.astype(np.float32)),
+                                       size=matrix.shape, check_invariants=False)
 
 
 def block_operator(blocks: Sequence[sp.spmatrix]) -> SparseOperator:

@@ -72,20 +72,45 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
         raise MeshError(f"{name}: face indices must lie in [0, {len(V)}), found [{F.min()}, {F.max()}]")
     if (F[:, 0] == F[:, 1]).any() or (F[:, 1] == F[:, 2]).any() or (F[:, 0] == F[:, 2]).any():
         raise MeshError(f"{name}: faces repeat a vertex; remove degenerate faces")
-    areas = _edge_vectors_and_areas(V, F)[2]
-    tiny = areas <= max(min_area, 1e-14 * float(np.ptp(V, axis=0).max()) ** 2)
-    if tiny.any():
-        raise MeshError(f"{name}: {int(tiny.sum())} faces have zero area (first: face {int(np.argmax(tiny))}); "
-                        "remove or collapse degenerate triangles")
-    used = np.zeros(len(V), dtype=bool)
-    used[F.ravel()] = True
-    if not used.all():
-        raise MeshError(f"{name}: {int((~used).sum())} vertices are not referenced by any face; "
-                        "remove unreferenced vertices")
+    check_face_areas(V, _edge_vectors_and_areas(V, F)[2], name=name, min_area=min_area)
+    check_vertices_referenced(F, len(V), name=name)
     counts = edge_face_counts(F)
     if (counts > 2).any():
         raise MeshError(f"{name}: {int((counts > 2).sum())} edges are shared by more than two faces "
                         "(non-manifold); the operators need an edge-manifold mesh")
+
+
+def check_face_areas(V: np.ndarray, areas: np.ndarray, name: str = "mesh", min_area: float = 0.0) -> None:
+    """MeshError if a face's area is zero relative to the mesh size (so that nearly collinear
+    faces, area ~1e-20 rather than exactly 0, are caught too): the cotangent weights and the
+    Dirac operator divide by it."""
+    extent = max(float(np.ptp(V[:, axis])) for axis in range(V.shape[1]))  # per column: 10x faster than axis=0
+    tiny = areas <= max(min_area, 1e-14 * extent ** 2)
+    if tiny.any():
+        raise MeshError(f"{name}: {int(tiny.sum())} faces have zero area (first: face {int(np.argmax(tiny))}); "
+                        "remove or collapse degenerate triangles")
+
+
+def check_vertices_referenced(F: np.ndarray, n_vertices: int, name: str = "mesh") -> None:
+    """MeshError if a vertex lies on no face: it would get zero mass, and Δ = M⁻¹(U − W) divides by it."""
+    used = np.bincount(F.ravel(), minlength=n_vertices) > 0
+    if not used.all():
+        raise MeshError(f"{name}: {int((~used).sum())} vertices are not referenced by any face "
+                        f"(first: vertex {int(np.argmin(used))}); remove unreferenced vertices")
+
+
+def grid_mesh(side: int, heights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A regular side x side grid over [0, 1]², each cell split into two triangles counter-clockwise
+    seen from +z, with z = heights (side, side) (flat when None): an open height-field mesh."""
+    if side < 2:
+        raise ValueError(f"a grid needs at least 2 vertices per side, got {side}")
+    u, v = np.meshgrid(np.linspace(0.0, 1.0, side), np.linspace(0.0, 1.0, side), indexing="ij")
+    z = np.zeros_like(u) if heights is None else np.asarray(heights, dtype=np.float64)
+    V = np.stack([u.ravel(), v.ravel(), z.ravel()], axis=1)
+    index = np.arange(side * side).reshape(side, side)
+    a, b, c, d = index[:-1, :-1].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel(), index[:-1, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return V, F
 
 
 def triangle_quality(V: np.ndarray, F: np.ndarray) -> np.ndarray:

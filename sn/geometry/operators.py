@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from sn.geometry.mesh import MeshError
+from sn.geometry.mesh import check_face_areas, check_vertices_referenced
 
 # Left multiplication by q = (a, b, c, d) as a real 4x4 block: entry (r, c) is
 # _BLOCK_SIGN[r, c] * q[_BLOCK_COMPONENT[r, c]] (Appendix A).
@@ -71,17 +71,9 @@ def _checked_geometry(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndar
     """Opposite edges, face areas and vertex masses; MeshError where the operators would be inf/NaN."""
     edges = _opposite_edges(V, F)
     areas = _areas_from_edges(edges)
-    # Relative to the mesh size so that nearly collinear faces (area ~1e-20, not exactly 0) are caught too.
-    extent = max(float(np.ptp(V[:, axis])) for axis in range(3))  # per column: 10x faster than axis=0
-    degenerate = areas <= 1e-14 * extent ** 2
-    if degenerate.any():
-        raise MeshError(f"{int(degenerate.sum())} faces have zero area (first: face {int(np.argmax(degenerate))}); "
-                        "the cotangent weights and the Dirac operator are undefined there; remove or collapse them")
-    masses = _barycentric_masses(F, areas, len(V))
-    if (masses == 0).any():
-        raise MeshError(f"{int((masses == 0).sum())} vertices are not referenced by any face "
-                        f"(first: vertex {int(np.argmin(masses))}); remove unreferenced vertices")
-    return edges, areas, masses
+    check_face_areas(V, areas)
+    check_vertices_referenced(F, len(V))
+    return edges, areas, _barycentric_masses(F, areas, len(V))
 
 
 def laplacian(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:

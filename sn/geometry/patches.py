@@ -1,11 +1,29 @@
 """Topological k-ring patches of a mesh, resampled to a target size (Sec. 6.2's 15-ring patches)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from sn.geometry.mesh import MeshError, edge_face_counts, face_edges, triangle_quality, validate_mesh
+
+
+@dataclass(frozen=True)
+class PatchParams:
+    """How random_patch draws a patch: FAUST's 15-ring patches have ~500 vertices (Sec. 6.2)."""
+
+    rings: int = 15
+    """Edge hops from the random centre vertex."""
+    target_vertices: int = 500
+    """Larger rings are decimated to about this many vertices (at most 5 % more)."""
+    min_vertices: int = 300
+    """Smaller rings (thin limbs, coarse sources) are redrawn."""
+    min_quality: float = 0.1
+    """Patches with a sliver (triangle_quality below this) are redrawn. At 0.1, the largest |D|
+    entry of patches of every CGAL source stays within 2x of the training sources' range
+    (measured over 25 patches each); at 0.01 bull patches reached 5x."""
 
 
 def _vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
@@ -84,17 +102,15 @@ def _is_open_manifold(F: np.ndarray) -> bool:
     return bool((counts <= 2).all() and (counts == 1).any() and igl.is_vertex_manifold(F).all())
 
 
-def random_patch(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, rings: int = 15,
-                 target_vertices: int = 500, min_vertices: int = 300, min_quality: float = 0.1,
+def random_patch(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, params: PatchParams = PatchParams(),
                  max_tries: int = 100) -> tuple[np.ndarray, np.ndarray]:
-    """A `rings`-ring patch around a random vertex with at least `min_vertices` vertices,
-    decimated to about `target_vertices` (at most 5 % more) when larger, as FAUST's 15-ring
-    patches have ~500 vertices. Patches that are closed, non-manifold or degenerate are redrawn,
-    and so are patches with a sliver (triangle_quality below `min_quality`): their cotangent
+    """A `params.rings`-ring patch around a random vertex with at least `params.min_vertices`
+    vertices, decimated to about `params.target_vertices` when larger. Patches that are closed,
+    non-manifold or degenerate are redrawn, and so are patches with a sliver: their cotangent
     weights and inverse areas explode (|Δ| up to 1e10 on triceratops patches, after which a
-    Laplace model's eval-mode loss reached 1e17). At 0.1, the largest |D| entry of patches of
-    every CGAL source stays within 2x of the training sources' range (measured over 25 patches
-    each); at 0.01 bull patches reached 5x."""
+    Laplace model's eval-mode loss reached 1e17)."""
+    rings, target_vertices, min_vertices, min_quality = (params.rings, params.target_vertices,
+                                                         params.min_vertices, params.min_quality)
     for _ in range(max_tries):
         Vp, Fp, _ = grow_ring_patch(V, F, int(rng.integers(len(V))), rings)
         if len(Vp) < min_vertices or not _is_open_manifold(Fp):

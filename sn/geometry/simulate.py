@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sn.geometry.patches import random_patch
+from sn.geometry.patches import PatchParams, random_patch
 
 
 @dataclass(frozen=True)
@@ -140,12 +140,10 @@ def _ground_contact(U_prev: np.ndarray, U: np.ndarray, mass: np.ndarray, step: f
     return U, vel * np.exp(-params.contact_damping * step)
 
 
-def fall_sequence(V: np.ndarray, F: np.ndarray, seed: int, rings: int = 15, target_vertices: int = 500,
-                  min_vertices: int = 300, min_quality: float = 0.1, params: FallParams = FallParams()
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def fall_sequence(V: np.ndarray, F: np.ndarray, seed: int, patch: PatchParams = PatchParams(),
+                  params: FallParams = FallParams()) -> tuple[np.ndarray, np.ndarray]:
     """One dataset sample from a prepared source mesh (see sources.prepare_source): a random ring
     patch and its fall, both drawn from `seed`. Returns (frames (T, n, 3) float32, faces (m, 3) int64)."""
     rng = np.random.default_rng(seed)
-    Vp, Fp = random_patch(V, F, rng, rings=rings, target_vertices=target_vertices, min_vertices=min_vertices,
-                          min_quality=min_quality)
+    Vp, Fp = random_patch(V, F, rng, patch)
     return simulate_fall(Vp, Fp, rng, params).astype(np.float32), Fp

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from sn.data.batch import MeshBatch
+from sn.batch import MeshBatch
 from sn.nn.blocks import OPERATORS, SurfaceBlock
 from sn.nn.fused import elu
 
@@ -45,6 +45,10 @@ class SurfaceNetwork(nn.Module):
         self.head = nn.Linear(width, out_channels)
         self.required_operators = tuple(sorted({name for op in operators for name in op.needs}))
         self.carries_faces = any(op.carries_faces for op in operators)
+
+    @property
+    def depth(self) -> int:
+        return len(self.blocks)
 
     @property
     def receptive_field(self) -> int | None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from sn.data.batch import MeshBatch
+from sn.batch import MeshBatch
 from sn.nn.fused import elu, folded_norm_linear
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from sn.data.batch import SparseOperator
+from sn.batch import SparseOperator
 
 
 class _SparseProduct(torch.autograd.Function):

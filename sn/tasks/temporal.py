@@ -1,14 +1,14 @@
-"""Temporal prediction of falling patches (Sec. 6.2) as a LightningModule."""
+"""Temporal prediction of falling patches (Sec. 6.2, Table 1)."""
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Mapping
 
-import lightning as L
 import torch
-from torch import nn
 from torch.nn import functional as F
 
-from sn.data.batch import TemporalBatch
+from sn.batch import MeshBatch
+from sn.data.temporal import TemporalBatch
+from sn.tasks.base import Task
 
 
 def per_sequence_smooth_l1(pred: torch.Tensor, batch: TemporalBatch) -> torch.Tensor:
@@ -18,52 +18,29 @@ def per_sequence_smooth_l1(pred: torch.Tensor, batch: TemporalBatch) -> torch.Te
     return batch.meshes.vertex_sum(per_vertex).squeeze(1)
 
 
-class TemporalPredictor(L.LightningModule):
+class TemporalPredictor(Task):
     """Condition on the first frames' coordinates, predict the next frames as offsets
     from the last conditioning frame, trained with the smooth-L1 loss (mean over
     sequences of the per-sequence sum, the quantity Table 1 reports)."""
 
-    def __init__(self, backbone: nn.Module, optimizer: Callable, schedule: Callable):
-        super().__init__()
-        self.backbone = backbone
-        self.optimizer_factory = optimizer
-        self.schedule_factory = schedule
-        self._test_losses: list[torch.Tensor] = []
+    name = "temporal"
+    metric = "smooth L1, mean per sequence"
+
+    def __init__(self, condition_frames: int, predict_frames: int, model: Mapping, optimizer: Mapping,
+                 schedule: Mapping):
+        super().__init__(model, optimizer, schedule)
+        if condition_frames < 1 or predict_frames < 1:
+            raise ValueError(f"task.condition_frames and task.predict_frames must be positive, got "
+                             f"{condition_frames} and {predict_frames}")
+        self.backbone = self.build_backbone(3 * condition_frames, 3 * predict_frames)
 
     def forward(self, batch: TemporalBatch) -> torch.Tensor:
         return self.backbone(batch.inputs, batch.meshes)
 
-    def _loss(self, batch: TemporalBatch) -> torch.Tensor:
+    def loss(self, batch: TemporalBatch) -> torch.Tensor:
         return per_sequence_smooth_l1(self(batch), batch)
 
-    def training_step(self, batch: TemporalBatch, batch_idx: int) -> torch.Tensor:
-        loss = self._loss(batch).mean()
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"training loss became {loss.item()} at step {self.global_step}; "
-                                     "lower optimizer.lr or check the data")
-        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch))
-        return loss
-
-    def validation_step(self, batch: TemporalBatch, batch_idx: int) -> None:
-        self.log("val/loss", self._loss(batch).mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
-
-    def on_test_epoch_start(self) -> None:
-        self._test_losses = []
-
-    def test_step(self, batch: TemporalBatch, batch_idx: int) -> None:
-        self._test_losses.append(self._loss(batch).detach())
-
-    def on_test_epoch_end(self) -> None:
-        losses = torch.cat(self._test_losses)
-        losses = self.all_gather(losses).reshape(-1)
-        # The median and 90th percentile show how heavy the tail of hard sequences is.
-        self.test_metric = {"mean": losses.mean().item(), "std": losses.std().item(),
-                            "median": losses.median().item(), "p90": losses.quantile(0.9).item(),
-                            "sequences": losses.numel()}
-        self.log("test/smooth_l1_mean", self.test_metric["mean"], rank_zero_only=True)
-        self.log("test/smooth_l1_std", self.test_metric["std"], rank_zero_only=True)
-
-    def configure_optimizers(self):
-        optimizer = self.optimizer_factory(self.parameters())
-        return {"optimizer": optimizer,
-                "lr_scheduler": {"scheduler": self.schedule_factory(optimizer), "interval": "step"}}
+    def random_batch(self, meshes: MeshBatch) -> TemporalBatch:
+        n, hparams = meshes.num_vertices, self.hparams
+        return TemporalBatch(meshes=meshes, inputs=torch.randn(n, 3 * hparams.condition_frames),
+                             targets=torch.randn(n, 3 * hparams.predict_frames), last_frame=torch.zeros(n, 3))

@@ -1,16 +1,23 @@
 """Packed mesh batches: meshes concatenated along the vertex/face axis, operators
-block-diagonal, no padding. Torch only, so that `sn.nn` can consume it."""
+block-diagonal, no padding. Torch only; `sn.nn` and `sn.data` both build on it."""
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 
 import torch
 
-# Torch repeats these on every CSR tensor it builds, including each batch a
-# DataLoader worker hands over; the operators are valid by construction.
-warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-warnings.filterwarnings("ignore", message="Sparse invariant checks are implicitly disabled")
+
+@contextmanager
+def quiet_sparse_csr_warnings() -> Iterator[None]:
+    """Silence what torch says on every CSR tensor it builds (including each batch a
+    DataLoader worker hands over): the operators are valid CSR by construction."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        warnings.filterwarnings("ignore", message="Sparse invariant checks are implicitly disabled")
+        yield
 
 
 @dataclass
@@ -26,7 +33,8 @@ class SparseOperator:
         return self.matrix.shape
 
     def to(self, *args, **kwargs) -> "SparseOperator":
-        return SparseOperator(self.matrix.to(*args, **kwargs), self.transpose.to(*args, **kwargs))
+        with quiet_sparse_csr_warnings():
+            return SparseOperator(self.matrix.to(*args, **kwargs), self.transpose.to(*args, **kwargs))
 
     def pin_memory(self) -> "SparseOperator":
         # torch has no pin_memory for sparse CSR: pin its three component arrays.
@@ -37,13 +45,14 @@ class SparseOperator:
 
 
 def _pin_csr(m: torch.Tensor) -> torch.Tensor:
-    return torch.sparse_csr_tensor(m.crow_indices().pin_memory(), m.col_indices().pin_memory(),
-                                   m.values().pin_memory(), m.shape)
+    with quiet_sparse_csr_warnings():
+        return torch.sparse_csr_tensor(m.crow_indices().pin_memory(), m.col_indices().pin_memory(),
+                                       m.values().pin_memory(), m.shape)
 
 
-class _TensorFields:
-    """`to`/`pin_memory` over every tensor-like dataclass field (Lightning moves
-    any object with a `to` method)."""
+class TensorFields:
+    """Mixin for batch dataclasses: `to`/`pin_memory` over every tensor-like field
+    (Lightning moves any object with a `to` method), nested batches included."""
 
     def to(self, *args, **kwargs):
         return replace(self, **{f.name: _move(getattr(self, f.name), "to", *args, **kwargs) for f in fields(self)})
@@ -53,13 +62,13 @@ class _TensorFields:
 
 
 def _move(value, method, *args, **kwargs):
-    if isinstance(value, (torch.Tensor, SparseOperator, _TensorFields)):
+    if isinstance(value, (torch.Tensor, SparseOperator, TensorFields)):
         return getattr(value, method)(*args, **kwargs)
     return value
 
 
 @dataclass
-class MeshBatch(_TensorFields):
+class MeshBatch(TensorFields):
     """Several meshes packed into one graph.
 
     Mesh k owns a contiguous range of vertices and of faces; the counts are kept
@@ -103,17 +112,3 @@ class MeshBatch(_TensorFields):
         """Repeat per-mesh rows (num_meshes, C) onto their vertices (num_vertices, C)."""
         counts = torch.tensor(self.vertex_counts, device=per_mesh.device)
         return torch.repeat_interleave(per_mesh, counts, dim=0, output_size=self.num_vertices)
-
-
-@dataclass
-class TemporalBatch(_TensorFields):
-    """Inputs (N, 3·conditioned frames), targets (N, 3·predicted frames) as offsets
-    from the last conditioning frame, and the packed meshes they live on."""
-
-    meshes: MeshBatch
-    inputs: torch.Tensor
-    targets: torch.Tensor
-    last_frame: torch.Tensor
-
-    def __len__(self) -> int:
-        return self.meshes.num_meshes

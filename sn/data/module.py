@@ -1,0 +1,67 @@
+"""What every task's LightningDataModule shares: the operators to compute, the
+train/validation split, and the loaders over packed batches."""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from sn.data.collate import OPERATOR_NAMES
+
+
+class MeshDataModule(L.LightningDataModule):
+    """Subclasses generate and cache their data in `prepare_data`, fill `self.datasets`
+    ("train", "val", "test") in `setup`, and set `collate` to their batch's collate function."""
+
+    collate: Callable[[list], object]
+
+    def __init__(self, batch_size: int, num_workers: int, val_fraction: float, cache_dir: str, seed: int,
+                 verify_cache: bool = True):
+        super().__init__()
+        if batch_size < 1:
+            raise ValueError(f"data.batch_size must be positive, got {batch_size}")
+        if not 0 <= val_fraction < 1:
+            raise ValueError(f"data.val_fraction must be in [0, 1), got {val_fraction}")
+        self.batch_size, self.num_workers, self.val_fraction = batch_size, num_workers, val_fraction
+        self.cache_dir = Path(cache_dir).expanduser().resolve()
+        self.seed, self.verify_cache = seed, verify_cache
+        self.operators: tuple[str, ...] = ()
+        self.datasets: dict[str, Dataset] = {}
+
+    def request_operators(self, names: Sequence[str]) -> None:
+        """Compute these operators (of sn.data.collate.OPERATOR_NAMES) for every sample: the
+        ones the task's backbones need. Call before setup."""
+        unknown = set(names) - set(OPERATOR_NAMES)
+        if unknown:
+            raise ValueError(f"unknown operators {sorted(unknown)}; known: {OPERATOR_NAMES}")
+        if self.datasets:
+            raise RuntimeError("request_operators must come before setup: the datasets are already built")
+        self.operators = tuple(names)
+
+    def split_validation(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """(train, val) sorted indices of `count` samples, a seeded random data.val_fraction of them
+        for validation."""
+        order = np.random.default_rng(self.seed).permutation(count)
+        n_val = int(round(self.val_fraction * count))
+        if count - n_val < self.batch_size:
+            raise ValueError(f"{count} training samples leave {count - n_val} after validation, fewer than "
+                             f"data.batch_size={self.batch_size}; generate more or lower data.batch_size")
+        return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        return DataLoader(self.datasets[split], batch_size=self.batch_size, shuffle=shuffle, drop_last=shuffle,
+                          num_workers=self.num_workers, collate_fn=type(self).collate,
+                          pin_memory=torch.cuda.is_available(), persistent_workers=self.num_workers > 0)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)

@@ -1,0 +1,107 @@
+"""The base LightningModule of every task: backbones built from the model config, the
+non-finite loss guard, per-sample test metrics gathered across ranks, and the optimiser
+and schedule from their config groups."""
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import lightning as L
+import torch
+from hydra.utils import instantiate
+from torch import nn
+
+from sn.batch import MeshBatch
+from sn.nn import count_parameters
+
+
+def sample_statistics(values: torch.Tensor) -> dict[str, float]:
+    """Mean, std, median and 90th percentile of per-sample values (the median and p90 show how
+    heavy the tail of hard samples is), and their count."""
+    values = values.double()
+    return {"mean": values.mean().item(), "std": values.std().item(), "median": values.median().item(),
+            "p90": values.quantile(0.9).item(), "count": values.numel()}
+
+
+class Task(L.LightningModule):
+    """A subclass sets `name` and `metric`, builds its backbones with `build_backbone` in its
+    own `__init__`, and defines `loss` (per sample) and `random_batch`.
+
+    `model`, `optimizer` and `schedule` are the plain config dicts of their groups (with
+    `_target_`; the model's and the optimiser's `_partial_`): kept as hyperparameters, so that
+    `load_from_checkpoint(path)` rebuilds the task without the Hydra config.
+    """
+
+    name: str
+    metric: str
+
+    def __init__(self, model: Mapping, optimizer: Mapping, schedule: Mapping):
+        super().__init__()
+        # Every subclass's __init__ arguments too (Lightning collects the whole chain).
+        self.save_hyperparameters(logger=False)
+        self._backbones: list[nn.Module] = []
+        self._test_values: list[torch.Tensor] = []
+
+    def build_backbone(self, in_channels: int, out_channels: int) -> nn.Module:
+        """A new backbone of the model config mapping `in_channels` to `out_channels` per vertex."""
+        backbone = instantiate(self.hparams.model)(in_channels=in_channels, out_channels=out_channels)
+        self._backbones.append(backbone)
+        return backbone
+
+    @property
+    def required_operators(self) -> tuple[str, ...]:
+        """The mesh operators that the task's backbones use, for the data module to compute."""
+        return tuple(sorted({name for backbone in self._backbones for name in backbone.required_operators}))
+
+    def summary(self) -> dict:
+        """What results.json says of the model: parameters of all backbones together (and of each
+        by attribute name), and the depth, width and receptive field that they share."""
+        names = {id(module): name for name, module in self.named_children()}
+        first = self._backbones[0]
+        return {"task": self.name, "model": first.name, "params": count_parameters(self),
+                "receptive_field": first.receptive_field, "depth": first.depth, "width": first.width,
+                "backbones": {names[id(b)]: count_parameters(b) for b in self._backbones}}
+
+    def loss(self, batch) -> torch.Tensor:
+        """The training loss of each sample of the batch, (len(batch),)."""
+        raise NotImplementedError
+
+    def test_metric(self, batch) -> torch.Tensor:
+        """The reported metric of each sample, (len(batch),): by default the loss."""
+        return self.loss(batch)
+
+    def random_batch(self, meshes: MeshBatch):
+        """A batch of this task's type on `meshes` with random inputs and targets (benchmarks)."""
+        raise NotImplementedError
+
+    def training_step(self, batch, batch_idx: int) -> torch.Tensor:
+        loss = self.loss(batch).mean()
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"training loss became {loss.item()} at step {self.global_step}; "
+                                     "lower optimizer.lr or check the data")
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch))
+        return loss
+
+    def validation_step(self, batch, batch_idx: int) -> None:
+        self.log("val/loss", self.loss(batch).mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
+
+    def on_test_epoch_start(self) -> None:
+        self._test_values = []
+
+    def test_step(self, batch, batch_idx: int) -> None:
+        self._test_values.append(self.test_metric(batch).detach())
+
+    def on_test_epoch_end(self) -> None:
+        values = self.all_gather(torch.cat(self._test_values)).reshape(-1)
+        for key, value in sample_statistics(values).items():
+            # Every rank holds the gathered values, so no further reduction.
+            self.log(f"test/{key}", float(value))
+
+    def test_report(self, logged: Mapping[str, float]) -> dict:
+        """results.json's "test" entry from what trainer.test returned."""
+        stats = {key: float(logged[f"test/{key}"]) for key in ("mean", "std", "median", "p90")}
+        return {"metric": self.metric, **stats, "count": int(logged["test/count"])}
+
+    def configure_optimizers(self):
+        optimizer = instantiate(self.hparams.optimizer)(self.parameters())
+        schedule = instantiate(self.hparams.schedule)(optimizer)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}

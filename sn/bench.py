@@ -195,7 +195,7 @@ def main(argv=None) -> None:
     step.add_argument("--task", default="temporal", help="a task config of conf/task")
     step.add_argument("--model", default="dirac", choices=["mlp", "pointcloud", "laplace", "dirac"])
     step.add_argument("--batch", type=int, default=32)
-    step.add_argument("--vertices", type=int, default=500)
+    step.add_argument("--vertices", type=int, default=PatchParams().target_vertices)
     step.add_argument("--depth", type=int, default=15)
     step.add_argument("--width", type=int, default=128)
     step.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

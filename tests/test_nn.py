@@ -220,3 +220,27 @@ def test_elu_equals_torch_elu_in_value_and_gradient():
     y_ref.backward(grad)
     torch.testing.assert_close(x.grad, x_ref.grad, rtol=1e-6, atol=1e-6)
     assert elu(torch.tensor([float("nan")])).isnan().all()
+
+
+@pytest.mark.parametrize("face_update", ["replace", "residual"])
+def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
+    """Eq. 3: the new face features are the first half's output C·D x + E·y, replacing the
+    incoming y; the residual variant adds that output to y."""
+    from sn.nn.blocks import OPERATORS, SurfaceBlock
+
+    torch.manual_seed(0)
+    meshes = _batch(patches[:2], ("dirac", "dirac_adj"))
+    block = SurfaceBlock(8, OPERATORS["dirac"], face_update)
+    x, faces = torch.randn(meshes.num_vertices, 8), torch.randn(meshes.num_faces, 8)
+    first_half = []
+    block.half1.register_forward_hook(lambda module, args, out: first_half.append(out))
+    _, new_faces = block(x, faces, meshes)
+    expected = first_half[0] if face_update == "replace" else faces + first_half[0]
+    torch.testing.assert_close(new_faces, expected, rtol=0, atol=0)
+    assert not torch.allclose(first_half[0], faces + first_half[0])
+
+
+def test_face_update_is_checked_and_defaults_to_eq_3():
+    assert {b.face_update for b in SurfaceNetwork("dirac", 6, 120, depth=3, width=8).blocks} == {"replace"}
+    with pytest.raises(ValueError, match="model.face_update='sum'"):
+        SurfaceNetwork("dirac", 6, 120, depth=3, width=8, face_update="sum")

@@ -4,3 +4,6 @@ _partial_: true
 name: dirac
 depth: 15
 width: 128
+# Eq. 3: each Dirac block's face features replace the incoming ones (only the vertex
+# stream is residual); `residual` adds them to the incoming faces instead.
+face_update: replace

@@ -26,7 +26,8 @@ class SurfaceNetwork(nn.Module):
     counts: 519,672 (mlp) and 1,018,872 (pointcloud, laplace, dirac).
     """
 
-    def __init__(self, name: str, in_channels: int, out_channels: int, depth: int = 15, width: int = 128):
+    def __init__(self, name: str, in_channels: int, out_channels: int, depth: int = 15, width: int = 128,
+                 face_update: str = "replace"):
         super().__init__()
         if name not in PATTERNS:
             raise ValueError(f"unknown model {name!r}; choose one of {sorted(PATTERNS)}")
@@ -40,7 +41,7 @@ class SurfaceNetwork(nn.Module):
         self.name = name
         self.width = width
         self.input = nn.Linear(in_channels, width)
-        self.blocks = nn.ModuleList(SurfaceBlock(width, op) for op in operators)
+        self.blocks = nn.ModuleList(SurfaceBlock(width, op, face_update) for op in operators)
         self.head_norm = nn.BatchNorm1d(width)
         self.head = nn.Linear(width, out_channels)
         self.required_operators = tuple(sorted({name for op in operators for name in op.needs}))

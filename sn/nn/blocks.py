@@ -150,12 +150,23 @@ class NormLinear(nn.Module):
 OPERATORS = {op.name: op for op in (Identity(), Laplace(), Average(), Dirac())}
 
 
-class SurfaceBlock(nn.Module):
-    """ResNet-v2 block of `width` features with the given operator."""
+FACE_UPDATES = ("replace", "residual")
 
-    def __init__(self, width: int, operator: Operator):
+
+class SurfaceBlock(nn.Module):
+    """ResNet-v2 block of `width` features with the given operator.
+
+    Only the vertex stream is residual. A face-carrying block's new face features are its
+    first half's output, y^{k+1} = C·D x + E·y (Eq. 3, as in the authors' code) with
+    face_update="replace"; face_update="residual" adds them to the incoming faces instead.
+    """
+
+    def __init__(self, width: int, operator: Operator, face_update: str = "replace"):
         super().__init__()
+        if face_update not in FACE_UPDATES:
+            raise ValueError(f"model.face_update={face_update!r}: choose one of {FACE_UPDATES}")
         self.operator = operator
+        self.face_update = face_update
         self.half1 = NormLinear(operator.widen * width, width)
         self.half2 = NormLinear(operator.widen * width, width)
 
@@ -164,8 +175,9 @@ class SurfaceBlock(nn.Module):
         h = self.half1(self.operator.first(a, faces, meshes))
         x = self.half2(self.operator.second(elu(h), a, meshes), residual=x)
         if self.operator.carries_faces:
-            faces = faces + h
+            faces = h if self.face_update == "replace" else faces + h
         return x, faces
 
     def extra_repr(self) -> str:
-        return f"operator={self.operator.name}"
+        faces = f", face_update={self.face_update}" if self.operator.carries_faces else ""
+        return f"operator={self.operator.name}{faces}"

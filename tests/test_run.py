@@ -49,6 +49,12 @@ def test_smoke_run_writes_results(tmp_path, cache_dir):
     assert 0 < test["median"] <= test["p90"]
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
     assert _scalars(tmp_path, "test/mean")[0].value == pytest.approx(test["mean"], rel=1e-6)
+    # Pictures of the first and last test sequence at the validation (none at the sanity check).
+    events = EventAccumulator(str(tmp_path / "tensorboard"), size_guidance={"images": 0})
+    events.Reload()
+    assert sorted(events.Tags()["images"]) == ["test_sequence_0", "test_sequence_7"]
+    pictures = events.Images("test_sequence_7")
+    assert [p.step for p in pictures] == [cfg.trainer.max_steps] and pictures[0].width > pictures[0].height > 200
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import lightning as L
+import numpy as np
 import torch
 from hydra.utils import instantiate
 from torch import nn
@@ -83,6 +84,17 @@ class Task(L.LightningModule):
 
     def validation_step(self, batch, batch_idx: int) -> None:
         self.log("val/loss", self.loss(batch).mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
+
+    def validation_images(self) -> dict[str, np.ndarray]:
+        """Pictures of the model at this validation, {tag: RGB (H, W, 3) uint8}: none by default."""
+        return {}
+
+    def on_validation_epoch_end(self) -> None:
+        experiment = getattr(self.logger, "experiment", None)
+        if self.trainer.sanity_checking or not self.trainer.is_global_zero or not hasattr(experiment, "add_image"):
+            return
+        for tag, image in self.validation_images().items():
+            experiment.add_image(tag, image, self.global_step, dataformats="HWC")
 
     def on_test_epoch_start(self) -> None:
         self._test_values = []

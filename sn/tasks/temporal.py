@@ -3,12 +3,17 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import numpy as np
 import torch
 from torch.nn import functional as F
 
 from sn.batch import MeshBatch
-from sn.data.temporal import TemporalBatch
+from sn.data.temporal import TemporalBatch, collate_temporal
+from sn.render import prediction_strip
 from sn.tasks.base import Task
+
+# Fig. 6 shows these predicted frames (1-based).
+PICTURED_FRAMES = (1, 10, 20, 30, 40)
 
 
 def per_sequence_smooth_l1(pred: torch.Tensor, batch: TemporalBatch) -> torch.Tensor:
@@ -27,11 +32,13 @@ class TemporalPredictor(Task):
     metric = "smooth L1, mean per sequence"
 
     def __init__(self, condition_frames: int, predict_frames: int, model: Mapping, optimizer: Mapping,
-                 schedule: Mapping):
+                 schedule: Mapping, pictured_sequences: int = 2):
         super().__init__(model, optimizer, schedule)
         if condition_frames < 1 or predict_frames < 1:
             raise ValueError(f"task.condition_frames and task.predict_frames must be positive, got "
                              f"{condition_frames} and {predict_frames}")
+        if pictured_sequences < 0:
+            raise ValueError(f"task.pictured_sequences must be >= 0, got {pictured_sequences}")
         self.backbone = self.build_backbone(3 * condition_frames, 3 * predict_frames)
 
     def forward(self, batch: TemporalBatch) -> torch.Tensor:
@@ -44,3 +51,32 @@ class TemporalPredictor(Task):
         n, hparams = meshes.num_vertices, self.hparams
         return TemporalBatch(meshes=meshes, inputs=torch.randn(n, 3 * hparams.condition_frames),
                              targets=torch.randn(n, 3 * hparams.predict_frames), last_frame=torch.zeros(n, 3))
+
+    def validation_images(self) -> dict[str, np.ndarray]:
+        """Fixed test sequences (spread over the test set), truth above prediction at Fig. 6's
+        predicted frames, the prediction coloured by vertex error (full red at 10 % of the
+        patch's bounding-box diagonal)."""
+        count = self.hparams.pictured_sequences
+        if not count:
+            return {}
+        dataset = self.trainer.datamodule.datasets["test"]
+        indices = np.unique(np.linspace(0, len(dataset) - 1, count).round().astype(int))
+        batch = collate_temporal([dataset[i] for i in indices]).to(self.device)
+        with torch.no_grad():
+            predicted = self(batch)
+        frames = [f for f in PICTURED_FRAMES if f <= self.hparams.predict_frames]
+        columns = [3 * (f - 1) + axis for f in frames for axis in range(3)]
+        images = {}
+        starts = np.cumsum((0,) + batch.meshes.vertex_counts)
+        face_starts = np.cumsum((0,) + batch.meshes.face_counts)
+        for k, index in enumerate(indices):
+            rows = slice(starts[k], starts[k + 1])
+            last = batch.last_frame[rows].cpu().numpy()[:, None]
+            truth = last + batch.targets[rows][:, columns].cpu().numpy().reshape(-1, len(frames), 3)
+            guess = last + predicted[rows][:, columns].cpu().numpy().reshape(-1, len(frames), 3)
+            faces = batch.meshes.faces[face_starts[k]:face_starts[k + 1]].cpu().numpy() - starts[k]
+            diagonal = float(np.linalg.norm(np.ptp(last[:, 0], axis=0)))
+            images[f"test_sequence_{index}"] = prediction_strip(
+                truth.transpose(1, 0, 2), guess.transpose(1, 0, 2), faces, [f"frame +{f}" for f in frames],
+                error_scale=0.1 * diagonal, title=f"test sequence {index}, step {self.global_step}")
+        return images

@@ -1,0 +1,58 @@
+"""The temporal diagnostics: the rigid bound, the non-rigid share, contact, per-model errors."""
+import numpy as np
+import pytest
+
+from sn import diagnose
+from sn.geometry.simulate import random_rotation
+from sn.train import load_config, train
+
+
+def test_rigid_fit_recovers_a_rigid_motion_and_not_a_bend(patches):
+    V, _ = patches[1]
+    rng = np.random.default_rng(0)
+    moved = np.stack([V @ random_rotation(rng).T + rng.standard_normal(3) for _ in range(4)])
+    np.testing.assert_allclose(diagnose.rigid_fit(V, moved), moved, atol=1e-10)
+    size = np.ptp(V[:, 0])
+    bent = moved.copy()
+    bent[:, :, 2] += 0.2 * size * np.square((V[:, 0] - V[:, 0].mean()) / size)
+    assert np.abs(diagnose.rigid_fit(V, bent) - bent).max() > 0.002 * size
+
+
+def test_statistics_of_a_rigid_fall_onto_the_ground(patches):
+    """A patch dropped rigidly: no rigid residual, constant velocity exact until contact."""
+    V, _ = patches[0]
+    V = V - [0, 0, V[:, 2].min() - 0.3]
+    t = 0.02 * np.arange(20)
+    drop = np.minimum(0.5 * 9.8 * t * t, 0.3)  # lands at 0.3 m, then rests
+    frames = np.stack([V - [0, 0, d] for d in drop], axis=1)  # (n, T, 3) as stored
+    stats = diagnose.sequence_statistics(frames, condition=2, predict=18)
+    assert stats["rigid"] == pytest.approx(0.0, abs=1e-12)
+    assert stats["non_rigid_energy"] == pytest.approx(0.0, abs=1e-12)
+    target = frames[:, 2:] - frames[:, 1:2]
+    assert stats["zero"] == pytest.approx(diagnose.smooth_l1(target).sum())
+    assert stats["target_energy"] == pytest.approx(np.square(target).sum())
+    assert stats["contact_frame"] == int(np.argmax(drop >= 0.3)) == 13
+    assert 0 < stats["constant_velocity"] < stats["zero"]
+
+
+def test_smooth_l1_matches_torch():
+    import torch
+
+    x = np.linspace(-3, 3, 61)
+    expected = torch.nn.functional.smooth_l1_loss(torch.from_numpy(x), torch.zeros(61), reduction="none").numpy()
+    np.testing.assert_allclose(diagnose.smooth_l1(x), expected, rtol=1e-12)
+
+
+def test_report_on_the_smoke_data_with_a_checkpoint(tmp_path, capsys):
+    overrides = ["experiment=smoke", f"data.cache_dir={tmp_path / 'cache'}"]
+    train(load_config(["model=mlp", "model.depth=2", "model.width=16", *overrides]), tmp_path / "run")
+    checkpoint = str(tmp_path / "run" / "checkpoints" / "last.ckpt")
+    report = diagnose.diagnose(overrides, [checkpoint])
+    assert report["sequences"] == 8
+    assert report["rigid_bound"] < report["constant_velocity"] < report["zero"]
+    assert 0 < report["non_rigid_share"] < 1
+    model = report["models"][checkpoint]
+    results = __import__("json").loads((tmp_path / "run" / "results.json").read_text())
+    assert model["model"] == "mlp" and model["mean"] == pytest.approx(results["test"]["mean"], rel=1e-4)
+    diagnose.main([*overrides, "--checkpoint", checkpoint])
+    assert "rigid_bound" in capsys.readouterr().out

@@ -1,0 +1,28 @@
+"""Headless pictures: truth above prediction, coloured green (small) to red (large error)."""
+import numpy as np
+
+from sn.render import prediction_strip
+
+
+def _strip(patches, shift):
+    V, F = patches[2]
+    truth = np.stack([V - [0, 0, 0.01 * k] for k in range(5)])
+    return prediction_strip(truth, truth + shift, F, [f"frame +{k}" for k in (1, 10, 20, 30, 40)], error_scale=0.05)
+
+
+def _reddish_and_greenish(image):
+    bottom = image[image.shape[0] // 2:, : int(0.88 * image.shape[1])].reshape(-1, 3).astype(int)
+    r, g, b = bottom.T
+    red = ((r > g + 60) & (r > b + 60)).sum()
+    green = ((g > r + 30) & (g > b + 10)).sum()
+    return red, green
+
+
+def test_exact_prediction_is_green_and_a_wrong_one_red(patches):
+    exact = _strip(patches, 0.0)
+    wrong = _strip(patches, np.array([0.0, 0.0, 0.2]))
+    assert exact.dtype == np.uint8 and exact.ndim == 3 and exact.shape[2] == 3 and exact.shape[1] > exact.shape[0]
+    red, green = _reddish_and_greenish(exact)
+    assert green > 1500 and red == 0
+    red, green = _reddish_and_greenish(wrong)
+    assert red > 1500 and green == 0

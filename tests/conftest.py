@@ -18,3 +18,9 @@ def patches(camel):
     V, F = camel
     return [random_patch(V, F, rng, PatchParams(rings=rings, target_vertices=target, min_vertices=30))
             for rings, target in ((6, 120), (9, 200), (12, 330))]
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory):
+    """One data cache for the runs of all test files (the smoke data is generated once)."""
+    return tmp_path_factory.mktemp("cache")

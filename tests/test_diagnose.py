@@ -43,8 +43,8 @@ def test_smooth_l1_matches_torch():
     np.testing.assert_allclose(diagnose.smooth_l1(x), expected, rtol=1e-12)
 
 
-def test_report_on_the_smoke_data_with_a_checkpoint(tmp_path, capsys):
-    overrides = ["experiment=smoke", f"data.cache_dir={tmp_path / 'cache'}"]
+def test_report_on_the_smoke_data_with_a_checkpoint(tmp_path, cache_dir, capsys):
+    overrides = ["experiment=smoke", f"data.cache_dir={cache_dir}"]
     train(load_config(["model=mlp", "model.depth=2", "model.width=16", *overrides]), tmp_path / "run")
     checkpoint = str(tmp_path / "run" / "checkpoints" / "last.ckpt")
     report = diagnose.diagnose(overrides, [checkpoint])

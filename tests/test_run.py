@@ -20,11 +20,6 @@ REQUIRED = {"task", "model", "params", "receptive_field", "depth", "width", "bac
             "device", "output_dir"}
 
 
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("cache")
-
-
 def _scalars(run_dir: Path, tag: str) -> list:
     events = EventAccumulator(str(run_dir / "tensorboard"))
     events.Reload()

@@ -12,8 +12,9 @@ import torch
 
 @contextmanager
 def quiet_sparse_csr_warnings() -> Iterator[None]:
-    """Silence what torch says on every CSR tensor it builds (including each batch a
-    DataLoader worker hands over): the operators are valid CSR by construction."""
+    """Silence torch's beta and invariant-check warnings about the CSR tensors that packing
+    builds (once per process, so once in every DataLoader worker): the operators are valid
+    CSR by construction."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
         warnings.filterwarnings("ignore", message="Sparse invariant checks are implicitly disabled")

@@ -25,7 +25,7 @@ from sn.data.cache import read_store
 from sn.data.falls import FORMAT_VERSION
 from sn.data.temporal import TemporalSequences, collate_temporal
 from sn.tasks.temporal import TemporalPredictor
-from sn.train import build_data, build_task, load_config
+from sn.train import instantiate, load_config
 
 # Positions are clamped to z >= 0 at contact, so a touching vertex sits at exactly 0.
 CONTACT_HEIGHT = 1e-6
@@ -87,9 +87,9 @@ def per_frame_errors(task: TemporalPredictor, dataset: TemporalSequences, batch_
 
 def diagnose(overrides: list[str], checkpoints: list[str]) -> dict:
     cfg = load_config(["task=temporal", *overrides])
-    datamodule = build_data(cfg, build_task(cfg))
+    datamodule = instantiate(cfg.data)
     datamodule.prepare_data()
-    arrays = read_store(datamodule.split("test").path, FORMAT_VERSION)[0]
+    arrays = read_store(datamodule.split("test").path, FORMAT_VERSION, datamodule.verify_cache)[0]
     condition, predict = datamodule.condition, datamodule.predict
     offsets = arrays["vertex_offsets"]
     stats = [sequence_statistics(np.asarray(arrays["frames"][offsets[i]:offsets[i + 1]]), condition, predict)
@@ -111,6 +111,10 @@ def diagnose(overrides: list[str], checkpoints: list[str]) -> dict:
     after = np.arange(predict)[None, :] + condition >= np.where(contact < 0, np.inf, contact)[:, None]
     for path in checkpoints:
         task = TemporalPredictor.load_from_checkpoint(path, map_location="cpu")
+        window = (task.hparams.condition_frames, task.hparams.predict_frames)
+        if window != (condition, predict):
+            raise ValueError(f"{path} was trained on {window[0]} frames in, {window[1]} out; pass "
+                             f"task.condition_frames={window[0]} task.predict_frames={window[1]} to diagnose it")
         dataset = TemporalSequences(arrays, np.arange(len(stats)), condition, predict, task.required_operators)
         errors = per_frame_errors(task, dataset)
         report["models"][path] = {
@@ -136,9 +140,11 @@ def main(argv=None) -> None:
     for key, value in report.items():
         if key != "models":
             print(f"{key:<24} {value:.4g}" if isinstance(value, float) else f"{key:<24} {value}")
+    number = lambda value: "-" if value is None else f"{value:.4g}"  # noqa: E731
     for path, errors in report["models"].items():
-        print(f"{errors['model']:<11} test mean {errors['mean']:.4g}; per frame before contact "
-              f"{errors['per_frame_before_contact']:.4g}, after {errors['per_frame_after_contact']:.4g}  ({path})")
+        print(f"{errors['model']:<11} test mean {number(errors['mean'])}; per frame before contact "
+              f"{number(errors['per_frame_before_contact'])}, after {number(errors['per_frame_after_contact'])}"
+              f"  ({path})")
 
 
 if __name__ == "__main__":

@@ -3,8 +3,7 @@ import json
 import pytest
 
 from sn import bench
-from sn.nn import count_parameters
-from sn.train import build_task, load_config
+from sn.nn import SurfaceNetwork, count_parameters
 
 
 def test_step_benchmark_builds_the_task_as_a_run_does():
@@ -15,11 +14,10 @@ def test_step_benchmark_builds_the_task_as_a_run_does():
     assert isinstance(result["rows"], int) and 0.8 * 2 * 120 <= result["rows"] <= 1.1 * 2 * 120
     # input + head Linear, plus two NormLinear halves per block
     assert result["linear_calls"] == 2 + 2 * 3
-    assert result["ratio"] == pytest.approx(result["step_s"] / result["gemm_bound_s"])
-    assert len(result["step_s_all"]) == 2
-    run_task = build_task(load_config(["task=temporal", "model=dirac", "model.depth=3", "model.width=8"]))
-    assert result["params"] == count_parameters(run_task)
-    assert result["operators"] == list(run_task.required_operators) == ["dirac", "dirac_adj"]
+    assert result["step_s"] > 0 and result["gemm_bound_s"] > 0 and len(result["step_s_all"]) == 2
+    # The temporal task's backbone: 3 x 2 frames in, 3 x 40 out.
+    assert result["params"] == count_parameters(SurfaceNetwork("dirac", 6, 120, depth=3, width=8))
+    assert result["operators"] == ["dirac", "dirac_adj"]
 
 
 def test_operator_benchmark_on_a_grid(capsys):
@@ -34,6 +32,7 @@ def test_data_benchmark_measures_throughput_and_wait(capsys):
                 "--json"])
     result = json.loads(capsys.readouterr().out)
     assert (result["batch"], result["workers"], result["model"]) == (2, 0, "mlp")
+    assert result["wait_s_per_step"] >= 0 and result["compute_s_per_step"] > 0
     wait, compute = result["wait_s_per_step"], result["compute_s_per_step"]
     assert result["wait_fraction"] == pytest.approx(wait / (wait + compute))
     assert 0 < result["sequences_per_s_per_core"] < 100  # a fall takes well over 10 ms

@@ -19,7 +19,8 @@ def test_rigid_fit_recovers_a_rigid_motion_and_not_a_bend(patches):
 
 
 def test_statistics_of_a_rigid_fall_onto_the_ground(patches):
-    """A patch dropped rigidly: no rigid residual, constant velocity exact until contact."""
+    """A patch dropped rigidly: no rigid residual and no deformation; extrapolating the input
+    frames' velocity beats predicting no motion, but misses the acceleration and the landing."""
     V, _ = patches[0]
     V = V - [0, 0, V[:, 2].min() - 0.3]
     t = 0.02 * np.arange(20)

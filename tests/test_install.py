@@ -1,5 +1,6 @@
 """The package as pip builds it: configs travel with it, and a non-editable install runs."""
 import json
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -13,8 +14,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
+    """A wheel built from a clean copy of the tree (an in-tree build would reuse build/lib)."""
     out = tmp_path_factory.mktemp("wheel")
-    done = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(ROOT)],
+    source = out / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".venv", ".cache", ".git", "outputs", "build",
+                                                                  "*.egg-info", "__pycache__"))
+    done = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(source)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     return next(out.glob("sn-*.whl"))
@@ -25,7 +30,9 @@ def test_wheel_carries_every_config(wheel):
     configs = {f"sn/conf/{p.relative_to(ROOT / 'conf')}" for p in (ROOT / "conf").rglob("*.yaml")}
     assert "sn/conf/config.yaml" in configs and "sn/conf/preset/temporal/quick.yaml" in configs
     assert configs <= names, sorted(configs - names)
-    assert "sn/conf/__init__.py" in names and "sn/run.py" in names
+    assert "sn/conf/__init__.py" in names
+    modules = {f"sn/{p.relative_to(ROOT / 'sn')}" for p in (ROOT / "sn").rglob("*.py")}
+    assert {n for n in names if n.endswith(".py") and not n.startswith("sn/conf/")} == modules
 
 
 @pytest.mark.slow

@@ -1,9 +1,11 @@
 """The task base class, on a task with two backbones (as the VAE's encoder and decoder)."""
-import warnings
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from sn.data.collate import mesh_operators, pack_meshes
 from sn.nn import count_parameters
@@ -26,11 +28,10 @@ class EncoderDecoder(Task):
         return meshes.vertex_sum((self.decoder(self.encoder(x, meshes), meshes) - x).square()).sum(1)
 
 
-def _configs(model="laplace"):
-    cfg = load_config([f"model={model}", "model.depth=3", "model.width=8", "experiment=smoke"])
-    plain = lambda node: {k: v for k, v in dict(node).items()}  # noqa: E731
-    return dict(model=plain(cfg.model), optimizer=plain(cfg.optimizer), schedule={"_target_": "sn.tasks.schedules.constant",
-                                                                                  "_partial_": True})
+def _configs(model="laplace", *overrides):
+    cfg = load_config([f"model={model}", "model.depth=3", "model.width=8", "experiment=smoke", *overrides])
+    plain = lambda node: OmegaConf.to_container(node, resolve=True)  # noqa: E731
+    return dict(model=plain(cfg.model), optimizer=plain(cfg.optimizer), schedule=plain(cfg.schedule))
 
 
 def test_two_backbones_are_counted_and_share_their_operators():
@@ -46,13 +47,16 @@ def test_two_backbones_are_counted_and_share_their_operators():
 
 
 def test_the_optimiser_and_schedule_come_from_their_groups():
-    task = EncoderDecoder(code=4, **_configs())
+    # The paper's schedule at 110 steps: constant for 60, then halved every 10.
+    task = EncoderDecoder(code=4, **_configs("laplace", "schedule=paper", "trainer.max_steps=110"))
     optimizers = task.configure_optimizers()
     adam = optimizers["optimizer"]
     assert isinstance(adam, torch.optim.Adam)
     assert (adam.defaults["lr"], adam.defaults["weight_decay"]) == (1e-3, 1e-5)
     assert sum(p.numel() for group in adam.param_groups for p in group["params"]) == count_parameters(task)
     assert optimizers["lr_scheduler"]["interval"] == "step"
+    factor = optimizers["lr_scheduler"]["scheduler"].lr_lambdas[0]
+    assert [factor(s) for s in (0, 59, 60, 69, 70, 109)] == [1, 1, 0.5, 0.5, 0.25, 2 ** -5]
 
 
 def test_non_finite_loss_stops_training_with_the_fix(patches):
@@ -71,16 +75,24 @@ def test_sample_statistics():
                                    "p90": 9.1, "count": 10})
 
 
-def test_sparse_warnings_are_silenced_only_where_they_arise(patches):
-    """Packing says nothing, and leaves the process's warning filters as they were (importing
-    sn once installed filters for the whole process)."""
-    V, F = patches[0]
-    filters = list(warnings.filters)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        pack_meshes([F], [len(V)], [mesh_operators(V, F, ("laplacian",))]).to(torch.float64)
-        inner = list(warnings.filters)
-    assert not [w for w in caught if "Sparse" in str(w.message)]
-    assert inner[0][:2] == ("always", None), "a filter was left installed by packing"
-    assert warnings.filters == filters
-    assert not [f for f in warnings.filters if f[1] is not None and "Sparse" in f[1].pattern]
+def test_sparse_warnings_are_silenced_only_where_they_arise(tmp_path):
+    """In a fresh process (torch warns once per process), with every warning an error:
+    importing sn installs no filter for the whole process, and packing and moving batches
+    says nothing and leaves the filters as they were."""
+    script = tmp_path / "pack.py"
+    script.write_text(
+        "import warnings\n"
+        "import torch\n"
+        "from sn.data.collate import mesh_operators, pack_meshes\n"
+        "from sn.geometry.mesh import grid_mesh\n"
+        "assert not [f for f in warnings.filters if f[1] is not None and 'Sparse' in f[1].pattern]\n"
+        "before = list(warnings.filters)\n"
+        "V, F = grid_mesh(6)\n"
+        "pack_meshes([F], [len(V)], [mesh_operators(V, F, ('laplacian', 'dirac'))]).to(torch.float64)\n"
+        "assert warnings.filters == before, 'packing changed the warning filters'\n"
+        "torch.sparse_csr_tensor(torch.tensor([0, 1]), torch.tensor([0]), torch.tensor([1.0]), (1, 1))\n")
+    done = subprocess.run([sys.executable, "-W", "error::UserWarning", str(script)], capture_output=True, text=True,
+                          timeout=120)
+    # Packing passed; torch's own warning, outside packing, is still raised (as an error here).
+    assert "UserWarning: Sparse" in done.stderr, done.stderr[-2000:]
+    assert done.stderr.count("Traceback") == 1 and "line 10" in done.stderr, done.stderr[-2000:]

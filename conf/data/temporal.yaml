@@ -12,7 +12,8 @@ source_edge_length: 0.01   # sources are remeshed evenly to this edge (unit diag
 train_sequences: 8000      # paper: 10k sequences, 80/20 by subject
 test_sequences: 2000
 val_fraction: 0.05
-patch: {}                  # overrides of sn.geometry.patches.PatchParams (15-ring patches of ~500 vertices)
+patch: {}                  # overrides of sn.geometry.patches.PatchParams (15-ring patches of ~500
+                           # vertices), e.g. +data.patch.rings=12
 simulation: {}             # overrides of sn.geometry.simulate.FallParams
 condition_frames: ${task.condition_frames}
 predict_frames: ${task.predict_frames}

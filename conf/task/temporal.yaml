@@ -9,3 +9,4 @@ task:
   _target_: sn.tasks.temporal.TemporalPredictor
   condition_frames: 2
   predict_frames: 40
+  pictured_sequences: 2   # test sequences shown in TensorBoard at each validation (0: none)

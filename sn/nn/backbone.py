@@ -62,7 +62,7 @@ class SurfaceNetwork(nn.Module):
     def forward(self, inputs: torch.Tensor, meshes: MeshBatch) -> torch.Tensor:
         x = self.input(inputs)
         # Eq. 3 needs face features before the first Dirac layer; the paper is
-        # silent, so they start at zero and are built up by the blocks.
+        # silent, so they start at zero and each Dirac block writes new ones.
         faces = x.new_zeros(meshes.num_faces, self.width) if self.carries_faces else None
         for block in self.blocks:
             x, faces = block(x, faces, meshes)

@@ -156,9 +156,10 @@ FACE_UPDATES = ("replace", "residual")
 class SurfaceBlock(nn.Module):
     """ResNet-v2 block of `width` features with the given operator.
 
-    Only the vertex stream is residual. A face-carrying block's new face features are its
-    first half's output, y^{k+1} = C·D x + E·y (Eq. 3, as in the authors' code) with
-    face_update="replace"; face_update="residual" adds them to the incoming faces instead.
+    The vertex stream is residual. A face-carrying block's new face features are its first
+    half's output, y^{k+1} = C·D x + E·y (Eq. 3, as in the authors' code) with
+    face_update="replace" (the default); face_update="residual" adds them to the incoming
+    faces instead.
     """
 
     def __init__(self, width: int, operator: Operator, face_update: str = "replace"):

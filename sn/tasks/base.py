@@ -27,8 +27,8 @@ class Task(L.LightningModule):
     """A subclass sets `name` and `metric`, builds its backbones with `build_backbone` in its
     own `__init__`, and defines `loss` (per sample) and `random_batch`.
 
-    `model`, `optimizer` and `schedule` are the plain config dicts of their groups (with
-    `_target_`; the model's and the optimiser's `_partial_`): kept as hyperparameters, so that
+    `model`, `optimizer` and `schedule` are the plain config dicts of their groups (each with
+    `_target_` and `_partial_`): kept as hyperparameters, so that
     `load_from_checkpoint(path)` rebuilds the task without the Hydra config.
     """
 
@@ -56,7 +56,7 @@ class Task(L.LightningModule):
     def summary(self) -> dict:
         """What results.json says of the model: parameters of all backbones together (and of each
         by attribute name), and the depth, width and receptive field that they share."""
-        names = {id(module): name for name, module in self.named_children()}
+        names = {id(module): name for name, module in self.named_modules()}
         first = self._backbones[0]
         return {"task": self.name, "model": first.name, "params": count_parameters(self),
                 "receptive_field": first.receptive_field, "depth": first.depth, "width": first.width,

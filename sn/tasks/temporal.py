@@ -32,7 +32,7 @@ class TemporalPredictor(Task):
     metric = "smooth L1, mean per sequence"
 
     def __init__(self, condition_frames: int, predict_frames: int, model: Mapping, optimizer: Mapping,
-                 schedule: Mapping, pictured_sequences: int = 2):
+                 schedule: Mapping, pictured_sequences: int):
         super().__init__(model, optimizer, schedule)
         if condition_frames < 1 or predict_frames < 1:
             raise ValueError(f"task.condition_frames and task.predict_frames must be positive, got "

@@ -13,11 +13,16 @@ from sn.geometry import dirac, laplacian
 OPERATOR_NAMES = ("laplacian", "dirac", "dirac_adj")
 
 
-def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[str, sp.csr_matrix]:
-    """The named operators of one mesh, computed in float64 and stored float32."""
+def check_operator_names(names: Sequence[str]) -> None:
+    """ValueError unless every name is one of OPERATOR_NAMES."""
     unknown = set(names) - set(OPERATOR_NAMES)
     if unknown:
         raise ValueError(f"unknown operators {sorted(unknown)}; known: {OPERATOR_NAMES}")
+
+
+def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[str, sp.csr_matrix]:
+    """The named operators of one mesh, computed in float64 and stored float32."""
+    check_operator_names(names)
     ops = {}
     if "laplacian" in names:
         ops["laplacian"] = laplacian(V, F).astype(np.float32)

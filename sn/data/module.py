@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from sn.data.collate import OPERATOR_NAMES
+from sn.data.collate import check_operator_names
 
 
 class MeshDataModule(L.LightningDataModule):
@@ -35,9 +35,7 @@ class MeshDataModule(L.LightningDataModule):
     def request_operators(self, names: Sequence[str]) -> None:
         """Compute these operators (of sn.data.collate.OPERATOR_NAMES) for every sample: the
         ones the task's backbones need. Call before setup."""
-        unknown = set(names) - set(OPERATOR_NAMES)
-        if unknown:
-            raise ValueError(f"unknown operators {sorted(unknown)}; known: {OPERATOR_NAMES}")
+        check_operator_names(names)
         if self.datasets:
             raise RuntimeError("request_operators must come before setup: the datasets are already built")
         self.operators = tuple(names)

@@ -73,7 +73,7 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
     if (F[:, 0] == F[:, 1]).any() or (F[:, 1] == F[:, 2]).any() or (F[:, 0] == F[:, 2]).any():
         raise MeshError(f"{name}: faces repeat a vertex; remove degenerate faces")
     check_face_areas(V, _edge_vectors_and_areas(V, F)[2], name=name, min_area=min_area)
-    check_vertices_referenced(F, len(V), name=name)
+    check_vertices_referenced(np.bincount(F.ravel(), minlength=len(V)), name=name)
     counts = edge_face_counts(F)
     if (counts > 2).any():
         raise MeshError(f"{name}: {int((counts > 2).sum())} edges are shared by more than two faces "
@@ -91,9 +91,11 @@ def check_face_areas(V: np.ndarray, areas: np.ndarray, name: str = "mesh", min_a
                         "remove or collapse degenerate triangles")
 
 
-def check_vertices_referenced(F: np.ndarray, n_vertices: int, name: str = "mesh") -> None:
-    """MeshError if a vertex lies on no face: it would get zero mass, and Δ = M⁻¹(U − W) divides by it."""
-    used = np.bincount(F.ravel(), minlength=n_vertices) > 0
+def check_vertices_referenced(vertex_weights: np.ndarray, name: str = "mesh") -> None:
+    """MeshError if a vertex lies on no face, i.e. its weight is 0: its face count, or its mass
+    once the face areas are known to be positive. It would get zero mass, and Δ = M⁻¹(U − W)
+    divides by it."""
+    used = vertex_weights > 0
     if not used.all():
         raise MeshError(f"{name}: {int((~used).sum())} vertices are not referenced by any face "
                         f"(first: vertex {int(np.argmin(used))}); remove unreferenced vertices")

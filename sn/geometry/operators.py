@@ -72,8 +72,9 @@ def _checked_geometry(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndar
     edges = _opposite_edges(V, F)
     areas = _areas_from_edges(edges)
     check_face_areas(V, areas)
-    check_vertices_referenced(F, len(V))
-    return edges, areas, _barycentric_masses(F, areas, len(V))
+    masses = _barycentric_masses(F, areas, len(V))
+    check_vertices_referenced(masses)  # the areas are positive, so zero mass means no face
+    return edges, areas, masses
 
 
 def laplacian(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:

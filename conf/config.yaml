@@ -17,7 +17,7 @@ hydra:
   run:
     dir: outputs/${hydra:runtime.choices.task}/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
-    dir: outputs/${hydra:runtime.choices.task}/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/${hydra.runtime.choices.task}/multirun/${now:%Y-%m-%d_%H-%M-%S}
     # Sweep runs are named by their overrides (e.g. model=dirac), not job numbers.
     subdir: ${hydra:job.override_dirname}
   job:

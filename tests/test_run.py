@@ -132,18 +132,35 @@ def test_presets_are_the_tasks_own():
 
 
 def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
-    sweep_dir = tmp_path / "sweep"
+    # The default sweep folder (outputs/<task>/multirun/<time>), as `make sweep` uses it.
     cmd = [sys.executable, "-m", "sn.run", "--multirun", "--config-dir", str(ROOT / "sweeps"),
            "--config-name", "temporal_models", "experiment=smoke", "model.depth=3", "model.width=16",
-           f"data.cache_dir={cache_dir}", f"hydra.sweep.dir={sweep_dir}"]
+           f"data.cache_dir={cache_dir}"]
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
+    [sweep_dir] = (tmp_path / "outputs" / "temporal" / "multirun").iterdir()
     runs = sorted(p.name for p in sweep_dir.iterdir() if p.is_dir() and p.name != ".submitit")
     assert runs == [f"model.depth=3,model.width=16,model={m}" for m in sorted(["mlp", "pointcloud", "laplace", "dirac"])]
     for run in runs:
         results = json.loads((sweep_dir / run / "results.json").read_text())
         assert results["model"] == run.rsplit("=", 1)[1]
         assert list((sweep_dir / run / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):
+    cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(ROOT / "sweeps"),
+           "--config-name", "temporal_medium", "--cfg", "all"]
+    done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "model: dirac,laplace,pointcloud,mlp" in done.stdout and "seed: 0,1" in done.stdout
+    assert "experiment: medium" in done.stdout
+    medium = load_config(["experiment=medium", "seed=1"])
+    assert (medium.trainer.max_steps, medium.model.width, medium.model.depth) == (3000, 64, 15)
+    assert medium.data.seed == 0 and medium.seed == 1, "seeds vary training, not the test set"
+    quick = load_config(["experiment=quick"])
+    assert {k: medium.data[k] for k in ("train_sequences", "test_sequences", "val_fraction", "seed")} == \
+        {k: quick.data[k] for k in ("train_sequences", "test_sequences", "val_fraction", "seed")}, \
+        "medium reuses the quick data cache"
 
 
 def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):

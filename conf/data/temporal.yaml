@@ -21,5 +21,6 @@ batch_size: 32
 num_workers: 2
 generation_workers: null   # null: all cores
 cache_dir: .cache/sn
-seed: ${seed}
+seed: 0                    # the dataset is a fixed benchmark: the run's `seed` varies training
+                           # only, so seeds compare on one test set; data.seed draws another dataset
 verify_cache: true

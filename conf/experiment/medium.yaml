@@ -1,0 +1,3 @@
+# @package _global_
+# CPU-sized, long enough for the models to separate: a four-model, two-seed sweep
+# in ≤ 2 h on 2 cores. Its sizes are the task's own: conf/preset/<task>/medium.yaml.

@@ -3,10 +3,10 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-DEBIAN_PACKAGES := libcgal-demo
+DEBIAN_PACKAGES := libcgal-demo dataset-fashion-mnist
 TORCH := torch==2.13.0
 
-.PHONY: install debian demo test sweep clean-cache
+.PHONY: install debian demo test sweep sweep-medium clean-cache
 
 install: debian $(STAMP)
 
@@ -36,6 +36,9 @@ test: install
 
 sweep: install
 	$(PY) -m sn.run --multirun --config-dir sweeps --config-name temporal_models experiment=quick
+
+sweep-medium: install
+	$(PY) -m sn.run --multirun --config-dir sweeps --config-name temporal_medium
 
 clean-cache:
 	rm -rf .cache/sn

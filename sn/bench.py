@@ -60,15 +60,17 @@ def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
     return shapes
 
 
-def bench_step(task: str, model: str, batch: int, vertices: int, depth: int, width: int, device: str,
+def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | None, width: int, device: str,
                repeats: int, warmup: int) -> dict:
     """One training step of `task` with `model` (forward, backward, optimiser) on `batch` real
-    patches, built as `python -m sn.run` builds them, against its Linear layers' GEMMs alone."""
+    patches, built as `python -m sn.run` builds them, against its Linear layers' GEMMs alone.
+    `depth` None keeps the task's paper depth (15 for temporal, 5 + 5 for the VAE)."""
     device = torch.device(device)
     torch.manual_seed(0)
     patches = real_patches(batch, vertices)
-    net = build_task(load_config([f"task={task}", f"model={model}", f"model.depth={depth}",
-                                  f"model.width={width}"])).to(device)
+    overrides = [f"task={task}", f"model={model}", f"model.width={width}"]
+    net = build_task(load_config(overrides + ([f"model.depth={depth}"] if depth else []))).to(device)
+    depth = net.summary()["depth"]
     ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
     meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
     data = net.random_batch(meshes).to(device)
@@ -196,7 +198,7 @@ def main(argv=None) -> None:
     step.add_argument("--model", default="dirac", choices=["mlp", "pointcloud", "laplace", "dirac"])
     step.add_argument("--batch", type=int, default=32)
     step.add_argument("--vertices", type=int, default=PatchParams().target_vertices)
-    step.add_argument("--depth", type=int, default=15)
+    step.add_argument("--depth", type=int, default=None, help="blocks per backbone (default: the paper's)")
     step.add_argument("--width", type=int, default=128)
     step.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     step.add_argument("--repeats", type=int, default=5)

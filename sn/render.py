@@ -71,3 +71,34 @@ def prediction_strip(truth: np.ndarray, predicted: np.ndarray, faces: np.ndarray
     bar.tick_params(labelsize=7)
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], row_labels: Sequence[str],
+                      height: float, title: str = "", edges: bool = False,
+                      panel_titles: Sequence[Sequence[str]] | None = None) -> np.ndarray:
+    """Height-field meshes (V (n, 3), F (m, 3)) seen from above, one row of panels per entry of
+    `rows`, grey by z from 0 (black) to `height` (white), as the digits read; `edges` draws
+    the triangulation, `panel_titles` (per row, per panel; "" for none) names panels, e.g. by
+    label. Returns RGB (H, W, 3) uint8."""
+    columns = max(len(row) for row in rows)
+    fig = Figure(figsize=(1.25 * columns + 1.1, 1.3 * len(rows) + 0.35), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    for r, row in enumerate(rows):
+        for c, (V, F) in enumerate(row):
+            ax = fig.add_subplot(len(rows), columns, r * columns + c + 1)
+            ax.tripcolor(V[:, 0], V[:, 1], F, np.clip(V[:, 2], 0.0, height), shading="gouraud", cmap="gray",
+                         vmin=0.0, vmax=height)
+            if edges:
+                ax.triplot(V[:, 0], V[:, 1], F, color=(0.9, 0.35, 0.2), linewidth=0.15)
+            ax.set_aspect("equal")
+            ax.set_axis_off()
+            if panel_titles and panel_titles[r][c]:
+                ax.set_title(panel_titles[r][c], fontsize=7, pad=2)
+        fig.text(0.005, 1 - (r + 0.5) / len(rows) * (1 - 0.35 / fig.get_figheight()) - 0.35 / fig.get_figheight(),
+                 row_labels[r], fontsize=8, va="center")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.subplots_adjust(left=0.8 / fig.get_figwidth(), right=0.99, bottom=0.01,
+                        top=1 - 0.35 / fig.get_figheight(), wspace=0.04, hspace=0.06)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()

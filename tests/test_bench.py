@@ -20,6 +20,18 @@ def test_step_benchmark_builds_the_task_as_a_run_does():
     assert result["operators"] == ["dirac", "dirac_adj"]
 
 
+def test_step_benchmark_of_the_vae_runs_encoder_and_decoder():
+    result = bench.bench_step("vae", "laplace", batch=2, vertices=120, depth=None, width=8, device="cpu",
+                              repeats=2, warmup=1)
+    assert (result["task"], result["depth"]) == ("vae", 5), "the VAE's own depth: 5 blocks in each backbone"
+    encoder, decoder = (count_parameters(SurfaceNetwork("laplace", i, o, depth=5, width=8)) for i, o in
+                        ((3, 8), (102, 3)))
+    assert result["params"] == encoder + decoder + (8 * 200 + 200) + 1  # + posterior map and decoder σ
+    # Per backbone: input + head Linear and two halves per block; then the posterior's Linear.
+    assert result["linear_calls"] == 2 * (2 + 2 * 5) + 1
+    assert result["operators"] == ["laplacian"]
+
+
 def test_operator_benchmark_on_a_grid(capsys):
     bench.main(["operators", "--vertices", "400", "--repeats", "2", "--json"])
     result = json.loads(capsys.readouterr().out)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from sn.data.cache import content_key, write_store
-from sn.data.generation import GenerationPool
+from sn.data.generation import GenerationPool, sample_seeds
 from sn.data.sources import SourceMesh
 from sn.geometry.patches import PatchParams
 from sn.geometry.simulate import FallParams, fall_sequence
@@ -34,12 +34,6 @@ def _simulate(task):
     V, F = _SOURCES[split][source_index]
     frames, faces = fall_sequence(V, F, seed, patch, params)
     return source_index, frames, faces
-
-
-def sequence_seeds(seed: int, split: str, count: int) -> np.ndarray:
-    """Independent per-sequence seeds, stable under changes of `count`."""
-    root = np.random.SeedSequence([seed, sum(map(ord, split))])
-    return np.array([s.generate_state(1, np.uint32)[0] for s in root.spawn(count)], dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -80,7 +74,7 @@ def generate_falls(splits: list[FallSplit], workers: int | None = None) -> None:
     meshes = {s.split: [(V, F) for _, V, F in s.sources] for s in splits}
     with GenerationPool(workers, initializer=_receive_sources, initargs=(meshes,)) as pool:
         for split in splits:
-            seeds = sequence_seeds(split.seed, split.split, split.count)
+            seeds = sample_seeds(split.seed, split.split, split.count)
             tasks = [(split.split, i % len(split.sources), int(s), split.patch, split.params)
                      for i, s in enumerate(seeds)]
             results = pool.map(_simulate, tasks, desc=f"simulating {split.split} sequences", unit="seq")

@@ -9,6 +9,7 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 
+import numpy as np
 from tqdm import tqdm
 
 
@@ -31,3 +32,9 @@ class GenerationPool:
         """[function(t) for t in tasks], in order, with a progress bar."""
         chunk = max(1, min(16, len(tasks) // (4 * self.workers)))
         return list(tqdm(self._pool.map(function, tasks, chunksize=chunk), total=len(tasks), desc=desc, unit=unit))
+
+
+def sample_seeds(seed: int, split: str, count: int) -> np.ndarray:
+    """Independent per-sample seeds of a split, stable under changes of `count`."""
+    root = np.random.SeedSequence([seed, sum(map(ord, split))])
+    return np.array([s.generate_state(1, np.uint32)[0] for s in root.spawn(count)], dtype=np.int64)

@@ -40,11 +40,12 @@ class Task(L.LightningModule):
         # Every subclass's __init__ arguments too (Lightning collects the whole chain).
         self.save_hyperparameters(logger=False)
         self._backbones: list[nn.Module] = []
-        self._test_values: list[torch.Tensor] = []
+        self._test_values: list[dict[str, torch.Tensor]] = []  # per test step: {term ("" the metric): values}
 
-    def build_backbone(self, in_channels: int, out_channels: int) -> nn.Module:
-        """A new backbone of the model config mapping `in_channels` to `out_channels` per vertex."""
-        backbone = instantiate(self.hparams.model)(in_channels=in_channels, out_channels=out_channels)
+    def build_backbone(self, in_channels: int, out_channels: int, **overrides) -> nn.Module:
+        """A new backbone of the model config mapping `in_channels` to `out_channels` per vertex,
+        with `overrides` of the model config's keys (e.g. a task's own depth)."""
+        backbone = instantiate(self.hparams.model)(in_channels=in_channels, out_channels=out_channels, **overrides)
         self._backbones.append(backbone)
         return backbone
 
@@ -66,9 +67,11 @@ class Task(L.LightningModule):
         """The training loss of each sample of the batch, (len(batch),)."""
         raise NotImplementedError
 
-    def test_metric(self, batch) -> torch.Tensor:
-        """The reported metric of each sample, (len(batch),): by default the loss."""
-        return self.loss(batch)
+    def evaluate(self, batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The reported metric of each sample, (len(batch),), by default the loss, and further
+        per-sample values {name: (len(batch),)} reported beside it (e.g. the terms of a sum,
+        from the same forward pass), by default none."""
+        return self.loss(batch), {}
 
     def random_batch(self, meshes: MeshBatch):
         """A batch of this task's type on `meshes` with random inputs and targets (benchmarks)."""
@@ -83,7 +86,7 @@ class Task(L.LightningModule):
         return loss
 
     def validation_step(self, batch, batch_idx: int) -> None:
-        self.log("val/loss", self.loss(batch).mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
+        self.log("val/loss", self.evaluate(batch)[0].mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """Pictures of the model at this validation, {tag: RGB (H, W, 3) uint8}: none by default."""
@@ -100,18 +103,29 @@ class Task(L.LightningModule):
         self._test_values = []
 
     def test_step(self, batch, batch_idx: int) -> None:
-        self._test_values.append(self.test_metric(batch).detach())
+        metric, terms = self.evaluate(batch)
+        values = {"": metric, **terms}
+        self._test_values.append({name: value.detach() for name, value in values.items()})
 
     def on_test_epoch_end(self) -> None:
-        values = self.all_gather(torch.cat(self._test_values)).reshape(-1)
-        for key, value in sample_statistics(values).items():
-            # Every rank holds the gathered values, so no further reduction.
-            self.log(f"test/{key}", float(value))
+        for name in self._test_values[0]:
+            values = self.all_gather(torch.cat([step[name] for step in self._test_values])).reshape(-1)
+            prefix = f"test/{name}/" if name else "test/"
+            for key, value in sample_statistics(values).items():
+                # Every rank holds the gathered values, so no further reduction.
+                if name and key == "count":
+                    continue
+                self.log(prefix + key, float(value))
 
     def test_report(self, logged: Mapping[str, float]) -> dict:
-        """results.json's "test" entry from what trainer.test returned."""
-        stats = {key: float(logged[f"test/{key}"]) for key in ("mean", "std", "median", "p90")}
-        return {"metric": self.metric, **stats, "count": int(logged["test/count"])}
+        """results.json's "test" entry from what trainer.test returned: the metric's statistics,
+        and those of each term under "terms"."""
+        stats = lambda prefix: {k: float(logged[prefix + k]) for k in ("mean", "std", "median", "p90")}  # noqa: E731
+        terms = sorted({key.split("/")[1] for key in logged if key.count("/") == 2})
+        report = {"metric": self.metric, **stats("test/"), "count": int(logged["test/count"])}
+        if terms:
+            report["terms"] = {name: stats(f"test/{name}/") for name in terms}
+        return report
 
     def configure_optimizers(self):
         optimizer = instantiate(self.hparams.optimizer)(self.parameters())

@@ -1,0 +1,19 @@
+# @package _global_
+model:
+  depth: 5
+data:
+  train_images: 40
+  test_images: 8
+  train_triangulations: 8
+  test_triangulations: 4
+  val_fraction: 0.2
+  batch_size: 4
+  num_workers: 0
+task:
+  pictured_meshes: 4
+trainer:
+  max_steps: 4
+  val_check_interval: 4
+  limit_val_batches: 1
+  log_every_n_steps: 1
+  enable_model_summary: false

@@ -1,0 +1,226 @@
+"""MeshMNIST (Sec. 6.1): height-field meshes of MNIST-format images on Poisson-disk Delaunay
+triangulations; the batch, the dataset and the LightningDataModule.
+
+The triangulations do not depend on the images (the paper's sampling process p(M̃) is a
+Poisson process on the square), so each split stores one bank of flat triangulations and
+pairs them with images when a sample is read: heights and operators are computed then.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from sn.batch import MeshBatch, TensorFields
+from sn.data.cache import content_key, read_store, write_store
+from sn.data.collate import mesh_operators, pack_meshes
+from sn.data.generation import GenerationPool, sample_seeds
+from sn.data.idx import FASHION_MNIST, load_idx_split
+from sn.data.module import MeshDataModule
+from sn.geometry.heightfield import TriangulationParams, height_field, random_triangulation
+from sn.geometry.mesh import MeshError, triangle_quality
+
+# Bump when the stored triangulations change meaning (part of every bank's key).
+FORMAT_VERSION = 1
+
+
+def _triangulate(task):
+    seed, params = task
+    return random_triangulation(np.random.default_rng(seed), params)
+
+
+@dataclass(frozen=True)
+class TriangulationBank:
+    """A split's `count` flat triangulations, stored under `<directory>/<split>-triangulations-<key>`."""
+
+    directory: Path
+    split: str
+    count: int
+    seed: int
+    params: TriangulationParams
+
+    def meta(self) -> dict:
+        return {"split": self.split, "count": self.count, "seed": self.seed, "triangulation": asdict(self.params)}
+
+    @property
+    def path(self) -> Path:
+        return self.directory / f"{self.split}-triangulations-{content_key(FORMAT_VERSION, self.meta())}"
+
+    def read(self, verify: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
+        """[(V (n, 3), F (m, 3))]: points float64, as the operators are computed from them."""
+        arrays = read_store(self.path, FORMAT_VERSION, verify)[0]
+        v, f = arrays["vertex_offsets"], arrays["face_offsets"]
+        return [(np.asarray(arrays["vertices"][v[k]:v[k + 1]]),
+                 np.asarray(arrays["faces"][f[k]:f[k + 1]])) for k in range(self.count)]
+
+
+def generate_banks(banks: list[TriangulationBank], workers: int | None = None) -> None:
+    """Draw every bank's triangulations in one process pool and publish each atomically."""
+    with GenerationPool(workers) as pool:
+        for bank in banks:
+            tasks = [(int(s), bank.params) for s in sample_seeds(bank.seed, bank.split, bank.count)]
+            meshes = pool.map(_triangulate, tasks, desc=f"triangulating {bank.split} meshes", unit="mesh")
+            arrays = {"vertices": np.concatenate([V for V, _ in meshes]),
+                      "faces": np.concatenate([F for _, F in meshes]).astype(np.int32),
+                      "vertex_offsets": np.cumsum([0] + [len(V) for V, _ in meshes]).astype(np.int64),
+                      "face_offsets": np.cumsum([0] + [len(F) for _, F in meshes]).astype(np.int64)}
+            write_store(bank.path, arrays, {**bank.meta(), "format_version": FORMAT_VERSION})
+
+
+@dataclass
+class HeightFieldBatch(TensorFields):
+    """Packed height-field meshes: `surface` carries the operators of the 3D meshes (for the
+    encoder), `flat` those of the same triangulations at z = 0 (for the decoder)."""
+
+    surface: MeshBatch
+    flat: MeshBatch
+    positions: torch.Tensor       # (N, 3) the 3D vertices
+    flat_positions: torch.Tensor  # (N, 3) the same vertices at z = 0
+    labels: torch.Tensor          # (B,) the images' labels
+
+    def __len__(self) -> int:
+        return self.surface.num_meshes
+
+
+class HeightFieldMeshes(Dataset):
+    """Images paired with triangulations of a bank: a fixed triangulation per image
+    (`assignment[i]`), or, with `assignment` None, a fresh draw from the bank every time the
+    image is read. A pairing whose 3D mesh has a sliver (quality below `min_quality`) moves to
+    the bank's next triangulation."""
+
+    def __init__(self, images: np.ndarray, labels: np.ndarray, bank: list, height: float, min_quality: float,
+                 operators=(), assignment: np.ndarray | None = None):
+        self.images, self.labels, self.bank = images, labels, bank
+        self.height, self.min_quality = height, min_quality
+        self.operators = tuple(operators)
+        self.assignment = assignment
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def mesh(self, item: int, triangulation: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """(3D vertices, flat vertices, faces, triangulation used) of image `item`, starting the
+        search for a sliver-free lift at `triangulation`."""
+        for step in range(len(self.bank)):
+            index = (triangulation + step) % len(self.bank)
+            V_flat, faces = self.bank[index][0], self.bank[index][1].astype(np.int64)
+            V = height_field(self.images[item], V_flat, self.height)
+            if triangle_quality(V, faces).min() >= self.min_quality:
+                return V, V_flat, faces, index
+        raise MeshError(f"image {item}: every triangulation of the bank has a sliver in 3D at data.height="
+                        f"{self.height}; lower data.height or data.triangulation.min_quality")
+
+    def __getitem__(self, item: int) -> dict:
+        start = int(torch.randint(len(self.bank), ()) if self.assignment is None else self.assignment[item])
+        return self.sample(item, start)
+
+    def flat_sample(self, triangulation: int) -> dict:
+        """The bank's triangulation alone, as a sample at z = 0 (for decoding onto it)."""
+        V_flat, faces = self.bank[triangulation][0], self.bank[triangulation][1].astype(np.int64)
+        flat_operators = mesh_operators(V_flat, faces, self.operators)
+        return {"positions": V_flat.astype(np.float32), "flat_positions": V_flat.astype(np.float32), "faces": faces,
+                "surface_operators": flat_operators, "flat_operators": flat_operators, "label": -1}
+
+    def sample(self, item: int, triangulation: int) -> dict:
+        """Image `item` on the bank's triangulation `triangulation` (or the next sliver-free one)."""
+        V, V_flat, faces, _ = self.mesh(item, triangulation)
+        return {"positions": V.astype(np.float32), "flat_positions": V_flat.astype(np.float32), "faces": faces,
+                "surface_operators": mesh_operators(V, faces, self.operators),
+                "flat_operators": mesh_operators(V_flat, faces, self.operators),
+                "label": int(self.labels[item])}
+
+
+def collate_height_fields(samples: list[dict]) -> HeightFieldBatch:
+    faces = [s["faces"] for s in samples]
+    counts = [len(s["positions"]) for s in samples]
+    cat = lambda key: torch.from_numpy(np.concatenate([s[key] for s in samples]))  # noqa: E731
+    return HeightFieldBatch(surface=pack_meshes(faces, counts, [s["surface_operators"] for s in samples]),
+                            flat=pack_meshes(faces, counts, [s["flat_operators"] for s in samples]),
+                            positions=cat("positions"), flat_positions=cat("flat_positions"),
+                            labels=torch.tensor([s["label"] for s in samples]))
+
+
+class MeshMNISTDataModule(MeshDataModule):
+    """Reads the images (the first `train_images` / `test_images` of each file), draws and
+    caches the triangulation banks (prepare_data), and pairs them (see HeightFieldMeshes).
+    Validation is a held-out fraction of the training images; validation and test pair each
+    image with a fixed triangulation, so that their figures compare across steps."""
+
+    collate = staticmethod(collate_height_fields)
+
+    def __init__(self, images: str = FASHION_MNIST, train_images: int | None = None, test_images: int | None = None,
+                 height: float = 1.0, triangulation: dict | None = None, train_triangulations: int = 10000,
+                 test_triangulations: int = 2000, resample: bool = True, val_fraction: float = 0.05,
+                 batch_size: int = 32, num_workers: int = 2, generation_workers: int | None = None,
+                 cache_dir: str = ".cache/sn", seed: int = 0, verify_cache: bool = True):
+        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
+        if height <= 0:
+            raise ValueError(f"data.height must be positive (z = height · grey value), got {height}")
+        for key, value in (("train_triangulations", train_triangulations),
+                           ("test_triangulations", test_triangulations)):
+            if value < 1:
+                raise ValueError(f"data.{key} must be at least 1, got {value}")
+        self.images_folder = images
+        self.counts = {"train": train_images, "test": test_images}
+        self.height = height
+        try:
+            self.params = TriangulationParams(**(triangulation or {}))
+        except TypeError as err:
+            raise ValueError(f"data.triangulation: {err}; its keys are those of TriangulationParams") from None
+        self.bank_sizes = {"train": train_triangulations, "test": test_triangulations}
+        self.resample = resample
+        self.generation_workers = generation_workers
+
+    def images(self, split: str) -> tuple[np.ndarray, np.ndarray]:
+        """The split's (images, labels), cut to the configured count."""
+        images, labels = load_idx_split(self.images_folder, split, key="data.images")
+        expected = (int(round(self.params.side)) + 1,) * 2
+        if images.shape[1:] != expected:
+            raise ValueError(f"data.images={self.images_folder}: the {split} images are {images.shape[1:]} pixels, "
+                             f"but data.triangulation.side={self.params.side} needs {expected}; set the side to "
+                             "the image width minus 1")
+        count = self.counts[split]
+        if count is not None:
+            if count < 1:
+                raise ValueError(f"data.{split}_images must be positive or null (all), got {count}")
+            if count > len(images):
+                raise ValueError(f"data.{split}_images={count}, but {self.images_folder} holds {len(images)} "
+                                 f"{split} images")
+            images, labels = images[:count], labels[:count]
+        return images, labels
+
+    def bank(self, split: str) -> TriangulationBank:
+        """What the split's stored triangulations are, and where they are stored."""
+        return TriangulationBank(self.cache_dir / "meshmnist", split, self.bank_sizes[split], self.seed,
+                                 self.params)
+
+    def prepare_data(self) -> None:
+        for split in ("train", "test"):
+            self.images(split)  # a bad image folder fails before minutes of triangulating
+        missing = [bank for bank in map(self.bank, ("train", "test")) if not bank.path.exists()]
+        if missing:
+            generate_banks(missing, self.generation_workers)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.datasets:
+            return
+        (train_images, train_labels), (test_images, test_labels) = self.images("train"), self.images("test")
+        train_bank, test_bank = (self.bank(split).read(self.verify_cache) for split in ("train", "test"))
+        train, val = self.split_validation(len(train_images))
+
+        def fixed(split: str, count: int, bank: list) -> np.ndarray:
+            return np.random.default_rng([self.seed, sum(map(ord, split))]).integers(len(bank), size=count)
+
+        def dataset(images, labels, bank, assignment):
+            return HeightFieldMeshes(images, labels, bank, self.height, self.params.min_quality, self.operators,
+                                     assignment)
+
+        self.datasets = {
+            "train": dataset(train_images[train], train_labels[train], train_bank,
+                             None if self.resample else fixed("train", len(train), train_bank)),
+            "val": dataset(train_images[val], train_labels[val], train_bank, fixed("val", len(val), train_bank)),
+            "test": dataset(test_images, test_labels, test_bank, fixed("test", len(test_images), test_bank)),
+        }

@@ -1,0 +1,134 @@
+"""The height-field VAE of Secs. 5 and 6.1 (MeshMNIST): a Surface Network encoder over the
+3D mesh and decoder over the flat one, trained on the negative ELBO."""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+from torch import nn
+
+from sn.batch import MeshBatch
+from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
+from sn.render import height_field_grid
+from sn.tasks.base import Task
+
+
+class HeightFieldVAE(Task):
+    """q(h | M): encoder backbone over the 3D mesh (its coordinates in), mean over each mesh's
+    vertices, a linear map to the posterior's mean and log-variance. p(M | h, M̃): decoder
+    backbone over the flat mesh M̃ (its x, y and the latent on every vertex in), predicting
+    each vertex's mean 3D offset from M̃, with one learned variance σ² for every coordinate.
+    The prior is N(0, I)."""
+
+    name = "vae"
+    metric = "negative ELBO per mesh (nats)"
+
+    def __init__(self, latent: int, encoder_depth: int, decoder_depth: int, kl_warmup_steps: int,
+                 model: Mapping, optimizer: Mapping, schedule: Mapping, pictured_meshes: int):
+        super().__init__(model, optimizer, schedule)
+        if latent < 1 or encoder_depth < 1 or decoder_depth < 1:
+            raise ValueError(f"task.latent, task.encoder_depth and task.decoder_depth must be positive, got "
+                             f"{latent}, {encoder_depth} and {decoder_depth}")
+        if kl_warmup_steps < 0 or pictured_meshes < 0:
+            raise ValueError(f"task.kl_warmup_steps and task.pictured_meshes must be >= 0, got "
+                             f"{kl_warmup_steps} and {pictured_meshes}")
+        width = model["width"]
+        self.encoder = self.build_backbone(3, width, depth=encoder_depth)
+        self.posterior = nn.Linear(width, 2 * latent)
+        self.decoder = self.build_backbone(2 + latent, 3, depth=decoder_depth)
+        self.log_sigma = nn.Parameter(torch.zeros(()))
+
+    def encode(self, batch: HeightFieldBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The posterior's mean and log-variance, each (meshes, latent)."""
+        pooled = batch.surface.vertex_mean(self.encoder(batch.positions, batch.surface))
+        mean, log_variance = self.posterior(pooled).chunk(2, dim=1)
+        return mean, log_variance
+
+    def decode(self, latent: torch.Tensor, flat: MeshBatch, flat_positions: torch.Tensor) -> torch.Tensor:
+        """The decoded mean vertices (N, 3) of latents (meshes, latent) on flat meshes."""
+        inputs = torch.cat([flat_positions[:, :2], flat.broadcast(latent)], dim=1)
+        return flat_positions + self.decoder(inputs, flat)
+
+    def terms(self, batch: HeightFieldBatch, mean: torch.Tensor, log_variance: torch.Tensor
+              ) -> dict[str, torch.Tensor]:
+        """Per mesh: the Gaussian negative log-likelihood of its vertices (all three coordinates)
+        under one posterior sample (reparameterised) and the KL divergence of the posterior
+        q = N(mean, exp(log_variance)) from the prior, in nats."""
+        latent = mean + torch.randn_like(mean) * torch.exp(0.5 * log_variance)
+        decoded = self.decode(latent, batch.flat, batch.flat_positions)
+        squared = ((batch.positions - decoded) ** 2).sum(1, keepdim=True)
+        nll = 0.5 * squared * torch.exp(-2 * self.log_sigma) + 3 * (self.log_sigma + 0.5 * math.log(2 * math.pi))
+        kl = 0.5 * (mean ** 2 + log_variance.exp() - 1 - log_variance).sum(1)
+        return {"nll": batch.surface.vertex_sum(nll).squeeze(1), "kl": kl}
+
+    def kl_weight(self) -> float:
+        """The KL term's weight in training: rising linearly to 1 over task.kl_warmup_steps."""
+        warmup = self.hparams.kl_warmup_steps
+        return 1.0 if warmup == 0 else min(1.0, (self.global_step + 1) / warmup)
+
+    def loss(self, batch: HeightFieldBatch) -> torch.Tensor:
+        terms = self.terms(batch, *self.encode(batch))
+        return terms["nll"] + self.kl_weight() * terms["kl"]
+
+    def evaluate(self, batch: HeightFieldBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The negative ELBO (KL weight 1, one posterior sample) with its two terms, and the mean
+        vertex distance of the reconstruction decoded from the posterior mean."""
+        mean, log_variance = self.encode(batch)
+        terms = self.terms(batch, mean, log_variance)
+        decoded = self.decode(mean, batch.flat, batch.flat_positions)
+        distance = torch.linalg.vector_norm(batch.positions - decoded, dim=1, keepdim=True)
+        error = batch.surface.vertex_mean(distance).squeeze(1)
+        return terms["nll"] + terms["kl"], {**terms, "posterior_mean_error": error}
+
+    def random_batch(self, meshes: MeshBatch) -> HeightFieldBatch:
+        n = meshes.num_vertices
+        flat = torch.cat([27 * torch.rand(n, 2), torch.zeros(n, 1)], dim=1)
+        lifted = torch.cat([flat[:, :2], torch.rand(n, 1)], dim=1)
+        return HeightFieldBatch(surface=meshes, flat=meshes, positions=lifted, flat_positions=flat,
+                                labels=torch.zeros(meshes.num_meshes, dtype=torch.int64))
+
+    def validation_images(self) -> dict[str, np.ndarray]:
+        """Fig. 4: test meshes above meshes decoded from prior samples; Fig. 3: one prior sample
+        decoded on several triangulations; test meshes above their reconstructions from the
+        posterior mean. The prior samples are the same at every validation."""
+        count = self.hparams.pictured_meshes
+        if not count:
+            return {}
+        datamodule = self.trainer.datamodule
+        dataset = datamodule.datasets["test"]
+        indices = np.unique(np.linspace(0, len(dataset) - 1, count).round().astype(int))
+        batch = collate_height_fields([dataset[i] for i in indices]).to(self.device)
+        spread = np.unique(np.linspace(0, len(dataset.bank) - 1, count).round().astype(int))
+        same_image = collate_height_fields([dataset.flat_sample(t) for t in spread]).to(self.device)
+        prior = torch.randn(count, self.posterior.out_features // 2, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            samples = self.decode(prior[:len(batch)].to(self.device), batch.flat, batch.flat_positions)
+            one_latent = prior[:1].expand(len(same_image), -1).to(self.device)
+            discretisations = self.decode(one_latent, same_image.flat, same_image.flat_positions)
+            reconstructions = self.decode(self.encode(batch)[0], batch.flat, batch.flat_positions)
+        height, step = datamodule.height, self.global_step
+        data = _meshes(batch.positions, batch.surface)
+        labelled = [[f"label {label}" for label in batch.labels.tolist()], [""] * len(batch)]
+        return {
+            "prior_samples": height_field_grid([data, _meshes(samples, batch.flat)], ["test data", "prior"],
+                                               height, f"test meshes and prior samples, step {step}",
+                                               panel_titles=labelled),
+            "one_latent_many_triangulations": height_field_grid(
+                [_meshes(discretisations, same_image.flat)], ["one latent"], height,
+                f"one prior sample decoded on {len(same_image)} triangulations, step {step}", edges=True),
+            "reconstructions": height_field_grid([data, _meshes(reconstructions, batch.flat)],
+                                                 ["input", "posterior mean"], height,
+                                                 f"test meshes and their reconstructions, step {step}",
+                                                 panel_titles=labelled),
+        }
+
+
+def _meshes(positions: torch.Tensor, meshes: MeshBatch) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The packed vertices split into per-mesh (V, F) with local face indices."""
+    V = positions.detach().cpu().numpy()
+    F = meshes.faces.cpu().numpy()
+    starts, face_starts = np.cumsum((0,) + meshes.vertex_counts), np.cumsum((0,) + meshes.face_counts)
+    return [(V[starts[k]:starts[k + 1]], F[face_starts[k]:face_starts[k + 1]] - starts[k])
+            for k in range(meshes.num_meshes)]

@@ -81,7 +81,7 @@ def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], r
     the triangulation, `panel_titles` (per row, per panel; "" for none) names panels, e.g. by
     label. Returns RGB (H, W, 3) uint8."""
     columns = max(len(row) for row in rows)
-    fig = Figure(figsize=(1.25 * columns + 1.1, 1.3 * len(rows) + 0.35), dpi=100)
+    fig = Figure(figsize=(1.25 * columns + 1.3, 1.3 * len(rows) + 0.35), dpi=100)
     canvas = FigureCanvasAgg(fig)
     for r, row in enumerate(rows):
         for c, (V, F) in enumerate(row):
@@ -89,7 +89,7 @@ def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], r
             ax.tripcolor(V[:, 0], V[:, 1], F, np.clip(V[:, 2], 0.0, height), shading="gouraud", cmap="gray",
                          vmin=0.0, vmax=height)
             if edges:
-                ax.triplot(V[:, 0], V[:, 1], F, color=(0.9, 0.35, 0.2), linewidth=0.15)
+                ax.triplot(V[:, 0], V[:, 1], F, color=(0.95, 0.45, 0.25), linewidth=0.12, alpha=0.45)
             ax.set_aspect("equal")
             ax.set_axis_off()
             if panel_titles and panel_titles[r][c]:
@@ -98,7 +98,7 @@ def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], r
                  row_labels[r], fontsize=8, va="center")
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.subplots_adjust(left=0.8 / fig.get_figwidth(), right=0.99, bottom=0.01,
+    fig.subplots_adjust(left=1.1 / fig.get_figwidth(), right=0.99, bottom=0.01,
                         top=1 - 0.35 / fig.get_figheight(), wspace=0.04, hspace=0.06)
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()

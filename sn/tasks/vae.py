@@ -90,9 +90,10 @@ class HeightFieldVAE(Task):
                                 labels=torch.zeros(meshes.num_meshes, dtype=torch.int64))
 
     def validation_images(self) -> dict[str, np.ndarray]:
-        """Fig. 4: test meshes above meshes decoded from prior samples; Fig. 3: one prior sample
-        decoded on several triangulations; test meshes above their reconstructions from the
-        posterior mean. The prior samples are the same at every validation."""
+        """Fig. 4: test meshes above meshes decoded from prior samples (the same samples at every
+        validation); Fig. 3: one latent, the posterior mean of the first pictured test mesh,
+        decoded on several test triangulations; test meshes above their reconstructions from
+        the posterior mean."""
         count = self.hparams.pictured_meshes
         if not count:
             return {}
@@ -105,9 +106,10 @@ class HeightFieldVAE(Task):
         prior = torch.randn(count, self.posterior.out_features // 2, generator=torch.Generator().manual_seed(0))
         with torch.no_grad():
             samples = self.decode(prior[:len(batch)].to(self.device), batch.flat, batch.flat_positions)
-            one_latent = prior[:1].expand(len(same_image), -1).to(self.device)
+            posterior_mean = self.encode(batch)[0]
+            reconstructions = self.decode(posterior_mean, batch.flat, batch.flat_positions)
+            one_latent = posterior_mean[:1].expand(len(same_image), -1)
             discretisations = self.decode(one_latent, same_image.flat, same_image.flat_positions)
-            reconstructions = self.decode(self.encode(batch)[0], batch.flat, batch.flat_positions)
         height, step = datamodule.height, self.global_step
         data = _meshes(batch.positions, batch.surface)
         labelled = [[f"label {label}" for label in batch.labels.tolist()], [""] * len(batch)]
@@ -117,7 +119,8 @@ class HeightFieldVAE(Task):
                                                panel_titles=labelled),
             "one_latent_many_triangulations": height_field_grid(
                 [_meshes(discretisations, same_image.flat)], ["one latent"], height,
-                f"one prior sample decoded on {len(same_image)} triangulations, step {step}", edges=True),
+                f"the latent of test mesh {indices[0]} decoded on {len(same_image)} triangulations, step {step}",
+                edges=True),
             "reconstructions": height_field_grid([data, _meshes(reconstructions, batch.flat)],
                                                  ["input", "posterior mean"], height,
                                                  f"test meshes and their reconstructions, step {step}",

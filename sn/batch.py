@@ -109,6 +109,14 @@ class MeshBatch(TensorFields):
         """Per-mesh sum of vertex features, (num_meshes, C)."""
         return torch.stack([part.sum(0) for part in torch.split(x, self.vertex_counts)])
 
+    def mesh_parts(self) -> list[tuple[slice, torch.Tensor]]:
+        """Per mesh: its rows of the packed vertices, and its faces indexed within those rows."""
+        parts, vertex, face = [], 0, 0
+        for n, m in zip(self.vertex_counts, self.face_counts):
+            parts.append((slice(vertex, vertex + n), self.faces[face:face + m] - vertex))
+            vertex, face = vertex + n, face + m
+        return parts
+
     def broadcast(self, per_mesh: torch.Tensor) -> torch.Tensor:
         """Repeat per-mesh rows (num_meshes, C) onto their vertices (num_vertices, C)."""
         counts = torch.tensor(self.vertex_counts, device=per_mesh.device)

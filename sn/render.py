@@ -94,8 +94,8 @@ def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], r
             ax.set_axis_off()
             if panel_titles and panel_titles[r][c]:
                 ax.set_title(panel_titles[r][c], fontsize=7, pad=2)
-        fig.text(0.005, 1 - (r + 0.5) / len(rows) * (1 - 0.35 / fig.get_figheight()) - 0.35 / fig.get_figheight(),
-                 row_labels[r], fontsize=8, va="center")
+            if c == 0:
+                ax.text(-0.08, 0.5, row_labels[r], transform=ax.transAxes, fontsize=8, ha="right", va="center")
     if title:
         fig.suptitle(title, fontsize=9)
     fig.subplots_adjust(left=1.1 / fig.get_figwidth(), right=0.99, bottom=0.01,

@@ -15,6 +15,16 @@ def _batch(patches, operators):
                        [mesh_operators(V, F, operators) for V, F in patches])
 
 
+def test_mesh_parts_give_back_each_packed_mesh(patches):
+    meshes = _batch(patches, ())
+    parts = meshes.mesh_parts()
+    assert len(parts) == len(patches)
+    vertices = torch.from_numpy(np.concatenate([V for V, _ in patches]))
+    for (rows, faces), (V, F) in zip(parts, patches):
+        np.testing.assert_array_equal(vertices[rows].numpy(), V)
+        np.testing.assert_array_equal(faces.numpy(), F)
+
+
 @pytest.mark.parametrize("name,expected", [("mlp", 519_672), ("pointcloud", 1_018_872),
                                            ("laplace", 1_018_872), ("dirac", 1_018_872)])
 def test_parameter_counts_match_table_1(name, expected):

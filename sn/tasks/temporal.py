@@ -67,16 +67,12 @@ class TemporalPredictor(Task):
         frames = [f for f in PICTURED_FRAMES if f <= self.hparams.predict_frames]
         columns = [3 * (f - 1) + axis for f in frames for axis in range(3)]
         images = {}
-        starts = np.cumsum((0,) + batch.meshes.vertex_counts)
-        face_starts = np.cumsum((0,) + batch.meshes.face_counts)
-        for k, index in enumerate(indices):
-            rows = slice(starts[k], starts[k + 1])
+        for index, (rows, faces) in zip(indices, batch.meshes.mesh_parts()):
             last = batch.last_frame[rows].cpu().numpy()[:, None]
             truth = last + batch.targets[rows][:, columns].cpu().numpy().reshape(-1, len(frames), 3)
             guess = last + predicted[rows][:, columns].cpu().numpy().reshape(-1, len(frames), 3)
-            faces = batch.meshes.faces[face_starts[k]:face_starts[k + 1]].cpu().numpy() - starts[k]
             diagonal = float(np.linalg.norm(np.ptp(last[:, 0], axis=0)))
             images[f"test_sequence_{index}"] = prediction_strip(
-                truth.transpose(1, 0, 2), guess.transpose(1, 0, 2), faces, [f"frame +{f}" for f in frames],
-                error_scale=0.1 * diagonal, title=f"test sequence {index}, step {self.global_step}")
+                truth.transpose(1, 0, 2), guess.transpose(1, 0, 2), faces.cpu().numpy(),
+                [f"frame +{f}" for f in frames], error_scale=0.1 * diagonal, title=f"test sequence {index}, step {self.global_step}")
         return images

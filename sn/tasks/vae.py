@@ -131,7 +131,4 @@ class HeightFieldVAE(Task):
 def _meshes(positions: torch.Tensor, meshes: MeshBatch) -> list[tuple[np.ndarray, np.ndarray]]:
     """The packed vertices split into per-mesh (V, F) with local face indices."""
     V = positions.detach().cpu().numpy()
-    F = meshes.faces.cpu().numpy()
-    starts, face_starts = np.cumsum((0,) + meshes.vertex_counts), np.cumsum((0,) + meshes.face_counts)
-    return [(V[starts[k]:starts[k + 1]], F[face_starts[k]:face_starts[k + 1]] - starts[k])
-            for k in range(meshes.num_meshes)]
+    return [(V[rows], faces.cpu().numpy()) for rows, faces in meshes.mesh_parts()]

@@ -124,6 +124,19 @@ def test_sparse_operator_gradient_matches_dense(patches):
     torch.testing.assert_close(x.grad, dense.T @ w, rtol=1e-4, atol=1e-5)
 
 
+def test_csr_product_ignores_the_contents_of_its_output(patches):
+    """csr_product writes into an uninitialised tensor with beta = 0: torch must ignore what is
+    there, NaN included, as BLAS does."""
+    from sn.nn.sparse import csr_product
+
+    V, F = patches[1]
+    L = block_operator([mesh_operators(V, F, ("laplacian",))["laplacian"]]).matrix
+    x = torch.randn(len(V), 5)
+    poisoned = torch.full((len(V), 5), float("nan"))
+    torch.testing.assert_close(torch.addmm(poisoned, L, x, beta=0, out=poisoned), L.to_dense() @ x)
+    torch.testing.assert_close(csr_product(L, x), L.to_dense() @ x)
+
+
 @pytest.mark.parametrize("split", [[7], [3, 4], [2, 2, 3]])
 def test_norm_linear_equals_batchnorm_then_linear_on_the_concatenation(split):
     """The fused layer against the straightforward reference: outputs, gradients of

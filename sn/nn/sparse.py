@@ -6,16 +6,27 @@ import torch
 from sn.batch import SparseOperator
 
 
+def csr_product(matrix: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """matrix @ x for a sparse CSR matrix and dense x. On CPU, `matrix @ x` zero-fills a result
+    and then copies the product into it; writing into an empty tensor with beta = 0 (which
+    ignores its contents) skips both passes, which cost more than the product itself at the
+    Dirac operator's size (docs/performance.md)."""
+    if x.device.type != "cpu":
+        return matrix @ x
+    out = x.new_empty(matrix.shape[0], x.shape[1])
+    return torch.addmm(out, matrix, x, beta=0, out=out)
+
+
 class _SparseProduct(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, matrix, transpose):
         ctx.save_for_backward(transpose)
-        return matrix @ x
+        return csr_product(matrix, x)
 
     @staticmethod
     def backward(ctx, grad):
         (transpose,) = ctx.saved_tensors
-        return transpose @ grad.contiguous(), None, None
+        return csr_product(transpose, grad.contiguous()), None, None
 
 
 def apply_operator(op: SparseOperator, x: torch.Tensor) -> torch.Tensor:

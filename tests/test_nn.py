@@ -206,6 +206,30 @@ def test_norm_linear_on_per_mesh_rows_equals_the_broadcast_reference(patches):
             rtol=1e-5, atol=1e-5)
 
 
+def test_backbone_on_per_mesh_input_parts_equals_the_broadcast_concatenation(patches):
+    """The VAE decoder's input: per-vertex coordinates beside a per-mesh latent, projected on the
+    per-mesh rows, against the backbone on the broadcast and concatenated input."""
+    from sn.nn.blocks import PerMesh
+
+    torch.manual_seed(2)
+    meshes = _batch(patches, ("laplacian",))
+    net = SurfaceNetwork("laplace", 2 + 6, 3, depth=2, width=8)
+    xy = torch.randn(meshes.num_vertices, 2, requires_grad=True)
+    latent = torch.randn(meshes.num_meshes, 6, requires_grad=True)
+    out = net([xy, PerMesh(latent, meshes)], meshes)
+    grad = torch.randn_like(out)
+    out.backward(grad)
+    got = (out.detach(), xy.grad.clone(), latent.grad.clone(), net.input.weight.grad.clone())
+    net.zero_grad()
+    xy.grad = latent.grad = None
+    ref = net(torch.cat([xy, meshes.broadcast(latent)], dim=1), meshes)
+    ref.backward(grad)
+    for a, b in zip(got, (ref.detach(), xy.grad, latent.grad, net.input.weight.grad)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="7 channels together; the backbone takes 8"):
+        net([xy, PerMesh(latent[:, :5], meshes)], meshes)
+
+
 @pytest.mark.parametrize("training", [True, False])
 def test_folded_norm_linear_passes_gradcheck(training):
     """The hand-written backward of BatchNorm folded into the GEMM against finite differences

@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from sn.batch import MeshBatch
-from sn.nn.blocks import OPERATORS, SurfaceBlock
+from sn.nn.blocks import OPERATORS, PerMesh, SurfaceBlock
 from sn.nn.fused import elu
 
 # Which operator each block uses. Laplace and Dirac blocks alternate with average
@@ -59,14 +59,35 @@ class SurfaceNetwork(nn.Module):
             return None
         return max(1, sum(block.operator.rings for block in self.blocks))
 
-    def forward(self, inputs: torch.Tensor, meshes: MeshBatch) -> torch.Tensor:
-        x = self.input(inputs)
+    def forward(self, inputs: torch.Tensor | list[torch.Tensor | PerMesh], meshes: MeshBatch) -> torch.Tensor:
+        """Per-vertex outputs for per-vertex `inputs` (N, in), or for a list of parts read as their
+        concatenation, where a PerMesh part (e.g. the VAE decoder's latent) is projected on its
+        per-mesh rows and broadcast instead of being broadcast and then projected."""
+        x = self.input(inputs) if isinstance(inputs, torch.Tensor) else self._project_parts(inputs)
         # Eq. 3 needs face features before the first Dirac layer; the paper is
         # silent, so they start at zero and each Dirac block writes new ones.
         faces = x.new_zeros(meshes.num_faces, self.width) if self.carries_faces else None
         for block in self.blocks:
             x, faces = block(x, faces, meshes)
         return self.head(self.head_norm(elu(x)))
+
+    def _project_parts(self, parts: list[torch.Tensor | PerMesh]) -> torch.Tensor:
+        weight, out, per_mesh, meshes, start = self.input.weight, None, None, None, 0
+        for part in parts:
+            w = weight[:, start:start + part.shape[1]].t()
+            start += part.shape[1]
+            if isinstance(part, PerMesh):
+                per_mesh = part.values @ w if per_mesh is None else per_mesh + part.values @ w
+                meshes = part.meshes
+            else:
+                out = torch.addmm(self.input.bias, part, w) if out is None else out.addmm(part, w)
+        if start != self.input.in_features:
+            raise ValueError(f"the input parts have {start} channels together; the backbone takes "
+                             f"{self.input.in_features}")
+        if per_mesh is None:
+            return out
+        per_mesh = meshes.broadcast(per_mesh)
+        return per_mesh + self.input.bias if out is None else out + per_mesh
 
 
 def count_parameters(module: nn.Module) -> int:

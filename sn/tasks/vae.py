@@ -11,6 +11,7 @@ from torch import nn
 
 from sn.batch import MeshBatch
 from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
+from sn.nn.blocks import PerMesh
 from sn.render import height_field_grid
 from sn.tasks.base import Task
 
@@ -48,8 +49,7 @@ class HeightFieldVAE(Task):
 
     def decode(self, latent: torch.Tensor, flat: MeshBatch, flat_positions: torch.Tensor) -> torch.Tensor:
         """The decoded mean vertices (N, 3) of latents (meshes, latent) on flat meshes."""
-        inputs = torch.cat([flat_positions[:, :2], flat.broadcast(latent)], dim=1)
-        return flat_positions + self.decoder(inputs, flat)
+        return flat_positions + self.decoder([flat_positions[:, :2], PerMesh(latent, flat)], flat)
 
     def terms(self, batch: HeightFieldBatch, mean: torch.Tensor, log_variance: torch.Tensor
               ) -> dict[str, torch.Tensor]:

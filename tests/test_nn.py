@@ -273,7 +273,8 @@ def test_elu_equals_torch_elu_in_value_and_gradient():
 def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
     """Eq. 3: the new face features are the first half's output C·D x + E·y, replacing the
     incoming y; the residual variant adds that output to y."""
-    from sn.nn.blocks import OPERATORS, SurfaceBlock
+    from sn.nn.blocks import OPERATORS, FaceStream, SurfaceBlock
+    from sn.nn.fused import elu
 
     torch.manual_seed(0)
     meshes = _batch(patches[:2], ("dirac", "dirac_adj"))
@@ -281,9 +282,10 @@ def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
     x, faces = torch.randn(meshes.num_vertices, 8), torch.randn(meshes.num_faces, 8)
     first_half = []
     block.half1.register_forward_hook(lambda module, args, out: first_half.append(out))
-    _, new_faces = block(x, faces, meshes)
+    _, new_faces = block(x, FaceStream.of(faces), meshes)
     expected = first_half[0] if face_update == "replace" else faces + first_half[0]
-    torch.testing.assert_close(new_faces, expected, rtol=0, atol=0)
+    torch.testing.assert_close(new_faces.values, expected, rtol=0, atol=0)
+    torch.testing.assert_close(new_faces.activated, elu(expected), rtol=0, atol=0)
     assert not torch.allclose(first_half[0], faces + first_half[0])
 
 

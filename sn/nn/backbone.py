@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from sn.batch import MeshBatch
-from sn.nn.blocks import OPERATORS, PerMesh, SurfaceBlock
+from sn.nn.blocks import OPERATORS, FaceStream, PerMesh, SurfaceBlock
 from sn.nn.fused import elu
 
 # Which operator each block uses. Laplace and Dirac blocks alternate with average
@@ -66,7 +66,11 @@ class SurfaceNetwork(nn.Module):
         x = self.input(inputs) if isinstance(inputs, torch.Tensor) else self._project_parts(inputs)
         # Eq. 3 needs face features before the first Dirac layer; the paper is
         # silent, so they start at zero and each Dirac block writes new ones.
-        faces = x.new_zeros(meshes.num_faces, self.width) if self.carries_faces else None
+        # ELU(0) = 0, so the zeros are their own activation.
+        faces = None
+        if self.carries_faces:
+            zeros = x.new_zeros(meshes.num_faces, self.width)
+            faces = FaceStream(zeros, zeros)
         for block in self.blocks:
             x, faces = block(x, faces, meshes)
         return self.head(self.head_norm(elu(x)))

@@ -12,6 +12,7 @@ two halves concatenate and which stream (vertices or faces) each half writes:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -38,6 +39,18 @@ class PerMesh:
         return self.values.shape
 
 
+class FaceStream(NamedTuple):
+    """Face features between Dirac blocks, with their ELU: the block that writes them computes
+    it for its own second half, and the next Dirac block's first half reuses it."""
+
+    values: torch.Tensor
+    activated: torch.Tensor
+
+    @classmethod
+    def of(cls, values: torch.Tensor) -> "FaceStream":
+        return cls(values, elu(values))
+
+
 class Operator:
     """How a block's two halves mix information over the mesh. `first`/`second`
     return the parts of each half's input, which the block treats as concatenated."""
@@ -48,7 +61,7 @@ class Operator:
     needs: tuple[str, ...] = ()
     carries_faces: bool = False
 
-    def first(self, a: torch.Tensor, faces: torch.Tensor | None, meshes: MeshBatch) -> list[torch.Tensor]:
+    def first(self, a: torch.Tensor, faces: FaceStream | None, meshes: MeshBatch) -> list[torch.Tensor]:
         return self.mix(a, meshes)
 
     def second(self, b: torch.Tensor, a: torch.Tensor, meshes: MeshBatch) -> list[torch.Tensor]:
@@ -86,7 +99,7 @@ class Dirac(Operator):
     name, rings, needs, carries_faces = "dirac", 1, ("dirac", "dirac_adj"), True
 
     def first(self, a, faces, meshes):
-        return [apply_quaternion_operator(meshes.dirac, a), elu(faces)]
+        return [apply_quaternion_operator(meshes.dirac, a), faces.activated]
 
     def second(self, b, a, meshes):
         return [apply_quaternion_operator(meshes.dirac_adj, b), a]
@@ -171,12 +184,13 @@ class SurfaceBlock(nn.Module):
         self.half1 = NormLinear(operator.widen * width, width)
         self.half2 = NormLinear(operator.widen * width, width)
 
-    def forward(self, x: torch.Tensor, faces: torch.Tensor | None, meshes: MeshBatch):
+    def forward(self, x: torch.Tensor, faces: FaceStream | None, meshes: MeshBatch):
         a = elu(x)
         h = self.half1(self.operator.first(a, faces, meshes))
-        x = self.half2(self.operator.second(elu(h), a, meshes), residual=x)
+        activated = elu(h)
+        x = self.half2(self.operator.second(activated, a, meshes), residual=x)
         if self.operator.carries_faces:
-            faces = h if self.face_update == "replace" else faces + h
+            faces = FaceStream(h, activated) if self.face_update == "replace" else FaceStream.of(faces.values + h)
         return x, faces
 
     def extra_repr(self) -> str:

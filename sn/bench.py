@@ -44,7 +44,9 @@ def real_patches(count: int, vertices: int, seed: int = 0) -> list[tuple[np.ndar
 
 def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
     """(rows, in, out) of every Linear layer applied by `run()`: plain nn.Linear calls
-    and the linear inside each NormLinear (which applies it in column slices)."""
+    and the linear inside each NormLinear (which applies it in column slices). A backbone's
+    input layer applied to parts (the VAE decoder's) is not a module call and is left out,
+    which makes the bound smaller, never larger."""
     shapes = []
 
     def record(module, args, out):

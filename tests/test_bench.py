@@ -27,8 +27,9 @@ def test_step_benchmark_of_the_vae_runs_encoder_and_decoder():
     encoder, decoder = (count_parameters(SurfaceNetwork("laplace", i, o, depth=5, width=8)) for i, o in
                         ((3, 8), (102, 3)))
     assert result["params"] == encoder + decoder + (8 * 200 + 200) + 1  # + posterior map and decoder σ
-    # Per backbone: input + head Linear and two halves per block; then the posterior's Linear.
-    assert result["linear_calls"] == 2 * (2 + 2 * 5) + 1
+    # Per backbone: input + head Linear and two halves per block, less the decoder's input layer
+    # (applied to its parts by slices, not called as a module); then the posterior's Linear.
+    assert result["linear_calls"] == 2 * (2 + 2 * 5) - 1 + 1
     assert result["operators"] == ["laplacian"]
 
 

@@ -102,3 +102,73 @@ def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], r
                         top=1 - 0.35 / fig.get_figheight(), wspace=0.04, hspace=0.06)
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+UNLABELLED_COLOUR = (0.55, 0.55, 0.55)
+GEODESIC_ERROR_SATURATION = 0.1  # the paper's heat map saturates at 10 % of the geodesic diameter
+
+
+def position_colours(V: np.ndarray, frequency: float = 1.5) -> np.ndarray:
+    """RGB per vertex, each channel a sinusoid of one coordinate over the shape's bounding box: a
+    colour map of higher frequency than plain xyz, so that a wrong match shows as a wrong hue."""
+    low, high = V.min(0), V.max(0)
+    return 0.5 + 0.45 * np.sin(2 * np.pi * frequency * (V - low) / np.maximum(high - low, 1e-12))
+
+
+def _limits(V: np.ndarray) -> np.ndarray:
+    low, high = V.min(0), V.max(0)
+    centre, half = (low + high) / 2, max((high - low).max() / 2, 1e-9)
+    return np.stack([centre - half, centre + half], axis=1)
+
+
+def correspondence_panels(source: tuple[np.ndarray, np.ndarray], target: tuple[np.ndarray, np.ndarray],
+                          predicted: np.ndarray, truth: np.ndarray, error: np.ndarray, title: str = "") -> np.ndarray:
+    """The map of a pair as the paper's pipeline figure shows it, a colour map on the target
+    transferred to the source through the predicted map ĵ and through the ground truth (grey
+    where unlabelled), and the source's geodesic error heat map (saturated at 10 % of the target's
+    diameter). `error` is each source vertex's normalised geodesic error, NaN where unlabelled.
+    Returns RGB (H, W, 3) uint8."""
+    (V1, F1), (V2, F2) = source, target
+    colours = position_colours(V2)
+    labelled = truth >= 0
+    true_colours = np.where(labelled[:, None], colours[np.maximum(truth, 0)], UNLABELLED_COLOUR)
+    norm = Normalize(0.0, GEODESIC_ERROR_SATURATION)
+    heat = np.where(labelled[:, None], ERROR_COLOURS(norm(np.nan_to_num(error)))[:, :3], UNLABELLED_COLOUR)
+    panels = [("target, colour map", V2, F2, colours), ("source, predicted map", V1, F1, colours[predicted]),
+              ("source, true map", V1, F1, true_colours), ("source, geodesic error", V1, F1, heat)]
+    fig = Figure(figsize=(10.5, 3.2), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    for k, (label, V, F, vertex_colours) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1, projection="3d")
+        _draw_mesh(ax, V, F, np.clip(vertex_colours[F].mean(1), 0, 1), _limits(V))
+        ax.set_title(label, fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.subplots_adjust(left=0.0, right=0.93, bottom=0.02, top=0.86, wspace=0.0)
+    bar = fig.add_axes([0.945, 0.15, 0.012, 0.6])
+    fig.colorbar(ScalarMappable(norm, ERROR_COLOURS), cax=bar).set_label("geodesic error / diameter", fontsize=8)
+    bar.tick_params(labelsize=7)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def accuracy_curves(thresholds: np.ndarray, curves: dict[str, np.ndarray], title: str = "") -> np.ndarray:
+    """The fraction of correct correspondences against the geodesic error bound (as a fraction of
+    the diameter), one line per entry of `curves`, on fixed axes so that runs compare."""
+    fig = Figure(figsize=(4.6, 3.4), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for label, curve in curves.items():
+        ax.plot(thresholds, curve, label=label, linewidth=1.6)
+    ax.set_xlim(0, float(thresholds[-1]))
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("geodesic error / diameter", fontsize=9)
+    ax.set_ylabel("correct correspondences", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.tick_params(labelsize=8)
+    ax.legend(fontsize=8, loc="lower right")
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()

@@ -74,6 +74,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         "steps": trainer.global_step,
         "wall_s": round(time.perf_counter() - started, 2),
         "test": task.test_report(logged),
+        "data": datamodule.summary(),
         "device": str(trainer.strategy.root_device),
         "output_dir": str(output_dir),
     }

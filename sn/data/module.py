@@ -50,6 +50,10 @@ class MeshDataModule(L.LightningDataModule):
                              f"data.batch_size={self.batch_size}; generate more or lower data.batch_size")
         return np.sort(order[n_val:]), np.sort(order[:n_val])
 
+    def summary(self) -> dict:
+        """What results.json records of the data (after setup): nothing by default."""
+        return {}
+
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         return DataLoader(self.datasets[split], batch_size=self.batch_size, shuffle=shuffle, drop_last=shuffle,
                           num_workers=self.num_workers, collate_fn=self.collate,

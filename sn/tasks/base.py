@@ -93,17 +93,25 @@ class Task(L.LightningModule):
         return {}
 
     def on_validation_epoch_end(self) -> None:
+        if not self.trainer.sanity_checking:
+            self.log_images(self.validation_images)
+
+    def log_images(self, draw) -> None:
+        """Put the pictures {tag: RGB} of `draw()` in TensorBoard at this step, drawn on rank 0 only."""
         experiment = getattr(self.logger, "experiment", None)
-        if self.trainer.sanity_checking or not self.trainer.is_global_zero or not hasattr(experiment, "add_image"):
+        if not self.trainer.is_global_zero or not hasattr(experiment, "add_image"):
             return
-        for tag, image in self.validation_images().items():
+        for tag, image in draw().items():
             experiment.add_image(tag, image, self.global_step, dataformats="HWC")
 
     def on_test_epoch_start(self) -> None:
         self._test_values = []
 
     def test_step(self, batch, batch_idx: int) -> None:
-        metric, terms = self.evaluate(batch)
+        self.record_test(*self.evaluate(batch))
+
+    def record_test(self, metric: torch.Tensor, terms: Mapping[str, torch.Tensor]) -> None:
+        """Keep a test batch's per-sample metric and terms for the statistics of on_test_epoch_end."""
         values = {"": metric, **terms}
         self._test_values.append({name: value.detach() for name, value in values.items()})
 

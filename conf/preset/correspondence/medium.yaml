@@ -1,0 +1,15 @@
+# @package _global_
+# Longer than quick, with more poses, for a four-model comparison in about an hour on 2 cores.
+model:
+  width: 64
+data:
+  poses: 12
+  test_poses: 3
+  vertices: 1000
+  source_edge_length: 0.015
+  batch_size: 2
+  num_workers: 0
+trainer:
+  max_steps: 4000
+  val_check_interval: 500
+  log_every_n_steps: 10

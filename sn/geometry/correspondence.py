@@ -1,0 +1,170 @@
+"""Shapes for dense correspondence (numpy/scipy/libigl only): near-isometric poses by ARAP with
+handles, surface locations that carry correspondences through a common source mesh, labels
+between independently meshed shapes, and geodesic distances."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from sn.geometry.mesh import MeshError, validate_mesh
+
+
+@dataclass(frozen=True)
+class PoseParams:
+    """How a pose is drawn: the `handles` extremities of the source (farthest-point samples),
+    each dragging the `handle_fraction` of the vertices nearest to it. The first handle stays in
+    place; every other rotates rigidly about the shape's centroid by up to `max_angle` degrees
+    around a random axis, and ARAP (`iterations` local-global steps) bends the rest."""
+
+    handles: int = 6
+    handle_fraction: float = 0.03
+    max_angle: float = 25.0
+    iterations: int = 30
+
+    def __post_init__(self):
+        if self.handles < 2:
+            raise ValueError(f"data.pose.handles must be at least 2 (one stays fixed), got {self.handles}")
+        if not 0 < self.handle_fraction < 0.5:
+            raise ValueError(f"data.pose.handle_fraction must be in (0, 0.5), got {self.handle_fraction}")
+        if not 0 <= self.max_angle <= 90:
+            raise ValueError(f"data.pose.max_angle must be in [0, 90] degrees, got {self.max_angle}")
+        if self.iterations < 1:
+            raise ValueError(f"data.pose.iterations must be positive, got {self.iterations}")
+
+
+def farthest_points(V: np.ndarray, count: int) -> np.ndarray:
+    """`count` vertex indices by farthest-point sampling, starting from the vertex farthest from
+    the centroid: on an articulated shape, its extremities."""
+    chosen = [int(np.argmax(np.linalg.norm(V - V.mean(0), axis=1)))]
+    distance = np.linalg.norm(V - V[chosen[0]], axis=1)
+    for _ in range(count - 1):
+        chosen.append(int(np.argmax(distance)))
+        distance = np.minimum(distance, np.linalg.norm(V - V[chosen[-1]], axis=1))
+    return np.array(chosen, dtype=np.int64)
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def arap_pose(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, params: PoseParams) -> np.ndarray:
+    """New vertex positions of (V, F) in a random pose (see PoseParams), same connectivity."""
+    import igl
+
+    tree = cKDTree(V)
+    size = max(1, int(round(params.handle_fraction * len(V))))
+    regions = [tree.query(V[tip], k=size)[1].reshape(-1) for tip in farthest_points(V, params.handles)]
+    centre = V.mean(0)
+    handles, targets, taken = [], [], np.zeros(len(V), dtype=bool)
+    for k, region in enumerate(regions):
+        region = region[~taken[region]]  # regions of nearby tips must not claim a vertex twice
+        taken[region] = True
+        angle = 0.0 if k == 0 else np.deg2rad(rng.uniform(-params.max_angle, params.max_angle))
+        R = _rotation(rng.standard_normal(3), angle)
+        handles.append(region)
+        targets.append((V[region] - centre) @ R.T + centre)
+    handles = np.concatenate(handles)
+    data = igl.ARAPData()
+    data.max_iter = params.iterations
+    igl.arap_precomputation(V, F, 3, handles.astype(np.int32), data)
+    U = igl.arap_solve(np.concatenate(targets), data, V.copy())
+    if not np.isfinite(U).all():
+        raise MeshError("ARAP produced non-finite positions; lower data.pose.max_angle")
+    return U
+
+
+def edge_distortion(V0: np.ndarray, V1: np.ndarray, F: np.ndarray) -> float:
+    """Mean relative change of edge lengths between two embeddings of one mesh (0: isometric)."""
+    edges = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    before = np.linalg.norm(V0[edges[:, 0]] - V0[edges[:, 1]], axis=1)
+    after = np.linalg.norm(V1[edges[:, 0]] - V1[edges[:, 1]], axis=1)
+    return float(np.mean(np.abs(after / before - 1)))
+
+
+def target_edge_length(V: np.ndarray, F: np.ndarray, vertices: int) -> float:
+    """The edge length at which an isotropic remeshing of (V, F) has about `vertices` vertices
+    (each vertex of an equilateral mesh owns √3/2 h² of area)."""
+    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1).sum()
+    return float(np.sqrt(2 * area / (np.sqrt(3) * vertices)))
+
+
+def remesh(V: np.ndarray, F: np.ndarray, vertices: int, iterations: int = 10,
+           name: str = "shape") -> tuple[np.ndarray, np.ndarray]:
+    """An isotropic remeshing (gpytoolbox's remesh_botsch, projected onto the input) of about
+    `vertices` vertices, with a connectivity of its own."""
+    import gpytoolbox
+
+    h = target_edge_length(V, F, vertices)
+    R, RF = gpytoolbox.remesh_botsch(V, F.astype(np.int32), i=iterations, h=h, project=True)
+    R, RF = np.ascontiguousarray(R, dtype=np.float64), np.ascontiguousarray(RF, dtype=np.int64)
+    validate_mesh(R, RF, name=f"{name} after remeshing")
+    return R, RF
+
+
+def surface_locations(points: np.ndarray, V: np.ndarray, F: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each point, the closest point of the mesh (V, F) as (face index, barycentric
+    coordinates (n, 3)) and its distance."""
+    import igl
+
+    squared, faces, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(points, dtype=np.float64),
+                                                              V, F)
+    corners = V[F[faces]]
+    bary = igl.barycentric_coordinates(closest, np.ascontiguousarray(corners[:, 0]),
+                                       np.ascontiguousarray(corners[:, 1]), np.ascontiguousarray(corners[:, 2]))
+    bary = np.clip(bary, 0, None)
+    bary /= bary.sum(1, keepdims=True)
+    return faces.astype(np.int64), bary, np.sqrt(squared)
+
+
+def vertex_locations(F: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The surface locations of the mesh's own vertices: one incident face each, with a one-hot
+    barycentric coordinate (what surface_locations gives for points on vertices, exactly)."""
+    faces = np.full(count, -1, dtype=np.int64)
+    corner = np.zeros(count, dtype=np.int64)
+    for k in range(3):  # the last face listed for each vertex
+        faces[F[:, k]] = np.arange(len(F))
+        corner[F[:, k]] = k
+    if (faces < 0).any():
+        raise MeshError(f"{int((faces < 0).sum())} vertices belong to no face")
+    bary = np.zeros((count, 3))
+    bary[np.arange(count), corner] = 1.0
+    return faces, bary
+
+
+def located_points(faces: np.ndarray, bary: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """The points at surface locations (face, barycentric) of the mesh (V, F)."""
+    return np.einsum("nk,nkd->nd", bary, V[F[faces]])
+
+
+def nearest_labels(points: np.ndarray, V: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest vertex of V to each point, -1 where it is farther than `tolerance`; and the
+    distances."""
+    distance, index = cKDTree(V).query(points)
+    return np.where(distance <= tolerance, index, -1).astype(np.int64), distance
+
+
+def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
+    return float(np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2).mean())
+
+
+def geodesic_distances(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """All-pairs geodesic distances (n, n) by libigl's heat method (Crane et al. 2013), one
+    prefactored solve per source vertex, symmetrised (the method is not exactly symmetric)."""
+    import igl
+
+    data = igl.HeatGeodesicsData()
+    igl.heat_geodesics_precompute(np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F), data)
+    D = np.empty((len(V), len(V)), dtype=np.float32)
+    for source in range(len(V)):
+        D[source] = igl.heat_geodesics_solve(data, np.array([source], dtype=np.int64))
+    D = 0.5 * (D + D.T)
+    np.fill_diagonal(D, 0)
+    if not np.isfinite(D).all():
+        raise MeshError("heat geodesics gave non-finite distances: is the mesh connected?")
+    return np.maximum(D, 0)

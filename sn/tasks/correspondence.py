@@ -1,0 +1,141 @@
+"""Dense shape correspondence with a Siamese Surface Network (the supplement's metric-learning
+study): one backbone embeds both shapes, s_ij = softmax_j ⟨E1_i, E2_j⟩, ĵ(i) = argmax_j s_ij."""
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from sn.batch import MeshBatch
+from sn.data.correspondence import CorrespondenceBatch, collate_pairs
+from sn.nn.similarity import correspondence_cross_entropy, most_similar
+from sn.render import accuracy_curves, correspondence_panels
+from sn.tasks.base import Task
+
+# The curve of correct correspondences against geodesic error / diameter (Kim et al. 2011).
+CURVE_THRESHOLDS = np.linspace(0.0, 0.25, 101)
+REPORTED_THRESHOLDS = (0.0, 0.025, 0.05, 0.1)
+
+
+class SiameseCorrespondence(Task):
+    """Embeddings of `features` channels per vertex from vertex positions; per pair, the
+    cross-entropy of s_ij against the labelled matches, averaged over the labelled source
+    vertices. Tested by the geodesic error of ĵ on the target, over the target's diameter."""
+
+    name = "correspondence"
+    metric = "mean geodesic error / target diameter, per pair"
+
+    def __init__(self, features: int, chunk: int, model: Mapping, optimizer: Mapping, schedule: Mapping,
+                 pictured_pairs: int):
+        super().__init__(model, optimizer, schedule)
+        if features < 1 or chunk < 1:
+            raise ValueError(f"task.features and task.chunk must be positive, got {features} and {chunk}")
+        if pictured_pairs < 0:
+            raise ValueError(f"task.pictured_pairs must be >= 0, got {pictured_pairs}")
+        self.backbone = self.build_backbone(3, features)
+        self._test_curves: list[torch.Tensor] = []
+        self._curve: np.ndarray | None = None
+
+    def embed(self, batch: CorrespondenceBatch) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Per pair: (E1, E2, labels), both shapes embedded in one pass over the packed batch."""
+        E = self.backbone(batch.positions, batch.meshes)
+        return [(E[source], E[target], batch.labels[labels]) for source, target, labels in batch.pair_parts()]
+
+    def loss(self, batch: CorrespondenceBatch) -> torch.Tensor:
+        chunk = self.hparams.chunk
+        return torch.stack([correspondence_cross_entropy(E1, E2, labels, chunk) for E1, E2, labels in self.embed(batch)])
+
+    def predict(self, batch: CorrespondenceBatch) -> list[torch.Tensor]:
+        """ĵ for every source vertex of each pair (no refinement, as in the paper)."""
+        return [most_similar(E1, E2, self.hparams.chunk) for E1, E2, _ in self.embed(batch)]
+
+    def geodesic_errors(self, batch: CorrespondenceBatch, predicted: list[torch.Tensor]) -> list[np.ndarray]:
+        """Per pair: each source vertex's geodesic distance on the target between ĵ(i) and its true
+        match, over the target's geodesic diameter (NaN where unlabelled)."""
+        store = self.trainer.datamodule.store
+        errors = []
+        for (source, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted):
+            distances, diameter = store.geodesic_matrix(target)
+            truth, guess = batch.labels[rows].cpu().numpy(), guess.cpu().numpy()
+            error = np.full(len(truth), np.nan)
+            labelled = truth >= 0
+            error[labelled] = distances[truth[labelled], guess[labelled]].astype(np.float64) / diameter
+            errors.append(error)
+        return errors
+
+    def evaluate(self, batch: CorrespondenceBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        metric, terms, _ = self._evaluate(batch)
+        return metric, terms
+
+    def _evaluate(self, batch):
+        errors = self.geodesic_errors(batch, self.predict(batch))
+        curves = np.stack([(e[~np.isnan(e), None] <= CURVE_THRESHOLDS).mean(0) for e in errors])
+        as_tensor = lambda values: torch.tensor(np.asarray(values), dtype=torch.float32, device=self.device)  # noqa: E731
+        terms = {f"accuracy_{t:g}": as_tensor([(e[~np.isnan(e)] <= t).mean() for e in errors])
+                 for t in REPORTED_THRESHOLDS}
+        # The area under the curve up to 0.25, normalised to 1 (trapezoids on the grid).
+        terms["auc"] = as_tensor(np.trapezoid(curves, CURVE_THRESHOLDS, axis=1) / CURVE_THRESHOLDS[-1])
+        return as_tensor([np.nanmean(e) for e in errors]), terms, as_tensor(curves)
+
+    def validation_step(self, batch, batch_idx: int) -> None:
+        # Validation pairs are training shapes, which have no stored geodesics: it reports the loss.
+        self.log("val/loss", self.loss(batch).mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
+
+    def on_test_epoch_start(self) -> None:
+        super().on_test_epoch_start()
+        self._test_curves = []
+
+    def test_step(self, batch, batch_idx: int) -> None:
+        metric, terms, curves = self._evaluate(batch)
+        self.record_test(metric, terms)
+        self._test_curves.append(curves)
+
+    def on_test_epoch_end(self) -> None:
+        super().on_test_epoch_end()
+        # The mean over test pairs (of every rank) of each pair's fraction of correct correspondences.
+        curves = self.all_gather(torch.cat(self._test_curves)).reshape(-1, len(CURVE_THRESHOLDS))
+        self._curve = curve = curves.mean(0).cpu().numpy()
+        self.log_images(lambda: {"test_curve": accuracy_curves(
+            CURVE_THRESHOLDS, {self.backbone.name: curve}, f"{len(curves)} test pairs, step {self.global_step}")})
+
+    def test_report(self, logged: Mapping[str, float]) -> dict:
+        return {**super().test_report(logged),
+                "curve": {"thresholds": CURVE_THRESHOLDS.round(6).tolist(), "correct": self._curve.round(6).tolist()}}
+
+    def random_batch(self, meshes: MeshBatch) -> CorrespondenceBatch:
+        counts = meshes.vertex_counts
+        if len(counts) % 2:
+            raise ValueError("a correspondence batch pairs meshes: give an even number")
+        labels = torch.cat([torch.randint(counts[2 * p + 1], (counts[2 * p],)) for p in range(len(counts) // 2)])
+        return CorrespondenceBatch(meshes=meshes, positions=torch.randn(meshes.num_vertices, 3), labels=labels,
+                                   shapes=tuple((2 * p, 2 * p + 1) for p in range(len(counts) // 2)))
+
+    def validation_images(self) -> dict[str, np.ndarray]:
+        """The first `pictured_pairs` test pairs (spread over the test set): the colour map of each
+        target transferred to its source through ĵ and through the truth, the geodesic error heat
+        map, and their curve of correct correspondences."""
+        count = self.hparams.pictured_pairs
+        if not count:
+            return {}
+        dataset = self.trainer.datamodule.datasets["test"]
+        indices = np.unique(np.linspace(0, len(dataset) - 1, count).round().astype(int))
+        batch = collate_pairs([dataset[i] for i in indices]).to(self.device)
+        with torch.no_grad():
+            predicted = self.predict(batch)
+        errors = self.geodesic_errors(batch, predicted)
+        images, curves = {}, {}
+        parts = batch.meshes.mesh_parts()
+        V = batch.positions.cpu().numpy()
+        for p, (index, guess, error) in enumerate(zip(indices, predicted, errors)):
+            (rows1, F1), (rows2, F2) = parts[2 * p], parts[2 * p + 1]
+            source, target = batch.shapes[p]
+            truth = batch.labels[batch.pair_parts()[p][2]].cpu().numpy()
+            images[f"test_pair_{index}"] = correspondence_panels(
+                (V[rows1], F1.cpu().numpy()), (V[rows2], F2.cpu().numpy()), guess.cpu().numpy(), truth, error,
+                f"test pair {index}: shape {source} to shape {target}, step {self.global_step}, "
+                f"mean error {np.nanmean(error):.3f}")
+            curves[f"pair {index}"] = (error[~np.isnan(error), None] <= CURVE_THRESHOLDS).mean(0)
+        images["test_pairs_curve"] = accuracy_curves(CURVE_THRESHOLDS, curves,
+                                                     f"{self.backbone.name}, step {self.global_step}")
+        return images

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import sys
 import tempfile
@@ -42,6 +43,15 @@ def real_patches(count: int, vertices: int, seed: int = 0) -> list[tuple[np.ndar
     return [random_patch(*sources[i % len(sources)], rng, params) for i in range(count)]
 
 
+def real_shapes(count: int, vertices: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`count` whole CGAL meshes (camel, man, armadillo, bear in turn), each remeshed on its own to
+    about `vertices` vertices, as the correspondence task's shapes are."""
+    from sn.geometry.correspondence import remesh
+
+    sources = [prepare_source(*mesh) for mesh in load_cgal_meshes(list(BENCH_SOURCES)).values()]
+    return [remesh(*sources[i % len(sources)], vertices) for i in range(count)]
+
+
 def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
     """(rows, in, out) of every Linear layer applied by `run()`: plain nn.Linear calls
     and the linear inside each NormLinear (which applies it in column slices). A backbone's
@@ -65,11 +75,14 @@ def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
 def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | None, width: int, device: str,
                repeats: int, warmup: int) -> dict:
     """One training step of `task` with `model` (forward, backward, optimiser) on `batch` real
-    patches, built as `python -m sn.run` builds them, against its Linear layers' GEMMs alone.
+    patches (whole remeshed shapes for the correspondence task, paired in order), built as
+    `python -m sn.run` builds them, against its Linear layers' GEMMs and the task's own GEMM work
+    (Task.gemm_work) alone; with the process's peak memory.
     `depth` None keeps the task's paper depth (15 for temporal, 5 + 5 for the VAE)."""
     device = torch.device(device)
     torch.manual_seed(0)
-    patches = real_patches(batch, vertices)
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    patches = real_shapes(batch, vertices) if task == "correspondence" else real_patches(batch, vertices)
     overrides = [f"task={task}", f"model={model}", f"model.width={width}"]
     net = build_task(load_config(overrides + ([f"model.depth={depth}"] if depth else []))).to(device)
     depth = net.summary()["depth"]
@@ -87,10 +100,15 @@ def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | No
     shapes = _linear_shapes(net, step)
     weights = [(torch.randn(n, i, device=device, requires_grad=True),
                 torch.nn.Linear(i, o, device=device), torch.randn(n, o, device=device)) for n, i, o in shapes]
+    # The task's own GEMM work beyond its layers (the correspondence loss's N1 x d x N2 products).
+    products = [(torch.randn(m, k, device=device, requires_grad=True), torch.randn(k, n, device=device,
+                 requires_grad=True), torch.randn(m, n, device=device)) for m, k, n in net.gemm_work(data)]
 
     def linears_only():
         for x, linear, grad in weights:
             linear(x).backward(grad)
+        for a, b, grad in products:
+            (a @ b).backward(grad)
 
     def timed(fn) -> float:
         _sync(device)
@@ -107,11 +125,13 @@ def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | No
         step_times.append(timed(step))
         bound_times.append(timed(linears_only))
     step_s, bound_s = statistics.median(step_times), statistics.median(bound_times)
+    peak = {"peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20} if device.type == "cuda" else {
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_mb": rss_before}
     return {"task": task, "model": model, "params": count_parameters(net), "operators": list(net.required_operators),
             "batch": batch, "rows": meshes.num_vertices, "faces": meshes.num_faces,
             "depth": depth, "width": width, "device": str(device), "threads": torch.get_num_threads(),
             "step_s": step_s, "gemm_bound_s": bound_s, "ratio": step_s / bound_s,
-            "step_s_all": step_times, "linear_calls": len(shapes)}
+            "step_s_all": step_times, "linear_calls": len(shapes), "task_products": len(products), **peak}
 
 
 def bumpy_grid(vertices: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -198,8 +218,10 @@ def main(argv=None) -> None:
     step = sub.add_parser("step", help="training-step time against the Linear layers' GEMM time")
     step.add_argument("--task", default="temporal", help="a task config of conf/task")
     step.add_argument("--model", default="dirac", choices=["mlp", "pointcloud", "laplace", "dirac"])
-    step.add_argument("--batch", type=int, default=32)
-    step.add_argument("--vertices", type=int, default=PatchParams().target_vertices)
+    step.add_argument("--batch", type=int, default=None,
+                      help="meshes (default 32; the correspondence task: 2, one pair)")
+    step.add_argument("--vertices", type=int, default=None,
+                      help="per mesh (default: ~500-vertex patches; the correspondence task: 5,000-vertex shapes)")
     step.add_argument("--depth", type=int, default=None, help="blocks per backbone (default: the paper's)")
     step.add_argument("--width", type=int, default=128)
     step.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -218,7 +240,10 @@ def main(argv=None) -> None:
         p.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if args.command == "step":
-        result = bench_step(args.task, args.model, args.batch, args.vertices, args.depth, args.width, args.device,
+        pairs = args.task == "correspondence"
+        batch = args.batch or (2 if pairs else 32)
+        vertices = args.vertices or (5000 if pairs else PatchParams().target_vertices)
+        result = bench_step(args.task, args.model, batch, vertices, args.depth, args.width, args.device,
                             args.repeats, args.warmup)
     elif args.command == "operators":
         result = bench_operators(args.vertices, args.repeats)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from sn.data.generation import GenerationPool, sample_seeds
 from sn.data.module import MeshDataModule
 from sn.data.sources import prepared_sources
 from sn.geometry.correspondence import (
-    PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points, mean_edge_length, nearest_labels,
+    HEAT_TIME_COEFFICIENT, PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points, mean_edge_length, nearest_labels,
     remesh, surface_locations, vertex_locations,
 )
 from sn.geometry.mesh import MeshError, load_mesh
@@ -100,7 +101,8 @@ class ShapeSet:
         return self.directory / f"shapes-{self.key}"
 
     def geodesics_path(self, shapes: Sequence[int]) -> Path:
-        return self.directory / f"geodesics-{content_key(self.key, list(map(int, shapes)))}"
+        key = content_key(self.key, list(map(int, shapes)), HEAT_TIME_COEFFICIENT, version("potpourri3d"))
+        return self.directory / f"geodesics-{key}"
 
     def generate(self, workers: int | None = None) -> None:
         """Pose, remesh and locate every shape in a process pool; publish them atomically."""

@@ -1,4 +1,4 @@
-"""Shapes for dense correspondence (numpy/scipy/libigl only): near-isometric poses by ARAP with
+"""Shapes for dense correspondence (numpy, scipy, libigl and potpourri3d; no torch): near-isometric poses by ARAP with
 handles, surface locations that carry correspondences through a common source mesh, labels
 between independently meshed shapes, and geodesic distances."""
 from __future__ import annotations
@@ -153,16 +153,24 @@ def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
     return float(np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2).mean())
 
 
-def geodesic_distances(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """All-pairs geodesic distances (n, n) by libigl's heat method (Crane et al. 2013), one
-    prefactored solve per source vertex, symmetrised (the method is not exactly symmetric)."""
-    import igl
+# The heat method's time step as a multiple of the mean edge length squared (its default is 1).
+# Smaller is more accurate at short range on the even meshes this task remeshes; against exact
+# geodesics see docs/correspondence.md. Exact geodesics (MMP) for every vertex would cost hours
+# per FAUST-sized shape.
+HEAT_TIME_COEFFICIENT = 0.25
 
-    data = igl.HeatGeodesicsData()
-    igl.heat_geodesics_precompute(np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F), data)
-    D = np.empty((len(V), len(V)), dtype=np.float32)
-    for source in range(len(V)):
-        D[source] = igl.heat_geodesics_solve(data, np.array([source], dtype=np.int64))
+
+def geodesic_distances(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """All-pairs geodesic distances (n, n) by the heat method (Crane et al. 2013) of potpourri3d
+    (geometry-central), one prefactored solve per source vertex, symmetrised (the method is not
+    exactly symmetric). libigl's heat_geodesics_precompute failed on a sound remeshed camel
+    (closed, one component, minimum triangle quality 0.77), so it is not used."""
+    import potpourri3d
+
+    solver = potpourri3d.MeshHeatMethodDistanceSolver(np.ascontiguousarray(V, dtype=np.float64),
+                                                      np.ascontiguousarray(F, dtype=np.int64),
+                                                      t_coef=HEAT_TIME_COEFFICIENT)
+    D = np.stack([solver.compute_distance(source) for source in range(len(V))]).astype(np.float32)
     D = 0.5 * (D + D.T)
     np.fill_diagonal(D, 0)
     if not np.isfinite(D).all():

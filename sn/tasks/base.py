@@ -73,6 +73,11 @@ class Task(L.LightningModule):
         from the same forward pass), by default none."""
         return self.loss(batch), {}
 
+    def gemm_work(self, batch) -> list[tuple[int, int, int]]:
+        """(m, k, n) of the products that a training step computes beyond its Linear layers, for
+        the benchmark's GEMM bound (forward and backward of each): none by default."""
+        return []
+
     def random_batch(self, meshes: MeshBatch):
         """A batch of this task's type on `meshes` with random inputs and targets (benchmarks)."""
         raise NotImplementedError

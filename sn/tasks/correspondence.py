@@ -103,6 +103,13 @@ class SiameseCorrespondence(Task):
         return {**super().test_report(logged),
                 "curve": {"thresholds": CURVE_THRESHOLDS.round(6).tolist(), "correct": self._curve.round(6).tolist()}}
 
+    def gemm_work(self, batch: CorrespondenceBatch) -> list[tuple[int, int, int]]:
+        """Each pair's logits E1 E2ᵀ over its labelled rows (their backward is the two products
+        of the softmax's gradient; recomputing the logits there is overhead, not bound)."""
+        labelled = [int((batch.labels[rows] >= 0).sum()) for _, _, rows in batch.pair_parts()]
+        counts = batch.meshes.vertex_counts
+        return [(n, self.hparams.features, counts[2 * p + 1]) for p, n in enumerate(labelled)]
+
     def random_batch(self, meshes: MeshBatch) -> CorrespondenceBatch:
         counts = meshes.vertex_counts
         if len(counts) % 2:

@@ -28,6 +28,7 @@ from sn.nn.blocks import NormLinear
 from sn.train import build_data, build_task, load_config
 
 BENCH_SOURCES = ("camel", "man", "armadillo", "bear")
+PRODUCT_ROWS = 1024  # row block of the task products in the GEMM bound (the correspondence task's chunk)
 
 
 def _sync(device: torch.device) -> None:
@@ -98,17 +99,27 @@ def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | No
         optimizer.step()
 
     shapes = _linear_shapes(net, step)
+    rss_step = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before the bound's own tensors
     weights = [(torch.randn(n, i, device=device, requires_grad=True),
                 torch.nn.Linear(i, o, device=device), torch.randn(n, o, device=device)) for n, i, o in shapes]
-    # The task's own GEMM work beyond its layers (the correspondence loss's N1 x d x N2 products).
-    products = [(torch.randn(m, k, device=device, requires_grad=True), torch.randn(k, n, device=device,
-                 requires_grad=True), torch.randn(m, n, device=device)) for m, k, n in net.gemm_work(data)]
+    # The task's own GEMM work beyond its layers (the correspondence loss's N1 x d x N2 products):
+    # the forward product and the two of its backward, in row blocks written into buffers made
+    # once, so that the bound holds GEMM time only, not the first touch of an N1 x N2 result.
+    products = [(torch.randn(m, k, device=device), torch.randn(k, n, device=device), torch.empty(m, k, device=device),
+                 torch.empty(k, n, device=device), torch.empty(min(m, PRODUCT_ROWS), n, device=device))
+                for m, k, n in net.gemm_work(data)]
 
     def linears_only():
         for x, linear, grad in weights:
             linear(x).backward(grad)
-        for a, b, grad in products:
-            (a @ b).backward(grad)
+        for a, b, grad_a, grad_b, block in products:
+            grad_b.zero_()
+            for start in range(0, len(a), PRODUCT_ROWS):
+                rows = slice(start, start + PRODUCT_ROWS)
+                out = block[:len(a[rows])]
+                torch.mm(a[rows], b, out=out)
+                torch.mm(out, b.t(), out=grad_a[rows])
+                grad_b.addmm_(a[rows].t(), out)
 
     def timed(fn) -> float:
         _sync(device)
@@ -126,7 +137,7 @@ def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | No
         bound_times.append(timed(linears_only))
     step_s, bound_s = statistics.median(step_times), statistics.median(bound_times)
     peak = {"peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20} if device.type == "cuda" else {
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_mb": rss_before}
+        "peak_rss_mb": rss_step, "rss_before_mb": rss_before}
     return {"task": task, "model": model, "params": count_parameters(net), "operators": list(net.required_operators),
             "batch": batch, "rows": meshes.num_vertices, "faces": meshes.num_faces,
             "depth": depth, "width": width, "device": str(device), "threads": torch.get_num_threads(),

@@ -49,3 +49,12 @@ def test_data_benchmark_measures_throughput_and_wait(capsys):
     wait, compute = result["wait_s_per_step"], result["compute_s_per_step"]
     assert result["wait_fraction"] == pytest.approx(wait / (wait + compute))
     assert 0 < result["sequences_per_s_per_core"] < 100  # a fall takes well over 10 ms
+
+
+def test_step_benchmark_of_correspondence_counts_the_similarity_as_gemm_work():
+    result = bench.bench_step("correspondence", "laplace", batch=2, vertices=300, depth=3, width=8, device="cpu",
+                              repeats=2, warmup=1)
+    assert result["task"] == "correspondence" and 400 < result["rows"] < 700  # two ~300-vertex shapes
+    # One pair: its logits are the task's one product beyond the backbone's layers.
+    assert result["task_products"] == 1 and result["linear_calls"] == 2 + 2 * 3
+    assert result["peak_rss_mb"] >= result["rss_before_mb"] > 0

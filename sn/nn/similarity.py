@@ -14,7 +14,10 @@ class _ChunkedCrossEntropy(torch.autograd.Function):
     def forward(ctx, E1, E2, labels, chunk):
         lse = torch.empty(len(E1), dtype=E1.dtype, device=E1.device)
         for start in range(0, len(E1), chunk):
-            lse[start:start + chunk] = torch.logsumexp(E1[start:start + chunk] @ E2.t(), dim=1)
+            # log Σ exp in place on the chunk's logits: no further chunk-sized tensors.
+            logits = E1[start:start + chunk] @ E2.t()
+            top = logits.amax(1, keepdim=True)
+            lse[start:start + chunk] = logits.sub_(top).exp_().sum(1).log_().add_(top.squeeze(1))
         target = (E1 * E2[labels]).sum(1)
         ctx.chunk = chunk
         ctx.save_for_backward(E1, E2, labels, lse)
@@ -27,8 +30,8 @@ class _ChunkedCrossEntropy(torch.autograd.Function):
         dE1, dE2 = torch.empty_like(E1), torch.zeros_like(E2)
         for start in range(0, len(E1), ctx.chunk):
             rows = slice(start, start + ctx.chunk)
-            p = torch.exp(E1[rows] @ E2.t() - lse[rows, None]).mul_(scale)
-            dE1[rows] = p @ E2
+            p = (E1[rows] @ E2.t()).sub_(lse[rows, None]).exp_().mul_(scale)
+            torch.mm(p, E2, out=dE1[rows])
             dE2.addmm_(p.t(), E1[rows])
         dE1.sub_(E2[labels] * scale)
         dE2.index_add_(0, labels, E1 * -scale)

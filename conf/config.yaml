@@ -15,7 +15,7 @@ resume: null
 
 hydra:
   run:
-    dir: outputs/${hydra:runtime.choices.task}/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/${hydra:runtime.choices.task}/${model.name}/${now:%Y-%m-%d_%H-%M-%S}-${run_id:}
   sweep:
     dir: outputs/${hydra.runtime.choices.task}/multirun/${now:%Y-%m-%d_%H-%M-%S}
     # Sweep runs are named by their overrides (e.g. model=dirac), not job numbers.

@@ -3,6 +3,7 @@ Hydra config, fit, test, and write results.json into the run directory."""
 from __future__ import annotations
 
 import json
+import secrets
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,6 +20,10 @@ from sn.data.module import MeshDataModule
 from sn.tasks.base import Task
 
 CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this package
+
+# `${run_id:}` in a run folder's name: random, drawn once per process, so that two runs started
+# in the same second (the time stamp's resolution) never share a folder.
+OmegaConf.register_new_resolver("run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
 
 
 def load_config(overrides: Sequence[str] = ()) -> DictConfig:
@@ -79,5 +84,5 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         "output_dir": str(output_dir),
     }
     if trainer.is_global_zero:
-        (output_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+        (output_dir / "results.json").write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
     return results

@@ -98,8 +98,13 @@ class Task(L.LightningModule):
         return {}
 
     def on_validation_epoch_end(self) -> None:
-        if not self.trainer.sanity_checking:
-            self.log_images(self.validation_images)
+        if self.trainer.sanity_checking:
+            return
+        value = self.trainer.callback_metrics.get("val/loss")
+        if value is not None and not torch.isfinite(value):
+            raise FloatingPointError(f"validation loss became {value.item()} at step {self.global_step}; "
+                                     "lower optimizer.lr or check the data")
+        self.log_images(self.validation_images)
 
     def log_images(self, draw) -> None:
         """Put the pictures {tag: RGB} of `draw()` in TensorBoard at this step, drawn on rank 0 only."""
@@ -123,6 +128,11 @@ class Task(L.LightningModule):
     def on_test_epoch_end(self) -> None:
         for name in self._test_values[0]:
             values = self.all_gather(torch.cat([step[name] for step in self._test_values])).reshape(-1)
+            if not torch.isfinite(values).all():
+                bad = int((~torch.isfinite(values)).sum())
+                raise FloatingPointError(f"the test {name or 'metric'} is not finite for {bad} of {len(values)} "
+                                         f"samples after {self.global_step} steps; lower optimizer.lr or check "
+                                         "the data")
             prefix = f"test/{name}/" if name else "test/"
             for key, value in sample_statistics(values).items():
                 # Every rank holds the gathered values, so no further reduction.

@@ -10,12 +10,15 @@ defaults:
   - _self_
 
 seed: 0
-# Path of a Lightning checkpoint to resume from (e.g. <run>/checkpoints/last.ckpt).
+# A run folder to continue in place from its checkpoints/last.ckpt (e.g. outputs/temporal/dirac/<time>),
+# or a checkpoint file to start a new run from.
 resume: null
+# checkpoints/last.ckpt is written every this many steps, at the end, and on SIGTERM.
+checkpoint_every_n_steps: 500
 
 hydra:
   run:
-    dir: outputs/${hydra:runtime.choices.task}/${model.name}/${now:%Y-%m-%d_%H-%M-%S}-${run_id:}
+    dir: ${run_dir:${resume},outputs/${hydra:runtime.choices.task}/${model.name}/${now:%Y-%m-%d_%H-%M-%S}-${run_id:}}
   sweep:
     dir: outputs/${hydra.runtime.choices.task}/multirun/${now:%Y-%m-%d_%H-%M-%S}
     # Sweep runs are named by their overrides (e.g. model=dirac), not job numbers.

@@ -3,6 +3,7 @@ Hydra config, fit, test, and write results.json into the run directory."""
 from __future__ import annotations
 
 import json
+import os
 import secrets
 import time
 from collections.abc import Sequence
@@ -12,8 +13,10 @@ import lightning as L
 from hydra import compose, initialize_config_module
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate as hydra_instantiate
+from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
 from sn.data.module import MeshDataModule
@@ -24,6 +27,50 @@ CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this packa
 # `${run_id:}` in a run folder's name: random, drawn once per process, so that two runs started
 # in the same second (the time stamp's resolution) never share a folder.
 OmegaConf.register_new_resolver("run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
+CHECKPOINT = Path("checkpoints") / "last.ckpt"
+
+
+def resumed_run_dir(resume: str | None) -> Path | None:
+    """The run folder that `resume` names (a run folder holding checkpoints/last.ckpt), or None
+    for a checkpoint file or no resume; a folder without a checkpoint is an error."""
+    if resume is None or not Path(resume).is_dir():
+        return None
+    if not (Path(resume) / CHECKPOINT).is_file():
+        raise FileNotFoundError(f"resume={resume}: the folder holds no {CHECKPOINT}; give a run folder that has "
+                                "saved a checkpoint, or a checkpoint file")
+    return Path(resume).resolve()
+
+
+# Hydra's run folder: the resumed run's own when resume= names one, so that it continues in place.
+OmegaConf.register_new_resolver("run_dir", lambda resume, new: str(resumed_run_dir(resume) or new), replace=True)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Checkpoints written to a temporary file beside the target and renamed over it, so that a
+    kill mid-write leaves the previous checkpoint whole."""
+
+    def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
+        path = Path(path)
+        partial = path.with_name(f".{path.name}.partial")
+        super().save_checkpoint(checkpoint, partial, storage_options)
+        os.replace(partial, path)
+
+
+class RunCheckpoints(ModelCheckpoint):
+    """Lightning's checkpointing: `last.ckpt` every `every_n_train_steps` and at the end, and on
+    SIGTERM (which SLURM sends before a time limit), when Lightning stops the loop with
+    SIGTERMException. Other exceptions save nothing: a run that failed on a NaN should not be
+    resumed from its weights."""
+
+    def __init__(self, dirpath: Path, every_n_train_steps: int):
+        super().__init__(dirpath=dirpath, save_last=True, save_top_k=0, every_n_train_steps=every_n_train_steps,
+                         save_on_exception=True)
+
+    def on_exception(self, trainer, pl_module, exception) -> None:
+        if isinstance(exception, SIGTERMException):
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+            print(f"SIGTERM at step {trainer.global_step}: saved {self.last_model_path}; resume with "
+                  f"resume={Path(self.dirpath).parent}", flush=True)
 
 
 def load_config(overrides: Sequence[str] = ()) -> DictConfig:
@@ -59,7 +106,13 @@ def build_data(cfg: DictConfig, task: Task) -> MeshDataModule:
 
 
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:
-    output_dir = Path(output_dir)
+    """Fit, test and write results.json into `output_dir`; with `resume` naming a run folder,
+    continue that run in place (its checkpoint, its TensorBoard run, its results.json)."""
+    resumed = resumed_run_dir(cfg.resume)
+    output_dir = resumed or Path(output_dir)
+    checkpoint = str(resumed / CHECKPOINT) if resumed else cfg.resume
+    if cfg.checkpoint_every_n_steps < 1:
+        raise ValueError(f"checkpoint_every_n_steps must be positive, got {cfg.checkpoint_every_n_steps}")
     started = time.perf_counter()
     L.seed_everything(cfg.seed, workers=True)
     # The task is built before any data work so a bad model config fails at once.
@@ -69,10 +122,11 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.
     logger = TensorBoardLogger(save_dir=str(output_dir), name="tensorboard", version="", default_hp_metric=False)
     logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
-    checkpoints = ModelCheckpoint(dirpath=output_dir / "checkpoints", save_last=True, save_top_k=0)
+    checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
     trainer = instantiate(cfg.trainer, logger=logger, default_root_dir=str(output_dir),
-                          callbacks=[LearningRateMonitor(logging_interval="step"), checkpoints])
-    trainer.fit(task, datamodule=datamodule, ckpt_path=cfg.resume)
+                          callbacks=[LearningRateMonitor(logging_interval="step"), checkpoints],
+                          plugins=[AtomicCheckpointIO()])
+    trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint)
     logged = trainer.test(task, datamodule=datamodule, verbose=False)[0]
     results = {
         **task.summary(),

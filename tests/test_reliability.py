@@ -33,3 +33,70 @@ def test_two_runs_started_together_get_their_own_folders(tmp_path, cache_dir):
     for folder in folders:
         results = json.loads((folder / "results.json").read_text())
         assert results["output_dir"] == str(folder)
+
+
+def _logged_steps(run_dir: Path, tag: str = "train/loss") -> list[list[int]]:
+    """The steps of `tag` in each TensorBoard event file of the run, oldest file first."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    steps = []
+    for events_file in sorted((run_dir / "tensorboard").glob("events*"), key=lambda p: p.stat().st_mtime):
+        events = EventAccumulator(str(events_file))
+        events.Reload()
+        if tag in events.Tags()["scalars"]:
+            steps.append([e.step for e in events.Scalars(tag)])
+    return steps
+
+
+def test_a_killed_run_resumes_in_place_from_its_periodic_checkpoint(tmp_path, cache_dir):
+    import signal
+    import time
+
+    import torch
+
+    command = [sys.executable, "-m", "sn.run", "task=temporal", "model=dirac", "experiment=smoke",
+               f"data.cache_dir={cache_dir}", "trainer.max_steps=40", "trainer.val_check_interval=20",
+               "checkpoint_every_n_steps=10"]
+    run = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not list((tmp_path / "outputs").glob("temporal/dirac/*/checkpoints/last.ckpt")):
+        assert run.poll() is None, run.stderr.read()[-3000:]
+        assert time.monotonic() < deadline, "no periodic checkpoint within 300 s"
+        time.sleep(0.02)
+    run.send_signal(signal.SIGKILL)
+    run.wait()
+    [run_dir] = (tmp_path / "outputs" / "temporal" / "dirac").iterdir()
+    saved = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["global_step"]
+    assert saved % 10 == 0 and 10 <= saved < 40 and not (run_dir / "results.json").exists()
+
+    done = subprocess.run(command + [f"resume={run_dir}"], cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert [p.name for p in (tmp_path / "outputs" / "temporal" / "dirac").iterdir()] == [run_dir.name]
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["steps"] == 40
+    before, after = _logged_steps(run_dir)
+    assert before[0] == 0 and after[0] == saved and after[-1] == 39, (saved, before, after)
+
+
+def test_sigterm_saves_a_checkpoint_and_exits_non_zero_with_the_resume_command(tmp_path, cache_dir):
+    import signal
+    import time
+
+    import torch
+
+    command = [sys.executable, "-m", "sn.run", "task=temporal", "model=dirac", "experiment=smoke",
+               f"data.cache_dir={cache_dir}", "trainer.max_steps=400", "trainer.val_check_interval=200",
+               "checkpoint_every_n_steps=5"]
+    run = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not list((tmp_path / "outputs").glob("temporal/dirac/*/checkpoints/last.ckpt")):
+        assert run.poll() is None and time.monotonic() < deadline
+        time.sleep(0.02)
+    time.sleep(1.0)  # into the steps after the periodic checkpoint
+    run.send_signal(signal.SIGTERM)
+    out, err = run.communicate(timeout=120)
+    assert run.returncode == 128 + signal.SIGTERM, err[-3000:]
+    [run_dir] = (tmp_path / "outputs" / "temporal" / "dirac").iterdir()
+    step = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["global_step"]
+    assert f"SIGTERM at step {step}: saved" in out and f"resume={run_dir}" in out
+    assert 0 < step < 400 and not (run_dir / "results.json").exists()

@@ -24,6 +24,7 @@ import torch
 from sn.data.cache import read_store
 from sn.data.falls import FORMAT_VERSION
 from sn.data.temporal import TemporalSequences, collate_temporal
+from sn.errors import ConfigError
 from sn.tasks.temporal import TemporalPredictor
 from sn.train import instantiate, load_config
 
@@ -113,8 +114,8 @@ def diagnose(overrides: list[str], checkpoints: list[str]) -> dict:
         task = TemporalPredictor.load_from_checkpoint(path, map_location="cpu")
         window = (task.hparams.condition_frames, task.hparams.predict_frames)
         if window != (condition, predict):
-            raise ValueError(f"{path} was trained on {window[0]} frames in, {window[1]} out; pass "
-                             f"task.condition_frames={window[0]} task.predict_frames={window[1]} to diagnose it")
+            raise ConfigError(f"{path} was trained on {window[0]} frames in, {window[1]} out; pass "
+                              f"task.condition_frames={window[0]} task.predict_frames={window[1]} to diagnose it")
         dataset = TemporalSequences(arrays, np.arange(len(stats)), condition, predict, task.required_operators)
         errors = per_frame_errors(task, dataset)
         report["models"][path] = {

@@ -1,6 +1,7 @@
 """Hydra entry point: `python -m sn.run task=temporal model=dirac [experiment=quick]`."""
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -9,6 +10,7 @@ from hydra.core.hydra_config import HydraConfig
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig
 
+from sn.errors import UserError
 from sn.train import CONFIG_MODULE, train
 
 
@@ -20,6 +22,12 @@ def main(cfg: DictConfig) -> float:
     except SIGTERMException:
         # The checkpoint is saved (sn.train.RunCheckpoints); exit as a terminated process does.
         sys.exit(128 + signal.SIGTERM)
+    except UserError as err:
+        # The message names the key or file and the fix; the traceback would bury it.
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
     test = results["test"]
     print(f"{results['task']} / {results['model']}: test {test['metric']} = {test['mean']:.4g} "
           f"(std {test['std']:.4g}) over {test['count']} samples; results in {output_dir}/results.json")

@@ -20,6 +20,7 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
 from sn.data.module import MeshDataModule
+from sn.errors import ConfigError
 from sn.tasks.base import Task
 
 CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this package
@@ -36,8 +37,8 @@ def resumed_run_dir(resume: str | None) -> Path | None:
     if resume is None or not Path(resume).is_dir():
         return None
     if not (Path(resume) / CHECKPOINT).is_file():
-        raise FileNotFoundError(f"resume={resume}: the folder holds no {CHECKPOINT}; give a run folder that has "
-                                "saved a checkpoint, or a checkpoint file")
+        raise ConfigError(f"resume={resume}: the folder holds no {CHECKPOINT}; give a run folder that has "
+                          "saved a checkpoint, or a checkpoint file")
     return Path(resume).resolve()
 
 
@@ -105,18 +106,38 @@ def build_data(cfg: DictConfig, task: Task) -> MeshDataModule:
     return datamodule
 
 
+def check_resumable(checkpoint: str | Path, task: Task) -> None:
+    """ConfigError unless the checkpoint exists and was trained with this model config."""
+    import torch
+
+    if not Path(checkpoint).is_file():
+        raise ConfigError(f"resume={checkpoint}: no such checkpoint file")
+    was = torch.load(checkpoint, map_location="cpu", weights_only=False).get("hyper_parameters", {}).get("model")
+    now = dict(task.hparams.model)
+    if was is not None and dict(was) != now:
+        differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+        describe = lambda model: ", ".join(f"{k}={model.get(k)}" for k in differ)  # noqa: E731
+        raise ConfigError(f"resume={checkpoint} was trained with model {describe(was)}, but the config asks for "
+                          f"model {describe(now)}; resume with the checkpoint's model settings")
+
+
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     """Fit, test and write results.json into `output_dir`; with `resume` naming a run folder,
     continue that run in place (its checkpoint, its TensorBoard run, its results.json)."""
     resumed = resumed_run_dir(cfg.resume)
     output_dir = resumed or Path(output_dir)
     checkpoint = str(resumed / CHECKPOINT) if resumed else cfg.resume
+    if not cfg.trainer.max_steps or cfg.trainer.max_steps < 1:
+        raise ConfigError(f"trainer.max_steps={cfg.trainer.max_steps}: a run trains at least one step (the "
+                          "experiment's preset sets it)")
     if cfg.checkpoint_every_n_steps < 1:
-        raise ValueError(f"checkpoint_every_n_steps must be positive, got {cfg.checkpoint_every_n_steps}")
+        raise ConfigError(f"checkpoint_every_n_steps must be positive, got {cfg.checkpoint_every_n_steps}")
     started = time.perf_counter()
     L.seed_everything(cfg.seed, workers=True)
     # The task is built before any data work so a bad model config fails at once.
     task = build_task(cfg)
+    if checkpoint is not None:
+        check_resumable(checkpoint, task)
     datamodule = build_data(cfg, task)
     # One TensorBoard run per output directory; its path names the task, model
     # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.

@@ -100,3 +100,56 @@ def test_sigterm_saves_a_checkpoint_and_exits_non_zero_with_the_resume_command(t
     step = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["global_step"]
     assert f"SIGTERM at step {step}: saved" in out and f"resume={run_dir}" in out
     assert 0 < step < 400 and not (run_dir / "results.json").exists()
+
+
+def _run(*overrides, env=None, cwd=None):
+    import os
+
+    return subprocess.run([sys.executable, "-m", "sn.run", *overrides], capture_output=True, text=True, cwd=cwd,
+                          env={**os.environ, **(env or {})})
+
+
+def test_a_user_error_prints_one_message_and_the_traceback_only_on_request(tmp_path):
+    done = _run("task=temporal", "model=dirac", "model.width=30", "experiment=smoke", cwd=tmp_path)
+    assert done.returncode == 1
+    lines = [line for line in done.stderr.splitlines() if line.strip() and line != "Seed set to 0"]
+    assert "Traceback" not in done.stderr and len(lines) == 1, done.stderr
+    assert lines[0].startswith("error: model.width=30: the Dirac model"), done.stderr
+    full = _run("task=temporal", "model=dirac", "model.width=30", "experiment=smoke", cwd=tmp_path,
+                env={"HYDRA_FULL_ERROR": "1"})
+    assert full.returncode == 1 and "Traceback" in full.stderr and "model.width=30" in full.stderr
+
+
+def test_bad_settings_name_their_keys(tmp_path, cache_dir):
+    from sn.errors import ConfigError
+
+    smoke = ["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}"]
+    with pytest.raises(ConfigError, match=r"optimizer refuses.*Invalid learning rate: -1.*optimizer.lr=-1"):
+        train(load_config(smoke + ["optimizer.lr=-1"]), tmp_path / "lr")
+    for schedule in ("paper", "constant"):
+        with pytest.raises(ConfigError, match="trainer.max_steps=0"):
+            train(load_config(smoke + ["trainer.max_steps=0", f"schedule={schedule}"]), tmp_path / "steps")
+    with pytest.raises(ConfigError, match="resume=.*holds no checkpoints/last.ckpt"):
+        train(load_config(smoke + [f"resume={tmp_path}"]), tmp_path / "resume")
+
+
+def test_resuming_with_another_model_names_both(tmp_path, cache_dir):
+    from sn.errors import ConfigError
+
+    smoke = ["task=temporal", "experiment=smoke", f"data.cache_dir={cache_dir}", "model.depth=2", "model.width=8"]
+    train(load_config(smoke + ["model=mlp"]), tmp_path / "mlp")
+    with pytest.raises(ConfigError, match=r"trained with model .*name=mlp.*asks for model .*name=dirac"):
+        train(load_config(smoke + ["model=dirac", f"resume={tmp_path / 'mlp'}"]), tmp_path / "dirac")
+
+
+def test_one_name_for_two_files_in_a_source_folder_is_refused(tmp_path):
+    import trimesh
+
+    from sn.data.sources import source_file
+    from sn.geometry import MeshError
+
+    box = trimesh.creation.box()
+    box.export(tmp_path / "cow.off")
+    box.export(tmp_path / "cow.obj")
+    with pytest.raises(MeshError, match=r"'cow' names 2 files, cow.obj, cow.off"):
+        source_file("cow", str(tmp_path))

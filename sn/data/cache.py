@@ -17,10 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from sn.errors import UserError
+
 MANIFEST = "manifest.json"
 
 
-class CacheError(RuntimeError):
+class CacheError(UserError, RuntimeError):
     """A cache entry that exists but cannot be trusted."""
 
 

@@ -22,6 +22,7 @@ from sn.data.collate import mesh_operators, pack_meshes
 from sn.data.generation import GenerationPool, sample_seeds
 from sn.data.module import MeshDataModule
 from sn.data.sources import prepared_sources
+from sn.errors import ConfigError
 from sn.geometry.correspondence import (
     HEAT_TIME_COEFFICIENT, PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points, mean_edge_length, nearest_labels,
     remesh, surface_locations, vertex_locations,
@@ -287,28 +288,28 @@ class CorrespondenceDataModule(MeshDataModule):
                  cache_dir: str = ".cache/sn", seed: int = 0, verify_cache: bool = True):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
         if holdout not in ("poses", "shapes"):
-            raise ValueError(f"data.holdout={holdout!r}: choose 'poses' (test on held-out poses) or 'shapes' "
-                             "(test on held-out shapes, data.test_shapes)")
+            raise ConfigError(f"data.holdout={holdout!r}: choose 'poses' (test on held-out poses) or 'shapes' "
+                              "(test on held-out shapes, data.test_shapes)")
         if faust is None:
             if not shapes:
-                raise ValueError("data.shapes must name at least one mesh")
+                raise ConfigError("data.shapes must name at least one mesh")
             if holdout == "poses" and not 2 <= test_poses <= poses - 2:
-                raise ValueError(f"data.test_poses={test_poses} with data.poses={poses}: test pairs are held-out "
-                                 "poses of one shape, and training pairs the others, so each needs at least two")
+                raise ConfigError(f"data.test_poses={test_poses} with data.poses={poses}: test pairs are held-out "
+                                  "poses of one shape, and training pairs the others, so each needs at least two")
             if holdout == "shapes" and (not test_shapes or not set(test_shapes) < set(shapes)):
-                raise ValueError(f"data.holdout=shapes needs data.test_shapes, a proper subset of data.shapes "
-                                 f"{list(shapes)}; got {list(test_shapes)}")
+                raise ConfigError(f"data.holdout=shapes needs data.test_shapes, a proper subset of data.shapes "
+                                  f"{list(shapes)}; got {list(test_shapes)}")
         elif not 2 <= faust_train <= FAUST_SHAPES - 2:
-            raise ValueError(f"data.faust_train={faust_train} must leave at least two shapes on each side")
+            raise ConfigError(f"data.faust_train={faust_train} must leave at least two shapes on each side")
         if vertices < 100:
-            raise ValueError(f"data.vertices={vertices}: remesh to at least 100 vertices")
+            raise ConfigError(f"data.vertices={vertices}: remesh to at least 100 vertices")
         if label_tolerance <= 0:
-            raise ValueError(f"data.label_tolerance must be positive (in target mean edge lengths), got "
-                             f"{label_tolerance}")
+            raise ConfigError(f"data.label_tolerance must be positive (in target mean edge lengths), got "
+                              f"{label_tolerance}")
         try:
             pose_params = PoseParams(**(pose or {}))
         except TypeError as err:
-            raise ValueError(f"data.pose: {err}; its keys are those of PoseParams") from None
+            raise ConfigError(f"data.pose: {err}; its keys are those of PoseParams") from None
         self.shape_names, self.poses, self.test_poses = list(shapes), poses, test_poses
         self.holdout, self.test_shapes = holdout, list(test_shapes)
         self.faust, self.faust_train = faust, faust_train

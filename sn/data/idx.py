@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sn.errors import UserError
+
 # Debian's dataset-fashion-mnist: Fashion-MNIST in MNIST's file format and layout.
 FASHION_MNIST = "/usr/share/datasets/fashion-mnist"
 SPLIT_FILES = {"train": ("train-images-idx3-ubyte", "train-labels-idx1-ubyte"),
@@ -14,7 +16,7 @@ SPLIT_FILES = {"train": ("train-images-idx3-ubyte", "train-labels-idx1-ubyte"),
 _UNSIGNED_BYTE = 0x08
 
 
-class IdxError(ValueError):
+class IdxError(UserError, ValueError):
     """An IDX folder or file that cannot be read; the message names it and the fix."""
 
 

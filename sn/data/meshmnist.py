@@ -20,6 +20,7 @@ from sn.data.collate import mesh_operators, pack_meshes
 from sn.data.generation import GenerationPool, sample_seeds
 from sn.data.idx import FASHION_MNIST, load_idx_split
 from sn.data.module import MeshDataModule
+from sn.errors import ConfigError
 from sn.geometry.heightfield import TriangulationParams, height_field, random_triangulation
 from sn.geometry.mesh import MeshError, triangle_quality
 
@@ -158,18 +159,18 @@ class MeshMNISTDataModule(MeshDataModule):
                  cache_dir: str = ".cache/sn", seed: int = 0, verify_cache: bool = True):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
         if height <= 0:
-            raise ValueError(f"data.height must be positive (z = height · grey value), got {height}")
+            raise ConfigError(f"data.height must be positive (z = height · grey value), got {height}")
         for key, value in (("train_triangulations", train_triangulations),
                            ("test_triangulations", test_triangulations)):
             if value < 1:
-                raise ValueError(f"data.{key} must be at least 1, got {value}")
+                raise ConfigError(f"data.{key} must be at least 1, got {value}")
         self.images_folder = images
         self.counts = {"train": train_images, "test": test_images}
         self.height = height
         try:
             self.params = TriangulationParams(**(triangulation or {}))
         except TypeError as err:
-            raise ValueError(f"data.triangulation: {err}; its keys are those of TriangulationParams") from None
+            raise ConfigError(f"data.triangulation: {err}; its keys are those of TriangulationParams") from None
         self.bank_sizes = {"train": train_triangulations, "test": test_triangulations}
         self.resample = resample
         self.generation_workers = generation_workers
@@ -179,16 +180,16 @@ class MeshMNISTDataModule(MeshDataModule):
         images, labels = load_idx_split(self.images_folder, split, key="data.images")
         expected = (int(round(self.params.side)) + 1,) * 2
         if images.shape[1:] != expected:
-            raise ValueError(f"data.images={self.images_folder}: the {split} images are {images.shape[1:]} pixels, "
-                             f"but data.triangulation.side={self.params.side} needs {expected}; set the side to "
-                             "the image width minus 1")
+            raise ConfigError(f"data.images={self.images_folder}: the {split} images are {images.shape[1:]} pixels, "
+                              f"but data.triangulation.side={self.params.side} needs {expected}; set the side to "
+                              "the image width minus 1")
         count = self.counts[split]
         if count is not None:
             if count < 1:
-                raise ValueError(f"data.{split}_images must be positive or null (all), got {count}")
+                raise ConfigError(f"data.{split}_images must be positive or null (all), got {count}")
             if count > len(images):
-                raise ValueError(f"data.{split}_images={count}, but {self.images_folder} holds {len(images)} "
-                                 f"{split} images")
+                raise ConfigError(f"data.{split}_images={count}, but {self.images_folder} holds {len(images)} "
+                                  f"{split} images")
             images, labels = images[:count], labels[:count]
         return images, labels
 

@@ -11,6 +11,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from sn.data.collate import check_operator_names
+from sn.errors import ConfigError
 
 
 class MeshDataModule(L.LightningDataModule):
@@ -23,9 +24,9 @@ class MeshDataModule(L.LightningDataModule):
                  verify_cache: bool = True):
         super().__init__()
         if batch_size < 1:
-            raise ValueError(f"data.batch_size must be positive, got {batch_size}")
+            raise ConfigError(f"data.batch_size must be positive, got {batch_size}")
         if not 0 <= val_fraction < 1:
-            raise ValueError(f"data.val_fraction must be in [0, 1), got {val_fraction}")
+            raise ConfigError(f"data.val_fraction must be in [0, 1), got {val_fraction}")
         self.batch_size, self.num_workers, self.val_fraction = batch_size, num_workers, val_fraction
         self.cache_dir = Path(cache_dir).expanduser().resolve()
         self.seed, self.verify_cache = seed, verify_cache
@@ -46,8 +47,8 @@ class MeshDataModule(L.LightningDataModule):
         order = np.random.default_rng(self.seed).permutation(count)
         n_val = int(round(self.val_fraction * count))
         if count - n_val < self.batch_size:
-            raise ValueError(f"{count} training samples leave {count - n_val} after validation, fewer than "
-                             f"data.batch_size={self.batch_size}; generate more or lower data.batch_size")
+            raise ConfigError(f"{count} training samples leave {count - n_val} after validation, fewer than "
+                              f"data.batch_size={self.batch_size}; generate more or lower data.batch_size")
         return np.sort(order[n_val:]), np.sort(order[:n_val])
 
     def summary(self) -> dict:

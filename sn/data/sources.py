@@ -27,6 +27,9 @@ def source_file(name: str, source_folder: str | None, cgal_archive: str | Path =
     if not matches:
         raise MeshError(f"data.source_folder={source_folder} has no mesh named {name!r} "
                         "(the data config's source lists name files by stem)")
+    if len(matches) > 1:
+        raise MeshError(f"data.source_folder={source_folder}: {name!r} names {len(matches)} files, "
+                        f"{', '.join(p.name for p in matches)}; keep one of them")
     return matches[0]
 
 

@@ -14,6 +14,7 @@ from sn.data.collate import mesh_operators, pack_meshes
 from sn.data.falls import FORMAT_VERSION, FallSplit, generate_falls
 from sn.data.module import MeshDataModule
 from sn.data.sources import SourceMesh, prepared_sources
+from sn.errors import ConfigError
 from sn.geometry.patches import PatchParams
 from sn.geometry.simulate import FallParams
 from sn.geometry.sources import CGAL_ARCHIVE
@@ -45,8 +46,8 @@ class TemporalSequences(Dataset):
                  operators: Sequence[str] = ()):
         frames_stored = arrays["frames"].shape[1]
         if condition + predict > frames_stored:
-            raise ValueError(f"task.condition_frames + task.predict_frames = {condition + predict} exceeds the "
-                             f"{frames_stored} simulated frames; raise data.simulation.frames")
+            raise ConfigError(f"task.condition_frames + task.predict_frames = {condition + predict} exceeds the "
+                              f"{frames_stored} simulated frames; raise data.simulation.frames")
         self.arrays = arrays
         self.indices = np.asarray(indices, dtype=np.int64)
         self.condition, self.predict = condition, predict
@@ -96,11 +97,11 @@ class TemporalDataModule(MeshDataModule):
                  cache_dir: str = ".cache/sn", seed: int = 0, verify_cache: bool = True):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
         if not train_sources or not test_sources:
-            raise ValueError("data.train_sources and data.test_sources must both name at least one mesh")
+            raise ConfigError("data.train_sources and data.test_sources must both name at least one mesh")
         overlap = set(train_sources) & set(test_sources)
         if overlap:
-            raise ValueError(f"data.train_sources and data.test_sources share {sorted(overlap)}; "
-                             "the split is by source mesh, so they must be disjoint")
+            raise ConfigError(f"data.train_sources and data.test_sources share {sorted(overlap)}; "
+                              "the split is by source mesh, so they must be disjoint")
         self.source_names = {"train": list(train_sources), "test": list(test_sources)}
         self.source_folder, self.cgal_archive = source_folder, cgal_archive
         self.source_edge_length = source_edge_length

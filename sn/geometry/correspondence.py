@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError, validate_mesh
 
 
@@ -25,13 +26,13 @@ class PoseParams:
 
     def __post_init__(self):
         if self.handles < 2:
-            raise ValueError(f"data.pose.handles must be at least 2 (one stays fixed), got {self.handles}")
+            raise ConfigError(f"data.pose.handles must be at least 2 (one stays fixed), got {self.handles}")
         if not 0 < self.handle_fraction < 0.5:
-            raise ValueError(f"data.pose.handle_fraction must be in (0, 0.5), got {self.handle_fraction}")
+            raise ConfigError(f"data.pose.handle_fraction must be in (0, 0.5), got {self.handle_fraction}")
         if not 0 <= self.max_angle <= 90:
-            raise ValueError(f"data.pose.max_angle must be in [0, 90] degrees, got {self.max_angle}")
+            raise ConfigError(f"data.pose.max_angle must be in [0, 90] degrees, got {self.max_angle}")
         if self.iterations < 1:
-            raise ValueError(f"data.pose.iterations must be positive, got {self.iterations}")
+            raise ConfigError(f"data.pose.iterations must be positive, got {self.iterations}")
 
 
 def farthest_points(V: np.ndarray, count: int) -> np.ndarray:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import Delaunay
 
+from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError, triangle_quality, validate_mesh
 
 
@@ -24,13 +25,13 @@ class TriangulationParams:
 
     def __post_init__(self):
         if not 0 < self.radius <= self.side / 4:
-            raise ValueError(f"data.triangulation.radius must be in (0, side / 4 = {self.side / 4}], "
-                             f"got {self.radius}")
+            raise ConfigError(f"data.triangulation.radius must be in (0, side / 4 = {self.side / 4}], "
+                              f"got {self.radius}")
         if self.candidates < 1 or self.max_tries < 1:
-            raise ValueError(f"data.triangulation.candidates and max_tries must be positive, got "
-                             f"{self.candidates} and {self.max_tries}")
+            raise ConfigError(f"data.triangulation.candidates and max_tries must be positive, got "
+                              f"{self.candidates} and {self.max_tries}")
         if not 0 <= self.min_quality < 1:
-            raise ValueError(f"data.triangulation.min_quality must be in [0, 1), got {self.min_quality}")
+            raise ConfigError(f"data.triangulation.min_quality must be in [0, 1), got {self.min_quality}")
 
 
 def poisson_disk(side: float, radius: float, rng: np.random.Generator, candidates: int = 30) -> np.ndarray:

@@ -5,10 +5,12 @@ from pathlib import Path
 
 import numpy as np
 
+from sn.errors import UserError
+
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
 
 
-class MeshError(ValueError):
+class MeshError(UserError, ValueError):
     """A mesh that cannot be used; the message names the mesh and the fix."""
 
 

@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from sn.batch import MeshBatch
+from sn.errors import ConfigError
 from sn.nn.blocks import OPERATORS, FaceStream, PerMesh, SurfaceBlock
 from sn.nn.fused import elu
 
@@ -30,14 +31,14 @@ class SurfaceNetwork(nn.Module):
                  face_update: str = "replace"):
         super().__init__()
         if name not in PATTERNS:
-            raise ValueError(f"unknown model {name!r}; choose one of {sorted(PATTERNS)}")
+            raise ConfigError(f"unknown model {name!r}; choose one of {sorted(PATTERNS)}")
         if depth < 1 or width < 1:
-            raise ValueError(f"model.depth and model.width must be positive, got depth={depth}, width={width}")
+            raise ConfigError(f"model.depth and model.width must be positive, got depth={depth}, width={width}")
         pattern = PATTERNS[name]
         operators = [OPERATORS[pattern[i % len(pattern)]] for i in range(depth)]
         if any(op.carries_faces for op in operators) and width % 4:
-            raise ValueError(f"model.width={width}: the Dirac model splits features into quaternions, "
-                             "so the width must be a multiple of 4 (the paper uses 128)")
+            raise ConfigError(f"model.width={width}: the Dirac model splits features into quaternions, "
+                              "so the width must be a multiple of 4 (the paper uses 128)")
         self.name = name
         self.width = width
         self.input = nn.Linear(in_channels, width)

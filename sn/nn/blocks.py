@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from sn.batch import MeshBatch
+from sn.errors import ConfigError
 from sn.nn.fused import elu, folded_norm_linear
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
 
@@ -178,7 +179,7 @@ class SurfaceBlock(nn.Module):
     def __init__(self, width: int, operator: Operator, face_update: str = "replace"):
         super().__init__()
         if face_update not in FACE_UPDATES:
-            raise ValueError(f"model.face_update={face_update!r}: choose one of {FACE_UPDATES}")
+            raise ConfigError(f"model.face_update={face_update!r}: choose one of {FACE_UPDATES}")
         self.operator = operator
         self.face_update = face_update
         self.half1 = NormLinear(operator.widen * width, width)

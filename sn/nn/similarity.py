@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from sn.errors import ConfigError
+
 
 class _ChunkedCrossEntropy(torch.autograd.Function):
     """mean over labelled i of −log softmax_j(E1_i · E2_j)[labels_i]. The forward keeps only each
@@ -45,7 +47,7 @@ def correspondence_cross_entropy(E1: torch.Tensor, E2: torch.Tensor, labels: tor
     chunk × N2, not N1 × N2."""
     keep = labels >= 0
     if not bool(keep.any()):
-        raise ValueError("a pair has no labelled vertices: raise data.label_tolerance")
+        raise ConfigError("a pair has no labelled vertices: raise data.label_tolerance")
     return _ChunkedCrossEntropy.apply(E1[keep], E2, labels[keep], chunk)
 
 

@@ -12,6 +12,7 @@ from hydra.utils import instantiate
 from torch import nn
 
 from sn.batch import MeshBatch
+from sn.errors import ConfigError
 from sn.nn import count_parameters
 
 
@@ -151,6 +152,10 @@ class Task(L.LightningModule):
         return report
 
     def configure_optimizers(self):
-        optimizer = instantiate(self.hparams.optimizer)(self.parameters())
+        try:
+            optimizer = instantiate(self.hparams.optimizer)(self.parameters())
+        except ValueError as err:  # torch names the value, not the key
+            keys = ", ".join(f"optimizer.{k}={v}" for k, v in self.hparams.optimizer.items() if not k.startswith("_"))
+            raise ConfigError(f"the optimizer refuses its settings ({err}): check {keys}") from None
         schedule = instantiate(self.hparams.schedule)(optimizer)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}

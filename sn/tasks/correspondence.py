@@ -12,6 +12,7 @@ from sn.data.correspondence import CorrespondenceBatch, collate_pairs
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
 from sn.render import accuracy_curves, correspondence_panels
 from sn.tasks.base import Task
+from sn.errors import ConfigError
 
 # The curve of correct correspondences against geodesic error / diameter (Kim et al. 2011).
 CURVE_THRESHOLDS = np.linspace(0.0, 0.25, 101)
@@ -30,9 +31,9 @@ class SiameseCorrespondence(Task):
                  pictured_pairs: int):
         super().__init__(model, optimizer, schedule)
         if features < 1 or chunk < 1:
-            raise ValueError(f"task.features and task.chunk must be positive, got {features} and {chunk}")
+            raise ConfigError(f"task.features and task.chunk must be positive, got {features} and {chunk}")
         if pictured_pairs < 0:
-            raise ValueError(f"task.pictured_pairs must be >= 0, got {pictured_pairs}")
+            raise ConfigError(f"task.pictured_pairs must be >= 0, got {pictured_pairs}")
         self.backbone = self.build_backbone(3, features)
         self._test_curves: list[torch.Tensor] = []
         self._curve: np.ndarray | None = None

@@ -6,6 +6,8 @@ from functools import partial
 from torch.optim import Optimizer
 from torch.optim.lr_scheduler import LambdaLR
 
+from sn.errors import ConfigError
+
 
 def _halving_factor(step: int, constant_steps: int, every: int, factor: float) -> float:
     if step < constant_steps:
@@ -23,8 +25,9 @@ def step_halving(optimizer: Optimizer, total_steps: int, constant_steps: int = 6
     shape; at the paper's 110k steps they apply as written.
     """
     if min(total_steps, reference_steps) <= 0 or constant_steps < 0 or every <= 0 or not 0 < factor <= 1:
-        raise ValueError("schedule needs total_steps > 0, reference_steps > 0, constant_steps >= 0, every > 0 and "
-                         f"0 < factor <= 1; got {total_steps}, {reference_steps}, {constant_steps}, {every}, {factor}")
+        raise ConfigError("schedule needs total_steps (trainer.max_steps) > 0, reference_steps > 0, constant_steps "
+                          ">= 0, every > 0 and 0 < factor <= 1; got "
+                          f"{total_steps}, {reference_steps}, {constant_steps}, {every}, {factor}")
     scale = total_steps / reference_steps
     return LambdaLR(optimizer, partial(_halving_factor, constant_steps=round(constant_steps * scale),
                                        every=max(1, round(every * scale)), factor=factor))

@@ -11,6 +11,7 @@ from sn.batch import MeshBatch
 from sn.data.temporal import TemporalBatch, collate_temporal
 from sn.render import prediction_strip
 from sn.tasks.base import Task
+from sn.errors import ConfigError
 
 # Fig. 6 shows these predicted frames (1-based).
 PICTURED_FRAMES = (1, 10, 20, 30, 40)
@@ -35,10 +36,10 @@ class TemporalPredictor(Task):
                  schedule: Mapping, pictured_sequences: int):
         super().__init__(model, optimizer, schedule)
         if condition_frames < 1 or predict_frames < 1:
-            raise ValueError(f"task.condition_frames and task.predict_frames must be positive, got "
-                             f"{condition_frames} and {predict_frames}")
+            raise ConfigError(f"task.condition_frames and task.predict_frames must be positive, got "
+                              f"{condition_frames} and {predict_frames}")
         if pictured_sequences < 0:
-            raise ValueError(f"task.pictured_sequences must be >= 0, got {pictured_sequences}")
+            raise ConfigError(f"task.pictured_sequences must be >= 0, got {pictured_sequences}")
         self.backbone = self.build_backbone(3 * condition_frames, 3 * predict_frames)
 
     def forward(self, batch: TemporalBatch) -> torch.Tensor:

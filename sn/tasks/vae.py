@@ -14,6 +14,7 @@ from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
 from sn.nn.blocks import PerMesh
 from sn.render import height_field_grid
 from sn.tasks.base import Task
+from sn.errors import ConfigError
 
 
 class HeightFieldVAE(Task):
@@ -30,11 +31,11 @@ class HeightFieldVAE(Task):
                  model: Mapping, optimizer: Mapping, schedule: Mapping, pictured_meshes: int):
         super().__init__(model, optimizer, schedule)
         if latent < 1 or encoder_depth < 1 or decoder_depth < 1:
-            raise ValueError(f"task.latent, task.encoder_depth and task.decoder_depth must be positive, got "
-                             f"{latent}, {encoder_depth} and {decoder_depth}")
+            raise ConfigError(f"task.latent, task.encoder_depth and task.decoder_depth must be positive, got "
+                              f"{latent}, {encoder_depth} and {decoder_depth}")
         if kl_warmup_steps < 0 or pictured_meshes < 0:
-            raise ValueError(f"task.kl_warmup_steps and task.pictured_meshes must be >= 0, got "
-                             f"{kl_warmup_steps} and {pictured_meshes}")
+            raise ConfigError(f"task.kl_warmup_steps and task.pictured_meshes must be >= 0, got "
+                              f"{kl_warmup_steps} and {pictured_meshes}")
         width = model["width"]
         self.encoder = self.build_backbone(3, width, depth=encoder_depth)
         self.posterior = nn.Linear(width, 2 * latent)

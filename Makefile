@@ -41,4 +41,4 @@ sweep-medium: install
 	$(PY) -m sn.run --multirun --config-dir sweeps --config-name temporal_medium
 
 clean-cache:
-	rm -rf .cache/sn
+	rm -rf "$${XDG_CACHE_HOME:-$$HOME/.cache}/sn"

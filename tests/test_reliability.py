@@ -153,3 +153,31 @@ def test_one_name_for_two_files_in_a_source_folder_is_refused(tmp_path):
     box.export(tmp_path / "cow.obj")
     with pytest.raises(MeshError, match=r"'cow' names 2 files, cow.obj, cow.off"):
         source_file("cow", str(tmp_path))
+
+
+def test_stores_follow_the_umask_and_the_default_cache_is_the_users(tmp_path, monkeypatch):
+    import os
+    import stat
+
+    import numpy as np
+
+    from sn.data.cache import read_store, write_store
+
+    old = os.umask(0o022)
+    try:
+        write_store(tmp_path / "store", {"a": np.arange(3)}, {"format_version": 1})
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "store").stat().st_mode) == 0o755
+    assert stat.S_IMODE((tmp_path / "store" / "a.npy").stat().st_mode) == 0o644
+    assert read_store(tmp_path / "store", 1)[0]["a"].tolist() == [0, 1, 2]
+
+    from sn.train import build_data, build_task
+
+    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke"])
+    assert cfg.data.cache_dir is None
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert build_data(cfg, build_task(cfg)).cache_dir == tmp_path / "xdg" / "sn"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert build_data(cfg, build_task(cfg)).cache_dir == tmp_path / "home" / ".cache" / "sn"

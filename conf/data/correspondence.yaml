@@ -28,6 +28,6 @@ val_fraction: 0.05         # of the training pairs
 batch_size: 4              # pairs
 num_workers: 2
 generation_workers: null   # null: all cores
-cache_dir: .cache/sn
+cache_dir: null            # null: $XDG_CACHE_HOME/sn, else ~/.cache/sn (one cache for every folder you run from)
 seed: 0                    # the dataset is a fixed benchmark: the run's `seed` varies training only
 verify_cache: true

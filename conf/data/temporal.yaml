@@ -20,7 +20,7 @@ predict_frames: ${task.predict_frames}
 batch_size: 32
 num_workers: 2
 generation_workers: null   # null: all cores
-cache_dir: .cache/sn
+cache_dir: null            # null: $XDG_CACHE_HOME/sn, else ~/.cache/sn (one cache for every folder you run from)
 seed: 0                    # the dataset is a fixed benchmark: the run's `seed` varies training
                            # only, so seeds compare on one test set; data.seed draws another dataset
 verify_cache: true

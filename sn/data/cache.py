@@ -26,6 +26,19 @@ class CacheError(UserError, RuntimeError):
     """A cache entry that exists but cannot be trusted."""
 
 
+def user_cache_dir() -> Path:
+    """The per-user cache folder of the data: $XDG_CACHE_HOME/sn, else ~/.cache/sn (as torch and
+    pip place theirs), so that runs from any folder share it."""
+    root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(root).expanduser() / "sn"
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def content_key(*parts) -> str:
     """Stable hex key of JSON-serialisable parts and numpy arrays (their bytes,
     shape and dtype), e.g. (format_version, config, source arrays)."""
@@ -53,6 +66,9 @@ def write_store(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    # mkdtemp makes the folder private (0700); a published store follows the umask, so that a
+    # cache shared between users can be read.
+    os.chmod(tmp, 0o777 & ~_umask())
     try:
         entries = {}
         for name, array in arrays.items():

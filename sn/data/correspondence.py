@@ -285,7 +285,7 @@ class CorrespondenceDataModule(MeshDataModule):
                  label_tolerance: float = 0.5, pose: dict | None = None, source_folder: str | None = None,
                  cgal_archive: str = CGAL_ARCHIVE, source_edge_length: float = 0.01, val_fraction: float = 0.05,
                  batch_size: int = 4, num_workers: int = 2, generation_workers: int | None = None,
-                 cache_dir: str = ".cache/sn", seed: int = 0, verify_cache: bool = True):
+                 cache_dir: str | None = None, seed: int = 0, verify_cache: bool = True):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
         if holdout not in ("poses", "shapes"):
             raise ConfigError(f"data.holdout={holdout!r}: choose 'poses' (test on held-out poses) or 'shapes' "

@@ -156,7 +156,7 @@ class MeshMNISTDataModule(MeshDataModule):
                  height: float = 1.0, triangulation: dict | None = None, train_triangulations: int = 10000,
                  test_triangulations: int = 2000, resample: bool = True, val_fraction: float = 0.05,
                  batch_size: int = 32, num_workers: int = 2, generation_workers: int | None = None,
-                 cache_dir: str = ".cache/sn", seed: int = 0, verify_cache: bool = True):
+                 cache_dir: str | None = None, seed: int = 0, verify_cache: bool = True):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
         if height <= 0:
             raise ConfigError(f"data.height must be positive (z = height · grey value), got {height}")

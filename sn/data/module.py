@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from sn.data.cache import user_cache_dir
 from sn.data.collate import check_operator_names
 from sn.errors import ConfigError
 
@@ -20,7 +21,7 @@ class MeshDataModule(L.LightningDataModule):
 
     collate: Callable[[list], object]
 
-    def __init__(self, batch_size: int, num_workers: int, val_fraction: float, cache_dir: str, seed: int,
+    def __init__(self, batch_size: int, num_workers: int, val_fraction: float, cache_dir: str | None, seed: int,
                  verify_cache: bool = True):
         super().__init__()
         if batch_size < 1:
@@ -28,7 +29,7 @@ class MeshDataModule(L.LightningDataModule):
         if not 0 <= val_fraction < 1:
             raise ConfigError(f"data.val_fraction must be in [0, 1), got {val_fraction}")
         self.batch_size, self.num_workers, self.val_fraction = batch_size, num_workers, val_fraction
-        self.cache_dir = Path(cache_dir).expanduser().resolve()
+        self.cache_dir = (user_cache_dir() if cache_dir is None else Path(cache_dir)).expanduser().resolve()
         self.seed, self.verify_cache = seed, verify_cache
         self.operators: tuple[str, ...] = ()
         self.datasets: dict[str, Dataset] = {}

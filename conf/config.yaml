@@ -21,9 +21,5 @@ hydra:
     dir: ${run_dir:${resume},outputs/${hydra:runtime.choices.task}/${model.name}/${now:%Y-%m-%d_%H-%M-%S}-${run_id:}}
   sweep:
     dir: outputs/${hydra.runtime.choices.task}/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    # Sweep runs are named by their overrides (e.g. model=dirac), not job numbers.
-    subdir: ${hydra:job.override_dirname}
-  job:
-    config:
-      override_dirname:
-        exclude_keys: [experiment, trainer, hydra.launcher, data.cache_dir]
+    # Sweep runs are named by what the sweep varies (e.g. model=dirac), not job numbers.
+    subdir: ${sweep_run_name:${hydra:overrides.task},${hydra:sweeper.params}}

@@ -46,6 +46,43 @@ def resumed_run_dir(resume: str | None) -> Path | None:
 OmegaConf.register_new_resolver("run_dir", lambda resume, new: str(resumed_run_dir(resume) or new), replace=True)
 
 
+SWEEP_FUNCTIONS = ("range(", "choice(", "interval(", "glob(", "sort(", "shuffle(", "tag(")
+MAX_RUN_NAME = 100
+
+
+def _is_sweep(value: str) -> bool:
+    """Whether an override's value asks for several runs: a top-level comma list or a sweep function."""
+    depth = 0
+    for char in value:
+        depth += char in "[{("
+        depth -= char in "]})"
+        if char == "," and depth == 0:
+            return True
+    return value.startswith(SWEEP_FUNCTIONS)
+
+
+def sweep_run_name(job_overrides, sweeper_params, argv=None) -> str:
+    """A sweep run's folder name: its own values of the keys that the sweep varies (the sweeper's
+    params and the command line's comma lists), e.g. `model=dirac,seed=0`, with characters other
+    than letters, digits and `=.,_+-` replaced, and names beyond 100 characters cut and ended
+    by a hash of the whole. The run's full overrides stay in its .hydra/ folder."""
+    import hashlib
+    import re
+    import sys
+
+    key = lambda override: override.split("=", 1)[0].lstrip("+~")  # noqa: E731
+    varying = set(sweeper_params or ())
+    varying |= {key(a) for a in (sys.argv[1:] if argv is None else argv) if "=" in a and _is_sweep(a.split("=", 1)[1])}
+    name = ",".join(o for o in job_overrides if key(o) in varying) or "run"
+    name = re.sub(r"[^A-Za-z0-9=.,_+-]", "_", name)
+    if len(name) > MAX_RUN_NAME:
+        name = f"{name[:MAX_RUN_NAME - 9]}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+    return name
+
+
+OmegaConf.register_new_resolver("sweep_run_name", sweep_run_name, replace=True)
+
+
 class AtomicCheckpointIO(TorchCheckpointIO):
     """Checkpoints written to a temporary file beside the target and renamed over it, so that a
     kill mid-write leaves the previous checkpoint whole."""

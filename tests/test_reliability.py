@@ -181,3 +181,21 @@ def test_stores_follow_the_umask_and_the_default_cache_is_the_users(tmp_path, mo
     monkeypatch.delenv("XDG_CACHE_HOME")
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     assert build_data(cfg, build_task(cfg)).cache_dir == tmp_path / "home" / ".cache" / "sn"
+
+
+def test_sweep_runs_are_named_by_what_varies_short_and_safe():
+    from sn.train import MAX_RUN_NAME, sweep_run_name
+
+    sources = "[" + ",".join(f"mesh_number_{k}" for k in range(40)) + "]"
+    argv = ["--multirun", "model=mlp,dirac", "seed=range(2)", f"data.train_sources={sources}",
+            "data.source_folder=/home/me/my meshes/set", "experiment=quick"]
+    job = ["model=dirac", "seed=1", f"data.train_sources={sources}", "data.source_folder=/home/me/my meshes/set",
+           "experiment=quick"]
+    assert sweep_run_name(job, None, argv) == "model=dirac,seed=1"
+    # The sweep file's own params vary too; a path that varies is made safe.
+    assert sweep_run_name(["model=mlp", "seed=0"], {"model": "mlp,dirac"}, ["experiment=quick"]) == "model=mlp"
+    named = sweep_run_name(["data.source_folder=/a/b c"], None, ["data.source_folder=/a/b c,/d"])
+    assert named == "data.source_folder=_a_b_c"
+    long = sweep_run_name([f"data.train_sources={sources}"], None, [f"data.train_sources={sources},[a]"])
+    assert len(long) == MAX_RUN_NAME and "/" not in long
+    assert long != sweep_run_name([f"data.train_sources={sources[:-2]}]"], None, [f"data.train_sources={sources},[a]"])

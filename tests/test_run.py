@@ -140,7 +140,8 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     assert done.returncode == 0, done.stderr[-3000:]
     [sweep_dir] = (tmp_path / "outputs" / "temporal" / "multirun").iterdir()
     runs = sorted(p.name for p in sweep_dir.iterdir() if p.is_dir() and p.name != ".submitit")
-    assert runs == [f"model.depth=3,model.width=16,model={m}" for m in sorted(["mlp", "pointcloud", "laplace", "dirac"])]
+    # Named by what the sweep varies only, not by the fixed model.depth and model.width.
+    assert runs == [f"model={m}" for m in sorted(["mlp", "pointcloud", "laplace", "dirac"])]
     for run in runs:
         results = json.loads((sweep_dir / run / "results.json").read_text())
         assert results["model"] == run.rsplit("=", 1)[1]

@@ -199,3 +199,14 @@ def test_sweep_runs_are_named_by_what_varies_short_and_safe():
     long = sweep_run_name([f"data.train_sources={sources}"], None, [f"data.train_sources={sources},[a]"])
     assert len(long) == MAX_RUN_NAME and "/" not in long
     assert long != sweep_run_name([f"data.train_sources={sources[:-2]}]"], None, [f"data.train_sources={sources},[a]"])
+
+
+def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sample_once(tmp_path, cache_dir):
+    done = _run("task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
+                "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "data.test_sequences=7",
+                f"data.cache_dir={cache_dir}", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "Initializing distributed: GLOBAL_RANK: 1, MEMBER: 2/2" in done.stderr + done.stdout
+    [run_dir] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["test"]["count"] == 7 and results["steps"] == 4

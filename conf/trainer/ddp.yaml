@@ -1,7 +1,8 @@
-# Several GPUs on one node (or several nodes with num_nodes) with Lightning DDP.
+# Lightning DDP: every GPU of the node (or several nodes with num_nodes); on CPU, processes
+# with gloo: trainer=ddp trainer.accelerator=cpu trainer.devices=2.
 defaults:
   - default
   - _self_
-accelerator: gpu
+accelerator: auto
 devices: -1
 strategy: ddp

@@ -6,6 +6,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
@@ -56,9 +57,9 @@ class MeshDataModule(L.LightningDataModule):
         """What results.json records of the data (after setup): nothing by default."""
         return {}
 
-    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+    def _loader(self, split: str, shuffle: bool, sampler=None) -> DataLoader:
         return DataLoader(self.datasets[split], batch_size=self.batch_size, shuffle=shuffle, drop_last=shuffle,
-                          num_workers=self.num_workers, collate_fn=self.collate,
+                          num_workers=self.num_workers, collate_fn=self.collate, sampler=sampler,
                           pin_memory=torch.cuda.is_available(), persistent_workers=self.num_workers > 0)
 
     def train_dataloader(self) -> DataLoader:
@@ -68,4 +69,11 @@ class MeshDataModule(L.LightningDataModule):
         return self._loader("val", shuffle=False)
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader("test", shuffle=False)
+        # Under DDP each test sample goes to exactly one rank: Lightning's default sampler would
+        # pad the ranks to equal length with repeated samples, counting them twice.
+        trainer = self.trainer
+        if trainer is None or trainer.world_size == 1:
+            return self._loader("test", shuffle=False)
+        sampler = UnrepeatedDistributedSampler(self.datasets["test"], num_replicas=trainer.world_size,
+                                               rank=trainer.global_rank, shuffle=False)
+        return self._loader("test", shuffle=False, sampler=sampler)

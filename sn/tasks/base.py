@@ -126,9 +126,21 @@ class Task(L.LightningModule):
         values = {"": metric, **terms}
         self._test_values.append({name: value.detach() for name, value in values.items()})
 
+    def gather_samples(self, values: torch.Tensor) -> torch.Tensor:
+        """Per-sample values of every rank, concatenated: the ranks may hold different numbers of
+        test samples (each sample is on exactly one), so each is padded to the largest for
+        all_gather and cut back after."""
+        if self.trainer.world_size == 1:
+            return values
+        counts = self.all_gather(torch.tensor(len(values), device=values.device)).reshape(-1).tolist()
+        padded = values.new_zeros((max(counts), *values.shape[1:]))
+        padded[:len(values)] = values
+        gathered = self.all_gather(padded)
+        return torch.cat([gathered[rank, :count] for rank, count in enumerate(counts)])
+
     def on_test_epoch_end(self) -> None:
         for name in self._test_values[0]:
-            values = self.all_gather(torch.cat([step[name] for step in self._test_values])).reshape(-1)
+            values = self.gather_samples(torch.cat([step[name] for step in self._test_values])).reshape(-1)
             if not torch.isfinite(values).all():
                 bad = int((~torch.isfinite(values)).sum())
                 raise FloatingPointError(f"the test {name or 'metric'} is not finite for {bad} of {len(values)} "

@@ -95,7 +95,7 @@ class SiameseCorrespondence(Task):
     def on_test_epoch_end(self) -> None:
         super().on_test_epoch_end()
         # The mean over test pairs (of every rank) of each pair's fraction of correct correspondences.
-        curves = self.all_gather(torch.cat(self._test_curves)).reshape(-1, len(CURVE_THRESHOLDS))
+        curves = self.gather_samples(torch.cat(self._test_curves))
         self._curve = curve = curves.mean(0).cpu().numpy()
         self.log_images(lambda: {"test_curve": accuracy_curves(
             CURVE_THRESHOLDS, {self.backbone.name: curve}, f"{len(curves)} test pairs, step {self.global_step}")})

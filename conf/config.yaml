@@ -22,4 +22,4 @@ hydra:
   sweep:
     dir: outputs/${hydra.runtime.choices.task}/multirun/${now:%Y-%m-%d_%H-%M-%S}
     # Sweep runs are named by what the sweep varies (e.g. model=dirac), not job numbers.
-    subdir: ${sweep_run_name:${hydra:overrides.task},${hydra:sweeper.params}}
+    subdir: ${sweep_run_name:${hydra:overrides.task},${hydra:sweeper.params},${hydra:sweep.dir}}

@@ -1,12 +1,15 @@
 """Hydra entry point: `python -m sn.run task=temporal model=dirac [experiment=quick]`."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
+from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig
 
@@ -22,9 +25,14 @@ def main(cfg: DictConfig) -> float:
     except SIGTERMException:
         # The checkpoint is saved (sn.train.RunCheckpoints); exit as a terminated process does.
         sys.exit(128 + signal.SIGTERM)
-    except UserError as err:
-        # The message names the key or file and the fix; the traceback would bury it.
-        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+    except Exception as err:
+        # A failed run says so in its folder, for whoever reads the sweep later.
+        failure = {"error": type(err).__name__, "message": str(err)}
+        (Path(output_dir) / "failed.json").write_text(json.dumps(failure, indent=2) + "\n")
+        # In a sweep the launcher records the failure and runs the other jobs; alone, a user
+        # error's message names the key or file and the fix, and a traceback would bury it.
+        multirun = HydraConfig.get().mode == RunMode.MULTIRUN
+        if multirun or not isinstance(err, UserError) or os.environ.get("HYDRA_FULL_ERROR") == "1":
             raise
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)

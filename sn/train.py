@@ -61,18 +61,26 @@ def _is_sweep(value: str) -> bool:
     return value.startswith(SWEEP_FUNCTIONS)
 
 
-def sweep_run_name(job_overrides, sweeper_params, argv=None) -> str:
+def sweep_run_name(job_overrides, sweeper_params, sweep_dir=None, argv=None) -> str:
     """A sweep run's folder name: its own values of the keys that the sweep varies (the sweeper's
-    params and the command line's comma lists), e.g. `model=dirac,seed=0`, with characters other
-    than letters, digits and `=.,_+-` replaced, and names beyond 100 characters cut and ended
-    by a hash of the whole. The run's full overrides stay in its .hydra/ folder."""
+    params and the sweep's comma lists), e.g. `model=dirac,seed=0`, with characters other than
+    letters, digits and `=.,_+-` replaced, and names beyond 100 characters cut and ended by a
+    hash of the whole. The run's full overrides stay in its .hydra/ folder.
+
+    The sweep's overrides are read from `<sweep_dir>/multirun.yaml`, which Hydra writes before
+    launching (a launcher such as submitit resolves this name in the job's own process, whose
+    command line is not the sweep's), else from `argv` (default: this process's)."""
     import hashlib
     import re
     import sys
 
+    if argv is None:
+        saved = Path(sweep_dir) / "multirun.yaml" if sweep_dir else None
+        argv = (list(OmegaConf.load(saved).hydra.overrides.task) if saved is not None and saved.is_file()
+                else sys.argv[1:])
     key = lambda override: override.split("=", 1)[0].lstrip("+~")  # noqa: E731
     varying = set(sweeper_params or ())
-    varying |= {key(a) for a in (sys.argv[1:] if argv is None else argv) if "=" in a and _is_sweep(a.split("=", 1)[1])}
+    varying |= {key(a) for a in argv if "=" in a and _is_sweep(a.split("=", 1)[1])}
     name = ",".join(o for o in job_overrides if key(o) in varying) or "run"
     name = re.sub(r"[^A-Za-z0-9=.,_+-]", "_", name)
     if len(name) > MAX_RUN_NAME:

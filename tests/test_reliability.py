@@ -191,14 +191,15 @@ def test_sweep_runs_are_named_by_what_varies_short_and_safe():
             "data.source_folder=/home/me/my meshes/set", "experiment=quick"]
     job = ["model=dirac", "seed=1", f"data.train_sources={sources}", "data.source_folder=/home/me/my meshes/set",
            "experiment=quick"]
-    assert sweep_run_name(job, None, argv) == "model=dirac,seed=1"
+    assert sweep_run_name(job, None, argv=argv) == "model=dirac,seed=1"
     # The sweep file's own params vary too; a path that varies is made safe.
-    assert sweep_run_name(["model=mlp", "seed=0"], {"model": "mlp,dirac"}, ["experiment=quick"]) == "model=mlp"
-    named = sweep_run_name(["data.source_folder=/a/b c"], None, ["data.source_folder=/a/b c,/d"])
+    assert sweep_run_name(["model=mlp", "seed=0"], {"model": "mlp,dirac"}, argv=["experiment=quick"]) == "model=mlp"
+    named = sweep_run_name(["data.source_folder=/a/b c"], None, argv=["data.source_folder=/a/b c,/d"])
     assert named == "data.source_folder=_a_b_c"
-    long = sweep_run_name([f"data.train_sources={sources}"], None, [f"data.train_sources={sources},[a]"])
+    long = sweep_run_name([f"data.train_sources={sources}"], None, argv=[f"data.train_sources={sources},[a]"])
     assert len(long) == MAX_RUN_NAME and "/" not in long
-    assert long != sweep_run_name([f"data.train_sources={sources[:-2]}]"], None, [f"data.train_sources={sources},[a]"])
+    other = sweep_run_name([f"data.train_sources={sources[:-2]}]"], None, argv=[f"data.train_sources={sources},[a]"])
+    assert long != other
 
 
 def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sample_once(tmp_path, cache_dir):
@@ -210,3 +211,17 @@ def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sa
     [run_dir] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
     results = json.loads((run_dir / "results.json").read_text())
     assert results["test"]["count"] == 7 and results["steps"] == 4
+
+
+def test_a_submitit_sweep_runs_every_job_and_records_the_one_that_fails(tmp_path, cache_dir):
+    # Hydra's submitit launcher with submitit's local executor: the SLURM path without a cluster.
+    done = subprocess.run([sys.executable, "-m", "sn.run", "--multirun", "hydra/launcher=submitit_local",
+                           "task=temporal", "model=mlp,dirac", "experiment=smoke", "model.depth=1", "model.width=6",
+                           f"data.cache_dir={cache_dir}"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert done.returncode != 0, "a failed job fails the sweep"
+    [sweep] = (tmp_path / "outputs" / "temporal" / "multirun").iterdir()
+    results = json.loads((sweep / "model=mlp" / "results.json").read_text())
+    assert results["model"] == "mlp" and results["steps"] == 4
+    failure = json.loads((sweep / "model=dirac" / "failed.json").read_text())
+    assert failure["error"] == "ConfigError" and failure["message"].startswith("model.width=6")
+    assert not (sweep / "model=dirac" / "results.json").exists()

@@ -225,3 +225,18 @@ def test_a_submitit_sweep_runs_every_job_and_records_the_one_that_fails(tmp_path
     failure = json.loads((sweep / "model=dirac" / "failed.json").read_text())
     assert failure["error"] == "ConfigError" and failure["message"].startswith("model.width=6")
     assert not (sweep / "model=dirac" / "results.json").exists()
+
+
+def test_a_source_too_small_for_a_patch_names_the_mesh_and_the_keys(tmp_path):
+    import trimesh
+
+    from sn.geometry import MeshError
+
+    for name in ("ball", "other"):
+        trimesh.creation.icosphere(subdivisions=2).export(tmp_path / f"{name}.off")
+    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", f"data.source_folder={tmp_path}",
+                       "data.train_sources=[ball]", "data.test_sources=[other]", "data.source_edge_length=null",
+                       f"data.cache_dir={tmp_path / 'cache'}", "data.generation_workers=1"])
+    with pytest.raises(MeshError, match=r"source 'ball': found no 15-ring patch.*data.source_edge_length.*"
+                                        r"data.patch.rings.*data.patch.min_vertices"):
+        train(cfg, tmp_path / "run")

@@ -13,6 +13,7 @@ import numpy as np
 from sn.data.cache import content_key, write_store
 from sn.data.generation import GenerationPool, sample_seeds
 from sn.data.sources import SourceMesh
+from sn.geometry.mesh import MeshError
 from sn.geometry.patches import PatchParams
 from sn.geometry.simulate import FallParams, fall_sequence
 
@@ -30,9 +31,14 @@ def _receive_sources(sources):
 
 
 def _simulate(task):
-    split, source_index, seed, patch, params = task
+    split, source_index, seed, patch, params, name = task
     V, F = _SOURCES[split][source_index]
-    frames, faces = fall_sequence(V, F, seed, patch, params)
+    try:
+        frames, faces = fall_sequence(V, F, seed, patch, params)
+    except MeshError as err:
+        raise MeshError(f"{split} source {name!r}: {err}. In the config: a finer data.source_edge_length "
+                        "(or a finer mesh when it is null), more data.patch.rings or a smaller "
+                        "data.patch.min_vertices") from None
     return source_index, frames, faces
 
 
@@ -75,8 +81,8 @@ def generate_falls(splits: list[FallSplit], workers: int | None = None) -> None:
     with GenerationPool(workers, initializer=_receive_sources, initargs=(meshes,)) as pool:
         for split in splits:
             seeds = sample_seeds(split.seed, split.split, split.count)
-            tasks = [(split.split, i % len(split.sources), int(s), split.patch, split.params)
-                     for i, s in enumerate(seeds)]
+            tasks = [(split.split, i % len(split.sources), int(s), split.patch, split.params,
+                      split.sources[i % len(split.sources)][0]) for i, s in enumerate(seeds)]
             results = pool.map(_simulate, tasks, desc=f"simulating {split.split} sequences", unit="seq")
             frames = [f for _, f, _ in results]
             faces = [f for _, _, f in results]

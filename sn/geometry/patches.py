@@ -129,5 +129,4 @@ def random_patch(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, params:
         return Vp, Fp
     raise MeshError(f"found no {rings}-ring patch with {min_vertices}-{target_vertices} vertices that is "
                     f"an open manifold without slivers (triangle quality < {min_quality}) in {max_tries} "
-                    f"random tries on a {len(V)}-vertex mesh; use a finer or cleaner source mesh (see "
-                    "sources.prepare_source), more rings or a smaller min_vertices")
+                    f"random tries on a {len(V)}-vertex mesh")

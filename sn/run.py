@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import sys
@@ -17,9 +18,24 @@ from sn.errors import UserError
 from sn.train import CONFIG_MODULE, train
 
 
+log = logging.getLogger("sn")
+
+
+def log_to_run_file() -> None:
+    """Lightning's messages into the run folder's run.log as well: Hydra's job logging writes the
+    root logger's records there, but Lightning's logger does not pass its records up."""
+    files = [h for h in logging.getLogger().handlers if isinstance(h, logging.FileHandler)]
+    lightning = logging.getLogger("lightning.pytorch")
+    for handler in files:
+        if handler not in lightning.handlers:
+            lightning.addHandler(handler)
+
+
 @hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_MODULE}", config_name="config")
 def main(cfg: DictConfig) -> float:
     output_dir = HydraConfig.get().runtime.output_dir
+    log_to_run_file()
+    log.info(f"run folder {output_dir}; its resolved config is .hydra/config.yaml there")
     try:
         results = train(cfg, output_dir)
     except SIGTERMException:
@@ -29,6 +45,12 @@ def main(cfg: DictConfig) -> float:
         # A failed run says so in its folder, for whoever reads the sweep later.
         failure = {"error": type(err).__name__, "message": str(err)}
         (Path(output_dir) / "failed.json").write_text(json.dumps(failure, indent=2) + "\n")
+        # Into run.log only: the console gets the message below, or the traceback.
+        record = log.makeRecord(log.name, logging.ERROR, __file__, 0, f"{failure['error']}: {err}", None,
+                                None if isinstance(err, UserError) else sys.exc_info())
+        for handler in logging.getLogger().handlers:
+            if isinstance(handler, logging.FileHandler):
+                handler.handle(record)
         # In a sweep the launcher records the failure and runs the other jobs; alone, a user
         # error's message names the key or file and the fix, and a traceback would bury it.
         multirun = HydraConfig.get().mode == RunMode.MULTIRUN
@@ -37,8 +59,8 @@ def main(cfg: DictConfig) -> float:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
     test = results["test"]
-    print(f"{results['task']} / {results['model']}: test {test['metric']} = {test['mean']:.4g} "
-          f"(std {test['std']:.4g}) over {test['count']} samples; results in {output_dir}/results.json")
+    log.info(f"{results['task']} / {results['model']}: test {test['metric']} = {test['mean']:.4g} "
+             f"(std {test['std']:.4g}) over {test['count']} samples; results in {output_dir}/results.json")
     return test["mean"]
 
 

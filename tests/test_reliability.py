@@ -240,3 +240,18 @@ def test_a_source_too_small_for_a_patch_names_the_mesh_and_the_keys(tmp_path):
     with pytest.raises(MeshError, match=r"source 'ball': found no 15-ring patch.*data.source_edge_length.*"
                                         r"data.patch.rings.*data.patch.min_vertices"):
         train(cfg, tmp_path / "run")
+
+
+def test_run_log_holds_the_config_the_data_generation_the_results_and_errors(tmp_path):
+    done = _run("task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
+                f"data.cache_dir={tmp_path / 'cache'}", "data.generation_workers=1", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    [run_dir] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
+    log = (run_dir / "run.log").read_text()
+    for expected in (".hydra/config.yaml", "simulating train sequences: 40 seqs", "`Trainer.fit` stopped",
+                     "test smooth L1, mean per sequence ="):
+        assert expected in log, (expected, log)
+    failed = _run("task=temporal", "model=dirac", "model.width=30", "experiment=smoke", cwd=tmp_path)
+    [failed_dir] = (tmp_path / "outputs" / "temporal" / "dirac").iterdir()
+    assert "ConfigError: model.width=30" in (failed_dir / "run.log").read_text()
+    assert failed.stdout.count("model.width=30") + failed.stderr.count("model.width=30") == 1

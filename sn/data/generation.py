@@ -4,13 +4,17 @@ Kept free of torch so the spawned generator processes start quickly.
 """
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 from tqdm import tqdm
+
+log = logging.getLogger(__name__)
 
 
 class GenerationPool:
@@ -29,9 +33,13 @@ class GenerationPool:
         self._pool.shutdown(cancel_futures=True)
 
     def map(self, function: Callable, tasks: Sequence, desc: str, unit: str = "sample") -> list:
-        """[function(t) for t in tasks], in order, with a progress bar."""
+        """[function(t) for t in tasks], in order, with a progress bar (and a line in the log)."""
         chunk = max(1, min(16, len(tasks) // (4 * self.workers)))
-        return list(tqdm(self._pool.map(function, tasks, chunksize=chunk), total=len(tasks), desc=desc, unit=unit))
+        started = time.perf_counter()
+        log.info(f"{desc}: {len(tasks)} {unit}s in {self.workers} processes")
+        results = list(tqdm(self._pool.map(function, tasks, chunksize=chunk), total=len(tasks), desc=desc, unit=unit))
+        log.info(f"{desc}: done in {time.perf_counter() - started:.1f} s")
+        return results
 
 
 def sample_seeds(seed: int, split: str, count: int) -> np.ndarray:

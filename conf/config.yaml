@@ -15,6 +15,10 @@ seed: 0
 resume: null
 # checkpoints/last.ckpt is written every this many steps, at the end, and on SIGTERM.
 checkpoint_every_n_steps: 500
+# torch's CPU threads for this run (null: torch's default, one per core). Running k jobs on one
+# machine, give each cores / k: more threads than cores make every job many times slower
+# (docs/performance.md).
+threads: null
 
 hydra:
   run:

@@ -237,6 +237,7 @@ def main(argv=None) -> None:
     step.add_argument("--width", type=int, default=128)
     step.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     step.add_argument("--repeats", type=int, default=5)
+    step.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     step.add_argument("--warmup", type=int, default=2)
     ops = sub.add_parser("operators", help="time laplacian() and dirac() on a mesh of about N vertices")
     ops.add_argument("--vertices", type=int, default=6890)
@@ -250,6 +251,8 @@ def main(argv=None) -> None:
     for p in (step, ops, data):
         p.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
     if args.command == "step":
         pairs = args.task == "correspondence"
         batch = args.batch or (2 if pairs else 32)

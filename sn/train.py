@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import lightning as L
+import torch
 from hydra import compose, initialize_config_module
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate as hydra_instantiate
@@ -153,8 +154,6 @@ def build_data(cfg: DictConfig, task: Task) -> MeshDataModule:
 
 def check_resumable(checkpoint: str | Path, task: Task) -> None:
     """ConfigError unless the checkpoint exists and was trained with this model config."""
-    import torch
-
     if not Path(checkpoint).is_file():
         raise ConfigError(f"resume={checkpoint}: no such checkpoint file")
     was = torch.load(checkpoint, map_location="cpu", weights_only=False).get("hyper_parameters", {}).get("model")
@@ -175,6 +174,11 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     if not cfg.trainer.max_steps or cfg.trainer.max_steps < 1:
         raise ConfigError(f"trainer.max_steps={cfg.trainer.max_steps}: a run trains at least one step (the "
                           "experiment's preset sets it)")
+    if cfg.threads is not None:
+        if cfg.threads < 1:
+            raise ConfigError(f"threads={cfg.threads}: give a positive number of CPU threads, or null for torch's "
+                              "default")
+        torch.set_num_threads(cfg.threads)
     if cfg.checkpoint_every_n_steps < 1:
         raise ConfigError(f"checkpoint_every_n_steps must be positive, got {cfg.checkpoint_every_n_steps}")
     started = time.perf_counter()
@@ -201,6 +205,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         "test": task.test_report(logged),
         "data": datamodule.summary(),
         "device": str(trainer.strategy.root_device),
+        "threads": torch.get_num_threads(),
         "output_dir": str(output_dir),
     }
     if trainer.is_global_zero:

@@ -255,3 +255,19 @@ def test_run_log_holds_the_config_the_data_generation_the_results_and_errors(tmp
     [failed_dir] = (tmp_path / "outputs" / "temporal" / "dirac").iterdir()
     assert "ConfigError: model.width=30" in (failed_dir / "run.log").read_text()
     assert failed.stdout.count("model.width=30") + failed.stderr.count("model.width=30") == 1
+
+
+def test_threads_sets_torchs_cpu_threads_for_the_run(tmp_path, cache_dir):
+    import torch
+
+    from sn.errors import ConfigError
+
+    before = torch.get_num_threads()
+    smoke = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
+             f"data.cache_dir={cache_dir}"]
+    try:
+        assert train(load_config(smoke + ["threads=1"]), tmp_path / "one")["threads"] == 1
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(ConfigError, match="threads=0"):
+        train(load_config(smoke + ["threads=0"]), tmp_path / "zero")

@@ -271,3 +271,33 @@ def test_threads_sets_torchs_cpu_threads_for_the_run(tmp_path, cache_dir):
         torch.set_num_threads(before)
     with pytest.raises(ConfigError, match="threads=0"):
         train(load_config(smoke + ["threads=0"]), tmp_path / "zero")
+
+
+@pytest.mark.parametrize("suffix", [".off", ".obj", ".ply"])
+def test_quad_faces_split_on_loading_are_logged(tmp_path, caplog, suffix):
+    import logging
+
+    import trimesh
+
+    from sn.geometry import load_mesh
+
+    V = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 1]]
+    if suffix == ".off":
+        text = "OFF\n5 2 0\n" + "".join(f"{x} {y} {z}\n" for x, y, z in V) + "4 0 1 2 3\n3 0 1 4\n"
+    elif suffix == ".obj":
+        text = "".join(f"v {x} {y} {z}\n" for x, y, z in V) + "f 1 2 3 4\nf 1 2 5\n"
+    else:
+        text = ("ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\n"
+                "element face 2\nproperty list uchar int vertex_indices\nend_header\n"
+                + "".join(f"{x} {y} {z}\n" for x, y, z in V) + "4 0 1 2 3\n3 0 1 4\n")
+    path = tmp_path / f"quad{suffix}"
+    path.write_text(text)
+    with caplog.at_level(logging.WARNING, logger="sn.geometry.mesh"):
+        V_loaded, F = load_mesh(path)
+    assert len(F) == 3
+    assert f"{path}: its 2 faces include polygons of more than 3 corners, split into 3 triangles" in caplog.text
+    caplog.clear()
+    trimesh.creation.box().export(tmp_path / f"box{suffix}")
+    with caplog.at_level(logging.WARNING, logger="sn.geometry.mesh"):
+        load_mesh(tmp_path / f"box{suffix}")
+    assert "polygons" not in caplog.text

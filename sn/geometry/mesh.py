@@ -1,6 +1,7 @@
 """Triangle mesh I/O, validation and normalisation (numpy only)."""
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -8,6 +9,7 @@ import numpy as np
 from sn.errors import UserError
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
+log = logging.getLogger(__name__)
 
 
 class MeshError(UserError, ValueError):
@@ -34,7 +36,36 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise MeshError(f"mesh file {path} could not be parsed: {err}") from err
     if path.suffix.lower() == ".stl":
         mesh.merge_vertices()  # STL stores every triangle's corners separately; weld them into one surface
+    declared = declared_face_count(path)
+    if declared is not None and len(mesh.faces) > declared:
+        log.warning(f"{path}: its {declared} faces include polygons of more than 3 corners, split into "
+                    f"{len(mesh.faces)} triangles")
     return mesh_arrays(mesh, name=str(path))
+
+
+def declared_face_count(path: Path) -> int | None:
+    """The number of faces (polygons of any size) that an OBJ, OFF or PLY file declares, from its
+    text (a PLY's header is text even when its body is binary); None for other formats."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".obj":
+            with open(path, errors="replace") as fh:
+                return sum(line.startswith("f ") for line in fh)
+        if suffix == ".off":
+            with open(path, errors="replace") as fh:
+                words = " ".join(line.split("#")[0] for line in fh.readlines()[:3]).split()
+            counts = words[1:] if words and words[0].endswith("OFF") else words
+            return int(counts[1])
+        if suffix == ".ply":
+            with open(path, "rb") as fh:
+                for line in fh:
+                    if line.startswith(b"element face"):
+                        return int(line.split()[2])
+                    if line.startswith(b"end_header"):
+                        return None
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
 
 
 def mesh_arrays(mesh, name: str) -> tuple[np.ndarray, np.ndarray]:

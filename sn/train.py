@@ -14,7 +14,6 @@ import torch
 from hydra import compose, initialize_config_module
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate as hydra_instantiate
-from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
@@ -92,19 +91,9 @@ def sweep_run_name(job_overrides, sweeper_params, sweep_dir=None, argv=None) -> 
 OmegaConf.register_new_resolver("sweep_run_name", sweep_run_name, replace=True)
 
 
-class AtomicCheckpointIO(TorchCheckpointIO):
-    """Checkpoints written to a temporary file beside the target and renamed over it, so that a
-    kill mid-write leaves the previous checkpoint whole."""
-
-    def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
-        path = Path(path)
-        partial = path.with_name(f".{path.name}.partial")
-        super().save_checkpoint(checkpoint, partial, storage_options)
-        os.replace(partial, path)
-
-
 class RunCheckpoints(ModelCheckpoint):
-    """Lightning's checkpointing: `last.ckpt` every `every_n_train_steps` and at the end, and on
+    """Lightning's checkpointing (whose local writes are atomic: an fsspec transaction writes a
+    temporary file and renames it): `last.ckpt` every `every_n_train_steps` and at the end, and on
     SIGTERM (which SLURM sends before a time limit), when Lightning stops the loop with
     SIGTERMException. Other exceptions save nothing: a run that failed on a NaN should not be
     resumed from its weights."""
@@ -194,8 +183,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
     trainer = instantiate(cfg.trainer, logger=logger, default_root_dir=str(output_dir),
-                          callbacks=[LearningRateMonitor(logging_interval="step"), checkpoints],
-                          plugins=[AtomicCheckpointIO()])
+                          callbacks=[LearningRateMonitor(logging_interval="step"), checkpoints])
     trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint)
     logged = trainer.test(task, datamodule=datamodule, verbose=False)[0]
     results = {

@@ -301,3 +301,26 @@ def test_quad_faces_split_on_loading_are_logged(tmp_path, caplog, suffix):
     with caplog.at_level(logging.WARNING, logger="sn.geometry.mesh"):
         load_mesh(tmp_path / f"box{suffix}")
     assert "polygons" not in caplog.text
+
+
+def test_checkpoints_are_replaced_whole_or_not_at_all(tmp_path, monkeypatch):
+    """A kill while a checkpoint is written keeps the previous one (the checkpoint IO that the
+    trainer uses writes through an fsspec transaction)."""
+    import fsspec.implementations.local as local
+    import torch
+    from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
+
+    io, path = TorchCheckpointIO(), tmp_path / "last.ckpt"
+    io.save_checkpoint({"global_step": 10, "weights": torch.zeros(100_000)}, path)
+    write = local.LocalFileOpener.write
+
+    def killed_halfway(self, data):
+        write(self, data[:len(data) // 2])
+        raise KeyboardInterrupt("killed while writing")
+
+    monkeypatch.setattr(local.LocalFileOpener, "write", killed_halfway)
+    with pytest.raises(KeyboardInterrupt):
+        io.save_checkpoint({"global_step": 20, "weights": torch.zeros(100_000)}, path)
+    monkeypatch.undo()
+    assert torch.load(path, weights_only=False)["global_step"] == 10
+    assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]

@@ -48,21 +48,31 @@ def _logged_steps(run_dir: Path, tag: str = "train/loss") -> list[list[int]]:
     return steps
 
 
+def _start_until_first_checkpoint(tmp_path, cache_dir, max_steps, every):
+    """A smoke run of the temporal task started in `tmp_path`, returned once its first periodic
+    checkpoint exists, with its command; its output goes to out.txt and err.txt there (files, as
+    a full pipe would stall the run)."""
+    import time
+
+    command = [sys.executable, "-m", "sn.run", "task=temporal", "model=dirac", "experiment=smoke",
+               f"data.cache_dir={cache_dir}", f"trainer.max_steps={max_steps}",
+               f"trainer.val_check_interval={max_steps // 2}", f"checkpoint_every_n_steps={every}"]
+    run = subprocess.Popen(command, cwd=tmp_path, stdout=open(tmp_path / "out.txt", "w"),
+                           stderr=open(tmp_path / "err.txt", "w"))
+    deadline = time.monotonic() + 300
+    while not list((tmp_path / "outputs").glob("temporal/dirac/*/checkpoints/last.ckpt")):
+        assert run.poll() is None, (tmp_path / "err.txt").read_text()[-3000:]
+        assert time.monotonic() < deadline, "no periodic checkpoint within 300 s"
+        time.sleep(0.02)
+    return run, command
+
+
 def test_a_killed_run_resumes_in_place_from_its_periodic_checkpoint(tmp_path, cache_dir):
     import signal
-    import time
 
     import torch
 
-    command = [sys.executable, "-m", "sn.run", "task=temporal", "model=dirac", "experiment=smoke",
-               f"data.cache_dir={cache_dir}", "trainer.max_steps=40", "trainer.val_check_interval=20",
-               "checkpoint_every_n_steps=10"]
-    run = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 300
-    while not list((tmp_path / "outputs").glob("temporal/dirac/*/checkpoints/last.ckpt")):
-        assert run.poll() is None, run.stderr.read()[-3000:]
-        assert time.monotonic() < deadline, "no periodic checkpoint within 300 s"
-        time.sleep(0.02)
+    run, command = _start_until_first_checkpoint(tmp_path, cache_dir, max_steps=40, every=10)
     run.send_signal(signal.SIGKILL)
     run.wait()
     [run_dir] = (tmp_path / "outputs" / "temporal" / "dirac").iterdir()
@@ -84,18 +94,12 @@ def test_sigterm_saves_a_checkpoint_and_exits_non_zero_with_the_resume_command(t
 
     import torch
 
-    command = [sys.executable, "-m", "sn.run", "task=temporal", "model=dirac", "experiment=smoke",
-               f"data.cache_dir={cache_dir}", "trainer.max_steps=400", "trainer.val_check_interval=200",
-               "checkpoint_every_n_steps=5"]
-    run = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 300
-    while not list((tmp_path / "outputs").glob("temporal/dirac/*/checkpoints/last.ckpt")):
-        assert run.poll() is None and time.monotonic() < deadline
-        time.sleep(0.02)
+    run, _ = _start_until_first_checkpoint(tmp_path, cache_dir, max_steps=400, every=5)
     time.sleep(1.0)  # into the steps after the periodic checkpoint
     run.send_signal(signal.SIGTERM)
-    out, err = run.communicate(timeout=120)
-    assert run.returncode == 128 + signal.SIGTERM, err[-3000:]
+    run.wait(timeout=120)
+    out = (tmp_path / "out.txt").read_text()
+    assert run.returncode == 128 + signal.SIGTERM, (tmp_path / "err.txt").read_text()[-3000:]
     [run_dir] = (tmp_path / "outputs" / "temporal" / "dirac").iterdir()
     step = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["global_step"]
     assert f"SIGTERM at step {step}: saved" in out and f"resume={run_dir}" in out

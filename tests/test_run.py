@@ -142,10 +142,20 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     runs = sorted(p.name for p in sweep_dir.iterdir() if p.is_dir() and p.name != ".submitit")
     # Named by what the sweep varies only, not by the fixed model.depth and model.width.
     assert runs == [f"model={m}" for m in sorted(["mlp", "pointcloud", "laplace", "dirac"])]
+    rows = {}
     for run in runs:
         results = json.loads((sweep_dir / run / "results.json").read_text())
         assert results["model"] == run.rsplit("=", 1)[1]
         assert list((sweep_dir / run / "tensorboard").glob("events.out.tfevents.*"))
+        rows[results["model"]] = results
+    # sn.report makes Table 1 of the sweep, one row per model in the paper's order.
+    from sn.report import report
+
+    table = [line for line in report([sweep_dir]).splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert [row.split(" | ")[0] for row in table] == ["| MLP", "| PointCloud", "| Laplace", "| Dirac"]
+    for row, model in zip(table, ["mlp", "pointcloud", "laplace", "dirac"]):
+        cells = row.strip("| ").split(" | ")
+        assert cells[2] == f"{rows[model]['params']:,}" and cells[3] == f"{rows[model]['test']['mean']:.2f}"
 
 
 def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):

@@ -1,0 +1,195 @@
+"""Tables and figures from finished runs: `python -m sn.report <sweep or run folder> [...]`.
+
+Every run folder below the given folders (one holding `.hydra/overrides.yaml`) is read: its
+`results.json` when it finished, its `failed.json` when it failed, neither when it is unfinished.
+Runs that differ only in `seed` form one row, with the mean (std) over seeds. The table is
+printed and written as `table.md` into the first folder given, beside the figures.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from sn.render import accuracy_curves
+
+PAPER_ORDER = ("mlp", "pointcloud", "laplace", "dirac")
+MODEL_NAMES = {"mlp": "MLP", "pointcloud": "PointCloud", "laplace": "Laplace", "dirac": "Dirac"}
+
+
+@dataclass
+class Run:
+    folder: Path
+    overrides: list[str]
+    results: dict | None = None
+    failure: dict | None = None
+
+    @property
+    def status(self) -> str:
+        return "finished" if self.results else "failed" if self.failure else "unfinished"
+
+    @property
+    def group(self) -> tuple[str, ...]:
+        """The overrides that name this run's configuration, all but the training seed."""
+        return tuple(sorted(o for o in self.overrides if not o.startswith("seed=")))
+
+    @property
+    def model(self) -> str:
+        if self.results:
+            return self.results["model"]
+        names = [o.split("=", 1)[1] for o in self.overrides if o.startswith("model=")]
+        return names[0] if names else "?"
+
+
+def find_runs(folders: Sequence[Path]) -> list[Run]:
+    """Every run folder at or below `folders`, in path order."""
+    runs = []
+    for folder in folders:
+        if not folder.is_dir():
+            raise SystemExit(f"error: {folder} is not a folder; give a sweep folder or a run folder")
+        for overrides in sorted(folder.rglob(".hydra/overrides.yaml")):
+            run_dir = overrides.parent.parent
+            read = lambda name: json.loads((run_dir / name).read_text()) if (run_dir / name).is_file() else None  # noqa: E731
+            runs.append(Run(run_dir, list(yaml.safe_load(overrides.read_text()) or []), read("results.json"),
+                            read("failed.json")))
+    if not runs:
+        raise SystemExit(f"error: no run folders (with .hydra/overrides.yaml) below {', '.join(map(str, folders))}")
+    return runs
+
+
+@dataclass
+class Column:
+    title: str
+    value: Callable[[dict], float | int | str | None]
+    digits: int = 2
+    spread: bool = True   # mean (std) over seeds
+
+
+def _term(name: str) -> Callable[[dict], float]:
+    return lambda r: r["test"]["terms"][name]["mean"]
+
+
+TABLES = {
+    # Table 1's columns.
+    "temporal": [Column("Receptive field", lambda r: "-" if r["receptive_field"] is None else r["receptive_field"],
+                        spread=False),
+                 Column("Number of parameters", lambda r: f"{r['params']:,}", spread=False),
+                 Column("Smooth L1 (mean per sequence (std))", lambda r: r["test"]["mean"])],
+    "vae": [Column("Number of parameters", lambda r: f"{r['params']:,}", spread=False),
+            Column("Negative ELBO (nats)", lambda r: r["test"]["mean"], 1),
+            Column("NLL", _term("nll"), 1), Column("KL", _term("kl"), 1),
+            Column("Posterior-mean error (px)", _term("posterior_mean_error"), 3)],
+    "correspondence": [Column("Number of parameters", lambda r: f"{r['params']:,}", spread=False),
+                       Column("Accuracy at 0.05", _term("accuracy_0.05"), 3), Column("AUC to 0.25", _term("auc"), 3),
+                       Column("Mean geodesic error", lambda r: r["test"]["mean"], 4)],
+}
+
+
+def _cell(values: list, column: Column) -> str:
+    if not column.spread or isinstance(values[0], str):
+        return str(values[0])
+    mean = statistics.fmean(values)
+    if len(values) == 1:
+        return f"{mean:.{column.digits}f}"
+    return f"{mean:.{column.digits}f} ({statistics.stdev(values):.{column.digits}f})"
+
+
+def _row_order(group_runs: list[Run]) -> tuple:
+    model = group_runs[0].model
+    return (PAPER_ORDER.index(model) if model in PAPER_ORDER else len(PAPER_ORDER), group_runs[0].group)
+
+
+def task_table(task: str, runs: list[Run]) -> str:
+    """The Markdown table of one task's runs: one row per configuration (seeds pooled), in the
+    paper's model order, then the failed and unfinished runs."""
+    columns = TABLES[task]
+    groups: dict[tuple, list[Run]] = {}
+    for run in runs:
+        if run.results:
+            groups.setdefault(run.group, []).append(run)
+    shared = set.intersection(*(set(g) for g in groups)) if groups else set()
+    lines = ["| Model | " + " | ".join(c.title for c in columns) + " | Seeds |",
+             "|---" * (len(columns) + 2) + "|"]
+    for group in sorted(groups.values(), key=_row_order):
+        label = MODEL_NAMES.get(group[0].model, group[0].model)
+        extra = [o for o in group[0].group if o not in shared and not o.startswith("model=")]
+        if extra:
+            label += f" ({', '.join(extra)})"
+        cells = [_cell([c.value(r.results) for r in group], c) for c in columns]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {len(group)} |")
+    for run in runs:
+        if not run.results:
+            why = f": {run.failure['error']}: {run.failure['message']}" if run.failure else ""
+            lines.append(f"| {MODEL_NAMES.get(run.model, run.model)} ({run.folder.name}) | {run.status}{why} |"
+                         + " |" * len(columns))
+    return "\n".join(lines)
+
+
+def _task_of(run: Run) -> str:
+    if run.results:
+        return run.results["task"]
+    tasks = [o.split("=", 1)[1] for o in run.overrides if o.startswith("task=")]
+    config = run.folder / ".hydra" / "config.yaml"
+    if not tasks and config.is_file():
+        target = (yaml.safe_load(config.read_text()).get("task") or {}).get("_target_", "")
+        tasks = [name for name in TABLES if f".{name}." in target]
+    return tasks[0] if tasks else "temporal"
+
+
+def curves_figure(runs: list[Run], path: Path) -> Path | None:
+    """The correspondence curves of all finished runs on one plot (mean over seeds)."""
+    curves: dict[str, list[np.ndarray]] = {}
+    thresholds = None
+    for run in runs:
+        curve = run.results and run.results["test"].get("curve")
+        if curve:
+            thresholds = np.array(curve["thresholds"])
+            curves.setdefault(MODEL_NAMES.get(run.model, run.model), []).append(np.array(curve["correct"]))
+    if not curves:
+        return None
+    order = sorted(curves, key=lambda name: [MODEL_NAMES[m] for m in PAPER_ORDER].index(name)
+                   if name in MODEL_NAMES.values() else math.inf)
+    image = accuracy_curves(thresholds, {name: np.mean(curves[name], axis=0) for name in order},
+                            "correct correspondences, test pairs")
+    from matplotlib.image import imsave
+
+    imsave(path, image)
+    return path
+
+
+def report(folders: Sequence[Path]) -> str:
+    runs = find_runs(folders)
+    by_task: dict[str, list[Run]] = {}
+    for run in runs:
+        by_task.setdefault(_task_of(run), []).append(run)
+    parts, out = [], folders[0]
+    for task in sorted(by_task):
+        parts.append(f"## {task}\n\n{task_table(task, by_task[task])}\n")
+        if task == "correspondence":
+            figure = curves_figure(by_task[task], out / "correspondence_curves.png")
+            if figure:
+                parts.append(f"![correspondence curves]({figure.name})\n")
+    text = "\n".join(parts)
+    (out / "table.md").write_text(text)
+    return text
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m sn.report", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folders", nargs="+", type=Path, help="sweep folders or run folders")
+    args = parser.parse_args(argv)
+    print(report(args.folders))
+    print(f"written: {args.folders[0] / 'table.md'}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,70 @@
+"""sn.report: tables from run folders, seeds pooled, failed and unfinished runs listed, figures."""
+import json
+import statistics
+
+import numpy as np
+import pytest
+import yaml
+
+from sn import report
+
+
+def _run(folder, overrides, results=None, failure=None):
+    (folder / ".hydra").mkdir(parents=True)
+    (folder / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
+    if results:
+        (folder / "results.json").write_text(json.dumps(results))
+    if failure:
+        (folder / "failed.json").write_text(json.dumps(failure))
+
+
+def _results(task, model, mean, **extra):
+    return {"task": task, "model": model, "params": 1000 + len(model), "receptive_field": None if model == "pointcloud"
+            else 8, "test": {"mean": mean, "terms": extra}}
+
+
+def test_a_sweep_of_four_models_and_two_seeds_becomes_table_1(tmp_path, capsys):
+    means = {}
+    for k, model in enumerate(["dirac", "mlp", "laplace", "pointcloud"]):
+        for seed in (0, 1):
+            means.setdefault(model, []).append(10.0 * (k + 1) + 0.7 * seed)
+            _run(tmp_path / f"model={model},seed={seed}", [f"model={model}", f"seed={seed}"],
+                 _results("temporal", model, means[model][-1]))
+    _run(tmp_path / "model=dirac,seed=2", ["model=dirac", "seed=2"],
+         failure={"error": "FloatingPointError", "message": "training loss became nan at step 3"})
+    _run(tmp_path / "model=mlp,seed=2", ["model=mlp", "seed=2"])
+    report.main([str(tmp_path)])
+    table = (tmp_path / "table.md").read_text()
+    assert table in capsys.readouterr().out
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert [row.split(" | ")[0] for row in rows] == ["| MLP", "| PointCloud", "| Laplace", "| Dirac",
+                                                    "| Dirac (model=dirac,seed=2)", "| MLP (model=mlp,seed=2)"]
+    for row, model in zip(rows, ["mlp", "pointcloud", "laplace", "dirac"]):
+        mean, std = statistics.fmean(means[model]), statistics.stdev(means[model])
+        cells = row.strip("| ").split(" | ")
+        assert cells[1] == ("-" if model == "pointcloud" else "8") and cells[2] == f"{1000 + len(model):,}"
+        assert cells[3] == f"{mean:.2f} ({std:.2f})" and cells[4] == "2"
+    assert "failed: FloatingPointError: training loss became nan at step 3" in rows[4]
+    assert "unfinished" in rows[5]
+
+
+def test_correspondence_runs_give_their_columns_and_one_plot_of_curves(tmp_path):
+    thresholds = np.linspace(0, 0.25, 101)
+    for k, model in enumerate(["mlp", "dirac"]):
+        terms = {"accuracy_0.05": {"mean": 0.5 + 0.3 * k}, "auc": {"mean": 0.6 + 0.2 * k}}
+        results = _results("correspondence", model, 0.05 - 0.02 * k, **terms)
+        results["test"]["curve"] = {"thresholds": thresholds.tolist(),
+                                    "correct": np.minimum(1, thresholds * (8 + 8 * k)).tolist()}
+        _run(tmp_path / f"model={model}", [f"model={model}"], results)
+    text = report.report([tmp_path])
+    assert "| MLP | 1,003 | 0.500 | 0.600 | 0.0500 | 1 |" in text
+    assert "| Dirac | 1,005 | 0.800 | 0.800 | 0.0300 | 1 |" in text
+    from matplotlib.image import imread
+
+    image = imread(tmp_path / "correspondence_curves.png")
+    assert image.shape[:2] == (340, 460) and image[..., :3].std() > 0.05
+
+
+def test_a_folder_without_runs_is_an_error(tmp_path):
+    with pytest.raises(SystemExit, match="no run folders"):
+        report.report([tmp_path])

@@ -161,3 +161,18 @@ def normalise(V: np.ndarray, F: np.ndarray, diagonal: float = 1.0) -> np.ndarray
     centroid = (areas[:, None] * V[F].mean(axis=1)).sum(0) / areas.sum()
     extent = np.linalg.norm(V.max(0) - V.min(0))
     return (V - centroid) * (diagonal / extent)
+
+
+def write_mesh(path: str | Path, V: np.ndarray, F: np.ndarray, colours: np.ndarray | None = None) -> Path:
+    """Write (V, F) as a PLY (or any trimesh format, by suffix), with per-vertex RGB colours in
+    [0, 1] when given."""
+    import trimesh
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh = trimesh.Trimesh(np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64), process=False)
+    if colours is not None:
+        rgb = np.clip(np.round(255 * np.asarray(colours)[:, :3]), 0, 255).astype(np.uint8)
+        mesh.visual.vertex_colors = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], axis=1)
+    mesh.export(path)
+    return path

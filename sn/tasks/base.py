@@ -4,6 +4,7 @@ and schedule from their config groups."""
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -73,6 +74,19 @@ class Task(L.LightningModule):
         per-sample values {name: (len(batch),)} reported beside it (e.g. the terms of a sum,
         from the same forward pass), by default none."""
         return self.loss(batch), {}
+
+    def test_sample(self, dataset, index: int) -> dict:
+        """Sample `index` of the test dataset, as `export` takes it (a task may pair samples)."""
+        return dataset[index]
+
+    def sample_from_meshes(self, meshes: list[tuple[np.ndarray, np.ndarray]], operators) -> dict:
+        """A sample built from a user's meshes [(V, F)], as `export` takes it."""
+        raise ConfigError(f"the {self.name} task takes no mesh files")
+
+    def export(self, sample: dict, folder: Path, datamodule) -> list[Path]:
+        """Run the model on one sample and write its predictions as mesh files into `folder`
+        (`datamodule`, set up, for what the sample refers to)."""
+        raise NotImplementedError
 
     def gemm_work(self, batch) -> list[tuple[int, int, int]]:
         """(m, k, n) of the products that a training step computes beyond its Linear layers, for

@@ -3,14 +3,20 @@ study): one backbone embeds both shapes, s_ij = softmax_j ⟨E1_i, E2_j⟩, ĵ(i
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from sn.batch import MeshBatch
+from sn.data.collate import mesh_operators
 from sn.data.correspondence import CorrespondenceBatch, collate_pairs
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
-from sn.render import accuracy_curves, correspondence_panels
+from sn.geometry.mesh import write_mesh
+from sn.render import (
+    ERROR_COLOURS, GEODESIC_ERROR_SATURATION, UNLABELLED_COLOUR, accuracy_curves, correspondence_panels,
+    position_colours,
+)
 from sn.tasks.base import Task
 from sn.errors import ConfigError
 
@@ -51,10 +57,12 @@ class SiameseCorrespondence(Task):
         """ĵ for every source vertex of each pair (no refinement, as in the paper)."""
         return [most_similar(E1, E2, self.hparams.chunk) for E1, E2, _ in self.embed(batch)]
 
-    def geodesic_errors(self, batch: CorrespondenceBatch, predicted: list[torch.Tensor]) -> list[np.ndarray]:
+    def geodesic_errors(self, batch: CorrespondenceBatch, predicted: list[torch.Tensor], store=None
+                        ) -> list[np.ndarray]:
         """Per pair: each source vertex's geodesic distance on the target between ĵ(i) and its true
-        match, over the target's geodesic diameter (NaN where unlabelled)."""
-        store = self.trainer.datamodule.store
+        match, over the target's geodesic diameter (NaN where unlabelled), from the shapes' store
+        (by default the trainer's data module's)."""
+        store = store or self.trainer.datamodule.store
         errors = []
         for (source, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted):
             distances, diameter = store.geodesic_matrix(target)
@@ -118,6 +126,36 @@ class SiameseCorrespondence(Task):
         labels = torch.cat([torch.randint(counts[2 * p + 1], (counts[2 * p],)) for p in range(len(counts) // 2)])
         return CorrespondenceBatch(meshes=meshes, positions=torch.randn(meshes.num_vertices, 3), labels=labels,
                                    shapes=tuple((2 * p, 2 * p + 1) for p in range(len(counts) // 2)))
+
+    def sample_from_meshes(self, meshes, operators) -> dict:
+        """A pair of the user's meshes, source then target, without ground truth."""
+        if len(meshes) != 2:
+            raise ConfigError(f"the correspondence task takes two mesh files (source, target), got {len(meshes)}")
+        (V1, F1), (V2, F2) = meshes
+        shape = lambda V, F: {"positions": V.astype(np.float32), "faces": F,  # noqa: E731
+                              "operators": mesh_operators(V, F, operators)}
+        return {"source": shape(V1, F1), "target": shape(V2, F2), "labels": np.full(len(V1), -1),
+                "shapes": (-1, -1)}
+
+    def export(self, sample: dict, folder: Path, datamodule=None) -> list[Path]:
+        """The target with its colour map, the source with it transferred through ĵ, and, with
+        ground truth, the source through the true map and its geodesic error heat map."""
+        batch = collate_pairs([sample]).to(self.device)
+        with torch.no_grad():
+            guess = self.predict(batch)[0].cpu().numpy()
+        (V1, F1), (V2, F2) = ((s["positions"], s["faces"]) for s in (sample["source"], sample["target"]))
+        colours, truth = position_colours(V2), sample["labels"]
+        paths = [write_mesh(folder / "target_colour_map.ply", V2, F2, colours),
+                 write_mesh(folder / "source_predicted_map.ply", V1, F1, colours[guess])]
+        if (truth >= 0).any():
+            labelled = (truth >= 0)[:, None]
+            paths.append(write_mesh(folder / "source_true_map.ply", V1, F1,
+                                    np.where(labelled, colours[np.maximum(truth, 0)], UNLABELLED_COLOUR)))
+            error = self.geodesic_errors(batch, [torch.from_numpy(guess)], datamodule.store)[0]
+            heat = ERROR_COLOURS(np.nan_to_num(error) / GEODESIC_ERROR_SATURATION)[:, :3]
+            paths.append(write_mesh(folder / "source_geodesic_error.ply", V1, F1,
+                                    np.where(labelled, heat, UNLABELLED_COLOUR)))
+        return paths
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """The first `pictured_pairs` test pairs (spread over the test set): the colour map of each

@@ -2,16 +2,19 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
 from sn.batch import MeshBatch
+from sn.data.collate import mesh_operators
 from sn.data.temporal import TemporalBatch, collate_temporal
-from sn.render import prediction_strip
-from sn.tasks.base import Task
 from sn.errors import ConfigError
+from sn.geometry.mesh import write_mesh
+from sn.render import ERROR_COLOURS, prediction_strip
+from sn.tasks.base import Task
 
 # Fig. 6 shows these predicted frames (1-based).
 PICTURED_FRAMES = (1, 10, 20, 30, 40)
@@ -52,6 +55,44 @@ class TemporalPredictor(Task):
         n, hparams = meshes.num_vertices, self.hparams
         return TemporalBatch(meshes=meshes, inputs=torch.randn(n, 3 * hparams.condition_frames),
                              targets=torch.randn(n, 3 * hparams.predict_frames), last_frame=torch.zeros(n, 3))
+
+    def sample_from_meshes(self, meshes, operators) -> dict:
+        """The conditioning frames from mesh files of one connectivity: task.condition_frames of
+        them, or one (a patch at rest, every conditioning frame the same)."""
+        condition = self.hparams.condition_frames
+        if len(meshes) not in (1, condition):
+            raise ConfigError(f"the temporal task takes 1 or task.condition_frames={condition} mesh files, "
+                              f"got {len(meshes)}")
+        frames = [meshes[0]] * condition if len(meshes) == 1 else meshes
+        faces = frames[0][1]
+        if any(len(V) != len(frames[0][0]) or not np.array_equal(F, faces) for V, F in frames):
+            raise ConfigError("the conditioning meshes must share one connectivity (the frames of one patch)")
+        last = frames[-1][0]
+        return {"inputs": np.concatenate([V for V, _ in frames], axis=1).astype(np.float32),
+                "targets": None, "last_frame": last.astype(np.float32), "faces": faces,
+                "operators": mesh_operators(last, faces, operators)}
+
+    def export(self, sample: dict, folder: Path, datamodule=None) -> list[Path]:
+        """A PLY per predicted frame; with ground truth, vertices coloured by their error (full
+        red at 10 % of the patch's bounding-box diagonal) and the true frames beside them."""
+        truth = sample["targets"] is not None
+        predict = self.hparams.predict_frames
+        if not truth:
+            sample = {**sample, "targets": np.zeros((len(sample["inputs"]), 3 * predict), np.float32)}
+        batch = collate_temporal([sample]).to(self.device)
+        with torch.no_grad():
+            offsets = self(batch).cpu().numpy().reshape(-1, predict, 3)
+        last, faces = sample["last_frame"][:, None], sample["faces"]
+        predicted = last + offsets
+        true = last + sample["targets"].reshape(-1, predict, 3)
+        scale = 0.1 * float(np.linalg.norm(np.ptp(sample["last_frame"], axis=0)))
+        paths = []
+        for f in range(predict):
+            colours = ERROR_COLOURS(np.linalg.norm(predicted[:, f] - true[:, f], axis=1) / scale) if truth else None
+            paths.append(write_mesh(folder / f"predicted_frame_{f + 1:02d}.ply", predicted[:, f], faces, colours))
+            if truth:
+                paths.append(write_mesh(folder / f"true_frame_{f + 1:02d}.ply", true[:, f], faces))
+        return paths
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """Fixed test sequences (spread over the test set), truth above prediction at Fig. 6's

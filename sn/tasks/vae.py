@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
 from sn.batch import MeshBatch
+from sn.data.collate import mesh_operators
 from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
+from sn.geometry.mesh import write_mesh
 from sn.nn.blocks import PerMesh
-from sn.render import height_field_grid
+from sn.render import ERROR_COLOURS, height_field_grid
 from sn.tasks.base import Task
 from sn.errors import ConfigError
 
@@ -89,6 +92,35 @@ class HeightFieldVAE(Task):
         lifted = torch.cat([flat[:, :2], torch.rand(n, 1)], dim=1)
         return HeightFieldBatch(surface=meshes, flat=meshes, positions=lifted, flat_positions=flat,
                                 labels=torch.zeros(meshes.num_meshes, dtype=torch.int64))
+
+    def sample_from_meshes(self, meshes, operators) -> dict:
+        """A height-field mesh of the user's (z up), decoded on its own flat triangulation."""
+        if len(meshes) != 1:
+            raise ConfigError(f"the vae task takes one height-field mesh file, got {len(meshes)}")
+        V, F = meshes[0]
+        flat = np.concatenate([V[:, :2], np.zeros((len(V), 1))], axis=1)
+        return {"positions": V.astype(np.float32), "flat_positions": flat.astype(np.float32), "faces": F,
+                "surface_operators": mesh_operators(V, F, operators), "flat_operators": mesh_operators(flat, F, operators),
+                "label": -1}
+
+    def export(self, sample: dict, folder: Path, datamodule=None, prior_samples: int = 4) -> list[Path]:
+        """The input mesh, its reconstruction from the posterior mean (vertices coloured by their
+        distance to the input, full red at one pixel), and meshes decoded from prior samples on the
+        same flat triangulation."""
+        batch = collate_height_fields([sample]).to(self.device)
+        faces = sample["faces"]
+        prior = torch.randn(prior_samples, self.posterior.out_features // 2, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            reconstruction = self.decode(self.encode(batch)[0], batch.flat, batch.flat_positions).cpu().numpy()
+            flats = collate_height_fields([sample] * prior_samples).to(self.device)
+            decoded = self.decode(prior.to(self.device), flats.flat, flats.flat_positions).cpu().numpy()
+        error = np.linalg.norm(reconstruction - sample["positions"], axis=1)
+        paths = [write_mesh(folder / "input.ply", sample["positions"], faces),
+                 write_mesh(folder / "reconstruction.ply", reconstruction, faces, ERROR_COLOURS(np.clip(error, 0, 1)))]
+        n = len(sample["positions"])
+        paths += [write_mesh(folder / f"prior_sample_{k}.ply", decoded[k * n:(k + 1) * n], faces)
+                  for k in range(prior_samples)]
+        return paths
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """Fig. 4: test meshes above meshes decoded from prior samples (the same samples at every

@@ -180,7 +180,6 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     # One TensorBoard run per output directory; its path names the task, model
     # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.
     logger = TensorBoardLogger(save_dir=str(output_dir), name="tensorboard", version="", default_hp_metric=False)
-    logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
     trainer = instantiate(cfg.trainer, logger=logger, default_root_dir=str(output_dir),
                           callbacks=[LearningRateMonitor(logging_interval="step"), checkpoints])
@@ -198,4 +197,9 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     }
     if trainer.is_global_zero:
         (output_dir / "results.json").write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
+        # TensorBoard's HPARAMS tab: the runs by what a comparison varies, against the test metric.
+        logger.log_hyperparams({"task": results["task"], "model": results["model"], "depth": results["depth"],
+                                "width": results["width"], "seed": cfg.seed, "params": results["params"]},
+                               {"hp/test_metric": results["test"]["mean"]})
+        logger.finalize("success")
     return results

@@ -51,6 +51,29 @@ def test_smoke_run_writes_results(tmp_path, cache_dir):
     pictures = events.Images("test_sequence_7")
     assert [p.step for p in pictures] == [cfg.trainer.max_steps] and pictures[0].width > pictures[0].height > 200
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
+    # The HPARAMS tab: model, depth, width and seed against the real test metric.
+    assert _hparams(tmp_path) == ({"task": "temporal", "model": "dirac", "depth": 15.0, "width": 128.0, "seed": 0.0,
+                                   "params": 1_018_872.0}, ["hp/test_metric"])
+    assert [e.value for e in _scalars(tmp_path, "hp/test_metric")] == [pytest.approx(test["mean"], rel=1e-6)]
+
+
+def _hparams(run_dir: Path) -> tuple[dict, list[str]]:
+    """The hyperparameters and metric tags that TensorBoard's HPARAMS tab reads from a run."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    hparams, metrics = {}, []
+    for events_file in (run_dir / "tensorboard").glob("events*"):
+        for event in EventFileLoader(str(events_file)).Load():
+            for value in event.summary.value:
+                if value.metadata.plugin_data.plugin_name != "hparams":
+                    continue
+                data = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
+                if data.HasField("session_start_info"):
+                    hparams = {k: v.string_value or v.number_value for k, v in data.session_start_info.hparams.items()}
+                if data.HasField("experiment"):
+                    metrics = [m.name.tag for m in data.experiment.metric_infos]
+    return hparams, metrics
 
 
 def test_checkpoint_rebuilds_the_task_without_the_config(tmp_path, cache_dir, patches):

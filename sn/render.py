@@ -73,6 +73,42 @@ def prediction_strip(truth: np.ndarray, predicted: np.ndarray, faces: np.ndarray
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
+def prediction_rows(rows: Sequence[tuple[str, np.ndarray]], truth: np.ndarray, faces: np.ndarray,
+                    labels: Sequence[str], error_scale: float, title: str = "") -> np.ndarray:
+    """Fig. 6's layout: a row per entry of `rows` ((name, frames (F, n, 3))), the first the
+    ground truth, the others coloured by vertex error against `truth` (full red at
+    `error_scale`), one column per frame label. Returns RGB (H, W, 3) uint8."""
+    columns = len(labels)
+    top = 0.7  # inches above the panels, for the title and the frame labels
+    fig = Figure(figsize=(1.9 * columns + 1.4, 1.9 * len(rows) + top), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    points = np.concatenate([frames.reshape(-1, 3) for _, frames in rows])
+    low, high = points.min(0), points.max(0)
+    centre, half = (low + high) / 2, max((high - low).max() / 2, 1e-9)
+    limits = np.stack([centre - half, centre + half], axis=1)
+    limits[2] = [min(low[2], 0.0), max(high[2], 0.0) + 1e-9]
+    norm = Normalize(0.0, error_scale)
+    for r, (name, frames) in enumerate(rows):
+        for c in range(columns):
+            ax = fig.add_subplot(len(rows), columns, r * columns + c + 1, projection="3d")
+            colours = TRUTH_COLOUR if r == 0 else ERROR_COLOURS(
+                norm(np.linalg.norm(frames[c] - truth[c], axis=1)[faces].mean(1)))
+            _draw_mesh(ax, frames[c], faces, colours, limits)
+            if r == 0:
+                ax.set_title(labels[c], fontsize=9)
+        panels = 1 - top / fig.get_figheight() - 0.01
+        fig.text(0.01, 0.01 + panels * (1 - (r + 0.5) / len(rows)), name, rotation=90, fontsize=9, va="center")
+    if title:
+        fig.suptitle(title, fontsize=10, y=1 - 0.12 / fig.get_figheight())
+    fig.subplots_adjust(left=0.03, right=0.9, bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0,
+                        hspace=0.02)
+    bar = fig.add_axes([0.92, 0.1, 0.015, 0.3])
+    fig.colorbar(ScalarMappable(norm, ERROR_COLOURS), cax=bar).set_label("vertex error", fontsize=8)
+    bar.tick_params(labelsize=7)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
 def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], row_labels: Sequence[str],
                       height: float, title: str = "", edges: bool = False,
                       panel_titles: Sequence[Sequence[str]] | None = None) -> np.ndarray:

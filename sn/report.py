@@ -165,6 +165,94 @@ def curves_figure(runs: list[Run], path: Path) -> Path | None:
     return path
 
 
+def _models_by_name(runs: list[Run]) -> list[tuple[str, Path]]:
+    """One finished run with a checkpoint per model (the first seed), in the paper's order."""
+    chosen: dict[str, Path] = {}
+    for run in runs:
+        if run.results and (run.folder / "checkpoints" / "last.ckpt").is_file() and \
+                (run.folder / ".hydra" / "config.yaml").is_file():
+            chosen.setdefault(run.model, run.folder)
+    order = sorted(chosen, key=lambda m: PAPER_ORDER.index(m) if m in PAPER_ORDER else len(PAPER_ORDER))
+    return [(m, chosen[m]) for m in order]
+
+
+def temporal_figure(runs: list[Run], path: Path, index: int = 0) -> Path | None:
+    """Fig. 6: one test sequence, the ground truth and each model's prediction at predicted
+    frames 1, 10, 20, 30 and 40, coloured by error (full red at 10 % of the patch's diagonal)."""
+    import torch
+
+    from sn.data.temporal import collate_temporal
+    from sn.predict import load_run
+    from sn.render import prediction_rows
+    from sn.tasks.temporal import PICTURED_FRAMES
+    from sn.train import build_data
+
+    models = _models_by_name(runs)
+    if not models:
+        return None
+    rows, truth, faces, labels = [], None, None, None
+    for model, folder in models:
+        cfg, task, _, _ = load_run(folder)
+        datamodule = build_data(cfg, task)
+        datamodule.prepare_data()
+        datamodule.setup()
+        sample = datamodule.datasets["test"][index]
+        batch = collate_temporal([sample])
+        with torch.no_grad():
+            offsets = task(batch).numpy().reshape(len(sample["inputs"]), -1, 3)
+        frames = [f for f in PICTURED_FRAMES if f <= offsets.shape[1]]
+        last = sample["last_frame"][:, None]
+        if truth is None:
+            truth = (last + sample["targets"].reshape(len(last), -1, 3))[:, [f - 1 for f in frames]].transpose(1, 0, 2)
+            faces, labels = sample["faces"], [f"frame +{f}" for f in frames]
+            rows.append(("Ground Truth", truth))
+        rows.append((MODEL_NAMES.get(model, model), (last + offsets)[:, [f - 1 for f in frames]].transpose(1, 0, 2)))
+    diagonal = float(np.linalg.norm(np.ptp(truth[0], axis=0)))
+    image = prediction_rows(rows, truth, faces, labels, 0.1 * diagonal, f"test sequence {index}")
+    from matplotlib.image import imsave
+
+    imsave(path, image)
+    return path
+
+
+def vae_figure(runs: list[Run], path: Path, samples: int = 8) -> Path | None:
+    """Each model's meshes decoded from the same prior samples on the same test triangulations,
+    a row per model, under a row of test meshes."""
+    import torch
+
+    from sn.data.meshmnist import collate_height_fields
+    from sn.predict import load_run
+    from sn.render import height_field_grid
+    from sn.train import build_data
+
+    models = _models_by_name(runs)
+    if not models:
+        return None
+    rows, names, height = [], [], 1.0
+    for model, folder in models:
+        cfg, task, _, _ = load_run(folder)
+        datamodule = build_data(cfg, task)
+        datamodule.prepare_data()
+        datamodule.setup()
+        dataset, height = datamodule.datasets["test"], datamodule.height
+        batch = collate_height_fields([dataset[i] for i in range(min(samples, len(dataset)))])
+        prior = torch.randn(len(batch), task.posterior.out_features // 2, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            decoded = task.decode(prior, batch.flat, batch.flat_positions).numpy()
+        parts = batch.flat.mesh_parts()
+        if not rows:
+            positions = batch.positions.numpy()
+            rows.append([(positions[r], f.numpy()) for r, f in parts])
+            names.append("test data")
+        rows.append([(decoded[r], f.numpy()) for r, f in parts])
+        names.append(MODEL_NAMES.get(model, model))
+    image = height_field_grid(rows, names, height, "meshes decoded from the same prior samples")
+    from matplotlib.image import imsave
+
+    imsave(path, image)
+    return path
+
+
 def report(folders: Sequence[Path]) -> str:
     runs = find_runs(folders)
     by_task: dict[str, list[Run]] = {}
@@ -173,10 +261,10 @@ def report(folders: Sequence[Path]) -> str:
     parts, out = [], folders[0]
     for task in sorted(by_task):
         parts.append(f"## {task}\n\n{task_table(task, by_task[task])}\n")
-        if task == "correspondence":
-            figure = curves_figure(by_task[task], out / "correspondence_curves.png")
-            if figure:
-                parts.append(f"![correspondence curves]({figure.name})\n")
+        draw = {"correspondence": curves_figure, "temporal": temporal_figure, "vae": vae_figure}.get(task)
+        figure = draw(by_task[task], out / f"{task}_models.png") if draw else None
+        if figure:
+            parts.append(f"![{task}: the models side by side]({figure.name})\n")
     text = "\n".join(parts)
     (out / "table.md").write_text(text)
     return text

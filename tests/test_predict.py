@@ -22,6 +22,7 @@ def runs(tmp_path_factory, cache_dir):
                            f"data.cache_dir={cache_dir}"])
         (folder / ".hydra").mkdir()
         (folder / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+        (folder / ".hydra" / "overrides.yaml").write_text(f"- task={task}\n- model={model}\n")
         train(cfg, folder)
         folders[task] = folder
     return folders
@@ -79,3 +80,14 @@ def test_bad_run_folders_and_samples_are_clear_errors(runs, tmp_path, capsys):
     with pytest.raises(SystemExit):
         predict.main([str(runs["temporal"]), "--sample", "999"])
     assert "error: --sample 999: the test set has 8 samples" in capsys.readouterr().err
+
+
+def test_report_draws_the_vae_models_from_their_checkpoints(runs):
+    from matplotlib.image import imread
+
+    from sn.report import report
+
+    text = report([runs["vae"]])
+    assert "| Laplace |" in text and "vae_models.png" in text
+    picture = imread(runs["vae"] / "vae_models.png")
+    assert picture.shape[0] > 200 and picture.shape[1] > 800 and picture[..., :3].std() > 0.05

@@ -61,7 +61,7 @@ def test_correspondence_runs_give_their_columns_and_one_plot_of_curves(tmp_path)
     assert "| Dirac | 1,005 | 0.800 | 0.800 | 0.0300 | 1 |" in text
     from matplotlib.image import imread
 
-    image = imread(tmp_path / "correspondence_curves.png")
+    image = imread(tmp_path / "correspondence_models.png")
     assert image.shape[:2] == (340, 460) and image[..., :3].std() > 0.05
 
 

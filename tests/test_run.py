@@ -179,6 +179,11 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     for row, model in zip(table, ["mlp", "pointcloud", "laplace", "dirac"]):
         cells = row.strip("| ").split(" | ")
         assert cells[2] == f"{rows[model]['params']:,}" and cells[3] == f"{rows[model]['test']['mean']:.2f}"
+    # Fig. 6's side by side: the ground truth and four models, five frames each.
+    from matplotlib.image import imread
+
+    picture = imread(sweep_dir / "temporal_models.png")
+    assert picture.shape[:2] == (1020, 1090) and picture[..., :3].std() > 0.02
 
 
 def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):

@@ -73,31 +73,32 @@ def prediction_strip(truth: np.ndarray, predicted: np.ndarray, faces: np.ndarray
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
-def prediction_rows(rows: Sequence[tuple[str, np.ndarray]], truth: np.ndarray, faces: np.ndarray,
-                    labels: Sequence[str], error_scale: float, title: str = "") -> np.ndarray:
-    """Fig. 6's layout: a row per entry of `rows` ((name, frames (F, n, 3))), the first the
+def prediction_columns(columns: Sequence[tuple[str, np.ndarray]], truth: np.ndarray, faces: np.ndarray,
+                       labels: Sequence[str], error_scale: float, title: str = "") -> np.ndarray:
+    """Fig. 6's layout: a column per entry of `columns` ((name, frames (F, n, 3))), the first the
     ground truth, the others coloured by vertex error against `truth` (full red at
-    `error_scale`), one column per frame label. Returns RGB (H, W, 3) uint8."""
-    columns = len(labels)
-    top = 0.7  # inches above the panels, for the title and the frame labels
-    fig = Figure(figsize=(1.9 * columns + 1.4, 1.9 * len(rows) + top), dpi=100)
+    `error_scale`), one row per frame, labelled by `labels`. Returns RGB (H, W, 3) uint8."""
+    rows = len(labels)
+    top = 0.7  # inches above the panels, for the title and the column names
+    fig = Figure(figsize=(1.9 * len(columns) + 1.4, 1.9 * rows + top), dpi=100)
     canvas = FigureCanvasAgg(fig)
-    points = np.concatenate([frames.reshape(-1, 3) for _, frames in rows])
+    points = np.concatenate([frames.reshape(-1, 3) for _, frames in columns])
     low, high = points.min(0), points.max(0)
     centre, half = (low + high) / 2, max((high - low).max() / 2, 1e-9)
     limits = np.stack([centre - half, centre + half], axis=1)
     limits[2] = [min(low[2], 0.0), max(high[2], 0.0) + 1e-9]
     norm = Normalize(0.0, error_scale)
-    for r, (name, frames) in enumerate(rows):
-        for c in range(columns):
-            ax = fig.add_subplot(len(rows), columns, r * columns + c + 1, projection="3d")
-            colours = TRUTH_COLOUR if r == 0 else ERROR_COLOURS(
-                norm(np.linalg.norm(frames[c] - truth[c], axis=1)[faces].mean(1)))
-            _draw_mesh(ax, frames[c], faces, colours, limits)
+    panels = 1 - top / fig.get_figheight() - 0.01
+    for c, (name, frames) in enumerate(columns):
+        for r in range(rows):
+            ax = fig.add_subplot(rows, len(columns), r * len(columns) + c + 1, projection="3d")
+            colours = TRUTH_COLOUR if c == 0 else ERROR_COLOURS(
+                norm(np.linalg.norm(frames[r] - truth[r], axis=1)[faces].mean(1)))
+            _draw_mesh(ax, frames[r], faces, colours, limits)
             if r == 0:
-                ax.set_title(labels[c], fontsize=9)
-        panels = 1 - top / fig.get_figheight() - 0.01
-        fig.text(0.01, 0.01 + panels * (1 - (r + 0.5) / len(rows)), name, rotation=90, fontsize=9, va="center")
+                ax.set_title(name, fontsize=9)
+    for r, label in enumerate(labels):
+        fig.text(0.01, 0.01 + panels * (1 - (r + 0.5) / rows), label, rotation=90, fontsize=9, va="center")
     if title:
         fig.suptitle(title, fontsize=10, y=1 - 0.12 / fig.get_figheight())
     fig.subplots_adjust(left=0.03, right=0.9, bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0,

@@ -177,13 +177,14 @@ def _models_by_name(runs: list[Run]) -> list[tuple[str, Path]]:
 
 
 def temporal_figure(runs: list[Run], path: Path, index: int = 0) -> Path | None:
-    """Fig. 6: one test sequence, the ground truth and each model's prediction at predicted
-    frames 1, 10, 20, 30 and 40, coloured by error (full red at 10 % of the patch's diagonal)."""
+    """Fig. 6: one test sequence, a column for the ground truth and one for each model's
+    prediction, a row for each of predicted frames 1, 10, 20, 30 and 40, coloured by error (full
+    red at 10 % of the patch's diagonal)."""
     import torch
 
     from sn.data.temporal import collate_temporal
     from sn.predict import load_run
-    from sn.render import prediction_rows
+    from sn.render import prediction_columns
     from sn.tasks.temporal import PICTURED_FRAMES
     from sn.train import build_data
 
@@ -208,7 +209,7 @@ def temporal_figure(runs: list[Run], path: Path, index: int = 0) -> Path | None:
             rows.append(("Ground Truth", truth))
         rows.append((MODEL_NAMES.get(model, model), (last + offsets)[:, [f - 1 for f in frames]].transpose(1, 0, 2)))
     diagonal = float(np.linalg.norm(np.ptp(truth[0], axis=0)))
-    image = prediction_rows(rows, truth, faces, labels, 0.1 * diagonal, f"test sequence {index}")
+    image = prediction_columns(rows, truth, faces, labels, 0.1 * diagonal, f"test sequence {index}")
     from matplotlib.image import imsave
 
     imsave(path, image)

@@ -11,7 +11,6 @@ Every path written is printed.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from omegaconf import OmegaConf
 
 from sn.errors import ConfigError, UserError
 from sn.geometry.mesh import load_mesh
-from sn.train import CHECKPOINT, build_data, build_task
+from sn.train import CHECKPOINT, build_data, build_task, test_results, write_results
 
 
 def load_run(run: Path):
@@ -46,13 +45,7 @@ def evaluate(cfg, task, datamodule, checkpoint: Path, steps, out: Path) -> Path:
     """The test set again: the results.json fields of a run, into `out`/results.json."""
     trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False,
                         accelerator=cfg.trainer.accelerator, devices=1)
-    logged = trainer.test(task, datamodule=datamodule, verbose=False)[0]
-    results = {**task.summary(), "steps": steps, "test": task.test_report(logged), "data": datamodule.summary(),
-               "device": str(trainer.strategy.root_device), "checkpoint": str(checkpoint)}
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "results.json"
-    path.write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
-    return path
+    return write_results(test_results(trainer, task, datamodule, steps=steps, checkpoint=str(checkpoint)), out)
 
 
 def predict(run: Path, sample: int = 0, meshes: list[Path] | None = None, out: Path | None = None,
@@ -71,7 +64,7 @@ def predict(run: Path, sample: int = 0, meshes: list[Path] | None = None, out: P
         dataset = datamodule.datasets["test"]
         if not 0 <= sample < len(dataset):
             raise ConfigError(f"--sample {sample}: the test set has {len(dataset)} samples")
-        written += task.export(task.test_sample(dataset, sample), out / f"test_sample_{sample}", datamodule)
+        written += task.export(dataset[sample], out / f"test_sample_{sample}", datamodule)
     if test:
         written.append(evaluate(cfg, task, datamodule, checkpoint, steps, out))
     return written

@@ -39,6 +39,38 @@ def _draw_mesh(ax, V: np.ndarray, F: np.ndarray, colours, limits: np.ndarray) ->
     ax.set_axis_off()
 
 
+def _cube_limits(points: np.ndarray) -> np.ndarray:
+    """Axis limits (3, 2) of the cube around `points` (n, 3), so that no axis is stretched."""
+    low, high = points.min(0), points.max(0)
+    centre, half = (low + high) / 2, max((high - low).max() / 2, 1e-9)
+    return np.stack([centre - half, centre + half], axis=1)
+
+
+def _fall_limits(points: np.ndarray) -> np.ndarray:
+    """One box for every panel of a fall, so that it shows as motion between them, with the
+    ground z = 0 in view."""
+    limits = _cube_limits(points)
+    limits[2] = [min(points[:, 2].min(), 0.0), max(points[:, 2].max(), 0.0) + 1e-9]
+    return limits
+
+
+def _error_faces(predicted: np.ndarray, truth: np.ndarray, faces: np.ndarray, norm: Normalize) -> np.ndarray:
+    """Face colours by the mean vertex error of their corners."""
+    return ERROR_COLOURS(norm(np.linalg.norm(predicted - truth, axis=1)[faces].mean(1)))
+
+
+def _colour_bar(fig: Figure, norm: Normalize, rect: Sequence[float], label: str) -> None:
+    bar = fig.add_axes(rect)
+    fig.colorbar(ScalarMappable(norm, ERROR_COLOURS), cax=bar).set_label(label, fontsize=8)
+    bar.tick_params(labelsize=7)
+
+
+def _pixels(canvas: FigureCanvasAgg) -> np.ndarray:
+    """The drawn figure as RGB (H, W, 3) uint8."""
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
 def prediction_strip(truth: np.ndarray, predicted: np.ndarray, faces: np.ndarray, labels: Sequence[str],
                      error_scale: float, title: str = "") -> np.ndarray:
     """Ground truth (top row) above the prediction (bottom row, faces coloured by the mean
@@ -47,30 +79,22 @@ def prediction_strip(truth: np.ndarray, predicted: np.ndarray, faces: np.ndarray
     frames = len(truth)
     fig = Figure(figsize=(1.9 * frames + 0.9, 4.0), dpi=100)
     canvas = FigureCanvasAgg(fig)
-    # One box for every panel, so that the fall shows as motion between them.
-    points = np.concatenate([truth.reshape(-1, 3), predicted.reshape(-1, 3)])
-    low, high = points.min(0), points.max(0)
-    centre, half = (low + high) / 2, max((high - low).max() / 2, 1e-9)
-    limits = np.stack([centre - half, centre + half], axis=1)
-    limits[2] = [min(low[2], 0.0), max(high[2], 0.0) + 1e-9]  # the ground z = 0 stays in view
+    limits = _fall_limits(np.concatenate([truth.reshape(-1, 3), predicted.reshape(-1, 3)]))
     norm = Normalize(0.0, error_scale)
     for column in range(frames):
         top = fig.add_subplot(2, frames, column + 1, projection="3d")
         _draw_mesh(top, truth[column], faces, TRUTH_COLOUR, limits)
         top.set_title(labels[column], fontsize=9)
-        error = np.linalg.norm(predicted[column] - truth[column], axis=1)
         bottom = fig.add_subplot(2, frames, frames + column + 1, projection="3d")
-        _draw_mesh(bottom, predicted[column], faces, ERROR_COLOURS(norm(error[faces].mean(1))), limits)
+        _draw_mesh(bottom, predicted[column], faces, _error_faces(predicted[column], truth[column], faces, norm),
+                   limits)
     fig.text(0.005, 0.73, "truth", rotation=90, fontsize=9, va="center")
     fig.text(0.005, 0.27, "prediction", rotation=90, fontsize=9, va="center")
     if title:
         fig.suptitle(title, fontsize=9)
     fig.subplots_adjust(left=0.02, right=0.9, bottom=0.02, top=0.88, wspace=0.0, hspace=0.05)
-    bar = fig.add_axes([0.92, 0.08, 0.015, 0.35])
-    fig.colorbar(ScalarMappable(norm, ERROR_COLOURS), cax=bar).set_label("vertex error (m)", fontsize=8)
-    bar.tick_params(labelsize=7)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    _colour_bar(fig, norm, [0.92, 0.08, 0.015, 0.35], "vertex error (m)")
+    return _pixels(canvas)
 
 
 def prediction_columns(columns: Sequence[tuple[str, np.ndarray]], truth: np.ndarray, faces: np.ndarray,
@@ -82,18 +106,13 @@ def prediction_columns(columns: Sequence[tuple[str, np.ndarray]], truth: np.ndar
     top = 0.7  # inches above the panels, for the title and the column names
     fig = Figure(figsize=(1.9 * len(columns) + 1.4, 1.9 * rows + top), dpi=100)
     canvas = FigureCanvasAgg(fig)
-    points = np.concatenate([frames.reshape(-1, 3) for _, frames in columns])
-    low, high = points.min(0), points.max(0)
-    centre, half = (low + high) / 2, max((high - low).max() / 2, 1e-9)
-    limits = np.stack([centre - half, centre + half], axis=1)
-    limits[2] = [min(low[2], 0.0), max(high[2], 0.0) + 1e-9]
+    limits = _fall_limits(np.concatenate([frames.reshape(-1, 3) for _, frames in columns]))
     norm = Normalize(0.0, error_scale)
     panels = 1 - top / fig.get_figheight() - 0.01
     for c, (name, frames) in enumerate(columns):
         for r in range(rows):
             ax = fig.add_subplot(rows, len(columns), r * len(columns) + c + 1, projection="3d")
-            colours = TRUTH_COLOUR if c == 0 else ERROR_COLOURS(
-                norm(np.linalg.norm(frames[r] - truth[r], axis=1)[faces].mean(1)))
+            colours = TRUTH_COLOUR if c == 0 else _error_faces(frames[r], truth[r], faces, norm)
             _draw_mesh(ax, frames[r], faces, colours, limits)
             if r == 0:
                 ax.set_title(name, fontsize=9)
@@ -103,11 +122,8 @@ def prediction_columns(columns: Sequence[tuple[str, np.ndarray]], truth: np.ndar
         fig.suptitle(title, fontsize=10, y=1 - 0.12 / fig.get_figheight())
     fig.subplots_adjust(left=0.03, right=0.9, bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0,
                         hspace=0.02)
-    bar = fig.add_axes([0.92, 0.1, 0.015, 0.3])
-    fig.colorbar(ScalarMappable(norm, ERROR_COLOURS), cax=bar).set_label("vertex error", fontsize=8)
-    bar.tick_params(labelsize=7)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    _colour_bar(fig, norm, [0.92, 0.1, 0.015, 0.3], "vertex error")
+    return _pixels(canvas)
 
 
 def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], row_labels: Sequence[str],
@@ -137,8 +153,7 @@ def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], r
         fig.suptitle(title, fontsize=9)
     fig.subplots_adjust(left=1.1 / fig.get_figwidth(), right=0.99, bottom=0.01,
                         top=1 - 0.35 / fig.get_figheight(), wspace=0.04, hspace=0.06)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    return _pixels(canvas)
 
 
 UNLABELLED_COLOUR = (0.55, 0.55, 0.55)
@@ -152,10 +167,17 @@ def position_colours(V: np.ndarray, frequency: float = 1.5) -> np.ndarray:
     return 0.5 + 0.45 * np.sin(2 * np.pi * frequency * (V - low) / np.maximum(high - low, 1e-12))
 
 
-def _limits(V: np.ndarray) -> np.ndarray:
-    low, high = V.min(0), V.max(0)
-    centre, half = (low + high) / 2, max((high - low).max() / 2, 1e-9)
-    return np.stack([centre - half, centre + half], axis=1)
+def true_map_colours(colours: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """The target's vertex `colours` carried to the source through its labels `truth` (grey
+    where unlabelled, -1)."""
+    return np.where((truth >= 0)[:, None], colours[np.maximum(truth, 0)], UNLABELLED_COLOUR)
+
+
+def geodesic_error_colours(error: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """RGB per source vertex of its normalised geodesic error, saturated at 10 % of the diameter
+    (grey where unlabelled)."""
+    heat = ERROR_COLOURS(Normalize(0.0, GEODESIC_ERROR_SATURATION)(np.nan_to_num(error)))[:, :3]
+    return np.where((truth >= 0)[:, None], heat, UNLABELLED_COLOUR)
 
 
 def correspondence_panels(source: tuple[np.ndarray, np.ndarray], target: tuple[np.ndarray, np.ndarray],
@@ -167,26 +189,20 @@ def correspondence_panels(source: tuple[np.ndarray, np.ndarray], target: tuple[n
     Returns RGB (H, W, 3) uint8."""
     (V1, F1), (V2, F2) = source, target
     colours = position_colours(V2)
-    labelled = truth >= 0
-    true_colours = np.where(labelled[:, None], colours[np.maximum(truth, 0)], UNLABELLED_COLOUR)
-    norm = Normalize(0.0, GEODESIC_ERROR_SATURATION)
-    heat = np.where(labelled[:, None], ERROR_COLOURS(norm(np.nan_to_num(error)))[:, :3], UNLABELLED_COLOUR)
     panels = [("target, colour map", V2, F2, colours), ("source, predicted map", V1, F1, colours[predicted]),
-              ("source, true map", V1, F1, true_colours), ("source, geodesic error", V1, F1, heat)]
+              ("source, true map", V1, F1, true_map_colours(colours, truth)),
+              ("source, geodesic error", V1, F1, geodesic_error_colours(error, truth))]
     fig = Figure(figsize=(10.5, 3.2), dpi=100)
     canvas = FigureCanvasAgg(fig)
     for k, (label, V, F, vertex_colours) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), k + 1, projection="3d")
-        _draw_mesh(ax, V, F, np.clip(vertex_colours[F].mean(1), 0, 1), _limits(V))
+        _draw_mesh(ax, V, F, np.clip(vertex_colours[F].mean(1), 0, 1), _cube_limits(V))
         ax.set_title(label, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=9)
     fig.subplots_adjust(left=0.0, right=0.93, bottom=0.02, top=0.86, wspace=0.0)
-    bar = fig.add_axes([0.945, 0.15, 0.012, 0.6])
-    fig.colorbar(ScalarMappable(norm, ERROR_COLOURS), cax=bar).set_label("geodesic error / diameter", fontsize=8)
-    bar.tick_params(labelsize=7)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    _colour_bar(fig, Normalize(0.0, GEODESIC_ERROR_SATURATION), [0.945, 0.15, 0.012, 0.6], "geodesic error / diameter")
+    return _pixels(canvas)
 
 
 def accuracy_curves(thresholds: np.ndarray, curves: dict[str, np.ndarray], title: str = "") -> np.ndarray:
@@ -207,5 +223,4 @@ def accuracy_curves(thresholds: np.ndarray, curves: dict[str, np.ndarray], title
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    return _pixels(canvas)

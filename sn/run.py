@@ -21,12 +21,16 @@ from sn.train import CONFIG_MODULE, train
 log = logging.getLogger("sn")
 
 
+def run_log_handlers() -> list[logging.FileHandler]:
+    """The handlers of Hydra's job logging that write the run folder's run.log."""
+    return [h for h in logging.getLogger().handlers if isinstance(h, logging.FileHandler)]
+
+
 def log_to_run_file() -> None:
-    """Lightning's messages into the run folder's run.log as well: Hydra's job logging writes the
-    root logger's records there, but Lightning's logger does not pass its records up."""
-    files = [h for h in logging.getLogger().handlers if isinstance(h, logging.FileHandler)]
+    """Lightning's messages into run.log as well: Hydra's job logging writes the root logger's
+    records there, but Lightning's logger does not pass its records up."""
     lightning = logging.getLogger("lightning.pytorch")
-    for handler in files:
+    for handler in run_log_handlers():
         if handler not in lightning.handlers:
             lightning.addHandler(handler)
 
@@ -48,9 +52,8 @@ def main(cfg: DictConfig) -> float:
         # Into run.log only: the console gets the message below, or the traceback.
         record = log.makeRecord(log.name, logging.ERROR, __file__, 0, f"{failure['error']}: {err}", None,
                                 None if isinstance(err, UserError) else sys.exc_info())
-        for handler in logging.getLogger().handlers:
-            if isinstance(handler, logging.FileHandler):
-                handler.handle(record)
+        for handler in run_log_handlers():
+            handler.handle(record)
         # In a sweep the launcher records the failure and runs the other jobs; alone, a user
         # error's message names the key or file and the fix, and a traceback would bury it.
         multirun = HydraConfig.get().mode == RunMode.MULTIRUN

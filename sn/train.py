@@ -3,7 +3,6 @@ Hydra config, fit, test, and write results.json into the run directory."""
 from __future__ import annotations
 
 import json
-import os
 import secrets
 import time
 from collections.abc import Sequence
@@ -145,13 +144,30 @@ def check_resumable(checkpoint: str | Path, task: Task) -> None:
     """ConfigError unless the checkpoint exists and was trained with this model config."""
     if not Path(checkpoint).is_file():
         raise ConfigError(f"resume={checkpoint}: no such checkpoint file")
-    was = torch.load(checkpoint, map_location="cpu", weights_only=False).get("hyper_parameters", {}).get("model")
+    # Memory-mapped: only the hyperparameters are read here; Lightning loads the weights itself.
+    saved = torch.load(checkpoint, map_location="cpu", weights_only=False, mmap=True)
+    was = saved.get("hyper_parameters", {}).get("model")
     now = dict(task.hparams.model)
     if was is not None and dict(was) != now:
         differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
         describe = lambda model: ", ".join(f"{k}={model.get(k)}" for k in differ)  # noqa: E731
         raise ConfigError(f"resume={checkpoint} was trained with model {describe(was)}, but the config asks for "
                           f"model {describe(now)}; resume with the checkpoint's model settings")
+
+
+def test_results(trainer: L.Trainer, task: Task, datamodule: MeshDataModule, **fields) -> dict:
+    """Test the task and return results.json's entries, with `fields` (e.g. the step count)."""
+    logged = trainer.test(task, datamodule=datamodule, verbose=False)[0]
+    return {**task.summary(), **fields, "test": task.test_report(logged), "data": datamodule.summary(),
+            "device": str(trainer.strategy.root_device), "threads": torch.get_num_threads()}
+
+
+def write_results(results: dict, folder: Path) -> Path:
+    """`folder`/results.json, strict JSON (a NaN is an error, not a token)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "results.json"
+    path.write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
+    return path
 
 
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:
@@ -184,19 +200,10 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     trainer = instantiate(cfg.trainer, logger=logger, default_root_dir=str(output_dir),
                           callbacks=[LearningRateMonitor(logging_interval="step"), checkpoints])
     trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint)
-    logged = trainer.test(task, datamodule=datamodule, verbose=False)[0]
-    results = {
-        **task.summary(),
-        "steps": trainer.global_step,
-        "wall_s": round(time.perf_counter() - started, 2),
-        "test": task.test_report(logged),
-        "data": datamodule.summary(),
-        "device": str(trainer.strategy.root_device),
-        "threads": torch.get_num_threads(),
-        "output_dir": str(output_dir),
-    }
+    results = test_results(trainer, task, datamodule, steps=trainer.global_step,
+                           wall_s=round(time.perf_counter() - started, 2), output_dir=str(output_dir))
     if trainer.is_global_zero:
-        (output_dir / "results.json").write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
+        write_results(results, output_dir)
         # TensorBoard's HPARAMS tab: the runs by what a comparison varies, against the test metric.
         logger.log_hyperparams({"task": results["task"], "model": results["model"], "depth": results["depth"],
                                 "width": results["width"], "seed": cfg.seed, "params": results["params"]},

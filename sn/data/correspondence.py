@@ -128,8 +128,8 @@ class ShapeSet:
         with GenerationPool(workers) as pool:
             matrices = pool.map(_geodesics, [store.mesh(s) for s in shapes], desc="geodesics of test shapes",
                                 unit="shape")
-        arrays = {"distances": np.concatenate([m.reshape(-1) for m in matrices]),
-                  "offsets": np.concatenate([[0], np.cumsum([m.size for m in matrices])]).astype(np.int64),
+        flat = [m.reshape(-1) for m in matrices]
+        arrays = {"distances": np.concatenate(flat), "offsets": _offsets(flat),
                   "diameters": np.array([float(m.max()) for m in matrices]),
                   "shapes": np.array(shapes, dtype=np.int64)}
         write_store(self.geodesics_path(shapes), arrays, {"format_version": FORMAT_VERSION, "shapes": list(shapes)})
@@ -179,8 +179,8 @@ class ShapeStore:
         if k not in self._geodesic_index:
             raise KeyError(f"shape {k} has no stored geodesics (only test shapes do)")
         g, o = self._geodesic_index[k], self.geodesics["offsets"]
-        size = int(round(np.sqrt(o[g + 1] - o[g])))
-        return self.geodesics["distances"][o[g]:o[g + 1]].reshape(size, size), float(self.geodesics["diameters"][g])
+        n = int(np.diff(self.arrays["vertex_offsets"][k:k + 2])[0])
+        return self.geodesics["distances"][o[g]:o[g + 1]].reshape(n, n), float(self.geodesics["diameters"][g])
 
 
 @dataclass

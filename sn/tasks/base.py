@@ -25,6 +25,12 @@ def sample_statistics(values: torch.Tensor) -> dict[str, float]:
             "p90": values.quantile(0.9).item(), "count": values.numel()}
 
 
+def spread_indices(count: int, length: int) -> np.ndarray:
+    """About `count` distinct indices spread evenly over range(length), first and last included
+    (none for count 0)."""
+    return np.unique(np.linspace(0, length - 1, count).round().astype(int))
+
+
 class Task(L.LightningModule):
     """A subclass sets `name` and `metric`, builds its backbones with `build_backbone` in its
     own `__init__`, and defines `loss` (per sample) and `random_batch`.
@@ -75,10 +81,6 @@ class Task(L.LightningModule):
         from the same forward pass), by default none."""
         return self.loss(batch), {}
 
-    def test_sample(self, dataset, index: int) -> dict:
-        """Sample `index` of the test dataset, as `export` takes it (a task may pair samples)."""
-        return dataset[index]
-
     def sample_from_meshes(self, meshes: list[tuple[np.ndarray, np.ndarray]], operators) -> dict:
         """A sample built from a user's meshes [(V, F)], as `export` takes it."""
         raise ConfigError(f"the {self.name} task takes no mesh files")
@@ -111,6 +113,12 @@ class Task(L.LightningModule):
     def validation_images(self) -> dict[str, np.ndarray]:
         """Pictures of the model at this validation, {tag: RGB (H, W, 3) uint8}: none by default."""
         return {}
+
+    def pictured_test_samples(self, count: int) -> tuple[object, np.ndarray]:
+        """The data module's test dataset and `count` of its indices spread over it (see
+        spread_indices), the same at every validation so that pictures compare."""
+        dataset = self.trainer.datamodule.datasets["test"]
+        return dataset, spread_indices(count, len(dataset))
 
     def on_validation_epoch_end(self) -> None:
         if self.trainer.sanity_checking:

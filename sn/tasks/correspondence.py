@@ -14,8 +14,7 @@ from sn.data.correspondence import CorrespondenceBatch, collate_pairs
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
 from sn.geometry.mesh import write_mesh
 from sn.render import (
-    ERROR_COLOURS, GEODESIC_ERROR_SATURATION, UNLABELLED_COLOUR, accuracy_curves, correspondence_panels,
-    position_colours,
+    accuracy_curves, correspondence_panels, geodesic_error_colours, position_colours, true_map_colours,
 )
 from sn.tasks.base import Task
 from sn.errors import ConfigError
@@ -23,6 +22,12 @@ from sn.errors import ConfigError
 # The curve of correct correspondences against geodesic error / diameter (Kim et al. 2011).
 CURVE_THRESHOLDS = np.linspace(0.0, 0.25, 101)
 REPORTED_THRESHOLDS = (0.0, 0.025, 0.05, 0.1)
+
+
+def correct_fractions(error: np.ndarray) -> np.ndarray:
+    """The curve of one pair: the fraction of its labelled source vertices (error not NaN) whose
+    error is at most each of CURVE_THRESHOLDS."""
+    return (error[~np.isnan(error), None] <= CURVE_THRESHOLDS).mean(0)
 
 
 class SiameseCorrespondence(Task):
@@ -62,7 +67,7 @@ class SiameseCorrespondence(Task):
         """Per pair: each source vertex's geodesic distance on the target between ĵ(i) and its true
         match, over the target's geodesic diameter (NaN where unlabelled), from the shapes' store
         (by default the trainer's data module's)."""
-        store = store or self.trainer.datamodule.store
+        store = self.trainer.datamodule.store if store is None else store
         errors = []
         for (source, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted):
             distances, diameter = store.geodesic_matrix(target)
@@ -79,7 +84,7 @@ class SiameseCorrespondence(Task):
 
     def _evaluate(self, batch):
         errors = self.geodesic_errors(batch, self.predict(batch))
-        curves = np.stack([(e[~np.isnan(e), None] <= CURVE_THRESHOLDS).mean(0) for e in errors])
+        curves = np.stack([correct_fractions(e) for e in errors])
         as_tensor = lambda values: torch.tensor(np.asarray(values), dtype=torch.float32, device=self.device)  # noqa: E731
         terms = {f"accuracy_{t:g}": as_tensor([(e[~np.isnan(e)] <= t).mean() for e in errors])
                  for t in REPORTED_THRESHOLDS}
@@ -148,24 +153,19 @@ class SiameseCorrespondence(Task):
         paths = [write_mesh(folder / "target_colour_map.ply", V2, F2, colours),
                  write_mesh(folder / "source_predicted_map.ply", V1, F1, colours[guess])]
         if (truth >= 0).any():
-            labelled = (truth >= 0)[:, None]
-            paths.append(write_mesh(folder / "source_true_map.ply", V1, F1,
-                                    np.where(labelled, colours[np.maximum(truth, 0)], UNLABELLED_COLOUR)))
+            paths.append(write_mesh(folder / "source_true_map.ply", V1, F1, true_map_colours(colours, truth)))
             error = self.geodesic_errors(batch, [torch.from_numpy(guess)], datamodule.store)[0]
-            heat = ERROR_COLOURS(np.nan_to_num(error) / GEODESIC_ERROR_SATURATION)[:, :3]
             paths.append(write_mesh(folder / "source_geodesic_error.ply", V1, F1,
-                                    np.where(labelled, heat, UNLABELLED_COLOUR)))
+                                    geodesic_error_colours(error, truth)))
         return paths
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """The first `pictured_pairs` test pairs (spread over the test set): the colour map of each
         target transferred to its source through ĵ and through the truth, the geodesic error heat
         map, and their curve of correct correspondences."""
-        count = self.hparams.pictured_pairs
-        if not count:
+        dataset, indices = self.pictured_test_samples(self.hparams.pictured_pairs)
+        if not len(indices):
             return {}
-        dataset = self.trainer.datamodule.datasets["test"]
-        indices = np.unique(np.linspace(0, len(dataset) - 1, count).round().astype(int))
         batch = collate_pairs([dataset[i] for i in indices]).to(self.device)
         with torch.no_grad():
             predicted = self.predict(batch)
@@ -181,7 +181,7 @@ class SiameseCorrespondence(Task):
                 (V[rows1], F1.cpu().numpy()), (V[rows2], F2.cpu().numpy()), guess.cpu().numpy(), truth, error,
                 f"test pair {index}: shape {source} to shape {target}, step {self.global_step}, "
                 f"mean error {np.nanmean(error):.3f}")
-            curves[f"pair {index}"] = (error[~np.isnan(error), None] <= CURVE_THRESHOLDS).mean(0)
+            curves[f"pair {index}"] = correct_fractions(error)
         images["test_pairs_curve"] = accuracy_curves(CURVE_THRESHOLDS, curves,
                                                      f"{self.backbone.name}, step {self.global_step}")
         return images

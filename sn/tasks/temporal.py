@@ -98,11 +98,9 @@ class TemporalPredictor(Task):
         """Fixed test sequences (spread over the test set), truth above prediction at Fig. 6's
         predicted frames, the prediction coloured by vertex error (full red at 10 % of the
         patch's bounding-box diagonal)."""
-        count = self.hparams.pictured_sequences
-        if not count:
+        dataset, indices = self.pictured_test_samples(self.hparams.pictured_sequences)
+        if not len(indices):
             return {}
-        dataset = self.trainer.datamodule.datasets["test"]
-        indices = np.unique(np.linspace(0, len(dataset) - 1, count).round().astype(int))
         batch = collate_temporal([dataset[i] for i in indices]).to(self.device)
         with torch.no_grad():
             predicted = self(batch)

@@ -16,7 +16,7 @@ from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
 from sn.geometry.mesh import write_mesh
 from sn.nn.blocks import PerMesh
 from sn.render import ERROR_COLOURS, height_field_grid
-from sn.tasks.base import Task
+from sn.tasks.base import Task, spread_indices
 from sn.errors import ConfigError
 
 
@@ -128,14 +128,12 @@ class HeightFieldVAE(Task):
         decoded on several test triangulations; test meshes above their reconstructions from
         the posterior mean."""
         count = self.hparams.pictured_meshes
-        if not count:
+        dataset, indices = self.pictured_test_samples(count)
+        if not len(indices):
             return {}
-        datamodule = self.trainer.datamodule
-        dataset = datamodule.datasets["test"]
-        indices = np.unique(np.linspace(0, len(dataset) - 1, count).round().astype(int))
         batch = collate_height_fields([dataset[i] for i in indices]).to(self.device)
-        spread = np.unique(np.linspace(0, len(dataset.bank) - 1, count).round().astype(int))
-        same_image = collate_height_fields([dataset.flat_sample(t) for t in spread]).to(self.device)
+        same_image = collate_height_fields([dataset.flat_sample(t) for t in spread_indices(count, len(dataset.bank))]
+                                           ).to(self.device)
         prior = torch.randn(count, self.posterior.out_features // 2, generator=torch.Generator().manual_seed(0))
         with torch.no_grad():
             samples = self.decode(prior[:len(batch)].to(self.device), batch.flat, batch.flat_positions)
@@ -143,7 +141,7 @@ class HeightFieldVAE(Task):
             reconstructions = self.decode(posterior_mean, batch.flat, batch.flat_positions)
             one_latent = posterior_mean[:1].expand(len(same_image), -1)
             discretisations = self.decode(one_latent, same_image.flat, same_image.flat_positions)
-        height, step = datamodule.height, self.global_step
+        height, step = self.trainer.datamodule.height, self.global_step
         data = _meshes(batch.positions, batch.surface)
         labelled = [[f"label {label}" for label in batch.labels.tolist()], [""] * len(batch)]
         return {

@@ -122,6 +122,9 @@ def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | No
                 grad_b.addmm_(a[rows].t(), out)
 
     def timed(fn) -> float:
+        # Each timed call follows an untimed call of the same function, as a training step follows
+        # a step: what the other function allocated or evicted is not charged to this one.
+        fn()
         _sync(device)
         start = time.perf_counter()
         fn()

@@ -84,6 +84,12 @@ def test_chunked_cross_entropy_equals_the_direct_softmax():
     torch.testing.assert_close(loss, direct)
     for got, want in zip(grads, expected):
         torch.testing.assert_close(got, want)
+    # The gradient is made in the forward for an upstream gradient of one and scaled in the backward.
+    scaled = torch.autograd.grad(-2.5 * correspondence_cross_entropy(E1, E2, labels, chunk=7), (E1, E2))
+    for got, want in zip(scaled, expected):
+        torch.testing.assert_close(got, -2.5 * want)
+    with torch.no_grad():
+        torch.testing.assert_close(correspondence_cross_entropy(E1, E2, labels, chunk=7), direct.detach())
     keep = labels >= 0
     assert torch.autograd.gradcheck(lambda a, b: correspondence_cross_entropy(a, b, labels, chunk=5), (E1, E2))
     np.testing.assert_array_equal(most_similar(E1, E2, chunk=6), (E1 @ E2.t()).argmax(1))

@@ -69,6 +69,10 @@ def test_batches_pack_inputs_targets_and_operators(prepared):
     assert meshes.laplacian.shape == (n, n)
     assert meshes.dirac.shape == (4 * meshes.num_faces, 4 * n)
     assert meshes.dirac_adj.shape == (4 * n, 4 * meshes.num_faces)
+    # 32-bit indices: with 64-bit ones torch's CPU product copies them and the values every call.
+    for op in (meshes.laplacian, meshes.dirac, meshes.dirac_adj):
+        for m in (op.matrix, op.transpose):
+            assert m.crow_indices().dtype == m.col_indices().dtype == torch.int32
     # Targets are offsets of frames 2..41 from frame 1; inputs are frames 0 and 1.
     one = sample[0]
     v0, v1 = sample.arrays["vertex_offsets"][i:i + 2]

@@ -35,10 +35,13 @@ def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[s
 def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
     matrix = sp.csr_matrix(matrix)
     matrix.sort_indices()
+    # 32-bit indices where they fit: with 64-bit ones, torch's CPU product (MKL's, 32-bit) copies
+    # the indices and values on every call, 1.4x the product's time at the Dirac operator's size.
+    index = np.int32 if matrix.nnz < 2**31 and max(matrix.shape) < 2**31 else np.int64
     # scipy already guarantees a valid CSR layout, so torch's checks are skipped.
     with quiet_sparse_csr_warnings():
-        return torch.sparse_csr_tensor(torch.from_numpy(matrix.indptr.astype(np.int64)),
-                                       torch.from_numpy(matrix.indices.astype(np.int64)),
+        return torch.sparse_csr_tensor(torch.from_numpy(matrix.indptr.astype(index)),
+                                       torch.from_numpy(matrix.indices.astype(index)),
                                        torch.from_numpy(matrix.data.astype(np.float32)),
                                        size=matrix.shape, check_invariants=False)
 

@@ -80,12 +80,15 @@ class _FoldedNormLinear(torch.autograd.Function):
                 grad_parts.append(None)
                 continue
             scale = g * invstd
-            dx = dout @ (w * scale)
             if ctx.training:
                 rows = x.shape[0]
                 alpha = -scale * invstd * dy_xhat_sum / rows
                 offset = scale * (mean * invstd * dy_xhat_sum - dy_sum) / rows
-                dx.addcmul_(x, alpha).add_(offset)
+                # The statistics' share first, then the GEMM accumulates onto it: one pass fewer
+                # over the rows than adding both shares to the GEMM's result.
+                dx = torch.addcmul(offset, x, alpha).addmm_(dout, w * scale)
+            else:
+                dx = dout @ (w * scale)
             grad_parts.append(dx)
         grad_residual = dout if ctx.needs_input_grad[10] else None
         return (None, None, None, None, grad_weight, dout_sum, grad_gamma, grad_beta, None, None, grad_residual,

@@ -1,5 +1,5 @@
 """The Siamese similarity s_ij = softmax_j ⟨E1_i, E2_j⟩ of the correspondence task, computed in
-row chunks so that the N1 × N2 logits of a pair never exist at once, forward or backward."""
+row chunks so that the N1 × N2 logits of a pair never exist at once."""
 from __future__ import annotations
 
 import torch
@@ -8,36 +8,40 @@ from sn.errors import ConfigError
 
 
 class _ChunkedCrossEntropy(torch.autograd.Function):
-    """mean over labelled i of −log softmax_j(E1_i · E2_j)[labels_i]. The forward keeps only each
-    row's log-sum-exp; the backward recomputes one chunk of logits at a time:
-    dE1_i = (Σ_j p_ij E2_j − E2_{l(i)}) / n and dE2_j = Σ_i (p_ij − [j = l(i)]) E1_i / n."""
+    """mean over labelled i of −log softmax_j(E1_i · E2_j)[labels_i], one chunk of rows of logits
+    at a time. The loss is a scalar, so when a gradient is wanted the forward also computes it for
+    an upstream gradient of one, from the same chunk of logits, and the backward only scales it:
+    three products per chunk (logits, P E2, Pᵀ E1), not the four of a backward that recomputes
+    the logits. dE1_i = (Σ_j p_ij E2_j − E2_{l(i)}) / n and dE2_j = Σ_i (p_ij − [j = l(i)]) E1_i / n."""
 
     @staticmethod
-    def forward(ctx, E1, E2, labels, chunk):
-        lse = torch.empty(len(E1), dtype=E1.dtype, device=E1.device)
-        for start in range(0, len(E1), chunk):
-            # log Σ exp in place on the chunk's logits: no further chunk-sized tensors.
-            logits = E1[start:start + chunk] @ E2.t()
-            top = logits.amax(1, keepdim=True)
-            lse[start:start + chunk] = logits.sub_(top).exp_().sum(1).log_().add_(top.squeeze(1))
+    def forward(ctx, E1, E2, labels, chunk, with_grad):
+        n = len(E1)
+        lse = torch.empty(n, dtype=E1.dtype, device=E1.device)
+        if with_grad:
+            dE1, dE2 = torch.empty_like(E1), torch.zeros_like(E2)
+        for start in range(0, n, chunk):
+            rows = slice(start, start + chunk)
+            # In place on the chunk's logits: no further chunk-sized tensors.
+            p = E1[rows] @ E2.t()
+            top = p.amax(1, keepdim=True)
+            total = p.sub_(top).exp_().sum(1, keepdim=True)
+            lse[rows] = (total.log() + top).squeeze(1)
+            if with_grad:
+                p.mul_(total.reciprocal_().div_(n))
+                torch.mm(p, E2, out=dE1[rows])
+                dE2.addmm_(p.t(), E1[rows])
         target = (E1 * E2[labels]).sum(1)
-        ctx.chunk = chunk
-        ctx.save_for_backward(E1, E2, labels, lse)
+        if with_grad:
+            dE1.sub_(E2[labels], alpha=1 / n)
+            dE2.index_add_(0, labels, E1, alpha=-1 / n)
+            ctx.save_for_backward(dE1, dE2)
         return (lse - target).mean()
 
     @staticmethod
     def backward(ctx, grad):
-        E1, E2, labels, lse = ctx.saved_tensors
-        scale = grad / len(E1)
-        dE1, dE2 = torch.empty_like(E1), torch.zeros_like(E2)
-        for start in range(0, len(E1), ctx.chunk):
-            rows = slice(start, start + ctx.chunk)
-            p = (E1[rows] @ E2.t()).sub_(lse[rows, None]).exp_().mul_(scale)
-            torch.mm(p, E2, out=dE1[rows])
-            dE2.addmm_(p.t(), E1[rows])
-        dE1.sub_(E2[labels] * scale)
-        dE2.index_add_(0, labels, E1 * -scale)
-        return dE1, dE2, None, None
+        dE1, dE2 = ctx.saved_tensors
+        return dE1 * grad, dE2 * grad, None, None, None
 
 
 def correspondence_cross_entropy(E1: torch.Tensor, E2: torch.Tensor, labels: torch.Tensor,
@@ -48,7 +52,9 @@ def correspondence_cross_entropy(E1: torch.Tensor, E2: torch.Tensor, labels: tor
     keep = labels >= 0
     if not bool(keep.any()):
         raise ConfigError("a pair has no labelled vertices: raise data.label_tolerance")
-    return _ChunkedCrossEntropy.apply(E1[keep], E2, labels[keep], chunk)
+    # ctx.needs_input_grad ignores torch.no_grad(), so the caller decides (validation wants no gradient).
+    with_grad = torch.is_grad_enabled() and (E1.requires_grad or E2.requires_grad)
+    return _ChunkedCrossEntropy.apply(E1[keep], E2, labels[keep], chunk, with_grad)
 
 
 @torch.no_grad()

@@ -166,12 +166,13 @@ class ShapeStore:
         return located_points(self._slice("location_face", "vertex_offsets", k).astype(np.int64),
                               self._slice("location_bary", "vertex_offsets", k).astype(np.float64), U, F)
 
-    def labels(self, source: int, target: int, tolerance: float) -> np.ndarray:
+    def labels(self, source: int, target: int, tolerance: float,
+               target_mesh: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """For each vertex of `source`, its corresponding vertex of `target` (-1: none within
-        `tolerance` target mean edge lengths)."""
+        `tolerance` target mean edge lengths); `target_mesh` is self.mesh(target) if already read."""
         if self.family(source) != self.family(target):
             raise ValueError(f"shapes {source} and {target} are of different families: no ground truth")
-        V, F = self.mesh(target)
+        V, F = self.mesh(target) if target_mesh is None else target_mesh
         return nearest_labels(self.source_points(source, target), V, tolerance * mean_edge_length(V, F))[0]
 
     def geodesic_matrix(self, k: int) -> tuple[np.ndarray, float]:
@@ -216,14 +217,14 @@ class ShapePairs(Dataset):
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def shape_sample(self, k: int) -> dict:
-        V, F = self.store.mesh(k)
+    def shape_sample(self, V: np.ndarray, F: np.ndarray) -> dict:
         return {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, self.operators)}
 
     def __getitem__(self, item: int) -> dict:
         source, target = map(int, self.pairs[item])
-        return {"source": self.shape_sample(source), "target": self.shape_sample(target),
-                "labels": self.store.labels(source, target, self.tolerance), "shapes": (source, target)}
+        target_mesh = self.store.mesh(target)
+        return {"source": self.shape_sample(*self.store.mesh(source)), "target": self.shape_sample(*target_mesh),
+                "labels": self.store.labels(source, target, self.tolerance, target_mesh), "shapes": (source, target)}
 
     def labelled_fraction(self) -> float:
         """The fraction of source vertices with a label, over all pairs."""

@@ -207,6 +207,11 @@ class CorrespondenceBatch(TensorFields):
         return parts
 
 
+def shape_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str]) -> dict:
+    """One shape of a pair as collate_pairs takes it."""
+    return {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, operators)}
+
+
 class ShapePairs(Dataset):
     """Ordered pairs (source, target) of stored shapes, with labels computed when read."""
 
@@ -217,13 +222,11 @@ class ShapePairs(Dataset):
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def shape_sample(self, V: np.ndarray, F: np.ndarray) -> dict:
-        return {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, self.operators)}
-
     def __getitem__(self, item: int) -> dict:
         source, target = map(int, self.pairs[item])
         target_mesh = self.store.mesh(target)
-        return {"source": self.shape_sample(*self.store.mesh(source)), "target": self.shape_sample(*target_mesh),
+        return {"source": shape_sample(*self.store.mesh(source), self.operators),
+                "target": shape_sample(*target_mesh, self.operators),
                 "labels": self.store.labels(source, target, self.tolerance, target_mesh), "shapes": (source, target)}
 
     def labelled_fraction(self) -> float:

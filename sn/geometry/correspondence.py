@@ -9,7 +9,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sn.errors import ConfigError
-from sn.geometry.mesh import MeshError, validate_mesh
+from sn.geometry.mesh import MeshError, face_edges, validate_mesh
+from sn.geometry.operators import face_areas
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,7 @@ def arap_pose(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, params: Po
 
 def edge_distortion(V0: np.ndarray, V1: np.ndarray, F: np.ndarray) -> float:
     """Mean relative change of edge lengths between two embeddings of one mesh (0: isometric)."""
-    edges = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    edges = np.unique(face_edges(F), axis=0)
     before = np.linalg.norm(V0[edges[:, 0]] - V0[edges[:, 1]], axis=1)
     after = np.linalg.norm(V1[edges[:, 0]] - V1[edges[:, 1]], axis=1)
     return float(np.mean(np.abs(after / before - 1)))
@@ -89,9 +90,7 @@ def edge_distortion(V0: np.ndarray, V1: np.ndarray, F: np.ndarray) -> float:
 def target_edge_length(V: np.ndarray, F: np.ndarray, vertices: int) -> float:
     """The edge length at which an isotropic remeshing of (V, F) has about `vertices` vertices
     (each vertex of an equilateral mesh owns √3/2 h² of area)."""
-    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
-    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1).sum()
-    return float(np.sqrt(2 * area / (np.sqrt(3) * vertices)))
+    return float(np.sqrt(2 * face_areas(V, F).sum() / (np.sqrt(3) * vertices)))
 
 
 def remesh(V: np.ndarray, F: np.ndarray, vertices: int, iterations: int = 10,

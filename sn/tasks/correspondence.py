@@ -9,8 +9,7 @@ import numpy as np
 import torch
 
 from sn.batch import MeshBatch
-from sn.data.collate import mesh_operators
-from sn.data.correspondence import CorrespondenceBatch, collate_pairs
+from sn.data.correspondence import CorrespondenceBatch, collate_pairs, shape_sample
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
 from sn.geometry.mesh import write_mesh
 from sn.render import (
@@ -118,8 +117,8 @@ class SiameseCorrespondence(Task):
                 "curve": {"thresholds": CURVE_THRESHOLDS.round(6).tolist(), "correct": self._curve.round(6).tolist()}}
 
     def gemm_work(self, batch: CorrespondenceBatch) -> list[tuple[int, int, int]]:
-        """Each pair's logits E1 E2ᵀ over its labelled rows (their backward is the two products
-        of the softmax's gradient; recomputing the logits there is overhead, not bound)."""
+        """Each pair's logits E1 E2ᵀ over its labelled rows; the bench adds the two products of
+        their gradient, which the loss computes in its forward pass."""
         labelled = [int((batch.labels[rows] >= 0).sum()) for _, _, rows in batch.pair_parts()]
         counts = batch.meshes.vertex_counts
         return [(n, self.hparams.features, counts[2 * p + 1]) for p, n in enumerate(labelled)]
@@ -137,10 +136,8 @@ class SiameseCorrespondence(Task):
         if len(meshes) != 2:
             raise ConfigError(f"the correspondence task takes two mesh files (source, target), got {len(meshes)}")
         (V1, F1), (V2, F2) = meshes
-        shape = lambda V, F: {"positions": V.astype(np.float32), "faces": F,  # noqa: E731
-                              "operators": mesh_operators(V, F, operators)}
-        return {"source": shape(V1, F1), "target": shape(V2, F2), "labels": np.full(len(V1), -1),
-                "shapes": (-1, -1)}
+        return {"source": shape_sample(V1, F1, operators), "target": shape_sample(V2, F2, operators),
+                "labels": np.full(len(V1), -1), "shapes": (-1, -1)}
 
     def export(self, sample: dict, folder: Path, datamodule=None) -> list[Path]:
         """The target with its colour map, the source with it transferred through ĵ, and, with

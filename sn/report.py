@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 from collections.abc import Callable, Sequence
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from matplotlib.image import imsave
 
 from sn.render import accuracy_curves
 
@@ -102,9 +102,13 @@ def _cell(values: list, column: Column) -> str:
     return f"{mean:.{column.digits}f} ({statistics.stdev(values):.{column.digits}f})"
 
 
+def paper_rank(model: str) -> int:
+    """A model's place in the paper's order; other models after them."""
+    return PAPER_ORDER.index(model) if model in PAPER_ORDER else len(PAPER_ORDER)
+
+
 def _row_order(group_runs: list[Run]) -> tuple:
-    model = group_runs[0].model
-    return (PAPER_ORDER.index(model) if model in PAPER_ORDER else len(PAPER_ORDER), group_runs[0].group)
+    return paper_rank(group_runs[0].model), group_runs[0].group
 
 
 def task_table(task: str, runs: list[Run]) -> str:
@@ -144,7 +148,7 @@ def _task_of(run: Run) -> str:
     return tasks[0] if tasks else "temporal"
 
 
-def curves_figure(runs: list[Run], path: Path) -> Path | None:
+def curves_figure(runs: list[Run]) -> np.ndarray | None:
     """The correspondence curves of all finished runs on one plot (mean over seeds)."""
     curves: dict[str, list[np.ndarray]] = {}
     thresholds = None
@@ -152,51 +156,45 @@ def curves_figure(runs: list[Run], path: Path) -> Path | None:
         curve = run.results and run.results["test"].get("curve")
         if curve:
             thresholds = np.array(curve["thresholds"])
-            curves.setdefault(MODEL_NAMES.get(run.model, run.model), []).append(np.array(curve["correct"]))
+            curves.setdefault(run.model, []).append(np.array(curve["correct"]))
     if not curves:
         return None
-    order = sorted(curves, key=lambda name: [MODEL_NAMES[m] for m in PAPER_ORDER].index(name)
-                   if name in MODEL_NAMES.values() else math.inf)
-    image = accuracy_curves(thresholds, {name: np.mean(curves[name], axis=0) for name in order},
-                            "correct correspondences, test pairs")
-    from matplotlib.image import imsave
-
-    imsave(path, image)
-    return path
+    return accuracy_curves(thresholds, {MODEL_NAMES.get(m, m): np.mean(curves[m], axis=0)
+                                        for m in sorted(curves, key=paper_rank)},
+                           "correct correspondences, test pairs")
 
 
-def _models_by_name(runs: list[Run]) -> list[tuple[str, Path]]:
-    """One finished run with a checkpoint per model (the first seed), in the paper's order."""
+def _models_with_test_data(runs: list[Run]):
+    """Per model, in the paper's order, its first finished run with a checkpoint (the first
+    seed): (model, task with the checkpoint's weights, its data module, set up)."""
+    from sn.predict import load_run
+    from sn.train import build_data
+
     chosen: dict[str, Path] = {}
     for run in runs:
         if run.results and (run.folder / "checkpoints" / "last.ckpt").is_file() and \
                 (run.folder / ".hydra" / "config.yaml").is_file():
             chosen.setdefault(run.model, run.folder)
-    order = sorted(chosen, key=lambda m: PAPER_ORDER.index(m) if m in PAPER_ORDER else len(PAPER_ORDER))
-    return [(m, chosen[m]) for m in order]
+    for model in sorted(chosen, key=paper_rank):
+        cfg, task, _, _ = load_run(chosen[model])
+        datamodule = build_data(cfg, task)
+        datamodule.prepare_data()
+        datamodule.setup()
+        yield model, task, datamodule
 
 
-def temporal_figure(runs: list[Run], path: Path, index: int = 0) -> Path | None:
+def temporal_figure(runs: list[Run], index: int = 0) -> np.ndarray | None:
     """Fig. 6: one test sequence, a column for the ground truth and one for each model's
     prediction, a row for each of predicted frames 1, 10, 20, 30 and 40, coloured by error (full
     red at 10 % of the patch's diagonal)."""
     import torch
 
     from sn.data.temporal import collate_temporal
-    from sn.predict import load_run
     from sn.render import prediction_columns
     from sn.tasks.temporal import PICTURED_FRAMES
-    from sn.train import build_data
 
-    models = _models_by_name(runs)
-    if not models:
-        return None
     rows, truth, faces, labels = [], None, None, None
-    for model, folder in models:
-        cfg, task, _, _ = load_run(folder)
-        datamodule = build_data(cfg, task)
-        datamodule.prepare_data()
-        datamodule.setup()
+    for model, task, datamodule in _models_with_test_data(runs):
         sample = datamodule.datasets["test"][index]
         batch = collate_temporal([sample])
         with torch.no_grad():
@@ -208,33 +206,22 @@ def temporal_figure(runs: list[Run], path: Path, index: int = 0) -> Path | None:
             faces, labels = sample["faces"], [f"frame +{f}" for f in frames]
             rows.append(("Ground Truth", truth))
         rows.append((MODEL_NAMES.get(model, model), (last + offsets)[:, [f - 1 for f in frames]].transpose(1, 0, 2)))
+    if not rows:
+        return None
     diagonal = float(np.linalg.norm(np.ptp(truth[0], axis=0)))
-    image = prediction_columns(rows, truth, faces, labels, 0.1 * diagonal, f"test sequence {index}")
-    from matplotlib.image import imsave
-
-    imsave(path, image)
-    return path
+    return prediction_columns(rows, truth, faces, labels, 0.1 * diagonal, f"test sequence {index}")
 
 
-def vae_figure(runs: list[Run], path: Path, samples: int = 8) -> Path | None:
+def vae_figure(runs: list[Run], samples: int = 8) -> np.ndarray | None:
     """Each model's meshes decoded from the same prior samples on the same test triangulations,
     a row per model, under a row of test meshes."""
     import torch
 
     from sn.data.meshmnist import collate_height_fields
-    from sn.predict import load_run
     from sn.render import height_field_grid
-    from sn.train import build_data
 
-    models = _models_by_name(runs)
-    if not models:
-        return None
     rows, names, height = [], [], 1.0
-    for model, folder in models:
-        cfg, task, _, _ = load_run(folder)
-        datamodule = build_data(cfg, task)
-        datamodule.prepare_data()
-        datamodule.setup()
+    for model, task, datamodule in _models_with_test_data(runs):
         dataset, height = datamodule.datasets["test"], datamodule.height
         batch = collate_height_fields([dataset[i] for i in range(min(samples, len(dataset)))])
         prior = torch.randn(len(batch), task.posterior.out_features // 2, generator=torch.Generator().manual_seed(0))
@@ -247,11 +234,9 @@ def vae_figure(runs: list[Run], path: Path, samples: int = 8) -> Path | None:
             names.append("test data")
         rows.append([(decoded[r], f.numpy()) for r, f in parts])
         names.append(MODEL_NAMES.get(model, model))
-    image = height_field_grid(rows, names, height, "meshes decoded from the same prior samples")
-    from matplotlib.image import imsave
-
-    imsave(path, image)
-    return path
+    if not rows:
+        return None
+    return height_field_grid(rows, names, height, "meshes decoded from the same prior samples")
 
 
 def report(folders: Sequence[Path]) -> str:
@@ -263,8 +248,10 @@ def report(folders: Sequence[Path]) -> str:
     for task in sorted(by_task):
         parts.append(f"## {task}\n\n{task_table(task, by_task[task])}\n")
         draw = {"correspondence": curves_figure, "temporal": temporal_figure, "vae": vae_figure}.get(task)
-        figure = draw(by_task[task], out / f"{task}_models.png") if draw else None
-        if figure:
+        image = draw(by_task[task]) if draw else None
+        if image is not None:
+            figure = out / f"{task}_models.png"
+            imsave(figure, image)
             parts.append(f"![{task}: the models side by side]({figure.name})\n")
     text = "\n".join(parts)
     (out / "table.md").write_text(text)

@@ -1,10 +1,15 @@
-"""Diagnostics of the temporal task: how much of the target needs context, and where the
-models' error lies. `python -m sn.diagnose [--checkpoint PATH ...] [--json] [overrides ...]`
+"""What the test data give away without learning, and where the models' error lies.
+`python -m sn.diagnose [task=...] [--checkpoint PATH ...] [--json] [overrides ...]`
 
     python -m sn.diagnose experiment=quick --checkpoint outputs/temporal/mlp/<time>/checkpoints/last.ckpt
+    python -m sn.diagnose task=correspondence experiment=quick
 
-On the test split of the configured data (generated first if missing) it reports, as means
-over sequences of the per-sequence smooth-L1 sum (Table 1's metric):
+For correspondence, on the test pairs of the configured data (in their test frames), the
+matchers that need no learning (random, nearest position, nearest position after the best
+rigid alignment), with the metrics of results.json.
+
+For the temporal task, on the test split of the configured data (generated first if missing)
+it reports, as means over sequences of the per-sequence smooth-L1 sum (Table 1's metric):
   - the zero and constant-velocity baselines;
   - the best per-sequence rigid prediction: a Kabsch fit of the last input frame onto each
     true future frame, which bounds what a model that gets only the rigid motion right reaches;
@@ -20,6 +25,8 @@ import sys
 
 import numpy as np
 import torch
+from hydra.utils import get_class
+from matplotlib.image import imsave
 
 from sn.data.cache import read_store
 from sn.data.falls import FORMAT_VERSION
@@ -86,8 +93,32 @@ def per_frame_errors(task: TemporalPredictor, dataset: TemporalSequences, batch_
     return np.concatenate(rows)
 
 
-def diagnose(overrides: list[str], checkpoints: list[str]) -> dict:
-    cfg = load_config(["task=temporal", *overrides])
+def diagnose_correspondence(cfg, checkpoints: list[str], figure: str | None = None) -> dict:
+    """The no-learning matchers on the configured test pairs; with `figure`, a picture of the
+    first family's subjects and poses written there."""
+    from sn.tasks.correspondence import family_picture, no_learning_matchers
+
+    if checkpoints:
+        raise ConfigError("sn.diagnose task=correspondence takes no --checkpoint: evaluate a run with "
+                          "python -m sn.predict <run> --test")
+    datamodule = instantiate(cfg.data)
+    datamodule.prepare_data()
+    datamodule.setup()
+    if figure is not None:
+        imsave(figure, family_picture(datamodule))
+    return {"test_pairs": len(datamodule.datasets["test"]), "holdout": datamodule.holdout,
+            "test_rotation": datamodule.test_rotation, "matchers": no_learning_matchers(datamodule)}
+
+
+def diagnose(overrides: list[str], checkpoints: list[str], figure: str | None = None) -> dict:
+    cfg = load_config(overrides)
+    task = get_class(cfg.task._target_).name
+    if task == "correspondence":
+        return diagnose_correspondence(cfg, checkpoints, figure)
+    if figure is not None:
+        raise ConfigError("--figure draws the correspondence data's subjects and poses: add task=correspondence")
+    if task != "temporal":
+        raise ConfigError(f"sn.diagnose has no diagnosis of task {task!r}; it diagnoses temporal and correspondence")
     datamodule = instantiate(cfg.data)
     datamodule.prepare_data()
     arrays = read_store(datamodule.split("test").path, FORMAT_VERSION, datamodule.verify_cache)[0]
@@ -127,16 +158,34 @@ def diagnose(overrides: list[str], checkpoints: list[str]) -> dict:
     return report
 
 
+def matcher_table(report: dict) -> str:
+    """The no-learning matchers as a Markdown table with results.json's correspondence metrics."""
+    from sn.tasks.correspondence import NO_LEARNING_MATCHERS, REPORTED_THRESHOLDS
+
+    terms = [f"accuracy_{t:g}" for t in REPORTED_THRESHOLDS] + ["auc"]
+    lines = [f"{report['test_pairs']} test pairs, holdout={report['holdout']}, "
+             f"test_rotation={report['test_rotation']}", "",
+             "| matcher | " + " | ".join(terms) + " | mean error |", "|---" * (len(terms) + 2) + "|"]
+    for name, values in report["matchers"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{values[t]:.3f}" for t in terms) + f" | {values['mean']:.4f} |")
+    lines += ["", *(f"{name}: {what}" for name, what in NO_LEARNING_MATCHERS.items())]
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m sn.diagnose", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", action="append", default=[], help="a trained temporal task's checkpoint")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--figure", help="correspondence: write a PNG of the first family's subjects and poses")
     parser.add_argument("overrides", nargs="*", help="config overrides, as for python -m sn.run")
     args = parser.parse_args(argv)
-    report = diagnose(args.overrides, args.checkpoint)
+    report = diagnose(args.overrides, args.checkpoint, args.figure)
     if args.json:
         print(json.dumps(report, default=float))
+        return
+    if "matchers" in report:
+        print(matcher_table(report))
         return
     for key, value in report.items():
         if key != "models":

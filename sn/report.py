@@ -111,9 +111,35 @@ def _row_order(group_runs: list[Run]) -> tuple:
     return paper_rank(group_runs[0].model), group_runs[0].group
 
 
+NO_LEARNING_NAMES = {"random": "Random target vertex (no learning)",
+                     "nearest_position": "Nearest position (no learning)",
+                     "aligned_nearest_position": "Nearest position after rigid alignment (oracle, no learning)"}
+
+
+def no_learning_results(runs: list[Run]) -> dict[str, dict]:
+    """The correspondence matchers that need no learning, as results.json-shaped entries, on the
+    test pairs of the finished runs' one dataset; none when the runs' data configs differ."""
+    from omegaconf import OmegaConf
+
+    from sn.tasks.correspondence import no_learning_matchers
+    from sn.train import instantiate
+
+    configs = [run.folder / ".hydra" / "config.yaml" for run in runs if run.results]
+    data = [OmegaConf.to_container(OmegaConf.load(c).data, resolve=True) for c in configs if c.is_file()]
+    if not data or len(data) < len(configs) or any(d != data[0] for d in data):
+        return {}
+    datamodule = instantiate(OmegaConf.create(data[0]))
+    datamodule.prepare_data()
+    datamodule.setup()
+    return {name: {"params": 0, "test": {"mean": values["mean"],
+                                         "terms": {k: {"mean": v} for k, v in values.items() if k != "mean"}}}
+            for name, values in no_learning_matchers(datamodule).items()}
+
+
 def task_table(task: str, runs: list[Run]) -> str:
-    """The Markdown table of one task's runs: one row per configuration (seeds pooled), in the
-    paper's model order, then the failed and unfinished runs."""
+    """The Markdown table of one task's runs: for correspondence first the matchers that need no
+    learning (when the runs share one dataset), then one row per configuration (seeds pooled), in
+    the paper's model order, then the failed and unfinished runs."""
     columns = TABLES[task]
     groups: dict[tuple, list[Run]] = {}
     for run in runs:
@@ -122,6 +148,9 @@ def task_table(task: str, runs: list[Run]) -> str:
     shared = set.intersection(*(set(g) for g in groups)) if groups else set()
     lines = ["| Model | " + " | ".join(c.title for c in columns) + " | Seeds |",
              "|---" * (len(columns) + 2) + "|"]
+    for name, results in (no_learning_results(runs) if task == "correspondence" else {}).items():
+        lines.append(f"| {NO_LEARNING_NAMES[name]} | " + " | ".join(_cell([c.value(results)], c) for c in columns)
+                     + " | - |")
     for group in sorted(groups.values(), key=_row_order):
         label = MODEL_NAMES.get(group[0].model, group[0].model)
         extra = [o for o in group[0].group if o not in shared and not o.startswith("model=")]

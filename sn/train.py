@@ -134,9 +134,11 @@ def build_task(cfg: DictConfig) -> Task:
 
 
 def build_data(cfg: DictConfig, task: Task) -> MeshDataModule:
-    """The data module of cfg.data, computing the operators that the task's backbones use."""
+    """The data module of cfg.data, computing the operators that the task's backbones use and the
+    input features that the task reads."""
     datamodule = instantiate(cfg.data)
     datamodule.request_operators(task.required_operators)
+    datamodule.request_inputs(task.required_inputs)
     return datamodule
 
 

@@ -20,7 +20,7 @@ from sn.geometry.correspondence import (
 )
 from sn.geometry.mesh import MeshError
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
-from sn.train import build_data, build_task, load_config, train
+from sn.train import build_task, load_config, train
 
 
 @pytest.fixture(scope="module")
@@ -198,21 +198,10 @@ def test_bad_faust_folders_name_the_key_and_the_file(tmp_path):
         _faust_module(folder, tmp_path).prepare_data()
 
 
-def test_default_data_pairs_poses_within_each_shape_and_holds_out_poses_or_shapes(tmp_path):
+def test_family_pairs_are_ordered_pairs_within_each_family():
     family = np.array([0, 0, 0, 1, 1, 1])
     pairs = family_pairs(family, np.arange(6))
     assert len(pairs) == 12 and (family[pairs[:, 0]] == family[pairs[:, 1]]).all() and (pairs[:, 0] != pairs[:, 1]).all()
-    cfg = load_config(["task=correspondence", "model=laplace", "experiment=smoke", f"data.cache_dir={tmp_path}"])
-    datamodule = build_data(cfg, build_task(cfg))
-    splits = datamodule.split_shapes()
-    assert splits["test"].tolist() == [2, 3, 6, 7] and splits["train"].tolist() == [0, 1, 4, 5]
-    shapes = build_data(load_config(["task=correspondence", "experiment=smoke", "data.holdout=shapes",
-                                     "data.test_shapes=[homer]"]), build_task(cfg)).split_shapes()
-    assert shapes["test"].tolist() == [4, 5, 6, 7]
-    with pytest.raises(ValueError, match="data.test_shapes"):
-        build_data(load_config(["task=correspondence", "data.holdout=shapes"]), build_task(cfg))
-    with pytest.raises(ValueError, match="data.test_poses=1"):
-        build_data(load_config(["task=correspondence", "data.test_poses=1"]), build_task(cfg))
 
 
 def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path, cache_dir):
@@ -227,14 +216,28 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
     assert len(curve) == 101 and (np.diff(curve) >= 0).all() and curve[-1] <= 1
     assert curve[20] == pytest.approx(test["terms"]["accuracy_0.05"]["mean"], abs=1e-5)
     data = written["data"]
-    assert data["pairs"] == {"train": 3, "val": 1, "test": 4} and 0.5 < data["test_labelled_fraction"] < 1
-    assert 0 < data["edge_distortion_mean"] < 0.05
+    assert data["pairs"] == {"train": 18, "val": 6, "test": 4} and 0.5 < data["test_labelled_fraction"] < 1
+    assert data["subjects"] == 6 and data["holdout"] == "subjects"
+    assert 0 < data["pose_distortion"]["edge"]["mean"] and 0 < data["subject_distortion"]["area"]["mean"]
+    assert data["flipped_faces"] == 0
+    assert data["test_pair_distortion"]["within_subjects"]["pairs"] == 4
     tags = set()
     for events_file in (tmp_path / "tensorboard").glob("events*"):
         events = EventAccumulator(str(events_file), size_guidance={"images": 0})
         events.Reload()
         tags |= set(events.Tags()["images"])
     assert tags == {"test_pair_0", "test_pairs_curve", "test_curve"}
+    # sn.report puts the matchers that need no learning, on the same test pairs, above the model.
+    from omegaconf import OmegaConf
+
+    from sn.report import report
+
+    (tmp_path / ".hydra").mkdir()
+    OmegaConf.save(cfg, tmp_path / ".hydra" / "config.yaml")
+    (tmp_path / ".hydra" / "overrides.yaml").write_text("- model=laplace\n")
+    rows = [line.split(" | ")[0] for line in report([tmp_path]).splitlines() if line.startswith("| ")][1:]
+    assert rows == ["| Random target vertex (no learning)", "| Nearest position (no learning)",
+                    "| Nearest position after rigid alignment (oracle, no learning)", "| Laplace"]
 
 
 def test_correspondence_sweep_names_runs_by_model():

@@ -1,14 +1,37 @@
 _target_: sn.data.correspondence.CorrespondenceDataModule
-# Default data: near-isometric ARAP poses of real CGAL meshes (Debian's libcgal-demo), each pose
-# remeshed on its own so that no two shapes share connectivity. Pairs are within one shape.
+# Default data: subjects of real CGAL meshes (Debian's libcgal-demo), each the source under its own
+# smooth non-isometric deformation, in ARAP poses, every pose remeshed on its own so that no two
+# shapes share connectivity. Pairs are within one shape family, within and across subjects.
 shapes: [man, armadillo, homer, camel, elephant, bear]
-poses: 10                  # per shape
-test_poses: 2              # holdout=poses: the last poses of every shape are the test split
-holdout: poses             # or shapes: every pose of test_shapes is test (do features carry across shapes?)
+subjects: 10               # per shape family (MPI-FAUST: 10 subjects)
+poses: 10                  # per subject (MPI-FAUST: 10 poses)
+# The split. subjects (the paper's FAUST protocol): the last test_subjects subjects of every family
+# are test, bodies never seen in training. poses: the last test_poses poses of every subject (new
+# poses of trained bodies). shapes: every shape of the families test_shapes.
+holdout: subjects
+test_subjects: 2
+test_poses: 2
 test_shapes: []
-# MPI-FAUST instead: the folder holding training/registrations/tr_reg_000.ply ... tr_reg_099.ply.
-# The first faust_train are for training (the paper: 80 / 20). With remesh false the
-# registrations keep the template's connectivity and the ground truth is the identity.
+subject:                   # sn.geometry.subjects.SubjectParams: how a subject differs from its source
+  scale_spread: 0.25       # std of the log per-axis scales (their product is 1)
+  bulges: 16               # smooth bulges and thinnings along the normals
+  bulge_radius: 0.05       # their Gaussian radius (unit bounding-box diagonal)
+  bulge_amplitude: 0.001   # their largest normal displacement (higher ones cross near-touching parts)
+pose:                      # sn.geometry.correspondence.PoseParams
+  handles: 6               # extremities by farthest-point sampling; the first stays fixed
+  handle_fraction: 0.03    # of the vertices, nearest to each extremity, moved rigidly
+  max_angle: 60.0          # degrees of each handle's rotation about the centroid
+  iterations: 30           # ARAP local-global steps
+# Rigid motions (none, vertical: about up_axis, so3). augment turns each training shape anew at every
+# draw; test_rotation turns each test shape once, seeded by data.seed. The paper's: none and none.
+augment:
+  rotation: none
+test_rotation: none
+up_axis: y                 # MPI-FAUST's; the CGAL meshes differ (the man stands along z)
+# MPI-FAUST instead: the folder holding training/registrations/tr_reg_000.ply ... tr_reg_099.ply
+# (scan 10 s + p is subject s in pose p). With holdout=subjects the first faust_train scans train
+# (the paper's 80 / 20: subjects 8 and 9 are test). With remesh false the registrations keep the
+# template's connectivity and the ground truth is the identity.
 faust: null
 faust_train: 80
 vertices: 2000             # remeshed shapes have about this many vertices (FAUST: 6,890 unremeshed)
@@ -17,11 +40,6 @@ remesh: true               # the paper remeshed FAUST, removing the common-conne
 # within this many target mean edge lengths (the paper kept the 60-70 % of FAUST matches within
 # a small distance; results.json records the fraction kept).
 label_tolerance: 0.5
-pose:                      # sn.geometry.correspondence.PoseParams
-  handles: 6               # extremities by farthest-point sampling; the first stays fixed
-  handle_fraction: 0.03    # of the vertices, nearest to each extremity, moved rigidly
-  max_angle: 25.0          # degrees of each handle's rotation about the centroid
-  iterations: 30           # ARAP local-global steps
 source_folder: null        # a folder of your own meshes (named in `shapes`) instead of CGAL's
 source_edge_length: 0.01   # the sources are normalised and remeshed at this edge length first
 val_fraction: 0.05         # of the training pairs

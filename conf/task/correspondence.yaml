@@ -13,3 +13,8 @@ task:
   features: 128
   chunk: 1024             # rows of E1 per block of logits: peak memory ~ chunk x N2, never N1 x N2
   pictured_pairs: 2       # test pairs shown in TensorBoard at each validation (0: none)
+  # Per-vertex input: positions (the paper's), hks (heat kernel signature, intrinsic) or positions+hks.
+  inputs: positions
+  hks:                    # sn.geometry.spectral.HKSParams, used when inputs name hks
+    eigenpairs: 64
+    times: 16

@@ -1,9 +1,11 @@
-"""Shape pairs for dense correspondence: near-isometric ARAP poses of CGAL meshes, each remeshed
-on its own, or MPI-FAUST registrations; stored once per shape, with pairs as indices.
+"""Shape pairs for dense correspondence: subjects of CGAL meshes (each source under its own
+smooth non-isometric deformation) in ARAP poses, each pose remeshed on its own, or MPI-FAUST
+registrations; stored once per shape, with pairs as indices.
 
-A shape knows where each of its vertices lies on its posed source mesh (face, barycentric).
-Every shape of a family has a source with the family's connectivity, so a location on one
-source names the same material point on any other: that is the ground truth between shapes.
+A shape knows where each of its vertices lies on its posed subject mesh (face, barycentric).
+Every subject and pose of a family keeps the family source's connectivity, so a location on one
+names the same material point on any other: that is the ground truth between shapes, within and
+across subjects.
 """
 from __future__ import annotations
 
@@ -24,23 +26,31 @@ from sn.data.module import MeshDataModule
 from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
 from sn.geometry.correspondence import (
-    HEAT_TIME_COEFFICIENT, PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points, mean_edge_length, nearest_labels,
-    remesh, surface_locations, vertex_locations,
+    AXES, HEAT_TIME_COEFFICIENT, ROTATIONS, PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points,
+    mean_edge_length, nearest_labels, random_rotation, remesh, rotate_about_centroid, surface_locations,
+    vertex_locations,
 )
 from sn.geometry.mesh import MeshError, load_mesh
 from sn.geometry.sources import CGAL_ARCHIVE
+from sn.geometry.spectral import HKSParams, heat_kernel_signature
+from sn.geometry.subjects import (
+    SubjectParams, area_distortion, flipped_faces, self_intersecting_faces, subject_shape,
+)
 
 # Bump when the stored shapes or geodesics change meaning (part of every store's key).
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 FAUST_KEY = "data.faust"
 FAUST_SHAPES = 100
+FAUST_POSES = 10          # tr_reg_<10 s + p>: subject s in pose p
+HOLDOUTS = ("subjects", "poses", "shapes")
+INPUT_FEATURES = ("hks",)
 
-_FAMILIES: list[tuple[np.ndarray, np.ndarray]] = []
+_SUBJECTS: list[tuple[np.ndarray, np.ndarray]] = []
 
 
-def _receive_families(families):
-    global _FAMILIES
-    _FAMILIES = families
+def _receive_subjects(subjects):
+    global _SUBJECTS
+    _SUBJECTS = subjects
 
 
 @dataclass(frozen=True)
@@ -48,26 +58,63 @@ class ShapeParams:
     vertices: int
     remesh: bool
     pose: PoseParams
+    subject: SubjectParams
+
+
+# A subject or pose with a flipped or self-intersecting face is drawn again, up to this many times:
+# ARAP poses cross themselves in a few draws out of ten at 45-60 degrees, and in up to eight of the
+# camel (its hind thighs nearly touch), so the bound is generous.
+SOUND_DRAWS = 100
+
+
+def soundness(before: np.ndarray, after: np.ndarray, F: np.ndarray) -> dict[str, float]:
+    """How far one embedding of a mesh is from another, and whether it stayed a sound surface:
+    edge-length and area distortion, flipped faces, self-intersecting faces."""
+    return {"edge": edge_distortion(before, after, F), "area": area_distortion(before, after, F),
+            "flipped": int(flipped_faces(before, after, F).sum()),
+            "intersecting": int(self_intersecting_faces(after, F).sum())}
+
+
+def sound_draw(draw, before: np.ndarray, F: np.ndarray, what: str, fix: str) -> tuple[np.ndarray, dict]:
+    """The first of up to SOUND_DRAWS results of `draw()` with no flipped or self-intersecting
+    face, and its soundness with the number of draws it took."""
+    for attempt in range(1, SOUND_DRAWS + 1):
+        after = draw()
+        checks = soundness(before, after, F)
+        if checks["flipped"] == 0 and checks["intersecting"] == 0:
+            return after, {**checks, "draws": attempt}
+    raise MeshError(f"{what}: {SOUND_DRAWS} draws in a row had flipped or self-intersecting faces; {fix}")
 
 
 def _build_shape(task):
-    """One shape: a pose of its family's source (drawn from `seed`, or given: a registration),
-    remeshed on its own or not, with its vertices' locations on the posed source."""
-    family, seed, posed, params = task
-    V, F = _FAMILIES[family]
-    U = arap_pose(V, F, np.random.default_rng(seed), params.pose) if posed is None else posed
+    """One shape: a sound pose of its subject (drawn from `seed`, or given: a registration),
+    remeshed on its own or not, with its vertices' locations on the posed subject, and the pose's
+    distortion and soundness."""
+    subject, seed, posed, params = task
+    S, F = _SUBJECTS[subject]
+    if posed is None:
+        rng = np.random.default_rng(seed)
+        U, checks = sound_draw(lambda: arap_pose(S, F, rng, params.pose), S, F, f"poses of subject {subject}",
+                               "lower data.pose.max_angle")
+    else:
+        U, checks = posed, {**soundness(S, posed, F), "draws": 1}
     if params.remesh:
-        R, RF = remesh(U, F, params.vertices, name=f"shape of family {family}, seed {seed}")
+        R, RF = remesh(U, F, params.vertices, name=f"shape of subject {subject}, seed {seed}")
         faces, bary, _ = surface_locations(R, U, F)
     else:
         R, RF = U, F
         faces, bary = vertex_locations(F, len(U))
-    return U, R, RF, faces, bary, edge_distortion(V, U, F)
+    return U, R, RF, faces, bary, checks
 
 
 def _geodesics(task):
     R, RF = task
     return geodesic_distances(R, RF).astype(np.float16)
+
+
+def _hks(task):
+    (R, RF), params = task
+    return heat_kernel_signature(R, RF, params).astype(np.float32)
 
 
 def _offsets(parts) -> np.ndarray:
@@ -76,21 +123,45 @@ def _offsets(parts) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ShapeSet:
-    """Every shape of the dataset, and where it is stored: family f's source (V, F) posed with
-    seeds (or given registrations), at `params`."""
+    """Every shape of the dataset, and where it is stored: family f's source (V, F) deformed into
+    subjects (drawn from `subject_seeds`, one per subject; the source itself for registrations),
+    posed with `shape_seeds` (or given registrations), at `params`."""
 
     directory: Path
     family_names: tuple[str, ...]
     families: tuple[tuple[np.ndarray, np.ndarray], ...]
-    shape_family: tuple[int, ...]
+    subject_family: tuple[int, ...]
+    subject_seeds: tuple[int, ...] | None
+    shape_subject: tuple[int, ...]
     shape_seeds: tuple[int, ...]
     registrations: tuple[np.ndarray, ...] | None
     params: ShapeParams
 
+    @property
+    def shape_family(self) -> tuple[int, ...]:
+        return tuple(self.subject_family[s] for s in self.shape_subject)
+
     def meta(self) -> dict:
         return {"format_version": FORMAT_VERSION, "families": list(self.family_names),
-                "shape_family": list(self.shape_family), "shape_seeds": list(self.shape_seeds),
+                "subject_family": list(self.subject_family), "subject_seeds": self.subject_seeds,
+                "shape_subject": list(self.shape_subject), "shape_seeds": list(self.shape_seeds),
                 "registrations": self.registrations is not None, "shape": asdict(self.params)}
+
+    def subjects(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[dict]]:
+        """Each subject's (V, F): its family's source under its own sound deformation (the source
+        itself where the shapes are given registrations); and each one's distortion and soundness."""
+        subjects, checks = [], []
+        for k, family in enumerate(self.subject_family):
+            V, F = self.families[family]
+            if self.subject_seeds is None:
+                S, check = V, {**soundness(V, V, F), "draws": 1}
+            else:
+                rng = np.random.default_rng(self.subject_seeds[k])
+                S, check = sound_draw(lambda: subject_shape(V, F, rng, self.params.subject), V, F,
+                                      f"subjects of {self.family_names[family]}", "lower data.subject.bulge_amplitude")
+            subjects.append((S, F))
+            checks.append(check)
+        return subjects, checks
 
     @property
     def key(self) -> str:
@@ -106,21 +177,27 @@ class ShapeSet:
         return self.directory / f"geodesics-{key}"
 
     def generate(self, workers: int | None = None) -> None:
-        """Pose, remesh and locate every shape in a process pool; publish them atomically."""
-        posed = self.registrations or (None,) * len(self.shape_family)
-        tasks = [(f, s, p, self.params) for f, s, p in zip(self.shape_family, self.shape_seeds, posed)]
-        with GenerationPool(workers, initializer=_receive_families, initargs=(list(self.families),)) as pool:
+        """Deform the subjects, then pose, remesh and locate every shape in a process pool; publish
+        them atomically, with each subject's and each pose's distortion and soundness."""
+        subjects, subject_checks = self.subjects()
+        posed = self.registrations or (None,) * len(self.shape_subject)
+        tasks = [(k, s, p, self.params) for k, s, p in zip(self.shape_subject, self.shape_seeds, posed)]
+        with GenerationPool(workers, initializer=_receive_subjects, initargs=(subjects,)) as pool:
             shapes = pool.map(_build_shape, tasks, desc="posing and remeshing shapes", unit="shape")
-        U, R, RF, faces, bary, distortion = zip(*shapes)
+        U, R, RF, faces, bary, pose_checks = zip(*shapes)
+        column = lambda checks, key: np.array([c[key] for c in checks], dtype=np.float64)  # noqa: E731
         arrays = {"vertices": np.concatenate(R).astype(np.float32), "faces": np.concatenate(RF).astype(np.int32),
                   "vertex_offsets": _offsets(R), "face_offsets": _offsets(RF),
                   "posed": np.concatenate(U).astype(np.float32), "posed_offsets": _offsets(U),
                   "location_face": np.concatenate(faces).astype(np.int32),
                   "location_bary": np.concatenate(bary).astype(np.float32),
                   "family": np.array(self.shape_family, dtype=np.int64),
-                  "distortion": np.array(distortion, dtype=np.float64),
+                  "subject": np.array(self.shape_subject, dtype=np.int64),
                   "family_faces": np.concatenate([F for _, F in self.families]).astype(np.int32),
                   "family_face_offsets": _offsets([F for _, F in self.families])}
+        for key in ("edge", "area", "flipped", "intersecting", "draws"):
+            arrays[f"pose_{key}"] = column(pose_checks, key)
+            arrays[f"subject_{key}"] = column(subject_checks, key)
         write_store(self.path, arrays, self.meta())
 
     def generate_geodesics(self, store: "ShapeStore", shapes: Sequence[int], workers: int | None = None) -> None:
@@ -134,13 +211,26 @@ class ShapeSet:
                   "shapes": np.array(shapes, dtype=np.int64)}
         write_store(self.geodesics_path(shapes), arrays, {"format_version": FORMAT_VERSION, "shapes": list(shapes)})
 
+    def hks_path(self, params: HKSParams) -> Path:
+        return self.directory / f"hks-{content_key(self.key, asdict(params))}"
+
+    def generate_hks(self, store: "ShapeStore", params: HKSParams, workers: int | None = None) -> None:
+        """The heat kernel signature of every shape (float32), in one store."""
+        with GenerationPool(workers) as pool:
+            signatures = pool.map(_hks, [(store.mesh(k), params) for k in range(len(store))],
+                                  desc="heat kernel signatures", unit="shape")
+        write_store(self.hks_path(params), {"hks": np.concatenate(signatures)},
+                    {"format_version": FORMAT_VERSION, "hks": asdict(params)})
+
 
 class ShapeStore:
     """Read access to a published ShapeSet (memory-mapped arrays)."""
 
-    def __init__(self, arrays: dict[str, np.ndarray], geodesics: dict[str, np.ndarray] | None = None):
+    def __init__(self, arrays: dict[str, np.ndarray], geodesics: dict[str, np.ndarray] | None = None,
+                 hks: np.ndarray | None = None):
         self.arrays = arrays
         self.geodesics = geodesics
+        self._hks = hks
         self._geodesic_index = {} if geodesics is None else {int(s): k for k, s in enumerate(geodesics["shapes"])}
 
     def __len__(self) -> int:
@@ -158,11 +248,24 @@ class ShapeStore:
     def family(self, k: int) -> int:
         return int(self.arrays["family"][k])
 
+    def subject(self, k: int) -> int:
+        return int(self.arrays["subject"][k])
+
+    def posed(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Shape k's posed subject before remeshing, (V float64, F int64) in its family's connectivity."""
+        F = self._slice("family_faces", "family_face_offsets", self.family(k)).astype(np.int64)
+        return self._slice("posed", "posed_offsets", k).astype(np.float64), F
+
+    def hks(self, k: int) -> np.ndarray:
+        """Shape k's heat kernel signature (n, times), if computed."""
+        if self._hks is None:
+            raise KeyError("no heat kernel signatures were computed: the task must request them")
+        o = self.arrays["vertex_offsets"]
+        return np.asarray(self._hks[o[k]:o[k + 1]])
+
     def source_points(self, k: int, on: int) -> np.ndarray:
         """The points of shape `on`'s posed source at shape k's vertex locations."""
-        family = self.family(on)
-        F = self._slice("family_faces", "family_face_offsets", family).astype(np.int64)
-        U = self._slice("posed", "posed_offsets", on).astype(np.float64)
+        U, F = self.posed(on)
         return located_points(self._slice("location_face", "vertex_offsets", k).astype(np.int64),
                               self._slice("location_bary", "vertex_offsets", k).astype(np.float64), U, F)
 
@@ -187,12 +290,14 @@ class ShapeStore:
 @dataclass
 class CorrespondenceBatch(TensorFields):
     """Pairs packed into one graph: pair p is mesh 2p (its source) and mesh 2p + 1 (its target).
-    `labels` gives each source vertex its target vertex, counted within the target (-1: none)."""
+    `labels` gives each source vertex its target vertex, counted within the target (-1: none).
+    `hks` holds each vertex's heat kernel signature when the task asked for it."""
 
     meshes: MeshBatch
     positions: torch.Tensor        # (N, 3)
     labels: torch.Tensor           # (source vertices of all pairs,)
     shapes: tuple[tuple[int, int], ...]   # (source, target) shape indices of each pair
+    hks: torch.Tensor | None = None       # (N, times)
 
     def __len__(self) -> int:
         return len(self.shapes)
@@ -207,26 +312,50 @@ class CorrespondenceBatch(TensorFields):
         return parts
 
 
-def shape_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str]) -> dict:
-    """One shape of a pair as collate_pairs takes it."""
-    return {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, operators)}
+def shape_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str], hks: np.ndarray | None = None) -> dict:
+    """One shape of a pair as collate_pairs takes it; its operators are computed from these
+    positions, so that D follows any rigid motion applied to them."""
+    sample = {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, operators)}
+    if hks is not None:
+        sample["hks"] = np.asarray(hks, dtype=np.float32)
+    return sample
 
 
 class ShapePairs(Dataset):
-    """Ordered pairs (source, target) of stored shapes, with labels computed when read."""
+    """Ordered pairs (source, target) of stored shapes, with labels computed when read. Each shape
+    is turned about its centroid: by `fixed_rotations[shape]` when given (a test set's fixed
+    motions), else by a new `rotation` draw (none, vertical, so3) every time it is read."""
 
-    def __init__(self, store: ShapeStore, pairs: np.ndarray, tolerance: float, operators=()):
+    def __init__(self, store: ShapeStore, pairs: np.ndarray, tolerance: float, operators=(), rotation: str = "none",
+                 up_axis: str = "y", fixed_rotations: dict[int, np.ndarray] | None = None, hks: bool = False):
         self.store, self.pairs, self.tolerance = store, np.asarray(pairs, dtype=np.int64), tolerance
         self.operators = tuple(operators)
+        self.rotation, self.up_axis, self.fixed_rotations, self.with_hks = rotation, up_axis, fixed_rotations, hks
 
     def __len__(self) -> int:
         return len(self.pairs)
 
+    def _rotation(self, shape: int) -> np.ndarray:
+        if self.fixed_rotations is not None:
+            return self.fixed_rotations[shape]
+        # torch's generator: seeded by the run's seed, and per DataLoader worker by Lightning.
+        return random_rotation(np.random.default_rng(int(torch.randint(2**62, ()))), self.rotation, self.up_axis)
+
+    def positions(self, k: int, V: np.ndarray | None = None) -> np.ndarray:
+        """Shape k's vertex positions (`V` if already read), turned as this set turns them."""
+        V = self.store.mesh(k)[0] if V is None else V
+        if self.fixed_rotations is None and self.rotation == "none":
+            return V
+        return rotate_about_centroid(V, self._rotation(k))
+
+    def shape(self, k: int, mesh: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+        V, F = self.store.mesh(k) if mesh is None else mesh
+        return shape_sample(self.positions(k, V), F, self.operators, self.store.hks(k) if self.with_hks else None)
+
     def __getitem__(self, item: int) -> dict:
         source, target = map(int, self.pairs[item])
         target_mesh = self.store.mesh(target)
-        return {"source": shape_sample(*self.store.mesh(source), self.operators),
-                "target": shape_sample(*target_mesh, self.operators),
+        return {"source": self.shape(source), "target": self.shape(target, target_mesh),
                 "labels": self.store.labels(source, target, self.tolerance, target_mesh), "shapes": (source, target)}
 
     def labelled_fraction(self) -> float:
@@ -242,9 +371,10 @@ def collate_pairs(samples: list[dict]) -> CorrespondenceBatch:
     shapes = [shape for s in samples for shape in (s["source"], s["target"])]
     meshes = pack_meshes([s["faces"] for s in shapes], [len(s["positions"]) for s in shapes],
                          [s["operators"] for s in shapes])
+    hks = torch.from_numpy(np.concatenate([s["hks"] for s in shapes])) if "hks" in shapes[0] else None
     return CorrespondenceBatch(meshes=meshes, positions=torch.from_numpy(np.concatenate([s["positions"] for s in shapes])),
                                labels=torch.from_numpy(np.concatenate([s["labels"] for s in samples])),
-                               shapes=tuple(s["shapes"] for s in samples))
+                               shapes=tuple(s["shapes"] for s in samples), hks=hks)
 
 
 def family_pairs(family: np.ndarray, shapes: np.ndarray) -> np.ndarray:
@@ -271,59 +401,115 @@ def faust_registrations(folder: str | Path) -> list[np.ndarray]:
     return paths
 
 
+def _check_rotation(key: str, value: str) -> None:
+    if value not in ROTATIONS:
+        raise ConfigError(f"{key}={value!r}: choose one of {', '.join(ROTATIONS)}")
+
+
+def _check_split(what: str, count: int, test: int, other: int) -> None:
+    """Each split needs two shapes of a family for a pair: `test` of `count` `what` per family
+    are test, each holding `other` shapes."""
+    if not (1 <= test < count and test * other >= 2 and (count - test) * other >= 2):
+        raise ConfigError(f"data.test_{what}={test} with data.{what}={count} (and {other} shapes each): test and "
+                          f"training pairs are within one family, so each split needs at least two of its shapes; "
+                          f"hold out between 1 and {count - 1} {what}")
+
+
 class CorrespondenceDataModule(MeshDataModule):
     """Shapes generated (prepare_data), cached, and paired within each family.
 
-    Default data: `poses` ARAP poses of each CGAL mesh of `shapes`, remeshed independently; the
-    last `test_poses` poses of every shape are the test split (holdout="poses"), or every pose of
-    `test_shapes` is (holdout="shapes"). With `faust` set, the 100 MPI-FAUST registrations
-    instead, the first `faust_train` for training (the paper: 80 / 20). Validation is a held-out
-    fraction of the training pairs; test geodesics are computed once and cached.
+    Default data: `subjects` subjects of each CGAL mesh of `shapes` (the source under its own
+    smooth non-isometric deformation), each in `poses` ARAP poses, remeshed independently. The
+    split (`holdout`): the last `test_subjects` subjects of every family are test ("subjects",
+    the paper's protocol: new bodies), or the last `test_poses` poses of every subject
+    ("poses": new poses of trained bodies), or every shape of `test_shapes` ("shapes"). With
+    `faust` set, the 100 MPI-FAUST registrations instead (subject s in pose p is scan 10 s + p),
+    the first `faust_train` for training (the paper's 80 / 20: subjects 8 and 9 are test). Test
+    pairs are all ordered pairs of a family's test shapes, within and across subjects.
+    Validation is a held-out fraction of the training pairs; test geodesics are computed once
+    and cached. `augment.rotation` turns every training shape anew at each draw;
+    `test_rotation` turns each test shape once, seeded by `seed`.
     """
 
     collate = staticmethod(collate_pairs)
 
     def __init__(self, shapes: Sequence[str] = ("man", "armadillo", "homer", "camel", "elephant", "bear"),
-                 poses: int = 10, test_poses: int = 2, holdout: str = "poses", test_shapes: Sequence[str] = (),
+                 subjects: int = 10, test_subjects: int = 2, poses: int = 10, test_poses: int = 2,
+                 holdout: str = "subjects", test_shapes: Sequence[str] = (), subject: dict | None = None,
                  faust: str | None = None, faust_train: int = 80, vertices: int = 2000, remesh: bool = True,
-                 label_tolerance: float = 0.5, pose: dict | None = None, source_folder: str | None = None,
+                 label_tolerance: float = 0.5, pose: dict | None = None, augment: dict | None = None,
+                 test_rotation: str = "none", up_axis: str = "y", source_folder: str | None = None,
                  cgal_archive: str = CGAL_ARCHIVE, source_edge_length: float = 0.01, val_fraction: float = 0.05,
                  batch_size: int = 4, num_workers: int = 2, generation_workers: int | None = None,
                  cache_dir: str | None = None, seed: int = 0, verify_cache: bool = True):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
-        if holdout not in ("poses", "shapes"):
-            raise ConfigError(f"data.holdout={holdout!r}: choose 'poses' (test on held-out poses) or 'shapes' "
-                              "(test on held-out shapes, data.test_shapes)")
+        if holdout not in HOLDOUTS:
+            raise ConfigError(f"data.holdout={holdout!r}: choose 'subjects' (test on held-out subjects, the "
+                              "paper's protocol), 'poses' (held-out poses of every subject) or 'shapes' "
+                              "(held-out shape families, data.test_shapes)")
+        if subjects < 1 or poses < 1:
+            raise ConfigError(f"data.subjects={subjects} and data.poses={poses} must be positive")
         if faust is None:
             if not shapes:
                 raise ConfigError("data.shapes must name at least one mesh")
-            if holdout == "poses" and not 2 <= test_poses <= poses - 2:
-                raise ConfigError(f"data.test_poses={test_poses} with data.poses={poses}: test pairs are held-out "
-                                  "poses of one shape, and training pairs the others, so each needs at least two")
+            if holdout == "subjects":
+                _check_split("subjects", subjects, test_subjects, poses)
+            if holdout == "poses":
+                _check_split("poses", poses, test_poses, subjects)
             if holdout == "shapes" and (not test_shapes or not set(test_shapes) < set(shapes)):
                 raise ConfigError(f"data.holdout=shapes needs data.test_shapes, a proper subset of data.shapes "
                                   f"{list(shapes)}; got {list(test_shapes)}")
-        elif not 2 <= faust_train <= FAUST_SHAPES - 2:
-            raise ConfigError(f"data.faust_train={faust_train} must leave at least two shapes on each side")
+        else:
+            if not 2 <= faust_train <= FAUST_SHAPES - 2:
+                raise ConfigError(f"data.faust_train={faust_train} must leave at least two shapes on each side")
+            if holdout == "shapes":
+                raise ConfigError(f"data.holdout=shapes with {FAUST_KEY}: MPI-FAUST is one shape family; hold "
+                                  "out subjects or poses")
+            if holdout == "poses":
+                _check_split("poses", FAUST_POSES, test_poses, FAUST_SHAPES // FAUST_POSES)
         if vertices < 100:
             raise ConfigError(f"data.vertices={vertices}: remesh to at least 100 vertices")
         if label_tolerance <= 0:
             raise ConfigError(f"data.label_tolerance must be positive (in target mean edge lengths), got "
                               f"{label_tolerance}")
+        augment = dict(augment or {})
+        unknown = set(augment) - {"rotation"}
+        if unknown:
+            raise ConfigError(f"data.augment: unknown keys {sorted(unknown)}; the only one is rotation")
+        self.augment_rotation = augment.get("rotation", "none")
+        _check_rotation("data.augment.rotation", self.augment_rotation)
+        _check_rotation("data.test_rotation", test_rotation)
+        if up_axis not in AXES:
+            raise ConfigError(f"data.up_axis={up_axis!r}: choose one of {', '.join(AXES)}")
         try:
             pose_params = PoseParams(**(pose or {}))
+            subject_params = SubjectParams(**(subject or {}))
         except TypeError as err:
-            raise ConfigError(f"data.pose: {err}; its keys are those of PoseParams") from None
-        self.shape_names, self.poses, self.test_poses = list(shapes), poses, test_poses
+            raise ConfigError(f"data.pose or data.subject: {err}; their keys are those of PoseParams and "
+                              "SubjectParams") from None
+        self.shape_names, self.subjects, self.test_subjects = list(shapes), subjects, test_subjects
+        self.poses, self.test_poses = poses, test_poses
         self.holdout, self.test_shapes = holdout, list(test_shapes)
         self.faust, self.faust_train = faust, faust_train
-        self.params = ShapeParams(vertices, remesh, pose_params)
+        self.params = ShapeParams(vertices, remesh, pose_params, subject_params)
         self.label_tolerance = label_tolerance
+        self.test_rotation, self.up_axis = test_rotation, up_axis
         self.source_folder, self.cgal_archive = source_folder, cgal_archive
         self.source_edge_length = source_edge_length
         self.generation_workers = generation_workers
+        self.hks_params: HKSParams | None = None
         self._shape_set: ShapeSet | None = None
         self.store: ShapeStore | None = None
+
+    def request_inputs(self, inputs: dict) -> None:
+        """Per-vertex input features beyond positions that the task needs: {"hks": HKSParams}."""
+        unknown = set(inputs) - set(INPUT_FEATURES)
+        if unknown:
+            raise ConfigError(f"the correspondence data has no input features {sorted(unknown)}; it has "
+                              f"{', '.join(INPUT_FEATURES)}")
+        if self.datasets:
+            raise RuntimeError("request_inputs must come before setup: the datasets are already built")
+        self.hks_params = inputs.get("hks")
 
     def shape_set(self) -> ShapeSet:
         """Every shape the configuration asks for (reading and preparing the sources once)."""
@@ -339,32 +525,39 @@ class CorrespondenceDataModule(MeshDataModule):
                     raise MeshError(f"{path} does not share tr_reg_000.ply's connectivity; {FAUST_KEY} must "
                                     "point at MPI-FAUST's registrations")
             # One scale for all (the first shape's unit bounding-box diagonal), so that poses keep
-            # their sizes; each is centred.
+            # their sizes; each is centred. Each scan is posed already: its "subject" is the template.
             scale = 1.0 / np.linalg.norm(np.ptp(meshes[0][0], axis=0))
             posed = tuple((V - V.mean(0)) * scale for V, _ in meshes)
-            self._shape_set = ShapeSet(directory, ("faust",), ((posed[0], F),), (0,) * FAUST_SHAPES,
+            subjects = FAUST_SHAPES // FAUST_POSES
+            self._shape_set = ShapeSet(directory, ("faust",), ((posed[0], F),), (0,) * subjects, None,
+                                       tuple(k // FAUST_POSES for k in range(FAUST_SHAPES)),
                                        tuple(range(FAUST_SHAPES)), posed, self.params)
             return self._shape_set
         sources = prepared_sources(self.shape_names, self.cache_dir, self.source_folder, self.cgal_archive,
                                    self.source_edge_length, self.verify_cache)
         families = tuple((V, F) for _, V, F in sources)
-        shape_family = tuple(f for f in range(len(families)) for _ in range(self.poses))
-        seeds = tuple(int(s) for s in sample_seeds(self.seed, "correspondence", len(shape_family)))
-        self._shape_set = ShapeSet(directory, tuple(self.shape_names), families, shape_family, seeds, None,
-                                   self.params)
+        subject_family = tuple(f for f in range(len(families)) for _ in range(self.subjects))
+        shape_subject = tuple(s for s in range(len(subject_family)) for _ in range(self.poses))
+        subject_seeds = tuple(int(s) for s in sample_seeds(self.seed, "subjects", len(subject_family)))
+        seeds = tuple(int(s) for s in sample_seeds(self.seed, "correspondence", len(shape_subject)))
+        self._shape_set = ShapeSet(directory, tuple(self.shape_names), families, subject_family, subject_seeds,
+                                   shape_subject, seeds, None, self.params)
         return self._shape_set
 
     def split_shapes(self) -> dict[str, np.ndarray]:
         """The shape indices of each split ("train", "test")."""
         shape_set = self.shape_set()
-        index = np.arange(len(shape_set.shape_family))
+        index = np.arange(len(shape_set.shape_subject))
         if self.faust is not None:
-            return {"train": index[:self.faust_train], "test": index[self.faust_train:]}
-        family = np.array(shape_set.shape_family)
-        if self.holdout == "poses":
-            test = (index % self.poses) >= self.poses - self.test_poses
+            if self.holdout == "subjects":
+                return {"train": index[:self.faust_train], "test": index[self.faust_train:]}
+            test = index % FAUST_POSES >= FAUST_POSES - self.test_poses
+        elif self.holdout == "subjects":
+            test = np.array(shape_set.shape_subject) % self.subjects >= self.subjects - self.test_subjects
+        elif self.holdout == "poses":
+            test = index % self.poses >= self.poses - self.test_poses
         else:
-            test = np.isin(family, [self.shape_names.index(name) for name in self.test_shapes])
+            test = np.isin(shape_set.shape_family, [self.shape_names.index(name) for name in self.test_shapes])
         return {"train": index[~test], "test": index[test]}
 
     def prepare_data(self) -> None:
@@ -372,9 +565,23 @@ class CorrespondenceDataModule(MeshDataModule):
         if not shape_set.path.exists():
             shape_set.generate(self.generation_workers)
         test = self.split_shapes()["test"]
-        if not shape_set.geodesics_path(test).exists():
+        need_geodesics = not shape_set.geodesics_path(test).exists()
+        need_hks = self.hks_params is not None and not shape_set.hks_path(self.hks_params).exists()
+        if need_geodesics or need_hks:
             store = ShapeStore(read_store(shape_set.path, FORMAT_VERSION, self.verify_cache)[0])
-            shape_set.generate_geodesics(store, test, self.generation_workers)
+            if need_geodesics:
+                shape_set.generate_geodesics(store, test, self.generation_workers)
+            if need_hks:
+                shape_set.generate_hks(store, self.hks_params, self.generation_workers)
+
+    def test_rotations(self, shapes: np.ndarray) -> dict[int, np.ndarray] | None:
+        """Each test shape's fixed rigid motion (data.test_rotation), drawn from data.seed and the
+        shape's index alone, so that every run and matcher sees the same moved shapes."""
+        if self.test_rotation == "none":
+            return None
+        seeds = sample_seeds(self.seed, "test_rotation", int(max(shapes)) + 1)
+        return {int(k): random_rotation(np.random.default_rng(seeds[k]), self.test_rotation, self.up_axis)
+                for k in shapes}
 
     def setup(self, stage: str | None = None) -> None:
         if self.datasets:
@@ -382,20 +589,49 @@ class CorrespondenceDataModule(MeshDataModule):
         shape_set, splits = self.shape_set(), self.split_shapes()
         arrays = read_store(shape_set.path, FORMAT_VERSION, self.verify_cache)[0]
         geodesics = read_store(shape_set.geodesics_path(splits["test"]), FORMAT_VERSION, self.verify_cache)[0]
-        self.store = ShapeStore(arrays, geodesics)
+        hks = None
+        if self.hks_params is not None:
+            hks = read_store(shape_set.hks_path(self.hks_params), FORMAT_VERSION, self.verify_cache)[0]["hks"]
+        self.store = ShapeStore(arrays, geodesics, hks)
         family = np.asarray(arrays["family"])
         train_pairs, test_pairs = (family_pairs(family, splits[s]) for s in ("train", "test"))
         train, val = self.split_validation(len(train_pairs))
-        pairs = lambda p: ShapePairs(self.store, p, self.label_tolerance, self.operators)  # noqa: E731
-        self.datasets = {"train": pairs(train_pairs[train]), "val": pairs(train_pairs[val]),
-                         "test": pairs(test_pairs)}
+        pairs = lambda p, **kw: ShapePairs(self.store, p, self.label_tolerance, self.operators,  # noqa: E731
+                                           up_axis=self.up_axis, hks=hks is not None, **kw)
+        self.datasets = {"train": pairs(train_pairs[train], rotation=self.augment_rotation),
+                         "val": pairs(train_pairs[val]),
+                         "test": pairs(test_pairs, fixed_rotations=self.test_rotations(splits["test"]))}
+
+    def pair_distortion(self, pairs: np.ndarray) -> dict[str, dict[str, float]]:
+        """Mean edge-length and area distortion between the posed subjects of `pairs` (same
+        connectivity), for pairs within one subject and across subjects."""
+        store, by_kind = self.store, {"within_subjects": [], "across_subjects": []}
+        for a, b in pairs:
+            (Va, F), (Vb, _) = store.posed(a), store.posed(b)
+            kind = "within_subjects" if store.subject(a) == store.subject(b) else "across_subjects"
+            by_kind[kind].append((edge_distortion(Va, Vb, F), area_distortion(Va, Vb, F)))
+        return {kind: {"pairs": len(values), "edge": float(np.mean([v[0] for v in values])),
+                       "area": float(np.mean([v[1] for v in values]))}
+                for kind, values in by_kind.items() if values}
 
     def summary(self) -> dict:
-        """What results.json records of the data: shape and pair counts, the poses' edge-length
-        distortion and the fraction of test source vertices with a label."""
-        distortion = np.asarray(self.store.arrays["distortion"])
-        counts = np.diff(self.store.arrays["vertex_offsets"])
-        return {"shapes": len(self.store), "vertices_mean": float(counts.mean()),
+        """What results.json records of the data: shape and pair counts, the subjects' distortion
+        from their source, the poses' distortion from their subject, both as edge-length and area
+        change, their flipped and self-intersecting faces, the test pairs' distortion within and
+        across subjects, the fraction of test source vertices with a label, and the rotations."""
+        arrays = self.store.arrays
+        counts = np.diff(arrays["vertex_offsets"])
+        stat = lambda key: {"mean": float(np.mean(arrays[key])), "max": float(np.max(arrays[key]))}  # noqa: E731
+        return {"shapes": len(self.store), "subjects": int(len(np.unique(arrays["subject"]))),
+                "vertices_mean": float(counts.mean()), "holdout": self.holdout,
                 "pairs": {split: len(d) for split, d in self.datasets.items()},
-                "edge_distortion_mean": float(distortion.mean()), "edge_distortion_max": float(distortion.max()),
-                "test_labelled_fraction": self.datasets["test"].labelled_fraction()}
+                "subject_distortion": {"edge": stat("subject_edge"), "area": stat("subject_area")},
+                "pose_distortion": {"edge": stat("pose_edge"), "area": stat("pose_area")},
+                "flipped_faces": int(arrays["pose_flipped"].sum() + arrays["subject_flipped"].sum()),
+                "self_intersecting_faces": int(arrays["pose_intersecting"].sum()
+                                               + arrays["subject_intersecting"].sum()),
+                "redrawn": {"subjects": float(np.mean(arrays["subject_draws"] > 1)),
+                            "poses": float(np.mean(arrays["pose_draws"] > 1))},
+                "test_pair_distortion": self.pair_distortion(self.datasets["test"].pairs),
+                "test_labelled_fraction": self.datasets["test"].labelled_fraction(),
+                "augment_rotation": self.augment_rotation, "test_rotation": self.test_rotation}

@@ -43,6 +43,12 @@ class MeshDataModule(L.LightningDataModule):
             raise RuntimeError("request_operators must come before setup: the datasets are already built")
         self.operators = tuple(names)
 
+    def request_inputs(self, inputs: dict) -> None:
+        """Per-vertex input features beyond positions that the task needs ({name: parameters});
+        a data module that computes some overrides this."""
+        if inputs:
+            raise ConfigError(f"{type(self).__name__} computes no input features {sorted(inputs)}")
+
     def split_validation(self, count: int) -> tuple[np.ndarray, np.ndarray]:
         """(train, val) sorted indices of `count` samples, a seeded random data.val_fraction of them
         for validation."""

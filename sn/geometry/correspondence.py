@@ -176,3 +176,52 @@ def geodesic_distances(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     if not np.isfinite(D).all():
         raise MeshError("heat geodesics gave non-finite distances: is the mesh connected?")
     return np.maximum(D, 0)
+
+
+# Rigid motions of a whole shape: none, a turn about the up axis, or uniform over SO(3).
+ROTATIONS = ("none", "vertical", "so3")
+AXES = ("x", "y", "z")
+
+
+def random_rotation(rng: np.random.Generator, kind: str, up_axis: str = "y") -> np.ndarray:
+    """A rotation matrix: the identity (`none`), a uniform turn about `up_axis` (`vertical`) or a
+    uniform rotation of SO(3) (`so3`, from a normalised Gaussian quaternion)."""
+    if kind == "none":
+        return np.eye(3)
+    if kind == "vertical":
+        return _rotation(np.eye(3)[AXES.index(up_axis)], rng.uniform(0, 2 * np.pi))
+    if kind == "so3":
+        w, x, y, z = (q := rng.standard_normal(4)) / np.linalg.norm(q)
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    raise ConfigError(f"unknown rotation {kind!r}; choose one of {', '.join(ROTATIONS)}")
+
+
+def rotate_about_centroid(V: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """V rigidly turned by R about its vertex centroid (so that it stays where it was)."""
+    centre = V.mean(0)
+    return (V - centre) @ R.T + centre
+
+
+def best_rigid_motion(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) minimising Σ |R x_i + t - y_i|² over rotations (Kabsch, no reflection)."""
+    cx, cy = X.mean(0), Y.mean(0)
+    U, _, Wt = np.linalg.svd((X - cx).T @ (Y - cy))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Wt))])
+    R = (U @ D @ Wt).T
+    return R, cy - R @ cx
+
+
+def nearest_position_map(V1: np.ndarray, V2: np.ndarray) -> np.ndarray:
+    """The matcher that needs no learning: for each point of V1, the nearest point of V2 in R³."""
+    return cKDTree(V2).query(V1)[1].astype(np.int64)
+
+
+def aligned_nearest_position_map(V1: np.ndarray, V2: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """nearest_position_map after the best rigid motion of V1 onto V2. The motion is fitted to the
+    true matches `truth` (-1: none), an oracle: it bounds what any rigid registration followed by
+    nearest positions reaches, so a model below it has learnt less than the frame."""
+    labelled = truth >= 0
+    R, t = best_rigid_motion(V1[labelled], V2[truth[labelled]])
+    return nearest_position_map(V1 @ R.T + t, V2)

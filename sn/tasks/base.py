@@ -62,6 +62,12 @@ class Task(L.LightningModule):
         """The mesh operators that the task's backbones use, for the data module to compute."""
         return tuple(sorted({name for backbone in self._backbones for name in backbone.required_operators}))
 
+    @property
+    def required_inputs(self) -> dict:
+        """Per-vertex input features, beyond positions, for the data module to compute:
+        {name: parameters}; none by default."""
+        return {}
+
     def summary(self) -> dict:
         """What results.json says of the model: parameters of all backbones together (and of each
         by attribute name), and the depth, width and receptive field that they share."""

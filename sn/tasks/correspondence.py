@@ -1,5 +1,6 @@
 """Dense shape correspondence with a Siamese Surface Network (the supplement's metric-learning
-study): one backbone embeds both shapes, s_ij = softmax_j ⟨E1_i, E2_j⟩, ĵ(i) = argmax_j s_ij."""
+study): one backbone embeds both shapes, s_ij = softmax_j ⟨E1_i, E2_j⟩, ĵ(i) = argmax_j s_ij;
+and the matchers that need no learning, measured the same way."""
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -11,9 +12,11 @@ import torch
 from sn.batch import MeshBatch
 from sn.data.correspondence import CorrespondenceBatch, collate_pairs, shape_sample
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
+from sn.geometry.correspondence import aligned_nearest_position_map, nearest_position_map
 from sn.geometry.mesh import write_mesh
+from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.render import (
-    accuracy_curves, correspondence_panels, geodesic_error_colours, position_colours, true_map_colours,
+    accuracy_curves, correspondence_panels, geodesic_error_colours, position_colours, shape_grid, true_map_colours,
 )
 from sn.tasks.base import Task
 from sn.errors import ConfigError
@@ -21,6 +24,7 @@ from sn.errors import ConfigError
 # The curve of correct correspondences against geodesic error / diameter (Kim et al. 2011).
 CURVE_THRESHOLDS = np.linspace(0.0, 0.25, 101)
 REPORTED_THRESHOLDS = (0.0, 0.025, 0.05, 0.1)
+INPUTS = ("positions", "hks", "positions+hks")
 
 
 def correct_fractions(error: np.ndarray) -> np.ndarray:
@@ -29,28 +33,116 @@ def correct_fractions(error: np.ndarray) -> np.ndarray:
     return (error[~np.isnan(error), None] <= CURVE_THRESHOLDS).mean(0)
 
 
+def pair_errors(store, target: int, truth: np.ndarray, guess: np.ndarray) -> np.ndarray:
+    """Each source vertex's geodesic distance on the target between its guess and its true match
+    `truth`, over the target's geodesic diameter (NaN where unlabelled, -1)."""
+    distances, diameter = store.geodesic_matrix(target)
+    error = np.full(len(truth), np.nan)
+    labelled = truth >= 0
+    error[labelled] = distances[truth[labelled], guess[labelled]].astype(np.float64) / diameter
+    return error
+
+
+def pair_metrics(errors: list[np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """Per pair: the mean error, the terms (fraction correct at REPORTED_THRESHOLDS, the AUC up
+    to 0.25 normalised to 1), and the curve."""
+    curves = np.stack([correct_fractions(e) for e in errors])
+    terms = {f"accuracy_{t:g}": np.array([(e[~np.isnan(e)] <= t).mean() for e in errors]) for t in REPORTED_THRESHOLDS}
+    terms["auc"] = np.trapezoid(curves, CURVE_THRESHOLDS, axis=1) / CURVE_THRESHOLDS[-1]
+    return np.array([np.nanmean(e) for e in errors]), terms, curves
+
+
+# Matchers that need no learning: how much of a score the test pairs give away.
+NO_LEARNING_MATCHERS = {
+    "random": "a uniformly random target vertex (the floor)",
+    "nearest_position": "the target vertex nearest in R³",
+    "aligned_nearest_position": "the nearest target vertex after the best rigid motion onto the target (an oracle: "
+                                "fitted to the true matches)",
+}
+
+
+def no_learning_matchers(datamodule, seed: int = 0) -> dict[str, dict[str, float]]:
+    """Each of NO_LEARNING_MATCHERS on the data module's test pairs (after setup), in the
+    test's frames (data.test_rotation included): {matcher: {"mean": mean error, term: mean}},
+    means over pairs as results.json reports them."""
+    dataset, store = datamodule.datasets["test"], datamodule.store
+    rng = np.random.default_rng(seed)
+    errors = {name: [] for name in NO_LEARNING_MATCHERS}
+    for source, target in dataset.pairs:
+        source, target = int(source), int(target)
+        V1, V2 = dataset.positions(source), dataset.positions(target)
+        truth = store.labels(source, target, dataset.tolerance)
+        guesses = {"random": rng.integers(len(V2), size=len(V1)), "nearest_position": nearest_position_map(V1, V2),
+                   "aligned_nearest_position": aligned_nearest_position_map(V1, V2, truth)}
+        for name, guess in guesses.items():
+            errors[name].append(pair_errors(store, target, truth, guess))
+    found = {}
+    for name, pair_error in errors.items():
+        metric, terms, _ = pair_metrics(pair_error)
+        found[name] = {"mean": float(metric.mean()), **{k: float(v.mean()) for k, v in terms.items()}}
+    return found
+
+
+def family_picture(datamodule, family: int = 0) -> np.ndarray:
+    """One family's shapes as stored (after setup), a row per subject and a column per pose, each
+    coloured by where its vertices lie on the family's first shape: the same colour is the same
+    material point, so the ground truth reads across subjects and poses."""
+    store = datamodule.store
+    shapes = [k for k in range(len(store)) if store.family(k) == family]
+    points = [store.source_points(k, on=shapes[0]) for k in shapes]
+    colours = np.split(position_colours(np.concatenate(points)), np.cumsum([len(p) for p in points])[:-1])
+    subjects = sorted({store.subject(k) for k in shapes})
+    test = set(datamodule.split_shapes()["test"].tolist())
+    rows = [[(*store.mesh(k), c) for k, c in zip(shapes, colours) if store.subject(k) == s] for s in subjects]
+    labels = [f"subject {s - subjects[0]}{' (test)' if any(store.subject(k) == s and k in test for k in shapes) else ''}"
+              for s in subjects]
+    name = datamodule.shape_set().family_names[family]
+    return shape_grid(rows, labels, [f"pose {p}" for p in range(max(len(r) for r in rows))],
+                      f"{name}: subjects (rows) in poses (columns), coloured by material point")
+
+
 class SiameseCorrespondence(Task):
-    """Embeddings of `features` channels per vertex from vertex positions; per pair, the
-    cross-entropy of s_ij against the labelled matches, averaged over the labelled source
-    vertices. Tested by the geodesic error of ĵ on the target, over the target's diameter."""
+    """Embeddings of `features` channels per vertex from its `inputs` (vertex positions, the
+    paper's; a heat kernel signature of `hks` parameters; or both); per pair, the cross-entropy of
+    s_ij against the labelled matches, averaged over the labelled source vertices. Tested by the
+    geodesic error of ĵ on the target, over the target's diameter."""
 
     name = "correspondence"
     metric = "mean geodesic error / target diameter, per pair"
 
     def __init__(self, features: int, chunk: int, model: Mapping, optimizer: Mapping, schedule: Mapping,
-                 pictured_pairs: int):
+                 pictured_pairs: int, inputs: str = "positions", hks: Mapping | None = None):
         super().__init__(model, optimizer, schedule)
         if features < 1 or chunk < 1:
             raise ConfigError(f"task.features and task.chunk must be positive, got {features} and {chunk}")
         if pictured_pairs < 0:
             raise ConfigError(f"task.pictured_pairs must be >= 0, got {pictured_pairs}")
-        self.backbone = self.build_backbone(3, features)
+        if inputs not in INPUTS:
+            raise ConfigError(f"task.inputs={inputs!r}: choose one of {', '.join(INPUTS)}")
+        try:
+            self.hks_params = HKSParams(**(hks or {})) if "hks" in inputs else None
+        except TypeError as err:
+            raise ConfigError(f"task.hks: {err}; its keys are those of HKSParams") from None
+        channels = (3 if "positions" in inputs else 0) + (self.hks_params.times if self.hks_params else 0)
+        self.backbone = self.build_backbone(channels, features)
         self._test_curves: list[torch.Tensor] = []
         self._curve: np.ndarray | None = None
 
+    @property
+    def required_inputs(self) -> dict:
+        return {} if self.hks_params is None else {"hks": self.hks_params}
+
+    def inputs(self, batch: CorrespondenceBatch) -> torch.Tensor:
+        """Each vertex's input features, as task.inputs names them."""
+        if self.hks_params is None:
+            return batch.positions
+        if batch.hks is None:
+            raise ValueError("task.inputs uses the heat kernel signature, but the batch has none")
+        return batch.hks if self.hparams.inputs == "hks" else torch.cat([batch.positions, batch.hks], 1)
+
     def embed(self, batch: CorrespondenceBatch) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         """Per pair: (E1, E2, labels), both shapes embedded in one pass over the packed batch."""
-        E = self.backbone(batch.positions, batch.meshes)
+        E = self.backbone(self.inputs(batch), batch.meshes)
         return [(E[source], E[target], batch.labels[labels]) for source, target, labels in batch.pair_parts()]
 
     def loss(self, batch: CorrespondenceBatch) -> torch.Tensor:
@@ -67,29 +159,17 @@ class SiameseCorrespondence(Task):
         match, over the target's geodesic diameter (NaN where unlabelled), from the shapes' store
         (by default the trainer's data module's)."""
         store = self.trainer.datamodule.store if store is None else store
-        errors = []
-        for (source, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted):
-            distances, diameter = store.geodesic_matrix(target)
-            truth, guess = batch.labels[rows].cpu().numpy(), guess.cpu().numpy()
-            error = np.full(len(truth), np.nan)
-            labelled = truth >= 0
-            error[labelled] = distances[truth[labelled], guess[labelled]].astype(np.float64) / diameter
-            errors.append(error)
-        return errors
+        return [pair_errors(store, target, batch.labels[rows].cpu().numpy(), guess.cpu().numpy())
+                for (_, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted)]
 
     def evaluate(self, batch: CorrespondenceBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         metric, terms, _ = self._evaluate(batch)
         return metric, terms
 
     def _evaluate(self, batch):
-        errors = self.geodesic_errors(batch, self.predict(batch))
-        curves = np.stack([correct_fractions(e) for e in errors])
-        as_tensor = lambda values: torch.tensor(np.asarray(values), dtype=torch.float32, device=self.device)  # noqa: E731
-        terms = {f"accuracy_{t:g}": as_tensor([(e[~np.isnan(e)] <= t).mean() for e in errors])
-                 for t in REPORTED_THRESHOLDS}
-        # The area under the curve up to 0.25, normalised to 1 (trapezoids on the grid).
-        terms["auc"] = as_tensor(np.trapezoid(curves, CURVE_THRESHOLDS, axis=1) / CURVE_THRESHOLDS[-1])
-        return as_tensor([np.nanmean(e) for e in errors]), terms, as_tensor(curves)
+        metric, terms, curves = pair_metrics(self.geodesic_errors(batch, self.predict(batch)))
+        as_tensor = lambda values: torch.tensor(values, dtype=torch.float32, device=self.device)  # noqa: E731
+        return as_tensor(metric), {k: as_tensor(v) for k, v in terms.items()}, as_tensor(curves)
 
     def validation_step(self, batch, batch_idx: int) -> None:
         # Validation pairs are training shapes, which have no stored geodesics: it reports the loss.
@@ -128,16 +208,18 @@ class SiameseCorrespondence(Task):
         if len(counts) % 2:
             raise ValueError("a correspondence batch pairs meshes: give an even number")
         labels = torch.cat([torch.randint(counts[2 * p + 1], (counts[2 * p],)) for p in range(len(counts) // 2)])
+        hks = None if self.hks_params is None else torch.rand(meshes.num_vertices, self.hks_params.times)
         return CorrespondenceBatch(meshes=meshes, positions=torch.randn(meshes.num_vertices, 3), labels=labels,
-                                   shapes=tuple((2 * p, 2 * p + 1) for p in range(len(counts) // 2)))
+                                   shapes=tuple((2 * p, 2 * p + 1) for p in range(len(counts) // 2)), hks=hks)
 
     def sample_from_meshes(self, meshes, operators) -> dict:
         """A pair of the user's meshes, source then target, without ground truth."""
         if len(meshes) != 2:
             raise ConfigError(f"the correspondence task takes two mesh files (source, target), got {len(meshes)}")
-        (V1, F1), (V2, F2) = meshes
-        return {"source": shape_sample(V1, F1, operators), "target": shape_sample(V2, F2, operators),
-                "labels": np.full(len(V1), -1), "shapes": (-1, -1)}
+        signature = lambda V, F: None if self.hks_params is None else heat_kernel_signature(V, F, self.hks_params)  # noqa: E731
+        return {"source": shape_sample(*meshes[0], operators, signature(*meshes[0])),
+                "target": shape_sample(*meshes[1], operators, signature(*meshes[1])),
+                "labels": np.full(len(meshes[0][0]), -1), "shapes": (-1, -1)}
 
     def export(self, sample: dict, folder: Path, datamodule=None) -> list[Path]:
         """The target with its colour map, the source with it transferred through ĵ, and, with

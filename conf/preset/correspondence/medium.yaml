@@ -1,10 +1,12 @@
 # @package _global_
-# Longer than quick, with more poses, for a four-model comparison in about an hour on 2 cores.
+# Longer than quick, with more subjects and poses, for a four-model comparison in about an hour on 2 cores.
 model:
   width: 64
 data:
-  poses: 12
-  test_poses: 3
+  subjects: 6
+  test_subjects: 2
+  poses: 4
+  test_poses: 1
   vertices: 1000
   source_edge_length: 0.015
   batch_size: 2

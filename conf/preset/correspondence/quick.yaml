@@ -1,11 +1,15 @@
 # @package _global_
-# CPU-sized: six shapes in 8 poses of about 1,000 vertices (5 poses train: 120 pairs; 3 test:
-# 36 pairs), half the paper's width at its depth, 2 pairs a batch.
+# CPU-sized: six shape families, 5 subjects each in 3 poses of about 1,000 vertices; the last 2
+# subjects of every family are test (9 training shapes a family: 432 training pairs; 6 test
+# shapes a family: 180 test pairs, within and across the test subjects); half the paper's width at
+# its depth, 2 pairs a batch.
 model:
   width: 64
 data:
-  poses: 8
-  test_poses: 3
+  subjects: 5
+  test_subjects: 2
+  poses: 3
+  test_poses: 1
   vertices: 1000
   source_edge_length: 0.015
   batch_size: 2

@@ -1,8 +1,10 @@
 # @package _global_
 data:
   shapes: [man, homer]
-  poses: 4
-  test_poses: 2
+  subjects: 3
+  test_subjects: 1
+  poses: 2
+  test_poses: 1
   vertices: 200
   source_edge_length: 0.03
   val_fraction: 0.25

@@ -168,7 +168,7 @@ def matcher_table(report: dict) -> str:
              "| matcher | " + " | ".join(terms) + " | mean error |", "|---" * (len(terms) + 2) + "|"]
     for name, values in report["matchers"].items():
         lines.append(f"| {name} | " + " | ".join(f"{values[t]:.3f}" for t in terms) + f" | {values['mean']:.4f} |")
-    lines += ["", *(f"{name}: {what}" for name, what in NO_LEARNING_MATCHERS.items())]
+    lines += ["", *(f"{name}: {what}" for name, (_, what) in NO_LEARNING_MATCHERS.items())]
     return "\n".join(lines)
 
 

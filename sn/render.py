@@ -230,9 +230,10 @@ def shape_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]
                column_labels: Sequence[str], title: str = "", view: tuple[float, float] = (20, -60)) -> np.ndarray:
     """Shaded meshes (V, F, RGB per vertex) in a grid, one panel each, every panel in one box so
     that sizes compare, seen from `view` (elevation, azimuth in degrees). Returns RGB uint8."""
-    columns = max(len(row) for row in rows)
-    fig = Figure(figsize=(2.2 * columns + 0.9, 2.2 * len(rows) + 0.5), dpi=100)
+    columns, top = max(len(row) for row in rows), 0.8  # inches above the panels, for the title and column names
+    fig = Figure(figsize=(2.2 * columns + 0.9, 2.2 * len(rows) + top), dpi=100)
     canvas = FigureCanvasAgg(fig)
+    panels = 1 - top / fig.get_figheight()
     limits = _cube_limits(np.concatenate([V for row in rows for V, _, _ in row]))
     for r, row in enumerate(rows):
         for c, (V, F, colours) in enumerate(row):
@@ -241,10 +242,8 @@ def shape_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]
             ax.view_init(elev=view[0], azim=view[1])
             if r == 0 and c < len(column_labels):
                 ax.set_title(column_labels[c], fontsize=9)
-        fig.text(0.01, 1 - (0.5 / fig.get_figheight()) - (r + 0.5) * (1 - 0.5 / fig.get_figheight()) / len(rows),
-                 row_labels[r], rotation=90, fontsize=9, va="center")
+        fig.text(0.01, panels * (1 - (r + 0.5) / len(rows)), row_labels[r], rotation=90, fontsize=9, va="center")
     if title:
-        fig.suptitle(title, fontsize=10)
-    fig.subplots_adjust(left=0.4 / fig.get_figwidth(), right=0.99, bottom=0.0, top=1 - 0.5 / fig.get_figheight(),
-                        wspace=0.0, hspace=0.0)
+        fig.suptitle(title, fontsize=10, y=1 - 0.12 / fig.get_figheight())
+    fig.subplots_adjust(left=0.4 / fig.get_figwidth(), right=0.99, bottom=0.0, top=panels, wspace=0.0, hspace=0.0)
     return _pixels(canvas)

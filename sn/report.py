@@ -111,14 +111,11 @@ def _row_order(group_runs: list[Run]) -> tuple:
     return paper_rank(group_runs[0].model), group_runs[0].group
 
 
-NO_LEARNING_NAMES = {"random": "Random target vertex (no learning)",
-                     "nearest_position": "Nearest position (no learning)",
-                     "aligned_nearest_position": "Nearest position after rigid alignment (oracle, no learning)"}
-
-
-def no_learning_results(runs: list[Run]) -> dict[str, dict]:
+def no_learning_results(runs: list[Run]) -> tuple[dict[str, dict], str]:
     """The correspondence matchers that need no learning, as results.json-shaped entries, on the
-    test pairs of the finished runs' one dataset; none when the runs' data configs differ."""
+    test pairs of the finished runs' one test set (their data configs equal but for the keys
+    that change training only); none, and why, when the runs' test data differ."""
+    from hydra.utils import get_class
     from omegaconf import OmegaConf
 
     from sn.tasks.correspondence import no_learning_matchers
@@ -126,14 +123,19 @@ def no_learning_results(runs: list[Run]) -> dict[str, dict]:
 
     configs = [run.folder / ".hydra" / "config.yaml" for run in runs if run.results]
     data = [OmegaConf.to_container(OmegaConf.load(c).data, resolve=True) for c in configs if c.is_file()]
-    if not data or len(data) < len(configs) or any(d != data[0] for d in data):
-        return {}
+    if not data or len(data) < len(configs):
+        return {}, "some runs have no .hydra/config.yaml"
+    ignored = getattr(get_class(data[0]["_target_"]), "TRAINING_ONLY_KEYS", ())
+    test_data = [{k: v for k, v in d.items() if k not in ignored} for d in data]
+    differ = sorted({k for d in test_data for k in set(d) | set(test_data[0]) if d.get(k) != test_data[0].get(k)})
+    if differ:
+        return {}, f"the runs' test data differ in data.{', data.'.join(differ)}"
     datamodule = instantiate(OmegaConf.create(data[0]))
     datamodule.prepare_data()
     datamodule.setup()
     return {name: {"params": 0, "test": {"mean": values["mean"],
                                          "terms": {k: {"mean": v} for k, v in values.items() if k != "mean"}}}
-            for name, values in no_learning_matchers(datamodule).items()}
+            for name, values in no_learning_matchers(datamodule).items()}, ""
 
 
 def task_table(task: str, runs: list[Run]) -> str:
@@ -148,9 +150,12 @@ def task_table(task: str, runs: list[Run]) -> str:
     shared = set.intersection(*(set(g) for g in groups)) if groups else set()
     lines = ["| Model | " + " | ".join(c.title for c in columns) + " | Seeds |",
              "|---" * (len(columns) + 2) + "|"]
-    for name, results in (no_learning_results(runs) if task == "correspondence" else {}).items():
-        lines.append(f"| {NO_LEARNING_NAMES[name]} | " + " | ".join(_cell([c.value(results)], c) for c in columns)
-                     + " | - |")
+    from sn.tasks.correspondence import NO_LEARNING_MATCHERS
+
+    baselines, omitted = no_learning_results(runs) if task == "correspondence" else ({}, "")
+    for name, results in baselines.items():
+        label = f"{NO_LEARNING_MATCHERS[name][0]}, no learning"
+        lines.append(f"| {label} | " + " | ".join(_cell([c.value(results)], c) for c in columns) + " | - |")
     for group in sorted(groups.values(), key=_row_order):
         label = MODEL_NAMES.get(group[0].model, group[0].model)
         extra = [o for o in group[0].group if o not in shared and not o.startswith("model=")]
@@ -163,6 +168,8 @@ def task_table(task: str, runs: list[Run]) -> str:
             why = f": {run.failure['error']}: {run.failure['message']}" if run.failure else ""
             lines.append(f"| {MODEL_NAMES.get(run.model, run.model)} ({run.folder.name}) | {run.status}{why} |"
                          + " |" * len(columns))
+    if omitted:
+        lines.append(f"\nNo rows for the matchers that need no learning: {omitted}.")
     return "\n".join(lines)
 
 

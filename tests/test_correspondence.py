@@ -18,9 +18,14 @@ from sn.geometry.correspondence import (
     PoseParams, arap_pose, edge_distortion, farthest_points, geodesic_distances, located_points, nearest_labels,
     remesh, surface_locations, vertex_locations,
 )
+from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
+from sn.diagnose import diagnose_correspondence
 from sn.train import build_task, load_config, train
+
+# The poses these checks were written for: 25 degrees, near-isometric (the data's default is stronger).
+NEAR_ISOMETRIC = PoseParams(max_angle=25.0)
 
 
 @pytest.fixture(scope="module")
@@ -32,20 +37,20 @@ def man():
 
 def test_arap_poses_are_near_isometric_and_move_the_extremities(man):
     V, F = man
-    U = arap_pose(V, F, np.random.default_rng(0), PoseParams())
+    U = arap_pose(V, F, np.random.default_rng(0), NEAR_ISOMETRIC)
     tips = farthest_points(V, PoseParams().handles)
     assert np.linalg.norm(V[tips[0]] - V.mean(0)) == pytest.approx(np.linalg.norm(V - V.mean(0), axis=1).max())
     assert np.allclose(U[tips[0]], V[tips[0]], atol=1e-6), "the first handle stays in place"
     assert np.linalg.norm(U[tips[1:]] - V[tips[1:]], axis=1).max() > 0.05, "the others move"
     assert edge_distortion(V, U, F) < 0.05
     assert edge_distortion(V, V, F) == 0
-    again = arap_pose(V, F, np.random.default_rng(0), PoseParams())
+    again = arap_pose(V, F, np.random.default_rng(0), NEAR_ISOMETRIC)
     np.testing.assert_array_equal(U, again)
 
 
 def test_locations_carry_points_between_poses_and_give_identity_without_remeshing(man):
     V, F = man
-    U = arap_pose(V, F, np.random.default_rng(1), PoseParams())
+    U = arap_pose(V, F, np.random.default_rng(1), NEAR_ISOMETRIC)
     faces, bary = vertex_locations(F, len(V))
     np.testing.assert_allclose(located_points(faces, bary, U, F), U, atol=1e-12)
     labels, distance = nearest_labels(located_points(faces, bary, U, F), U, 1e-9)
@@ -190,6 +195,22 @@ def test_faust_registrations_give_the_identity_and_remeshing_the_nearest_neighbo
     assert len(sample["source"]["positions"]) != 162
 
 
+def test_faust_splits_are_by_subject_or_by_pose(tmp_path):
+    folder = _write_faust(tmp_path / "faust")
+    subjects = _faust_module(folder, tmp_path, remesh=False)
+    subjects.prepare_data()
+    subjects.setup()
+    test_shapes = {int(k) for pair in subjects.datasets["test"].pairs for k in pair}
+    assert test_shapes == set(range(80, 100))
+    assert {subjects.store.subject(k) for k in test_shapes} == {8, 9}, "tr_reg_080-099 are subjects 8 and 9"
+    poses = _faust_module(folder, tmp_path, remesh=False, holdout="poses", test_poses=2).split_shapes()
+    assert poses["test"].tolist() == [k for k in range(100) if k % 10 >= 8]
+    with pytest.raises(ConfigError, match="data.faust_train=85 .* would split subject 8"):
+        _faust_module(folder, tmp_path, faust_train=85)
+    with pytest.raises(ConfigError, match="data.holdout=shapes with data.faust"):
+        _faust_module(folder, tmp_path, holdout="shapes")
+
+
 def test_bad_faust_folders_name_the_key_and_the_file(tmp_path):
     with pytest.raises(MeshError, match="data.faust=.*training/registrations"):
         _faust_module(tmp_path, tmp_path).prepare_data()
@@ -235,9 +256,12 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
     (tmp_path / ".hydra").mkdir()
     OmegaConf.save(cfg, tmp_path / ".hydra" / "config.yaml")
     (tmp_path / ".hydra" / "overrides.yaml").write_text("- model=laplace\n")
-    rows = [line.split(" | ")[0] for line in report([tmp_path]).splitlines() if line.startswith("| ")][1:]
-    assert rows == ["| Random target vertex (no learning)", "| Nearest position (no learning)",
-                    "| Nearest position after rigid alignment (oracle, no learning)", "| Laplace"]
+    table = [line for line in report([tmp_path]).splitlines() if line.startswith("| ")][1:]
+    rows = [line.split(" | ")[0] for line in table]
+    matchers = diagnose_correspondence(cfg, [])["matchers"]
+    assert f"| {matchers['nearest_position']['accuracy_0.05']:.3f} |" in table[1], "the same test pairs as sn.diagnose"
+    assert rows == ["| Random target vertex, no learning", "| Nearest position, no learning",
+                    "| Nearest position after rigid alignment (oracle), no learning", "| Laplace"]
 
 
 def test_correspondence_sweep_names_runs_by_model():

@@ -7,6 +7,7 @@ import pytest
 from sn.data.correspondence import CorrespondenceDataModule
 from sn.diagnose import diagnose, matcher_table
 from sn.errors import ConfigError
+from sn.geometry.mesh import MeshError
 from sn.geometry import dirac, laplacian
 from sn.geometry.correspondence import (
     aligned_nearest_position_map, best_rigid_motion, nearest_position_map, random_rotation, remesh,
@@ -92,7 +93,8 @@ def test_subjects_split_holds_out_the_last_subjects_and_pairs_test_shapes_across
     across = [(a, b) for a, b in test if store.subject(a) != store.subject(b)]
     assert len(across) == 2 * 8, "pairs across the two test subjects of each family"
     assert all(store.family(a) == store.family(b) for a, b in test)
-    train_subjects = {store.subject(k) for pair in datamodule.datasets["train"].pairs for k in pair}
+    train_subjects = {store.subject(k) for split in ("train", "val") for pair in datamodule.datasets[split].pairs
+                      for k in pair}
     assert train_subjects.isdisjoint({store.subject(k) for pair in test for k in pair})
     summary = datamodule.summary()
     within, across = (summary["test_pair_distortion"][k] for k in ("within_subjects", "across_subjects"))
@@ -113,6 +115,20 @@ def test_ground_truth_across_subjects_names_the_same_material_point(tmp_path):
     assert np.abs(store.mesh(a)[0] - store.mesh(b)[0]).max() > 0.01
 
 
+def test_unsound_draws_are_drawn_again_and_a_run_of_them_is_an_error(man):
+    from sn.data.correspondence import SOUND_DRAWS, sound_draw
+
+    V, F = man
+    folded = V.copy()
+    folded[F[0, 0]], folded[F[0, 1]] = V[F[0, 1]], V[F[0, 0]]  # two corners swapped: their faces flip
+    draws = iter([folded, folded, V * 1.1])
+    kept, checks = sound_draw(lambda: next(draws), V, F, "poses of subject 0", "lower data.pose.max_angle")
+    assert checks["draws"] == 3 and checks["flipped"] == 0 and np.array_equal(kept, V * 1.1)
+    assert checks["edge"] == pytest.approx(0.1)
+    with pytest.raises(MeshError, match=f"poses of subject 0: {SOUND_DRAWS} draws .* lower data.pose.max_angle"):
+        sound_draw(lambda: folded, V, F, "poses of subject 0", "lower data.pose.max_angle")
+
+
 def test_split_settings_that_leave_no_pairs_name_the_keys(tmp_path):
     with pytest.raises(ConfigError, match="data.test_subjects=3 with data.subjects=3"):
         _module(tmp_path, test_subjects=3)
@@ -124,6 +140,12 @@ def test_split_settings_that_leave_no_pairs_name_the_keys(tmp_path):
         _module(tmp_path, test_rotation="so2")
     with pytest.raises(ConfigError, match="data.augment: unknown keys"):
         _module(tmp_path, augment={"rotations": "so3"})
+    with pytest.raises(ConfigError, match="data.augment='so3'.*data.augment.rotation=so3"):
+        _module(tmp_path, augment="so3")
+    with pytest.raises(ConfigError, match=r"data.pose: unknown keys \['max_angles'\]"):
+        _module(tmp_path, pose={"max_angles": 30})
+    with pytest.raises(ConfigError, match="data.subject.scale_spread"):
+        _module(tmp_path, subject={"scale_spread": -1})
 
 
 def test_rotated_shapes_carry_their_own_dirac_operator_and_unchanged_labels(tmp_path):
@@ -148,6 +170,7 @@ def test_rotated_shapes_carry_their_own_dirac_operator_and_unchanged_labels(tmp_
         assert abs(sample["source"]["operators"]["dirac"] - dirac(V, F)[0]).max() > 1e-3, "D depends on the frame"
         np.testing.assert_array_equal(sample["labels"], store.labels(*sample["shapes"], datamodule.label_tolerance))
     test, train = datamodule.datasets["test"], datamodule.datasets["train"]
+    # Each read draws anew in training, never in test.
     np.testing.assert_array_equal(test[0]["source"]["positions"], test[0]["source"]["positions"])
     assert not np.array_equal(train[0]["source"]["positions"], train[0]["source"]["positions"]), "a new draw each read"
     again = build_data(cfg, build_task(cfg))

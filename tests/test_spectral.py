@@ -17,6 +17,9 @@ from sn.geometry.mesh import MeshError
 from sn.geometry.operators import vertex_areas
 from sn.geometry.spectral import HKSParams, diffusion_times, heat_kernel_signature, laplace_eigenpairs
 
+# The poses these checks were written for: 25 degrees, near-isometric (the data's default is stronger).
+NEAR_ISOMETRIC = PoseParams(max_angle=25.0)
+
 
 @pytest.fixture(scope="module")
 def man():
@@ -96,7 +99,7 @@ def test_hks_is_normalised_and_invariant_to_rigid_motions_and_scale(man, man_hks
 
 def test_hks_barely_changes_under_an_arap_pose_but_does_under_a_stretch(man, man_hks):
     V, F = man
-    posed = np.median(_relative_errors(heat_kernel_signature(arap_pose(V, F, np.random.default_rng(0), PoseParams()),
+    posed = np.median(_relative_errors(heat_kernel_signature(arap_pose(V, F, np.random.default_rng(0), NEAR_ISOMETRIC),
                                                              F), man_hks))
     # A volume-preserving stretch along random axes: as large a change as the pose, but not isometric.
     Q = Rotation.random(random_state=1).as_matrix()

@@ -13,24 +13,25 @@ test_subjects: 2
 test_poses: 2
 test_shapes: []
 subject:                   # sn.geometry.subjects.SubjectParams: how a subject differs from its source
-  scale_spread: 0.25       # std of the log per-axis scales (their product is 1)
-  bulges: 16               # smooth bulges and thinnings along the normals
-  bulge_radius: 0.05       # their Gaussian radius (unit bounding-box diagonal)
-  bulge_amplitude: 0.001   # their largest normal displacement (higher ones cross near-touching parts)
+  scale_spread: 0.2        # std of the log per-axis scales (their product is 1)
+  bulges: 8                # smooth bulges and thinnings along the normals
+  bulge_radius: 0.1        # their Gaussian radius (unit bounding-box diagonal)
+  bulge_amplitude: 0.008   # their largest normal displacement
 pose:                      # sn.geometry.correspondence.PoseParams
   handles: 6               # extremities by farthest-point sampling; the first stays fixed
   handle_fraction: 0.03    # of the vertices, nearest to each extremity, moved rigidly
-  max_angle: 60.0          # degrees of each handle's rotation about the centroid
+  max_angle: 60.0          # degrees of each handle's rotation about the centroid (docs/correspondence.md)
   iterations: 30           # ARAP local-global steps
 # Rigid motions (none, vertical: about up_axis, so3). augment turns each training shape anew at every
 # draw; test_rotation turns each test shape once, seeded by data.seed. The paper's: none and none.
 augment:
   rotation: none
 test_rotation: none
-up_axis: y                 # MPI-FAUST's; the CGAL meshes differ (the man stands along z)
+up_axis: y                 # MPI-FAUST's. The CGAL meshes stand along different axes (the man along z), so on
+                           # them `vertical` turns about one fixed world axis, not each body's up
 # MPI-FAUST instead: the folder holding training/registrations/tr_reg_000.ply ... tr_reg_099.ply
 # (scan 10 s + p is subject s in pose p). With holdout=subjects the first faust_train scans train
-# (the paper's 80 / 20: subjects 8 and 9 are test). With remesh false the registrations keep the
+# (a multiple of 10, so that no subject is split; the paper's 80 / 20: subjects 8 and 9 are test). With remesh false the registrations keep the
 # template's connectivity and the ground truth is the identity.
 faust: null
 faust_train: 80

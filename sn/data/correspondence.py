@@ -9,8 +9,9 @@ across subjects.
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, fields
+from functools import cached_property
 from importlib.metadata import version
 from pathlib import Path
 
@@ -44,6 +45,8 @@ FAUST_SHAPES = 100
 FAUST_POSES = 10          # tr_reg_<10 s + p>: subject s in pose p
 HOLDOUTS = ("subjects", "poses", "shapes")
 INPUT_FEATURES = ("hks",)
+# Part of the heat kernel signatures' key: bump when sn.geometry.spectral changes their values.
+HKS_VERSION = 1
 
 _SUBJECTS: list[tuple[np.ndarray, np.ndarray]] = []
 
@@ -61,9 +64,8 @@ class ShapeParams:
     subject: SubjectParams
 
 
-# A subject or pose with a flipped or self-intersecting face is drawn again, up to this many times:
-# ARAP poses cross themselves in a few draws out of ten at 45-60 degrees, and in up to eight of the
-# camel (its hind thighs nearly touch), so the bound is generous.
+# A subject or pose with a flipped or self-intersecting face is drawn again, up to this many times
+# (how often it happens: docs/correspondence.md).
 SOUND_DRAWS = 100
 
 
@@ -113,8 +115,11 @@ def _geodesics(task):
 
 
 def _hks(task):
-    (R, RF), params = task
-    return heat_kernel_signature(R, RF, params).astype(np.float32)
+    shape, (R, RF), params = task
+    try:
+        return heat_kernel_signature(R, RF, params).astype(np.float32)
+    except MeshError as err:
+        raise MeshError(f"heat kernel signature of shape {shape}: {err}") from None
 
 
 def _offsets(parts) -> np.ndarray:
@@ -147,23 +152,24 @@ class ShapeSet:
                 "shape_subject": list(self.shape_subject), "shape_seeds": list(self.shape_seeds),
                 "registrations": self.registrations is not None, "shape": asdict(self.params)}
 
-    def subjects(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[dict]]:
+    def subject_meshes(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[dict]]:
         """Each subject's (V, F): its family's source under its own sound deformation (the source
         itself where the shapes are given registrations); and each one's distortion and soundness."""
+        if self.subject_seeds is None:
+            V, F = self.families[0]
+            check = {**soundness(V, V, F), "draws": 1}
+            return [(V, F)] * len(self.subject_family), [check] * len(self.subject_family)
         subjects, checks = [], []
         for k, family in enumerate(self.subject_family):
             V, F = self.families[family]
-            if self.subject_seeds is None:
-                S, check = V, {**soundness(V, V, F), "draws": 1}
-            else:
-                rng = np.random.default_rng(self.subject_seeds[k])
-                S, check = sound_draw(lambda: subject_shape(V, F, rng, self.params.subject), V, F,
-                                      f"subjects of {self.family_names[family]}", "lower data.subject.bulge_amplitude")
+            rng = np.random.default_rng(self.subject_seeds[k])
+            S, check = sound_draw(lambda: subject_shape(V, F, rng, self.params.subject), V, F,
+                                  f"subjects of {self.family_names[family]}", "lower data.subject.bulge_amplitude")
             subjects.append((S, F))
             checks.append(check)
         return subjects, checks
 
-    @property
+    @cached_property
     def key(self) -> str:
         arrays = [a for pair in self.families for a in pair] + list(self.registrations or ())
         return content_key(self.meta(), *arrays)
@@ -179,7 +185,7 @@ class ShapeSet:
     def generate(self, workers: int | None = None) -> None:
         """Deform the subjects, then pose, remesh and locate every shape in a process pool; publish
         them atomically, with each subject's and each pose's distortion and soundness."""
-        subjects, subject_checks = self.subjects()
+        subjects, subject_checks = self.subject_meshes()
         posed = self.registrations or (None,) * len(self.shape_subject)
         tasks = [(k, s, p, self.params) for k, s, p in zip(self.shape_subject, self.shape_seeds, posed)]
         with GenerationPool(workers, initializer=_receive_subjects, initargs=(subjects,)) as pool:
@@ -212,12 +218,13 @@ class ShapeSet:
         write_store(self.geodesics_path(shapes), arrays, {"format_version": FORMAT_VERSION, "shapes": list(shapes)})
 
     def hks_path(self, params: HKSParams) -> Path:
-        return self.directory / f"hks-{content_key(self.key, asdict(params))}"
+        key = content_key(self.key, asdict(params), HKS_VERSION, version("scipy"))
+        return self.directory / f"hks-{key}"
 
     def generate_hks(self, store: "ShapeStore", params: HKSParams, workers: int | None = None) -> None:
         """The heat kernel signature of every shape (float32), in one store."""
         with GenerationPool(workers) as pool:
-            signatures = pool.map(_hks, [(store.mesh(k), params) for k in range(len(store))],
+            signatures = pool.map(_hks, [(k, store.mesh(k), params) for k in range(len(store))],
                                   desc="heat kernel signatures", unit="shape")
         write_store(self.hks_path(params), {"hks": np.concatenate(signatures)},
                     {"format_version": FORMAT_VERSION, "hks": asdict(params)})
@@ -401,6 +408,19 @@ def faust_registrations(folder: str | Path) -> list[np.ndarray]:
     return paths
 
 
+def parameters(kind, given: Mapping | None, key: str):
+    """kind(**given), a parameters dataclass, with one message naming `key` for an unknown or
+    ill-typed entry."""
+    names = [f.name for f in fields(kind)]
+    unknown = sorted(set(given or {}) - set(names))
+    if unknown:
+        raise ConfigError(f"{key}: unknown keys {unknown}; its keys are {', '.join(names)}")
+    try:
+        return kind(**(given or {}))
+    except TypeError as err:
+        raise ConfigError(f"{key}: {err}; give numbers for {', '.join(names)}") from None
+
+
 def _check_rotation(key: str, value: str) -> None:
     if value not in ROTATIONS:
         raise ConfigError(f"{key}={value!r}: choose one of {', '.join(ROTATIONS)}")
@@ -432,6 +452,9 @@ class CorrespondenceDataModule(MeshDataModule):
     """
 
     collate = staticmethod(collate_pairs)
+    # Keys that change training or loading but not the test pairs or their frames.
+    TRAINING_ONLY_KEYS = ("augment", "val_fraction", "batch_size", "num_workers", "generation_workers", "cache_dir",
+                          "verify_cache")
 
     def __init__(self, shapes: Sequence[str] = ("man", "armadillo", "homer", "camel", "elephant", "bear"),
                  subjects: int = 10, test_subjects: int = 2, poses: int = 10, test_poses: int = 2,
@@ -462,6 +485,10 @@ class CorrespondenceDataModule(MeshDataModule):
         else:
             if not 2 <= faust_train <= FAUST_SHAPES - 2:
                 raise ConfigError(f"data.faust_train={faust_train} must leave at least two shapes on each side")
+            if holdout == "subjects" and faust_train % FAUST_POSES:
+                raise ConfigError(f"data.faust_train={faust_train} with data.holdout=subjects would split subject "
+                                  f"{faust_train // FAUST_POSES} between training and test; give a multiple of "
+                                  f"{FAUST_POSES} (the paper's: 80)")
             if holdout == "shapes":
                 raise ConfigError(f"data.holdout=shapes with {FAUST_KEY}: MPI-FAUST is one shape family; hold "
                                   "out subjects or poses")
@@ -472,6 +499,9 @@ class CorrespondenceDataModule(MeshDataModule):
         if label_tolerance <= 0:
             raise ConfigError(f"data.label_tolerance must be positive (in target mean edge lengths), got "
                               f"{label_tolerance}")
+        if augment is not None and not isinstance(augment, Mapping):
+            raise ConfigError(f"data.augment={augment!r}: it is a group of keys; set data.augment.rotation=so3 "
+                              "(or vertical, none)")
         augment = dict(augment or {})
         unknown = set(augment) - {"rotation"}
         if unknown:
@@ -481,12 +511,8 @@ class CorrespondenceDataModule(MeshDataModule):
         _check_rotation("data.test_rotation", test_rotation)
         if up_axis not in AXES:
             raise ConfigError(f"data.up_axis={up_axis!r}: choose one of {', '.join(AXES)}")
-        try:
-            pose_params = PoseParams(**(pose or {}))
-            subject_params = SubjectParams(**(subject or {}))
-        except TypeError as err:
-            raise ConfigError(f"data.pose or data.subject: {err}; their keys are those of PoseParams and "
-                              "SubjectParams") from None
+        pose_params = parameters(PoseParams, pose, "data.pose")
+        subject_params = parameters(SubjectParams, subject, "data.subject")
         self.shape_names, self.subjects, self.test_subjects = list(shapes), subjects, test_subjects
         self.poses, self.test_poses = poses, test_poses
         self.holdout, self.test_shapes = holdout, list(test_shapes)
@@ -616,9 +642,11 @@ class CorrespondenceDataModule(MeshDataModule):
 
     def summary(self) -> dict:
         """What results.json records of the data: shape and pair counts, the subjects' distortion
-        from their source, the poses' distortion from their subject, both as edge-length and area
-        change, their flipped and self-intersecting faces, the test pairs' distortion within and
-        across subjects, the fraction of test source vertices with a label, and the rotations."""
+        from their source, the poses' distortion from their subject (MPI-FAUST: every scan's from
+        the first scan), both as edge-length and area change, the flipped and self-intersecting
+        faces kept (none for generated shapes, whose draws with any are rejected) and the rejected
+        draws per subject and pose, the test pairs' distortion within and across subjects, the
+        fraction of test source vertices with a label, and the rotations."""
         arrays = self.store.arrays
         counts = np.diff(arrays["vertex_offsets"])
         stat = lambda key: {"mean": float(np.mean(arrays[key])), "max": float(np.max(arrays[key]))}  # noqa: E731
@@ -630,8 +658,9 @@ class CorrespondenceDataModule(MeshDataModule):
                 "flipped_faces": int(arrays["pose_flipped"].sum() + arrays["subject_flipped"].sum()),
                 "self_intersecting_faces": int(arrays["pose_intersecting"].sum()
                                                + arrays["subject_intersecting"].sum()),
-                "redrawn": {"subjects": float(np.mean(arrays["subject_draws"] > 1)),
-                            "poses": float(np.mean(arrays["pose_draws"] > 1))},
+                "rejected_draws": {kind: {"mean": float(np.mean(arrays[f"{kind[:-1]}_draws"] - 1)),
+                                          "max": int(np.max(arrays[f"{kind[:-1]}_draws"] - 1))}
+                                   for kind in ("subjects", "poses")},
                 "test_pair_distortion": self.pair_distortion(self.datasets["test"].pairs),
                 "test_labelled_fraction": self.datasets["test"].labelled_fraction(),
                 "augment_rotation": self.augment_rotation, "test_rotation": self.test_rotation}

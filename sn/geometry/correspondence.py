@@ -22,7 +22,7 @@ class PoseParams:
 
     handles: int = 6
     handle_fraction: float = 0.03
-    max_angle: float = 25.0
+    max_angle: float = 60.0
     iterations: int = 30
 
     def __post_init__(self):

@@ -18,13 +18,13 @@ class SubjectParams:
     """How a subject is drawn from a source: per-axis scales about the centroid, log-normal with standard
     deviation `scale_spread` and of product 1 (the overall size stays), then `bulges` Gaussian bulges or
     thinnings along the vertex normals, centred at random vertices, of radius `bulge_radius` and height
-    uniform in ±`bulge_amplitude` (both relative to the bounding-box diagonal).
-    By default the scales make subjects non-isometric: higher bulges crossed near-touching parts of CGAL sources."""
+    uniform in ±`bulge_amplitude` (both relative to the bounding-box diagonal). Bulges this high cross
+    nearly touching parts of some sources in some draws; the dataset draws such subjects again."""
 
-    scale_spread: float = 0.25
-    bulges: int = 16
-    bulge_radius: float = 0.05
-    bulge_amplitude: float = 0.001
+    scale_spread: float = 0.2
+    bulges: int = 8
+    bulge_radius: float = 0.1
+    bulge_amplitude: float = 0.008
 
     def __post_init__(self):
         if not 0 <= self.scale_spread < 1:

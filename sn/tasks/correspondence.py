@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from sn.batch import MeshBatch
-from sn.data.correspondence import CorrespondenceBatch, collate_pairs, shape_sample
+from sn.data.correspondence import CorrespondenceBatch, collate_pairs, parameters, shape_sample
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
 from sn.geometry.correspondence import aligned_nearest_position_map, nearest_position_map
 from sn.geometry.mesh import write_mesh
@@ -53,11 +53,13 @@ def pair_metrics(errors: list[np.ndarray]) -> tuple[np.ndarray, dict[str, np.nda
 
 
 # Matchers that need no learning: how much of a score the test pairs give away.
+# {name: (table label, what it does)}.
 NO_LEARNING_MATCHERS = {
-    "random": "a uniformly random target vertex (the floor)",
-    "nearest_position": "the target vertex nearest in R³",
-    "aligned_nearest_position": "the nearest target vertex after the best rigid motion onto the target (an oracle: "
-                                "fitted to the true matches)",
+    "random": ("Random target vertex", "a uniformly random target vertex (the floor)"),
+    "nearest_position": ("Nearest position", "the target vertex nearest in R³"),
+    "aligned_nearest_position": ("Nearest position after rigid alignment (oracle)",
+                                 "the nearest target vertex after the best rigid motion onto the target (an oracle: "
+                                 "fitted to the true matches)"),
 }
 
 
@@ -119,10 +121,7 @@ class SiameseCorrespondence(Task):
             raise ConfigError(f"task.pictured_pairs must be >= 0, got {pictured_pairs}")
         if inputs not in INPUTS:
             raise ConfigError(f"task.inputs={inputs!r}: choose one of {', '.join(INPUTS)}")
-        try:
-            self.hks_params = HKSParams(**(hks or {})) if "hks" in inputs else None
-        except TypeError as err:
-            raise ConfigError(f"task.hks: {err}; its keys are those of HKSParams") from None
+        self.hks_params = parameters(HKSParams, hks, "task.hks") if "hks" in inputs else None
         channels = (3 if "positions" in inputs else 0) + (self.hks_params.times if self.hks_params else 0)
         self.backbone = self.build_backbone(channels, features)
         self._test_curves: list[torch.Tensor] = []

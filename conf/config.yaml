@@ -21,8 +21,11 @@ checkpoint_every_n_steps: 500
 threads: null
 
 hydra:
+  # A resume in place writes its config into .hydra/resume-<n>/, never over the run's own.
+  output_subdir: ${resume_subdir:${resume}}
   run:
-    dir: ${run_dir:${resume},outputs/${hydra:runtime.choices.task}/${model.name}/${now:%Y-%m-%d_%H-%M-%S}-${run_id:}}
+    # Config values are made safe as folder names (model.name=../x stays inside outputs/).
+    dir: ${run_dir:${resume},outputs/${hydra:runtime.choices.task}/${path_part:${model.name}}/${now:%Y-%m-%d_%H-%M-%S}-${run_id:}}
   sweep:
     dir: outputs/${hydra.runtime.choices.task}/multirun/${now:%Y-%m-%d_%H-%M-%S}
     # Sweep runs are named by what the sweep varies (e.g. model=dirac), not job numbers.

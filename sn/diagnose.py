@@ -142,7 +142,7 @@ def diagnose(overrides: list[str], checkpoints: list[str], figure: str | None = 
     # Predicted frame k (0-based) is stored frame condition + k.
     after = np.arange(predict)[None, :] + condition >= np.where(contact < 0, np.inf, contact)[:, None]
     for path in checkpoints:
-        task = TemporalPredictor.load_from_checkpoint(path, map_location="cpu")
+        task = TemporalPredictor.load_from_checkpoint(path, map_location="cpu", weights_only=True)
         window = (task.hparams.condition_frames, task.hparams.predict_frames)
         if window != (condition, predict):
             raise ConfigError(f"{path} was trained on {window[0]} frames in, {window[1]} out; pass "

@@ -3,10 +3,11 @@
 Loads the run's config (`.hydra/config.yaml`) and checkpoint (`checkpoints/last.ckpt`), then
   - writes mesh files of the model's prediction on test sample K (default 0) or on the mesh
     files given (temporal: 1 or task.condition_frames frames; vae: one height field;
-    correspondence: source and target), into `--out` (default `<run>/predictions/`);
+    correspondence: source and target), into `<out>/test_sample_<K>/` or `<out>/mesh_<file stems>/`
+    (`--out` defaults to `<run>/predictions/`);
   - with `--test`, evaluates the checkpoint on the test set again, without training, and
-    writes the same fields as the run's results.json into `<out>/results.json`.
-Every path written is printed.
+    writes the same fields as the run's results.json into `<out>/test/results.json`.
+An earlier call's folder is never overwritten without `--force`. Every path written is printed.
 """
 from __future__ import annotations
 
@@ -15,12 +16,11 @@ import sys
 from pathlib import Path
 
 import lightning as L
-import torch
 from omegaconf import OmegaConf
 
 from sn.errors import ConfigError, UserError
-from sn.geometry.mesh import load_mesh
-from sn.train import CHECKPOINT, build_data, build_task, test_results, write_results
+from sn.geometry.mesh import MeshError, load_mesh
+from sn.train import CHECKPOINT, build_data, build_task, load_checkpoint, safe_path_part, test_results, write_results
 
 
 def load_run(run: Path):
@@ -33,7 +33,7 @@ def load_run(run: Path):
                           "than checkpoint_every_n_steps)")
     cfg = OmegaConf.load(config)
     task = build_task(cfg)
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = load_checkpoint(checkpoint)
     try:
         task.load_state_dict(state["state_dict"])
     except RuntimeError as err:
@@ -48,15 +48,30 @@ def evaluate(cfg, task, datamodule, checkpoint: Path, steps, out: Path) -> Path:
     return write_results(test_results(trainer, task, datamodule, steps=steps, checkpoint=str(checkpoint)), out)
 
 
+def fresh_folder(folder: Path, force: bool) -> Path:
+    """`folder`, refused when it already holds files (earlier predictions) unless `force`."""
+    if folder.is_dir() and any(folder.iterdir()) and not force:
+        raise ConfigError(f"{folder} already holds predictions; pass --force to overwrite them, or --out for "
+                          "another folder")
+    return folder
+
+
 def predict(run: Path, sample: int = 0, meshes: list[Path] | None = None, out: Path | None = None,
-            test: bool = False) -> list[Path]:
+            test: bool = False, force: bool = False) -> list[Path]:
+    """The predictions of a run (see the module's docstring): each call writes into a folder named
+    by its inputs (test_sample_<k>, mesh_<stems>, test), and never over an earlier one unless `force`."""
     cfg, task, checkpoint, steps = load_run(run)
     out = out or run / "predictions"
     datamodule = build_data(cfg, task)
     written = []
     if meshes:
         loaded = [load_mesh(path) for path in meshes]
-        written += task.export(task.sample_from_meshes(loaded, task.required_operators), out, datamodule)
+        try:
+            sample = task.sample_from_meshes(loaded, task.required_operators)
+        except MeshError as err:
+            raise MeshError(f"{', '.join(map(str, meshes))}: {err}") from None
+        folder = fresh_folder(out / safe_path_part("mesh_" + "+".join(path.stem for path in meshes)), force)
+        written += task.export(sample, folder, datamodule)
     if test or not meshes:
         datamodule.prepare_data()
         datamodule.setup()
@@ -64,9 +79,9 @@ def predict(run: Path, sample: int = 0, meshes: list[Path] | None = None, out: P
         dataset = datamodule.datasets["test"]
         if not 0 <= sample < len(dataset):
             raise ConfigError(f"--sample {sample}: the test set has {len(dataset)} samples")
-        written += task.export(dataset[sample], out / f"test_sample_{sample}", datamodule)
+        written += task.export(dataset[sample], fresh_folder(out / f"test_sample_{sample}", force), datamodule)
     if test:
-        written.append(evaluate(cfg, task, datamodule, checkpoint, steps, out))
+        written.append(evaluate(cfg, task, datamodule, checkpoint, steps, fresh_folder(out / "test", force)))
     return written
 
 
@@ -78,9 +93,10 @@ def main(argv=None) -> None:
     parser.add_argument("--mesh", type=Path, action="append", help="a mesh file to predict on (repeatable)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default <run>/predictions)")
     parser.add_argument("--test", action="store_true", help="evaluate the checkpoint on the test set again")
+    parser.add_argument("--force", action="store_true", help="overwrite earlier predictions of the same inputs")
     args = parser.parse_args(argv)
     try:
-        paths = predict(args.run, args.sample, args.mesh, args.out, args.test)
+        paths = predict(args.run, args.sample, args.mesh, args.out, args.test, args.force)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)

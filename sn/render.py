@@ -205,21 +205,27 @@ def correspondence_panels(source: tuple[np.ndarray, np.ndarray], target: tuple[n
     return _pixels(canvas)
 
 
-def accuracy_curves(thresholds: np.ndarray, curves: dict[str, np.ndarray], title: str = "") -> np.ndarray:
+def accuracy_curves(thresholds: np.ndarray, curves: dict[str, np.ndarray], title: str = "",
+                    dashed: set[str] = frozenset()) -> np.ndarray:
     """The fraction of correct correspondences against the geodesic error bound (as a fraction of
-    the diameter), one line per entry of `curves`, on fixed axes so that runs compare."""
+    the diameter), one line per entry of `curves` (dashed for the names in `dashed`), on fixed
+    axes so that runs compare."""
     fig = Figure(figsize=(4.6, 3.4), dpi=100)
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
+    styles = iter(["--", ":", "-."])
     for label, curve in curves.items():
-        ax.plot(thresholds, curve, label=label, linewidth=1.6)
+        if label in dashed:
+            ax.plot(thresholds, curve, label=label, linewidth=1.3, linestyle=next(styles), color="0.3")
+        else:
+            ax.plot(thresholds, curve, label=label, linewidth=1.6)
     ax.set_xlim(0, float(thresholds[-1]))
     ax.set_ylim(0, 1)
     ax.set_xlabel("geodesic error / diameter", fontsize=9)
     ax.set_ylabel("correct correspondences", fontsize=9)
     ax.grid(alpha=0.3)
     ax.tick_params(labelsize=8)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=7, loc="lower right", framealpha=0.9)
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()

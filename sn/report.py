@@ -31,9 +31,12 @@ class Run:
     overrides: list[str]
     results: dict | None = None
     failure: dict | None = None
+    damage: str | None = None      # a file of the run that could not be read, and why
 
     @property
     def status(self) -> str:
+        if self.damage:
+            return "damaged"
         return "finished" if self.results else "failed" if self.failure else "unfinished"
 
     @property
@@ -57,9 +60,19 @@ def find_runs(folders: Sequence[Path]) -> list[Run]:
             raise SystemExit(f"error: {folder} is not a folder; give a sweep folder or a run folder")
         for overrides in sorted(folder.rglob(".hydra/overrides.yaml")):
             run_dir = overrides.parent.parent
-            read = lambda name: json.loads((run_dir / name).read_text()) if (run_dir / name).is_file() else None  # noqa: E731
-            runs.append(Run(run_dir, list(yaml.safe_load(overrides.read_text()) or []), read("results.json"),
-                            read("failed.json")))
+            damage = []
+
+            def read(name: str) -> dict | None:
+                path = run_dir / name
+                try:
+                    return json.loads(path.read_text()) if path.is_file() else None
+                except (json.JSONDecodeError, UnicodeDecodeError) as err:
+                    damage.append(f"{path}: not JSON ({err})")
+                    return None
+
+            results, failure = read("results.json"), read("failed.json")
+            runs.append(Run(run_dir, list(yaml.safe_load(overrides.read_text()) or []), results, failure,
+                            "; ".join(damage) or None))
     if not runs:
         raise SystemExit(f"error: no run folders (with .hydra/overrides.yaml) below {', '.join(map(str, folders))}")
     return runs
@@ -111,7 +124,18 @@ def _row_order(group_runs: list[Run]) -> tuple:
     return paper_rank(group_runs[0].model), group_runs[0].group
 
 
+_NO_LEARNING: dict[tuple, tuple[dict[str, dict], str]] = {}
+
+
 def no_learning_results(runs: list[Run]) -> tuple[dict[str, dict], str]:
+    """no_learning_results_of(runs), computed once per set of runs (the table and the figure both show it)."""
+    key = tuple(run.folder for run in runs)
+    if key not in _NO_LEARNING:
+        _NO_LEARNING[key] = no_learning_results_of(runs)
+    return _NO_LEARNING[key]
+
+
+def no_learning_results_of(runs: list[Run]) -> tuple[dict[str, dict], str]:
     """The correspondence matchers that need no learning, as results.json-shaped entries, on the
     test pairs of the finished runs' one test set (their data configs equal but for the keys
     that change training only); none, and why, when the runs' test data differ."""
@@ -133,9 +157,14 @@ def no_learning_results(runs: list[Run]) -> tuple[dict[str, dict], str]:
     datamodule = instantiate(OmegaConf.create(data[0]))
     datamodule.prepare_data()
     datamodule.setup()
-    return {name: {"params": 0, "test": {"mean": values["mean"],
-                                         "terms": {k: {"mean": v} for k, v in values.items() if k != "mean"}}}
-            for name, values in no_learning_matchers(datamodule).items()}, ""
+    from sn.tasks.correspondence import CURVE_THRESHOLDS
+
+    found = {}
+    for name, values in no_learning_matchers(datamodule).items():
+        terms = {k: {"mean": v} for k, v in values.items() if k not in ("mean", "curve")}
+        curve = {"thresholds": CURVE_THRESHOLDS.tolist(), "correct": values["curve"]}
+        found[name] = {"params": 0, "test": {"mean": values["mean"], "terms": terms, "curve": curve}}
+    return found, ""
 
 
 def task_table(task: str, runs: list[Run]) -> str:
@@ -165,7 +194,8 @@ def task_table(task: str, runs: list[Run]) -> str:
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {len(group)} |")
     for run in runs:
         if not run.results:
-            why = f": {run.failure['error']}: {run.failure['message']}" if run.failure else ""
+            why = (f": {run.damage}" if run.damage else
+                   f": {run.failure['error']}: {run.failure['message']}" if run.failure else "")
             lines.append(f"| {MODEL_NAMES.get(run.model, run.model)} ({run.folder.name}) | {run.status}{why} |"
                          + " |" * len(columns))
     if omitted:
@@ -184,8 +214,11 @@ def _task_of(run: Run) -> str:
     return tasks[0] if tasks else "temporal"
 
 
-def curves_figure(runs: list[Run]) -> np.ndarray | None:
-    """The correspondence curves of all finished runs on one plot (mean over seeds)."""
+def curves_figure(runs: list[Run], damaged: list[str]) -> np.ndarray | None:
+    """The correspondence curves of all finished runs on one plot (mean over seeds), with the
+    position-only matchers dashed when the runs share their test data."""
+    from sn.tasks.correspondence import NO_LEARNING_MATCHERS
+
     curves: dict[str, list[np.ndarray]] = {}
     thresholds = None
     for run in runs:
@@ -195,31 +228,39 @@ def curves_figure(runs: list[Run]) -> np.ndarray | None:
             curves.setdefault(run.model, []).append(np.array(curve["correct"]))
     if not curves:
         return None
-    return accuracy_curves(thresholds, {MODEL_NAMES.get(m, m): np.mean(curves[m], axis=0)
-                                        for m in sorted(curves, key=paper_rank)},
-                           "correct correspondences, test pairs")
+    lines = {MODEL_NAMES.get(m, m): np.mean(curves[m], axis=0) for m in sorted(curves, key=paper_rank)}
+    baselines = {NO_LEARNING_MATCHERS[name][0]: np.array(results["test"]["curve"]["correct"])
+                 for name, results in no_learning_results(runs)[0].items() if name != "random"}
+    return accuracy_curves(thresholds, {**lines, **baselines}, "correct correspondences, test pairs",
+                           dashed=set(baselines))
 
 
-def _models_with_test_data(runs: list[Run]):
-    """Per model, in the paper's order, its first finished run with a checkpoint (the first
-    seed): (model, task with the checkpoint's weights, its data module, set up)."""
+def _models_with_test_data(runs: list[Run], damaged: list[str]):
+    """Per model, in the paper's order, its first finished run with a loadable checkpoint (the
+    first seed): (model, task with the checkpoint's weights, its data module, set up). A run
+    whose checkpoint cannot be loaded is added to `damaged` with the reason, and skipped."""
+    from sn.errors import UserError
     from sn.predict import load_run
-    from sn.train import build_data
+    from sn.train import CHECKPOINT, build_data
 
-    chosen: dict[str, Path] = {}
+    loaded: dict[str, tuple] = {}
     for run in runs:
-        if run.results and (run.folder / "checkpoints" / "last.ckpt").is_file() and \
-                (run.folder / ".hydra" / "config.yaml").is_file():
-            chosen.setdefault(run.model, run.folder)
-    for model in sorted(chosen, key=paper_rank):
-        cfg, task, _, _ = load_run(chosen[model])
+        if run.model in loaded or not run.results or not (run.folder / CHECKPOINT).is_file() or \
+                not (run.folder / ".hydra" / "config.yaml").is_file():
+            continue
+        try:
+            loaded[run.model] = load_run(run.folder)[:2]
+        except UserError as err:
+            damaged.append(str(err))
+    for model in sorted(loaded, key=paper_rank):
+        cfg, task = loaded[model]
         datamodule = build_data(cfg, task)
         datamodule.prepare_data()
         datamodule.setup()
         yield model, task, datamodule
 
 
-def temporal_figure(runs: list[Run], index: int = 0) -> np.ndarray | None:
+def temporal_figure(runs: list[Run], damaged: list[str], index: int = 0) -> np.ndarray | None:
     """Fig. 6: one test sequence, a column for the ground truth and one for each model's
     prediction, a row for each of predicted frames 1, 10, 20, 30 and 40, coloured by error (full
     red at 10 % of the patch's diagonal)."""
@@ -230,7 +271,7 @@ def temporal_figure(runs: list[Run], index: int = 0) -> np.ndarray | None:
     from sn.tasks.temporal import PICTURED_FRAMES
 
     rows, truth, faces, labels = [], None, None, None
-    for model, task, datamodule in _models_with_test_data(runs):
+    for model, task, datamodule in _models_with_test_data(runs, damaged):
         sample = datamodule.datasets["test"][index]
         batch = collate_temporal([sample])
         with torch.no_grad():
@@ -248,7 +289,7 @@ def temporal_figure(runs: list[Run], index: int = 0) -> np.ndarray | None:
     return prediction_columns(rows, truth, faces, labels, 0.1 * diagonal, f"test sequence {index}")
 
 
-def vae_figure(runs: list[Run], samples: int = 8) -> np.ndarray | None:
+def vae_figure(runs: list[Run], damaged: list[str], samples: int = 8) -> np.ndarray | None:
     """Each model's meshes decoded from the same prior samples on the same test triangulations,
     a row per model, under a row of test meshes."""
     import torch
@@ -257,7 +298,7 @@ def vae_figure(runs: list[Run], samples: int = 8) -> np.ndarray | None:
     from sn.render import height_field_grid
 
     rows, names, height = [], [], 1.0
-    for model, task, datamodule in _models_with_test_data(runs):
+    for model, task, datamodule in _models_with_test_data(runs, damaged):
         dataset, height = datamodule.datasets["test"], datamodule.height
         batch = collate_height_fields([dataset[i] for i in range(min(samples, len(dataset)))])
         prior = torch.randn(len(batch), task.posterior.out_features // 2, generator=torch.Generator().manual_seed(0))
@@ -284,7 +325,9 @@ def report(folders: Sequence[Path]) -> str:
     for task in sorted(by_task):
         parts.append(f"## {task}\n\n{task_table(task, by_task[task])}\n")
         draw = {"correspondence": curves_figure, "temporal": temporal_figure, "vae": vae_figure}.get(task)
-        image = draw(by_task[task]) if draw else None
+        damaged: list[str] = []
+        image = draw(by_task[task], damaged) if draw else None
+        parts += [f"Not drawn, damaged: {reason}\n" for reason in damaged]
         if image is not None:
             figure = out / f"{task}_models.png"
             imsave(figure, image)

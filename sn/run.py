@@ -46,9 +46,12 @@ def main(cfg: DictConfig) -> float:
         # The checkpoint is saved (sn.train.RunCheckpoints); exit as a terminated process does.
         sys.exit(128 + signal.SIGTERM)
     except Exception as err:
-        # A failed run says so in its folder, for whoever reads the sweep later.
+        # A failed run says so in its folder, for whoever reads the sweep later; a failed resume in
+        # place in its own .hydra/resume-<n>/, so that the run's state stays what its checkpoint says.
         failure = {"error": type(err).__name__, "message": str(err)}
-        (Path(output_dir) / "failed.json").write_text(json.dumps(failure, indent=2) + "\n")
+        subdir = HydraConfig.get().output_subdir or ""
+        folder = Path(output_dir) / subdir if subdir.startswith(".hydra/resume-") else Path(output_dir)
+        (folder / "failed.json").write_text(json.dumps(failure, indent=2) + "\n")
         # Into run.log only: the console gets the message below, or the traceback.
         record = log.makeRecord(log.name, logging.ERROR, __file__, 0, f"{failure['error']}: {err}", None,
                                 None if isinstance(err, UserError) else sys.exc_info())

@@ -19,7 +19,7 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
 from sn.data.module import MeshDataModule
-from sn.errors import ConfigError
+from sn.errors import ConfigError, UserError
 from sn.tasks.base import Task
 
 CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this package
@@ -28,6 +28,34 @@ CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this packa
 # in the same second (the time stamp's resolution) never share a folder.
 OmegaConf.register_new_resolver("run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
 CHECKPOINT = Path("checkpoints") / "last.ckpt"
+
+
+class CheckpointError(UserError, RuntimeError):
+    """A checkpoint that is damaged, or holds more than weights and plain values."""
+
+
+def load_checkpoint(path: str | Path, mmap: bool = False) -> dict:
+    """A checkpoint's contents, read with torch's weights-only unpickler: tensors and plain
+    values only, so that a crafted file cannot run code. Our checkpoints hold nothing else."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+    except Exception as err:  # noqa: BLE001 - torch raises several kinds for a bad file; each is the same error here
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"{path} cannot be read as a checkpoint of this project (it is damaged, or holds "
+                              f"objects other than weights and plain values, which are not loaded): {first}") from None
+
+
+def safe_path_part(value) -> str:
+    """A config value as one folder name: characters other than letters, digits and `=.,_+-`
+    replaced, and a name of dots alone (`..`) made harmless, so that no value writes outside
+    outputs/."""
+    import re
+
+    part = re.sub(r"[^A-Za-z0-9=.,_+-]", "_", str(value))
+    return "_" if not part.strip(".") else part
+
+
+OmegaConf.register_new_resolver("path_part", safe_path_part, replace=True)
 
 
 def resumed_run_dir(resume: str | None) -> Path | None:
@@ -41,8 +69,56 @@ def resumed_run_dir(resume: str | None) -> Path | None:
     return Path(resume).resolve()
 
 
+def _resumable_folder(resume: str | None) -> Path | None:
+    """resumed_run_dir without its error: Hydra's resolvers must not raise (their errors surface as
+    Hydra's own), so a folder without a checkpoint is reported by train() instead."""
+    try:
+        return resumed_run_dir(resume)
+    except ConfigError:
+        return None
+
+
+def resume_subdir(resume: str | None) -> str:
+    """Where Hydra writes this run's config: `.hydra`, or for a resume in place
+    `.hydra/resume-<n>`, the next free n, so that the run's first config and every resume's stay."""
+    run = _resumable_folder(resume)
+    if run is None:
+        return ".hydra"
+    return f".hydra/resume-{len(list((run / '.hydra').glob('resume-*'))) + 1}"
+
+
 # Hydra's run folder: the resumed run's own when resume= names one, so that it continues in place.
-OmegaConf.register_new_resolver("run_dir", lambda resume, new: str(resumed_run_dir(resume) or new), replace=True)
+OmegaConf.register_new_resolver("run_dir", lambda resume, new: str(_resumable_folder(resume) or new), replace=True)
+# Cached: Hydra resolves its output folder more than once, and the first resume-<n> must stay.
+OmegaConf.register_new_resolver("resume_subdir", resume_subdir, use_cache=True, replace=True)
+
+# What a resume in place may change; any other difference from the run's own config is refused.
+RESUME_MAY_CHANGE = ("trainer.max_steps", "threads", "resume")
+
+
+def _flat(node, prefix: str = "") -> dict:
+    if not isinstance(node, dict):
+        return {prefix[:-1]: node}
+    return {k: v for key, value in node.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
+
+
+def check_same_config(run: Path, cfg: DictConfig) -> None:
+    """ConfigError unless `cfg` is the run's own config (.hydra/config.yaml, where Hydra made the
+    run) but for RESUME_MAY_CHANGE: resuming in place must not rewrite what produced the checkpoint."""
+    saved = run / ".hydra" / "config.yaml"
+    if not saved.is_file():  # a folder that train() wrote without Hydra: check_resumable checks its model
+        return
+    # Unresolved, so that values that follow an allowed key (schedule.total_steps follows
+    # trainer.max_steps) compare as the same interpolation.
+    was = _flat(OmegaConf.to_container(OmegaConf.load(saved), resolve=False))
+    now = _flat(OmegaConf.to_container(cfg, resolve=False))
+    differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k) and k not in RESUME_MAY_CHANGE)
+    if differ:
+        shown = ", ".join(f"{k} ({was.get(k)!r} -> {now.get(k)!r})" for k in differ[:8])
+        raise ConfigError(f"resume={run} continues that run in place, with its own config; this one differs in "
+                          f"{shown}{' ...' if len(differ) > 8 else ''}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} may "
+                          f"change; to train on with other settings, start a new run folder from its checkpoint: "
+                          f"resume={run / CHECKPOINT}")
 
 
 SWEEP_FUNCTIONS = ("range(", "choice(", "interval(", "glob(", "sort(", "shuffle(", "tag(")
@@ -115,9 +191,57 @@ def load_config(overrides: Sequence[str] = ()) -> DictConfig:
         return compose("config", overrides=list(overrides))
 
 
-def instantiate(node, **kwargs):
+_SIMPLE_TYPES = (bool, int, float, str)
+
+
+def _simple_types(hint) -> tuple[type, ...] | None:
+    """The plain types a type hint allows (float takes int), None where it allows more than those."""
+    import types
+    import typing
+
+    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    options = tuple(o for o in options if o is not type(None))
+    if not options or not all(o in _SIMPLE_TYPES for o in options):
+        return None
+    return options + ((int,) if float in options else ())
+
+
+def check_arguments(node, key: str) -> None:
+    """ConfigError naming `key`.<name> for a config entry that its `_target_`'s constructor does
+    not take, or whose value is not of the plain type (int, float, str, bool) it declares: these
+    would otherwise fail deep inside, with a traceback."""
+    import inspect
+    import typing
+
+    from hydra.utils import get_object
+
+    target = get_object(node["_target_"])
+    function = target.__init__ if inspect.isclass(target) else target
+    parameters = inspect.signature(function).parameters
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    try:
+        hints = typing.get_type_hints(function)
+    except Exception:  # noqa: BLE001 - a hint that cannot be evaluated: check the names only
+        hints = {}
+    for name, value in node.items():
+        if str(name).startswith("_"):
+            continue
+        if name not in parameters and not takes_any:
+            known = ", ".join(p for p, parameter in parameters.items()
+                              if p != "self" and parameter.kind is not inspect.Parameter.VAR_POSITIONAL)
+            raise ConfigError(f"{key}.{name} is not a setting of {key} ({node['_target_']}); its settings are: {known}")
+        allowed = _simple_types(hints.get(name))
+        if allowed and value is not None and not isinstance(value, allowed) or \
+                allowed and isinstance(value, bool) and bool not in allowed:
+            raise ConfigError(f"{key}.{name}={value!r} is not of type {' or '.join(t.__name__ for t in allowed)}")
+
+
+def instantiate(node, key: str | None = None, **kwargs):
     """hydra.utils.instantiate, re-raising a constructor's own error (which names the
-    config key and the fix) instead of Hydra's wrapper around it."""
+    config key and the fix) instead of Hydra's wrapper around it. With `key`, the config node's
+    name, its entries are checked against the constructor first (check_arguments)."""
+    if key is not None and "_target_" in node:
+        check_arguments(node, key)
     try:
         return hydra_instantiate(node, **kwargs)
     except InstantiationException as err:
@@ -129,14 +253,14 @@ def instantiate(node, **kwargs):
 def build_task(cfg: DictConfig) -> Task:
     """The task of cfg.task, given the model, optimiser and schedule groups as plain dicts."""
     plain = lambda node: OmegaConf.to_container(node, resolve=True)  # noqa: E731
-    return instantiate(cfg.task, model=plain(cfg.model), optimizer=plain(cfg.optimizer),
+    return instantiate(cfg.task, "task", model=plain(cfg.model), optimizer=plain(cfg.optimizer),
                        schedule=plain(cfg.schedule), _recursive_=False, _convert_="all")
 
 
 def build_data(cfg: DictConfig, task: Task) -> MeshDataModule:
     """The data module of cfg.data, computing the operators that the task's backbones use and the
     input features that the task reads."""
-    datamodule = instantiate(cfg.data)
+    datamodule = instantiate(cfg.data, "data")
     datamodule.request_operators(task.required_operators)
     datamodule.request_inputs(task.required_inputs)
     return datamodule
@@ -147,7 +271,7 @@ def check_resumable(checkpoint: str | Path, task: Task) -> None:
     if not Path(checkpoint).is_file():
         raise ConfigError(f"resume={checkpoint}: no such checkpoint file")
     # Memory-mapped: only the hyperparameters are read here; Lightning loads the weights itself.
-    saved = torch.load(checkpoint, map_location="cpu", weights_only=False, mmap=True)
+    saved = load_checkpoint(checkpoint, mmap=True)
     was = saved.get("hyper_parameters", {}).get("model")
     now = dict(task.hparams.model)
     if was is not None and dict(was) != now:
@@ -178,7 +302,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     resumed = resumed_run_dir(cfg.resume)
     output_dir = resumed or Path(output_dir)
     checkpoint = str(resumed / CHECKPOINT) if resumed else cfg.resume
-    if not cfg.trainer.max_steps or cfg.trainer.max_steps < 1:
+    if not isinstance(cfg.trainer.max_steps, int) or cfg.trainer.max_steps < 1:
         raise ConfigError(f"trainer.max_steps={cfg.trainer.max_steps}: a run trains at least one step (the "
                           "experiment's preset sets it)")
     if cfg.threads is not None:
@@ -192,6 +316,8 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     L.seed_everything(cfg.seed, workers=True)
     # The task is built before any data work so a bad model config fails at once.
     task = build_task(cfg)
+    if resumed:
+        check_same_config(resumed, cfg)
     if checkpoint is not None:
         check_resumable(checkpoint, task)
     datamodule = build_data(cfg, task)
@@ -199,9 +325,9 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.
     logger = TensorBoardLogger(save_dir=str(output_dir), name="tensorboard", version="", default_hp_metric=False)
     checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
-    trainer = instantiate(cfg.trainer, logger=logger, default_root_dir=str(output_dir),
+    trainer = instantiate(cfg.trainer, "trainer", logger=logger, default_root_dir=str(output_dir),
                           callbacks=[LearningRateMonitor(logging_interval="step"), checkpoints])
-    trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint)
+    trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint, weights_only=True)
     results = test_results(trainer, task, datamodule, steps=trainer.global_step,
                            wall_s=round(time.perf_counter() - started, 2), output_dir=str(output_dir))
     if trainer.is_global_zero:

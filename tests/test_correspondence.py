@@ -261,7 +261,7 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
     matchers = diagnose_correspondence(cfg, [])["matchers"]
     assert f"| {matchers['nearest_position']['accuracy_0.05']:.3f} |" in table[1], "the same test pairs as sn.diagnose"
     assert rows == ["| Random target vertex, no learning", "| Nearest position, no learning",
-                    "| Nearest position after rigid alignment (oracle), no learning", "| Laplace"]
+                    "| Nearest position, rigidly aligned (oracle), no learning", "| Laplace"]
 
 
 def test_correspondence_sweep_names_runs_by_model():

@@ -183,12 +183,14 @@ def test_diagnose_prints_the_matchers_that_need_no_learning(tmp_path):
     report = diagnose(overrides, [])
     matchers = report["matchers"]
     assert report["test_pairs"] == 4 and set(matchers) == {"random", "nearest_position", "aligned_nearest_position"}
-    assert set(matchers["random"]) == {"mean", "accuracy_0", "accuracy_0.025", "accuracy_0.05", "accuracy_0.1", "auc"}
+    assert set(matchers["random"]) == {"mean", "accuracy_0", "accuracy_0.025", "accuracy_0.05", "accuracy_0.1", "auc",
+                                       "curve"}
     assert matchers["random"]["accuracy_0.05"] < matchers["nearest_position"]["accuracy_0.05"]
     assert matchers["random"]["mean"] > matchers["nearest_position"]["mean"]
     turned = diagnose([*overrides, "data.test_rotation=so3"], [])["matchers"]
     assert turned["nearest_position"]["accuracy_0.05"] < matchers["nearest_position"]["accuracy_0.05"]
-    assert turned["aligned_nearest_position"] == pytest.approx(matchers["aligned_nearest_position"])
+    aligned = {k: v for k, v in matchers["aligned_nearest_position"].items() if k != "curve"}
+    assert {k: v for k, v in turned["aligned_nearest_position"].items() if k != "curve"} == pytest.approx(aligned)
     assert "| nearest_position |" in matcher_table(report)
     diagnose(overrides, [], figure=str(tmp_path / "family.png"))
     from matplotlib.image import imread

@@ -50,7 +50,7 @@ def test_user_meshes_and_re_evaluation(runs, tmp_path):
     (trimesh.creation.icosphere(subdivisions=1)).export(tmp_path / "b.off")
     paths = predict.predict(runs["correspondence"], meshes=[tmp_path / "a.off", tmp_path / "b.off"], out=tmp_path / "o")
     assert [p.name for p in paths] == ["target_colour_map.ply", "source_predicted_map.ply"]
-    source = _load(tmp_path / "o" / "source_predicted_map.ply")
+    source = _load(tmp_path / "o" / "mesh_a+b" / "source_predicted_map.ply")
     assert len(source.vertices) == 162 and source.visual.vertex_colors[:, :3].std() > 0
     # The test set again, without training: the run's results.json fields, the same numbers.
     [written] = predict.predict(runs["vae"], test=True, meshes=None, out=tmp_path / "again")[-1:]

@@ -10,7 +10,7 @@ across subjects.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from functools import cached_property
 from importlib.metadata import version
 from pathlib import Path
@@ -23,7 +23,7 @@ from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import content_key, read_store, write_store
 from sn.data.collate import mesh_operators, pack_meshes
 from sn.data.generation import GenerationPool, sample_seeds
-from sn.data.module import MeshDataModule
+from sn.data.module import MeshDataModule, parameters
 from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
 from sn.geometry.correspondence import (
@@ -406,19 +406,6 @@ def faust_registrations(folder: str | Path) -> list[np.ndarray]:
         raise MeshError(f"{FAUST_KEY}={folder}: {len(missing)} of the {FAUST_SHAPES} registrations are missing "
                         f"(first: {directory / missing[0]})")
     return paths
-
-
-def parameters(kind, given: Mapping | None, key: str):
-    """kind(**given), a parameters dataclass, with one message naming `key` for an unknown or
-    ill-typed entry."""
-    names = [f.name for f in fields(kind)]
-    unknown = sorted(set(given or {}) - set(names))
-    if unknown:
-        raise ConfigError(f"{key}: unknown keys {unknown}; its keys are {', '.join(names)}")
-    try:
-        return kind(**(given or {}))
-    except TypeError as err:
-        raise ConfigError(f"{key}: {err}; give numbers for {', '.join(names)}") from None
 
 
 def _check_rotation(key: str, value: str) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -17,14 +18,33 @@ from tqdm import tqdm
 log = logging.getLogger(__name__)
 
 
+PARENT_POLL_S = 1.0
+
+
+def _exit_with_parent(parent: int) -> None:
+    """End this worker once its parent is gone (a kill -9 of the run would otherwise leave it
+    orphaned, computing for nobody)."""
+    while True:
+        time.sleep(PARENT_POLL_S)
+        if os.getppid() != parent:
+            os._exit(1)
+
+
+def _start_worker(parent: int, initializer: Callable | None, initargs: tuple) -> None:
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
+    if initializer is not None:
+        initializer(*initargs)
+
+
 class GenerationPool:
     """Spawned worker processes (fork is unsafe once torch or OpenMP threads exist), each set up
-    once by `initializer(*initargs)`, e.g. to receive the source meshes a single time."""
+    once by `initializer(*initargs)`, e.g. to receive the source meshes a single time; each ends
+    by itself when the process that started it dies."""
 
     def __init__(self, workers: int | None = None, initializer: Callable | None = None, initargs: tuple = ()):
         self.workers = workers or os.cpu_count() or 1
         self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=initializer, initargs=initargs)
+                                         initializer=_start_worker, initargs=(os.getpid(), initializer, initargs))
 
     def __enter__(self) -> "GenerationPool":
         return self

@@ -2,7 +2,8 @@
 train/validation split, and the loaders over packed batches."""
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import fields
 from pathlib import Path
 
 import lightning as L
@@ -14,6 +15,19 @@ from torch.utils.data import DataLoader, Dataset
 from sn.data.cache import user_cache_dir
 from sn.data.collate import check_operator_names
 from sn.errors import ConfigError
+
+
+def parameters(kind, given: Mapping | None, key: str):
+    """kind(**given) for a parameters dataclass of a config group, with one message naming `key`
+    for an unknown or ill-typed entry."""
+    names = [f.name for f in fields(kind)]
+    unknown = sorted(set(given or {}) - set(names))
+    if unknown:
+        raise ConfigError(f"{key}: unknown keys {unknown}; its keys are {', '.join(names)}")
+    try:
+        return kind(**(given or {}))
+    except TypeError as err:
+        raise ConfigError(f"{key}: {err}; give numbers for {', '.join(names)}") from None
 
 
 class MeshDataModule(L.LightningDataModule):

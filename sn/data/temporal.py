@@ -12,7 +12,7 @@ from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import read_store
 from sn.data.collate import mesh_operators, pack_meshes
 from sn.data.falls import FORMAT_VERSION, FallSplit, generate_falls
-from sn.data.module import MeshDataModule
+from sn.data.module import MeshDataModule, parameters
 from sn.data.sources import SourceMesh, prepared_sources
 from sn.errors import ConfigError
 from sn.geometry.patches import PatchParams
@@ -102,12 +102,18 @@ class TemporalDataModule(MeshDataModule):
         if overlap:
             raise ConfigError(f"data.train_sources and data.test_sources share {sorted(overlap)}; "
                               "the split is by source mesh, so they must be disjoint")
+        for key, count in (("train_sequences", train_sequences), ("test_sequences", test_sequences)):
+            if count < 1:
+                raise ConfigError(f"data.{key}={count}: generate at least one sequence")
+        if source_edge_length is not None and source_edge_length <= 0:
+            raise ConfigError(f"data.source_edge_length={source_edge_length}: give a positive edge length (unit "
+                              "bounding-box diagonal), or null to keep each mesh's own sampling")
         self.source_names = {"train": list(train_sources), "test": list(test_sources)}
         self.source_folder, self.cgal_archive = source_folder, cgal_archive
         self.source_edge_length = source_edge_length
         self.counts = {"train": train_sequences, "test": test_sequences}
-        self.patch = PatchParams(**(patch or {}))
-        self.params = FallParams(**(simulation or {}))
+        self.patch = parameters(PatchParams, patch, "data.patch")
+        self.params = parameters(FallParams, simulation, "data.simulation")
         self.condition, self.predict = condition_frames, predict_frames
         self.generation_workers = generation_workers
         self._sources: dict[str, list[SourceMesh]] = {}

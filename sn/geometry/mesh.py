@@ -9,6 +9,7 @@ import numpy as np
 from sn.errors import UserError
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
+MAX_COORDINATE = 1e100
 log = logging.getLogger(__name__)
 
 
@@ -36,11 +37,24 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise MeshError(f"mesh file {path} could not be parsed: {err}") from err
     if path.suffix.lower() == ".stl":
         mesh.merge_vertices()  # STL stores every triangle's corners separately; weld them into one surface
+    elif is_triangle_soup(mesh.vertices, mesh.faces):
+        welded = len(mesh.vertices)
+        mesh.merge_vertices()
+        log.warning(f"{path}: a triangle soup (every face has corners of its own, {welded} vertices); welded "
+                    f"coincident corners into {len(mesh.vertices)} vertices, so vertex order is not the file's")
     declared = declared_face_count(path)
     if declared is not None and len(mesh.faces) > declared:
         log.warning(f"{path}: its {declared} faces include polygons of more than 3 corners, split into "
                     f"{len(mesh.faces)} triangles")
     return mesh_arrays(mesh, name=str(path))
+
+
+def is_triangle_soup(V: np.ndarray, F: np.ndarray) -> bool:
+    """Whether no two faces share a vertex though corners coincide: an unwelded surface."""
+    F = np.asarray(F)
+    if F.size == 0 or len(np.unique(F)) != F.size:
+        return False
+    return len(np.unique(np.asarray(V), axis=0)) < len(V)
 
 
 def declared_face_count(path: Path) -> int | None:
@@ -101,6 +115,10 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
                         "triangulate quads or polygons first")
     if not np.isfinite(V).all():
         raise MeshError(f"{name}: {int((~np.isfinite(V)).any(1).sum())} vertices have NaN/inf coordinates")
+    # Squared lengths (areas, cotangents) must stay finite in float64, with room for products of them.
+    if np.abs(V).max() > MAX_COORDINATE:
+        raise MeshError(f"{name}: coordinates reach {np.abs(V).max():.3g}, beyond {MAX_COORDINATE:.0e}, where areas "
+                        "overflow; rescale the mesh (its units)")
     if F.min() < 0 or F.max() >= len(V):
         raise MeshError(f"{name}: face indices must lie in [0, {len(V)}), found [{F.min()}, {F.max()}]")
     if (F[:, 0] == F[:, 1]).any() or (F[:, 1] == F[:, 2]).any() or (F[:, 0] == F[:, 2]).any():

@@ -10,7 +10,8 @@ import numpy as np
 import torch
 
 from sn.batch import MeshBatch
-from sn.data.correspondence import CorrespondenceBatch, collate_pairs, parameters, shape_sample
+from sn.data.correspondence import CorrespondenceBatch, collate_pairs, shape_sample
+from sn.data.module import parameters
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
 from sn.geometry.correspondence import aligned_nearest_position_map, nearest_position_map
 from sn.geometry.mesh import write_mesh
@@ -57,7 +58,7 @@ def pair_metrics(errors: list[np.ndarray]) -> tuple[np.ndarray, dict[str, np.nda
 NO_LEARNING_MATCHERS = {
     "random": ("Random target vertex", "a uniformly random target vertex (the floor)"),
     "nearest_position": ("Nearest position", "the target vertex nearest in R³"),
-    "aligned_nearest_position": ("Nearest position after rigid alignment (oracle)",
+    "aligned_nearest_position": ("Nearest position, rigidly aligned (oracle)",
                                  "the nearest target vertex after the best rigid motion onto the target (an oracle: "
                                  "fitted to the true matches)"),
 }
@@ -65,8 +66,8 @@ NO_LEARNING_MATCHERS = {
 
 def no_learning_matchers(datamodule, seed: int = 0) -> dict[str, dict[str, float]]:
     """Each of NO_LEARNING_MATCHERS on the data module's test pairs (after setup), in the
-    test's frames (data.test_rotation included): {matcher: {"mean": mean error, term: mean}},
-    means over pairs as results.json reports them."""
+    test's frames (data.test_rotation included): {matcher: {"mean": mean error, term: mean,
+    "curve": the mean curve over CURVE_THRESHOLDS}}, means over pairs as results.json reports them."""
     dataset, store = datamodule.datasets["test"], datamodule.store
     rng = np.random.default_rng(seed)
     errors = {name: [] for name in NO_LEARNING_MATCHERS}
@@ -80,8 +81,9 @@ def no_learning_matchers(datamodule, seed: int = 0) -> dict[str, dict[str, float
             errors[name].append(pair_errors(store, target, truth, guess))
     found = {}
     for name, pair_error in errors.items():
-        metric, terms, _ = pair_metrics(pair_error)
-        found[name] = {"mean": float(metric.mean()), **{k: float(v.mean()) for k, v in terms.items()}}
+        metric, terms, curves = pair_metrics(pair_error)
+        found[name] = {"mean": float(metric.mean()), **{k: float(v.mean()) for k, v in terms.items()},
+                       "curve": curves.mean(0).round(6).tolist()}
     return found
 
 

@@ -13,7 +13,7 @@ from torch import nn
 from sn.batch import MeshBatch
 from sn.data.collate import mesh_operators
 from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
-from sn.geometry.mesh import write_mesh
+from sn.geometry.mesh import MeshError, write_mesh
 from sn.nn.blocks import PerMesh
 from sn.render import ERROR_COLOURS, height_field_grid
 from sn.tasks.base import Task, spread_indices
@@ -99,6 +99,13 @@ class HeightFieldVAE(Task):
             raise ConfigError(f"the vae task takes one height-field mesh file, got {len(meshes)}")
         V, F = meshes[0]
         flat = np.concatenate([V[:, :2], np.zeros((len(V), 1))], axis=1)
+        corners = flat[F, :2]
+        signed = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        upright = np.sign(np.median(signed))
+        bad = int((signed * upright <= 1e-12 * np.ptp(flat[:, :2], axis=0).max() ** 2).sum())
+        if bad:
+            raise MeshError(f"not a height field over the x-y plane (z up): {bad} of {len(F)} faces fold over or stand "
+                            "vertical when flattened; give a mesh z = f(x, y), as MeshMNIST's")
         return {"positions": V.astype(np.float32), "flat_positions": flat.astype(np.float32), "faces": F,
                 "surface_operators": mesh_operators(V, F, operators), "flat_operators": mesh_operators(flat, F, operators),
                 "label": -1}

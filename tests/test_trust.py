@@ -1,0 +1,267 @@
+"""Trust in what a run folder holds: checkpoints that cannot run code, run folders that stay
+inside outputs/."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from sn import predict
+from sn.train import CHECKPOINT, CheckpointError, load_config, safe_path_part, train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class _WritesMarker:
+    """Unpickling this runs code: it writes a marker file."""
+
+    def __init__(self, marker: Path):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return exec, (f"open({self.marker!r}, 'w').write('ran')",)
+
+
+@pytest.fixture(scope="module")
+def crafted_run(tmp_path_factory, cache_dir):
+    """A real temporal smoke run whose checkpoint was then given an object that runs code when
+    unpickled; and the marker file that code would write."""
+    from omegaconf import OmegaConf
+
+    folder = tmp_path_factory.mktemp("crafted")
+    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
+                       f"data.cache_dir={cache_dir}"])
+    (folder / ".hydra").mkdir()
+    (folder / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    (folder / ".hydra" / "overrides.yaml").write_text("- model=mlp\n")
+    train(cfg, folder)
+    checkpoint = folder / CHECKPOINT
+    saved = torch.load(checkpoint, weights_only=True)
+    marker = folder / "marker"
+    saved["payload"] = _WritesMarker(marker)
+    torch.save(saved, checkpoint)
+    # The file is truly malicious: the unrestricted unpickler runs its code.
+    torch.load(checkpoint, weights_only=False)
+    assert marker.read_text() == "ran"
+    marker.unlink()
+    return folder, marker
+
+
+def test_a_crafted_checkpoint_is_refused_by_predict_resume_and_report(crafted_run, tmp_path, cache_dir):
+    folder, marker = crafted_run
+    with pytest.raises(CheckpointError, match=f"{folder / CHECKPOINT} cannot be read as a checkpoint"):
+        predict.predict(folder)
+    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
+                       f"data.cache_dir={cache_dir}", f"resume={folder / CHECKPOINT}"])
+    with pytest.raises(CheckpointError, match="cannot be read as a checkpoint"):
+        train(cfg, tmp_path / "resumed")
+    from sn.report import report
+
+    text = report([folder])
+    assert "damaged" in text and str(folder / CHECKPOINT) in text
+    assert not marker.exists(), "no entry point ran the checkpoint's code"
+    out = subprocess.run([sys.executable, "-m", "sn.predict", str(folder)], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 1 and out.stderr.startswith("error: ") and "Traceback" not in out.stderr
+    assert not marker.exists()
+
+
+def test_config_values_in_the_run_folder_cannot_leave_outputs(tmp_path):
+    assert safe_path_part("../../../escape") == ".._.._.._escape"
+    assert safe_path_part("..") == "_" and safe_path_part("dirac") == "dirac"
+    work = tmp_path / "a" / "b" / "c"
+    work.mkdir(parents=True)
+    # The model name is no model, so the run stops at once, after Hydra made its folder.
+    subprocess.run([sys.executable, "-m", "sn.run", "task=temporal", "experiment=smoke", "model.name=../../../escape"],
+                   capture_output=True, text=True, cwd=work)
+    assert not list(tmp_path.rglob("escape")), "nothing outside outputs/"
+    [made] = (work / "outputs" / "temporal").iterdir()
+    assert made.name == ".._.._.._escape"
+
+
+def _sn_run(cwd, *overrides):
+    return subprocess.run([sys.executable, "-m", "sn.run", *overrides], cwd=cwd, capture_output=True, text=True)
+
+
+def test_a_resume_in_place_keeps_the_runs_config_and_history(tmp_path, cache_dir):
+    smoke = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
+             f"data.cache_dir={cache_dir}"]
+    first = _sn_run(tmp_path, *smoke)
+    assert first.returncode == 0, first.stderr[-2000:]
+    [run] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
+    hydra = run / ".hydra"
+    saved = {p.name: p.read_bytes() for p in hydra.glob("*.yaml")}
+    results = (run / "results.json").read_bytes()
+
+    changed = _sn_run(tmp_path, *smoke, f"resume={run}", "data.batch_size=2")
+    assert changed.returncode == 1 and "Traceback" not in changed.stderr
+    assert "data.batch_size (4 -> 2)" in changed.stderr and f"resume={run / CHECKPOINT}" in changed.stderr
+    assert {p.name: p.read_bytes() for p in hydra.glob("*.yaml")} == saved, "the run's own config stays"
+    assert (run / "results.json").read_bytes() == results and not (run / "failed.json").exists()
+    assert json_error(hydra / "resume-1" / "failed.json") == "ConfigError"
+
+    longer = _sn_run(tmp_path, *smoke, f"resume={run}", "trainer.max_steps=6")
+    assert longer.returncode == 0, longer.stderr[-2000:]
+    assert {p.name: p.read_bytes() for p in hydra.glob("*.yaml")} == saved
+    assert "trainer.max_steps=6" in (hydra / "resume-2" / "overrides.yaml").read_text()
+    assert __import__("json").loads((run / "results.json").read_text())["steps"] == 6
+
+    # A truncated checkpoint is named, and the run's own files stay as they were.
+    checkpoint = run / CHECKPOINT
+    checkpoint.write_bytes(checkpoint.read_bytes()[:1000])
+    results = (run / "results.json").read_bytes()
+    truncated = _sn_run(tmp_path, *smoke, f"resume={run}")
+    assert truncated.returncode == 1 and "Traceback" not in truncated.stderr
+    assert f"{checkpoint} cannot be read as a checkpoint" in truncated.stderr
+    assert {p.name: p.read_bytes() for p in hydra.glob("*.yaml")} == saved
+    assert (run / "results.json").read_bytes() == results and not (run / "failed.json").exists()
+
+    # sn.report lists the run as damaged and still writes its table.
+    (run / "results.json").write_text("{not json")
+    from sn.report import report
+
+    text = report([run])
+    assert "damaged" in text and str(run / "results.json") in text and (run / "table.md").is_file()
+
+
+def json_error(path: Path) -> str:
+    return __import__("json").loads(path.read_text())["error"]
+
+
+def test_predictions_never_overwrite_an_earlier_call(tmp_path, cache_dir):
+    from omegaconf import OmegaConf
+
+    cfg = load_config(["task=correspondence", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
+                       f"data.cache_dir={cache_dir}"])
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    train(cfg, run)
+    import trimesh
+
+    for name, level in (("a", 2), ("b", 1), ("c", 1)):
+        trimesh.creation.icosphere(subdivisions=level).export(tmp_path / f"{name}.off")
+    first = predict.predict(run, meshes=[tmp_path / "a.off", tmp_path / "b.off"])
+    second = predict.predict(run, meshes=[tmp_path / "a.off", tmp_path / "c.off"])
+    assert first[0].parent.name == "mesh_a+b" and second[0].parent.name == "mesh_a+c"
+    assert all(p.is_file() for p in first + second)
+    from sn.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="mesh_a\\+b already holds predictions; pass --force"):
+        predict.predict(run, meshes=[tmp_path / "a.off", tmp_path / "b.off"])
+    assert predict.predict(run, meshes=[tmp_path / "a.off", tmp_path / "b.off"], force=True) == first
+
+
+def test_generation_workers_end_when_their_parent_is_killed(tmp_path):
+    import os
+    import signal
+    import time
+
+    script = tmp_path / "generate.py"
+    script.write_text("import time\n"
+                      "from sn.data.generation import GenerationPool\n"
+                      "if __name__ == '__main__':\n"
+                      "    with GenerationPool(2) as pool:\n"
+                      "        pool.map(time.sleep, [60] * 4, desc='sleeping')\n")
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=ROOT, stderr=subprocess.DEVNULL)
+
+    def children() -> list[int]:
+        found = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == parent.pid:
+                found.append(int(stat.parent.name))
+        return found
+
+    deadline = time.time() + 60
+    while len(children()) < 2 and time.time() < deadline:
+        time.sleep(0.2)
+    workers = children()
+    assert len(workers) >= 2, "the pool started its workers"
+    time.sleep(2)
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.time() + 15
+    while any(Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]
+              for pid in workers) and time.time() < deadline:
+        time.sleep(0.2)
+    alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()
+             and Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+    assert not alive, f"orphaned workers {alive}"
+
+
+def test_obj_files_with_odd_bytes_and_triangle_soups_load(tmp_path):
+    import numpy as np
+    import trimesh
+
+    from sn.geometry.mesh import load_mesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    lines = [f"v {x} {y} {z}" for x, y, z in sphere.vertices] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in sphere.faces]
+    (tmp_path / "odd.obj").write_bytes(b"# made by caf\xe9 tools\n" + "\n".join(lines).encode() + b"\n")
+    V, F = load_mesh(tmp_path / "odd.obj")
+    assert V.shape == (42, 3) and F.shape == (80, 3)
+    soup = sphere.vertices[sphere.faces].reshape(-1, 3)
+    lines = [f"v {x} {y} {z}" for x, y, z in soup] + [f"f {3 * k + 1} {3 * k + 2} {3 * k + 3}" for k in range(80)]
+    (tmp_path / "soup.obj").write_text("\n".join(lines) + "\n")
+    V, F = load_mesh(tmp_path / "soup.obj")
+    assert V.shape == (42, 3) and F.shape == (80, 3), "welded into one surface"
+    np.testing.assert_allclose(np.sort(V, axis=0), np.sort(sphere.vertices, axis=0), atol=1e-6)
+
+
+def _scaled_mesh(folder: Path) -> Path:
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    sphere.vertices *= 1e160
+    (folder / "huge").mkdir()
+    for name in ("huge", "huge2"):
+        sphere.export(folder / "huge" / f"{name}.off")
+    return folder / "huge" / "huge.off"
+
+
+# Each user error of issue 19's list, the config key or file its one message must name.
+USER_ERRORS = [
+    (["data.batch_size=abc"], "data.batch_size='abc' is not of type int"),
+    (["trainer.max_steps=abc"], "trainer.max_steps=abc"),
+    (["+data.batchsize=4"], "data.batchsize is not a setting of data"),
+    (["+data.patch.ring=12"], "data.patch: unknown keys ['ring']"),
+    (["data.source_edge_length=0"], "data.source_edge_length=0"),
+    (["data.train_sequences=0"], "data.train_sequences=0"),
+    (["data.train_sequences=-5"], "data.train_sequences=-5"),
+    (["resume={tmp}"], "resume={tmp}: the folder holds no checkpoints/last.ckpt"),
+    (["data.source_folder={tmp}/huge", "data.train_sources=[huge]", "data.test_sources=[huge2]"], "huge.off"),
+]
+
+
+@pytest.mark.parametrize("overrides, named", USER_ERRORS, ids=[o[0] for o, _ in USER_ERRORS])
+def test_user_errors_print_one_message_naming_the_key_or_file(tmp_path, cache_dir, overrides, named):
+    _scaled_mesh(tmp_path)
+    overrides = [o.format(tmp=tmp_path) for o in overrides]
+    done = _sn_run(tmp_path, "task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}",
+                   *overrides)
+    # Lightning's start-up lines (seed, accelerators, its tip) aside.
+    lightning = ("Seed set to", "GPU available", "TPU available", "💡 Tip", "`Trainer(")
+    lines = [line for line in done.stderr.splitlines() if line.strip() and not line.startswith(lightning)]
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-3000:]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and named.format(tmp=tmp_path) in lines[0], lines
+
+
+def test_a_vae_given_a_mesh_that_is_no_height_field_names_the_file(tmp_path, cache_dir):
+    import trimesh
+    from omegaconf import OmegaConf
+
+    from sn.geometry.mesh import MeshError
+
+    cfg = load_config(["task=vae", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
+                       f"data.cache_dir={cache_dir}", "trainer.max_steps=1"])
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    train(cfg, run)
+    trimesh.creation.icosphere(subdivisions=2).export(tmp_path / "ball.off")
+    with pytest.raises(MeshError, match=r"ball.off: not a height field over the x-y plane"):
+        predict.predict(run, meshes=[tmp_path / "ball.off"])

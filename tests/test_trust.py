@@ -237,6 +237,7 @@ USER_ERRORS = [
 ]
 
 
+@pytest.mark.slow  # nine sn.run processes, about a minute: keeps the default suite under 10 minutes on 2 cores
 @pytest.mark.parametrize("overrides, named", USER_ERRORS, ids=[o[0] for o, _ in USER_ERRORS])
 def test_user_errors_print_one_message_naming_the_key_or_file(tmp_path, cache_dir, overrides, named):
     _scaled_mesh(tmp_path)

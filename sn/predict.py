@@ -7,7 +7,8 @@ Loads the run's config (`.hydra/config.yaml`) and checkpoint (`checkpoints/last.
     (`--out` defaults to `<run>/predictions/`);
   - with `--test`, evaluates the checkpoint on the test set again, without training, and
     writes the same fields as the run's results.json into `<out>/test/results.json`.
-An earlier call's folder is never overwritten without `--force`. Every path written is printed.
+A mesh unlike the training samples (Task.input_measures, e.g. the temporal patches' scale) is
+refused without `--force`. An earlier call's folder is never overwritten without `--force`. Every path written is printed.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import sys
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 from omegaconf import OmegaConf
 
 from sn.errors import ConfigError, UserError
@@ -56,6 +58,34 @@ def fresh_folder(folder: Path, force: bool) -> Path:
     return folder
 
 
+# A user's mesh may lie this far outside the training samples' range of each input measure
+# before sn.predict refuses it; the factor is a choice, wide enough for another mesh of the same kind.
+FAMILIAR_FACTOR = 2.0
+# Training samples spread over the training set that give that range.
+MEASURED_TRAINING_SAMPLES = 200
+
+
+def check_familiar(task, sample: dict, datamodule, names: str) -> None:
+    """Refuse a user's sample whose input measures (Task.input_measures) lie outside the range
+    of the training samples' by more than FAMILIAR_FACTOR."""
+    measures = task.input_measures(sample)
+    if not measures:
+        return
+    datamodule.prepare_data()
+    datamodule.setup()
+    train = datamodule.datasets["train"]
+    seen = [task.input_measures(train[int(i)])
+            for i in np.unique(np.linspace(0, len(train) - 1, MEASURED_TRAINING_SAMPLES).astype(int))]
+    unfamiliar = []
+    for name, value in measures.items():
+        low, high = min(m[name] for m in seen), max(m[name] for m in seen)
+        if not low / FAMILIAR_FACTOR <= value <= high * FAMILIAR_FACTOR:
+            unfamiliar.append(f"{name} {value:.3g} (training samples: {low:.3g} to {high:.3g})")
+    if unfamiliar:
+        raise ConfigError(f"{names}: {'; '.join(unfamiliar)}, more than {FAMILIAR_FACTOR:g}x outside what the "
+                          "model was trained on; rescale the mesh, or pass --force to predict anyway")
+
+
 def predict(run: Path, sample: int = 0, meshes: list[Path] | None = None, out: Path | None = None,
             test: bool = False, force: bool = False) -> list[Path]:
     """The predictions of a run (see the module's docstring): each call writes into a folder named
@@ -70,6 +100,8 @@ def predict(run: Path, sample: int = 0, meshes: list[Path] | None = None, out: P
             sample = task.sample_from_meshes(loaded, task.required_operators)
         except MeshError as err:
             raise MeshError(f"{', '.join(map(str, meshes))}: {err}") from None
+        if not force:
+            check_familiar(task, sample, datamodule, ", ".join(map(str, meshes)))
         folder = fresh_folder(out / safe_path_part("mesh_" + "+".join(path.stem for path in meshes)), force)
         written += task.export(sample, folder, datamodule)
     if test or not meshes:
@@ -93,7 +125,8 @@ def main(argv=None) -> None:
     parser.add_argument("--mesh", type=Path, action="append", help="a mesh file to predict on (repeatable)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default <run>/predictions)")
     parser.add_argument("--test", action="store_true", help="evaluate the checkpoint on the test set again")
-    parser.add_argument("--force", action="store_true", help="overwrite earlier predictions of the same inputs")
+    parser.add_argument("--force", action="store_true", help="overwrite earlier predictions of the same inputs, and predict on "
+                        "meshes unlike the training samples")
     args = parser.parse_args(argv)
     try:
         paths = predict(args.run, args.sample, args.mesh, args.out, args.test, args.force)

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from sn import predict
-from sn.train import CHECKPOINT, CheckpointError, load_config, safe_path_part, train
+from sn.errors import ConfigError
+from sn.train import CHECKPOINT, CheckpointError, build_data, load_config, safe_path_part, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -177,10 +178,11 @@ def test_generation_workers_end_when_their_parent_is_killed(tmp_path):
         return found
 
     deadline = time.time() + 60
-    while len(children()) < 2 and time.time() < deadline:
+    while len(children()) < 3 and time.time() < deadline:
         time.sleep(0.2)
-    workers = children()
-    assert len(workers) >= 2, "the pool started its workers"
+    workers = children()  # the two workers and multiprocessing's resource tracker
+    commands = [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in workers]
+    assert len(workers) == 3 and sum(b"resource_tracker" in c for c in commands) == 1, commands
     time.sleep(2)
     os.kill(parent.pid, signal.SIGKILL)
     parent.wait()
@@ -253,16 +255,41 @@ def test_user_errors_print_one_message_naming_the_key_or_file(tmp_path, cache_di
 
 def test_a_vae_given_a_mesh_that_is_no_height_field_names_the_file(tmp_path, cache_dir):
     import trimesh
-    from omegaconf import OmegaConf
-
     from sn.geometry.mesh import MeshError
 
-    cfg = load_config(["task=vae", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
+    run = _one_step_run("vae", tmp_path, cache_dir)
+    trimesh.creation.icosphere(subdivisions=2).export(tmp_path / "ball.off")
+    with pytest.raises(MeshError, match=r"ball.off: not a height field over the x-y plane"):
+        predict.predict(run, meshes=[tmp_path / "ball.off"])
+
+
+def test_predict_refuses_a_temporal_mesh_far_from_the_training_scale(tmp_path, cache_dir):
+    from sn.geometry.mesh import write_mesh
+
+    run = _one_step_run("temporal", tmp_path, cache_dir)
+    cfg, task = predict.load_run(run)[:2]
+    datamodule = build_data(cfg, task)
+    datamodule.prepare_data()
+    datamodule.setup()
+    patch = datamodule.datasets["test"][0]
+    write_mesh(tmp_path / "patch.ply", patch["last_frame"], patch["faces"])
+    write_mesh(tmp_path / "huge.ply", patch["last_frame"] * 1e12, patch["faces"])
+    assert len(predict.predict(run, meshes=[tmp_path / "patch.ply"])) == 40
+    with pytest.raises(ConfigError, match=r"huge.ply: mean edge length .* more than 2x outside what the model was "
+                                          r"trained on; rescale the mesh, or pass --force"):
+        predict.predict(run, meshes=[tmp_path / "huge.ply"])
+    assert not (run / "predictions" / "mesh_huge").exists()
+    assert len(predict.predict(run, meshes=[tmp_path / "huge.ply"], force=True)) == 40
+
+
+def _one_step_run(task: str, tmp_path, cache_dir) -> Path:
+    """A smoke run of `task` (MLP) trained for one step, in its own run folder."""
+    from omegaconf import OmegaConf
+
+    cfg = load_config([f"task={task}", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
                        f"data.cache_dir={cache_dir}", "trainer.max_steps=1"])
     run = tmp_path / "run"
     (run / ".hydra").mkdir(parents=True)
     (run / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     train(cfg, run)
-    trimesh.creation.icosphere(subdivisions=2).export(tmp_path / "ball.off")
-    with pytest.raises(MeshError, match=r"ball.off: not a height field over the x-y plane"):
-        predict.predict(run, meshes=[tmp_path / "ball.off"])
+    return run

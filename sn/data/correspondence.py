@@ -28,10 +28,10 @@ from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
 from sn.geometry.correspondence import (
     AXES, HEAT_TIME_COEFFICIENT, ROTATIONS, PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points,
-    mean_edge_length, nearest_labels, random_rotation, remesh, rotate_about_centroid, surface_locations,
+    nearest_labels, random_rotation, remesh, rotate_about_centroid, surface_locations,
     vertex_locations,
 )
-from sn.geometry.mesh import MeshError, load_mesh
+from sn.geometry.mesh import MeshError, load_mesh, mean_edge_length
 from sn.geometry.sources import CGAL_ARCHIVE
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.geometry.subjects import (

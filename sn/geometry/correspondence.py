@@ -149,10 +149,6 @@ def nearest_labels(points: np.ndarray, V: np.ndarray, tolerance: float) -> tuple
     return np.where(distance <= tolerance, index, -1).astype(np.int64), distance
 
 
-def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
-    return float(np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2).mean())
-
-
 # The heat method's time step as a multiple of the mean edge length squared (its default is 1).
 # Smaller is more accurate at short range on the even meshes this task remeshes; against exact
 # geodesics see docs/correspondence.md. Exact geodesics (MMP) for every vertex would cost hours

@@ -166,6 +166,11 @@ def grid_mesh(side: int, heights: np.ndarray | None = None) -> tuple[np.ndarray,
     return V, F
 
 
+def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
+    """The mean over faces of their three edge lengths (interior edges count twice)."""
+    return float(np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2).mean())
+
+
 def triangle_quality(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """4√3·area / (sum of squared edge lengths) per face: 1 for equilateral, → 0 for slivers."""
     e1, e2, area = _edge_vectors_and_areas(V, F)

@@ -91,6 +91,11 @@ class Task(L.LightningModule):
         """A sample built from a user's meshes [(V, F)], as `export` takes it."""
         raise ConfigError(f"the {self.name} task takes no mesh files")
 
+    def input_measures(self, sample: dict) -> dict[str, float]:
+        """Quantities of a sample that the model only knows within the range it was trained on
+        ({name: value}; `sn.predict` compares a user's mesh with the training samples'): none by default."""
+        return {}
+
     def export(self, sample: dict, folder: Path, datamodule) -> list[Path]:
         """Run the model on one sample and write its predictions as mesh files into `folder`
         (`datamodule`, set up, for what the sample refers to)."""

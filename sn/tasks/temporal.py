@@ -12,7 +12,7 @@ from sn.batch import MeshBatch
 from sn.data.collate import mesh_operators
 from sn.data.temporal import TemporalBatch, collate_temporal
 from sn.errors import ConfigError
-from sn.geometry.mesh import write_mesh
+from sn.geometry.mesh import mean_edge_length, write_mesh
 from sn.render import ERROR_COLOURS, prediction_strip
 from sn.tasks.base import Task
 
@@ -71,6 +71,11 @@ class TemporalPredictor(Task):
         return {"inputs": np.concatenate([V for V, _ in frames], axis=1).astype(np.float32),
                 "targets": None, "last_frame": last.astype(np.float32), "faces": faces,
                 "operators": mesh_operators(last, faces, operators)}
+
+    def input_measures(self, sample: dict) -> dict[str, float]:
+        """The mean edge length of the last conditioning frame: the offsets are learnt in the
+        training patches' units, so a mesh at another scale gets offsets of the wrong size."""
+        return {"mean edge length": mean_edge_length(sample["last_frame"], sample["faces"])}
 
     def export(self, sample: dict, folder: Path, datamodule=None) -> list[Path]:
         """A PLY per predicted frame; with ground truth, vertices coloured by their error (full

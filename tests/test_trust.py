@@ -116,6 +116,9 @@ def test_a_resume_in_place_keeps_the_runs_config_and_history(tmp_path, cache_dir
     assert f"{checkpoint} cannot be read as a checkpoint" in truncated.stderr
     assert {p.name: p.read_bytes() for p in hydra.glob("*.yaml")} == saved
     assert (run / "results.json").read_bytes() == results and not (run / "failed.json").exists()
+    predicted = subprocess.run([sys.executable, "-m", "sn.predict", str(run)], capture_output=True, text=True, cwd=ROOT)
+    assert predicted.returncode == 1 and "Traceback" not in predicted.stderr
+    assert predicted.stderr.startswith(f"error: {checkpoint} cannot be read as a checkpoint")
 
     # sn.report lists the run as damaged and still writes its table.
     (run / "results.json").write_text("{not json")

@@ -7,50 +7,28 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import statistics
 import sys
-import tempfile
 import time
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
+from hydra.utils import get_class
+
 from sn.data.collate import mesh_operators, pack_meshes
 from sn.geometry import dirac, laplacian
 from sn.geometry.mesh import grid_mesh
-from sn.geometry.patches import PatchParams, random_patch
-from sn.geometry.simulate import FallParams, fall_sequence
-from sn.geometry.sources import load_cgal_meshes, prepare_source
-from sn.nn import count_parameters
+from sn.nn import MODELS, count_parameters
 from sn.nn.blocks import NormLinear
+from sn.tasks.base import Task
 from sn.train import build_data, build_task, load_config
-
-BENCH_SOURCES = ("camel", "man", "armadillo", "bear")
-PRODUCT_ROWS = 1024  # row block of the task products in the GEMM bound (the correspondence task's chunk)
-
 
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def real_patches(count: int, vertices: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
-    """`count` 15-ring patches of CGAL meshes resampled to about `vertices` vertices."""
-    sources = [prepare_source(*mesh) for mesh in load_cgal_meshes(list(BENCH_SOURCES)).values()]
-    rng = np.random.default_rng(seed)
-    params = PatchParams(target_vertices=vertices, min_vertices=int(0.8 * vertices))
-    return [random_patch(*sources[i % len(sources)], rng, params) for i in range(count)]
-
-
-def real_shapes(count: int, vertices: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """`count` whole CGAL meshes (camel, man, armadillo, bear in turn), each remeshed on its own to
-    about `vertices` vertices, as the correspondence task's shapes are."""
-    from sn.geometry.correspondence import remesh
-
-    sources = [prepare_source(*mesh) for mesh in load_cgal_meshes(list(BENCH_SOURCES)).values()]
-    return [remesh(*sources[i % len(sources)], vertices) for i in range(count)]
 
 
 def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
@@ -73,17 +51,24 @@ def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
     return shapes
 
 
-def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | None, width: int, device: str,
-               repeats: int, warmup: int) -> dict:
+def task_class(task: str) -> type[Task]:
+    """The Task class of the task config `task` (conf/task/<task>.yaml)."""
+    return get_class(load_config([f"task={task}"]).task._target_)
+
+
+def bench_step(task: str, model: str, batch: int | None, vertices: int | None, depth: int | None, width: int,
+               device: str, repeats: int, warmup: int) -> dict:
     """One training step of `task` with `model` (forward, backward, optimiser) on `batch` real
-    patches (whole remeshed shapes for the correspondence task, paired in order), built as
+    meshes of about `vertices` vertices (Task.bench_meshes; None: Task.bench_batch), built as
     `python -m sn.run` builds them, against its Linear layers' GEMMs and the task's own GEMM work
     (Task.gemm_work) alone; with the process's peak memory.
-    `depth` None keeps the task's paper depth (15 for temporal, 5 + 5 for the VAE)."""
+    `depth` None keeps the task's own depth (its config's)."""
     device = torch.device(device)
     torch.manual_seed(0)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    patches = real_shapes(batch, vertices) if task == "correspondence" else real_patches(batch, vertices)
+    default_batch, default_vertices = task_class(task).bench_batch
+    batch, vertices = batch or default_batch, vertices or default_vertices
+    patches = task_class(task).bench_meshes(batch, vertices)
     overrides = [f"task={task}", f"model={model}", f"model.width={width}"]
     net = build_task(load_config(overrides + ([f"model.depth={depth}"] if depth else []))).to(device)
     depth = net.summary()["depth"]
@@ -105,8 +90,9 @@ def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | No
     # The task's own GEMM work beyond its layers (the correspondence loss's N1 x d x N2 products):
     # the forward product and the two of its backward, in row blocks written into buffers made
     # once, so that the bound holds GEMM time only, not the first touch of an N1 x N2 result.
+    block_rows = net.gemm_rows
     products = [(torch.randn(m, k, device=device), torch.randn(k, n, device=device), torch.empty(m, k, device=device),
-                 torch.empty(k, n, device=device), torch.empty(min(m, PRODUCT_ROWS), n, device=device))
+                 torch.empty(k, n, device=device), torch.empty(min(m, block_rows), n, device=device))
                 for m, k, n in net.gemm_work(data)]
 
     def linears_only():
@@ -114,8 +100,8 @@ def bench_step(task: str, model: str, batch: int, vertices: int, depth: int | No
             linear(x).backward(grad)
         for a, b, grad_a, grad_b, block in products:
             grad_b.zero_()
-            for start in range(0, len(a), PRODUCT_ROWS):
-                rows = slice(start, start + PRODUCT_ROWS)
+            for start in range(0, len(a), block_rows):
+                rows = slice(start, start + block_rows)
                 out = block[:len(a[rows])]
                 torch.mm(a[rows], b, out=out)
                 torch.mm(out, b.t(), out=grad_a[rows])
@@ -171,46 +157,42 @@ def bench_operators(vertices: int, repeats: int) -> dict:
             "dirac_s": statistics.median(dir_)}
 
 
-def bench_data(sequences: int, batch: int, steps: int, model: str, workers: int) -> dict:
-    """Generator throughput on one core, then the training loop's wait for batches."""
-    source = prepare_source(*load_cgal_meshes(["camel"])["camel"])
-    params = FallParams()
-    start = time.process_time()
-    for seed in range(sequences):
-        fall_sequence(*source, seed, params=params)
-    per_core = sequences / (time.process_time() - start)
-
-    with tempfile.TemporaryDirectory() as cache:
-        cfg = load_config(["task=temporal", f"model={model}", "data.train_sources=[camel,man]",
-                           "data.test_sources=[dino]", f"data.train_sequences={batch * (steps + 2)}",
-                           "data.test_sequences=2", "data.val_fraction=0.0", f"data.batch_size={batch}",
-                           f"data.num_workers={workers}", f"data.cache_dir={cache}"])
-        task = build_task(cfg)
-        dm = build_data(cfg, task)
-        dm.prepare_data()
-        dm.setup()
-        optimizer = task.configure_optimizers()["optimizer"]
-        waits, computes = [], []
-        loader = iter(dm.train_dataloader())
-        for i in range(steps + 1):
-            start = time.perf_counter()
-            try:
-                batch_data = next(loader)
-            except StopIteration:
-                loader = iter(dm.train_dataloader())
-                batch_data = next(loader)
-            fetched = time.perf_counter()
-            loss = task.loss(batch_data).mean()
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            if i:  # the first fetch includes starting the workers
-                waits.append(fetched - start)
-                computes.append(time.perf_counter() - fetched)
+def bench_data(task: str, model: str, experiment: str, batch: int | None, steps: int, workers: int | None,
+               overrides: Sequence[str] = ()) -> dict:
+    """The training loop's wait for batches from the task's own data module and loader, at
+    `experiment`'s data with config `overrides` (generated into the cache first, if missing;
+    timed as prepare_s)."""
+    overrides = [f"task={task}", f"model={model}", f"experiment={experiment}", *overrides]
+    overrides += [f"data.batch_size={batch}"] * (batch is not None) + [f"data.num_workers={workers}"] * (workers is not None)
+    cfg = load_config(overrides)
+    net = build_task(cfg)
+    dm = build_data(cfg, net)
+    start = time.perf_counter()
+    dm.prepare_data()
+    dm.setup()
+    prepare = time.perf_counter() - start
+    optimizer = net.configure_optimizers()["optimizer"]
+    waits, computes = [], []
+    loader = iter(dm.train_dataloader())
+    for i in range(steps + 1):
+        start = time.perf_counter()
+        try:
+            batch_data = next(loader)
+        except StopIteration:
+            loader = iter(dm.train_dataloader())
+            batch_data = next(loader)
+        fetched = time.perf_counter()
+        loss = net.loss(batch_data).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if i:  # the first fetch includes starting the workers
+            waits.append(fetched - start)
+            computes.append(time.perf_counter() - fetched)
     wait, compute = sum(waits), sum(computes)
-    return {"sequences_per_s_per_core": per_core, "frames": params.frames, "model": model, "batch": batch,
-            "workers": workers, "wait_s_per_step": wait / steps, "compute_s_per_step": compute / steps,
-            "wait_fraction": wait / (wait + compute)}
+    return {"task": task, "model": model, "experiment": experiment, "batch": cfg.data.batch_size,
+            "workers": cfg.data.num_workers, "prepare_s": prepare, "wait_s_per_step": wait / steps,
+            "compute_s_per_step": compute / steps, "wait_fraction": wait / (wait + compute)}
 
 
 def _print(result: dict, as_json: bool) -> None:
@@ -231,11 +213,9 @@ def main(argv=None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     step = sub.add_parser("step", help="training-step time against the Linear layers' GEMM time")
     step.add_argument("--task", default="temporal", help="a task config of conf/task")
-    step.add_argument("--model", default="dirac", choices=["mlp", "pointcloud", "laplace", "dirac"])
-    step.add_argument("--batch", type=int, default=None,
-                      help="meshes (default 32; the correspondence task: 2, one pair)")
-    step.add_argument("--vertices", type=int, default=None,
-                      help="per mesh (default: ~500-vertex patches; the correspondence task: 5,000-vertex shapes)")
+    step.add_argument("--model", default="dirac", choices=list(MODELS))
+    step.add_argument("--batch", type=int, default=None, help="meshes (default: the task's Task.bench_batch)")
+    step.add_argument("--vertices", type=int, default=None, help="per mesh (default: the task's Task.bench_batch)")
     step.add_argument("--depth", type=int, default=None, help="blocks per backbone (default: the paper's)")
     step.add_argument("--width", type=int, default=128)
     step.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -245,27 +225,27 @@ def main(argv=None) -> None:
     ops = sub.add_parser("operators", help="time laplacian() and dirac() on a mesh of about N vertices")
     ops.add_argument("--vertices", type=int, default=6890)
     ops.add_argument("--repeats", type=int, default=5)
-    data = sub.add_parser("data", help="generator throughput and the training loop's wait for data")
-    data.add_argument("--sequences", type=int, default=6)
-    data.add_argument("--batch", type=int, default=32)
+    data = sub.add_parser("data", help="the training loop's wait for the task's data loader")
+    data.add_argument("--task", default="temporal", help="a task config of conf/task")
+    data.add_argument("--model", default="dirac", choices=list(MODELS))
+    data.add_argument("--experiment", default="smoke", help="the preset whose data to load (generated if missing)")
+    data.add_argument("--batch", type=int, default=None, help="default: the preset's data.batch_size")
     data.add_argument("--steps", type=int, default=6)
-    data.add_argument("--model", default="dirac", choices=["mlp", "pointcloud", "laplace", "dirac"])
-    data.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    data.add_argument("--workers", type=int, default=None, help="default: the preset's data.num_workers")
+    data.add_argument("overrides", nargs="*", help="config overrides, as for python -m sn.run")
     for p in (step, ops, data):
         p.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if getattr(args, "threads", None):
         torch.set_num_threads(args.threads)
     if args.command == "step":
-        pairs = args.task == "correspondence"
-        batch = args.batch or (2 if pairs else 32)
-        vertices = args.vertices or (5000 if pairs else PatchParams().target_vertices)
-        result = bench_step(args.task, args.model, batch, vertices, args.depth, args.width, args.device,
+        result = bench_step(args.task, args.model, args.batch, args.vertices, args.depth, args.width, args.device,
                             args.repeats, args.warmup)
     elif args.command == "operators":
         result = bench_operators(args.vertices, args.repeats)
     else:
-        result = bench_data(args.sequences, args.batch, args.steps, args.model, args.workers)
+        result = bench_data(args.task, args.model, args.experiment, args.batch, args.steps, args.workers,
+                            args.overrides)
     _print(result, args.json)
 
 

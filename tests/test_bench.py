@@ -40,15 +40,13 @@ def test_operator_benchmark_on_a_grid(capsys):
     assert set(result) == {"vertices", "faces", "laplacian_s", "dirac_s"}
 
 
-def test_data_benchmark_measures_throughput_and_wait(capsys):
-    bench.main(["data", "--sequences", "1", "--batch", "2", "--steps", "2", "--model", "mlp", "--workers", "0",
-                "--json"])
+@pytest.mark.parametrize("task", ["temporal", "vae", "correspondence"])
+def test_data_benchmark_runs_each_tasks_own_loader(task, cache_dir, capsys):
+    bench.main(["data", "--task", task, "--batch", "2", "--steps", "2", "--model", "mlp", "--workers", "0",
+                f"data.cache_dir={cache_dir}", "--json"])
     result = json.loads(capsys.readouterr().out)
-    assert (result["batch"], result["workers"], result["model"]) == (2, 0, "mlp")
-    assert result["wait_s_per_step"] >= 0 and result["compute_s_per_step"] > 0
-    wait, compute = result["wait_s_per_step"], result["compute_s_per_step"]
-    assert result["wait_fraction"] == pytest.approx(wait / (wait + compute))
-    assert 0 < result["sequences_per_s_per_core"] < 100  # a fall takes well over 10 ms
+    assert (result["task"], result["batch"], result["workers"], result["model"]) == (task, 2, 0, "mlp")
+    assert result["wait_s_per_step"] > 0 and result["compute_s_per_step"] > 0 and result["prepare_s"] > 0
 
 
 def test_step_benchmark_of_correspondence_counts_the_similarity_as_gemm_work():

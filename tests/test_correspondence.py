@@ -21,8 +21,8 @@ from sn.geometry.correspondence import (
 from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
-from sn.diagnose import diagnose_correspondence
-from sn.train import build_task, load_config, train
+from sn.tasks.correspondence import SiameseCorrespondence
+from sn.train import build_task, instantiate, load_config, train
 
 # The poses these checks were written for: 25 degrees, near-isometric (the data's default is stronger).
 NEAR_ISOMETRIC = PoseParams(max_angle=25.0)
@@ -258,7 +258,7 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
     (tmp_path / ".hydra" / "overrides.yaml").write_text("- model=laplace\n")
     table = [line for line in report([tmp_path]).splitlines() if line.startswith("| ")][1:]
     rows = [line.split(" | ")[0] for line in table]
-    matchers = diagnose_correspondence(cfg, [])["matchers"]
+    matchers = SiameseCorrespondence.diagnose(instantiate(cfg.data), [], None)["matchers"]
     assert f"| {matchers['nearest_position']['accuracy_0.05']:.3f} |" in table[1], "the same test pairs as sn.diagnose"
     assert rows == ["| Random target vertex, no learning", "| Nearest position, no learning",
                     "| Nearest position, rigidly aligned (oracle), no learning", "| Laplace"]

@@ -5,15 +5,16 @@ import numpy as np
 import pytest
 
 from sn.data.correspondence import CorrespondenceDataModule
-from sn.diagnose import diagnose, matcher_table
+from sn.diagnose import diagnose
 from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError
 from sn.geometry import dirac, laplacian
+from sn.geometry.rigid import best_rigid_motion
 from sn.geometry.correspondence import (
-    aligned_nearest_position_map, best_rigid_motion, nearest_position_map, random_rotation, remesh,
+    aligned_nearest_position_map, nearest_position_map, random_rotation, remesh,
     rotate_about_centroid,
 )
-from sn.tasks.correspondence import pair_errors, pair_metrics
+from sn.tasks.correspondence import SiameseCorrespondence, pair_errors, pair_metrics
 from sn.train import build_data, build_task, load_config
 
 SMOKE = ["task=correspondence", "experiment=smoke"]
@@ -191,7 +192,7 @@ def test_diagnose_prints_the_matchers_that_need_no_learning(tmp_path):
     assert turned["nearest_position"]["accuracy_0.05"] < matchers["nearest_position"]["accuracy_0.05"]
     aligned = {k: v for k, v in matchers["aligned_nearest_position"].items() if k != "curve"}
     assert {k: v for k, v in turned["aligned_nearest_position"].items() if k != "curve"} == pytest.approx(aligned)
-    assert "| nearest_position |" in matcher_table(report)
+    assert "| nearest_position |" in SiameseCorrespondence.diagnosis_text(report)
     diagnose(overrides, [], figure=str(tmp_path / "family.png"))
     from matplotlib.image import imread
 

@@ -3,7 +3,9 @@ import numpy as np
 import pytest
 
 from sn import diagnose
+from sn.geometry.rigid import rigid_fits
 from sn.geometry.simulate import random_rotation
+from sn.tasks.temporal import sequence_statistics, smooth_l1
 from sn.train import load_config, train
 
 
@@ -11,11 +13,11 @@ def test_rigid_fit_recovers_a_rigid_motion_and_not_a_bend(patches):
     V, _ = patches[1]
     rng = np.random.default_rng(0)
     moved = np.stack([V @ random_rotation(rng).T + rng.standard_normal(3) for _ in range(4)])
-    np.testing.assert_allclose(diagnose.rigid_fit(V, moved), moved, atol=1e-10)
+    np.testing.assert_allclose(rigid_fits(V, moved), moved, atol=1e-10)
     size = np.ptp(V[:, 0])
     bent = moved.copy()
     bent[:, :, 2] += 0.2 * size * np.square((V[:, 0] - V[:, 0].mean()) / size)
-    assert np.abs(diagnose.rigid_fit(V, bent) - bent).max() > 0.002 * size
+    assert np.abs(rigid_fits(V, bent) - bent).max() > 0.002 * size
 
 
 def test_statistics_of_a_rigid_fall_onto_the_ground(patches):
@@ -26,11 +28,11 @@ def test_statistics_of_a_rigid_fall_onto_the_ground(patches):
     t = 0.02 * np.arange(20)
     drop = np.minimum(0.5 * 9.8 * t * t, 0.3)  # lands at 0.3 m, then rests
     frames = np.stack([V - [0, 0, d] for d in drop], axis=1)  # (n, T, 3) as stored
-    stats = diagnose.sequence_statistics(frames, condition=2, predict=18)
+    stats = sequence_statistics(frames, condition=2, predict=18)
     assert stats["rigid"] == pytest.approx(0.0, abs=1e-12)
     assert stats["non_rigid_energy"] == pytest.approx(0.0, abs=1e-12)
     target = frames[:, 2:] - frames[:, 1:2]
-    assert stats["zero"] == pytest.approx(diagnose.smooth_l1(target).sum())
+    assert stats["zero"] == pytest.approx(smooth_l1(target).sum())
     assert stats["target_energy"] == pytest.approx(np.square(target).sum())
     assert stats["contact_frame"] == int(np.argmax(drop >= 0.3)) == 13
     assert 0 < stats["constant_velocity"] < stats["zero"]
@@ -41,7 +43,7 @@ def test_smooth_l1_matches_torch():
 
     x = np.linspace(-3, 3, 61)
     expected = torch.nn.functional.smooth_l1_loss(torch.from_numpy(x), torch.zeros(61), reduction="none").numpy()
-    np.testing.assert_allclose(diagnose.smooth_l1(x), expected, rtol=1e-12)
+    np.testing.assert_allclose(smooth_l1(x), expected, rtol=1e-12)
 
 
 def test_report_on_the_smoke_data_with_a_checkpoint(tmp_path, cache_dir, capsys):

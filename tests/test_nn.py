@@ -5,7 +5,7 @@ from quaternions import hamilton
 
 from sn.data.collate import block_operator, mesh_operators, pack_meshes
 from sn.geometry import dirac
-from sn.nn import PATTERNS, SurfaceNetwork, count_parameters
+from sn.nn import MODELS, SurfaceNetwork, count_parameters
 from sn.nn.blocks import NormLinear
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
 
@@ -42,7 +42,7 @@ def test_backbone_patterns_alternate_with_average_pooling():
     assert ops("pointcloud") == ["average"] * 5
     assert ops("laplace") == ["laplace", "average", "laplace", "average", "laplace"]
     assert ops("dirac") == ["dirac", "average", "dirac", "average", "dirac"]
-    assert set(PATTERNS) == {"mlp", "pointcloud", "laplace", "dirac"}
+    assert list(MODELS) == ["mlp", "pointcloud", "laplace", "dirac"]
 
 
 def test_dirac_width_must_be_multiple_of_four():

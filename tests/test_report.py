@@ -9,9 +9,15 @@ import yaml
 from sn import report
 
 
-def _run(folder, overrides, results=None, failure=None):
+TARGETS = {"temporal": "sn.tasks.temporal.TemporalPredictor",
+           "correspondence": "sn.tasks.correspondence.SiameseCorrespondence"}
+
+
+def _run(folder, overrides, results=None, failure=None, task="temporal"):
+    """A run folder as Hydra leaves it (its config reduced to the task's class), with results."""
     (folder / ".hydra").mkdir(parents=True)
     (folder / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
+    (folder / ".hydra" / "config.yaml").write_text(yaml.safe_dump({"task": {"_target_": TARGETS[task]}}))
     if results:
         (folder / "results.json").write_text(json.dumps(results))
     if failure:
@@ -55,7 +61,7 @@ def test_correspondence_runs_give_their_columns_and_one_plot_of_curves(tmp_path)
         results = _results("correspondence", model, 0.05 - 0.02 * k, **terms)
         results["test"]["curve"] = {"thresholds": thresholds.tolist(),
                                     "correct": np.minimum(1, thresholds * (8 + 8 * k)).tolist()}
-        _run(tmp_path / f"model={model}", [f"model={model}"], results)
+        _run(tmp_path / f"model={model}", [f"model={model}"], results, task="correspondence")
     text = report.report([tmp_path])
     assert "| MLP | 1,003 | 0.500 | 0.600 | 0.0500 | 1 |" in text
     assert "| Dirac | 1,005 | 0.800 | 0.800 | 0.0300 | 1 |" in text

@@ -174,9 +174,16 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     # sn.report makes Table 1 of the sweep, one row per model in the paper's order.
     from sn.report import report
 
+    from sn.diagnose import diagnose
+
     table = [line for line in report([sweep_dir]).splitlines() if line.startswith("| ") and "---" not in line][1:]
-    assert [row.split(" | ")[0] for row in table] == ["| MLP", "| PointCloud", "| Laplace", "| Dirac"]
-    for row, model in zip(table, ["mlp", "pointcloud", "laplace", "dirac"]):
+    assert [row.split(" | ")[0] for row in table] == ["| Zero motion, no learning", "| Constant velocity, no learning",
+                                                      "| MLP", "| PointCloud", "| Laplace", "| Dirac"]
+    # The predictions that need no learning, on the same test sequences as sn.diagnose.
+    no_learning = diagnose(["experiment=smoke", f"data.cache_dir={cache_dir}"], [])
+    for row, name in zip(table, ["zero", "constant_velocity"]):
+        assert row.strip("| ").split(" | ")[1:4] == ["-", "0", f"{no_learning[name]:.2f}"]
+    for row, model in zip(table[2:], ["mlp", "pointcloud", "laplace", "dirac"]):
         cells = row.strip("| ").split(" | ")
         assert cells[2] == f"{rows[model]['params']:,}" and cells[3] == f"{rows[model]['test']['mean']:.2f}"
     # Fig. 6's side by side: the ground truth and four models, five frames each.

@@ -56,11 +56,20 @@ class TemporalSequences(Dataset):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, item: int) -> dict:
+    def stored_frames(self, item: int) -> np.ndarray:
+        """Every simulated frame of sequence `item`, (n, T, 3) float32."""
         i = self.indices[item]
         v0, v1 = self.arrays["vertex_offsets"][i:i + 2]
+        return np.asarray(self.arrays["frames"][v0:v1], dtype=np.float32)
+
+    def with_operators(self, operators: Sequence[str]) -> "TemporalSequences":
+        """The same sequences with other mesh operators (another model's)."""
+        return TemporalSequences(self.arrays, self.indices, self.condition, self.predict, operators)
+
+    def __getitem__(self, item: int) -> dict:
+        i = self.indices[item]
         f0, f1 = self.arrays["face_offsets"][i:i + 2]
-        frames = np.asarray(self.arrays["frames"][v0:v1], dtype=np.float32)  # (n, T, 3)
+        frames = self.stored_frames(item)  # (n, T, 3)
         faces = np.asarray(self.arrays["faces"][f0:f1], dtype=np.int64)
         last = frames[:, self.condition - 1]
         future = frames[:, self.condition:self.condition + self.predict] - last[:, None]

@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError, face_edges, validate_mesh
 from sn.geometry.operators import face_areas
+from sn.geometry.rigid import best_rigid_motion
 
 
 @dataclass(frozen=True)
@@ -198,15 +199,6 @@ def rotate_about_centroid(V: np.ndarray, R: np.ndarray) -> np.ndarray:
     """V rigidly turned by R about its vertex centroid (so that it stays where it was)."""
     centre = V.mean(0)
     return (V - centre) @ R.T + centre
-
-
-def best_rigid_motion(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) minimising Σ |R x_i + t - y_i|² over rotations (Kabsch, no reflection)."""
-    cx, cy = X.mean(0), Y.mean(0)
-    U, _, Wt = np.linalg.svd((X - cx).T @ (Y - cy))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Wt))])
-    R = (U @ D @ Wt).T
-    return R, cy - R @ cx
 
 
 def nearest_position_map(V1: np.ndarray, V2: np.ndarray) -> np.ndarray:

@@ -8,6 +8,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from sn.geometry.mesh import MeshError, edge_face_counts, face_edges, triangle_quality, validate_mesh
+from sn.geometry.sources import benchmark_sources
 
 
 @dataclass(frozen=True)
@@ -130,3 +131,12 @@ def random_patch(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, params:
     raise MeshError(f"found no {rings}-ring patch with {min_vertices}-{target_vertices} vertices that is "
                     f"an open manifold without slivers (triangle quality < {min_quality}) in {max_tries} "
                     f"random tries on a {len(V)}-vertex mesh")
+
+
+def benchmark_patches(count: int, vertices: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`count` 15-ring patches of the benchmark sources (in turn), resampled to about `vertices`."""
+    sources = benchmark_sources()
+    rng = np.random.default_rng(seed)
+    params = PatchParams(target_vertices=vertices, min_vertices=int(0.8 * vertices))
+    return [random_patch(*sources[i % len(sources)], rng, params) for i in range(count)]
+

@@ -94,3 +94,13 @@ def prepare_source(V: np.ndarray, F: np.ndarray, edge_length: float | None = 0.0
     V = normalise(np.ascontiguousarray(V, dtype=np.float64), F)
     validate_mesh(V, F, name=f"{name} after remeshing")
     return V, F
+
+
+# The meshes that sn.bench measures on, prepared at the default edge length.
+BENCH_SOURCES = ("camel", "man", "armadillo", "bear")
+
+
+def benchmark_sources() -> list[tuple[np.ndarray, np.ndarray]]:
+    """The BENCH_SOURCES meshes, normalised and remeshed by prepare_source."""
+    return [prepare_source(*mesh) for mesh in load_cgal_meshes(list(BENCH_SOURCES)).values()]
+

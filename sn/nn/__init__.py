@@ -1,4 +1,4 @@
-from sn.nn.backbone import PATTERNS, SurfaceNetwork, count_parameters
+from sn.nn.backbone import MODELS, SurfaceNetwork, count_parameters, model_label, paper_rank
 from sn.nn.blocks import OPERATORS, SurfaceBlock
 
-__all__ = ["OPERATORS", "PATTERNS", "SurfaceBlock", "SurfaceNetwork", "count_parameters"]
+__all__ = ["MODELS", "OPERATORS", "SurfaceBlock", "SurfaceNetwork", "count_parameters", "model_label", "paper_rank"]

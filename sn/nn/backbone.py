@@ -1,6 +1,8 @@
 """The four backbones of Sec. 6, all built from `SurfaceBlock`."""
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import nn
 
@@ -9,15 +11,30 @@ from sn.errors import ConfigError
 from sn.nn.blocks import OPERATORS, FaceStream, PerMesh, SurfaceBlock
 from sn.nn.fused import elu
 
-# Which operator each block uses. Laplace and Dirac blocks alternate with average
-# pooling blocks, starting and ending with the local operator (Sec. 6.2); with 15
-# blocks that is 8 local blocks, giving Table 1's receptive fields 16 and 8.
-PATTERNS = {
-    "mlp": ("identity",),
-    "pointcloud": ("average",),
-    "laplace": ("laplace", "average"),
-    "dirac": ("dirac", "average"),
+class ModelKind(NamedTuple):
+    label: str                   # in tables and figures
+    pattern: tuple[str, ...]     # the operator of each block, repeated over the depth
+
+
+# The models, in the paper's order (Table 1's rows). Laplace and Dirac blocks alternate with
+# average pooling blocks, starting and ending with the local operator (Sec. 6.2); with 15 blocks
+# that is 8 local blocks, giving Table 1's receptive fields 16 and 8.
+MODELS = {
+    "mlp": ModelKind("MLP", ("identity",)),
+    "pointcloud": ModelKind("PointCloud", ("average",)),
+    "laplace": ModelKind("Laplace", ("laplace", "average")),
+    "dirac": ModelKind("Dirac", ("dirac", "average")),
 }
+
+
+def model_label(name: str) -> str:
+    """A model's label in tables and figures (a name outside MODEL_LABELS as it is)."""
+    return MODELS[name].label if name in MODELS else name
+
+
+def paper_rank(name: str) -> int:
+    """A model's place in the paper's order; other models after them."""
+    return list(MODELS).index(name) if name in MODELS else len(MODELS)
 
 
 class SurfaceNetwork(nn.Module):
@@ -30,11 +47,11 @@ class SurfaceNetwork(nn.Module):
     def __init__(self, name: str, in_channels: int, out_channels: int, depth: int = 15, width: int = 128,
                  face_update: str = "replace"):
         super().__init__()
-        if name not in PATTERNS:
-            raise ConfigError(f"unknown model {name!r}; choose one of {sorted(PATTERNS)}")
+        if name not in MODELS:
+            raise ConfigError(f"unknown model {name!r}; choose one of {list(MODELS)}")
         if depth < 1 or width < 1:
             raise ConfigError(f"model.depth and model.width must be positive, got depth={depth}, width={width}")
-        pattern = PATTERNS[name]
+        pattern = MODELS[name].pattern
         operators = [OPERATORS[pattern[i % len(pattern)]] for i in range(depth)]
         if any(op.carries_faces for op in operators) and width % 4:
             raise ConfigError(f"model.width={width}: the Dirac model splits features into quaternions, "

@@ -8,19 +8,22 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from matplotlib.image import imsave
 
 from sn.batch import MeshBatch
 from sn.data.correspondence import CorrespondenceBatch, collate_pairs, shape_sample
 from sn.data.module import parameters
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
-from sn.geometry.correspondence import aligned_nearest_position_map, nearest_position_map
+from sn.geometry.correspondence import aligned_nearest_position_map, nearest_position_map, remesh
 from sn.geometry.mesh import write_mesh
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.render import (
     accuracy_curves, correspondence_panels, geodesic_error_colours, position_colours, shape_grid, true_map_colours,
 )
-from sn.tasks.base import Task
 from sn.errors import ConfigError
+from sn.geometry.sources import benchmark_sources
+from sn.nn import model_label
+from sn.tasks.base import PARAMETERS, Column, Task, term
 
 # The curve of correct correspondences against geodesic error / diameter (Kim et al. 2011).
 CURVE_THRESHOLDS = np.linspace(0.0, 0.25, 101)
@@ -113,6 +116,70 @@ class SiameseCorrespondence(Task):
 
     name = "correspondence"
     metric = "mean geodesic error / target diameter, per pair"
+    report_columns = (PARAMETERS, Column("Accuracy at 0.05", term("accuracy_0.05"), 3),
+                      Column("AUC to 0.25", term("auc"), 3),
+                      Column("Mean geodesic error", lambda r: r["test"]["mean"], 4))
+    no_learning = NO_LEARNING_MATCHERS
+    bench_batch = (2, 5000)  # one pair of whole shapes
+
+    @classmethod
+    def no_learning_results(cls, datamodule) -> dict[str, dict]:
+        found = {}
+        for name, values in no_learning_matchers(datamodule).items():
+            terms = {k: {"mean": v} for k, v in values.items() if k not in ("mean", "curve")}
+            curve = {"thresholds": CURVE_THRESHOLDS.tolist(), "correct": values["curve"]}
+            found[name] = {"params": 0, "test": {"mean": values["mean"], "terms": terms, "curve": curve}}
+        return found
+
+    @classmethod
+    def report_figure(cls, runs) -> np.ndarray | None:
+        """The curves of correct correspondences of every model (mean over seeds) on one plot,
+        with the position-only matchers dashed when the runs share their test data."""
+        lines, thresholds = {}, None
+        for model, results in runs.results().items():
+            curves = [np.array(r["test"]["curve"]["correct"]) for r in results if r["test"].get("curve")]
+            if curves:
+                thresholds = np.array(results[0]["test"]["curve"]["thresholds"])
+                lines[model_label(model)] = np.mean(curves, axis=0)
+        if not lines:
+            return None
+        baselines = {NO_LEARNING_MATCHERS[name][0]: np.array(results["test"]["curve"]["correct"])
+                     for name, results in runs.no_learning().items() if name != "random"}
+        return accuracy_curves(thresholds, {**lines, **baselines}, "correct correspondences, test pairs",
+                               dashed=set(baselines))
+
+    @classmethod
+    def diagnose(cls, datamodule, checkpoints: list[str], figure: str | None) -> dict:
+        """The no-learning matchers on the configured test pairs; with `figure`, a picture of the
+        first family's subjects and poses written there."""
+        if checkpoints:
+            raise ConfigError("sn.diagnose task=correspondence takes no --checkpoint: evaluate a run with "
+                              "python -m sn.predict <run> --test")
+        datamodule.prepare_data()
+        datamodule.setup()
+        if figure is not None:
+            imsave(figure, family_picture(datamodule))
+        return {"test_pairs": len(datamodule.datasets["test"]), "holdout": datamodule.holdout,
+                "test_rotation": datamodule.test_rotation, "matchers": no_learning_matchers(datamodule)}
+
+    @classmethod
+    def diagnosis_text(cls, report: dict) -> str:
+        """The no-learning matchers as a Markdown table with results.json's metrics."""
+        terms = [f"accuracy_{t:g}" for t in REPORTED_THRESHOLDS] + ["auc"]
+        lines = [f"{report['test_pairs']} test pairs, holdout={report['holdout']}, "
+                 f"test_rotation={report['test_rotation']}", "",
+                 "| matcher | " + " | ".join(terms) + " | mean error |", "|---" * (len(terms) + 2) + "|"]
+        for name, values in report["matchers"].items():
+            lines.append(f"| {name} | " + " | ".join(f"{values[t]:.3f}" for t in terms) + f" | {values['mean']:.4f} |")
+        lines += ["", *(f"{name}: {what}" for name, (_, what) in NO_LEARNING_MATCHERS.items())]
+        return "\n".join(lines)
+
+    @classmethod
+    def bench_meshes(cls, count: int, vertices: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Whole benchmark shapes (in turn), each remeshed on its own to about `vertices`, paired in
+        order, as the task's shapes are."""
+        sources = benchmark_sources()
+        return [remesh(*sources[i % len(sources)], vertices) for i in range(count)]
 
     def __init__(self, features: int, chunk: int, model: Mapping, optimizer: Mapping, schedule: Mapping,
                  pictured_pairs: int, inputs: str = "positions", hks: Mapping | None = None):
@@ -196,6 +263,10 @@ class SiameseCorrespondence(Task):
     def test_report(self, logged: Mapping[str, float]) -> dict:
         return {**super().test_report(logged),
                 "curve": {"thresholds": CURVE_THRESHOLDS.round(6).tolist(), "correct": self._curve.round(6).tolist()}}
+
+    @property
+    def gemm_rows(self) -> int:
+        return self.hparams.chunk
 
     def gemm_work(self, batch: CorrespondenceBatch) -> list[tuple[int, int, int]]:
         """Each pair's logits E1 E2ᵀ over its labelled rows; the bench adds the two products of

@@ -13,11 +13,61 @@ from sn.data.collate import mesh_operators
 from sn.data.temporal import TemporalBatch, collate_temporal
 from sn.errors import ConfigError
 from sn.geometry.mesh import mean_edge_length, write_mesh
-from sn.render import ERROR_COLOURS, prediction_strip
-from sn.tasks.base import Task
+from sn.geometry.rigid import rigid_fits
+from sn.nn import model_label
+from sn.render import ERROR_COLOURS, prediction_columns, prediction_strip
+from sn.tasks.base import PARAMETERS, Column, Task
 
 # Fig. 6 shows these predicted frames (1-based).
 PICTURED_FRAMES = (1, 10, 20, 30, 40)
+# Pictures and exported meshes colour a vertex full red at this fraction of the patch's
+# bounding-box diagonal.
+ERROR_SCALE = 0.1
+# Positions are clamped to z >= 0 at contact, so a touching vertex sits at exactly 0.
+CONTACT_HEIGHT = 1e-6
+
+
+def error_scale(V: np.ndarray) -> float:
+    """The error shown full red on a patch of vertices V: ERROR_SCALE of its diagonal."""
+    return ERROR_SCALE * float(np.linalg.norm(np.ptp(V, axis=0)))
+
+
+def pictured_frames(last: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """The frames of PICTURED_FRAMES among `offsets` (n, predicted frames · 3) from the last
+    conditioning frame `last` (n, 3): (frames, n, 3) and their labels."""
+    offsets = offsets.reshape(len(last), -1, 3)
+    frames = [f for f in PICTURED_FRAMES if f <= offsets.shape[1]]
+    return (last[:, None] + offsets[:, [f - 1 for f in frames]]).transpose(1, 0, 2), [f"frame +{f}" for f in frames]
+
+
+def smooth_l1(x: np.ndarray) -> np.ndarray:
+    """torch's smooth L1 with beta = 1, elementwise."""
+    a = np.abs(x)
+    return np.where(a < 1.0, 0.5 * x * x, a - 0.5)
+
+
+def sequence_statistics(frames: np.ndarray, condition: int, predict: int) -> dict[str, float]:
+    """The no-learning predictions, the rigid bound and the contact frame of one stored sequence
+    (n, T, 3), as per-sequence smooth-L1 sums (Table 1's metric):
+      - zero: no motion after the last conditioning frame;
+      - constant_velocity: the last conditioning step's motion, repeated;
+      - rigid: the best rigid motion of the last frame onto each true frame (Kabsch), an oracle
+        that bounds what a model that gets only the rigid motion right reaches."""
+    frames = frames.astype(np.float64).transpose(1, 0, 2)  # (T, n, 3)
+    last, previous = frames[condition - 1], frames[condition - 2] if condition > 1 else frames[condition - 1]
+    future = frames[condition:condition + predict]
+    target = future - last
+    steps = np.arange(1, predict + 1)[:, None, None]
+    rigid = rigid_fits(last, future)
+    touching = np.flatnonzero(frames[:, :, 2].min(1) <= CONTACT_HEIGHT)
+    return {
+        "zero": smooth_l1(target).sum(),
+        "constant_velocity": smooth_l1(steps * (last - previous) - target).sum(),
+        "rigid": smooth_l1(rigid - future).sum(),
+        "target_energy": np.square(target).sum(),
+        "non_rigid_energy": np.square(future - rigid).sum(),
+        "contact_frame": int(touching[0]) if len(touching) else -1,
+    }
 
 
 def per_sequence_smooth_l1(pred: torch.Tensor, batch: TemporalBatch) -> torch.Tensor:
@@ -34,6 +84,12 @@ class TemporalPredictor(Task):
 
     name = "temporal"
     metric = "smooth L1, mean per sequence"
+    # Table 1's columns.
+    report_columns = (Column("Receptive field", lambda r: "-" if r["receptive_field"] is None else r["receptive_field"],
+                             spread=False),
+                      PARAMETERS, Column("Smooth L1 (mean per sequence (std))", lambda r: r["test"]["mean"]))
+    no_learning = {"zero": ("Zero motion", "no motion after the last conditioning frame"),
+                   "constant_velocity": ("Constant velocity", "the last conditioning step's motion, repeated")}
 
     def __init__(self, condition_frames: int, predict_frames: int, model: Mapping, optimizer: Mapping,
                  schedule: Mapping, pictured_sequences: int):
@@ -79,7 +135,7 @@ class TemporalPredictor(Task):
 
     def export(self, sample: dict, folder: Path, datamodule=None) -> list[Path]:
         """A PLY per predicted frame; with ground truth, vertices coloured by their error (full
-        red at 10 % of the patch's bounding-box diagonal) and the true frames beside them."""
+        red at error_scale) and the true frames beside them."""
         truth = sample["targets"] is not None
         predict = self.hparams.predict_frames
         if not truth:
@@ -90,7 +146,7 @@ class TemporalPredictor(Task):
         last, faces = sample["last_frame"][:, None], sample["faces"]
         predicted = last + offsets
         true = last + sample["targets"].reshape(-1, predict, 3)
-        scale = 0.1 * float(np.linalg.norm(np.ptp(sample["last_frame"], axis=0)))
+        scale = error_scale(sample["last_frame"])
         paths = []
         for f in range(predict):
             colours = ERROR_COLOURS(np.linalg.norm(predicted[:, f] - true[:, f], axis=1) / scale) if truth else None
@@ -101,23 +157,117 @@ class TemporalPredictor(Task):
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """Fixed test sequences (spread over the test set), truth above prediction at Fig. 6's
-        predicted frames, the prediction coloured by vertex error (full red at 10 % of the
-        patch's bounding-box diagonal)."""
+        predicted frames, the prediction coloured by vertex error (full red at error_scale)."""
         dataset, indices = self.pictured_test_samples(self.hparams.pictured_sequences)
         if not len(indices):
             return {}
         batch = collate_temporal([dataset[i] for i in indices]).to(self.device)
         with torch.no_grad():
-            predicted = self(batch)
-        frames = [f for f in PICTURED_FRAMES if f <= self.hparams.predict_frames]
-        columns = [3 * (f - 1) + axis for f in frames for axis in range(3)]
+            predicted = self(batch).cpu().numpy()
         images = {}
         for index, (rows, faces) in zip(indices, batch.meshes.mesh_parts()):
-            last = batch.last_frame[rows].cpu().numpy()[:, None]
-            truth = last + batch.targets[rows][:, columns].cpu().numpy().reshape(-1, len(frames), 3)
-            guess = last + predicted[rows][:, columns].cpu().numpy().reshape(-1, len(frames), 3)
-            diagonal = float(np.linalg.norm(np.ptp(last[:, 0], axis=0)))
+            last = batch.last_frame[rows].cpu().numpy()
+            truth, labels = pictured_frames(last, batch.targets[rows].cpu().numpy())
+            guess, _ = pictured_frames(last, predicted[rows])
             images[f"test_sequence_{index}"] = prediction_strip(
-                truth.transpose(1, 0, 2), guess.transpose(1, 0, 2), faces.cpu().numpy(),
-                [f"frame +{f}" for f in frames], error_scale=0.1 * diagonal, title=f"test sequence {index}, step {self.global_step}")
+                truth, guess, faces.cpu().numpy(), labels, error_scale=error_scale(last),
+                title=f"test sequence {index}, step {self.global_step}")
         return images
+
+    @classmethod
+    def no_learning_results(cls, datamodule) -> dict[str, dict]:
+        stats = test_statistics(datamodule)
+        return {name: {"params": 0, "receptive_field": None,
+                       "test": {"mean": float(np.mean([s[name] for s in stats]))}} for name in cls.no_learning}
+
+    @classmethod
+    def report_figure(cls, runs, index: int = 0) -> np.ndarray | None:
+        """Fig. 6: one test sequence, a column for the ground truth and one for each model's
+        prediction, a row for each of PICTURED_FRAMES, coloured by error (full red at error_scale)."""
+        rows, truth = [], None
+        for model, task, datamodule in runs.models():
+            sample = datamodule.datasets["test"][index]
+            with torch.no_grad():
+                offsets = task(collate_temporal([sample])).numpy()
+            if truth is None:
+                truth, labels = pictured_frames(sample["last_frame"], sample["targets"])
+                faces = sample["faces"]
+                rows.append(("Ground Truth", truth))
+            rows.append((model_label(model), pictured_frames(sample["last_frame"], offsets)[0]))
+        if not rows:
+            return None
+        return prediction_columns(rows, truth, faces, labels, error_scale(truth[0]), f"test sequence {index}")
+
+    @classmethod
+    def diagnose(cls, datamodule, checkpoints: list[str], figure: str | None) -> dict:
+        """On the test split, as means over sequences of the per-sequence smooth-L1 sum: the
+        no-learning predictions and the rigid bound (sequence_statistics), the share of the
+        target's energy (squared offsets) that no rigid motion explains, the first frame in contact
+        with the ground; and, for each checkpoint, its error on the predicted frames before and
+        after first contact."""
+        if figure is not None:
+            raise ConfigError("--figure draws the correspondence data's subjects and poses: add task=correspondence")
+        stats = test_statistics(datamodule)
+        condition, predict = datamodule.condition, datamodule.predict
+        column = lambda key: np.array([s[key] for s in stats], dtype=np.float64)  # noqa: E731
+        contact = column("contact_frame")
+        report = {
+            "sequences": len(stats),
+            "zero": column("zero").mean(),
+            "constant_velocity": column("constant_velocity").mean(),
+            "rigid_bound": column("rigid").mean(),
+            "non_rigid_share": column("non_rigid_energy").sum() / column("target_energy").sum(),
+            "non_rigid_share_median": float(np.median(column("non_rigid_energy") / column("target_energy"))),
+            "contact_frame_median": float(np.median(contact[contact >= 0])) if (contact >= 0).any() else None,
+            "no_contact": int((contact < 0).sum()),
+            "models": {},
+        }
+        # Predicted frame k (0-based) is stored frame condition + k.
+        after = np.arange(predict)[None, :] + condition >= np.where(contact < 0, np.inf, contact)[:, None]
+        for path in checkpoints:
+            task = cls.load_from_checkpoint(path, map_location="cpu", weights_only=True)
+            window = (task.hparams.condition_frames, task.hparams.predict_frames)
+            if window != (condition, predict):
+                raise ConfigError(f"{path} was trained on {window[0]} frames in, {window[1]} out; pass "
+                                  f"task.condition_frames={window[0]} task.predict_frames={window[1]} to diagnose it")
+            errors = per_frame_errors(task, datamodule.datasets["test"].with_operators(task.required_operators))
+            report["models"][path] = {
+                "model": task.hparams.model["name"],
+                "mean": errors.sum(1).mean(),
+                "per_frame_before_contact": errors[~after].mean() if (~after).any() else None,
+                "per_frame_after_contact": errors[after].mean() if after.any() else None,
+            }
+        return report
+
+    @classmethod
+    def diagnosis_text(cls, report: dict) -> str:
+        lines = [super().diagnosis_text({k: v for k, v in report.items() if k != "models"})]
+        number = lambda value: "-" if value is None else f"{value:.4g}"  # noqa: E731
+        for path, errors in report["models"].items():
+            lines.append(f"{errors['model']:<11} test mean {number(errors['mean'])}; per frame before contact "
+                         f"{number(errors['per_frame_before_contact'])}, after "
+                         f"{number(errors['per_frame_after_contact'])}  ({path})")
+        return "\n".join(lines)
+
+
+def test_statistics(datamodule) -> list[dict[str, float]]:
+    """sequence_statistics of every test sequence of the data module (prepared and set up here)."""
+    datamodule.prepare_data()
+    datamodule.setup()
+    dataset = datamodule.datasets["test"]
+    return [sequence_statistics(dataset.stored_frames(i), datamodule.condition, datamodule.predict)
+            for i in range(len(dataset))]
+
+
+def per_frame_errors(task: TemporalPredictor, dataset, batch_size: int = 16) -> np.ndarray:
+    """(sequences, predicted frames): the smooth-L1 sum over each sequence's vertices and
+    coordinates, frame by frame, of the task's predictions in eval mode."""
+    task.eval()
+    rows = []
+    with torch.no_grad():
+        for start in range(0, len(dataset), batch_size):
+            batch = collate_temporal([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))])
+            error = F.smooth_l1_loss(task(batch), batch.targets, reduction="none")
+            per_frame = error.reshape(len(error), -1, 3).sum(2)  # (vertices, frames)
+            rows.append(batch.meshes.vertex_sum(per_frame).numpy())
+    return np.concatenate(rows)

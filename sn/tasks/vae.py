@@ -16,7 +16,8 @@ from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
 from sn.geometry.mesh import MeshError, write_mesh
 from sn.nn.blocks import PerMesh
 from sn.render import ERROR_COLOURS, height_field_grid
-from sn.tasks.base import Task, spread_indices
+from sn.nn import model_label
+from sn.tasks.base import PARAMETERS, Column, Task, spread_indices, term
 from sn.errors import ConfigError
 
 
@@ -29,6 +30,9 @@ class HeightFieldVAE(Task):
 
     name = "vae"
     metric = "negative ELBO per mesh (nats)"
+    report_columns = (PARAMETERS, Column("Negative ELBO (nats)", lambda r: r["test"]["mean"], 1),
+                      Column("NLL", term("nll"), 1), Column("KL", term("kl"), 1),
+                      Column("Posterior-mean error (px)", term("posterior_mean_error"), 3))
 
     def __init__(self, latent: int, encoder_depth: int, decoder_depth: int, kl_warmup_steps: int,
                  model: Mapping, optimizer: Mapping, schedule: Mapping, pictured_meshes: int):
@@ -66,6 +70,11 @@ class HeightFieldVAE(Task):
         nll = 0.5 * squared * torch.exp(-2 * self.log_sigma) + 3 * (self.log_sigma + 0.5 * math.log(2 * math.pi))
         kl = 0.5 * (mean ** 2 + log_variance.exp() - 1 - log_variance).sum(1)
         return {"nll": batch.surface.vertex_sum(nll).squeeze(1), "kl": kl}
+
+    def prior_samples(self, count: int) -> torch.Tensor:
+        """`count` latents from the prior N(0, I), (count, latent), the same at every call (seed 0),
+        so that pictures of one model compare across steps and those of models across runs."""
+        return torch.randn(count, self.hparams.latent, generator=torch.Generator().manual_seed(0)).to(self.device)
 
     def kl_weight(self) -> float:
         """The KL term's weight in training: rising linearly to 1 over task.kl_warmup_steps."""
@@ -116,11 +125,11 @@ class HeightFieldVAE(Task):
         same flat triangulation."""
         batch = collate_height_fields([sample]).to(self.device)
         faces = sample["faces"]
-        prior = torch.randn(prior_samples, self.posterior.out_features // 2, generator=torch.Generator().manual_seed(0))
+        prior = self.prior_samples(prior_samples)
         with torch.no_grad():
             reconstruction = self.decode(self.encode(batch)[0], batch.flat, batch.flat_positions).cpu().numpy()
             flats = collate_height_fields([sample] * prior_samples).to(self.device)
-            decoded = self.decode(prior.to(self.device), flats.flat, flats.flat_positions).cpu().numpy()
+            decoded = self.decode(prior, flats.flat, flats.flat_positions).cpu().numpy()
         error = np.linalg.norm(reconstruction - sample["positions"], axis=1)
         paths = [write_mesh(folder / "input.ply", sample["positions"], faces),
                  write_mesh(folder / "reconstruction.ply", reconstruction, faces, ERROR_COLOURS(np.clip(error, 0, 1)))]
@@ -141,9 +150,8 @@ class HeightFieldVAE(Task):
         batch = collate_height_fields([dataset[i] for i in indices]).to(self.device)
         same_image = collate_height_fields([dataset.flat_sample(t) for t in spread_indices(count, len(dataset.bank))]
                                            ).to(self.device)
-        prior = torch.randn(count, self.posterior.out_features // 2, generator=torch.Generator().manual_seed(0))
         with torch.no_grad():
-            samples = self.decode(prior[:len(batch)].to(self.device), batch.flat, batch.flat_positions)
+            samples = self.decode(self.prior_samples(len(batch)), batch.flat, batch.flat_positions)
             posterior_mean = self.encode(batch)[0]
             reconstructions = self.decode(posterior_mean, batch.flat, batch.flat_positions)
             one_latent = posterior_mean[:1].expand(len(same_image), -1)
@@ -164,6 +172,26 @@ class HeightFieldVAE(Task):
                                                  f"test meshes and their reconstructions, step {step}",
                                                  panel_titles=labelled),
         }
+
+
+    @classmethod
+    def report_figure(cls, runs, samples: int = 8) -> np.ndarray | None:
+        """Each model's meshes decoded from the same prior samples on the same test triangulations,
+        a row per model, under a row of test meshes."""
+        rows, names, height = [], [], 1.0
+        for model, task, datamodule in runs.models():
+            dataset, height = datamodule.datasets["test"], datamodule.height
+            batch = collate_height_fields([dataset[i] for i in range(min(samples, len(dataset)))])
+            with torch.no_grad():
+                decoded = task.decode(task.prior_samples(len(batch)), batch.flat, batch.flat_positions)
+            if not rows:
+                rows.append(_meshes(batch.positions, batch.surface))
+                names.append("test data")
+            rows.append(_meshes(decoded, batch.flat))
+            names.append(model_label(model))
+        if not rows:
+            return None
+        return height_field_grid(rows, names, height, "meshes decoded from the same prior samples")
 
 
 def _meshes(positions: torch.Tensor, meshes: MeshBatch) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -40,7 +40,7 @@ def test_operator_benchmark_on_a_grid(capsys):
     assert set(result) == {"vertices", "faces", "laplacian_s", "dirac_s"}
 
 
-@pytest.mark.parametrize("task", ["temporal", "vae", "correspondence"])
+@pytest.mark.parametrize("task", ["temporal", "vae", "correspondence", "classification"])
 def test_data_benchmark_runs_each_tasks_own_loader(task, cache_dir, capsys):
     bench.main(["data", "--task", task, "--batch", "2", "--steps", "2", "--model", "mlp", "--workers", "0",
                 f"data.cache_dir={cache_dir}", "--json"])

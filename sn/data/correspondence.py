@@ -230,6 +230,19 @@ class ShapeSet:
                     {"format_version": FORMAT_VERSION, "hks": asdict(params)})
 
 
+def generated_shape_set(directory: Path, sources, subjects: int, poses: int, seed: int,
+                        params: ShapeParams) -> ShapeSet:
+    """`subjects` subjects of each prepared source [(name, V, F)], each in `poses` poses: subject s
+    of family f is shape set subject f · subjects + s, and its poses follow one another."""
+    families = tuple((V, F) for _, V, F in sources)
+    subject_family = tuple(f for f in range(len(families)) for _ in range(subjects))
+    shape_subject = tuple(s for s in range(len(subject_family)) for _ in range(poses))
+    subject_seeds = tuple(int(s) for s in sample_seeds(seed, "subjects", len(subject_family)))
+    seeds = tuple(int(s) for s in sample_seeds(seed, "correspondence", len(shape_subject)))
+    return ShapeSet(directory, tuple(name for name, _, _ in sources), families, subject_family, subject_seeds,
+                    shape_subject, seeds, None, params)
+
+
 class ShapeStore:
     """Read access to a published ShapeSet (memory-mapped arrays)."""
 
@@ -548,13 +561,7 @@ class CorrespondenceDataModule(MeshDataModule):
             return self._shape_set
         sources = prepared_sources(self.shape_names, self.cache_dir, self.source_folder, self.cgal_archive,
                                    self.source_edge_length, self.verify_cache)
-        families = tuple((V, F) for _, V, F in sources)
-        subject_family = tuple(f for f in range(len(families)) for _ in range(self.subjects))
-        shape_subject = tuple(s for s in range(len(subject_family)) for _ in range(self.poses))
-        subject_seeds = tuple(int(s) for s in sample_seeds(self.seed, "subjects", len(subject_family)))
-        seeds = tuple(int(s) for s in sample_seeds(self.seed, "correspondence", len(shape_subject)))
-        self._shape_set = ShapeSet(directory, tuple(self.shape_names), families, subject_family, subject_seeds,
-                                   shape_subject, seeds, None, self.params)
+        self._shape_set = generated_shape_set(directory, sources, self.subjects, self.poses, self.seed, self.params)
         return self._shape_set
 
     def split_shapes(self) -> dict[str, np.ndarray]:

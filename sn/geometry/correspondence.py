@@ -12,6 +12,7 @@ from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError, face_edges, validate_mesh
 from sn.geometry.operators import face_areas
 from sn.geometry.rigid import best_rigid_motion
+from sn.geometry.sources import benchmark_sources
 
 
 @dataclass(frozen=True)
@@ -213,3 +214,11 @@ def aligned_nearest_position_map(V1: np.ndarray, V2: np.ndarray, truth: np.ndarr
     labelled = truth >= 0
     R, t = best_rigid_motion(V1[labelled], V2[truth[labelled]])
     return nearest_position_map(V1 @ R.T + t, V2)
+
+
+def benchmark_shapes(count: int, vertices: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`count` whole benchmark sources (in turn), each remeshed on its own to about `vertices`
+    vertices, as the correspondence and classification shapes are."""
+    sources = benchmark_sources()
+    return [remesh(*sources[i % len(sources)], vertices) for i in range(count)]
+

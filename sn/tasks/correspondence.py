@@ -14,14 +14,13 @@ from sn.batch import MeshBatch
 from sn.data.correspondence import CorrespondenceBatch, collate_pairs, shape_sample
 from sn.data.module import parameters
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
-from sn.geometry.correspondence import aligned_nearest_position_map, nearest_position_map, remesh
+from sn.geometry.correspondence import aligned_nearest_position_map, benchmark_shapes, nearest_position_map
 from sn.geometry.mesh import write_mesh
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.render import (
     accuracy_curves, correspondence_panels, geodesic_error_colours, position_colours, shape_grid, true_map_colours,
 )
 from sn.errors import ConfigError
-from sn.geometry.sources import benchmark_sources
 from sn.nn import model_label
 from sn.tasks.base import PARAMETERS, Column, Task, term
 
@@ -178,8 +177,7 @@ class SiameseCorrespondence(Task):
     def bench_meshes(cls, count: int, vertices: int) -> list[tuple[np.ndarray, np.ndarray]]:
         """Whole benchmark shapes (in turn), each remeshed on its own to about `vertices`, paired in
         order, as the task's shapes are."""
-        sources = benchmark_sources()
-        return [remesh(*sources[i % len(sources)], vertices) for i in range(count)]
+        return benchmark_shapes(count, vertices)
 
     def __init__(self, features: int, chunk: int, model: Mapping, optimizer: Mapping, schedule: Mapping,
                  pictured_pairs: int, inputs: str = "positions", hks: Mapping | None = None):

@@ -1,0 +1,170 @@
+"""Shape classification (SHREC-style): which family a posed, remeshed shape belongs to. The shapes
+are the correspondence generator's (subjects of each CGAL source, ARAP-posed, remeshed on their
+own); the label is the family."""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from sn.batch import MeshBatch, TensorFields
+from sn.data.cache import read_store
+from sn.data.collate import mesh_operators, pack_meshes
+from sn.data.correspondence import FORMAT_VERSION, ShapeParams, ShapeStore, generated_shape_set
+from sn.data.module import MeshDataModule, parameters
+from sn.data.sources import prepared_sources
+from sn.errors import ConfigError
+from sn.geometry.correspondence import AXES, ROTATIONS, PoseParams, random_rotation, rotate_about_centroid
+from sn.geometry.sources import CGAL_ARCHIVE
+from sn.geometry.subjects import SubjectParams
+
+HOLDOUTS = ("subjects", "poses")
+
+
+@dataclass
+class ClassificationBatch(TensorFields):
+    """Shapes packed into one graph, each with its family's index as label."""
+
+    meshes: MeshBatch
+    positions: torch.Tensor        # (N, 3)
+    labels: torch.Tensor           # (shapes,)
+    shapes: tuple[int, ...]        # stored shape indices
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+def shape_class_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str], label: int, shape: int = -1) -> dict:
+    """One shape as collate_shapes takes it; its operators are computed from these positions."""
+    return {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, operators),
+            "label": label, "shape": shape}
+
+
+def collate_shapes(samples: list[dict]) -> ClassificationBatch:
+    meshes = pack_meshes([s["faces"] for s in samples], [len(s["positions"]) for s in samples],
+                         [s["operators"] for s in samples])
+    return ClassificationBatch(meshes=meshes, positions=torch.from_numpy(np.concatenate([s["positions"] for s in samples])),
+                               labels=torch.tensor([s["label"] for s in samples], dtype=torch.int64),
+                               shapes=tuple(s["shape"] for s in samples))
+
+
+class LabelledShapes(Dataset):
+    """Stored shapes with their family as label, each turned about its centroid by a new
+    `rotation` draw (none, vertical, so3) every time it is read."""
+
+    def __init__(self, store: ShapeStore, shapes: np.ndarray, operators=(), rotation: str = "none",
+                 up_axis: str = "y"):
+        self.store, self.shapes = store, np.asarray(shapes, dtype=np.int64)
+        self.operators, self.rotation, self.up_axis = tuple(operators), rotation, up_axis
+
+    def __len__(self) -> int:
+        return len(self.shapes)
+
+    def labels(self) -> np.ndarray:
+        return np.array([self.store.family(int(k)) for k in self.shapes], dtype=np.int64)
+
+    def __getitem__(self, item: int) -> dict:
+        k = int(self.shapes[item])
+        V, F = self.store.mesh(k)
+        if self.rotation != "none":
+            # torch's generator: seeded by the run's seed, and per DataLoader worker by Lightning.
+            rng = np.random.default_rng(int(torch.randint(2**62, ())))
+            V = rotate_about_centroid(V, random_rotation(rng, self.rotation, self.up_axis))
+        return shape_class_sample(V, F, self.operators, self.store.family(k), k)
+
+
+class ClassificationDataModule(MeshDataModule):
+    """`subjects` subjects of each CGAL mesh of `shapes` (a class each), each in `poses` ARAP poses,
+    remeshed on its own to about `vertices` vertices, generated once and cached (shared with the
+    correspondence data when the settings agree). The split (`holdout`): the last `test_subjects`
+    subjects of every family are test ("subjects": new bodies), or the last `test_poses` poses of
+    every subject ("poses"). Validation is a held-out fraction of the training shapes.
+    `augment.rotation` turns every training shape anew at each draw."""
+
+    collate = staticmethod(collate_shapes)
+    TRAINING_ONLY_KEYS = ("augment", "val_fraction", "batch_size", "num_workers", "generation_workers", "cache_dir",
+                          "verify_cache")
+
+    def __init__(self, shapes: Sequence[str], subjects: int = 6, test_subjects: int = 2, poses: int = 4,
+                 test_poses: int = 1, holdout: str = "subjects", vertices: int = 1000, subject: dict | None = None,
+                 pose: dict | None = None, augment: dict | None = None, up_axis: str = "y",
+                 source_folder: str | None = None, cgal_archive: str = CGAL_ARCHIVE, source_edge_length: float = 0.01,
+                 val_fraction: float = 0.1, batch_size: int = 8, num_workers: int = 0,
+                 generation_workers: int | None = None, cache_dir: str | None = None, seed: int = 0,
+                 verify_cache: bool = True):
+        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
+        if len(shapes) < 2 or len(set(shapes)) < len(shapes):
+            raise ConfigError(f"data.shapes={list(shapes)}: name at least two different meshes, one class each")
+        if holdout not in HOLDOUTS:
+            raise ConfigError(f"data.holdout={holdout!r}: choose 'subjects' (test on held-out subjects) or 'poses' "
+                              "(held-out poses of every subject)")
+        held, of, key = ((test_subjects, subjects, "subjects") if holdout == "subjects"
+                         else (test_poses, poses, "poses"))
+        if subjects < 1 or poses < 1 or not 1 <= held < of:
+            raise ConfigError(f"data.test_{key}={held} of data.{key}={of}: hold out at least one and train on at "
+                              f"least one (data.subjects={subjects}, data.poses={poses} must be positive)")
+        if vertices < 100:
+            raise ConfigError(f"data.vertices={vertices}: remesh to at least 100 vertices")
+        augment = dict(augment or {}) if isinstance(augment, (Mapping, type(None))) else None
+        if augment is None or set(augment) - {"rotation"}:
+            raise ConfigError("data.augment: its one key is rotation (none, vertical or so3)")
+        self.augment_rotation = augment.get("rotation", "none")
+        if self.augment_rotation not in ROTATIONS:
+            raise ConfigError(f"data.augment.rotation={self.augment_rotation!r}: choose one of {', '.join(ROTATIONS)}")
+        if up_axis not in AXES:
+            raise ConfigError(f"data.up_axis={up_axis!r}: choose one of {', '.join(AXES)}")
+        self.shape_names, self.subjects, self.test_subjects = list(shapes), subjects, test_subjects
+        self.poses, self.test_poses, self.holdout, self.up_axis = poses, test_poses, holdout, up_axis
+        self.params = ShapeParams(vertices, True, parameters(PoseParams, pose, "data.pose"),
+                                  parameters(SubjectParams, subject, "data.subject"))
+        self.source_folder, self.cgal_archive, self.source_edge_length = source_folder, cgal_archive, source_edge_length
+        self.generation_workers = generation_workers
+        self._shape_set = None
+        self.store: ShapeStore | None = None
+
+    @property
+    def class_names(self) -> list[str]:
+        return list(self.shape_names)
+
+    def shape_set(self):
+        if self._shape_set is None:
+            sources = prepared_sources(self.shape_names, self.cache_dir, self.source_folder, self.cgal_archive,
+                                       self.source_edge_length, self.verify_cache)
+            self._shape_set = generated_shape_set(self.cache_dir / "correspondence", sources, self.subjects,
+                                                  self.poses, self.seed, self.params)
+        return self._shape_set
+
+    def split_shapes(self) -> dict[str, np.ndarray]:
+        """The shape indices of each split ("train", "test")."""
+        subject = np.array(self.shape_set().shape_subject)
+        index = np.arange(len(subject))
+        if self.holdout == "subjects":
+            test = subject % self.subjects >= self.subjects - self.test_subjects
+        else:
+            test = index % self.poses >= self.poses - self.test_poses
+        return {"train": index[~test], "test": index[test]}
+
+    def prepare_data(self) -> None:
+        shape_set = self.shape_set()
+        if not shape_set.path.exists():
+            shape_set.generate(self.generation_workers)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.datasets:
+            return
+        self.store = ShapeStore(read_store(self.shape_set().path, FORMAT_VERSION, self.verify_cache)[0])
+        splits = self.split_shapes()
+        train, val = self.split_validation(len(splits["train"]))
+        shapes = lambda k, **kw: LabelledShapes(self.store, k, self.operators, up_axis=self.up_axis, **kw)  # noqa: E731
+        self.datasets = {"train": shapes(splits["train"][train], rotation=self.augment_rotation),
+                         "val": shapes(splits["train"][val]), "test": shapes(splits["test"])}
+
+    def summary(self) -> dict:
+        """What results.json records of the data: classes, shapes per split, mean vertex count."""
+        counts = np.diff(self.store.arrays["vertex_offsets"])
+        return {"classes": self.class_names, "shapes": {split: len(d) for split, d in self.datasets.items()},
+                "vertices_mean": float(counts.mean()), "holdout": self.holdout,
+                "augment_rotation": self.augment_rotation}

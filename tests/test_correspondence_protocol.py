@@ -117,7 +117,7 @@ def test_ground_truth_across_subjects_names_the_same_material_point(tmp_path):
 
 
 def test_unsound_draws_are_drawn_again_and_a_run_of_them_is_an_error(man):
-    from sn.data.correspondence import SOUND_DRAWS, sound_draw
+    from sn.data.shapes import SOUND_DRAWS, sound_draw
 
     V, F = man
     folded = V.copy()
@@ -224,3 +224,31 @@ def test_laplacian_is_unchanged_by_a_rigid_motion(man):
     V, F = man
     turned = rotate_about_centroid(V, random_rotation(np.random.default_rng(1), "so3"))
     assert abs(laplacian(V, F) - laplacian(turned, F)).max() < 1e-6
+
+
+def test_a_remeshing_with_a_sliver_is_done_again_at_a_shorter_edge(monkeypatch):
+    import gpytoolbox
+    import trimesh
+
+    from sn.geometry import correspondence
+    from sn.geometry.mesh import triangle_quality
+
+    ball = trimesh.creation.icosphere(subdivisions=3)
+    V, F = np.asarray(ball.vertices, dtype=np.float64), np.asarray(ball.faces, dtype=np.int64)
+    sliver = V.copy()
+    a, b, c = F[0]
+    sliver[c] = sliver[a] + 0.999 * (sliver[b] - sliver[a]) + 1e-4 * (sliver[c] - sliver[a])
+    assert triangle_quality(sliver, F).min() < correspondence.REMESH_MIN_QUALITY
+    edges = []
+
+    def remeshed(V_in, F_in, i, h, project):
+        edges.append(h)
+        return (sliver if len(edges) < 3 else V), F.astype(np.int32)
+
+    monkeypatch.setattr(gpytoolbox, "remesh_botsch", remeshed)
+    R, _ = correspondence.remesh(V, F, 600)
+    np.testing.assert_array_equal(R, V)
+    assert edges == pytest.approx([edges[0] * correspondence.REMESH_EDGE_STEP ** k for k in range(3)])
+    monkeypatch.setattr(gpytoolbox, "remesh_botsch", lambda V_in, F_in, i, h, project: (sliver, F.astype(np.int32)))
+    with pytest.raises(MeshError, match=r"ball: every one of 6 remeshings .* left a sliver .*raise data.vertices"):
+        correspondence.remesh(V, F, 600, name="ball")

@@ -7,9 +7,9 @@ from scipy.spatial.transform import Rotation
 
 from sn.errors import ConfigError
 from sn.geometry.correspondence import PoseParams, arap_pose, edge_distortion
-from sn.geometry.mesh import face_edges
+from sn.geometry.mesh import face_edges, face_normals
 from sn.geometry.subjects import (
-    SubjectParams, area_distortion, face_normals, flipped_faces, self_intersecting_faces, subject_shape,
+    SubjectParams, area_distortion, flipped_faces, self_intersecting_faces, subject_shape,
 )
 
 # The poses these checks were written for: 25 degrees, near-isometric (the data's default is stronger).
@@ -77,7 +77,7 @@ def test_subjects_change_proportions_not_size_or_connectivity(man, subjects):
 
 
 def test_subjects_are_far_from_isometric_and_the_dataset_keeps_only_sound_ones(man, subjects):
-    from sn.data.correspondence import sound_draw
+    from sn.data.shapes import sound_draw
 
     V, F = man
     pose = arap_pose(V, F, np.random.default_rng(0), NEAR_ISOMETRIC)

@@ -1,8 +1,9 @@
 _target_: sn.data.classification.ClassificationDataModule
 # Real CGAL meshes (Debian's libcgal-demo), a class each. Each is deformed into subjects (smooth
 # non-isometric changes of shape), each subject ARAP-posed, and every pose remeshed on its own,
-# as the correspondence data's shapes are (the same generator and cache).
-shapes: [man, armadillo, homer, camel, elephant, bear, bull, dino, triceratops, bunny00, cow, elk]
+# as the correspondence data's shapes are (the same generator and cache). Not cow: at the quick
+# preset's source edge, each of its sound subjects took 32-59 draws (the others: 1-3).
+shapes: [man, armadillo, homer, camel, elephant, bear, bull, dino, triceratops, bunny00, elk, hand]
 subjects: 10               # per class
 poses: 10                  # per subject
 # The split. subjects: the last test_subjects subjects of every class are test (bodies never seen

@@ -13,7 +13,7 @@ from torch.utils.data import Dataset
 from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import read_store
 from sn.data.collate import mesh_operators, pack_meshes
-from sn.data.correspondence import FORMAT_VERSION, ShapeParams, ShapeStore, generated_shape_set
+from sn.data.shapes import FORMAT_VERSION, ShapeParams, ShapeStore, generated_shape_set
 from sn.data.module import MeshDataModule, parameters
 from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
@@ -46,7 +46,8 @@ def shape_class_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str], l
 def collate_shapes(samples: list[dict]) -> ClassificationBatch:
     meshes = pack_meshes([s["faces"] for s in samples], [len(s["positions"]) for s in samples],
                          [s["operators"] for s in samples])
-    return ClassificationBatch(meshes=meshes, positions=torch.from_numpy(np.concatenate([s["positions"] for s in samples])),
+    positions = torch.from_numpy(np.concatenate([s["positions"] for s in samples]))
+    return ClassificationBatch(meshes=meshes, positions=positions,
                                labels=torch.tensor([s["label"] for s in samples], dtype=torch.int64),
                                shapes=tuple(s["shape"] for s in samples))
 

@@ -1,18 +1,9 @@
-"""Shape pairs for dense correspondence: subjects of CGAL meshes (each source under its own
-smooth non-isometric deformation) in ARAP poses, each pose remeshed on its own, or MPI-FAUST
-registrations; stored once per shape, with pairs as indices.
-
-A shape knows where each of its vertices lies on its posed subject mesh (face, barycentric).
-Every subject and pose of a family keeps the family source's connectivity, so a location on one
-names the same material point on any other: that is the ground truth between shapes, within and
-across subjects.
-"""
+"""Shape pairs for dense correspondence: pairs, as indices, of the generated shapes of
+sn.data.shapes (or of MPI-FAUST registrations), with labels from their shared locations."""
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
-from functools import cached_property
-from importlib.metadata import version
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,292 +11,26 @@ import torch
 from torch.utils.data import Dataset
 
 from sn.batch import MeshBatch, TensorFields
-from sn.data.cache import content_key, read_store, write_store
+from sn.data.cache import read_store
 from sn.data.collate import mesh_operators, pack_meshes
-from sn.data.generation import GenerationPool, sample_seeds
+from sn.data.generation import sample_seeds
 from sn.data.module import MeshDataModule, parameters
+from sn.data.shapes import FORMAT_VERSION, ShapeParams, ShapeSet, ShapeStore, generated_shape_set
 from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
 from sn.geometry.correspondence import (
-    AXES, HEAT_TIME_COEFFICIENT, ROTATIONS, PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points,
-    nearest_labels, random_rotation, remesh, rotate_about_centroid, surface_locations,
-    vertex_locations,
+    AXES, ROTATIONS, PoseParams, edge_distortion, random_rotation, rotate_about_centroid,
 )
-from sn.geometry.mesh import MeshError, load_mesh, mean_edge_length
+from sn.geometry.mesh import MeshError, load_mesh
 from sn.geometry.sources import CGAL_ARCHIVE
-from sn.geometry.spectral import HKSParams, heat_kernel_signature
-from sn.geometry.subjects import (
-    SubjectParams, area_distortion, flipped_faces, self_intersecting_faces, subject_shape,
-)
+from sn.geometry.spectral import HKSParams
+from sn.geometry.subjects import SubjectParams, area_distortion
 
-# Bump when the stored shapes or geodesics change meaning (part of every store's key).
-FORMAT_VERSION = 2
 FAUST_KEY = "data.faust"
 FAUST_SHAPES = 100
 FAUST_POSES = 10          # tr_reg_<10 s + p>: subject s in pose p
 HOLDOUTS = ("subjects", "poses", "shapes")
 INPUT_FEATURES = ("hks",)
-# Part of the heat kernel signatures' key: bump when sn.geometry.spectral changes their values.
-HKS_VERSION = 1
-
-_SUBJECTS: list[tuple[np.ndarray, np.ndarray]] = []
-
-
-def _receive_subjects(subjects):
-    global _SUBJECTS
-    _SUBJECTS = subjects
-
-
-@dataclass(frozen=True)
-class ShapeParams:
-    vertices: int
-    remesh: bool
-    pose: PoseParams
-    subject: SubjectParams
-
-
-# A subject or pose with a flipped or self-intersecting face is drawn again, up to this many times
-# (how often it happens: docs/correspondence.md).
-SOUND_DRAWS = 100
-
-
-def soundness(before: np.ndarray, after: np.ndarray, F: np.ndarray) -> dict[str, float]:
-    """How far one embedding of a mesh is from another, and whether it stayed a sound surface:
-    edge-length and area distortion, flipped faces, self-intersecting faces."""
-    return {"edge": edge_distortion(before, after, F), "area": area_distortion(before, after, F),
-            "flipped": int(flipped_faces(before, after, F).sum()),
-            "intersecting": int(self_intersecting_faces(after, F).sum())}
-
-
-def sound_draw(draw, before: np.ndarray, F: np.ndarray, what: str, fix: str) -> tuple[np.ndarray, dict]:
-    """The first of up to SOUND_DRAWS results of `draw()` with no flipped or self-intersecting
-    face, and its soundness with the number of draws it took."""
-    for attempt in range(1, SOUND_DRAWS + 1):
-        after = draw()
-        checks = soundness(before, after, F)
-        if checks["flipped"] == 0 and checks["intersecting"] == 0:
-            return after, {**checks, "draws": attempt}
-    raise MeshError(f"{what}: {SOUND_DRAWS} draws in a row had flipped or self-intersecting faces; {fix}")
-
-
-def _build_shape(task):
-    """One shape: a sound pose of its subject (drawn from `seed`, or given: a registration),
-    remeshed on its own or not, with its vertices' locations on the posed subject, and the pose's
-    distortion and soundness."""
-    subject, seed, posed, params = task
-    S, F = _SUBJECTS[subject]
-    if posed is None:
-        rng = np.random.default_rng(seed)
-        U, checks = sound_draw(lambda: arap_pose(S, F, rng, params.pose), S, F, f"poses of subject {subject}",
-                               "lower data.pose.max_angle")
-    else:
-        U, checks = posed, {**soundness(S, posed, F), "draws": 1}
-    if params.remesh:
-        R, RF = remesh(U, F, params.vertices, name=f"shape of subject {subject}, seed {seed}")
-        faces, bary, _ = surface_locations(R, U, F)
-    else:
-        R, RF = U, F
-        faces, bary = vertex_locations(F, len(U))
-    return U, R, RF, faces, bary, checks
-
-
-def _geodesics(task):
-    R, RF = task
-    return geodesic_distances(R, RF).astype(np.float16)
-
-
-def _hks(task):
-    shape, (R, RF), params = task
-    try:
-        return heat_kernel_signature(R, RF, params).astype(np.float32)
-    except MeshError as err:
-        raise MeshError(f"heat kernel signature of shape {shape}: {err}") from None
-
-
-def _offsets(parts) -> np.ndarray:
-    return np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
-
-
-@dataclass(frozen=True)
-class ShapeSet:
-    """Every shape of the dataset, and where it is stored: family f's source (V, F) deformed into
-    subjects (drawn from `subject_seeds`, one per subject; the source itself for registrations),
-    posed with `shape_seeds` (or given registrations), at `params`."""
-
-    directory: Path
-    family_names: tuple[str, ...]
-    families: tuple[tuple[np.ndarray, np.ndarray], ...]
-    subject_family: tuple[int, ...]
-    subject_seeds: tuple[int, ...] | None
-    shape_subject: tuple[int, ...]
-    shape_seeds: tuple[int, ...]
-    registrations: tuple[np.ndarray, ...] | None
-    params: ShapeParams
-
-    @property
-    def shape_family(self) -> tuple[int, ...]:
-        return tuple(self.subject_family[s] for s in self.shape_subject)
-
-    def meta(self) -> dict:
-        return {"format_version": FORMAT_VERSION, "families": list(self.family_names),
-                "subject_family": list(self.subject_family), "subject_seeds": self.subject_seeds,
-                "shape_subject": list(self.shape_subject), "shape_seeds": list(self.shape_seeds),
-                "registrations": self.registrations is not None, "shape": asdict(self.params)}
-
-    def subject_meshes(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[dict]]:
-        """Each subject's (V, F): its family's source under its own sound deformation (the source
-        itself where the shapes are given registrations); and each one's distortion and soundness."""
-        if self.subject_seeds is None:
-            V, F = self.families[0]
-            check = {**soundness(V, V, F), "draws": 1}
-            return [(V, F)] * len(self.subject_family), [check] * len(self.subject_family)
-        subjects, checks = [], []
-        for k, family in enumerate(self.subject_family):
-            V, F = self.families[family]
-            rng = np.random.default_rng(self.subject_seeds[k])
-            S, check = sound_draw(lambda: subject_shape(V, F, rng, self.params.subject), V, F,
-                                  f"subjects of {self.family_names[family]}", "lower data.subject.bulge_amplitude")
-            subjects.append((S, F))
-            checks.append(check)
-        return subjects, checks
-
-    @cached_property
-    def key(self) -> str:
-        arrays = [a for pair in self.families for a in pair] + list(self.registrations or ())
-        return content_key(self.meta(), *arrays)
-
-    @property
-    def path(self) -> Path:
-        return self.directory / f"shapes-{self.key}"
-
-    def geodesics_path(self, shapes: Sequence[int]) -> Path:
-        key = content_key(self.key, list(map(int, shapes)), HEAT_TIME_COEFFICIENT, version("potpourri3d"))
-        return self.directory / f"geodesics-{key}"
-
-    def generate(self, workers: int | None = None) -> None:
-        """Deform the subjects, then pose, remesh and locate every shape in a process pool; publish
-        them atomically, with each subject's and each pose's distortion and soundness."""
-        subjects, subject_checks = self.subject_meshes()
-        posed = self.registrations or (None,) * len(self.shape_subject)
-        tasks = [(k, s, p, self.params) for k, s, p in zip(self.shape_subject, self.shape_seeds, posed)]
-        with GenerationPool(workers, initializer=_receive_subjects, initargs=(subjects,)) as pool:
-            shapes = pool.map(_build_shape, tasks, desc="posing and remeshing shapes", unit="shape")
-        U, R, RF, faces, bary, pose_checks = zip(*shapes)
-        column = lambda checks, key: np.array([c[key] for c in checks], dtype=np.float64)  # noqa: E731
-        arrays = {"vertices": np.concatenate(R).astype(np.float32), "faces": np.concatenate(RF).astype(np.int32),
-                  "vertex_offsets": _offsets(R), "face_offsets": _offsets(RF),
-                  "posed": np.concatenate(U).astype(np.float32), "posed_offsets": _offsets(U),
-                  "location_face": np.concatenate(faces).astype(np.int32),
-                  "location_bary": np.concatenate(bary).astype(np.float32),
-                  "family": np.array(self.shape_family, dtype=np.int64),
-                  "subject": np.array(self.shape_subject, dtype=np.int64),
-                  "family_faces": np.concatenate([F for _, F in self.families]).astype(np.int32),
-                  "family_face_offsets": _offsets([F for _, F in self.families])}
-        for key in ("edge", "area", "flipped", "intersecting", "draws"):
-            arrays[f"pose_{key}"] = column(pose_checks, key)
-            arrays[f"subject_{key}"] = column(subject_checks, key)
-        write_store(self.path, arrays, self.meta())
-
-    def generate_geodesics(self, store: "ShapeStore", shapes: Sequence[int], workers: int | None = None) -> None:
-        """All-pairs geodesic distances (float16) of `shapes`, one after the other, in one store."""
-        with GenerationPool(workers) as pool:
-            matrices = pool.map(_geodesics, [store.mesh(s) for s in shapes], desc="geodesics of test shapes",
-                                unit="shape")
-        flat = [m.reshape(-1) for m in matrices]
-        arrays = {"distances": np.concatenate(flat), "offsets": _offsets(flat),
-                  "diameters": np.array([float(m.max()) for m in matrices]),
-                  "shapes": np.array(shapes, dtype=np.int64)}
-        write_store(self.geodesics_path(shapes), arrays, {"format_version": FORMAT_VERSION, "shapes": list(shapes)})
-
-    def hks_path(self, params: HKSParams) -> Path:
-        key = content_key(self.key, asdict(params), HKS_VERSION, version("scipy"))
-        return self.directory / f"hks-{key}"
-
-    def generate_hks(self, store: "ShapeStore", params: HKSParams, workers: int | None = None) -> None:
-        """The heat kernel signature of every shape (float32), in one store."""
-        with GenerationPool(workers) as pool:
-            signatures = pool.map(_hks, [(k, store.mesh(k), params) for k in range(len(store))],
-                                  desc="heat kernel signatures", unit="shape")
-        write_store(self.hks_path(params), {"hks": np.concatenate(signatures)},
-                    {"format_version": FORMAT_VERSION, "hks": asdict(params)})
-
-
-def generated_shape_set(directory: Path, sources, subjects: int, poses: int, seed: int,
-                        params: ShapeParams) -> ShapeSet:
-    """`subjects` subjects of each prepared source [(name, V, F)], each in `poses` poses: subject s
-    of family f is shape set subject f · subjects + s, and its poses follow one another."""
-    families = tuple((V, F) for _, V, F in sources)
-    subject_family = tuple(f for f in range(len(families)) for _ in range(subjects))
-    shape_subject = tuple(s for s in range(len(subject_family)) for _ in range(poses))
-    subject_seeds = tuple(int(s) for s in sample_seeds(seed, "subjects", len(subject_family)))
-    seeds = tuple(int(s) for s in sample_seeds(seed, "correspondence", len(shape_subject)))
-    return ShapeSet(directory, tuple(name for name, _, _ in sources), families, subject_family, subject_seeds,
-                    shape_subject, seeds, None, params)
-
-
-class ShapeStore:
-    """Read access to a published ShapeSet (memory-mapped arrays)."""
-
-    def __init__(self, arrays: dict[str, np.ndarray], geodesics: dict[str, np.ndarray] | None = None,
-                 hks: np.ndarray | None = None):
-        self.arrays = arrays
-        self.geodesics = geodesics
-        self._hks = hks
-        self._geodesic_index = {} if geodesics is None else {int(s): k for k, s in enumerate(geodesics["shapes"])}
-
-    def __len__(self) -> int:
-        return len(self.arrays["family"])
-
-    def _slice(self, name: str, offsets: str, k: int) -> np.ndarray:
-        o = self.arrays[offsets]
-        return np.asarray(self.arrays[name][o[k]:o[k + 1]])
-
-    def mesh(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Shape k's (V float64, F int64)."""
-        return (self._slice("vertices", "vertex_offsets", k).astype(np.float64),
-                self._slice("faces", "face_offsets", k).astype(np.int64))
-
-    def family(self, k: int) -> int:
-        return int(self.arrays["family"][k])
-
-    def subject(self, k: int) -> int:
-        return int(self.arrays["subject"][k])
-
-    def posed(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Shape k's posed subject before remeshing, (V float64, F int64) in its family's connectivity."""
-        F = self._slice("family_faces", "family_face_offsets", self.family(k)).astype(np.int64)
-        return self._slice("posed", "posed_offsets", k).astype(np.float64), F
-
-    def hks(self, k: int) -> np.ndarray:
-        """Shape k's heat kernel signature (n, times), if computed."""
-        if self._hks is None:
-            raise KeyError("no heat kernel signatures were computed: the task must request them")
-        o = self.arrays["vertex_offsets"]
-        return np.asarray(self._hks[o[k]:o[k + 1]])
-
-    def source_points(self, k: int, on: int) -> np.ndarray:
-        """The points of shape `on`'s posed source at shape k's vertex locations."""
-        U, F = self.posed(on)
-        return located_points(self._slice("location_face", "vertex_offsets", k).astype(np.int64),
-                              self._slice("location_bary", "vertex_offsets", k).astype(np.float64), U, F)
-
-    def labels(self, source: int, target: int, tolerance: float,
-               target_mesh: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """For each vertex of `source`, its corresponding vertex of `target` (-1: none within
-        `tolerance` target mean edge lengths); `target_mesh` is self.mesh(target) if already read."""
-        if self.family(source) != self.family(target):
-            raise ValueError(f"shapes {source} and {target} are of different families: no ground truth")
-        V, F = self.mesh(target) if target_mesh is None else target_mesh
-        return nearest_labels(self.source_points(source, target), V, tolerance * mean_edge_length(V, F))[0]
-
-    def geodesic_matrix(self, k: int) -> tuple[np.ndarray, float]:
-        """Shape k's all-pairs geodesic distances (memory-mapped float16) and its diameter."""
-        if k not in self._geodesic_index:
-            raise KeyError(f"shape {k} has no stored geodesics (only test shapes do)")
-        g, o = self._geodesic_index[k], self.geodesics["offsets"]
-        n = int(np.diff(self.arrays["vertex_offsets"][k:k + 2])[0])
-        return self.geodesics["distances"][o[g]:o[g + 1]].reshape(n, n), float(self.geodesics["diameters"][g])
-
 
 @dataclass
 class CorrespondenceBatch(TensorFields):
@@ -392,7 +117,8 @@ def collate_pairs(samples: list[dict]) -> CorrespondenceBatch:
     meshes = pack_meshes([s["faces"] for s in shapes], [len(s["positions"]) for s in shapes],
                          [s["operators"] for s in shapes])
     hks = torch.from_numpy(np.concatenate([s["hks"] for s in shapes])) if "hks" in shapes[0] else None
-    return CorrespondenceBatch(meshes=meshes, positions=torch.from_numpy(np.concatenate([s["positions"] for s in shapes])),
+    positions = torch.from_numpy(np.concatenate([s["positions"] for s in shapes]))
+    return CorrespondenceBatch(meshes=meshes, positions=positions,
                                labels=torch.from_numpy(np.concatenate([s["labels"] for s in samples])),
                                shapes=tuple(s["shapes"] for s in samples), hks=hks)
 

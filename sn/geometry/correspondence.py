@@ -9,8 +9,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sn.errors import ConfigError
-from sn.geometry.mesh import MeshError, face_edges, validate_mesh
-from sn.geometry.operators import face_areas
+from sn.geometry.mesh import MeshError, face_areas, face_edges, triangle_quality, validate_mesh
 from sn.geometry.rigid import best_rigid_motion
 from sn.geometry.sources import benchmark_sources
 
@@ -95,17 +94,32 @@ def target_edge_length(V: np.ndarray, F: np.ndarray, vertices: int) -> float:
     return float(np.sqrt(2 * face_areas(V, F).sum() / (np.sqrt(3) * vertices)))
 
 
+# A remeshing with a face of lower quality (triangle_quality) is done again at a shorter edge, up to
+# REMESH_ATTEMPTS times, each REMESH_EDGE_STEP of the last. Thin parts (an elk's legs) left an
+# occasional sliver, whose cotangent weights lay far beyond every other shape's and made an
+# eval-mode Laplace or Dirac model's output explode (docs/classification.md).
+REMESH_MIN_QUALITY = 0.1   # as the temporal patches' PatchParams.min_quality
+REMESH_ATTEMPTS = 6
+REMESH_EDGE_STEP = 0.95
+
+
 def remesh(V: np.ndarray, F: np.ndarray, vertices: int, iterations: int = 10,
            name: str = "shape") -> tuple[np.ndarray, np.ndarray]:
     """An isotropic remeshing (gpytoolbox's remesh_botsch, projected onto the input) of about
-    `vertices` vertices, with a connectivity of its own."""
+    `vertices` vertices, with a connectivity of its own and no sliver (REMESH_MIN_QUALITY)."""
     import gpytoolbox
 
     h = target_edge_length(V, F, vertices)
-    R, RF = gpytoolbox.remesh_botsch(V, F.astype(np.int32), i=iterations, h=h, project=True)
-    R, RF = np.ascontiguousarray(R, dtype=np.float64), np.ascontiguousarray(RF, dtype=np.int64)
-    validate_mesh(R, RF, name=f"{name} after remeshing")
-    return R, RF
+    for attempt in range(REMESH_ATTEMPTS):
+        R, RF = gpytoolbox.remesh_botsch(V, F.astype(np.int32), i=iterations, h=h * REMESH_EDGE_STEP ** attempt,
+                                         project=True)
+        R, RF = np.ascontiguousarray(R, dtype=np.float64), np.ascontiguousarray(RF, dtype=np.int64)
+        validate_mesh(R, RF, name=f"{name} after remeshing")
+        worst = float(triangle_quality(R, RF).min())
+        if worst >= REMESH_MIN_QUALITY:
+            return R, RF
+    raise MeshError(f"{name}: every one of {REMESH_ATTEMPTS} remeshings to about {vertices} vertices left a sliver "
+                    f"(triangle quality {worst:.3f} < {REMESH_MIN_QUALITY}); raise data.vertices")
 
 
 def surface_locations(points: np.ndarray, V: np.ndarray, F: np.ndarray

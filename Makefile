@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 DEBIAN_PACKAGES := libcgal-demo dataset-fashion-mnist
 TORCH := torch==2.13.0
 
-.PHONY: install debian demo test sweep sweep-medium clean-cache
+.PHONY: install debian demo lint test sweep sweep-medium clean-cache
 
 install: debian $(STAMP)
 
@@ -30,6 +30,9 @@ $(STAMP): pyproject.toml
 
 demo: install
 	$(PY) -m sn.run task=temporal model=dirac experiment=quick
+
+lint: install
+	$(VENV)/bin/ruff check sn tests
 
 test: install
 	$(PY) -m pytest -q

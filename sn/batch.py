@@ -73,15 +73,12 @@ class MeshBatch(TensorFields):
     """Several meshes packed into one graph.
 
     Mesh k owns a contiguous range of vertices and of faces; the counts are kept
-    as Python tuples so pooling needs no device sync. vertex_mesh[i] is the mesh
-    of packed vertex i, face_mesh likewise; `faces` index the packed vertices.
+    as Python tuples so pooling needs no device sync; `faces` index the packed vertices.
     Operators are block-diagonal over meshes; those a model does not need are None.
     """
 
     vertex_counts: tuple[int, ...]
     face_counts: tuple[int, ...]
-    vertex_mesh: torch.Tensor
-    face_mesh: torch.Tensor
     faces: torch.Tensor
     laplacian: SparseOperator | None = None
     dirac: SparseOperator | None = None
@@ -99,8 +96,13 @@ class MeshBatch(TensorFields):
     def num_faces(self) -> int:
         return sum(self.face_counts)
 
-    # Per-mesh reductions split the contiguous ranges: on CPU this measured ~10x
-    # faster forward+backward than index_add_ (whose backward contends on few rows).
+    def vertex_mesh(self) -> torch.Tensor:
+        """The mesh of each packed vertex, (num_vertices,), computed when asked for."""
+        counts = torch.tensor(self.vertex_counts, device=self.faces.device)
+        return torch.repeat_interleave(torch.arange(self.num_meshes, device=self.faces.device), counts)
+
+    # Per-mesh reductions split the contiguous ranges: faster than index_add_, whose backward
+    # contends on few rows (docs/performance.md, design measurements).
     def vertex_mean(self, x: torch.Tensor) -> torch.Tensor:
         """Per-mesh mean of vertex features, (num_meshes, C), over real vertices only."""
         return torch.stack([part.mean(0) for part in torch.split(x, self.vertex_counts)])

@@ -163,7 +163,8 @@ def bench_data(task: str, model: str, experiment: str, batch: int | None, steps:
     `experiment`'s data with config `overrides` (generated into the cache first, if missing;
     timed as prepare_s)."""
     overrides = [f"task={task}", f"model={model}", f"experiment={experiment}", *overrides]
-    overrides += [f"data.batch_size={batch}"] * (batch is not None) + [f"data.num_workers={workers}"] * (workers is not None)
+    overrides += [f"data.batch_size={batch}"] * (batch is not None)
+    overrides += [f"data.num_workers={workers}"] * (workers is not None)
     cfg = load_config(overrides)
     net = build_task(cfg)
     dm = build_data(cfg, net)

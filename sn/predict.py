@@ -8,7 +8,8 @@ Loads the run's config (`.hydra/config.yaml`) and checkpoint (`checkpoints/last.
   - with `--test`, evaluates the checkpoint on the test set again, without training, and
     writes the same fields as the run's results.json into `<out>/test/results.json`.
 A mesh unlike the training samples (Task.input_measures, e.g. the temporal patches' scale) is
-refused without `--force`. An earlier call's folder is never overwritten without `--force`. Every path written is printed.
+refused without `--force`. An earlier call's folder is never overwritten without `--force`. Every path
+written is printed.
 """
 from __future__ import annotations
 
@@ -125,7 +126,8 @@ def main(argv=None) -> None:
     parser.add_argument("--mesh", type=Path, action="append", help="a mesh file to predict on (repeatable)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default <run>/predictions)")
     parser.add_argument("--test", action="store_true", help="evaluate the checkpoint on the test set again")
-    parser.add_argument("--force", action="store_true", help="overwrite earlier predictions of the same inputs, and predict on "
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite earlier predictions of the same inputs, and predict on "
                         "meshes unlike the training samples")
     args = parser.parse_args(argv)
     try:

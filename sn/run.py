@@ -15,10 +15,11 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig
 
 from sn.errors import UserError
-from sn.train import CONFIG_MODULE, train
-
+from sn.train import CONFIG_MODULE, register_resolvers, train
 
 log = logging.getLogger("sn")
+# Before @hydra.main composes the config (also in a submitit job, which imports this module).
+register_resolvers()
 
 
 def run_log_handlers() -> list[logging.FileHandler]:

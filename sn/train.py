@@ -24,9 +24,6 @@ from sn.tasks.base import Task
 
 CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this package
 
-# `${run_id:}` in a run folder's name: random, drawn once per process, so that two runs started
-# in the same second (the time stamp's resolution) never share a folder.
-OmegaConf.register_new_resolver("run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
 CHECKPOINT = Path("checkpoints") / "last.ckpt"
 
 
@@ -55,7 +52,6 @@ def safe_path_part(value) -> str:
     return "_" if not part.strip(".") else part
 
 
-OmegaConf.register_new_resolver("path_part", safe_path_part, replace=True)
 
 
 def resumed_run_dir(resume: str | None) -> Path | None:
@@ -86,11 +82,6 @@ def resume_subdir(resume: str | None) -> str:
         return ".hydra"
     return f".hydra/resume-{len(list((run / '.hydra').glob('resume-*'))) + 1}"
 
-
-# Hydra's run folder: the resumed run's own when resume= names one, so that it continues in place.
-OmegaConf.register_new_resolver("run_dir", lambda resume, new: str(_resumable_folder(resume) or new), replace=True)
-# Cached: Hydra resolves its output folder more than once, and the first resume-<n> must stay.
-OmegaConf.register_new_resolver("resume_subdir", resume_subdir, use_cache=True, replace=True)
 
 # What a resume in place may change; any other difference from the run's own config is refused.
 RESUME_MAY_CHANGE = ("trainer.max_steps", "threads", "resume")
@@ -163,7 +154,6 @@ def sweep_run_name(job_overrides, sweeper_params, sweep_dir=None, argv=None) -> 
     return name
 
 
-OmegaConf.register_new_resolver("sweep_run_name", sweep_run_name, replace=True)
 
 
 class RunCheckpoints(ModelCheckpoint):
@@ -184,9 +174,27 @@ class RunCheckpoints(ModelCheckpoint):
                   f"resume={Path(self.dirpath).parent}", flush=True)
 
 
+def register_resolvers() -> None:
+    """The resolvers that conf/config.yaml's run folders use; sn.run and load_config call this
+    before Hydra composes a config (once per process: run_id's cache must stay)."""
+    if OmegaConf.has_resolver("run_id"):
+        return
+    # `${run_id:}` in a run folder's name: random, drawn once per process, so that two runs
+    # started in the same second (the time stamp's resolution) never share a folder.
+    OmegaConf.register_new_resolver("run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
+    OmegaConf.register_new_resolver("path_part", safe_path_part, replace=True)
+    # Hydra's run folder: the resumed run's own when resume= names one, so that it continues in place.
+    OmegaConf.register_new_resolver("run_dir", lambda resume, new: str(_resumable_folder(resume) or new),
+                                    replace=True)
+    # Cached: Hydra resolves its output folder more than once, and the first resume-<n> must stay.
+    OmegaConf.register_new_resolver("resume_subdir", resume_subdir, use_cache=True, replace=True)
+    OmegaConf.register_new_resolver("sweep_run_name", sweep_run_name, replace=True)
+
+
 def load_config(overrides: Sequence[str] = ()) -> DictConfig:
     """The composed config for command-line style overrides, as `python -m sn.run` sees it
     (without the hydra node)."""
+    register_resolvers()
     with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
         return compose("config", overrides=list(overrides))
 

@@ -24,3 +24,22 @@ def patches(camel):
 def cache_dir(tmp_path_factory):
     """One data cache for the runs of all test files (the smoke data is generated once)."""
     return tmp_path_factory.mktemp("cache")
+
+
+def tensorboard_meshes(folder) -> dict[str, dict[str, np.ndarray]]:
+    """The meshes of TensorBoard's mesh plugin in the event files below `folder`:
+    {tag: {"VERTEX": (1, n, 3), "FACE": (1, m, 3), "COLOR": (1, n, 3)} at the last step}."""
+    from pathlib import Path
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.util.tensor_util import make_ndarray
+
+    meshes: dict[str, dict[str, np.ndarray]] = {}
+    for events_file in Path(folder).rglob("events.out.tfevents.*"):
+        events = EventAccumulator(str(events_file), size_guidance={"tensors": 0})
+        events.Reload()
+        for tag in events.Tags()["tensors"]:
+            name, _, part = tag.rpartition("_")
+            if part in ("VERTEX", "FACE", "COLOR"):
+                meshes.setdefault(name, {})[part] = make_ndarray(events.Tensors(tag)[-1].tensor_proto)
+    return meshes

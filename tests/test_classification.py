@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import tensorboard_meshes
 
 from sn.data.classification import collate_shapes
 from sn.errors import ConfigError
@@ -97,6 +98,8 @@ def test_a_smoke_run_through_report_diagnose_and_predict(tmp_path, cache_dir):
     results = json.loads((run / "results.json").read_text())
     assert results["task"] == "classification" and results["test"]["count"] == 6
     assert 0 <= results["test"]["terms"]["correct"]["mean"] <= 1
+    [(tag, mesh)] = tensorboard_meshes(run / "tensorboard").items()
+    assert tag == "test_shape_0" and mesh["VERTEX"].shape == mesh["COLOR"].shape and mesh["FACE"].shape[2] == 3
 
     text = report([tmp_path])
     rows = [line.split(" | ")[0] for line in text.splitlines() if line.startswith("| ")][1:]

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tensorboard_meshes
 import torch
 import trimesh
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -222,7 +223,8 @@ def test_bad_faust_folders_name_the_key_and_the_file(tmp_path):
 def test_family_pairs_are_ordered_pairs_within_each_family():
     family = np.array([0, 0, 0, 1, 1, 1])
     pairs = family_pairs(family, np.arange(6))
-    assert len(pairs) == 12 and (family[pairs[:, 0]] == family[pairs[:, 1]]).all() and (pairs[:, 0] != pairs[:, 1]).all()
+    assert len(pairs) == 12 and (family[pairs[:, 0]] == family[pairs[:, 1]]).all()
+    assert (pairs[:, 0] != pairs[:, 1]).all()
 
 
 def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path, cache_dir):
@@ -248,6 +250,8 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
         events.Reload()
         tags |= set(events.Tags()["images"])
     assert tags == {"test_pair_0", "test_pairs_curve", "test_curve"}
+    [(tag, mesh)] = tensorboard_meshes(tmp_path / "tensorboard").items()
+    assert tag == "test_pair_0_source" and mesh["VERTEX"].shape == mesh["COLOR"].shape and mesh["COLOR"].std() > 0
     # sn.report puts the matchers that need no learning, on the same test pairs, above the model.
     from omegaconf import OmegaConf
 

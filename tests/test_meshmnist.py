@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tensorboard_meshes
 import torch
 from scipy.spatial.distance import pdist
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -18,7 +19,7 @@ from sn.data import idx
 from sn.data.generation import sample_seeds
 from sn.data.idx import IdxError, load_idx_split, read_idx
 from sn.data.meshmnist import HeightFieldMeshes, TriangulationBank, collate_height_fields, generate_banks
-from sn.geometry.heightfield import (TriangulationParams, bilinear, delaunay_faces, height_field, poisson_disk,
+from sn.geometry.heightfield import (TriangulationParams, bilinear, height_field, poisson_disk,
                                      random_triangulation)
 from sn.geometry.mesh import MeshError, triangle_quality
 from sn.train import build_data, build_task, load_config, train
@@ -308,6 +309,9 @@ def test_vae_smoke_run_on_fashion_mnist_writes_its_terms_and_pictures(tmp_path, 
     for tag in events.Tags()["images"]:
         [picture] = events.Images(tag)
         assert picture.step == cfg.trainer.max_steps and picture.width > 300
+    [(tag, mesh)] = tensorboard_meshes(tmp_path / "tensorboard").items()
+    assert tag == "test_mesh_0_reconstruction" and mesh["VERTEX"].shape == mesh["COLOR"].shape
+    assert mesh["FACE"].max() < mesh["VERTEX"].shape[1]
 
 
 def test_vae_sweep_names_runs_by_model():

@@ -133,7 +133,7 @@ def test_csr_product_ignores_the_contents_of_its_output(patches):
     L = block_operator([mesh_operators(V, F, ("laplacian",))["laplacian"]]).matrix
     x = torch.randn(len(V), 5)
     poisoned = torch.full((len(V), 5), float("nan"))
-    torch.testing.assert_close(torch.addmm(poisoned, L, x, beta=0, out=poisoned), L.to_dense() @ x)
+    torch.testing.assert_close(csr_product(L, x, out=poisoned), L.to_dense() @ x)
     torch.testing.assert_close(csr_product(L, x), L.to_dense() @ x)
 
 
@@ -271,22 +271,33 @@ def test_elu_equals_torch_elu_in_value_and_gradient():
 
 @pytest.mark.parametrize("face_update", ["replace", "residual"])
 def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
-    """Eq. 3: the new face features are the first half's output C·D x + E·y, replacing the
-    incoming y; the residual variant adds that output to y."""
+    """Eq. 3: the new face features are C·D x + E·y, computed here from the block's weights and
+    the dense Dirac operator (in eval mode, with running statistics of its own), replacing the
+    incoming y; the residual variant adds them to y. Dropping either term fails."""
     from sn.nn.blocks import OPERATORS, FaceStream, SurfaceBlock
-    from sn.nn.fused import elu
 
     torch.manual_seed(0)
     meshes = _batch(patches[:2], ("dirac", "dirac_adj"))
-    block = SurfaceBlock(8, OPERATORS["dirac"], face_update)
-    x, faces = torch.randn(meshes.num_vertices, 8), torch.randn(meshes.num_faces, 8)
-    first_half = []
-    block.half1.register_forward_hook(lambda module, args, out: first_half.append(out))
-    _, new_faces = block(x, FaceStream.of(faces), meshes)
-    expected = first_half[0] if face_update == "replace" else faces + first_half[0]
-    torch.testing.assert_close(new_faces.values, expected, rtol=0, atol=0)
-    torch.testing.assert_close(new_faces.activated, elu(expected), rtol=0, atol=0)
-    assert not torch.allclose(first_half[0], faces + first_half[0])
+    width = 8
+    block = SurfaceBlock(width, OPERATORS["dirac"], face_update).eval()
+    norm, linear = block.half1.norm, block.half1.linear
+    with torch.no_grad():
+        norm.running_mean.uniform_(-0.5, 0.5), norm.running_var.uniform_(0.5, 2.0)
+        norm.weight.uniform_(0.5, 1.5), norm.bias.uniform_(-0.2, 0.2)
+    x, faces = torch.randn(meshes.num_vertices, width), torch.randn(meshes.num_faces, width)
+    with torch.no_grad():
+        _, new_faces = block(x, FaceStream.of(faces), meshes)
+        # The quaternion operator acts on the (4 rows a vertex, width / 4) view of the features.
+        Dx = (meshes.dirac.dense() @ torch.nn.functional.elu(x).reshape(-1, width // 4)).reshape(-1, width)
+        normed = torch.nn.functional.batch_norm(torch.cat([Dx, torch.nn.functional.elu(faces)], 1), norm.running_mean,
+                                                norm.running_var, norm.weight, norm.bias, eps=norm.eps)
+        from_x = normed[:, :width] @ linear.weight[:, :width].T     # C·D x
+        from_y = normed[:, width:] @ linear.weight[:, width:].T     # E·y
+    expected = from_x + from_y + linear.bias + (faces if face_update == "residual" else 0)
+    torch.testing.assert_close(new_faces.values, expected, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(new_faces.activated, torch.nn.functional.elu(expected), rtol=1e-5, atol=1e-5)
+    for dropped in (from_x, from_y):
+        assert (new_faces.values - (expected - dropped)).abs().max() > 0.1
 
 
 def test_face_update_is_checked_and_defaults_to_eq_3():

@@ -307,15 +307,18 @@ def test_quad_faces_split_on_loading_are_logged(tmp_path, caplog, suffix):
     assert "polygons" not in caplog.text
 
 
-def test_checkpoints_are_replaced_whole_or_not_at_all(tmp_path, monkeypatch):
-    """A kill while a checkpoint is written keeps the previous one (the checkpoint IO that the
-    trainer uses writes through an fsspec transaction)."""
+def test_checkpoints_are_replaced_whole_or_not_at_all(tmp_path, cache_dir, monkeypatch):
+    """A kill while RunCheckpoints writes a run's checkpoint keeps the previous one whole (the
+    trainer's checkpoint IO writes through an fsspec transaction: a temporary file, renamed)."""
     import fsspec.implementations.local as local
-    import torch
-    from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 
-    io, path = TorchCheckpointIO(), tmp_path / "last.ckpt"
-    io.save_checkpoint({"global_step": 10, "weights": torch.zeros(100_000)}, path)
+    from sn.train import CHECKPOINT, load_checkpoint
+
+    smoke = ["model=mlp", "model.depth=1", "model.width=8", "experiment=smoke", f"data.cache_dir={cache_dir}"]
+    run = tmp_path / "run"
+    train(load_config([*smoke, "trainer.max_steps=2"]), run)
+    before = (run / CHECKPOINT).read_bytes()
+    assert load_checkpoint(run / CHECKPOINT)["global_step"] == 2
     write = local.LocalFileOpener.write
 
     def killed_halfway(self, data):
@@ -323,8 +326,8 @@ def test_checkpoints_are_replaced_whole_or_not_at_all(tmp_path, monkeypatch):
         raise KeyboardInterrupt("killed while writing")
 
     monkeypatch.setattr(local.LocalFileOpener, "write", killed_halfway)
-    with pytest.raises(KeyboardInterrupt):
-        io.save_checkpoint({"global_step": 20, "weights": torch.zeros(100_000)}, path)
+    with pytest.raises((KeyboardInterrupt, SystemExit)):  # Lightning turns the interrupt into an exit
+        train(load_config([*smoke, "trainer.max_steps=4", f"resume={run}"]), run)
     monkeypatch.undo()
-    assert torch.load(path, weights_only=False)["global_step"] == 10
-    assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]
+    assert (run / CHECKPOINT).read_bytes() == before
+    assert [p.name for p in (run / CHECKPOINT).parent.iterdir()] == ["last.ckpt"]

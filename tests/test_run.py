@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import tensorboard_meshes
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -50,6 +51,10 @@ def test_smoke_run_writes_results(tmp_path, cache_dir):
     assert sorted(events.Tags()["images"]) == ["test_sequence_0", "test_sequence_7"]
     pictures = events.Images("test_sequence_7")
     assert [p.step for p in pictures] == [cfg.trainer.max_steps] and pictures[0].width > pictures[0].height > 200
+    # One interactive mesh: the last predicted frame of test sequence 0, coloured by its error.
+    [(tag, mesh)] = tensorboard_meshes(tmp_path / "tensorboard").items()
+    assert tag == "test_sequence_0_last_frame" and mesh["VERTEX"].shape[1] > 50
+    assert mesh["COLOR"].shape == mesh["VERTEX"].shape and mesh["FACE"].shape[2] == 3 and mesh["COLOR"].std() > 0
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
     # The HPARAMS tab: model, depth, width and seed against the real test metric.
     assert _hparams(tmp_path) == ({"task": "temporal", "model": "dirac", "depth": 15.0, "width": 128.0, "seed": 0.0,

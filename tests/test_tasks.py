@@ -7,7 +7,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from sn.data.collate import mesh_operators, pack_meshes
+from sn.data.collate import pack_meshes
 from sn.nn import count_parameters
 from sn.tasks.base import Task, sample_statistics
 from sn.train import load_config

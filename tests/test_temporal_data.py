@@ -87,7 +87,7 @@ def test_batches_pack_inputs_targets_and_operators(prepared):
     # The packed laplacian is block-diagonal: no entry couples two meshes.
     rows = torch.repeat_interleave(torch.arange(n), torch.diff(meshes.laplacian.matrix.crow_indices()))
     cols = meshes.laplacian.matrix.col_indices()
-    assert torch.equal(meshes.vertex_mesh[rows], meshes.vertex_mesh[cols])
+    assert torch.equal(meshes.vertex_mesh()[rows], meshes.vertex_mesh()[cols])
 
 
 def test_cache_is_reused_and_a_changed_config_never_is(prepared):

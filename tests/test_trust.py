@@ -205,7 +205,8 @@ def test_obj_files_with_odd_bytes_and_triangle_soups_load(tmp_path):
     from sn.geometry.mesh import load_mesh
 
     sphere = trimesh.creation.icosphere(subdivisions=1)
-    lines = [f"v {x} {y} {z}" for x, y, z in sphere.vertices] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in sphere.faces]
+    lines = [f"v {x} {y} {z}" for x, y, z in sphere.vertices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in sphere.faces]
     (tmp_path / "odd.obj").write_bytes(b"# made by caf\xe9 tools\n" + "\n".join(lines).encode() + b"\n")
     V, F = load_mesh(tmp_path / "odd.obj")
     assert V.shape == (42, 3) and F.shape == (80, 3)

@@ -1,4 +1,6 @@
-# A backbone constructor: the task calls it with in_channels and out_channels.
+# A backbone constructor: the task calls it with in_channels and out_channels. One file per model,
+# though they differ only in `name`: `model=<name>` picks a file of this group (dirac.yaml adds
+# face_update), and sn.nn.MODELS holds what each name builds.
 _target_: sn.nn.SurfaceNetwork
 _partial_: true
 name: pointcloud

@@ -36,7 +36,7 @@ def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
     matrix = sp.csr_matrix(matrix)
     matrix.sort_indices()
     # 32-bit indices where they fit: with 64-bit ones, torch's CPU product (MKL's, 32-bit) copies
-    # the indices and values on every call, 1.4x the product's time at the Dirac operator's size.
+    # the indices and values on every call (docs/performance.md, design measurements).
     index = np.int32 if matrix.nnz < 2**31 and max(matrix.shape) < 2**31 else np.int64
     # scipy already guarantees a valid CSR layout, so torch's checks are skipped.
     with quiet_sparse_csr_warnings():
@@ -64,8 +64,6 @@ def pack_meshes(faces: Sequence[np.ndarray], vertex_counts: Sequence[int],
     return MeshBatch(
         vertex_counts=tuple(int(n) for n in vertex_counts),
         face_counts=tuple(int(n) for n in face_counts),
-        vertex_mesh=torch.from_numpy(np.repeat(np.arange(len(vertex_counts)), vertex_counts)),
-        face_mesh=torch.from_numpy(np.repeat(np.arange(len(face_counts)), face_counts)),
         faces=torch.from_numpy(packed_faces.astype(np.int64)),
         **ops,
     )

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from sn.data.cache import content_key, write_store
-from sn.data.generation import GenerationPool, sample_seeds
+from sn.data.generation import GenerationPool, sample_seeds, shared
 from sn.data.sources import SourceMesh
 from sn.geometry.mesh import MeshError
 from sn.geometry.patches import PatchParams
@@ -22,17 +22,9 @@ from sn.geometry.simulate import FallParams, fall_sequence
 # have their own version (sn.data.sources) and survive a bump here.
 FORMAT_VERSION = 4
 
-_SOURCES: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-
-
-def _receive_sources(sources):
-    global _SOURCES
-    _SOURCES = sources
-
-
 def _simulate(task):
     split, source_index, seed, patch, params, name = task
-    V, F = _SOURCES[split][source_index]
+    V, F = shared()[split][source_index]
     try:
         frames, faces = fall_sequence(V, F, seed, patch, params)
     except MeshError as err:
@@ -78,7 +70,7 @@ def generate_falls(splits: list[FallSplit], workers: int | None = None) -> None:
       seeds (count,).
     """
     meshes = {s.split: [(V, F) for _, V, F in s.sources] for s in splits}
-    with GenerationPool(workers, initializer=_receive_sources, initargs=(meshes,)) as pool:
+    with GenerationPool(workers, shared=meshes) as pool:
         for split in splits:
             seeds = sample_seeds(split.seed, split.split, split.count)
             tasks = [(split.split, i % len(split.sources), int(s), split.patch, split.params,

@@ -30,21 +30,29 @@ def _exit_with_parent(parent: int) -> None:
             os._exit(1)
 
 
-def _start_worker(parent: int, initializer: Callable | None, initargs: tuple) -> None:
+_SHARED = None
+
+
+def shared():
+    """In a GenerationPool worker: the pool's `shared` value (sent to each worker once)."""
+    return _SHARED
+
+
+def _start_worker(parent: int, value) -> None:
+    global _SHARED
+    _SHARED = value
     threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
-    if initializer is not None:
-        initializer(*initargs)
 
 
 class GenerationPool:
-    """Spawned worker processes (fork is unsafe once torch or OpenMP threads exist), each set up
-    once by `initializer(*initargs)`, e.g. to receive the source meshes a single time; each ends
-    by itself when the process that started it dies."""
+    """Spawned worker processes (fork is unsafe once torch or OpenMP threads exist), each given
+    `shared` once (e.g. the source meshes, read back with `shared()`) rather than with every task;
+    each ends by itself when the process that started it dies."""
 
-    def __init__(self, workers: int | None = None, initializer: Callable | None = None, initargs: tuple = ()):
+    def __init__(self, workers: int | None = None, shared=None):
         self.workers = workers or os.cpu_count() or 1
         self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_start_worker, initargs=(os.getpid(), initializer, initargs))
+                                         initializer=_start_worker, initargs=(os.getpid(), shared))
 
     def __enter__(self) -> "GenerationPool":
         return self
@@ -64,5 +72,11 @@ class GenerationPool:
 
 def sample_seeds(seed: int, split: str, count: int) -> np.ndarray:
     """Independent per-sample seeds of a split, stable under changes of `count`."""
-    root = np.random.SeedSequence([seed, sum(map(ord, split))])
+    root = np.random.SeedSequence(split_entropy(seed, split))
     return np.array([s.generate_state(1, np.uint32)[0] for s in root.spawn(count)], dtype=np.int64)
+
+
+def split_entropy(seed: int, split: str) -> list[int]:
+    """The entropy of a split's random draws: the dataset's seed and the split's name."""
+    return [seed, sum(map(ord, split))]
+

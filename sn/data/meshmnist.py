@@ -17,7 +17,7 @@ from torch.utils.data import Dataset
 from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import content_key, read_store, write_store
 from sn.data.collate import mesh_operators, pack_meshes
-from sn.data.generation import GenerationPool, sample_seeds
+from sn.data.generation import GenerationPool, sample_seeds, split_entropy
 from sn.data.idx import FASHION_MNIST, load_idx_split
 from sn.data.module import MeshDataModule
 from sn.errors import ConfigError
@@ -213,7 +213,7 @@ class MeshMNISTDataModule(MeshDataModule):
         train, val = self.split_validation(len(train_images))
 
         def fixed(split: str, count: int, bank: list) -> np.ndarray:
-            return np.random.default_rng([self.seed, sum(map(ord, split))]).integers(len(bank), size=count)
+            return np.random.default_rng(split_entropy(self.seed, split)).integers(len(bank), size=count)
 
         def dataset(images, labels, bank, assignment):
             return HeightFieldMeshes(images, labels, bank, self.height, self.params.min_quality, self.operators,

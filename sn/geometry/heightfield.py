@@ -42,7 +42,8 @@ def poisson_disk(side: float, radius: float, rng: np.random.Generator, candidate
     per_edge = max(1, int(np.floor(side / radius)))
     t = np.linspace(0.0, side, per_edge + 1)[:-1]
     boundary = np.concatenate([np.stack([t, np.zeros_like(t)], 1), np.stack([np.full_like(t, side), t], 1),
-                               np.stack([side - t, np.full_like(t, side)], 1), np.stack([np.zeros_like(t), side - t], 1)])
+                               np.stack([side - t, np.full_like(t, side)], 1),
+                               np.stack([np.zeros_like(t), side - t], 1)])
     cell = radius / np.sqrt(2.0)  # at most one point per grid cell
     cells = int(np.ceil(side / cell)) + 1
     grid = np.full((cells + 4, cells + 4), -1, dtype=np.int64)  # two empty cells of margin around

@@ -90,9 +90,29 @@ def mesh_arrays(mesh, name: str) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of two (m, 3) arrays."""
+    # Several times faster than np.cross on (m, 3) arrays.
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
+def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Each face's normal by the right-hand rule, of length twice its area, (m, 3)."""
+    return cross_rows(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+
+
+def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area of each triangle, (m,) float64."""
+    normals = face_normals(np.asarray(V, dtype=np.float64), F)
+    return 0.5 * np.sqrt(np.einsum("ij,ij->i", normals, normals))
+
+
 def _edge_vectors_and_areas(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
-    return e1, e2, 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    normals = cross_rows(e1, e2)
+    return e1, e2, 0.5 * np.sqrt(np.einsum("ij,ij->i", normals, normals))
 
 
 def face_edges(F: np.ndarray) -> np.ndarray:
@@ -135,7 +155,7 @@ def check_face_areas(V: np.ndarray, areas: np.ndarray, name: str = "mesh", min_a
     """MeshError if a face's area is zero relative to the mesh size (so that nearly collinear
     faces, area ~1e-20 rather than exactly 0, are caught too): the cotangent weights and the
     Dirac operator divide by it."""
-    extent = max(float(np.ptp(V[:, axis])) for axis in range(V.shape[1]))  # per column: 10x faster than axis=0
+    extent = max(float(np.ptp(V[:, axis])) for axis in range(V.shape[1]))  # per column: faster than axis=0
     tiny = areas <= max(min_area, 1e-14 * extent ** 2)
     if tiny.any():
         raise MeshError(f"{name}: {int(tiny.sum())} faces have zero area (first: face {int(np.argmax(tiny))}); "

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from sn.geometry.mesh import check_face_areas, check_vertices_referenced
+from sn.geometry.mesh import check_face_areas, check_vertices_referenced, cross_rows, face_areas
 
 # Left multiplication by q = (a, b, c, d) as a real 4x4 block: entry (r, c) is
 # _BLOCK_SIGN[r, c] * q[_BLOCK_COMPONENT[r, c]] (Appendix A).
@@ -28,13 +28,6 @@ _D_SIGN = _BLOCK_SIGN[_D_BLOCK_ROW, _D_BLOCK_COLUMN]
 _D_SOURCE = 3 * _D_CORNER + _BLOCK_COMPONENT[_D_BLOCK_ROW, _D_BLOCK_COLUMN] - 1
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # Several times faster than np.cross on (m, 3) arrays.
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
-
-
 def _opposite_edges(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """(m, 3, 3): for corner j of each face, the counter-clockwise edge opposite j (from j+1 to j+2)."""
     V = np.asarray(V, dtype=np.float64)  # float64 even for float32 input
@@ -44,7 +37,7 @@ def _opposite_edges(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 
 
 def _areas_from_edges(edges: np.ndarray) -> np.ndarray:
-    normal = _cross(edges[:, 0], edges[:, 1])  # two consecutive edges span twice the face area
+    normal = cross_rows(edges[:, 0], edges[:, 1])  # two consecutive edges span twice the face area
     return 0.5 * np.sqrt(np.einsum("ij,ij->i", normal, normal))
 
 
@@ -55,11 +48,6 @@ def _barycentric_masses(F: np.ndarray, areas: np.ndarray, n_vertices: int) -> np
 def _index_dtype(count: int) -> type:
     # scipy copies int64 indices down to int32 whenever they fit; building them as int32 saves that pass.
     return np.int32 if count < np.iinfo(np.int32).max else np.int64
-
-
-def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area of each triangle, (m,) float64."""
-    return _areas_from_edges(_opposite_edges(V, F))
 
 
 def vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:

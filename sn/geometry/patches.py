@@ -22,9 +22,8 @@ class PatchParams:
     min_vertices: int = 300
     """Smaller rings (thin limbs, coarse sources) are redrawn."""
     min_quality: float = 0.1
-    """Patches with a sliver (triangle_quality below this) are redrawn. At 0.1, the largest |D|
-    entry of patches of every CGAL source stays within 2x of the training sources' range
-    (measured over 25 patches each); at 0.01 bull patches reached 5x."""
+    """Patches with a sliver (triangle_quality below this) are redrawn: a sliver's operator
+    entries lie beyond the training range (docs/performance.md, design measurements)."""
 
 
 def _vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:

@@ -68,15 +68,11 @@ def prepare_source(V: np.ndarray, F: np.ndarray, edge_length: float | None = 0.0
     gpytoolbox's `remesh_botsch`, projected onto the input) to edges of `edge_length`; with
     `edge_length=None` the mesh keeps its own sampling (e.g. FAUST's, which is already even).
 
-    The paper's FAUST meshes are evenly sampled at one resolution; the CGAL meshes are not
-    (edge-length variation 0.2-0.8 of the mean, dino's shortest edges 4 % of its median).
-    Since |D| grows as 1/h and |Δ| as 1/h², uneven sources gave held-out patches whose
-    operators lay beyond the training range, where BatchNorm's running statistics amplified
-    them block after block: a Laplace model's eval-mode test loss reached 1e6 on bull and dino
-    patches. At one edge length the largest |D| entry of patches of every CGAL source lies
-    within 175-215 (median over patches). 0.01 gives 5-11k vertices per CGAL source, near
-    FAUST's 6,890, and 15-ring patches of 200-900 vertices (fewer on thin limbs), which
-    random_patch decimates to ~500 or redraws when below its minimum.
+    The paper's FAUST meshes are evenly sampled at one resolution; the CGAL meshes are not.
+    Since |D| grows as 1/h and |Δ| as 1/h², uneven sources gave held-out patches whose operators
+    lay beyond the training range, where BatchNorm's running statistics amplified them block
+    after block. One edge length keeps every source's operators in one range; 0.01 gives about
+    FAUST's vertex count (docs/performance.md, design measurements).
     """
     if edge_length is not None and not 0 < edge_length < 0.5:
         raise ValueError(f"edge_length is relative to the unit bounding-box diagonal and must be in "

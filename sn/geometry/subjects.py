@@ -9,8 +9,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sn.errors import ConfigError
-from sn.geometry.mesh import face_edges
-from sn.geometry.operators import face_areas
+from sn.geometry.mesh import face_areas, face_edges, face_normals
 
 
 @dataclass(frozen=True)
@@ -37,11 +36,6 @@ class SubjectParams:
         if not 0 <= self.bulge_amplitude < self.bulge_radius:
             raise ConfigError(f"data.subject.bulge_amplitude must be in [0, data.subject.bulge_radius="
                               f"{self.bulge_radius}) so that bulges stay smooth, got {self.bulge_amplitude}")
-
-
-def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """(m, 3): each face's normal scaled by twice its area, oriented by its corner order."""
-    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
 
 
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:

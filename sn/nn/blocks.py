@@ -28,9 +28,8 @@ class PerMesh:
     """An input part that is constant on each mesh: row k of `values` stands for
     every vertex of mesh k. NormLinear normalises and projects the few per-mesh
     rows, with statistics weighted by vertex counts, and broadcasts the result:
-    the same numbers as on the broadcast rows, without their GEMM. Measured side by
-    side on CPU at the paper's size, a training step is 1.58x (pointcloud), 1.25x
-    (laplace) and 1.15x (dirac) faster than on the broadcast rows."""
+    the same numbers as on the broadcast rows, without their GEMM (the step time saved:
+    docs/performance.md, design measurements)."""
 
     values: torch.Tensor
     meshes: MeshBatch
@@ -133,13 +132,18 @@ class NormLinear(nn.Module):
         for part in parts:
             stop = start + part.shape[1]
             if isinstance(part, PerMesh):
-                projected = self._per_mesh_norm(part, slice(start, stop), factor) @ self.linear.weight[:, start:stop].t()
+                normed = self._per_mesh_norm(part, slice(start, stop), factor)
+                projected = normed @ self.linear.weight[:, start:stop].t()
                 per_mesh = projected if per_mesh is None else per_mesh + projected
                 meshes = part.meshes
             else:
                 dense.append(part)
                 spans.append((start, stop))
             start = stop
+        if start != self.linear.in_features:
+            # A missing or extra part would silently use a slice of the weight.
+            raise ValueError(f"NormLinear parts have {start} channels in all, its weight takes "
+                             f"{self.linear.in_features}")
         out = folded_norm_linear(dense, spans, norm, self.linear, factor, residual)
         # In place: the folded product's output is not saved for its backward.
         return out if per_mesh is None else out.add_(meshes.broadcast(per_mesh))

@@ -22,6 +22,11 @@ from __future__ import annotations
 import torch
 
 
+# forward's argument positions (ctx.needs_input_grad is indexed by them): the residual, then the parts.
+_RESIDUAL_ARGUMENT = 10
+_FIRST_PART_ARGUMENT = 11
+
+
 class _FoldedNormLinear(torch.autograd.Function):
     """out = residual + bias + Σ_p Linear_p(BatchNorm_p(x_p)) over dense parts x_p holding
     the channel ranges `spans` of one BatchNorm and one linear layer. The residual (or None)
@@ -36,7 +41,7 @@ class _FoldedNormLinear(torch.autograd.Function):
             if training:
                 # ATen's fused statistics kernel (CPU and CUDA): the batch mean and biased variance,
                 # with the running statistics updated in place (unbiased variance, as BatchNorm
-                # does). On CPU it is 20x faster than torch.var_mean over dim 0.
+                # does); on CPU far faster than torch.var_mean over dim 0 (docs/performance.md).
                 mean, var = torch.batch_norm_update_stats(x, running_mean[start:stop], running_var[start:stop],
                                                           momentum)
             else:
@@ -76,7 +81,7 @@ class _FoldedNormLinear(torch.autograd.Function):
             grad_beta[start:stop] = dy_sum
             g = gamma[start:stop]
             grad_weight[:, start:stop] = (xhat_dout * g[:, None]).t() + dout_sum[:, None] * beta[start:stop]
-            if not ctx.needs_input_grad[11 + i]:
+            if not ctx.needs_input_grad[_FIRST_PART_ARGUMENT + i]:
                 grad_parts.append(None)
                 continue
             scale = g * invstd
@@ -90,15 +95,15 @@ class _FoldedNormLinear(torch.autograd.Function):
             else:
                 dx = dout @ (w * scale)
             grad_parts.append(dx)
-        grad_residual = dout if ctx.needs_input_grad[10] else None
+        grad_residual = dout if ctx.needs_input_grad[_RESIDUAL_ARGUMENT] else None
         return (None, None, None, None, grad_weight, dout_sum, grad_gamma, grad_beta, None, None, grad_residual,
                 *grad_parts)
 
 
 class _ELU(torch.autograd.Function):
     """ELU(x) = max(exp(min(x, 0)) − 1, x), since exp(x) − 1 ≥ x everywhere. This CPU build's
-    expm1, which F.elu uses, is not vectorised: this form is 2x faster at the block's sizes,
-    with an absolute error below 1.2e-7 near 0⁻. The backward is ATen's, from the output."""
+    expm1, which F.elu uses, is not vectorised, so this form is faster at the block's sizes
+    (docs/performance.md), within float32 rounding near 0⁻. The backward is ATen's, from the output."""
 
     @staticmethod
     def forward(ctx, x):

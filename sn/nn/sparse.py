@@ -6,14 +6,15 @@ import torch
 from sn.batch import SparseOperator
 
 
-def csr_product(matrix: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """matrix @ x for a sparse CSR matrix and dense x. On CPU, `matrix @ x` zero-fills a result
-    and then copies the product into it; writing into an empty tensor with beta = 0 (which
-    ignores its contents) skips both passes, which cost more than the product itself at the
-    Dirac operator's size (docs/performance.md)."""
+def csr_product(matrix: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """matrix @ x for a sparse CSR matrix and dense x, on CPU written into `out` (by default a new
+    uninitialised tensor), whatever it holds. On CPU, `matrix @ x` zero-fills a result and then
+    copies the product into it; writing into an empty tensor with beta = 0 (which ignores its
+    contents) skips both passes, which cost more than the product itself at the Dirac operator's
+    size (docs/performance.md)."""
     if x.device.type != "cpu":
         return matrix @ x
-    out = x.new_empty(matrix.shape[0], x.shape[1])
+    out = x.new_empty(matrix.shape[0], x.shape[1]) if out is None else out
     return torch.addmm(out, matrix, x, beta=0, out=out)
 
 

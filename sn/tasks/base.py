@@ -201,6 +201,12 @@ class Task(L.LightningModule):
         """Pictures of the model at this validation, {tag: RGB (H, W, 3) uint8}: none by default."""
         return {}
 
+    def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Meshes for TensorBoard's interactive mesh view at this validation, {tag: (V (n, 3),
+        F (m, 3), RGB colours (n, 3) in [0, 1])}: none by default. One small mesh per task keeps
+        the event files cheap: each is stored at every validation."""
+        return {}
+
     def pictured_test_samples(self, count: int) -> tuple[object, np.ndarray]:
         """The data module's test dataset and `count` of its indices spread over it (see
         spread_indices), the same at every validation so that pictures compare."""
@@ -215,6 +221,7 @@ class Task(L.LightningModule):
             raise FloatingPointError(f"validation loss became {value.item()} at step {self.global_step}; "
                                      "lower optimizer.lr or check the data")
         self.log_images(self.validation_images)
+        self.log_meshes(self.validation_meshes)
 
     def log_images(self, draw) -> None:
         """Put the pictures {tag: RGB} of `draw()` in TensorBoard at this step, drawn on rank 0 only."""
@@ -223,6 +230,16 @@ class Task(L.LightningModule):
             return
         for tag, image in draw().items():
             experiment.add_image(tag, image, self.global_step, dataformats="HWC")
+
+    def log_meshes(self, draw) -> None:
+        """Put the meshes of `draw()` in TensorBoard's mesh plugin at this step, on rank 0 only."""
+        experiment = getattr(self.logger, "experiment", None)
+        if not self.trainer.is_global_zero or not hasattr(experiment, "add_mesh"):
+            return
+        for tag, (V, F, colours) in draw().items():
+            experiment.add_mesh(tag, vertices=torch.as_tensor(V, dtype=torch.float32)[None],
+                                colors=torch.as_tensor(np.round(255 * np.clip(colours, 0, 1)), dtype=torch.uint8)[None],
+                                faces=torch.as_tensor(F, dtype=torch.int32)[None], global_step=self.global_step)
 
     def on_test_epoch_start(self) -> None:
         self._test_values = []

@@ -20,6 +20,7 @@ from sn.errors import ConfigError
 from sn.geometry.correspondence import benchmark_shapes
 from sn.geometry.mesh import mean_edge_length, normalise, write_mesh
 from sn.nn import model_label
+from sn.render import ERROR_COLOURS
 from sn.tasks.base import PARAMETERS, Column, Task, term
 
 # Bins of the no-learning descriptor: the histogram of vertex distances to the centroid, over
@@ -135,6 +136,18 @@ class ShapeClassifier(Task):
         return {"test_confusion": confusion_figure({model_label(self.hparams.model["name"]): matrix},
                                                    self.class_names, f"test shapes, step {self.global_step}")}
 
+    def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The first test shape, coloured by the probability the model gives its true class
+        (green 1, red 0)."""
+        dataset, indices = self.pictured_test_samples(1)
+        if not len(indices):
+            return {}
+        sample = dataset[indices[0]]
+        with torch.no_grad():
+            probability = torch.softmax(self(collate_shapes([sample]).to(self.device)), 1)[0, sample["label"]].item()
+        colours = np.repeat(ERROR_COLOURS(1 - probability)[None, :3], len(sample["positions"]), axis=0)
+        return {f"test_shape_{indices[0]}": (sample["positions"], sample["faces"], colours)}
+
     def sample_from_meshes(self, meshes, operators) -> dict:
         """A user's mesh, centred and scaled to the unit bounding-box diagonal as the sources are."""
         if len(meshes) != 1:
@@ -169,7 +182,8 @@ class ShapeClassifier(Task):
         store = datamodule.store
         guess = nearest_descriptor_labels([store.mesh(int(k))[0] for k in train.shapes], train.labels(),
                                           [store.mesh(int(k))[0] for k in test.shapes])
-        return {"chance": {"params": 0, "test": {"mean": math.log(classes), "terms": {"correct": {"mean": 1 / classes}}}},
+        chance = {"mean": math.log(classes), "terms": {"correct": {"mean": 1 / classes}}}
+        return {"chance": {"params": 0, "test": chance},
                 "nearest_descriptor": {"params": 0, "test": {"mean": "-", "terms": {
                     "correct": {"mean": float((guess == test.labels()).mean())}}}}}
 
@@ -181,7 +195,9 @@ class ShapeClassifier(Task):
             truth, guess = task.eval().test_guesses(datamodule)
             matrices[model_label(model)] = confusion_matrix(truth, guess, len(datamodule.class_names))
             names = datamodule.class_names
-        return confusion_figure(matrices, names, "test shapes: true class (rows) against predicted") if matrices else None
+        if not matrices:
+            return None
+        return confusion_figure(matrices, names, "test shapes: true class (rows) against predicted")
 
     @classmethod
     def diagnose(cls, datamodule, checkpoints: list[str], figure: str | None) -> dict:

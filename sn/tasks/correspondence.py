@@ -100,7 +100,8 @@ def family_picture(datamodule, family: int = 0) -> np.ndarray:
     subjects = sorted({store.subject(k) for k in shapes})
     test = set(datamodule.split_shapes()["test"].tolist())
     rows = [[(*store.mesh(k), c) for k, c in zip(shapes, colours) if store.subject(k) == s] for s in subjects]
-    labels = [f"subject {s - subjects[0]}{' (test)' if any(store.subject(k) == s and k in test for k in shapes) else ''}"
+    tested = {store.subject(k) for k in shapes if k in test}
+    labels = [f"subject {s - subjects[0]}{' (test)' if s in tested else ''}"
               for s in subjects]
     name = datamodule.shape_set().family_names[family]
     return shape_grid(rows, labels, [f"pose {p}" for p in range(max(len(r) for r in rows))],
@@ -213,7 +214,8 @@ class SiameseCorrespondence(Task):
 
     def loss(self, batch: CorrespondenceBatch) -> torch.Tensor:
         chunk = self.hparams.chunk
-        return torch.stack([correspondence_cross_entropy(E1, E2, labels, chunk) for E1, E2, labels in self.embed(batch)])
+        return torch.stack([correspondence_cross_entropy(E1, E2, labels, chunk)
+                            for E1, E2, labels in self.embed(batch)])
 
     def predict(self, batch: CorrespondenceBatch) -> list[torch.Tensor]:
         """ĵ for every source vertex of each pair (no refinement, as in the paper)."""
@@ -307,6 +309,18 @@ class SiameseCorrespondence(Task):
             paths.append(write_mesh(folder / "source_geodesic_error.ply", V1, F1,
                                     geodesic_error_colours(error, truth)))
         return paths
+
+    def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The first pictured test pair's source, coloured by the target's colour map through ĵ."""
+        dataset, indices = self.pictured_test_samples(self.hparams.pictured_pairs)
+        if not len(indices):
+            return {}
+        sample = dataset[indices[0]]
+        with torch.no_grad():
+            guess = self.predict(collate_pairs([sample]).to(self.device))[0].cpu().numpy()
+        source, target = sample["source"], sample["target"]
+        return {f"test_pair_{indices[0]}_source": (source["positions"], source["faces"],
+                                                   position_colours(target["positions"])[guess])}
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """The first `pictured_pairs` test pairs (spread over the test set): the colour map of each

@@ -13,6 +13,7 @@ from torch import nn
 from sn.batch import MeshBatch
 from sn.data.collate import mesh_operators
 from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
+from sn.geometry.heightfield import TriangulationParams
 from sn.geometry.mesh import MeshError, write_mesh
 from sn.nn.blocks import PerMesh
 from sn.render import ERROR_COLOURS, height_field_grid
@@ -97,7 +98,8 @@ class HeightFieldVAE(Task):
 
     def random_batch(self, meshes: MeshBatch) -> HeightFieldBatch:
         n = meshes.num_vertices
-        flat = torch.cat([27 * torch.rand(n, 2), torch.zeros(n, 1)], dim=1)
+        side = TriangulationParams().side  # the flat meshes span the image's grid
+        flat = torch.cat([side * torch.rand(n, 2), torch.zeros(n, 1)], dim=1)
         lifted = torch.cat([flat[:, :2], torch.rand(n, 1)], dim=1)
         return HeightFieldBatch(surface=meshes, flat=meshes, positions=lifted, flat_positions=flat,
                                 labels=torch.zeros(meshes.num_meshes, dtype=torch.int64))
@@ -116,7 +118,8 @@ class HeightFieldVAE(Task):
             raise MeshError(f"not a height field over the x-y plane (z up): {bad} of {len(F)} faces fold over or stand "
                             "vertical when flattened; give a mesh z = f(x, y), as MeshMNIST's")
         return {"positions": V.astype(np.float32), "flat_positions": flat.astype(np.float32), "faces": F,
-                "surface_operators": mesh_operators(V, F, operators), "flat_operators": mesh_operators(flat, F, operators),
+                "surface_operators": mesh_operators(V, F, operators),
+                "flat_operators": mesh_operators(flat, F, operators),
                 "label": -1}
 
     def export(self, sample: dict, folder: Path, datamodule=None, prior_samples: int = 4) -> list[Path]:
@@ -173,6 +176,20 @@ class HeightFieldVAE(Task):
                                                  panel_titles=labelled),
         }
 
+
+    def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The first pictured test mesh decoded from its posterior mean, coloured by its distance to
+        the input (full red at one pixel)."""
+        dataset, indices = self.pictured_test_samples(self.hparams.pictured_meshes)
+        if not len(indices):
+            return {}
+        sample = dataset[indices[0]]
+        batch = collate_height_fields([sample]).to(self.device)
+        with torch.no_grad():
+            decoded = self.decode(self.encode(batch)[0], batch.flat, batch.flat_positions).cpu().numpy()
+        error = np.linalg.norm(decoded - sample["positions"], axis=1)
+        return {f"test_mesh_{indices[0]}_reconstruction": (decoded, sample["faces"],
+                                                           ERROR_COLOURS(np.clip(error, 0, 1))[:, :3])}
 
     @classmethod
     def report_figure(cls, runs, samples: int = 8) -> np.ndarray | None:

@@ -207,6 +207,12 @@ class Task(L.LightningModule):
         the event files cheap: each is stored at every validation."""
         return {}
 
+    def first_pictured_test_sample(self, count: int) -> tuple[int, dict] | None:
+        """The first index of pictured_test_samples(count) and its sample (what validation_meshes
+        shows), or None for a count of 0."""
+        dataset, indices = self.pictured_test_samples(count)
+        return (int(indices[0]), dataset[indices[0]]) if len(indices) else None
+
     def pictured_test_samples(self, count: int) -> tuple[object, np.ndarray]:
         """The data module's test dataset and `count` of its indices spread over it (see
         spread_indices), the same at every validation so that pictures compare."""

@@ -139,14 +139,14 @@ class ShapeClassifier(Task):
     def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """The first test shape, coloured by the probability the model gives its true class
         (green 1, red 0)."""
-        dataset, indices = self.pictured_test_samples(1)
-        if not len(indices):
+        pictured = self.first_pictured_test_sample(1)
+        if pictured is None:
             return {}
-        sample = dataset[indices[0]]
+        index, sample = pictured
         with torch.no_grad():
             probability = torch.softmax(self(collate_shapes([sample]).to(self.device)), 1)[0, sample["label"]].item()
-        colours = np.repeat(ERROR_COLOURS(1 - probability)[None, :3], len(sample["positions"]), axis=0)
-        return {f"test_shape_{indices[0]}": (sample["positions"], sample["faces"], colours)}
+        colours = np.repeat(np.asarray(ERROR_COLOURS(1 - probability))[None, :3], len(sample["positions"]), axis=0)
+        return {f"test_shape_{index}": (sample["positions"], sample["faces"], colours)}
 
     def sample_from_meshes(self, meshes, operators) -> dict:
         """A user's mesh, centred and scaled to the unit bounding-box diagonal as the sources are."""

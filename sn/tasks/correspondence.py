@@ -312,14 +312,14 @@ class SiameseCorrespondence(Task):
 
     def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """The first pictured test pair's source, coloured by the target's colour map through ĵ."""
-        dataset, indices = self.pictured_test_samples(self.hparams.pictured_pairs)
-        if not len(indices):
+        pictured = self.first_pictured_test_sample(self.hparams.pictured_pairs)
+        if pictured is None:
             return {}
-        sample = dataset[indices[0]]
+        index, sample = pictured
         with torch.no_grad():
             guess = self.predict(collate_pairs([sample]).to(self.device))[0].cpu().numpy()
         source, target = sample["source"], sample["target"]
-        return {f"test_pair_{indices[0]}_source": (source["positions"], source["faces"],
+        return {f"test_pair_{index}_source": (source["positions"], source["faces"],
                                                    position_colours(target["positions"])[guess])}
 
     def validation_images(self) -> dict[str, np.ndarray]:

@@ -176,16 +176,16 @@ class TemporalPredictor(Task):
 
     def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """The first pictured test sequence's last predicted frame, coloured by vertex error."""
-        dataset, indices = self.pictured_test_samples(self.hparams.pictured_sequences)
-        if not len(indices):
+        pictured = self.first_pictured_test_sample(self.hparams.pictured_sequences)
+        if pictured is None:
             return {}
-        sample = dataset[indices[0]]
+        index, sample = pictured
         with torch.no_grad():
             offsets = self(collate_temporal([sample]).to(self.device)).cpu().numpy()
         last = sample["last_frame"]
         predicted = last + offsets[:, -3:]
         error = np.linalg.norm(predicted - last - sample["targets"][:, -3:], axis=1) / error_scale(last)
-        return {f"test_sequence_{indices[0]}_last_frame": (predicted, sample["faces"], ERROR_COLOURS(error)[:, :3])}
+        return {f"test_sequence_{index}_last_frame": (predicted, sample["faces"], ERROR_COLOURS(error)[:, :3])}
 
     @classmethod
     def no_learning_results(cls, datamodule) -> dict[str, dict]:

@@ -180,15 +180,15 @@ class HeightFieldVAE(Task):
     def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """The first pictured test mesh decoded from its posterior mean, coloured by its distance to
         the input (full red at one pixel)."""
-        dataset, indices = self.pictured_test_samples(self.hparams.pictured_meshes)
-        if not len(indices):
+        pictured = self.first_pictured_test_sample(self.hparams.pictured_meshes)
+        if pictured is None:
             return {}
-        sample = dataset[indices[0]]
+        index, sample = pictured
         batch = collate_height_fields([sample]).to(self.device)
         with torch.no_grad():
             decoded = self.decode(self.encode(batch)[0], batch.flat, batch.flat_positions).cpu().numpy()
         error = np.linalg.norm(decoded - sample["positions"], axis=1)
-        return {f"test_mesh_{indices[0]}_reconstruction": (decoded, sample["faces"],
+        return {f"test_mesh_{index}_reconstruction": (decoded, sample["faces"],
                                                            ERROR_COLOURS(np.clip(error, 0, 1))[:, :3])}
 
     @classmethod

@@ -66,9 +66,9 @@ def bench_step(task: str, model: str, batch: int | None, vertices: int | None, d
     device = torch.device(device)
     torch.manual_seed(0)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    default_batch, default_vertices = task_class(task).bench_batch
-    batch, vertices = batch or default_batch, vertices or default_vertices
-    patches = task_class(task).bench_meshes(batch, vertices)
+    kind = task_class(task)
+    batch, vertices = batch or kind.bench_batch[0], vertices or kind.bench_batch[1]
+    patches = kind.bench_meshes(batch, vertices)
     overrides = [f"task={task}", f"model={model}", f"model.width={width}"]
     net = build_task(load_config(overrides + ([f"model.depth={depth}"] if depth else []))).to(device)
     depth = net.summary()["depth"]

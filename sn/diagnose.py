@@ -19,8 +19,14 @@ from sn.train import instantiate, load_config
 
 
 def diagnose(overrides: list[str], checkpoints: list[str], figure: str | None = None) -> dict:
+    return diagnosis(overrides, checkpoints, figure)[1]
+
+
+def diagnosis(overrides: list[str], checkpoints: list[str], figure: str | None = None) -> tuple[type, dict]:
+    """The configured task's class and its diagnosis of the configured data."""
     cfg = load_config(overrides)
-    return get_class(cfg.task._target_).diagnose(instantiate(cfg.data, "data"), checkpoints, figure)
+    task = get_class(cfg.task._target_)
+    return task, task.diagnose(instantiate(cfg.data, "data"), checkpoints, figure)
 
 
 def main(argv=None) -> None:
@@ -31,8 +37,7 @@ def main(argv=None) -> None:
     parser.add_argument("--figure", help="write the task's picture of its data (a PNG), where it draws one")
     parser.add_argument("overrides", nargs="*", help="config overrides, as for python -m sn.run")
     args = parser.parse_args(argv)
-    report = diagnose(args.overrides, args.checkpoint, args.figure)
-    task = get_class(load_config(args.overrides).task._target_)
+    task, report = diagnosis(args.overrides, args.checkpoint, args.figure)
     print(json.dumps(report, default=float) if args.json else task.diagnosis_text(report))
 
 

@@ -12,12 +12,14 @@ from torch.utils.data import Dataset
 
 from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import read_store
-from sn.data.collate import mesh_operators, pack_meshes
-from sn.data.shapes import FORMAT_VERSION, ShapeParams, ShapeStore, generated_shape_set
+from sn.data.collate import pack_meshes
+from sn.data.shapes import (
+    FORMAT_VERSION, ShapeParams, ShapeStore, drawn_rotation, generated_shape_set, shape_sample,
+)
 from sn.data.module import MeshDataModule, parameters
 from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
-from sn.geometry.correspondence import AXES, ROTATIONS, PoseParams, random_rotation, rotate_about_centroid
+from sn.geometry.correspondence import AXES, ROTATIONS, PoseParams, rotate_about_centroid
 from sn.geometry.sources import CGAL_ARCHIVE
 from sn.geometry.subjects import SubjectParams
 
@@ -38,9 +40,8 @@ class ClassificationBatch(TensorFields):
 
 
 def shape_class_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str], label: int, shape: int = -1) -> dict:
-    """One shape as collate_shapes takes it; its operators are computed from these positions."""
-    return {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, operators),
-            "label": label, "shape": shape}
+    """One shape as collate_shapes takes it (shape_sample's fields, with its label and index)."""
+    return {**shape_sample(V, F, operators), "label": label, "shape": shape}
 
 
 def collate_shapes(samples: list[dict]) -> ClassificationBatch:
@@ -71,9 +72,7 @@ class LabelledShapes(Dataset):
         k = int(self.shapes[item])
         V, F = self.store.mesh(k)
         if self.rotation != "none":
-            # torch's generator: seeded by the run's seed, and per DataLoader worker by Lightning.
-            rng = np.random.default_rng(int(torch.randint(2**62, ())))
-            V = rotate_about_centroid(V, random_rotation(rng, self.rotation, self.up_axis))
+            V = rotate_about_centroid(V, drawn_rotation(self.rotation, self.up_axis))
         return shape_class_sample(V, F, self.operators, self.store.family(k), k)
 
 

@@ -12,10 +12,12 @@ from torch.utils.data import Dataset
 
 from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import read_store
-from sn.data.collate import mesh_operators, pack_meshes
+from sn.data.collate import pack_meshes
 from sn.data.generation import sample_seeds
 from sn.data.module import MeshDataModule, parameters
-from sn.data.shapes import FORMAT_VERSION, ShapeParams, ShapeSet, ShapeStore, generated_shape_set
+from sn.data.shapes import (
+    FORMAT_VERSION, ShapeParams, ShapeSet, ShapeStore, drawn_rotation, generated_shape_set, shape_sample,
+)
 from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
 from sn.geometry.correspondence import (
@@ -57,15 +59,6 @@ class CorrespondenceBatch(TensorFields):
         return parts
 
 
-def shape_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str], hks: np.ndarray | None = None) -> dict:
-    """One shape of a pair as collate_pairs takes it; its operators are computed from these
-    positions, so that D follows any rigid motion applied to them."""
-    sample = {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, operators)}
-    if hks is not None:
-        sample["hks"] = np.asarray(hks, dtype=np.float32)
-    return sample
-
-
 class ShapePairs(Dataset):
     """Ordered pairs (source, target) of stored shapes, with labels computed when read. Each shape
     is turned about its centroid: by `fixed_rotations[shape]` when given (a test set's fixed
@@ -83,8 +76,7 @@ class ShapePairs(Dataset):
     def _rotation(self, shape: int) -> np.ndarray:
         if self.fixed_rotations is not None:
             return self.fixed_rotations[shape]
-        # torch's generator: seeded by the run's seed, and per DataLoader worker by Lightning.
-        return random_rotation(np.random.default_rng(int(torch.randint(2**62, ()))), self.rotation, self.up_axis)
+        return drawn_rotation(self.rotation, self.up_axis)
 
     def positions(self, k: int, V: np.ndarray | None = None) -> np.ndarray:
         """Shape k's vertex positions (`V` if already read), turned as this set turns them."""

@@ -16,12 +16,14 @@ from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from sn.data.cache import content_key, write_store
+from sn.data.collate import mesh_operators
 from sn.data.generation import GenerationPool, sample_seeds, shared
 from sn.geometry.correspondence import (
     HEAT_TIME_COEFFICIENT, PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points, nearest_labels,
-    remesh, surface_locations, vertex_locations,
+    random_rotation, remesh, surface_locations, vertex_locations,
 )
 from sn.geometry.mesh import MeshError, mean_edge_length
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
@@ -282,3 +284,19 @@ class ShapeStore:
         g, o = self._geodesic_index[k], self.geodesics["offsets"]
         n = int(np.diff(self.arrays["vertex_offsets"][k:k + 2])[0])
         return self.geodesics["distances"][o[g]:o[g + 1]].reshape(n, n), float(self.geodesics["diameters"][g])
+
+
+def shape_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str], hks: np.ndarray | None = None) -> dict:
+    """One shape of a pair as collate_pairs takes it; its operators are computed from these
+    positions, so that D follows any rigid motion applied to them."""
+    sample = {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, operators)}
+    if hks is not None:
+        sample["hks"] = np.asarray(hks, dtype=np.float32)
+    return sample
+
+
+def drawn_rotation(rotation: str, up_axis: str) -> np.ndarray:
+    """A new random rotation of kind `rotation` (none, vertical, so3) for a training draw, from
+    torch's generator: seeded by the run's seed, and per DataLoader worker by Lightning."""
+    return random_rotation(np.random.default_rng(int(torch.randint(2**62, ()))), rotation, up_axis)
+

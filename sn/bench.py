@@ -18,7 +18,8 @@ import torch
 
 from hydra.utils import get_class
 
-from sn.data.collate import mesh_operators, pack_meshes
+from sn.data.collate import pack_meshes
+from sn.data.operators import mesh_operators
 from sn.geometry import dirac, laplacian
 from sn.geometry.mesh import grid_mesh
 from sn.nn import MODELS, count_parameters

@@ -13,7 +13,7 @@ import torch
 import trimesh
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sn.data.collate import mesh_operators
+from sn.data.operators import mesh_operators
 from sn.data.correspondence import CorrespondenceDataModule, collate_pairs, family_pairs
 from sn.geometry.correspondence import (
     PoseParams, arap_pose, edge_distortion, farthest_points, geodesic_distances, located_points, nearest_labels,

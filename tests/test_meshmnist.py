@@ -14,7 +14,8 @@ import torch
 from scipy.spatial.distance import pdist
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sn.data.collate import mesh_operators
+from sn.data.operators import mesh_operators
+import sn.data.meshmnist
 from sn.data import idx
 from sn.data.generation import sample_seeds
 from sn.data.idx import IdxError, load_idx_split, read_idx
@@ -193,7 +194,7 @@ def _vae_config(idx_folder, cache_dir, model="dirac", *overrides):
                         f"data.cache_dir={cache_dir}", *overrides])
 
 
-def test_data_module_pairs_images_with_triangulations(idx_folder, tmp_path):
+def test_data_module_pairs_images_with_triangulations(idx_folder, tmp_path, monkeypatch):
     cfg = _vae_config(idx_folder, tmp_path / "cache", "dirac", "data.train_images=50", "data.test_images=10")
     datamodule = build_data(cfg, build_task(cfg))
     datamodule.prepare_data()
@@ -213,6 +214,14 @@ def test_data_module_pairs_images_with_triangulations(idx_folder, tmp_path):
     np.testing.assert_allclose(batch.surface.dirac.dense()[:4 * m, :4 * n].numpy(), expected.toarray(), atol=1e-5)
     np.testing.assert_allclose(batch.flat.dirac.dense()[:4 * m, :4 * n].numpy(), flat.toarray(), atol=1e-5)
     assert np.abs(expected - flat).max() > 1e-2
+    # Fixed meshes read their operators from a store: every test mesh and every flat triangulation.
+    computed = []
+    monkeypatch.setattr(sn.data.meshmnist, "mesh_operators", lambda V, F, names: computed.append(len(V)))
+    test[1], datamodule.datasets["val"][0]
+    assert computed == []
+    datamodule.datasets["train"][0]
+    assert len(computed) == 1, "a training draw computes its new 3D mesh's operators, and only those"
+    monkeypatch.undo()
     # Test meshes are fixed; training images meet fresh triangulations unless data.resample=false.
     bank = test.bank
     for item in range(len(test)):

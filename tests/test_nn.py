@@ -3,7 +3,8 @@ import pytest
 import torch
 from quaternions import hamilton
 
-from sn.data.collate import block_operator, mesh_operators, pack_meshes
+from sn.data.collate import block_operator, pack_meshes
+from sn.data.operators import mesh_operators
 from sn.geometry import dirac
 from sn.nn import MODELS, SurfaceNetwork, count_parameters
 from sn.nn.blocks import NormLinear

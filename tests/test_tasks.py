@@ -10,6 +10,7 @@ from omegaconf import OmegaConf
 from sn.data.collate import pack_meshes
 from sn.nn import count_parameters
 from sn.tasks.base import Task, sample_statistics
+from sn.errors import ConfigError
 from sn.train import load_config
 
 
@@ -83,7 +84,8 @@ def test_sparse_warnings_are_silenced_only_where_they_arise(tmp_path):
     script.write_text(
         "import warnings\n"
         "import torch\n"
-        "from sn.data.collate import mesh_operators, pack_meshes\n"
+        "from sn.data.collate import pack_meshes\n"
+        "from sn.data.operators import mesh_operators\n"
         "from sn.geometry.mesh import grid_mesh\n"
         "assert not [f for f in warnings.filters if f[1] is not None and 'Sparse' in f[1].pattern]\n"
         "before = list(warnings.filters)\n"
@@ -95,4 +97,18 @@ def test_sparse_warnings_are_silenced_only_where_they_arise(tmp_path):
                           timeout=120)
     # Packing passed; torch's own warning, outside packing, is still raised (as an error here).
     assert "UserWarning: Sparse" in done.stderr, done.stderr[-2000:]
-    assert done.stderr.count("Traceback") == 1 and "line 10" in done.stderr, done.stderr[-2000:]
+    assert done.stderr.count("Traceback") == 1 and "line 11" in done.stderr, done.stderr[-2000:]
+
+
+def test_a_task_given_a_data_module_without_what_it_reads_names_the_missing_parts():
+    from sn.data.temporal import TemporalDataModule
+    from sn.tasks.correspondence import SiameseCorrespondence
+    from sn.tasks.temporal import TemporalPredictor
+    from sn.tasks.vae import HeightFieldVAE
+
+    temporal = TemporalDataModule(train_sources=["camel"], test_sources=["dino"], condition_frames=2, predict_frames=3)
+    TemporalPredictor.check_data(temporal)
+    with pytest.raises(ConfigError, match=r"the vae task reads height of its data module, and TemporalDataModule"):
+        HeightFieldVAE.check_data(temporal)
+    with pytest.raises(ConfigError, match=r"holdout, shape_set, split_shapes, store, test_rotation"):
+        SiameseCorrespondence.check_data(temporal)

@@ -14,12 +14,12 @@ from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import read_store
 from sn.data.collate import pack_meshes
 from sn.data.shapes import (
-    FORMAT_VERSION, ShapeParams, ShapeStore, drawn_rotation, generated_shape_set, shape_sample,
+    FORMAT_VERSION, ShapeParams, ShapeStore, TurnedShapes, generated_shape_set,
 )
 from sn.data.module import MeshDataModule, parameters
 from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
-from sn.geometry.correspondence import AXES, ROTATIONS, PoseParams, rotate_about_centroid
+from sn.geometry.correspondence import AXES, ROTATIONS, PoseParams
 from sn.geometry.sources import CGAL_ARCHIVE
 from sn.geometry.subjects import SubjectParams
 
@@ -39,11 +39,6 @@ class ClassificationBatch(TensorFields):
         return len(self.labels)
 
 
-def shape_class_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str], label: int, shape: int = -1) -> dict:
-    """One shape as collate_shapes takes it (shape_sample's fields, with its label and index)."""
-    return {**shape_sample(V, F, operators), "label": label, "shape": shape}
-
-
 def collate_shapes(samples: list[dict]) -> ClassificationBatch:
     meshes = pack_meshes([s["faces"] for s in samples], [len(s["positions"]) for s in samples],
                          [s["operators"] for s in samples])
@@ -53,14 +48,13 @@ def collate_shapes(samples: list[dict]) -> ClassificationBatch:
                                shapes=tuple(s["shape"] for s in samples))
 
 
-class LabelledShapes(Dataset):
-    """Stored shapes with their family as label, each turned about its centroid by a new
-    `rotation` draw (none, vertical, so3) every time it is read."""
+class LabelledShapes(TurnedShapes, Dataset):
+    """Stored shapes with their family as label, each turned as TurnedShapes says."""
 
     def __init__(self, store: ShapeStore, shapes: np.ndarray, operators=(), rotation: str = "none",
                  up_axis: str = "y"):
-        self.store, self.shapes = store, np.asarray(shapes, dtype=np.int64)
-        self.operators, self.rotation, self.up_axis = tuple(operators), rotation, up_axis
+        super().__init__(store, operators, rotation, up_axis, None)
+        self.shapes = np.asarray(shapes, dtype=np.int64)
 
     def __len__(self) -> int:
         return len(self.shapes)
@@ -70,10 +64,7 @@ class LabelledShapes(Dataset):
 
     def __getitem__(self, item: int) -> dict:
         k = int(self.shapes[item])
-        V, F = self.store.mesh(k)
-        if self.rotation != "none":
-            V = rotate_about_centroid(V, drawn_rotation(self.rotation, self.up_axis))
-        return shape_class_sample(V, F, self.operators, self.store.family(k), k)
+        return {**self.turned_shape(k), "label": self.store.family(k), "shape": k}
 
 
 class ClassificationDataModule(MeshDataModule):
@@ -161,10 +152,11 @@ class ClassificationDataModule(MeshDataModule):
         shapes = lambda k, **kw: LabelledShapes(self.store, k, self.operators, up_axis=self.up_axis, **kw)  # noqa: E731
         self.datasets = {"train": shapes(splits["train"][train], rotation=self.augment_rotation),
                          "val": shapes(splits["train"][val]), "test": shapes(splits["test"])}
+        self.store_fixed_operators()
 
     def summary(self) -> dict:
         """What results.json records of the data: classes, shapes per split, mean vertex count."""
-        counts = np.diff(self.store.arrays["vertex_offsets"])
+        counts = self.store.vertex_counts()
         return {"classes": self.class_names, "shapes": {split: len(d) for split, d in self.datasets.items()},
                 "vertices_mean": float(counts.mean()), "holdout": self.holdout,
                 "augment_rotation": self.augment_rotation}

@@ -8,28 +8,6 @@ import scipy.sparse as sp
 import torch
 
 from sn.batch import MeshBatch, SparseOperator, quiet_sparse_csr_warnings
-from sn.geometry import dirac, laplacian
-
-OPERATOR_NAMES = ("laplacian", "dirac", "dirac_adj")
-
-
-def check_operator_names(names: Sequence[str]) -> None:
-    """ValueError unless every name is one of OPERATOR_NAMES."""
-    unknown = set(names) - set(OPERATOR_NAMES)
-    if unknown:
-        raise ValueError(f"unknown operators {sorted(unknown)}; known: {OPERATOR_NAMES}")
-
-
-def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[str, sp.csr_matrix]:
-    """The named operators of one mesh, computed in float64 and stored float32."""
-    check_operator_names(names)
-    ops = {}
-    if "laplacian" in names:
-        ops["laplacian"] = laplacian(V, F).astype(np.float32)
-    if "dirac" in names or "dirac_adj" in names:
-        D, D_adj = dirac(V, F)
-        ops["dirac"], ops["dirac_adj"] = D.astype(np.float32), D_adj.astype(np.float32)
-    return {name: ops[name] for name in names}
 
 
 def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:

@@ -16,12 +16,12 @@ from sn.data.collate import pack_meshes
 from sn.data.generation import sample_seeds
 from sn.data.module import MeshDataModule, parameters
 from sn.data.shapes import (
-    FORMAT_VERSION, ShapeParams, ShapeSet, ShapeStore, drawn_rotation, generated_shape_set, shape_sample,
+    FORMAT_VERSION, ShapeParams, ShapeSet, ShapeStore, TurnedShapes, generated_shape_set,
 )
 from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
 from sn.geometry.correspondence import (
-    AXES, ROTATIONS, PoseParams, edge_distortion, random_rotation, rotate_about_centroid,
+    AXES, ROTATIONS, PoseParams, edge_distortion, random_rotation,
 )
 from sn.geometry.mesh import MeshError, load_mesh
 from sn.geometry.sources import CGAL_ARCHIVE
@@ -59,35 +59,21 @@ class CorrespondenceBatch(TensorFields):
         return parts
 
 
-class ShapePairs(Dataset):
-    """Ordered pairs (source, target) of stored shapes, with labels computed when read. Each shape
-    is turned about its centroid: by `fixed_rotations[shape]` when given (a test set's fixed
-    motions), else by a new `rotation` draw (none, vertical, so3) every time it is read."""
+class ShapePairs(TurnedShapes, Dataset):
+    """Ordered pairs (source, target) of stored shapes, with labels computed when read; each shape
+    turned as TurnedShapes says."""
 
     def __init__(self, store: ShapeStore, pairs: np.ndarray, tolerance: float, operators=(), rotation: str = "none",
                  up_axis: str = "y", fixed_rotations: dict[int, np.ndarray] | None = None, hks: bool = False):
-        self.store, self.pairs, self.tolerance = store, np.asarray(pairs, dtype=np.int64), tolerance
-        self.operators = tuple(operators)
-        self.rotation, self.up_axis, self.fixed_rotations, self.with_hks = rotation, up_axis, fixed_rotations, hks
+        super().__init__(store, operators, rotation, up_axis, fixed_rotations)
+        self.pairs, self.tolerance = np.asarray(pairs, dtype=np.int64), tolerance
+        self.with_hks = hks
 
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def _rotation(self, shape: int) -> np.ndarray:
-        if self.fixed_rotations is not None:
-            return self.fixed_rotations[shape]
-        return drawn_rotation(self.rotation, self.up_axis)
-
-    def positions(self, k: int, V: np.ndarray | None = None) -> np.ndarray:
-        """Shape k's vertex positions (`V` if already read), turned as this set turns them."""
-        V = self.store.mesh(k)[0] if V is None else V
-        if self.fixed_rotations is None and self.rotation == "none":
-            return V
-        return rotate_about_centroid(V, self._rotation(k))
-
     def shape(self, k: int, mesh: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
-        V, F = self.store.mesh(k) if mesh is None else mesh
-        return shape_sample(self.positions(k, V), F, self.operators, self.store.hks(k) if self.with_hks else None)
+        return self.turned_shape(k, mesh, self.with_hks)
 
     def __getitem__(self, item: int) -> dict:
         source, target = map(int, self.pairs[item])
@@ -339,6 +325,7 @@ class CorrespondenceDataModule(MeshDataModule):
         self.datasets = {"train": pairs(train_pairs[train], rotation=self.augment_rotation),
                          "val": pairs(train_pairs[val]),
                          "test": pairs(test_pairs, fixed_rotations=self.test_rotations(splits["test"]))}
+        self.store_fixed_operators()
 
     def pair_distortion(self, pairs: np.ndarray) -> dict[str, dict[str, float]]:
         """Mean edge-length and area distortion between the posed subjects of `pairs` (same
@@ -360,7 +347,7 @@ class CorrespondenceDataModule(MeshDataModule):
         draws per subject and pose, the test pairs' distortion within and across subjects, the
         fraction of test source vertices with a label, and the rotations."""
         arrays = self.store.arrays
-        counts = np.diff(arrays["vertex_offsets"])
+        counts = self.store.vertex_counts()
         stat = lambda key: {"mean": float(np.mean(arrays[key])), "max": float(np.max(arrays[key]))}  # noqa: E731
         return {"shapes": len(self.store), "subjects": int(len(np.unique(arrays["subject"]))),
                 "vertices_mean": float(counts.mean()), "holdout": self.holdout,

@@ -12,6 +12,7 @@ import numpy as np
 
 from sn.data.cache import content_key, write_store
 from sn.data.generation import GenerationPool, sample_seeds, shared
+from sn.data.ragged import Ragged
 from sn.data.sources import SourceMesh
 from sn.geometry.mesh import MeshError
 from sn.geometry.patches import PatchParams
@@ -79,10 +80,9 @@ def generate_falls(splits: list[FallSplit], workers: int | None = None) -> None:
             frames = [f for _, f, _ in results]
             faces = [f for _, _, f in results]
             arrays = {
-                "frames": np.concatenate([f.transpose(1, 0, 2) for f in frames]).astype(np.float32),
-                "faces": np.concatenate(faces).astype(np.int32),
-                "vertex_offsets": np.concatenate([[0], np.cumsum([f.shape[1] for f in frames])]).astype(np.int64),
-                "face_offsets": np.concatenate([[0], np.cumsum([len(f) for f in faces])]).astype(np.int64),
+                **Ragged.pack([f.transpose(1, 0, 2) for f in frames], np.float32).store_arrays("frames",
+                                                                                              "vertex_offsets"),
+                **Ragged.pack(faces, np.int32).store_arrays("faces", "face_offsets"),
                 "source": np.array([s for s, _, _ in results], dtype=np.int64),
                 "seeds": seeds,
             }

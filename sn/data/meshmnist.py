@@ -16,10 +16,12 @@ from torch.utils.data import Dataset
 
 from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import content_key, read_store, write_store
-from sn.data.collate import mesh_operators, pack_meshes
+from sn.data.collate import pack_meshes
+from sn.data.operators import FixedMeshes, StoredOperators, mesh_operators
 from sn.data.generation import GenerationPool, sample_seeds, split_entropy
 from sn.data.idx import FASHION_MNIST, load_idx_split
 from sn.data.module import MeshDataModule
+from sn.data.ragged import Ragged
 from sn.errors import ConfigError
 from sn.geometry.heightfield import TriangulationParams, height_field, random_triangulation
 from sn.geometry.mesh import MeshError, triangle_quality
@@ -53,9 +55,8 @@ class TriangulationBank:
     def read(self, verify: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
         """[(V (n, 3), F (m, 3))]: points float64, as the operators are computed from them."""
         arrays = read_store(self.path, FORMAT_VERSION, verify)[0]
-        v, f = arrays["vertex_offsets"], arrays["face_offsets"]
-        return [(np.asarray(arrays["vertices"][v[k]:v[k + 1]]),
-                 np.asarray(arrays["faces"][f[k]:f[k + 1]])) for k in range(self.count)]
+        vertices, faces = Ragged.of(arrays, "vertices", "vertex_offsets"), Ragged.of(arrays, "faces", "face_offsets")
+        return [(vertices[k], faces[k]) for k in range(self.count)]
 
 
 def generate_banks(banks: list[TriangulationBank], workers: int | None = None) -> None:
@@ -64,10 +65,8 @@ def generate_banks(banks: list[TriangulationBank], workers: int | None = None) -
         for bank in banks:
             tasks = [(int(s), bank.params) for s in sample_seeds(bank.seed, bank.split, bank.count)]
             meshes = pool.map(_triangulate, tasks, desc=f"triangulating {bank.split} meshes", unit="mesh")
-            arrays = {"vertices": np.concatenate([V for V, _ in meshes]),
-                      "faces": np.concatenate([F for _, F in meshes]).astype(np.int32),
-                      "vertex_offsets": np.cumsum([0] + [len(V) for V, _ in meshes]).astype(np.int64),
-                      "face_offsets": np.cumsum([0] + [len(F) for _, F in meshes]).astype(np.int64)}
+            arrays = {**Ragged.pack([V for V, _ in meshes]).store_arrays("vertices", "vertex_offsets"),
+                      **Ragged.pack([F for _, F in meshes], np.int32).store_arrays("faces", "face_offsets")}
             write_store(bank.path, arrays, {**bank.meta(), "format_version": FORMAT_VERSION})
 
 
@@ -86,11 +85,12 @@ class HeightFieldBatch(TensorFields):
         return self.surface.num_meshes
 
 
-class HeightFieldMeshes(Dataset):
+class HeightFieldMeshes(FixedMeshes, Dataset):
     """Images paired with triangulations of a bank: a fixed triangulation per image
     (`assignment[i]`), or, with `assignment` None, a fresh draw from the bank every time the
     image is read. A pairing whose 3D mesh has a sliver (quality below `min_quality`) moves to
-    the bank's next triangulation."""
+    the bank's next triangulation. The flat triangulations are fixed meshes, and so are the 3D
+    meshes of a fixed assignment: their operators are read from stores once given."""
 
     def __init__(self, images: np.ndarray, labels: np.ndarray, bank: list, height: float, min_quality: float,
                  operators=(), assignment: np.ndarray | None = None):
@@ -98,6 +98,7 @@ class HeightFieldMeshes(Dataset):
         self.height, self.min_quality = height, min_quality
         self.operators = tuple(operators)
         self.assignment = assignment
+        self.stored: dict[str, StoredOperators] = {}
 
     def __len__(self) -> int:
         return len(self.images)
@@ -118,19 +119,38 @@ class HeightFieldMeshes(Dataset):
         start = int(torch.randint(len(self.bank), ()) if self.assignment is None else self.assignment[item])
         return self.sample(item, start)
 
+    def fixed_meshes(self) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+        meshes = {"flat triangulations": [(V, F.astype(np.int64)) for V, F in self.bank]}
+        if self.assignment is not None:
+            meshes["height fields"] = [self.mesh(i, int(t))[::2] for i, t in enumerate(self.assignment)]
+        return meshes
+
+    def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
+        expected = len(self.bank) if kind == "flat triangulations" else len(self)
+        if operators.names != self.operators or len(operators) != expected:
+            raise ValueError(f"stored operators {operators.names} of {len(operators)} meshes do not fit these "
+                             f"{expected} {kind} and operators {self.operators}")
+        self.stored[kind] = operators
+
+    def flat_operators(self, triangulation: int, V_flat: np.ndarray, faces: np.ndarray) -> dict:
+        if "flat triangulations" in self.stored:
+            return self.stored["flat triangulations"][triangulation]
+        return mesh_operators(V_flat, faces, self.operators)
+
     def flat_sample(self, triangulation: int) -> dict:
         """The bank's triangulation alone, as a sample at z = 0 (for decoding onto it)."""
         V_flat, faces = self.bank[triangulation][0], self.bank[triangulation][1].astype(np.int64)
-        flat_operators = mesh_operators(V_flat, faces, self.operators)
+        flat_operators = self.flat_operators(triangulation, V_flat, faces)
         return {"positions": V_flat.astype(np.float32), "flat_positions": V_flat.astype(np.float32), "faces": faces,
                 "surface_operators": flat_operators, "flat_operators": flat_operators, "label": -1}
 
     def sample(self, item: int, triangulation: int) -> dict:
         """Image `item` on the bank's triangulation `triangulation` (or the next sliver-free one)."""
-        V, V_flat, faces, _ = self.mesh(item, triangulation)
+        V, V_flat, faces, used = self.mesh(item, triangulation)
+        stored = "height fields" in self.stored and triangulation == self.assignment[item]
+        surface = self.stored["height fields"][item] if stored else mesh_operators(V, faces, self.operators)
         return {"positions": V.astype(np.float32), "flat_positions": V_flat.astype(np.float32), "faces": faces,
-                "surface_operators": mesh_operators(V, faces, self.operators),
-                "flat_operators": mesh_operators(V_flat, faces, self.operators),
+                "surface_operators": surface, "flat_operators": self.flat_operators(used, V_flat, faces),
                 "label": int(self.labels[item])}
 
 
@@ -225,3 +245,4 @@ class MeshMNISTDataModule(MeshDataModule):
             "val": dataset(train_images[val], train_labels[val], train_bank, fixed("val", len(val), train_bank)),
             "test": dataset(test_images, test_labels, test_bank, fixed("test", len(test_images), test_bank)),
         }
+        self.store_fixed_operators()

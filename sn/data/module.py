@@ -13,7 +13,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from sn.data.cache import user_cache_dir
-from sn.data.collate import check_operator_names
+from sn.data.operators import FixedMeshes, check_operator_names, fixed_mesh_operators
 from sn.errors import ConfigError
 
 
@@ -32,9 +32,11 @@ def parameters(kind, given: Mapping | None, key: str):
 
 class MeshDataModule(L.LightningDataModule):
     """Subclasses generate and cache their data in `prepare_data`, fill `self.datasets`
-    ("train", "val", "test") in `setup`, and set `collate` to their batch's collate function."""
+    ("train", "val", "test") in `setup` and end it with `store_fixed_operators()`, and set
+    `collate` to their batch's collate function."""
 
     collate: Callable[[list], object]
+    generation_workers: int | None = None
 
     def __init__(self, batch_size: int, num_workers: int, val_fraction: float, cache_dir: str | None, seed: int,
                  verify_cache: bool = True):
@@ -50,7 +52,7 @@ class MeshDataModule(L.LightningDataModule):
         self.datasets: dict[str, Dataset] = {}
 
     def request_operators(self, names: Sequence[str]) -> None:
-        """Compute these operators (of sn.data.collate.OPERATOR_NAMES) for every sample: the
+        """Compute these operators (of sn.data.operators.OPERATOR_NAMES) for every sample: the
         ones the task's backbones need. Call before setup."""
         check_operator_names(names)
         if self.datasets:
@@ -72,6 +74,19 @@ class MeshDataModule(L.LightningDataModule):
             raise ConfigError(f"{count} training samples leave {count - n_val} after validation, fewer than "
                               f"data.batch_size={self.batch_size}; generate more or lower data.batch_size")
         return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+    def store_fixed_operators(self) -> None:
+        """Give every dataset the stored operators of its fixed meshes, computed into the cache the
+        first time. (Under DDP each rank reads them; ranks that find none compute the same store,
+        and write_store keeps the first one published.)"""
+        if not self.operators:
+            return
+        for split, dataset in self.datasets.items():
+            if isinstance(dataset, FixedMeshes):
+                for kind, meshes in dataset.fixed_meshes().items():
+                    stored = fixed_mesh_operators(self.cache_dir / "operators", meshes, self.operators,
+                                                  f"{split} {kind}", self.generation_workers, self.verify_cache)
+                    dataset.use_stored_operators(kind, stored)
 
     def summary(self) -> dict:
         """What results.json records of the data (after setup): nothing by default."""

@@ -16,14 +16,16 @@ from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 import torch
 
 from sn.data.cache import content_key, write_store
-from sn.data.collate import mesh_operators
+from sn.data.operators import FixedMeshes, StoredOperators, mesh_operators
 from sn.data.generation import GenerationPool, sample_seeds, shared
+from sn.data.ragged import Ragged
 from sn.geometry.correspondence import (
     HEAT_TIME_COEFFICIENT, PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points, nearest_labels,
-    random_rotation, remesh, surface_locations, vertex_locations,
+    random_rotation, remesh, rotate_about_centroid, surface_locations, vertex_locations,
 )
 from sn.geometry.mesh import MeshError, mean_edge_length
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
@@ -101,10 +103,6 @@ def _hks(task):
         raise MeshError(f"heat kernel signature of shape {shape}: {err}") from None
 
 
-def _offsets(parts) -> np.ndarray:
-    return np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
-
-
 @dataclass(frozen=True)
 class ShapeSet:
     """Every shape of the dataset, and where it is stored: family f's source (V, F) deformed into
@@ -171,15 +169,16 @@ class ShapeSet:
             shapes = pool.map(_build_shape, tasks, desc="posing and remeshing shapes", unit="shape")
         U, R, RF, faces, bary, pose_checks = zip(*shapes)
         column = lambda checks, key: np.array([c[key] for c in checks], dtype=np.float64)  # noqa: E731
-        arrays = {"vertices": np.concatenate(R).astype(np.float32), "faces": np.concatenate(RF).astype(np.int32),
-                  "vertex_offsets": _offsets(R), "face_offsets": _offsets(RF),
-                  "posed": np.concatenate(U).astype(np.float32), "posed_offsets": _offsets(U),
+        # The vertices' locations share the vertices' offsets.
+        arrays = {**Ragged.pack(R, np.float32).store_arrays("vertices", "vertex_offsets"),
+                  **Ragged.pack(RF, np.int32).store_arrays("faces", "face_offsets"),
+                  **Ragged.pack(U, np.float32).store_arrays("posed", "posed_offsets"),
                   "location_face": np.concatenate(faces).astype(np.int32),
                   "location_bary": np.concatenate(bary).astype(np.float32),
                   "family": np.array(self.shape_family, dtype=np.int64),
                   "subject": np.array(self.shape_subject, dtype=np.int64),
-                  "family_faces": np.concatenate([F for _, F in self.families]).astype(np.int32),
-                  "family_face_offsets": _offsets([F for _, F in self.families])}
+                  **Ragged.pack([F for _, F in self.families], np.int32).store_arrays("family_faces",
+                                                                                       "family_face_offsets")}
         for key in ("edge", "area", "flipped", "intersecting", "draws"):
             arrays[f"pose_{key}"] = column(pose_checks, key)
             arrays[f"subject_{key}"] = column(subject_checks, key)
@@ -190,8 +189,7 @@ class ShapeSet:
         with GenerationPool(workers) as pool:
             matrices = pool.map(_geodesics, [store.mesh(s) for s in shapes], desc="geodesics of test shapes",
                                 unit="shape")
-        flat = [m.reshape(-1) for m in matrices]
-        arrays = {"distances": np.concatenate(flat), "offsets": _offsets(flat),
+        arrays = {**Ragged.pack([m.reshape(-1) for m in matrices]).store_arrays("distances", "offsets"),
                   "diameters": np.array([float(m.max()) for m in matrices]),
                   "shapes": np.array(shapes, dtype=np.int64)}
         write_store(self.geodesics_path(shapes), arrays, {"format_version": FORMAT_VERSION, "shapes": list(shapes)})
@@ -228,21 +226,26 @@ class ShapeStore:
     def __init__(self, arrays: dict[str, np.ndarray], geodesics: dict[str, np.ndarray] | None = None,
                  hks: np.ndarray | None = None):
         self.arrays = arrays
-        self.geodesics = geodesics
-        self._hks = hks
+        self.vertices, self.faces = Ragged.of(arrays, "vertices", "vertex_offsets"), Ragged.of(arrays, "faces",
+                                                                                              "face_offsets")
+        self.posed_vertices = Ragged.of(arrays, "posed", "posed_offsets")
+        self.family_faces = Ragged.of(arrays, "family_faces", "family_face_offsets")
+        self.location_face = Ragged.of(arrays, "location_face", "vertex_offsets")
+        self.location_bary = Ragged.of(arrays, "location_bary", "vertex_offsets")
+        self.geodesics = None if geodesics is None else Ragged.of(geodesics, "distances", "offsets")
+        self.diameters = None if geodesics is None else geodesics["diameters"]
+        self._hks = None if hks is None else Ragged(hks, arrays["vertex_offsets"])
         self._geodesic_index = {} if geodesics is None else {int(s): k for k, s in enumerate(geodesics["shapes"])}
 
     def __len__(self) -> int:
         return len(self.arrays["family"])
 
-    def _slice(self, name: str, offsets: str, k: int) -> np.ndarray:
-        o = self.arrays[offsets]
-        return np.asarray(self.arrays[name][o[k]:o[k + 1]])
+    def vertex_counts(self) -> np.ndarray:
+        return self.vertices.lengths()
 
     def mesh(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Shape k's (V float64, F int64)."""
-        return (self._slice("vertices", "vertex_offsets", k).astype(np.float64),
-                self._slice("faces", "face_offsets", k).astype(np.int64))
+        return self.vertices[k].astype(np.float64), self.faces[k].astype(np.int64)
 
     def family(self, k: int) -> int:
         return int(self.arrays["family"][k])
@@ -252,21 +255,18 @@ class ShapeStore:
 
     def posed(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Shape k's posed subject before remeshing, (V float64, F int64) in its family's connectivity."""
-        F = self._slice("family_faces", "family_face_offsets", self.family(k)).astype(np.int64)
-        return self._slice("posed", "posed_offsets", k).astype(np.float64), F
+        return self.posed_vertices[k].astype(np.float64), self.family_faces[self.family(k)].astype(np.int64)
 
     def hks(self, k: int) -> np.ndarray:
         """Shape k's heat kernel signature (n, times), if computed."""
         if self._hks is None:
             raise KeyError("no heat kernel signatures were computed: the task must request them")
-        o = self.arrays["vertex_offsets"]
-        return np.asarray(self._hks[o[k]:o[k + 1]])
+        return self._hks[k]
 
     def source_points(self, k: int, on: int) -> np.ndarray:
         """The points of shape `on`'s posed source at shape k's vertex locations."""
         U, F = self.posed(on)
-        return located_points(self._slice("location_face", "vertex_offsets", k).astype(np.int64),
-                              self._slice("location_bary", "vertex_offsets", k).astype(np.float64), U, F)
+        return located_points(self.location_face[k].astype(np.int64), self.location_bary[k].astype(np.float64), U, F)
 
     def labels(self, source: int, target: int, tolerance: float,
                target_mesh: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
@@ -281,15 +281,15 @@ class ShapeStore:
         """Shape k's all-pairs geodesic distances (memory-mapped float16) and its diameter."""
         if k not in self._geodesic_index:
             raise KeyError(f"shape {k} has no stored geodesics (only test shapes do)")
-        g, o = self._geodesic_index[k], self.geodesics["offsets"]
-        n = int(np.diff(self.arrays["vertex_offsets"][k:k + 2])[0])
-        return self.geodesics["distances"][o[g]:o[g + 1]].reshape(n, n), float(self.geodesics["diameters"][g])
+        g, n = self._geodesic_index[k], int(self.vertices.lengths()[k])
+        return self.geodesics[g].reshape(n, n), float(self.diameters[g])
 
 
-def shape_sample(V: np.ndarray, F: np.ndarray, operators: Sequence[str], hks: np.ndarray | None = None) -> dict:
-    """One shape of a pair as collate_pairs takes it; its operators are computed from these
-    positions, so that D follows any rigid motion applied to them."""
-    sample = {"positions": V.astype(np.float32), "faces": F, "operators": mesh_operators(V, F, operators)}
+def shape_sample(V: np.ndarray, F: np.ndarray, operators: dict[str, sp.csr_matrix],
+                 hks: np.ndarray | None = None) -> dict:
+    """One shape as collate_pairs and collate_shapes take it: positions, faces and the operators of
+    these positions."""
+    sample = {"positions": V.astype(np.float32), "faces": F, "operators": operators}
     if hks is not None:
         sample["hks"] = np.asarray(hks, dtype=np.float32)
     return sample
@@ -300,3 +300,52 @@ def drawn_rotation(rotation: str, up_axis: str) -> np.ndarray:
     torch's generator: seeded by the run's seed, and per DataLoader worker by Lightning."""
     return random_rotation(np.random.default_rng(int(torch.randint(2**62, ()))), rotation, up_axis)
 
+
+class TurnedShapes(FixedMeshes):
+    """Stored shapes, each turned about its centroid: by `fixed_rotations[shape]` when given (a
+    test set's fixed motions), else by a new `rotation` draw (none, vertical, so3) every time it is
+    read. Unless every draw turns them anew, the shapes are fixed meshes, and their operators are
+    read from a store (the Dirac operator follows a rotation, so turned draws compute theirs)."""
+
+    def __init__(self, store: ShapeStore, operators: Sequence[str], rotation: str, up_axis: str,
+                 fixed_rotations: dict[int, np.ndarray] | None):
+        self.store, self.operators = store, tuple(operators)
+        self.rotation, self.up_axis, self.fixed_rotations = rotation, up_axis, fixed_rotations
+        self._stored: tuple[dict[int, int], StoredOperators] | None = None
+
+    def positions(self, k: int, V: np.ndarray | None = None) -> np.ndarray:
+        """Shape k's vertex positions (`V` if already read), turned as this set turns them."""
+        V = self.store.mesh(k)[0] if V is None else V
+        if self.fixed_rotations is not None:
+            return rotate_about_centroid(V, self.fixed_rotations[k])
+        if self.rotation == "none":
+            return V
+        return rotate_about_centroid(V, drawn_rotation(self.rotation, self.up_axis))
+
+    def turned_shape(self, k: int, mesh: tuple[np.ndarray, np.ndarray] | None = None,
+                     hks: bool = False) -> dict:
+        """Shape k (`mesh` if already read) as shape_sample gives it, turned and with its operators."""
+        V, F = self.store.mesh(k) if mesh is None else mesh
+        V = self.positions(k, V)
+        if self._stored is None:
+            operators = mesh_operators(V, F, self.operators)
+        else:
+            rows, stored = self._stored
+            operators = stored[rows[k]]
+        return shape_sample(V, F, operators, self.store.hks(k) if hks else None)
+
+    def _fixed_shapes(self) -> list[int]:
+        # Unturned, every stored shape: the splits share one store. Turned once, this set's own.
+        return sorted(self.fixed_rotations) if self.fixed_rotations is not None else list(range(len(self.store)))
+
+    def fixed_meshes(self) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+        if self.fixed_rotations is None and self.rotation != "none":
+            return {}
+        return {"shapes": [(self.positions(k), self.store.mesh(k)[1]) for k in self._fixed_shapes()]}
+
+    def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
+        shapes = self._fixed_shapes()
+        if operators.names != self.operators or len(operators) != len(shapes):
+            raise ValueError(f"stored operators {operators.names} of {len(operators)} meshes do not fit these "
+                             f"{len(shapes)} shapes and operators {self.operators}")
+        self._stored = ({k: row for row, k in enumerate(shapes)}, operators)

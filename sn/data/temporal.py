@@ -10,9 +10,11 @@ from torch.utils.data import Dataset
 
 from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import read_store
-from sn.data.collate import mesh_operators, pack_meshes
+from sn.data.collate import pack_meshes
+from sn.data.operators import FixedMeshes, StoredOperators, mesh_operators
 from sn.data.falls import FORMAT_VERSION, FallSplit, generate_falls
 from sn.data.module import MeshDataModule, parameters
+from sn.data.ragged import Ragged
 from sn.data.sources import SourceMesh, prepared_sources
 from sn.errors import ConfigError
 from sn.geometry.patches import PatchParams
@@ -34,12 +36,13 @@ class TemporalBatch(TensorFields):
         return self.meshes.num_meshes
 
 
-class TemporalSequences(Dataset):
+class TemporalSequences(FixedMeshes, Dataset):
     """Windows of stored sequences: `condition` frames in, the next `predict` out.
 
     Inputs are the conditioning frames' coordinates (n, 3·condition); targets are
     offsets of the predicted frames from the last conditioning frame
-    (n, 3·predict); operators are those of the last conditioning frame.
+    (n, 3·predict); operators are those of the last conditioning frame, a fixed mesh per
+    sequence (read from a store once use_stored_operators has given one).
     """
 
     def __init__(self, arrays: dict[str, np.ndarray], indices: Sequence[int], condition: int, predict: int,
@@ -49,28 +52,42 @@ class TemporalSequences(Dataset):
             raise ConfigError(f"task.condition_frames + task.predict_frames = {condition + predict} exceeds the "
                               f"{frames_stored} simulated frames; raise data.simulation.frames")
         self.arrays = arrays
+        self.frames = Ragged.of(arrays, "frames", "vertex_offsets")
+        self.faces = Ragged.of(arrays, "faces", "face_offsets")
         self.indices = np.asarray(indices, dtype=np.int64)
         self.condition, self.predict = condition, predict
         self.operators = tuple(operators)
+        self.stored_operators: StoredOperators | None = None
 
     def __len__(self) -> int:
         return len(self.indices)
 
     def stored_frames(self, item: int) -> np.ndarray:
         """Every simulated frame of sequence `item`, (n, T, 3) float32."""
-        i = self.indices[item]
-        v0, v1 = self.arrays["vertex_offsets"][i:i + 2]
-        return np.asarray(self.arrays["frames"][v0:v1], dtype=np.float32)
+        return self.frames[self.indices[item]].astype(np.float32, copy=False)
+
+    def last_condition_frame(self, sequence: int) -> tuple[np.ndarray, np.ndarray]:
+        """(V float64, F int64): the mesh the operators of stored sequence `sequence` are computed on."""
+        V = self.frames[sequence][:, self.condition - 1].astype(np.float64)
+        return V, self.faces[sequence].astype(np.int64)
+
+    def fixed_meshes(self) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+        # Every stored sequence, not only this set's: training and validation share one store.
+        return {"last conditioning frames": [self.last_condition_frame(k) for k in range(len(self.frames))]}
+
+    def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
+        if operators.names != self.operators or len(operators) != len(self.frames):
+            raise ValueError(f"stored operators {operators.names} of {len(operators)} meshes do not fit these "
+                             f"{len(self.frames)} sequences and operators {self.operators}")
+        self.stored_operators = operators
 
     def with_operators(self, operators: Sequence[str]) -> "TemporalSequences":
         """The same sequences with other mesh operators (another model's)."""
         return TemporalSequences(self.arrays, self.indices, self.condition, self.predict, operators)
 
     def __getitem__(self, item: int) -> dict:
-        i = self.indices[item]
-        f0, f1 = self.arrays["face_offsets"][i:i + 2]
         frames = self.stored_frames(item)  # (n, T, 3)
-        faces = np.asarray(self.arrays["faces"][f0:f1], dtype=np.int64)
+        faces = self.faces[self.indices[item]].astype(np.int64)
         last = frames[:, self.condition - 1]
         future = frames[:, self.condition:self.condition + self.predict] - last[:, None]
         return {
@@ -78,7 +95,8 @@ class TemporalSequences(Dataset):
             "targets": future.reshape(len(frames), -1),
             "last_frame": last,
             "faces": faces,
-            "operators": mesh_operators(last.astype(np.float64), faces, self.operators),
+            "operators": (mesh_operators(last.astype(np.float64), faces, self.operators)
+                          if self.stored_operators is None else self.stored_operators[self.indices[item]]),
         }
 
 
@@ -152,6 +170,7 @@ class TemporalDataModule(MeshDataModule):
         train_indices, val_indices = self.split_validation(len(train["seeds"]))
         self.datasets = {"train": self._dataset(train, train_indices), "val": self._dataset(train, val_indices),
                          "test": self._dataset(test, np.arange(len(test["seeds"])))}
+        self.store_fixed_operators()
 
     def _dataset(self, arrays, indices) -> TemporalSequences:
         return TemporalSequences(arrays, indices, self.condition, self.predict, self.operators)

@@ -65,6 +65,24 @@ class FinishedRuns(Protocol):
         """(model, task with its first seed's checkpoint, its data module set up), in the paper's order."""
 
 
+class TaskData(Protocol):
+    """What a task reads of its data module beyond the loaders; a task whose data module must
+    offer more names a subclass as its `data_interface` (Task.check_data checks it)."""
+
+    datasets: dict  # "train", "val", "test": the split datasets
+
+
+def interface_names(interface: type) -> list[str]:
+    """The attributes and methods that a Protocol (and its bases) declares."""
+    names = set()
+    for cls in interface.__mro__:
+        if cls in (Protocol, object) or not getattr(cls, "_is_protocol", False):
+            continue
+        names |= set(getattr(cls, "__annotations__", {}))
+        names |= {name for name, value in vars(cls).items() if callable(value) and not name.startswith("_")}
+    return sorted(names)
+
+
 class Task(L.LightningModule):
     """A subclass sets `name` and `metric`, builds its backbones with `build_backbone` in its
     own `__init__`, and defines `loss` (per sample) and `random_batch`. What the shell shows
@@ -83,6 +101,8 @@ class Task(L.LightningModule):
     no_learning: ClassVar[Mapping[str, tuple[str, str]]] = {}
     # sn.bench step's default batch: meshes, and vertices per mesh.
     bench_batch: ClassVar[tuple[int, int]] = (32, 500)
+    # What the task reads of its data module (self.data).
+    data_interface: ClassVar[type] = TaskData
 
     def __init__(self, model: Mapping, optimizer: Mapping, schedule: Mapping):
         super().__init__()
@@ -90,6 +110,20 @@ class Task(L.LightningModule):
         self.save_hyperparameters(logger=False)
         self._backbones: list[nn.Module] = []
         self._test_values: list[dict[str, torch.Tensor]] = []  # per test step: {term ("" the metric): values}
+
+    @classmethod
+    def check_data(cls, datamodule) -> None:
+        """ConfigError unless `datamodule` offers all that data_interface names."""
+        missing = [name for name in interface_names(cls.data_interface) if not hasattr(datamodule, name)]
+        if missing:
+            raise ConfigError(f"data: the {cls.name} task reads {', '.join(missing)} of its data module, and "
+                              f"{type(datamodule).__name__} has none; give the task its own data (data=<the "
+                              f"task's data config>) or a data module that offers them")
+
+    @property
+    def data(self):
+        """The trainer's data module, of which this task reads what data_interface names."""
+        return self.trainer.datamodule
 
     def build_backbone(self, in_channels: int, out_channels: int, **overrides) -> nn.Module:
         """A new backbone of the model config mapping `in_channels` to `out_channels` per vertex,
@@ -216,7 +250,7 @@ class Task(L.LightningModule):
     def pictured_test_samples(self, count: int) -> tuple[object, np.ndarray]:
         """The data module's test dataset and `count` of its indices spread over it (see
         spread_indices), the same at every validation so that pictures compare."""
-        dataset = self.trainer.datamodule.datasets["test"]
+        dataset = self.data.datasets["test"]
         return dataset, spread_indices(count, len(dataset))
 
     def on_validation_epoch_end(self) -> None:

@@ -6,6 +6,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -15,13 +16,15 @@ from torch import nn
 from torch.nn import functional as F
 
 from sn.batch import MeshBatch
-from sn.data.classification import ClassificationBatch, collate_shapes, shape_class_sample
+from sn.data.classification import ClassificationBatch, collate_shapes
+from sn.data.operators import mesh_operators
+from sn.data.shapes import shape_sample
 from sn.errors import ConfigError
 from sn.geometry.correspondence import benchmark_shapes
 from sn.geometry.mesh import mean_edge_length, normalise, write_mesh
 from sn.nn import model_label
 from sn.render import ERROR_COLOURS
-from sn.tasks.base import PARAMETERS, Column, Task, term
+from sn.tasks.base import PARAMETERS, Column, Task, TaskData, term
 
 # Bins of the no-learning descriptor: the histogram of vertex distances to the centroid, over
 # their mean (a shape's D1 distribution, Osada et al. 2002, made scale-free).
@@ -78,9 +81,18 @@ def confusion_figure(matrices: dict[str, np.ndarray], class_names: list[str], ti
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
+class LabelledShapeData(TaskData, Protocol):
+    """What the classification task reads of its data module."""
+
+    store: object           # sn.data.shapes.ShapeStore
+    class_names: list       # the label of class k is class_names[k]
+
+
 class ShapeClassifier(Task):
     """Per vertex, a backbone over the positions (the paper's input); its features averaged over
     each mesh's real vertices; a linear map to one logit per class."""
+
+    data_interface = LabelledShapeData
 
     name = "classification"
     metric = "cross-entropy per shape (nats)"
@@ -154,7 +166,7 @@ class ShapeClassifier(Task):
             raise ConfigError(f"the classification task takes one mesh file, got {len(meshes)}")
         V, faces = meshes[0]
         V = normalise(np.asarray(V, dtype=np.float64), faces)
-        return shape_class_sample(V, faces, operators, -1)
+        return {**shape_sample(V, faces, mesh_operators(V, faces, operators)), "label": -1, "shape": -1}
 
     def input_measures(self, sample: dict) -> dict[str, float]:
         """The mean edge length at unit diagonal: |Δ| grows as 1/h² and |D| as 1/h, so a mesh much

@@ -5,13 +5,16 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
 from matplotlib.image import imsave
 
 from sn.batch import MeshBatch
-from sn.data.correspondence import CorrespondenceBatch, collate_pairs, shape_sample
+from sn.data.operators import mesh_operators
+from sn.data.correspondence import CorrespondenceBatch, collate_pairs
+from sn.data.shapes import shape_sample
 from sn.data.module import parameters
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
 from sn.geometry.correspondence import aligned_nearest_position_map, benchmark_shapes, nearest_position_map
@@ -22,7 +25,7 @@ from sn.render import (
 )
 from sn.errors import ConfigError
 from sn.nn import model_label
-from sn.tasks.base import PARAMETERS, Column, Task, term
+from sn.tasks.base import PARAMETERS, Column, Task, TaskData, term
 
 # The curve of correct correspondences against geodesic error / diameter (Kim et al. 2011).
 CURVE_THRESHOLDS = np.linspace(0.0, 0.25, 101)
@@ -108,11 +111,25 @@ def family_picture(datamodule, family: int = 0) -> np.ndarray:
                       f"{name}: subjects (rows) in poses (columns), coloured by material point")
 
 
+class ShapePairData(TaskData, Protocol):
+    """What the correspondence task reads of its data module."""
+
+    store: object          # sn.data.shapes.ShapeStore: the shapes, their labels and test geodesics
+    holdout: str
+    test_rotation: str
+
+    def split_shapes(self) -> dict: ...
+
+    def shape_set(self) -> object: ...
+
+
 class SiameseCorrespondence(Task):
     """Embeddings of `features` channels per vertex from its `inputs` (vertex positions, the
     paper's; a heat kernel signature of `hks` parameters; or both); per pair, the cross-entropy of
     s_ij against the labelled matches, averaged over the labelled source vertices. Tested by the
     geodesic error of ĵ on the target, over the target's diameter."""
+
+    data_interface = ShapePairData
 
     name = "correspondence"
     metric = "mean geodesic error / target diameter, per pair"
@@ -226,7 +243,7 @@ class SiameseCorrespondence(Task):
         """Per pair: each source vertex's geodesic distance on the target between ĵ(i) and its true
         match, over the target's geodesic diameter (NaN where unlabelled), from the shapes' store
         (by default the trainer's data module's)."""
-        store = self.trainer.datamodule.store if store is None else store
+        store = self.data.store if store is None else store
         return [pair_errors(store, target, batch.labels[rows].cpu().numpy(), guess.cpu().numpy())
                 for (_, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted)]
 
@@ -289,8 +306,8 @@ class SiameseCorrespondence(Task):
         if len(meshes) != 2:
             raise ConfigError(f"the correspondence task takes two mesh files (source, target), got {len(meshes)}")
         signature = lambda V, F: None if self.hks_params is None else heat_kernel_signature(V, F, self.hks_params)  # noqa: E731
-        return {"source": shape_sample(*meshes[0], operators, signature(*meshes[0])),
-                "target": shape_sample(*meshes[1], operators, signature(*meshes[1])),
+        shape = lambda V, F: shape_sample(V, F, mesh_operators(V, F, operators), signature(V, F))  # noqa: E731
+        return {"source": shape(*meshes[0]), "target": shape(*meshes[1]),
                 "labels": np.full(len(meshes[0][0]), -1), "shapes": (-1, -1)}
 
     def export(self, sample: dict, folder: Path, datamodule=None) -> list[Path]:

@@ -3,20 +3,21 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
 from sn.batch import MeshBatch
-from sn.data.collate import mesh_operators
+from sn.data.operators import mesh_operators
 from sn.data.temporal import TemporalBatch, collate_temporal
 from sn.errors import ConfigError
 from sn.geometry.mesh import mean_edge_length, write_mesh
 from sn.geometry.rigid import rigid_fits
 from sn.nn import model_label
 from sn.render import ERROR_COLOURS, prediction_columns, prediction_strip
-from sn.tasks.base import PARAMETERS, Column, Task
+from sn.tasks.base import PARAMETERS, Column, Task, TaskData
 
 # Fig. 6 shows these predicted frames (1-based).
 PICTURED_FRAMES = (1, 10, 20, 30, 40)
@@ -77,10 +78,19 @@ def per_sequence_smooth_l1(pred: torch.Tensor, batch: TemporalBatch) -> torch.Te
     return batch.meshes.vertex_sum(per_vertex).squeeze(1)
 
 
+class FallData(TaskData, Protocol):
+    """What the temporal task reads of its data module."""
+
+    condition: int  # frames in
+    predict: int    # frames out
+
+
 class TemporalPredictor(Task):
     """Condition on the first frames' coordinates, predict the next frames as offsets
     from the last conditioning frame, trained with the smooth-L1 loss (mean over
     sequences of the per-sequence sum, the quantity Table 1 reports)."""
+
+    data_interface = FallData
 
     name = "temporal"
     metric = "smooth L1, mean per sequence"

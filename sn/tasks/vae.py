@@ -5,21 +5,28 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
 from torch import nn
 
 from sn.batch import MeshBatch
-from sn.data.collate import mesh_operators
+from sn.data.operators import mesh_operators
 from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
 from sn.geometry.heightfield import TriangulationParams
 from sn.geometry.mesh import MeshError, write_mesh
 from sn.nn.blocks import PerMesh
 from sn.render import ERROR_COLOURS, height_field_grid
 from sn.nn import model_label
-from sn.tasks.base import PARAMETERS, Column, Task, spread_indices, term
+from sn.tasks.base import PARAMETERS, Column, Task, TaskData, spread_indices, term
 from sn.errors import ConfigError
+
+
+class HeightFieldData(TaskData, Protocol):
+    """What the VAE reads of its data module."""
+
+    height: float  # z = height · grey value: the pictures' and decodings' scale
 
 
 class HeightFieldVAE(Task):
@@ -28,6 +35,8 @@ class HeightFieldVAE(Task):
     backbone over the flat mesh M̃ (its x, y and the latent on every vertex in), predicting
     each vertex's mean 3D offset from M̃, with one learned variance σ² for every coordinate.
     The prior is N(0, I)."""
+
+    data_interface = HeightFieldData
 
     name = "vae"
     metric = "negative ELBO per mesh (nats)"
@@ -159,7 +168,7 @@ class HeightFieldVAE(Task):
             reconstructions = self.decode(posterior_mean, batch.flat, batch.flat_positions)
             one_latent = posterior_mean[:1].expand(len(same_image), -1)
             discretisations = self.decode(one_latent, same_image.flat, same_image.flat_positions)
-        height, step = self.trainer.datamodule.height, self.global_step
+        height, step = self.data.height, self.global_step
         data = _meshes(batch.positions, batch.surface)
         labelled = [[f"label {label}" for label in batch.labels.tolist()], [""] * len(batch)]
         return {

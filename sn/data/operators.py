@@ -1,0 +1,134 @@
+"""The mesh operators a backbone can ask for, in one registry: each one's name, which is also the
+MeshBatch field that carries it, and how it is computed; and stores of the operators of fixed
+meshes, computed once per mesh and read back at every draw.
+
+Kept free of torch so the spawned processes that compute operators start quickly."""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from sn.data.cache import content_key, read_store, write_store
+from sn.data.generation import GenerationPool
+from sn.data.ragged import Ragged
+from sn.geometry import dirac, laplacian
+
+
+@dataclass(frozen=True)
+class OperatorFamily:
+    """Operators computed together: `compute(V, F)` returns one matrix per name, in order."""
+
+    names: tuple[str, ...]
+    compute: Callable[[np.ndarray, np.ndarray], tuple[sp.spmatrix, ...]]
+
+
+def _laplacian(V: np.ndarray, F: np.ndarray) -> tuple[sp.spmatrix]:
+    return (laplacian(V, F),)
+
+
+FAMILIES = (OperatorFamily(("laplacian",), _laplacian), OperatorFamily(("dirac", "dirac_adj"), dirac))
+OPERATOR_NAMES = tuple(name for family in FAMILIES for name in family.names)
+
+
+
+def check_operator_names(names: Sequence[str]) -> None:
+    """ValueError unless every name is one of OPERATOR_NAMES."""
+    unknown = set(names) - set(OPERATOR_NAMES)
+    if unknown:
+        raise ValueError(f"unknown operators {sorted(unknown)}; known: {OPERATOR_NAMES}")
+
+
+def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[str, sp.csr_matrix]:
+    """The named operators of one mesh, computed in float64 and stored float32."""
+    check_operator_names(names)
+    ops = {}
+    for family in FAMILIES:
+        if set(family.names) & set(names):
+            ops.update(zip(family.names, (m.astype(np.float32) for m in family.compute(V, F))))
+    return {name: sp.csr_matrix(ops[name]) for name in names}
+
+
+# Bump when an operator's definition or the stored layout changes (part of every store's key).
+OPERATOR_STORE_VERSION = 1
+# Meshes of fewer vertices in all than this are computed in this process: spawning a pool costs
+# seconds, about what computing 200,000 vertices' operators costs (docs/performance.md).
+POOL_FROM_VERTICES = 200_000
+
+
+def _operators_of(task):
+    V, F, names = task
+    return mesh_operators(V, F, names)
+
+
+class FixedMeshes:
+    """A dataset whose meshes, or some of them, are the same at every draw: their operators are
+    computed once, into the cache, and read back (MeshDataModule.store_fixed_operators)."""
+
+    def fixed_meshes(self) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+        """{kind: [(V, F)]}: each kind of mesh that does not change between draws, in the order the
+        dataset indexes them; none when every draw makes a new mesh."""
+        return {}
+
+    def use_stored_operators(self, kind: str, operators: "StoredOperators") -> None:
+        """Read the operators of the meshes of `kind` from `operators` (in fixed_meshes' order)."""
+        raise NotImplementedError
+
+
+class StoredOperators:
+    """The operators of a list of fixed meshes as a store keeps them: per operator, the CSR arrays of
+    every mesh back to back. Item k is mesh k's {name: csr_matrix}."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], names: Sequence[str]):
+        self.names = tuple(names)
+        self._parts = {name: (Ragged.of(arrays, f"{name}_data", f"{name}_entry_offsets"),
+                              Ragged.of(arrays, f"{name}_indices", f"{name}_entry_offsets"),
+                              Ragged.of(arrays, f"{name}_indptr", f"{name}_row_offsets"), arrays[f"{name}_shape"])
+                       for name in self.names}
+
+    def __len__(self) -> int:
+        return len(self._parts[self.names[0]][3])
+
+    def __getitem__(self, k: int) -> dict[str, sp.csr_matrix]:
+        ops = {}
+        for name, (data, indices, indptr, shapes) in self._parts.items():
+            ops[name] = sp.csr_matrix((data[k], indices[k], indptr[k]), shape=tuple(int(s) for s in shapes[k]))
+        return ops
+
+    @staticmethod
+    def arrays(per_mesh: Sequence[dict[str, sp.csr_matrix]], names: Sequence[str]) -> dict[str, np.ndarray]:
+        arrays = {}
+        for name in names:
+            matrices = [ops[name] for ops in per_mesh]
+            arrays.update(Ragged.pack([m.data for m in matrices], np.float32).store_arrays(
+                f"{name}_data", f"{name}_entry_offsets"))
+            arrays[f"{name}_indices"] = Ragged.pack([m.indices for m in matrices], np.int32).values
+            arrays.update(Ragged.pack([m.indptr for m in matrices], np.int64).store_arrays(
+                f"{name}_indptr", f"{name}_row_offsets"))
+            arrays[f"{name}_shape"] = np.array([m.shape for m in matrices], dtype=np.int64).reshape(-1, 2)
+        return arrays
+
+
+def fixed_mesh_operators(directory: Path, meshes: Sequence[tuple[np.ndarray, np.ndarray]], names: Sequence[str],
+                         what: str, workers: int | None = None, verify: bool = True) -> StoredOperators | None:
+    """The operators `names` of every mesh of `meshes` [(V, F)], from the store under `directory`
+    keyed by the meshes' own arrays and the names, computed into it first if it is not there.
+    None when no operator is asked for."""
+    if not names:
+        return None
+    check_operator_names(names)
+    names = tuple(names)
+    meta = {"format_version": OPERATOR_STORE_VERSION, "operators": list(names), "meshes": len(meshes)}
+    path = Path(directory) / f"operators-{content_key(meta, *(a for mesh in meshes for a in mesh))}"
+    if not path.exists():
+        tasks = [(V, F, names) for V, F in meshes]
+        if sum(len(V) for V, _ in meshes) < POOL_FROM_VERTICES:
+            per_mesh = [_operators_of(task) for task in tasks]
+        else:
+            with GenerationPool(workers) as pool:
+                per_mesh = pool.map(_operators_of, tasks, desc=f"operators of {what}", unit="mesh")
+        write_store(path, StoredOperators.arrays(per_mesh, names), {**meta, "first_written_for": what})
+    return StoredOperators(read_store(path, OPERATOR_STORE_VERSION, verify)[0], names)

@@ -5,6 +5,8 @@ defaults:
   - model: dirac
   - optimizer: adam
   - trainer: default
+  - callbacks: default
+  - logger: tensorboard
   - experiment: paper
   - preset@_global_: ${task}/${experiment}
   - _self_

@@ -13,7 +13,7 @@ import torch
 from hydra import compose, initialize_config_module
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate as hydra_instantiate
-from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
@@ -297,6 +297,18 @@ def test_results(trainer: L.Trainer, task: Task, datamodule: MeshDataModule, **f
             "device": str(trainer.strategy.root_device), "threads": torch.get_num_threads()}
 
 
+def build_loggers(cfg: DictConfig, output_dir: Path) -> list:
+    """The loggers of cfg.logger, each writing into the run folder, TensorBoard's first: the tasks'
+    pictures go to the first logger (Lightning's `self.logger`)."""
+    loggers = [instantiate(node, f"logger.{name}", save_dir=str(output_dir))
+               for name, node in (cfg.get("logger") or {}).items()]
+    tensorboard = [lg for lg in loggers if isinstance(lg, TensorBoardLogger)]
+    if not tensorboard:
+        raise ConfigError("logger: no TensorBoardLogger; the tasks draw their pictures into TensorBoard and sn.report "
+                          "reads it, so keep logger.tensorboard and add others beside it")
+    return [tensorboard[0], *(lg for lg in loggers if lg is not tensorboard[0])]
+
+
 def write_results(results: dict, folder: Path) -> Path:
     """`folder`/results.json, strict JSON (a NaN is an error, not a token)."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -332,10 +344,12 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     datamodule = build_data(cfg, task)
     # One TensorBoard run per output directory; its path names the task, model
     # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.
-    logger = TensorBoardLogger(save_dir=str(output_dir), name="tensorboard", version="", default_hp_metric=False)
+    loggers = build_loggers(cfg, output_dir)
+    logger = loggers[0]
     checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
-    trainer = instantiate(cfg.trainer, "trainer", logger=logger, default_root_dir=str(output_dir),
-                          callbacks=[LearningRateMonitor(logging_interval="step"), checkpoints])
+    callbacks = [instantiate(node, f"callbacks.{name}") for name, node in (cfg.get("callbacks") or {}).items()]
+    trainer = instantiate(cfg.trainer, "trainer", logger=loggers, default_root_dir=str(output_dir),
+                          callbacks=[*callbacks, checkpoints])
     trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint, weights_only=True)
     results = test_results(trainer, task, datamodule, steps=trainer.global_step,
                            wall_s=round(time.perf_counter() - started, 2), output_dir=str(output_dir))

@@ -6,15 +6,19 @@ import subprocess
 import sys
 from pathlib import Path
 
+import lightning as L
 import pytest
 from conftest import tensorboard_meshes
 import torch
+from omegaconf import open_dict
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sn.data.collate import mesh_operators, pack_meshes
+from sn.data.collate import pack_meshes
+from sn.data.operators import mesh_operators
 from sn.geometry.patches import PatchParams
 from sn.tasks.temporal import TemporalPredictor
-from sn.train import build_data, build_task, load_config, train
+from sn.errors import ConfigError
+from sn.train import build_data, build_loggers, build_task, load_config, train
 
 ROOT = Path(__file__).resolve().parents[1]
 REQUIRED = {"task", "model", "params", "receptive_field", "depth", "width", "backbones", "steps", "wall_s", "test",
@@ -79,6 +83,33 @@ def _hparams(run_dir: Path) -> tuple[dict, list[str]]:
                 if data.HasField("experiment"):
                     metrics = [m.name.tag for m in data.experiment.metric_infos]
     return hparams, metrics
+
+
+class CountSteps(L.Callback):
+    """A user's callback: writes the step count after every training step."""
+
+    def __init__(self, path: str):
+        self.path = Path(path)
+
+    def on_train_batch_end(self, trainer, *args) -> None:
+        self.path.write_text(str(trainer.global_step))
+
+
+def test_callbacks_and_loggers_are_added_by_config_alone(tmp_path, cache_dir):
+    steps = tmp_path / "steps.txt"
+    cfg = load_config(["model=mlp", "model.depth=2", "model.width=8", "experiment=smoke",
+                       f"data.cache_dir={cache_dir}", "logger=tensorboard_csv",
+                       f"+callbacks.count={{_target_: test_run.CountSteps, path: '{steps}'}}"])
+    train(cfg, tmp_path / "run")
+    assert steps.read_text() == str(cfg.trainer.max_steps)
+    assert "train/loss" in (tmp_path / "run" / "csv" / "metrics.csv").read_text().splitlines()[0]
+    assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+    assert cfg.callbacks.learning_rate._target_ == "lightning.pytorch.callbacks.LearningRateMonitor"
+    csv_only = load_config(["experiment=smoke", "logger=tensorboard_csv"])
+    with open_dict(csv_only):
+        del csv_only.logger["tensorboard"]
+    with pytest.raises(ConfigError, match="no TensorBoardLogger; the tasks draw"):
+        build_loggers(csv_only, tmp_path / "other")
 
 
 def test_checkpoint_rebuilds_the_task_without_the_config(tmp_path, cache_dir, patches):

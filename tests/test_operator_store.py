@@ -1,5 +1,6 @@
 """The operators of fixed meshes are computed once, into a store keyed by the meshes, and read back
 at every draw; draws that make a new mesh compute their own."""
+import json
 from dataclasses import fields
 
 import numpy as np
@@ -9,8 +10,9 @@ import sn.data.operators
 import sn.data.shapes
 import sn.data.temporal
 from sn.batch import MeshBatch
+from sn.data.cache import content_key
 from sn.data.collate import pack_meshes
-from sn.data.operators import OPERATOR_NAMES, fixed_mesh_operators, mesh_operators
+from sn.data.operators import OPERATOR_NAMES, FixedMeshList, fixed_mesh_operators, mesh_operators
 from sn.nn import OPERATORS
 from sn.train import build_data, build_task, load_config
 
@@ -34,23 +36,48 @@ def test_the_registry_fills_every_batch_field_that_a_block_reads(patches):
         mesh_operators(*patches[0], ["laplace"])
 
 
+def _listed(meshes, *key):
+    return FixedMeshList(key, len(meshes), lambda: list(meshes))
+
+
 def test_fixed_mesh_operators_are_computed_once_per_mesh_and_keyed_by_the_meshes(patches, tmp_path, monkeypatch):
-    stored = fixed_mesh_operators(tmp_path, patches, OPERATOR_NAMES, "patches")
+    stored = fixed_mesh_operators(tmp_path, _listed(patches, "patches", 1), OPERATOR_NAMES, "patches")
     assert len(stored) == len(patches)
     for k, (V, F) in enumerate(patches):
         fresh = mesh_operators(V, F, OPERATOR_NAMES)
         assert all(_same(stored[k][name], fresh[name]) for name in OPERATOR_NAMES)
     monkeypatch.setattr(sn.data.operators, "mesh_operators", _refuse)
-    again = fixed_mesh_operators(tmp_path, patches, OPERATOR_NAMES, "patches")  # read back, nothing computed
+    again = fixed_mesh_operators(tmp_path, _listed(patches, "patches", 1), OPERATOR_NAMES, "patches")  # read back
     assert _same(again[2]["dirac_adj"], stored[2]["dirac_adj"])
-    V, F = patches[1]
-    bent = V.copy()
-    bent[0, 2] += 1e-3
-    with pytest.raises(RuntimeError, match="computed"):  # a moved vertex is another store
-        fixed_mesh_operators(tmp_path, [patches[0], (bent, F), patches[2]], OPERATOR_NAMES, "patches")
+    with pytest.raises(RuntimeError, match="computed"):  # another key is another store
+        fixed_mesh_operators(tmp_path, _listed(patches, "patches", 2), OPERATOR_NAMES, "patches")
     with pytest.raises(RuntimeError, match="computed"):  # and so are other operators
-        fixed_mesh_operators(tmp_path, patches, ("laplacian",), "patches")
-    assert fixed_mesh_operators(tmp_path, patches, (), "patches") is None
+        fixed_mesh_operators(tmp_path, _listed(patches, "patches", 1), ("laplacian",), "patches")
+    assert fixed_mesh_operators(tmp_path, _listed(patches, "patches", 1), (), "patches") is None
+
+
+def test_the_temporal_sets_are_keyed_by_their_stores_content(cache_dir):
+    # Keyed by the store's manifest (its arrays' checksums): training and validation share their
+    # store and so their key; the test store holds other sequences, so another key.
+    cfg = load_config(["task=temporal", "model=dirac", "experiment=smoke", f"data.cache_dir={cache_dir}"])
+    datamodule = build_data(cfg, build_task(cfg))
+    datamodule.prepare_data()
+    datamodule.setup()
+    key = {split: datamodule.datasets[split].fixed_meshes()["last conditioning frames"].key
+           for split in ("train", "val", "test")}
+    assert key["train"] == key["val"] != key["test"]
+    manifest = json.loads((datamodule.split("test").path / "manifest.json").read_text())
+    assert content_key(manifest) == key["test"][0]
+
+
+def test_block_diagonal_packing_equals_scipys(patches):
+    import scipy.sparse as sp
+
+    from sn.data.collate import block_diagonal
+
+    for name in OPERATOR_NAMES:
+        blocks = [mesh_operators(V, F, [name])[name] for V, F in patches]
+        assert _same(block_diagonal(blocks), sp.block_diag(blocks, format="csr"))
 
 
 def _shapes_operators(sample):

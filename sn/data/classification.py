@@ -146,7 +146,8 @@ class ClassificationDataModule(MeshDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.datasets:
             return
-        self.store = ShapeStore(read_store(self.shape_set().path, FORMAT_VERSION, self.verify_cache)[0])
+        self.store = ShapeStore(read_store(self.shape_set().path, FORMAT_VERSION, self.verify_cache)[0],
+                                key=self.shape_set().key)
         splits = self.split_shapes()
         train, val = self.split_validation(len(splits["train"]))
         shapes = lambda k, **kw: LabelledShapes(self.store, k, self.operators, up_axis=self.up_axis, **kw)  # noqa: E731

@@ -24,9 +24,25 @@ def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
                                        size=matrix.shape, check_invariants=False)
 
 
+def block_diagonal(blocks: Sequence[sp.spmatrix]) -> sp.csr_matrix:
+    """The block-diagonal CSR matrix of `blocks`, their CSR arrays laid back to back with their
+    offsets (scipy's block_diag goes through COO, several times slower: docs/performance.md)."""
+    blocks = [sp.csr_matrix(b) for b in blocks]
+    rows = np.cumsum([0] + [b.shape[0] for b in blocks])
+    columns = np.cumsum([0] + [b.shape[1] for b in blocks])
+    entries = np.cumsum([0] + [b.nnz for b in blocks])
+    index = np.int32 if entries[-1] < 2**31 and max(rows[-1], columns[-1]) < 2**31 else np.int64
+    indptr = np.concatenate([np.zeros(1, index)] + [b.indptr[1:].astype(index) + e for b, e in zip(blocks, entries)])
+    indices = np.concatenate([b.indices.astype(index) + c for b, c in zip(blocks, columns)])
+    data = np.concatenate([b.data for b in blocks])
+    packed = sp.csr_matrix((data, indices, indptr), shape=(int(rows[-1]), int(columns[-1])))
+    packed.has_sorted_indices = all(b.has_sorted_indices for b in blocks)
+    return packed
+
+
 def block_operator(blocks: Sequence[sp.spmatrix]) -> SparseOperator:
-    packed = sp.block_diag(blocks, format="csr")
-    return SparseOperator(csr_tensor(packed), csr_tensor(packed.T))
+    packed = block_diagonal(blocks)
+    return SparseOperator(csr_tensor(packed), csr_tensor(packed.T.tocsr()))
 
 
 def pack_meshes(faces: Sequence[np.ndarray], vertex_counts: Sequence[int],

@@ -316,7 +316,7 @@ class CorrespondenceDataModule(MeshDataModule):
         hks = None
         if self.hks_params is not None:
             hks = read_store(shape_set.hks_path(self.hks_params), FORMAT_VERSION, self.verify_cache)[0]["hks"]
-        self.store = ShapeStore(arrays, geodesics, hks)
+        self.store = ShapeStore(arrays, geodesics, hks, key=shape_set.key)
         family = np.asarray(arrays["family"])
         train_pairs, test_pairs = (family_pairs(family, splits[s]) for s in ("train", "test"))
         train, val = self.split_validation(len(train_pairs))

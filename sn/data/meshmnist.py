@@ -17,7 +17,7 @@ from torch.utils.data import Dataset
 from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import content_key, read_store, write_store
 from sn.data.collate import pack_meshes
-from sn.data.operators import FixedMeshes, StoredOperators, mesh_operators
+from sn.data.operators import FixedMeshes, FixedMeshList, StoredOperators, mesh_operators
 from sn.data.generation import GenerationPool, sample_seeds, split_entropy
 from sn.data.idx import FASHION_MNIST, load_idx_split
 from sn.data.module import MeshDataModule
@@ -93,11 +93,11 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
     meshes of a fixed assignment: their operators are read from stores once given."""
 
     def __init__(self, images: np.ndarray, labels: np.ndarray, bank: list, height: float, min_quality: float,
-                 operators=(), assignment: np.ndarray | None = None):
+                 operators=(), assignment: np.ndarray | None = None, bank_key: str | None = None):
         self.images, self.labels, self.bank = images, labels, bank
         self.height, self.min_quality = height, min_quality
         self.operators = tuple(operators)
-        self.assignment = assignment
+        self.assignment, self.bank_key = assignment, bank_key
         self.stored: dict[str, StoredOperators] = {}
 
     def __len__(self) -> int:
@@ -119,10 +119,15 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
         start = int(torch.randint(len(self.bank), ()) if self.assignment is None else self.assignment[item])
         return self.sample(item, start)
 
-    def fixed_meshes(self) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
-        meshes = {"flat triangulations": [(V, F.astype(np.int64)) for V, F in self.bank]}
+    def fixed_meshes(self) -> dict[str, FixedMeshList]:
+        if self.bank_key is None:
+            return {}
+        meshes = {"flat triangulations": FixedMeshList((self.bank_key,), len(self.bank),
+                                                       lambda: [(V, F.astype(np.int64)) for V, F in self.bank])}
         if self.assignment is not None:
-            meshes["height fields"] = [self.mesh(i, int(t))[::2] for i, t in enumerate(self.assignment)]
+            key = (self.bank_key, self.height, self.min_quality, np.asarray(self.images), self.assignment)
+            meshes["height fields"] = FixedMeshList(key, len(self), lambda: [
+                self.mesh(i, int(t))[::2] for i, t in enumerate(self.assignment)])
         return meshes
 
     def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
@@ -235,14 +240,16 @@ class MeshMNISTDataModule(MeshDataModule):
         def fixed(split: str, count: int, bank: list) -> np.ndarray:
             return np.random.default_rng(split_entropy(self.seed, split)).integers(len(bank), size=count)
 
-        def dataset(images, labels, bank, assignment):
+        def dataset(images, labels, bank, assignment, split):
             return HeightFieldMeshes(images, labels, bank, self.height, self.params.min_quality, self.operators,
-                                     assignment)
+                                     assignment, bank_key=self.bank(split).path.name)
 
         self.datasets = {
             "train": dataset(train_images[train], train_labels[train], train_bank,
-                             None if self.resample else fixed("train", len(train), train_bank)),
-            "val": dataset(train_images[val], train_labels[val], train_bank, fixed("val", len(val), train_bank)),
-            "test": dataset(test_images, test_labels, test_bank, fixed("test", len(test_images), test_bank)),
+                             None if self.resample else fixed("train", len(train), train_bank), "train"),
+            "val": dataset(train_images[val], train_labels[val], train_bank, fixed("val", len(val), train_bank),
+                           "train"),
+            "test": dataset(test_images, test_labels, test_bank, fixed("test", len(test_images), test_bank),
+                            "test"),
         }
         self.store_fixed_operators()

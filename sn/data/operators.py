@@ -64,13 +64,24 @@ def _operators_of(task):
     return mesh_operators(V, F, names)
 
 
+@dataclass(frozen=True)
+class FixedMeshList:
+    """Meshes that are the same at every draw: `key` names them (parts for content_key: the
+    content key of the store they come from and the settings that make them), `build()` makes
+    the `count` meshes [(V, F)], only when their operators are not stored yet."""
+
+    key: tuple
+    count: int
+    build: Callable[[], list[tuple[np.ndarray, np.ndarray]]]
+
+
 class FixedMeshes:
     """A dataset whose meshes, or some of them, are the same at every draw: their operators are
     computed once, into the cache, and read back (MeshDataModule.store_fixed_operators)."""
 
-    def fixed_meshes(self) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
-        """{kind: [(V, F)]}: each kind of mesh that does not change between draws, in the order the
-        dataset indexes them; none when every draw makes a new mesh."""
+    def fixed_meshes(self) -> dict[str, FixedMeshList]:
+        """{kind: its fixed meshes}, in the order the dataset indexes them; none when every draw
+        makes a new mesh, or when the dataset was not given the key of its store."""
         return {}
 
     def use_stored_operators(self, kind: str, operators: "StoredOperators") -> None:
@@ -112,20 +123,23 @@ class StoredOperators:
         return arrays
 
 
-def fixed_mesh_operators(directory: Path, meshes: Sequence[tuple[np.ndarray, np.ndarray]], names: Sequence[str],
-                         what: str, workers: int | None = None, verify: bool = True) -> StoredOperators | None:
-    """The operators `names` of every mesh of `meshes` [(V, F)], from the store under `directory`
-    keyed by the meshes' own arrays and the names, computed into it first if it is not there.
-    None when no operator is asked for."""
+def fixed_mesh_operators(directory: Path, meshes: FixedMeshList, names: Sequence[str], what: str,
+                         workers: int | None = None, verify: bool = True) -> StoredOperators | None:
+    """The operators `names` of every mesh of `meshes`, from the store under `directory` keyed by
+    the meshes' key and the names, computed into it first if it is not there. None when no
+    operator is asked for."""
     if not names:
         return None
     check_operator_names(names)
     names = tuple(names)
-    meta = {"format_version": OPERATOR_STORE_VERSION, "operators": list(names), "meshes": len(meshes)}
-    path = Path(directory) / f"operators-{content_key(meta, *(a for mesh in meshes for a in mesh))}"
+    meta = {"format_version": OPERATOR_STORE_VERSION, "operators": list(names), "meshes": meshes.count}
+    path = Path(directory) / f"operators-{content_key(meta, *meshes.key)}"
     if not path.exists():
-        tasks = [(V, F, names) for V, F in meshes]
-        if sum(len(V) for V, _ in meshes) < POOL_FROM_VERTICES:
+        built = meshes.build()
+        if len(built) != meshes.count:
+            raise ValueError(f"{what}: built {len(built)} meshes, expected {meshes.count}")
+        tasks = [(V, F, names) for V, F in built]
+        if sum(len(V) for V, _ in built) < POOL_FROM_VERTICES:
             per_mesh = [_operators_of(task) for task in tasks]
         else:
             with GenerationPool(workers) as pool:

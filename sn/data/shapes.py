@@ -20,7 +20,7 @@ import scipy.sparse as sp
 import torch
 
 from sn.data.cache import content_key, write_store
-from sn.data.operators import FixedMeshes, StoredOperators, mesh_operators
+from sn.data.operators import FixedMeshes, FixedMeshList, StoredOperators, mesh_operators
 from sn.data.generation import GenerationPool, sample_seeds, shared
 from sn.data.ragged import Ragged
 from sn.geometry.correspondence import (
@@ -224,8 +224,8 @@ class ShapeStore:
     """Read access to a published ShapeSet (memory-mapped arrays)."""
 
     def __init__(self, arrays: dict[str, np.ndarray], geodesics: dict[str, np.ndarray] | None = None,
-                 hks: np.ndarray | None = None):
-        self.arrays = arrays
+                 hks: np.ndarray | None = None, key: str | None = None):
+        self.arrays, self.key = arrays, key  # key: the ShapeSet's, naming the stored shapes
         self.vertices, self.faces = Ragged.of(arrays, "vertices", "vertex_offsets"), Ragged.of(arrays, "faces",
                                                                                               "face_offsets")
         self.posed_vertices = Ragged.of(arrays, "posed", "posed_offsets")
@@ -338,10 +338,13 @@ class TurnedShapes(FixedMeshes):
         # Unturned, every stored shape: the splits share one store. Turned once, this set's own.
         return sorted(self.fixed_rotations) if self.fixed_rotations is not None else list(range(len(self.store)))
 
-    def fixed_meshes(self) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
-        if self.fixed_rotations is None and self.rotation != "none":
+    def fixed_meshes(self) -> dict[str, FixedMeshList]:
+        if self.store.key is None or (self.fixed_rotations is None and self.rotation != "none"):
             return {}
-        return {"shapes": [(self.positions(k), self.store.mesh(k)[1]) for k in self._fixed_shapes()]}
+        shapes = self._fixed_shapes()
+        turns = () if self.fixed_rotations is None else (np.stack([self.fixed_rotations[k] for k in shapes]),)
+        return {"shapes": FixedMeshList((self.store.key, shapes, *turns), len(shapes),
+                                        lambda: [(self.positions(k), self.store.mesh(k)[1]) for k in shapes])}
 
     def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
         shapes = self._fixed_shapes()

@@ -9,9 +9,9 @@ import torch
 from torch.utils.data import Dataset
 
 from sn.batch import MeshBatch, TensorFields
-from sn.data.cache import read_store
+from sn.data.cache import content_key, read_store
 from sn.data.collate import pack_meshes
-from sn.data.operators import FixedMeshes, StoredOperators, mesh_operators
+from sn.data.operators import FixedMeshes, FixedMeshList, StoredOperators, mesh_operators
 from sn.data.falls import FORMAT_VERSION, FallSplit, generate_falls
 from sn.data.module import MeshDataModule, parameters
 from sn.data.ragged import Ragged
@@ -46,7 +46,7 @@ class TemporalSequences(FixedMeshes, Dataset):
     """
 
     def __init__(self, arrays: dict[str, np.ndarray], indices: Sequence[int], condition: int, predict: int,
-                 operators: Sequence[str] = ()):
+                 operators: Sequence[str] = (), store_key: str | None = None):
         frames_stored = arrays["frames"].shape[1]
         if condition + predict > frames_stored:
             raise ConfigError(f"task.condition_frames + task.predict_frames = {condition + predict} exceeds the "
@@ -56,7 +56,7 @@ class TemporalSequences(FixedMeshes, Dataset):
         self.faces = Ragged.of(arrays, "faces", "face_offsets")
         self.indices = np.asarray(indices, dtype=np.int64)
         self.condition, self.predict = condition, predict
-        self.operators = tuple(operators)
+        self.operators, self.store_key = tuple(operators), store_key
         self.stored_operators: StoredOperators | None = None
 
     def __len__(self) -> int:
@@ -71,9 +71,14 @@ class TemporalSequences(FixedMeshes, Dataset):
         V = self.frames[sequence][:, self.condition - 1].astype(np.float64)
         return V, self.faces[sequence].astype(np.int64)
 
-    def fixed_meshes(self) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    def fixed_meshes(self) -> dict[str, FixedMeshList]:
+        if self.store_key is None:
+            return {}
         # Every stored sequence, not only this set's: training and validation share one store.
-        return {"last conditioning frames": [self.last_condition_frame(k) for k in range(len(self.frames))]}
+        count = len(self.frames)
+        return {"last conditioning frames": FixedMeshList(
+            (self.store_key, "last conditioning frame", self.condition), count,
+            lambda: [self.last_condition_frame(k) for k in range(count)])}
 
     def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
         if operators.names != self.operators or len(operators) != len(self.frames):
@@ -83,7 +88,7 @@ class TemporalSequences(FixedMeshes, Dataset):
 
     def with_operators(self, operators: Sequence[str]) -> "TemporalSequences":
         """The same sequences with other mesh operators (another model's)."""
-        return TemporalSequences(self.arrays, self.indices, self.condition, self.predict, operators)
+        return TemporalSequences(self.arrays, self.indices, self.condition, self.predict, operators, self.store_key)
 
     def __getitem__(self, item: int) -> dict:
         frames = self.stored_frames(item)  # (n, T, 3)
@@ -165,12 +170,14 @@ class TemporalDataModule(MeshDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.datasets:  # Lightning calls setup again for trainer.test; the stores are verified once
             return
-        train = read_store(self.split("train").path, FORMAT_VERSION, self.verify_cache)[0]
-        test = read_store(self.split("test").path, FORMAT_VERSION, self.verify_cache)[0]
+        (train, train_meta), (test, test_meta) = (read_store(self.split(split).path, FORMAT_VERSION, self.verify_cache)
+                                                  for split in ("train", "test"))
         train_indices, val_indices = self.split_validation(len(train["seeds"]))
-        self.datasets = {"train": self._dataset(train, train_indices), "val": self._dataset(train, val_indices),
-                         "test": self._dataset(test, np.arange(len(test["seeds"])))}
+        self.datasets = {"train": self._dataset(train, train_meta, train_indices),
+                         "val": self._dataset(train, train_meta, val_indices),
+                         "test": self._dataset(test, test_meta, np.arange(len(test["seeds"])))}
         self.store_fixed_operators()
 
-    def _dataset(self, arrays, indices) -> TemporalSequences:
-        return TemporalSequences(arrays, indices, self.condition, self.predict, self.operators)
+    def _dataset(self, arrays, meta, indices) -> TemporalSequences:
+        # The store's manifest holds its arrays' checksums: a content key without reading them.
+        return TemporalSequences(arrays, indices, self.condition, self.predict, self.operators, content_key(meta))

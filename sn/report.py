@@ -105,6 +105,29 @@ def _cell(values: list, column: Column) -> str:
     return f"{mean:.{column.digits}f} ({statistics.stdev(values):.{column.digits}f})"
 
 
+# Two rows whose seeds' means Welch's t-test does not tell apart at this level are marked.
+SEPARATED_AT = 0.05
+
+
+def welch_p(a: Sequence[float], b: Sequence[float]) -> float | None:
+    """Two-sided p-value of Welch's t-test that two rows' seeds share one mean; None when a row
+    has fewer than two seeds (no spread to test against)."""
+    from scipy.stats import ttest_ind
+
+    if len(a) < 2 or len(b) < 2:
+        return None
+    return float(ttest_ind(a, b, equal_var=False).pvalue)
+
+
+def _versus_row_above(above: list[float] | None, row: list[float]) -> str:
+    if above is None:
+        return ""
+    p = welch_p(above, row)
+    if p is None:
+        return "-"
+    return f"{p:.3f}" if p < SEPARATED_AT else f"{p:.3f}, not separated"
+
+
 def _row_order(group_runs: list[Run]) -> tuple:
     return paper_rank(group_runs[0].model), group_runs[0].group
 
@@ -187,22 +210,36 @@ def task_table(runs: ReportRuns) -> str:
         if run.results:
             groups.setdefault(run.group, []).append(run)
     shared = set.intersection(*(set(g) for g in groups)) if groups else set()
-    lines = ["| Model | " + " | ".join(c.title for c in columns) + " | Seeds |",
-             "|---" * (len(columns) + 2) + "|"]
+    lines = ["| Model | " + " | ".join(c.title for c in columns) + " | Seeds | Welch p vs row above |",
+             "|---" * (len(columns) + 3) + "|"]
     baselines, omitted = runs.no_learning_and_why()
     for name, results in baselines.items():
         label = f"{runs.task.no_learning[name][0]}, no learning"
-        lines.append(f"| {label} | " + " | ".join(_cell([c.value(results)], c) for c in columns) + " | - |")
-    for group in sorted(groups.values(), key=_row_order):
+        lines.append(f"| {label} | " + " | ".join(_cell([c.value(results)], c) for c in columns) + " | - | |")
+    above = None
+    ordered = sorted(groups.values(), key=_row_order)
+    for group in ordered:
         label = model_label(group[0].model)
         extra = [o for o in group[0].group if o not in shared and not o.startswith("model=")]
         if extra:
             label += f" ({', '.join(extra)})"
         cells = [_cell([c.value(r.results) for r in group], c) for c in columns]
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {len(group)} |")
-    lines += [_unfinished_row(run, len(columns)) for run in runs.runs if not run.results]
+        metric = [r.results["test"]["mean"] for r in group]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {len(group)} | {_versus_row_above(above, metric)} |")
+        above = metric
+    lines += [_unfinished_row(run, len(columns) + 1) for run in runs.runs if not run.results]
     if omitted:
         lines.append(f"\nNo rows for the predictors that need no learning: {omitted}.")
+    if len(ordered) > 1:
+        metric = runs.task.metric
+        if any(len(group) < 2 for group in ordered):
+            lines.append(f"\nRows with one seed are not tested against their neighbours (-): a difference of "
+                         f"{metric} needs at least two seeds a row, better three (seed=0,1,2), to be told from "
+                         "another seed's.")
+        else:
+            lines.append(f"\nWelch p: the two-sided Welch t-test of the seeds' test {metric} against the row "
+                         f"above; \"not separated\" marks p ≥ {SEPARATED_AT}, a difference that another seed "
+                         "could make.")
     return "\n".join(lines)
 
 

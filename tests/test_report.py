@@ -74,3 +74,42 @@ def test_correspondence_runs_give_their_columns_and_one_plot_of_curves(tmp_path)
 def test_a_folder_without_runs_is_an_error(tmp_path):
     with pytest.raises(SystemExit, match="no run folders"):
         report.report([tmp_path])
+
+
+def _welch_by_hand(a, b):
+    """Welch's t and its Welch-Satterthwaite degrees of freedom, two-sided p from Student's t."""
+    from scipy.stats import t as student
+
+    va, vb = statistics.variance(a) / len(a), statistics.variance(b) / len(b)
+    t = (statistics.fmean(a) - statistics.fmean(b)) / (va + vb) ** 0.5
+    dof = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    return 2 * student.sf(abs(t), dof)
+
+
+def test_adjacent_rows_are_tested_on_their_seeds_and_one_seed_rows_are_not(tmp_path):
+    # MLP and PointCloud overlap across seeds; Laplace is far below PointCloud; Dirac has one seed.
+    metrics = {"mlp": [10.0, 11.0, 12.5], "pointcloud": [10.5, 11.8, 12.0], "laplace": [5.0, 5.2, 4.9],
+               "dirac": [4.0]}
+    for model, values in metrics.items():
+        for seed, value in enumerate(values):
+            _run(tmp_path / f"model={model},seed={seed}", [f"model={model}", f"seed={seed}"],
+                 _results("temporal", model, value))
+    table = report.report([tmp_path])
+    assert "| Seeds | Welch p vs row above |" in table
+    rows = {line.split(" | ")[0][2:]: line.strip("| ").split(" | ") for line in table.splitlines()
+            if line.startswith("| ") and "---" not in line and not line.startswith("| Model")}
+    close = _welch_by_hand(metrics["mlp"], metrics["pointcloud"])
+    far = _welch_by_hand(metrics["pointcloud"], metrics["laplace"])
+    assert close > 0.05 and far < 0.05
+    assert len(rows["MLP"]) == 5, "the first row has nothing above it"
+    assert rows["PointCloud"][4:] == ["3", f"{close:.3f}, not separated"]
+    assert rows["Laplace"][4:] == ["3", f"{far:.3f}"]
+    assert rows["Dirac"][4:] == ["1", "-"]
+    assert "Rows with one seed are not tested against their neighbours" in table
+
+    three = tmp_path / "three"
+    for model, values in list(metrics.items())[:3]:
+        for seed, value in enumerate(values):
+            _run(three / f"model={model},seed={seed}", [f"model={model}", f"seed={seed}"],
+                 _results("temporal", model, value))
+    assert '"not separated" marks p ≥ 0.05' in report.report([three])

@@ -10,9 +10,11 @@ import sn.data.operators
 import sn.data.shapes
 import sn.data.temporal
 from sn.batch import MeshBatch
-from sn.data.cache import content_key
+from sn.data.cache import CacheError, content_key, read_store as real_read
 from sn.data.collate import pack_meshes
-from sn.data.operators import OPERATOR_NAMES, FixedMeshList, fixed_mesh_operators, mesh_operators
+from sn.data.operators import (
+    OPERATOR_NAMES, FixedMeshList, fixed_mesh_operators, mesh_operators, operator_store_path,
+)
 from sn.nn import OPERATORS
 from sn.train import build_data, build_task, load_config
 
@@ -40,29 +42,41 @@ def _listed(meshes, *key):
     return FixedMeshList(key, len(meshes), lambda: list(meshes))
 
 
+def _stored(directory, meshes, names):
+    return fixed_mesh_operators(operator_store_path(directory, meshes, names), meshes, names, "patches")
+
+
 def test_fixed_mesh_operators_are_computed_once_per_mesh_and_keyed_by_the_meshes(patches, tmp_path, monkeypatch):
-    stored = fixed_mesh_operators(tmp_path, _listed(patches, "patches", 1), OPERATOR_NAMES, "patches")
+    stored = _stored(tmp_path, _listed(patches, "patches", 1), OPERATOR_NAMES)
     assert len(stored) == len(patches)
     for k, (V, F) in enumerate(patches):
         fresh = mesh_operators(V, F, OPERATOR_NAMES)
         assert all(_same(stored[k][name], fresh[name]) for name in OPERATOR_NAMES)
     monkeypatch.setattr(sn.data.operators, "mesh_operators", _refuse)
-    again = fixed_mesh_operators(tmp_path, _listed(patches, "patches", 1), OPERATOR_NAMES, "patches")  # read back
+    again = _stored(tmp_path, _listed(patches, "patches", 1), OPERATOR_NAMES)  # read back
     assert _same(again[2]["dirac_adj"], stored[2]["dirac_adj"])
     with pytest.raises(RuntimeError, match="computed"):  # another key is another store
-        fixed_mesh_operators(tmp_path, _listed(patches, "patches", 2), OPERATOR_NAMES, "patches")
+        _stored(tmp_path, _listed(patches, "patches", 2), OPERATOR_NAMES)
     with pytest.raises(RuntimeError, match="computed"):  # and so are other operators
-        fixed_mesh_operators(tmp_path, _listed(patches, "patches", 1), ("laplacian",), "patches")
-    assert fixed_mesh_operators(tmp_path, _listed(patches, "patches", 1), (), "patches") is None
+        _stored(tmp_path, _listed(patches, "patches", 1), ("laplacian",))
+    assert _stored(tmp_path, _listed(patches, "patches", 1), ()) is None
+    # A store that does not hold as many meshes as its key says is refused, naming it.
+    path = operator_store_path(tmp_path, _listed(patches, "patches", 1), OPERATOR_NAMES)
+    with pytest.raises(CacheError, match="holds the operators of 3 meshes, its key says 2"):
+        fixed_mesh_operators(path, _listed(patches[:2], "patches", 1), OPERATOR_NAMES, "patches")
 
 
-def test_the_temporal_sets_are_keyed_by_their_stores_content(cache_dir):
+def test_the_temporal_sets_are_keyed_by_their_stores_content(cache_dir, monkeypatch):
     # Keyed by the store's manifest (its arrays' checksums): training and validation share their
     # store and so their key; the test store holds other sequences, so another key.
     cfg = load_config(["task=temporal", "model=dirac", "experiment=smoke", f"data.cache_dir={cache_dir}"])
     datamodule = build_data(cfg, build_task(cfg))
     datamodule.prepare_data()
+    read = []
+    monkeypatch.setattr(sn.data.operators, "read_store",
+                        lambda path, *args: read.append(path) or real_read(path, *args))
     datamodule.setup()
+    assert len(read) == len(set(read)) == 2, "training and validation read their shared store once"
     key = {split: datamodule.datasets[split].fixed_meshes()["last conditioning frames"].key
            for split in ("train", "val", "test")}
     assert key["train"] == key["val"] != key["test"]

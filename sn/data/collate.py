@@ -27,7 +27,7 @@ def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
 def block_diagonal(blocks: Sequence[sp.spmatrix]) -> sp.csr_matrix:
     """The block-diagonal CSR matrix of `blocks`, their CSR arrays laid back to back with their
     offsets (scipy's block_diag goes through COO, several times slower: docs/performance.md)."""
-    blocks = [sp.csr_matrix(b) for b in blocks]
+    blocks = [b if sp.isspmatrix_csr(b) else sp.csr_matrix(b) for b in blocks]
     rows = np.cumsum([0] + [b.shape[0] for b in blocks])
     columns = np.cumsum([0] + [b.shape[1] for b in blocks])
     entries = np.cumsum([0] + [b.nnz for b in blocks])

@@ -131,10 +131,6 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
         return meshes
 
     def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
-        expected = len(self.bank) if kind == "flat triangulations" else len(self)
-        if operators.names != self.operators or len(operators) != expected:
-            raise ValueError(f"stored operators {operators.names} of {len(operators)} meshes do not fit these "
-                             f"{expected} {kind} and operators {self.operators}")
         self.stored[kind] = operators
 
     def flat_operators(self, triangulation: int, V_flat: np.ndarray, faces: np.ndarray) -> dict:

@@ -13,7 +13,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from sn.data.cache import user_cache_dir
-from sn.data.operators import FixedMeshes, check_operator_names, fixed_mesh_operators
+from sn.data.operators import FixedMeshes, check_operator_names, fixed_mesh_operators, operator_store_path
 from sn.errors import ConfigError
 
 
@@ -81,12 +81,15 @@ class MeshDataModule(L.LightningDataModule):
         and write_store keeps the first one published.)"""
         if not self.operators:
             return
+        opened = {}  # splits that share a store (training and validation, unturned shapes) read it once
         for split, dataset in self.datasets.items():
             if isinstance(dataset, FixedMeshes):
                 for kind, meshes in dataset.fixed_meshes().items():
-                    stored = fixed_mesh_operators(self.cache_dir / "operators", meshes, self.operators,
-                                                  f"{split} {kind}", self.generation_workers, self.verify_cache)
-                    dataset.use_stored_operators(kind, stored)
+                    path = operator_store_path(self.cache_dir / "operators", meshes, self.operators)
+                    if path not in opened:
+                        opened[path] = fixed_mesh_operators(path, meshes, self.operators, f"{split} {kind}",
+                                                            self.generation_workers, self.verify_cache)
+                    dataset.use_stored_operators(kind, opened[path])
 
     def summary(self) -> dict:
         """What results.json records of the data (after setup): nothing by default."""

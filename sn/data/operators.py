@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from sn.data.cache import content_key, read_store, write_store
+from sn.data.cache import CacheError, content_key, read_store, write_store
 from sn.data.generation import GenerationPool
 from sn.data.ragged import Ragged
 from sn.geometry import dirac, laplacian
@@ -32,7 +32,6 @@ def _laplacian(V: np.ndarray, F: np.ndarray) -> tuple[sp.spmatrix]:
 
 FAMILIES = (OperatorFamily(("laplacian",), _laplacian), OperatorFamily(("dirac", "dirac_adj"), dirac))
 OPERATOR_NAMES = tuple(name for family in FAMILIES for name in family.names)
-
 
 
 def check_operator_names(names: Sequence[str]) -> None:
@@ -123,17 +122,25 @@ class StoredOperators:
         return arrays
 
 
-def fixed_mesh_operators(directory: Path, meshes: FixedMeshList, names: Sequence[str], what: str,
+def operator_store_path(directory: Path, meshes: FixedMeshList, names: Sequence[str]) -> Path:
+    """Where the operators `names` of `meshes` are stored: keyed by the meshes' key, their count,
+    the names and OPERATOR_STORE_VERSION."""
+    return Path(directory) / f"operators-{content_key(_store_meta(meshes, names), *meshes.key)}"
+
+
+def _store_meta(meshes: FixedMeshList, names: Sequence[str]) -> dict:
+    return {"format_version": OPERATOR_STORE_VERSION, "operators": list(names), "meshes": meshes.count}
+
+
+def fixed_mesh_operators(path: Path, meshes: FixedMeshList, names: Sequence[str], what: str,
                          workers: int | None = None, verify: bool = True) -> StoredOperators | None:
-    """The operators `names` of every mesh of `meshes`, from the store under `directory` keyed by
-    the meshes' key and the names, computed into it first if it is not there. None when no
-    operator is asked for."""
+    """The operators `names` of every mesh of `meshes` from the store at `path`
+    (operator_store_path), computed into it first if it is not there. None when no operator is
+    asked for."""
     if not names:
         return None
     check_operator_names(names)
     names = tuple(names)
-    meta = {"format_version": OPERATOR_STORE_VERSION, "operators": list(names), "meshes": meshes.count}
-    path = Path(directory) / f"operators-{content_key(meta, *meshes.key)}"
     if not path.exists():
         built = meshes.build()
         if len(built) != meshes.count:
@@ -144,5 +151,10 @@ def fixed_mesh_operators(directory: Path, meshes: FixedMeshList, names: Sequence
         else:
             with GenerationPool(workers) as pool:
                 per_mesh = pool.map(_operators_of, tasks, desc=f"operators of {what}", unit="mesh")
-        write_store(path, StoredOperators.arrays(per_mesh, names), {**meta, "first_written_for": what})
-    return StoredOperators(read_store(path, OPERATOR_STORE_VERSION, verify)[0], names)
+        write_store(path, StoredOperators.arrays(per_mesh, names), {**_store_meta(meshes, names),
+                                                                    "first_written_for": what})
+    stored = StoredOperators(read_store(path, OPERATOR_STORE_VERSION, verify)[0], names)
+    if len(stored) != meshes.count:
+        raise CacheError(f"cache {path} holds the operators of {len(stored)} meshes, its key says {meshes.count}; "
+                         f"delete {path} to compute them again")
+    return stored

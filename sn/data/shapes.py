@@ -347,8 +347,4 @@ class TurnedShapes(FixedMeshes):
                                         lambda: [(self.positions(k), self.store.mesh(k)[1]) for k in shapes])}
 
     def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
-        shapes = self._fixed_shapes()
-        if operators.names != self.operators or len(operators) != len(shapes):
-            raise ValueError(f"stored operators {operators.names} of {len(operators)} meshes do not fit these "
-                             f"{len(shapes)} shapes and operators {self.operators}")
-        self._stored = ({k: row for row, k in enumerate(shapes)}, operators)
+        self._stored = ({k: row for row, k in enumerate(self._fixed_shapes())}, operators)

@@ -81,9 +81,6 @@ class TemporalSequences(FixedMeshes, Dataset):
             lambda: [self.last_condition_frame(k) for k in range(count)])}
 
     def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
-        if operators.names != self.operators or len(operators) != len(self.frames):
-            raise ValueError(f"stored operators {operators.names} of {len(operators)} meshes do not fit these "
-                             f"{len(self.frames)} sequences and operators {self.operators}")
         self.stored_operators = operators
 
     def with_operators(self, operators: Sequence[str]) -> "TemporalSequences":

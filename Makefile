@@ -33,6 +33,7 @@ demo: install
 
 lint: install
 	$(VENV)/bin/ruff check sn tests
+	$(VENV)/bin/ruff format --check sn tests
 
 test: install
 	$(PY) -m pytest -q

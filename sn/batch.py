@@ -1,5 +1,6 @@
 """Packed mesh batches: meshes concatenated along the vertex/face axis, operators
 block-diagonal, no padding. Torch only; `sn.nn` and `sn.data` both build on it."""
+
 from __future__ import annotations
 
 import warnings
@@ -47,8 +48,9 @@ class SparseOperator:
 
 def _pin_csr(m: torch.Tensor) -> torch.Tensor:
     with quiet_sparse_csr_warnings():
-        return torch.sparse_csr_tensor(m.crow_indices().pin_memory(), m.col_indices().pin_memory(),
-                                       m.values().pin_memory(), m.shape)
+        return torch.sparse_csr_tensor(
+            m.crow_indices().pin_memory(), m.col_indices().pin_memory(), m.values().pin_memory(), m.shape
+        )
 
 
 class TensorFields:
@@ -115,7 +117,7 @@ class MeshBatch(TensorFields):
         """Per mesh: its rows of the packed vertices, and its faces indexed within those rows."""
         parts, vertex, face = [], 0, 0
         for n, m in zip(self.vertex_counts, self.face_counts):
-            parts.append((slice(vertex, vertex + n), self.faces[face:face + m] - vertex))
+            parts.append((slice(vertex, vertex + n), self.faces[face : face + m] - vertex))
             vertex, face = vertex + n, face + m
         return parts
 

@@ -3,6 +3,7 @@
 Every figure that is compared is measured side by side in the same process, with
 the measurements interleaved, because absolute times on shared machines drift.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,6 +28,7 @@ from sn.nn.blocks import NormLinear
 from sn.tasks.base import Task
 from sn.train import build_data, build_task, load_config
 
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -44,8 +46,11 @@ def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
         shapes.append((out.shape[0], linear.in_features, linear.out_features))
 
     fused = {id(m.linear) for m in model.modules() if isinstance(m, NormLinear)}
-    hooks = [m.register_forward_hook(record) for m in model.modules()
-             if isinstance(m, NormLinear) or (isinstance(m, torch.nn.Linear) and id(m) not in fused)]
+    hooks = [
+        m.register_forward_hook(record)
+        for m in model.modules()
+        if isinstance(m, NormLinear) or (isinstance(m, torch.nn.Linear) and id(m) not in fused)
+    ]
     run()
     for hook in hooks:
         hook.remove()
@@ -57,8 +62,17 @@ def task_class(task: str) -> type[Task]:
     return get_class(load_config([f"task={task}"]).task._target_)
 
 
-def bench_step(task: str, model: str, batch: int | None, vertices: int | None, depth: int | None, width: int,
-               device: str, repeats: int, warmup: int) -> dict:
+def bench_step(
+    task: str,
+    model: str,
+    batch: int | None,
+    vertices: int | None,
+    depth: int | None,
+    width: int,
+    device: str,
+    repeats: int,
+    warmup: int,
+) -> dict:
     """One training step of `task` with `model` (forward, backward, optimiser) on `batch` real
     meshes of about `vertices` vertices (Task.bench_meshes; None: Task.bench_batch), built as
     `python -m sn.run` builds them, against its Linear layers' GEMMs and the task's own GEMM work
@@ -86,15 +100,28 @@ def bench_step(task: str, model: str, batch: int | None, vertices: int | None, d
 
     shapes = _linear_shapes(net, step)
     rss_step = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before the bound's own tensors
-    weights = [(torch.randn(n, i, device=device, requires_grad=True),
-                torch.nn.Linear(i, o, device=device), torch.randn(n, o, device=device)) for n, i, o in shapes]
+    weights = [
+        (
+            torch.randn(n, i, device=device, requires_grad=True),
+            torch.nn.Linear(i, o, device=device),
+            torch.randn(n, o, device=device),
+        )
+        for n, i, o in shapes
+    ]
     # The task's own GEMM work beyond its layers (the correspondence loss's N1 x d x N2 products):
     # the forward product and the two of its backward, in row blocks written into buffers made
     # once, so that the bound holds GEMM time only, not the first touch of an N1 x N2 result.
     block_rows = net.gemm_rows
-    products = [(torch.randn(m, k, device=device), torch.randn(k, n, device=device), torch.empty(m, k, device=device),
-                 torch.empty(k, n, device=device), torch.empty(min(m, block_rows), n, device=device))
-                for m, k, n in net.gemm_work(data)]
+    products = [
+        (
+            torch.randn(m, k, device=device),
+            torch.randn(k, n, device=device),
+            torch.empty(m, k, device=device),
+            torch.empty(k, n, device=device),
+            torch.empty(min(m, block_rows), n, device=device),
+        )
+        for m, k, n in net.gemm_work(data)
+    ]
 
     def linears_only():
         for x, linear, grad in weights:
@@ -103,7 +130,7 @@ def bench_step(task: str, model: str, batch: int | None, vertices: int | None, d
             grad_b.zero_()
             for start in range(0, len(a), block_rows):
                 rows = slice(start, start + block_rows)
-                out = block[:len(a[rows])]
+                out = block[: len(a[rows])]
                 torch.mm(a[rows], b, out=out)
                 torch.mm(out, b.t(), out=grad_a[rows])
                 grad_b.addmm_(a[rows].t(), out)
@@ -126,13 +153,31 @@ def bench_step(task: str, model: str, batch: int | None, vertices: int | None, d
         step_times.append(timed(step))
         bound_times.append(timed(linears_only))
     step_s, bound_s = statistics.median(step_times), statistics.median(bound_times)
-    peak = {"peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20} if device.type == "cuda" else {
-        "peak_rss_mb": rss_step, "rss_before_mb": rss_before}
-    return {"task": task, "model": model, "params": count_parameters(net), "operators": list(net.required_operators),
-            "batch": batch, "rows": meshes.num_vertices, "faces": meshes.num_faces,
-            "depth": depth, "width": width, "device": str(device), "threads": torch.get_num_threads(),
-            "step_s": step_s, "gemm_bound_s": bound_s, "ratio": step_s / bound_s,
-            "step_s_all": step_times, "linear_calls": len(shapes), "task_products": len(products), **peak}
+    peak = (
+        {"peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20}
+        if device.type == "cuda"
+        else {"peak_rss_mb": rss_step, "rss_before_mb": rss_before}
+    )
+    return {
+        "task": task,
+        "model": model,
+        "params": count_parameters(net),
+        "operators": list(net.required_operators),
+        "batch": batch,
+        "rows": meshes.num_vertices,
+        "faces": meshes.num_faces,
+        "depth": depth,
+        "width": width,
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        "step_s": step_s,
+        "gemm_bound_s": bound_s,
+        "ratio": step_s / bound_s,
+        "step_s_all": step_times,
+        "linear_calls": len(shapes),
+        "task_products": len(products),
+        **peak,
+    }
 
 
 def bumpy_grid(vertices: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -154,12 +199,23 @@ def bench_operators(vertices: int, repeats: int) -> dict:
         start = time.perf_counter()
         dirac(V, F)
         dir_.append(time.perf_counter() - start)
-    return {"vertices": len(V), "faces": len(F), "laplacian_s": statistics.median(lap),
-            "dirac_s": statistics.median(dir_)}
+    return {
+        "vertices": len(V),
+        "faces": len(F),
+        "laplacian_s": statistics.median(lap),
+        "dirac_s": statistics.median(dir_),
+    }
 
 
-def bench_data(task: str, model: str, experiment: str, batch: int | None, steps: int, workers: int | None,
-               overrides: Sequence[str] = ()) -> dict:
+def bench_data(
+    task: str,
+    model: str,
+    experiment: str,
+    batch: int | None,
+    steps: int,
+    workers: int | None,
+    overrides: Sequence[str] = (),
+) -> dict:
     """The training loop's wait for batches from the task's own data module and loader, at
     `experiment`'s data with config `overrides` (generated into the cache first, if missing;
     timed as prepare_s)."""
@@ -192,9 +248,17 @@ def bench_data(task: str, model: str, experiment: str, batch: int | None, steps:
             waits.append(fetched - start)
             computes.append(time.perf_counter() - fetched)
     wait, compute = sum(waits), sum(computes)
-    return {"task": task, "model": model, "experiment": experiment, "batch": cfg.data.batch_size,
-            "workers": cfg.data.num_workers, "prepare_s": prepare, "wait_s_per_step": wait / steps,
-            "compute_s_per_step": compute / steps, "wait_fraction": wait / (wait + compute)}
+    return {
+        "task": task,
+        "model": model,
+        "experiment": experiment,
+        "batch": cfg.data.batch_size,
+        "workers": cfg.data.num_workers,
+        "prepare_s": prepare,
+        "wait_s_per_step": wait / steps,
+        "compute_s_per_step": compute / steps,
+        "wait_fraction": wait / (wait + compute),
+    }
 
 
 def _print(result: dict, as_json: bool) -> None:
@@ -241,13 +305,23 @@ def main(argv=None) -> None:
     if getattr(args, "threads", None):
         torch.set_num_threads(args.threads)
     if args.command == "step":
-        result = bench_step(args.task, args.model, args.batch, args.vertices, args.depth, args.width, args.device,
-                            args.repeats, args.warmup)
+        result = bench_step(
+            args.task,
+            args.model,
+            args.batch,
+            args.vertices,
+            args.depth,
+            args.width,
+            args.device,
+            args.repeats,
+            args.warmup,
+        )
     elif args.command == "operators":
         result = bench_operators(args.vertices, args.repeats)
     else:
-        result = bench_data(args.task, args.model, args.experiment, args.batch, args.steps, args.workers,
-                            args.overrides)
+        result = bench_data(
+            args.task, args.model, args.experiment, args.batch, args.steps, args.workers, args.overrides
+        )
     _print(result, args.json)
 
 

@@ -7,6 +7,7 @@
 It runs the configured task's own diagnosis (`Task.diagnose`) on the configured data, generated
 first if missing; each task's docstring of `diagnose` says what it measures.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,9 @@ def diagnosis(overrides: list[str], checkpoints: list[str], figure: str | None =
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m sn.diagnose", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m sn.diagnose", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--checkpoint", action="append", default=[], help="a trained run's checkpoint")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--figure", help="write the task's picture of its data (a PNG), where it draws one")

@@ -11,6 +11,7 @@ A mesh unlike the training samples (Task.input_measures, e.g. the temporal patch
 refused without `--force`. An earlier call's folder is never overwritten without `--force`. Every path
 written is printed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,8 +33,10 @@ def load_run(run: Path):
     if not config.is_file():
         raise ConfigError(f"{run} is not a run folder: it has no .hydra/config.yaml")
     if not checkpoint.is_file():
-        raise ConfigError(f"{run} has no {CHECKPOINT}: the run saved no checkpoint (resume it, or train longer "
-                          "than checkpoint_every_n_steps)")
+        raise ConfigError(
+            f"{run} has no {CHECKPOINT}: the run saved no checkpoint (resume it, or train longer "
+            "than checkpoint_every_n_steps)"
+        )
     cfg = OmegaConf.load(config)
     task = build_task(cfg)
     state = load_checkpoint(checkpoint)
@@ -46,16 +49,22 @@ def load_run(run: Path):
 
 def evaluate(cfg, task, datamodule, checkpoint: Path, steps, out: Path) -> Path:
     """The test set again: the results.json fields of a run, into `out`/results.json."""
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False,
-                        accelerator=cfg.trainer.accelerator, devices=1)
+    trainer = L.Trainer(
+        logger=False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        accelerator=cfg.trainer.accelerator,
+        devices=1,
+    )
     return write_results(test_results(trainer, task, datamodule, steps=steps, checkpoint=str(checkpoint)), out)
 
 
 def fresh_folder(folder: Path, force: bool) -> Path:
     """`folder`, refused when it already holds files (earlier predictions) unless `force`."""
     if folder.is_dir() and any(folder.iterdir()) and not force:
-        raise ConfigError(f"{folder} already holds predictions; pass --force to overwrite them, or --out for "
-                          "another folder")
+        raise ConfigError(
+            f"{folder} already holds predictions; pass --force to overwrite them, or --out for another folder"
+        )
     return folder
 
 
@@ -75,20 +84,30 @@ def check_familiar(task, sample: dict, datamodule, names: str) -> None:
     datamodule.prepare_data()
     datamodule.setup()
     train = datamodule.datasets["train"]
-    seen = [task.input_measures(train[int(i)])
-            for i in np.unique(np.linspace(0, len(train) - 1, MEASURED_TRAINING_SAMPLES).astype(int))]
+    seen = [
+        task.input_measures(train[int(i)])
+        for i in np.unique(np.linspace(0, len(train) - 1, MEASURED_TRAINING_SAMPLES).astype(int))
+    ]
     unfamiliar = []
     for name, value in measures.items():
         low, high = min(m[name] for m in seen), max(m[name] for m in seen)
         if not low / FAMILIAR_FACTOR <= value <= high * FAMILIAR_FACTOR:
             unfamiliar.append(f"{name} {value:.3g} (training samples: {low:.3g} to {high:.3g})")
     if unfamiliar:
-        raise ConfigError(f"{names}: {'; '.join(unfamiliar)}, more than {FAMILIAR_FACTOR:g}x outside what the "
-                          "model was trained on; rescale the mesh, or pass --force to predict anyway")
+        raise ConfigError(
+            f"{names}: {'; '.join(unfamiliar)}, more than {FAMILIAR_FACTOR:g}x outside what the "
+            "model was trained on; rescale the mesh, or pass --force to predict anyway"
+        )
 
 
-def predict(run: Path, sample: int = 0, meshes: list[Path] | None = None, out: Path | None = None,
-            test: bool = False, force: bool = False) -> list[Path]:
+def predict(
+    run: Path,
+    sample: int = 0,
+    meshes: list[Path] | None = None,
+    out: Path | None = None,
+    test: bool = False,
+    force: bool = False,
+) -> list[Path]:
     """The predictions of a run (see the module's docstring): each call writes into a folder named
     by its inputs (test_sample_<k>, mesh_<stems>, test), and never over an earlier one unless `force`."""
     cfg, task, checkpoint, steps = load_run(run)
@@ -119,16 +138,19 @@ def predict(run: Path, sample: int = 0, meshes: list[Path] | None = None, out: P
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m sn.predict", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m sn.predict", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("run", type=Path, help="a run folder (holding .hydra/ and checkpoints/)")
     parser.add_argument("--sample", type=int, default=0, help="the test sample to predict (default 0)")
     parser.add_argument("--mesh", type=Path, action="append", help="a mesh file to predict on (repeatable)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default <run>/predictions)")
     parser.add_argument("--test", action="store_true", help="evaluate the checkpoint on the test set again")
-    parser.add_argument("--force", action="store_true",
-                        help="overwrite earlier predictions of the same inputs, and predict on "
-                        "meshes unlike the training samples")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite earlier predictions of the same inputs, and predict on meshes unlike the training samples",
+    )
     args = parser.parse_args(argv)
     try:
         paths = predict(args.run, args.sample, args.mesh, args.out, args.test, args.force)

@@ -1,5 +1,6 @@
 """Headless pictures of meshes for TensorBoard and reports: matplotlib's Agg canvas, no
 display, no global pyplot state."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -30,8 +31,7 @@ def _shaded(V: np.ndarray, F: np.ndarray, colours) -> np.ndarray:
 
 
 def _draw_mesh(ax, V: np.ndarray, F: np.ndarray, colours, limits: np.ndarray) -> None:
-    ax.add_collection3d(Poly3DCollection(V[F], facecolors=_shaded(V, F, colours), edgecolors="none",
-                                         linewidths=0))
+    ax.add_collection3d(Poly3DCollection(V[F], facecolors=_shaded(V, F, colours), edgecolors="none", linewidths=0))
     for axis, (low, high) in zip("xyz", limits):
         getattr(ax, f"set_{axis}lim")(low, high)
     ax.set_box_aspect(limits[:, 1] - limits[:, 0], zoom=1.45)
@@ -71,8 +71,14 @@ def _pixels(canvas: FigureCanvasAgg) -> np.ndarray:
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
-def prediction_strip(truth: np.ndarray, predicted: np.ndarray, faces: np.ndarray, labels: Sequence[str],
-                     error_scale: float, title: str = "") -> np.ndarray:
+def prediction_strip(
+    truth: np.ndarray,
+    predicted: np.ndarray,
+    faces: np.ndarray,
+    labels: Sequence[str],
+    error_scale: float,
+    title: str = "",
+) -> np.ndarray:
     """Ground truth (top row) above the prediction (bottom row, faces coloured by the mean
     vertex error of their corners, full red at `error_scale`) for each of the frames
     `truth`, `predicted` (frames, n, 3), as Fig. 6 lays them out. Returns RGB (H, W, 3) uint8."""
@@ -86,8 +92,9 @@ def prediction_strip(truth: np.ndarray, predicted: np.ndarray, faces: np.ndarray
         _draw_mesh(top, truth[column], faces, TRUTH_COLOUR, limits)
         top.set_title(labels[column], fontsize=9)
         bottom = fig.add_subplot(2, frames, frames + column + 1, projection="3d")
-        _draw_mesh(bottom, predicted[column], faces, _error_faces(predicted[column], truth[column], faces, norm),
-                   limits)
+        _draw_mesh(
+            bottom, predicted[column], faces, _error_faces(predicted[column], truth[column], faces, norm), limits
+        )
     fig.text(0.005, 0.73, "truth", rotation=90, fontsize=9, va="center")
     fig.text(0.005, 0.27, "prediction", rotation=90, fontsize=9, va="center")
     if title:
@@ -97,8 +104,14 @@ def prediction_strip(truth: np.ndarray, predicted: np.ndarray, faces: np.ndarray
     return _pixels(canvas)
 
 
-def prediction_columns(columns: Sequence[tuple[str, np.ndarray]], truth: np.ndarray, faces: np.ndarray,
-                       labels: Sequence[str], error_scale: float, title: str = "") -> np.ndarray:
+def prediction_columns(
+    columns: Sequence[tuple[str, np.ndarray]],
+    truth: np.ndarray,
+    faces: np.ndarray,
+    labels: Sequence[str],
+    error_scale: float,
+    title: str = "",
+) -> np.ndarray:
     """Fig. 6's layout: a column per entry of `columns` ((name, frames (F, n, 3))), the first the
     ground truth, the others coloured by vertex error against `truth` (full red at
     `error_scale`), one row per frame, labelled by `labels`. Returns RGB (H, W, 3) uint8."""
@@ -120,15 +133,19 @@ def prediction_columns(columns: Sequence[tuple[str, np.ndarray]], truth: np.ndar
         fig.text(0.01, 0.01 + panels * (1 - (r + 0.5) / rows), label, rotation=90, fontsize=9, va="center")
     if title:
         fig.suptitle(title, fontsize=10, y=1 - 0.12 / fig.get_figheight())
-    fig.subplots_adjust(left=0.03, right=0.9, bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0,
-                        hspace=0.02)
+    fig.subplots_adjust(left=0.03, right=0.9, bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0, hspace=0.02)
     _colour_bar(fig, norm, [0.92, 0.1, 0.015, 0.3], "vertex error")
     return _pixels(canvas)
 
 
-def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], row_labels: Sequence[str],
-                      height: float, title: str = "", edges: bool = False,
-                      panel_titles: Sequence[Sequence[str]] | None = None) -> np.ndarray:
+def height_field_grid(
+    rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]],
+    row_labels: Sequence[str],
+    height: float,
+    title: str = "",
+    edges: bool = False,
+    panel_titles: Sequence[Sequence[str]] | None = None,
+) -> np.ndarray:
     """Height-field meshes (V (n, 3), F (m, 3)) seen from above, one row of panels per entry of
     `rows`, grey by z from 0 (black) to `height` (white), as the digits read; `edges` draws
     the triangulation, `panel_titles` (per row, per panel; "" for none) names panels, e.g. by
@@ -139,8 +156,16 @@ def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], r
     for r, row in enumerate(rows):
         for c, (V, F) in enumerate(row):
             ax = fig.add_subplot(len(rows), columns, r * columns + c + 1)
-            ax.tripcolor(V[:, 0], V[:, 1], F, np.clip(V[:, 2], 0.0, height), shading="gouraud", cmap="gray",
-                         vmin=0.0, vmax=height)
+            ax.tripcolor(
+                V[:, 0],
+                V[:, 1],
+                F,
+                np.clip(V[:, 2], 0.0, height),
+                shading="gouraud",
+                cmap="gray",
+                vmin=0.0,
+                vmax=height,
+            )
             if edges:
                 ax.triplot(V[:, 0], V[:, 1], F, color=(0.95, 0.45, 0.25), linewidth=0.12, alpha=0.45)
             ax.set_aspect("equal")
@@ -151,8 +176,14 @@ def height_field_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], r
                 ax.text(-0.08, 0.5, row_labels[r], transform=ax.transAxes, fontsize=8, ha="right", va="center")
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.subplots_adjust(left=1.1 / fig.get_figwidth(), right=0.99, bottom=0.01,
-                        top=1 - 0.35 / fig.get_figheight(), wspace=0.04, hspace=0.06)
+    fig.subplots_adjust(
+        left=1.1 / fig.get_figwidth(),
+        right=0.99,
+        bottom=0.01,
+        top=1 - 0.35 / fig.get_figheight(),
+        wspace=0.04,
+        hspace=0.06,
+    )
     return _pixels(canvas)
 
 
@@ -180,8 +211,14 @@ def geodesic_error_colours(error: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.where((truth >= 0)[:, None], heat, UNLABELLED_COLOUR)
 
 
-def correspondence_panels(source: tuple[np.ndarray, np.ndarray], target: tuple[np.ndarray, np.ndarray],
-                          predicted: np.ndarray, truth: np.ndarray, error: np.ndarray, title: str = "") -> np.ndarray:
+def correspondence_panels(
+    source: tuple[np.ndarray, np.ndarray],
+    target: tuple[np.ndarray, np.ndarray],
+    predicted: np.ndarray,
+    truth: np.ndarray,
+    error: np.ndarray,
+    title: str = "",
+) -> np.ndarray:
     """The map of a pair as the paper's pipeline figure shows it, a colour map on the target
     transferred to the source through the predicted map ĵ and through the ground truth (grey
     where unlabelled), and the source's geodesic error heat map (saturated at 10 % of the target's
@@ -189,9 +226,12 @@ def correspondence_panels(source: tuple[np.ndarray, np.ndarray], target: tuple[n
     Returns RGB (H, W, 3) uint8."""
     (V1, F1), (V2, F2) = source, target
     colours = position_colours(V2)
-    panels = [("target, colour map", V2, F2, colours), ("source, predicted map", V1, F1, colours[predicted]),
-              ("source, true map", V1, F1, true_map_colours(colours, truth)),
-              ("source, geodesic error", V1, F1, geodesic_error_colours(error, truth))]
+    panels = [
+        ("target, colour map", V2, F2, colours),
+        ("source, predicted map", V1, F1, colours[predicted]),
+        ("source, true map", V1, F1, true_map_colours(colours, truth)),
+        ("source, geodesic error", V1, F1, geodesic_error_colours(error, truth)),
+    ]
     fig = Figure(figsize=(10.5, 3.2), dpi=100)
     canvas = FigureCanvasAgg(fig)
     for k, (label, V, F, vertex_colours) in enumerate(panels):
@@ -205,8 +245,9 @@ def correspondence_panels(source: tuple[np.ndarray, np.ndarray], target: tuple[n
     return _pixels(canvas)
 
 
-def accuracy_curves(thresholds: np.ndarray, curves: dict[str, np.ndarray], title: str = "",
-                    dashed: set[str] = frozenset()) -> np.ndarray:
+def accuracy_curves(
+    thresholds: np.ndarray, curves: dict[str, np.ndarray], title: str = "", dashed: set[str] = frozenset()
+) -> np.ndarray:
     """The fraction of correct correspondences against the geodesic error bound (as a fraction of
     the diameter), one line per entry of `curves` (dashed for the names in `dashed`), on fixed
     axes so that runs compare."""
@@ -232,8 +273,13 @@ def accuracy_curves(thresholds: np.ndarray, curves: dict[str, np.ndarray], title
     return _pixels(canvas)
 
 
-def shape_grid(rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]], row_labels: Sequence[str],
-               column_labels: Sequence[str], title: str = "", view: tuple[float, float] = (20, -60)) -> np.ndarray:
+def shape_grid(
+    rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]],
+    row_labels: Sequence[str],
+    column_labels: Sequence[str],
+    title: str = "",
+    view: tuple[float, float] = (20, -60),
+) -> np.ndarray:
     """Shaded meshes (V, F, RGB per vertex) in a grid, one panel each, every panel in one box so
     that sizes compare, seen from `view` (elevation, azimuth in degrees). Returns RGB uint8."""
     columns, top = max(len(row) for row in rows), 0.8  # inches above the panels, for the title and column names

@@ -5,6 +5,7 @@ Every run folder below the given folders (one holding `.hydra/overrides.yaml`) i
 Runs that differ only in `seed` form one row, with the mean (std) over seeds. The table is
 printed and written as `table.md` into the first folder given, beside the figures.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,8 @@ class Run:
     overrides: list[str]
     results: dict | None = None
     failure: dict | None = None
-    damage: str | None = None      # a file of the run that could not be read, and why
-    task: type | None = None       # its Task class, from .hydra/config.yaml
+    damage: str | None = None  # a file of the run that could not be read, and why
+    task: type | None = None  # its Task class, from .hydra/config.yaml
 
     @property
     def status(self) -> str:
@@ -89,8 +90,16 @@ def find_runs(folders: Sequence[Path]) -> list[Run]:
 
             results, failure = read("results.json"), read("failed.json")
             task = task_class(run_dir, damage)
-            runs.append(Run(run_dir, list(yaml.safe_load(overrides.read_text()) or []), results, failure,
-                            "; ".join(damage) or None, task))
+            runs.append(
+                Run(
+                    run_dir,
+                    list(yaml.safe_load(overrides.read_text()) or []),
+                    results,
+                    failure,
+                    "; ".join(damage) or None,
+                    task,
+                )
+            )
     if not runs:
         raise SystemExit(f"error: no run folders (with .hydra/overrides.yaml) below {', '.join(map(str, folders))}")
     return runs
@@ -210,8 +219,10 @@ def task_table(runs: ReportRuns) -> str:
         if run.results:
             groups.setdefault(run.group, []).append(run)
     shared = set.intersection(*(set(g) for g in groups)) if groups else set()
-    lines = ["| Model | " + " | ".join(c.title for c in columns) + " | Seeds | Welch p vs row above |",
-             "|---" * (len(columns) + 3) + "|"]
+    lines = [
+        "| Model | " + " | ".join(c.title for c in columns) + " | Seeds | Welch p vs row above |",
+        "|---" * (len(columns) + 3) + "|",
+    ]
     baselines, omitted = runs.no_learning_and_why()
     for name, results in baselines.items():
         label = f"{runs.task.no_learning[name][0]}, no learning"
@@ -233,19 +244,28 @@ def task_table(runs: ReportRuns) -> str:
     if len(ordered) > 1:
         metric = runs.task.metric
         if any(len(group) < 2 for group in ordered):
-            lines.append(f"\nRows with one seed are not tested against their neighbours (-): a difference of "
-                         f"{metric} needs at least two seeds a row, better three (seed=0,1,2), to be told from "
-                         "another seed's.")
+            lines.append(
+                f"\nRows with one seed are not tested against their neighbours (-): a difference of "
+                f"{metric} needs at least two seeds a row, better three (seed=0,1,2), to be told from "
+                "another seed's."
+            )
         else:
-            lines.append(f"\nWelch p: the two-sided Welch t-test of the seeds' test {metric} against the row "
-                         f"above; \"not separated\" marks p ≥ {SEPARATED_AT}, a difference that another seed "
-                         "could make.")
+            lines.append(
+                f"\nWelch p: the two-sided Welch t-test of the seeds' test {metric} against the row "
+                f'above; "not separated" marks p ≥ {SEPARATED_AT}, a difference that another seed '
+                "could make."
+            )
     return "\n".join(lines)
 
 
 def _unfinished_row(run: Run, columns: int) -> str:
-    why = (f": {run.damage}" if run.damage else
-           f": {run.failure['error']}: {run.failure['message']}" if run.failure else "")
+    why = (
+        f": {run.damage}"
+        if run.damage
+        else f": {run.failure['error']}: {run.failure['message']}"
+        if run.failure
+        else ""
+    )
     return f"| {model_label(run.model)} ({run.folder.name}) | {run.status}{why} |" + " |" * columns
 
 
@@ -269,16 +289,18 @@ def report(folders: Sequence[Path]) -> str:
             parts.append(f"![{task.name}: the models side by side]({figure.name})\n")
     unknown = [run for run in runs if run.task is None]
     if unknown:
-        parts.append("## runs of no known task\n\n" + "\n".join(f"- {run.folder}: {run.damage}" for run in unknown)
-                     + "\n")
+        parts.append(
+            "## runs of no known task\n\n" + "\n".join(f"- {run.folder}: {run.damage}" for run in unknown) + "\n"
+        )
     text = "\n".join(parts)
     (out / "table.md").write_text(text)
     return text
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m sn.report", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m sn.report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("folders", nargs="+", type=Path, help="sweep folders or run folders")
     args = parser.parse_args(argv)
     print(report(args.folders))

@@ -1,4 +1,5 @@
 """Hydra entry point: `python -m sn.run task=temporal model=dirac [experiment=quick]`."""
+
 from __future__ import annotations
 
 import json
@@ -54,8 +55,15 @@ def main(cfg: DictConfig) -> float:
         folder = Path(output_dir) / subdir if subdir.startswith(".hydra/resume-") else Path(output_dir)
         (folder / "failed.json").write_text(json.dumps(failure, indent=2) + "\n")
         # Into run.log only: the console gets the message below, or the traceback.
-        record = log.makeRecord(log.name, logging.ERROR, __file__, 0, f"{failure['error']}: {err}", None,
-                                None if isinstance(err, UserError) else sys.exc_info())
+        record = log.makeRecord(
+            log.name,
+            logging.ERROR,
+            __file__,
+            0,
+            f"{failure['error']}: {err}",
+            None,
+            None if isinstance(err, UserError) else sys.exc_info(),
+        )
         for handler in run_log_handlers():
             handler.handle(record)
         # In a sweep the launcher records the failure and runs the other jobs; alone, a user
@@ -66,8 +74,10 @@ def main(cfg: DictConfig) -> float:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
     test = results["test"]
-    log.info(f"{results['task']} / {results['model']}: test {test['metric']} = {test['mean']:.4g} "
-             f"(std {test['std']:.4g}) over {test['count']} samples; results in {output_dir}/results.json")
+    log.info(
+        f"{results['task']} / {results['model']}: test {test['metric']} = {test['mean']:.4g} "
+        f"(std {test['std']:.4g}) over {test['count']} samples; results in {output_dir}/results.json"
+    )
     return test["mean"]
 
 

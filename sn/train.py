@@ -1,5 +1,6 @@
 """`train(cfg)`: build the task (which builds its backbones) and its data module from a
 Hydra config, fit, test, and write results.json into the run directory."""
+
 from __future__ import annotations
 
 import json
@@ -38,8 +39,10 @@ def load_checkpoint(path: str | Path, mmap: bool = False) -> dict:
         return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as err:  # noqa: BLE001 - torch raises several kinds for a bad file; each is the same error here
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise CheckpointError(f"{path} cannot be read as a checkpoint of this project (it is damaged, or holds "
-                              f"objects other than weights and plain values, which are not loaded): {first}") from None
+        raise CheckpointError(
+            f"{path} cannot be read as a checkpoint of this project (it is damaged, or holds "
+            f"objects other than weights and plain values, which are not loaded): {first}"
+        ) from None
 
 
 def safe_path_part(value) -> str:
@@ -52,16 +55,16 @@ def safe_path_part(value) -> str:
     return "_" if not part.strip(".") else part
 
 
-
-
 def resumed_run_dir(resume: str | None) -> Path | None:
     """The run folder that `resume` names (a run folder holding checkpoints/last.ckpt), or None
     for a checkpoint file or no resume; a folder without a checkpoint is an error."""
     if resume is None or not Path(resume).is_dir():
         return None
     if not (Path(resume) / CHECKPOINT).is_file():
-        raise ConfigError(f"resume={resume}: the folder holds no {CHECKPOINT}; give a run folder that has "
-                          "saved a checkpoint, or a checkpoint file")
+        raise ConfigError(
+            f"resume={resume}: the folder holds no {CHECKPOINT}; give a run folder that has "
+            "saved a checkpoint, or a checkpoint file"
+        )
     return Path(resume).resolve()
 
 
@@ -106,10 +109,12 @@ def check_same_config(run: Path, cfg: DictConfig) -> None:
     differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k) and k not in RESUME_MAY_CHANGE)
     if differ:
         shown = ", ".join(f"{k} ({was.get(k)!r} -> {now.get(k)!r})" for k in differ[:8])
-        raise ConfigError(f"resume={run} continues that run in place, with its own config; this one differs in "
-                          f"{shown}{' ...' if len(differ) > 8 else ''}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} may "
-                          f"change; to train on with other settings, start a new run folder from its checkpoint: "
-                          f"resume={run / CHECKPOINT}")
+        raise ConfigError(
+            f"resume={run} continues that run in place, with its own config; this one differs in "
+            f"{shown}{' ...' if len(differ) > 8 else ''}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} may "
+            f"change; to train on with other settings, start a new run folder from its checkpoint: "
+            f"resume={run / CHECKPOINT}"
+        )
 
 
 SWEEP_FUNCTIONS = ("range(", "choice(", "interval(", "glob(", "sort(", "shuffle(", "tag(")
@@ -142,18 +147,17 @@ def sweep_run_name(job_overrides, sweeper_params, sweep_dir=None, argv=None) -> 
 
     if argv is None:
         saved = Path(sweep_dir) / "multirun.yaml" if sweep_dir else None
-        argv = (list(OmegaConf.load(saved).hydra.overrides.task) if saved is not None and saved.is_file()
-                else sys.argv[1:])
+        argv = (
+            list(OmegaConf.load(saved).hydra.overrides.task) if saved is not None and saved.is_file() else sys.argv[1:]
+        )
     key = lambda override: override.split("=", 1)[0].lstrip("+~")  # noqa: E731
     varying = set(sweeper_params or ())
     varying |= {key(a) for a in argv if "=" in a and _is_sweep(a.split("=", 1)[1])}
     name = ",".join(o for o in job_overrides if key(o) in varying) or "run"
     name = re.sub(r"[^A-Za-z0-9=.,_+-]", "_", name)
     if len(name) > MAX_RUN_NAME:
-        name = f"{name[:MAX_RUN_NAME - 9]}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+        name = f"{name[: MAX_RUN_NAME - 9]}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
     return name
-
-
 
 
 class RunCheckpoints(ModelCheckpoint):
@@ -164,14 +168,22 @@ class RunCheckpoints(ModelCheckpoint):
     resumed from its weights."""
 
     def __init__(self, dirpath: Path, every_n_train_steps: int):
-        super().__init__(dirpath=dirpath, save_last=True, save_top_k=0, every_n_train_steps=every_n_train_steps,
-                         save_on_exception=True)
+        super().__init__(
+            dirpath=dirpath,
+            save_last=True,
+            save_top_k=0,
+            every_n_train_steps=every_n_train_steps,
+            save_on_exception=True,
+        )
 
     def on_exception(self, trainer, pl_module, exception) -> None:
         if isinstance(exception, SIGTERMException):
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
-            print(f"SIGTERM at step {trainer.global_step}: saved {self.last_model_path}; resume with "
-                  f"resume={Path(self.dirpath).parent}", flush=True)
+            print(
+                f"SIGTERM at step {trainer.global_step}: saved {self.last_model_path}; resume with "
+                f"resume={Path(self.dirpath).parent}",
+                flush=True,
+            )
 
 
 def register_resolvers() -> None:
@@ -184,8 +196,7 @@ def register_resolvers() -> None:
     OmegaConf.register_new_resolver("run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
     OmegaConf.register_new_resolver("path_part", safe_path_part, replace=True)
     # Hydra's run folder: the resumed run's own when resume= names one, so that it continues in place.
-    OmegaConf.register_new_resolver("run_dir", lambda resume, new: str(_resumable_folder(resume) or new),
-                                    replace=True)
+    OmegaConf.register_new_resolver("run_dir", lambda resume, new: str(_resumable_folder(resume) or new), replace=True)
     # Cached: Hydra resolves its output folder more than once, and the first resume-<n> must stay.
     OmegaConf.register_new_resolver("resume_subdir", resume_subdir, use_cache=True, replace=True)
     OmegaConf.register_new_resolver("sweep_run_name", sweep_run_name, replace=True)
@@ -235,12 +246,21 @@ def check_arguments(node, key: str) -> None:
         if str(name).startswith("_"):
             continue
         if name not in parameters and not takes_any:
-            known = ", ".join(p for p, parameter in parameters.items()
-                              if p != "self" and parameter.kind is not inspect.Parameter.VAR_POSITIONAL)
+            known = ", ".join(
+                p
+                for p, parameter in parameters.items()
+                if p != "self" and parameter.kind is not inspect.Parameter.VAR_POSITIONAL
+            )
             raise ConfigError(f"{key}.{name} is not a setting of {key} ({node['_target_']}); its settings are: {known}")
         allowed = _simple_types(hints.get(name))
-        if allowed and value is not None and not isinstance(value, allowed) or \
-                allowed and isinstance(value, bool) and bool not in allowed:
+        if (
+            allowed
+            and value is not None
+            and not isinstance(value, allowed)
+            or allowed
+            and isinstance(value, bool)
+            and bool not in allowed
+        ):
             raise ConfigError(f"{key}.{name}={value!r} is not of type {' or '.join(t.__name__ for t in allowed)}")
 
 
@@ -261,8 +281,15 @@ def instantiate(node, key: str | None = None, **kwargs):
 def build_task(cfg: DictConfig) -> Task:
     """The task of cfg.task, given the model, optimiser and schedule groups as plain dicts."""
     plain = lambda node: OmegaConf.to_container(node, resolve=True)  # noqa: E731
-    return instantiate(cfg.task, "task", model=plain(cfg.model), optimizer=plain(cfg.optimizer),
-                       schedule=plain(cfg.schedule), _recursive_=False, _convert_="all")
+    return instantiate(
+        cfg.task,
+        "task",
+        model=plain(cfg.model),
+        optimizer=plain(cfg.optimizer),
+        schedule=plain(cfg.schedule),
+        _recursive_=False,
+        _convert_="all",
+    )
 
 
 def build_data(cfg: DictConfig, task: Task) -> MeshDataModule:
@@ -286,26 +313,38 @@ def check_resumable(checkpoint: str | Path, task: Task) -> None:
     if was is not None and dict(was) != now:
         differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
         describe = lambda model: ", ".join(f"{k}={model.get(k)}" for k in differ)  # noqa: E731
-        raise ConfigError(f"resume={checkpoint} was trained with model {describe(was)}, but the config asks for "
-                          f"model {describe(now)}; resume with the checkpoint's model settings")
+        raise ConfigError(
+            f"resume={checkpoint} was trained with model {describe(was)}, but the config asks for "
+            f"model {describe(now)}; resume with the checkpoint's model settings"
+        )
 
 
 def test_results(trainer: L.Trainer, task: Task, datamodule: MeshDataModule, **fields) -> dict:
     """Test the task and return results.json's entries, with `fields` (e.g. the step count)."""
     logged = trainer.test(task, datamodule=datamodule, verbose=False)[0]
-    return {**task.summary(), **fields, "test": task.test_report(logged), "data": datamodule.summary(),
-            "device": str(trainer.strategy.root_device), "threads": torch.get_num_threads()}
+    return {
+        **task.summary(),
+        **fields,
+        "test": task.test_report(logged),
+        "data": datamodule.summary(),
+        "device": str(trainer.strategy.root_device),
+        "threads": torch.get_num_threads(),
+    }
 
 
 def build_loggers(cfg: DictConfig, output_dir: Path) -> list:
     """The loggers of cfg.logger, each writing into the run folder, TensorBoard's first: the tasks'
     pictures go to the first logger (Lightning's `self.logger`)."""
-    loggers = [instantiate(node, f"logger.{name}", save_dir=str(output_dir))
-               for name, node in (cfg.get("logger") or {}).items()]
+    loggers = [
+        instantiate(node, f"logger.{name}", save_dir=str(output_dir))
+        for name, node in (cfg.get("logger") or {}).items()
+    ]
     tensorboard = [lg for lg in loggers if isinstance(lg, TensorBoardLogger)]
     if not tensorboard:
-        raise ConfigError("logger: no TensorBoardLogger; the tasks draw their pictures into TensorBoard and sn.report "
-                          "reads it, so keep logger.tensorboard and add others beside it")
+        raise ConfigError(
+            "logger: no TensorBoardLogger; the tasks draw their pictures into TensorBoard and sn.report "
+            "reads it, so keep logger.tensorboard and add others beside it"
+        )
     return [tensorboard[0], *(lg for lg in loggers if lg is not tensorboard[0])]
 
 
@@ -324,12 +363,15 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     output_dir = resumed or Path(output_dir)
     checkpoint = str(resumed / CHECKPOINT) if resumed else cfg.resume
     if not isinstance(cfg.trainer.max_steps, int) or cfg.trainer.max_steps < 1:
-        raise ConfigError(f"trainer.max_steps={cfg.trainer.max_steps}: a run trains at least one step (the "
-                          "experiment's preset sets it)")
+        raise ConfigError(
+            f"trainer.max_steps={cfg.trainer.max_steps}: a run trains at least one step (the "
+            "experiment's preset sets it)"
+        )
     if cfg.threads is not None:
         if cfg.threads < 1:
-            raise ConfigError(f"threads={cfg.threads}: give a positive number of CPU threads, or null for torch's "
-                              "default")
+            raise ConfigError(
+                f"threads={cfg.threads}: give a positive number of CPU threads, or null for torch's default"
+            )
         torch.set_num_threads(cfg.threads)
     if cfg.checkpoint_every_n_steps < 1:
         raise ConfigError(f"checkpoint_every_n_steps must be positive, got {cfg.checkpoint_every_n_steps}")
@@ -348,16 +390,31 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     logger = loggers[0]
     checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
     callbacks = [instantiate(node, f"callbacks.{name}") for name, node in (cfg.get("callbacks") or {}).items()]
-    trainer = instantiate(cfg.trainer, "trainer", logger=loggers, default_root_dir=str(output_dir),
-                          callbacks=[*callbacks, checkpoints])
+    trainer = instantiate(
+        cfg.trainer, "trainer", logger=loggers, default_root_dir=str(output_dir), callbacks=[*callbacks, checkpoints]
+    )
     trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint, weights_only=True)
-    results = test_results(trainer, task, datamodule, steps=trainer.global_step,
-                           wall_s=round(time.perf_counter() - started, 2), output_dir=str(output_dir))
+    results = test_results(
+        trainer,
+        task,
+        datamodule,
+        steps=trainer.global_step,
+        wall_s=round(time.perf_counter() - started, 2),
+        output_dir=str(output_dir),
+    )
     if trainer.is_global_zero:
         write_results(results, output_dir)
         # TensorBoard's HPARAMS tab: the runs by what a comparison varies, against the test metric.
-        logger.log_hyperparams({"task": results["task"], "model": results["model"], "depth": results["depth"],
-                                "width": results["width"], "seed": cfg.seed, "params": results["params"]},
-                               {"hp/test_metric": results["test"]["mean"]})
+        logger.log_hyperparams(
+            {
+                "task": results["task"],
+                "model": results["model"],
+                "depth": results["depth"],
+                "width": results["width"],
+                "seed": cfg.seed,
+                "params": results["params"],
+            },
+            {"hp/test_metric": results["test"]["mean"]},
+        )
         logger.finalize("success")
     return results

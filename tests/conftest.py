@@ -16,8 +16,10 @@ def patches(camel):
     """Three real open patches of different sizes."""
     rng = np.random.default_rng(3)
     V, F = camel
-    return [random_patch(V, F, rng, PatchParams(rings=rings, target_vertices=target, min_vertices=30))
-            for rings, target in ((6, 120), (9, 200), (12, 330))]
+    return [
+        random_patch(V, F, rng, PatchParams(rings=rings, target_vertices=target, min_vertices=30))
+        for rings, target in ((6, 120), (9, 200), (12, 330))
+    ]
 
 
 @pytest.fixture(scope="session")

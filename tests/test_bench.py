@@ -7,8 +7,9 @@ from sn.nn import SurfaceNetwork, count_parameters
 
 
 def test_step_benchmark_builds_the_task_as_a_run_does():
-    result = bench.bench_step("temporal", "dirac", batch=2, vertices=120, depth=3, width=8, device="cpu",
-                              repeats=2, warmup=1)
+    result = bench.bench_step(
+        "temporal", "dirac", batch=2, vertices=120, depth=3, width=8, device="cpu", repeats=2, warmup=1
+    )
     assert (result["task"], result["model"], result["depth"], result["width"]) == ("temporal", "dirac", 3, 8)
     # Two real patches of about 120 vertices each, packed.
     assert isinstance(result["rows"], int) and 0.8 * 2 * 120 <= result["rows"] <= 1.1 * 2 * 120
@@ -21,11 +22,13 @@ def test_step_benchmark_builds_the_task_as_a_run_does():
 
 
 def test_step_benchmark_of_the_vae_runs_encoder_and_decoder():
-    result = bench.bench_step("vae", "laplace", batch=2, vertices=120, depth=None, width=8, device="cpu",
-                              repeats=2, warmup=1)
+    result = bench.bench_step(
+        "vae", "laplace", batch=2, vertices=120, depth=None, width=8, device="cpu", repeats=2, warmup=1
+    )
     assert (result["task"], result["depth"]) == ("vae", 5), "the VAE's own depth: 5 blocks in each backbone"
-    encoder, decoder = (count_parameters(SurfaceNetwork("laplace", i, o, depth=5, width=8)) for i, o in
-                        ((3, 8), (102, 3)))
+    encoder, decoder = (
+        count_parameters(SurfaceNetwork("laplace", i, o, depth=5, width=8)) for i, o in ((3, 8), (102, 3))
+    )
     assert result["params"] == encoder + decoder + (8 * 200 + 200) + 1  # + posterior map and decoder σ
     # Per backbone: input + head Linear and two halves per block, less the decoder's input layer
     # (applied to its parts by slices, not called as a module); then the posterior's Linear.
@@ -42,16 +45,32 @@ def test_operator_benchmark_on_a_grid(capsys):
 
 @pytest.mark.parametrize("task", ["temporal", "vae", "correspondence", "classification"])
 def test_data_benchmark_runs_each_tasks_own_loader(task, cache_dir, capsys):
-    bench.main(["data", "--task", task, "--batch", "2", "--steps", "2", "--model", "mlp", "--workers", "0",
-                f"data.cache_dir={cache_dir}", "--json"])
+    bench.main(
+        [
+            "data",
+            "--task",
+            task,
+            "--batch",
+            "2",
+            "--steps",
+            "2",
+            "--model",
+            "mlp",
+            "--workers",
+            "0",
+            f"data.cache_dir={cache_dir}",
+            "--json",
+        ]
+    )
     result = json.loads(capsys.readouterr().out)
     assert (result["task"], result["batch"], result["workers"], result["model"]) == (task, 2, 0, "mlp")
     assert result["wait_s_per_step"] > 0 and result["compute_s_per_step"] > 0 and result["prepare_s"] > 0
 
 
 def test_step_benchmark_of_correspondence_counts_the_similarity_as_gemm_work():
-    result = bench.bench_step("correspondence", "laplace", batch=2, vertices=300, depth=3, width=8, device="cpu",
-                              repeats=2, warmup=1)
+    result = bench.bench_step(
+        "correspondence", "laplace", batch=2, vertices=300, depth=3, width=8, device="cpu", repeats=2, warmup=1
+    )
     assert result["task"] == "correspondence" and 400 < result["rows"] < 700  # two ~300-vertex shapes
     # One pair: its logits are the task's one product beyond the backbone's layers.
     assert result["task_products"] == 1 and result["linear_calls"] == 2 + 2 * 3

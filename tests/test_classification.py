@@ -1,5 +1,6 @@
 """Shape classification: labels and splits, pooling over real vertices, the loss and accuracy
 against independent computations, the no-learning classifiers, and a smoke run through the shell."""
+
 import json
 
 import numpy as np

@@ -1,5 +1,6 @@
 """Dense correspondence: poses, locations and labels, the FAUST layout, the chunked Siamese loss,
 batches of pairs, and a run that writes its curve and pictures."""
+
 import json
 import subprocess
 import sys
@@ -16,8 +17,16 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from sn.data.operators import mesh_operators
 from sn.data.correspondence import CorrespondenceDataModule, collate_pairs, family_pairs
 from sn.geometry.correspondence import (
-    PoseParams, arap_pose, edge_distortion, farthest_points, geodesic_distances, located_points, nearest_labels,
-    remesh, surface_locations, vertex_locations,
+    PoseParams,
+    arap_pose,
+    edge_distortion,
+    farthest_points,
+    geodesic_distances,
+    located_points,
+    nearest_labels,
+    remesh,
+    surface_locations,
+    vertex_locations,
 )
 from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError
@@ -71,8 +80,14 @@ def test_heat_geodesics_are_symmetric_and_near_the_exact_ones(man):
     D = geodesic_distances(V, F)
     assert D.shape == (len(V), len(V)) and np.allclose(D, D.T) and (np.diag(D) == 0).all()
     sources = np.arange(0, len(V), 40)
-    exact = np.stack([igl.exact_geodesic(V, F, np.array([s]), np.array([], dtype=np.int64), np.arange(len(V)),
-                                         np.array([], dtype=np.int64)) for s in sources])
+    exact = np.stack(
+        [
+            igl.exact_geodesic(
+                V, F, np.array([s]), np.array([], dtype=np.int64), np.arange(len(V)), np.array([], dtype=np.int64)
+            )
+            for s in sources
+        ]
+    )
     error = np.abs(D[sources] - exact) / exact.max()
     assert error.mean() < 0.01 and error.max() < 0.05
 
@@ -112,25 +127,40 @@ def _pairs_batch(patches, operators, labelled=0.7, seed=0):
         (V1, F1), (V2, F2) = shapes[2 * p], shapes[2 * p + 1]
         labels = rng.integers(len(V2), size=len(V1))
         labels[rng.random(len(V1)) > labelled] = -1
-        samples.append({"source": {"positions": V1.astype(np.float32), "faces": F1,
-                                   "operators": mesh_operators(V1, F1, operators)},
-                        "target": {"positions": V2.astype(np.float32), "faces": F2,
-                                   "operators": mesh_operators(V2, F2, operators)},
-                        "labels": labels, "shapes": (2 * p, 2 * p + 1)})
+        samples.append(
+            {
+                "source": {
+                    "positions": V1.astype(np.float32),
+                    "faces": F1,
+                    "operators": mesh_operators(V1, F1, operators),
+                },
+                "target": {
+                    "positions": V2.astype(np.float32),
+                    "faces": F2,
+                    "operators": mesh_operators(V2, F2, operators),
+                },
+                "labels": labels,
+                "shapes": (2 * p, 2 * p + 1),
+            }
+        )
     return samples
 
 
 def _double(batch):
     meshes = batch.meshes
-    operators = {name: getattr(meshes, name).to(torch.float64) for name in ("laplacian", "dirac", "dirac_adj")
-                 if getattr(meshes, name) is not None}
+    operators = {
+        name: getattr(meshes, name).to(torch.float64)
+        for name in ("laplacian", "dirac", "dirac_adj")
+        if getattr(meshes, name) is not None
+    }
     return replace(batch, positions=batch.positions.double(), meshes=replace(meshes, **operators))
 
 
 @pytest.mark.parametrize("model", ["pointcloud", "dirac"])
 def test_a_batch_of_pairs_gives_the_losses_and_gradients_of_the_pairs_one_at_a_time(model, patches):
-    cfg = load_config(["task=correspondence", f"model={model}", "model.width=8", "model.depth=3",
-                       "task.features=6", "task.chunk=50"])
+    cfg = load_config(
+        ["task=correspondence", f"model={model}", "model.width=8", "model.depth=3", "task.features=6", "task.chunk=50"]
+    )
     task = build_task(cfg).double()
     samples = _pairs_batch(patches, task.required_operators)
     batch = _double(collate_pairs(samples))
@@ -166,8 +196,14 @@ def _write_faust(folder, count=100):
 
 
 def _faust_module(folder, tmp_path, **overrides):
-    return CorrespondenceDataModule(faust=str(folder), cache_dir=str(tmp_path / "cache"), batch_size=2,
-                                    num_workers=0, generation_workers=1, **overrides)
+    return CorrespondenceDataModule(
+        faust=str(folder),
+        cache_dir=str(tmp_path / "cache"),
+        batch_size=2,
+        num_workers=0,
+        generation_workers=1,
+        **overrides,
+    )
 
 
 def test_faust_registrations_give_the_identity_and_remeshing_the_nearest_neighbours(tmp_path):
@@ -264,13 +300,26 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
     rows = [line.split(" | ")[0] for line in table]
     matchers = SiameseCorrespondence.diagnose(instantiate(cfg.data), [], None)["matchers"]
     assert f"| {matchers['nearest_position']['accuracy_0.05']:.3f} |" in table[1], "the same test pairs as sn.diagnose"
-    assert rows == ["| Random target vertex, no learning", "| Nearest position, no learning",
-                    "| Nearest position, rigidly aligned (oracle), no learning", "| Laplace"]
+    assert rows == [
+        "| Random target vertex, no learning",
+        "| Nearest position, no learning",
+        "| Nearest position, rigidly aligned (oracle), no learning",
+        "| Laplace",
+    ]
 
 
 def test_correspondence_sweep_names_runs_by_model():
     root = Path(__file__).resolve().parents[1]
-    cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(root / "sweeps"), "--config-name",
-           "correspondence_models", "--cfg", "hydra"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sn.run",
+        "--config-dir",
+        str(root / "sweeps"),
+        "--config-name",
+        "correspondence_models",
+        "--cfg",
+        "hydra",
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=root).stdout
     assert "model: mlp,pointcloud,laplace,dirac" in out

@@ -1,6 +1,7 @@
 """The correspondence benchmark's protocol: subjects and their splits, ground truth across
 subjects, the matchers that need no learning, rigid motions of the shapes (and D with them), and
 heat kernel signatures as inputs."""
+
 import numpy as np
 import pytest
 
@@ -11,7 +12,10 @@ from sn.geometry.mesh import MeshError
 from sn.geometry import dirac, laplacian
 from sn.geometry.rigid import best_rigid_motion
 from sn.geometry.correspondence import (
-    aligned_nearest_position_map, nearest_position_map, random_rotation, remesh,
+    aligned_nearest_position_map,
+    nearest_position_map,
+    random_rotation,
+    remesh,
     rotate_about_centroid,
 )
 from sn.tasks.correspondence import SiameseCorrespondence, pair_errors, pair_metrics
@@ -70,9 +74,20 @@ def test_rotations_are_rotations_and_vertical_ones_keep_the_up_axis():
 
 
 def _module(tmp_path, **overrides):
-    settings = dict(shapes=["man", "homer"], subjects=3, test_subjects=2, poses=2, test_poses=1, vertices=150,
-                    source_edge_length=0.04, val_fraction=0.2, batch_size=2, num_workers=0, generation_workers=1,
-                    cache_dir=str(tmp_path))
+    settings = dict(
+        shapes=["man", "homer"],
+        subjects=3,
+        test_subjects=2,
+        poses=2,
+        test_poses=1,
+        vertices=150,
+        source_edge_length=0.04,
+        val_fraction=0.2,
+        batch_size=2,
+        num_workers=0,
+        generation_workers=1,
+        cache_dir=str(tmp_path),
+    )
     return CorrespondenceDataModule(**{**settings, **overrides})
 
 
@@ -94,8 +109,9 @@ def test_subjects_split_holds_out_the_last_subjects_and_pairs_test_shapes_across
     across = [(a, b) for a, b in test if store.subject(a) != store.subject(b)]
     assert len(across) == 2 * 8, "pairs across the two test subjects of each family"
     assert all(store.family(a) == store.family(b) for a, b in test)
-    train_subjects = {store.subject(k) for split in ("train", "val") for pair in datamodule.datasets[split].pairs
-                      for k in pair}
+    train_subjects = {
+        store.subject(k) for split in ("train", "val") for pair in datamodule.datasets[split].pairs for k in pair
+    }
     assert train_subjects.isdisjoint({store.subject(k) for pair in test for k in pair})
     summary = datamodule.summary()
     within, across = (summary["test_pair_distortion"][k] for k in ("within_subjects", "across_subjects"))
@@ -150,8 +166,16 @@ def test_split_settings_that_leave_no_pairs_name_the_keys(tmp_path):
 
 
 def test_rotated_shapes_carry_their_own_dirac_operator_and_unchanged_labels(tmp_path):
-    cfg = load_config([*SMOKE, "model=dirac", f"data.cache_dir={tmp_path}", "data.test_rotation=so3",
-                       "data.augment.rotation=so3", "data.generation_workers=1"])
+    cfg = load_config(
+        [
+            *SMOKE,
+            "model=dirac",
+            f"data.cache_dir={tmp_path}",
+            "data.test_rotation=so3",
+            "data.augment.rotation=so3",
+            "data.generation_workers=1",
+        ]
+    )
     datamodule = build_data(cfg, build_task(cfg))
     datamodule.prepare_data()
     datamodule.setup()
@@ -184,8 +208,15 @@ def test_diagnose_prints_the_matchers_that_need_no_learning(tmp_path):
     report = diagnose(overrides, [])
     matchers = report["matchers"]
     assert report["test_pairs"] == 4 and set(matchers) == {"random", "nearest_position", "aligned_nearest_position"}
-    assert set(matchers["random"]) == {"mean", "accuracy_0", "accuracy_0.025", "accuracy_0.05", "accuracy_0.1", "auc",
-                                       "curve"}
+    assert set(matchers["random"]) == {
+        "mean",
+        "accuracy_0",
+        "accuracy_0.025",
+        "accuracy_0.05",
+        "accuracy_0.1",
+        "auc",
+        "curve",
+    }
     assert matchers["random"]["accuracy_0.05"] < matchers["nearest_position"]["accuracy_0.05"]
     assert matchers["random"]["mean"] > matchers["nearest_position"]["mean"]
     turned = diagnose([*overrides, "data.test_rotation=so3"], [])["matchers"]
@@ -201,8 +232,17 @@ def test_diagnose_prints_the_matchers_that_need_no_learning(tmp_path):
 
 
 def test_heat_kernel_signatures_are_cached_with_the_data_and_fed_to_the_backbone(tmp_path):
-    cfg = load_config([*SMOKE, "model=laplace", f"data.cache_dir={tmp_path}", "task.inputs=hks",
-                       "task.hks.eigenpairs=16", "task.hks.times=8", "data.generation_workers=1"])
+    cfg = load_config(
+        [
+            *SMOKE,
+            "model=laplace",
+            f"data.cache_dir={tmp_path}",
+            "task.inputs=hks",
+            "task.hks.eigenpairs=16",
+            "task.hks.times=8",
+            "data.generation_workers=1",
+        ]
+    )
     task = build_task(cfg)
     datamodule = build_data(cfg, task)
     datamodule.prepare_data()
@@ -248,7 +288,7 @@ def test_a_remeshing_with_a_sliver_is_done_again_at_a_shorter_edge(monkeypatch):
     monkeypatch.setattr(gpytoolbox, "remesh_botsch", remeshed)
     R, _ = correspondence.remesh(V, F, 600)
     np.testing.assert_array_equal(R, V)
-    assert edges == pytest.approx([edges[0] * correspondence.REMESH_EDGE_STEP ** k for k in range(3)])
+    assert edges == pytest.approx([edges[0] * correspondence.REMESH_EDGE_STEP**k for k in range(3)])
     monkeypatch.setattr(gpytoolbox, "remesh_botsch", lambda V_in, F_in, i, h, project: (sliver, F.astype(np.int32)))
     with pytest.raises(MeshError, match=r"ball: every one of 6 remeshings .* left a sliver .*raise data.vertices"):
         correspondence.remesh(V, F, 600, name="ball")

@@ -1,5 +1,6 @@
 """The CUDA branches (packed operators, the fused BatchNorm-GEMM, every backbone's step) against
 the CPU. Marked `gpu`; skipped where torch sees no CUDA device (run with `pytest -m gpu`)."""
+
 import pytest
 import torch
 
@@ -28,16 +29,21 @@ def _close(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 def test_packed_operators_and_their_gradients_on_cuda_match_the_cpu(patches):
-    meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches],
-                         [mesh_operators(V, F, OPERATOR_NAMES) for V, F in patches])
+    meshes = pack_meshes(
+        [F for _, F in patches],
+        [len(V) for V, _ in patches],
+        [mesh_operators(V, F, OPERATOR_NAMES) for V, F in patches],
+    )
     on_cuda = meshes.to("cuda")
     torch.manual_seed(0)
     x_vertices = torch.randn(meshes.num_vertices, 8, requires_grad=True)
     x_faces = torch.randn(meshes.num_faces, 4 * 8, requires_grad=True)
     x_quaternions = torch.randn(meshes.num_vertices, 4 * 8, requires_grad=True)
-    cases = [(lambda m, x: apply_operator(m.laplacian, x), x_vertices),
-             (lambda m, x: apply_quaternion_operator(m.dirac, x), x_quaternions),
-             (lambda m, x: apply_quaternion_operator(m.dirac_adj, x), x_faces)]
+    cases = [
+        (lambda m, x: apply_operator(m.laplacian, x), x_vertices),
+        (lambda m, x: apply_quaternion_operator(m.dirac, x), x_quaternions),
+        (lambda m, x: apply_quaternion_operator(m.dirac_adj, x), x_faces),
+    ]
     for apply, x in cases:
         cpu = apply(meshes, x)
         (grad_cpu,) = torch.autograd.grad(cpu.square().sum(), x)
@@ -56,8 +62,11 @@ def test_a_training_step_on_cuda_matches_the_cpu(task, model, monkeypatch):
     torch.manual_seed(0)
     net = build_task(load_config([f"task={task}", f"model={model}", "model.depth=2", "model.width=16"]))
     patches = type(net).bench_meshes(3, 200)
-    meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches],
-                         [mesh_operators(V, F, net.required_operators) for V, F in patches])
+    meshes = pack_meshes(
+        [F for _, F in patches],
+        [len(V) for V, _ in patches],
+        [mesh_operators(V, F, net.required_operators) for V, F in patches],
+    )
     batch = net.random_batch(meshes)
     torch.manual_seed(1)
     loss_cpu = net.loss(batch).mean()

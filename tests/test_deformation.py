@@ -1,5 +1,6 @@
 """The two deformation measures of Theorem 4.1, per face, against deformations whose measures are
 known in closed form."""
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation

@@ -1,4 +1,5 @@
 """The temporal diagnostics: the rigid bound, the non-rigid share, contact, per-model errors."""
+
 import numpy as np
 import pytest
 

@@ -1,4 +1,5 @@
 """The package as pip builds it: configs travel with it, and a non-editable install runs."""
+
 import json
 import shutil
 import subprocess
@@ -17,10 +18,17 @@ def wheel(tmp_path_factory) -> Path:
     """A wheel built from a clean copy of the tree (an in-tree build would reuse build/lib)."""
     out = tmp_path_factory.mktemp("wheel")
     source = out / "source"
-    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".venv", ".cache", ".git", "outputs", "build",
-                                                                  "*.egg-info", "__pycache__"))
-    done = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(source)],
-                          capture_output=True, text=True, timeout=300)
+    shutil.copytree(
+        ROOT,
+        source,
+        ignore=shutil.ignore_patterns(".venv", ".cache", ".git", "outputs", "build", "*.egg-info", "__pycache__"),
+    )
+    done = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(source)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     return next(out.glob("sn-*.whl"))
 
@@ -43,18 +51,41 @@ def test_non_editable_install_runs_outside_the_repo(wheel, tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     python = venv / "bin" / "python"
-    site = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                          capture_output=True, text=True, check=True).stdout.strip()
+    site = subprocess.run(
+        [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     # A plain path line adds the dependencies; the editable finder's .pth there is not processed.
     (Path(site) / "dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     subprocess.run([str(python), "-m", "pip", "install", "-q", "--no-deps", str(wheel)], check=True, timeout=300)
-    where = subprocess.run([str(python), "-c", "import sn.conf; print(sn.conf.__file__)"], cwd=tmp_path,
-                           capture_output=True, text=True, check=True).stdout
+    where = subprocess.run(
+        [str(python), "-c", "import sn.conf; print(sn.conf.__file__)"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     assert where.startswith(site), where
     run = tmp_path / "elsewhere"
     run.mkdir()
-    done = subprocess.run([str(python), "-m", "sn.run", "task=temporal", "model=mlp", "experiment=smoke",
-                           "model.depth=2", "model.width=16"], cwd=run, capture_output=True, text=True, timeout=900)
+    done = subprocess.run(
+        [
+            str(python),
+            "-m",
+            "sn.run",
+            "task=temporal",
+            "model=mlp",
+            "experiment=smoke",
+            "model.depth=2",
+            "model.width=16",
+        ],
+        cwd=run,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     results = json.loads(next(run.glob("outputs/temporal/mlp/*/results.json")).read_text())
     assert results["test"]["count"] == 8 and results["steps"] == 4

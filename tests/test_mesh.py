@@ -1,4 +1,5 @@
 """Mesh I/O, validation and normalisation (sn.geometry.mesh)."""
+
 import numpy as np
 import pytest
 import trimesh
@@ -31,8 +32,17 @@ def _write_off(path, V, F):
 
 
 def _write_ply(path, V, F):
-    header = ["ply", "format ascii 1.0", f"element vertex {len(V)}", "property double x", "property double y",
-              "property double z", f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
+    header = [
+        "ply",
+        "format ascii 1.0",
+        f"element vertex {len(V)}",
+        "property double x",
+        "property double y",
+        "property double z",
+        f"element face {len(F)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     lines = header + [_xyz(p) for p in V] + [f"3 {a} {b} {c}" for a, b, c in F]
     path.write_text("\n".join(lines) + "\n")
 
@@ -50,9 +60,9 @@ def test_load_mesh_round_trips_in_file_order(tmp_path, shuffled_sphere, suffix, 
 
 def test_load_mesh_keeps_obj_vertices_at_texture_seams(tmp_path):
     # Vertex 2 has different texture coordinates in its two faces; it must stay one vertex.
-    (tmp_path / "seam.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\n"
-                                       "vt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\nvt 0.5 0.5\n"
-                                       "f 1/1 2/2 3/3\nf 2/5 4/4 3/3\n")
+    (tmp_path / "seam.obj").write_text(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\nvt 0.5 0.5\nf 1/1 2/2 3/3\nf 2/5 4/4 3/3\n"
+    )
     V, F = load_mesh(tmp_path / "seam.obj")
     np.testing.assert_array_equal(V, [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
     np.testing.assert_array_equal(F, [[0, 1, 2], [1, 3, 2]])
@@ -87,6 +97,7 @@ def test_load_mesh_malformed_file_raises_mesh_error(tmp_path):
 
 
 # --- validate_mesh ----------------------------------------------------------------------------
+
 
 def _square():
     """Two triangles sharing the edge (0, 2)."""
@@ -133,14 +144,18 @@ def _non_manifold_edge():
     return V, np.vstack([F, [0, 2, 4]])  # a third face on the edge (0, 2)
 
 
-@pytest.mark.parametrize("make, message", [
-    (_nan_vertex, r"1 vertices have NaN/inf"),
-    (_index_out_of_range, r"face indices must lie in \[0, 4\), found \[0, 4\]"),
-    (_repeated_vertex, r"faces repeat a vertex"),
-    (_zero_area_face, r"1 faces have zero area \(first: face 3\)"),
-    (_unreferenced_vertex, r"1 vertices are not referenced"),
-    (_non_manifold_edge, r"1 edges are shared by more than two faces"),
-], ids=["nan", "index", "repeated", "zero-area", "unreferenced", "non-manifold"])
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (_nan_vertex, r"1 vertices have NaN/inf"),
+        (_index_out_of_range, r"face indices must lie in \[0, 4\), found \[0, 4\]"),
+        (_repeated_vertex, r"faces repeat a vertex"),
+        (_zero_area_face, r"1 faces have zero area \(first: face 3\)"),
+        (_unreferenced_vertex, r"1 vertices are not referenced"),
+        (_non_manifold_edge, r"1 edges are shared by more than two faces"),
+    ],
+    ids=["nan", "index", "repeated", "zero-area", "unreferenced", "non-manifold"],
+)
 def test_validate_mesh_rejects_bad_meshes(make, message):
     V, F = make()
     with pytest.raises(MeshError, match=f"^bad-mesh: {message}"):
@@ -148,6 +163,7 @@ def test_validate_mesh_rejects_bad_meshes(make, message):
 
 
 # --- normalise --------------------------------------------------------------------------------
+
 
 def _area_weighted_centroid(V, F):
     corners = V[F]
@@ -172,8 +188,12 @@ def test_normalise_uses_area_weighted_centroid_not_vertex_mean():
     box = trimesh.creation.box().subdivide().subdivide()
     V, F = np.asarray(box.vertices, dtype=np.float64), np.asarray(box.faces, dtype=np.int64)
     V = np.vstack([V, V[F[0]].mean(0)])
-    F = np.vstack([np.delete(F, 0, axis=0), [[F[0, 0], F[0, 1], len(V) - 1], [F[0, 1], F[0, 2], len(V) - 1],
-                                             [F[0, 2], F[0, 0], len(V) - 1]]])
+    F = np.vstack(
+        [
+            np.delete(F, 0, axis=0),
+            [[F[0, 0], F[0, 1], len(V) - 1], [F[0, 1], F[0, 2], len(V) - 1], [F[0, 2], F[0, 0], len(V) - 1]],
+        ]
+    )
     V_unit = normalise(V, F)
     np.testing.assert_allclose(_area_weighted_centroid(V_unit, F), 0.0, atol=1e-12)
     assert np.linalg.norm(V_unit.mean(0)) > 1e-4

@@ -1,4 +1,5 @@
 """MeshMNIST: IDX files, Poisson-disk Delaunay height fields, the data module and the VAE."""
+
 import gzip
 import json
 import struct
@@ -20,8 +21,7 @@ from sn.data import idx
 from sn.data.generation import sample_seeds
 from sn.data.idx import IdxError, load_idx_split, read_idx
 from sn.data.meshmnist import HeightFieldMeshes, TriangulationBank, collate_height_fields, generate_banks
-from sn.geometry.heightfield import (TriangulationParams, bilinear, height_field, poisson_disk,
-                                     random_triangulation)
+from sn.geometry.heightfield import TriangulationParams, bilinear, height_field, poisson_disk, random_triangulation
 from sn.geometry.mesh import MeshError, triangle_quality
 from sn.train import build_data, build_task, load_config, train
 
@@ -132,7 +132,7 @@ def test_delaunay_triangulation_is_counter_clockwise_and_sliver_free():
     # The convex hull is the square: Euler's formula for a disk, and the total area.
     edges = np.unique(np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
     assert len(V) - len(edges) + len(F) == 1
-    assert 0.5 * signed.sum() == pytest.approx(27.0 ** 2)
+    assert 0.5 * signed.sum() == pytest.approx(27.0**2)
     with pytest.raises(MeshError, match="lower data.triangulation.min_quality"):
         random_triangulation(np.random.default_rng(2), TriangulationParams(min_quality=0.99, max_tries=2))
 
@@ -174,9 +174,13 @@ def test_a_lift_with_slivers_moves_to_the_next_triangulation():
 
 def test_banks_are_keyed_by_their_settings_and_reused(tmp_path):
     bank = TriangulationBank(tmp_path, "train", 3, 0, TriangulationParams())
-    for other in (replace(bank, count=4), replace(bank, seed=1), replace(bank, split="test"),
-                  replace(bank, params=TriangulationParams(radius=1.5)),
-                  replace(bank, params=TriangulationParams(min_quality=0.3))):
+    for other in (
+        replace(bank, count=4),
+        replace(bank, seed=1),
+        replace(bank, split="test"),
+        replace(bank, params=TriangulationParams(radius=1.5)),
+        replace(bank, params=TriangulationParams(min_quality=0.3)),
+    ):
         assert other.path != bank.path
     generate_banks([bank], workers=1)
     stored = bank.read()
@@ -190,8 +194,16 @@ def test_banks_are_keyed_by_their_settings_and_reused(tmp_path):
 
 
 def _vae_config(idx_folder, cache_dir, model="dirac", *overrides):
-    return load_config(["task=vae", f"model={model}", "experiment=smoke", f"data.images={idx_folder}",
-                        f"data.cache_dir={cache_dir}", *overrides])
+    return load_config(
+        [
+            "task=vae",
+            f"model={model}",
+            "experiment=smoke",
+            f"data.images={idx_folder}",
+            f"data.cache_dir={cache_dir}",
+            *overrides,
+        ]
+    )
 
 
 def test_data_module_pairs_images_with_triangulations(idx_folder, tmp_path, monkeypatch):
@@ -211,8 +223,8 @@ def test_data_module_pairs_images_with_triangulations(idx_folder, tmp_path, monk
     sample = test[0]
     expected = mesh_operators(sample["positions"].astype(np.float64), sample["faces"], ["dirac"])["dirac"]
     flat = mesh_operators(sample["flat_positions"].astype(np.float64), sample["faces"], ["dirac"])["dirac"]
-    np.testing.assert_allclose(batch.surface.dirac.dense()[:4 * m, :4 * n].numpy(), expected.toarray(), atol=1e-5)
-    np.testing.assert_allclose(batch.flat.dirac.dense()[:4 * m, :4 * n].numpy(), flat.toarray(), atol=1e-5)
+    np.testing.assert_allclose(batch.surface.dirac.dense()[: 4 * m, : 4 * n].numpy(), expected.toarray(), atol=1e-5)
+    np.testing.assert_allclose(batch.flat.dirac.dense()[: 4 * m, : 4 * n].numpy(), flat.toarray(), atol=1e-5)
     assert np.abs(expected - flat).max() > 1e-2
     # Fixed meshes read their operators from a store: every test mesh and every flat triangulation.
     computed = []
@@ -293,8 +305,11 @@ def test_both_backbones_follow_the_model(model):
     task = build_task(cfg)
     assert task.encoder.name == task.decoder.name == model
     assert (task.encoder.depth, task.decoder.depth, task.encoder.width) == (5, 5, 128)
-    assert (task.encoder.input.in_features, task.decoder.input.in_features, task.decoder.head.out_features) == \
-        (3, 102, 3)
+    assert (task.encoder.input.in_features, task.decoder.input.in_features, task.decoder.head.out_features) == (
+        3,
+        102,
+        3,
+    )
     summary = task.summary()
     assert set(summary["backbones"]) == {"encoder", "decoder"}
     assert summary["params"] == sum(summary["backbones"].values()) + 128 * 200 + 200 + 1
@@ -313,8 +328,7 @@ def test_vae_smoke_run_on_fashion_mnist_writes_its_terms_and_pictures(tmp_path, 
     assert test["mean"] == pytest.approx(test["terms"]["nll"]["mean"] + test["terms"]["kl"]["mean"], rel=1e-6)
     events = EventAccumulator(str(tmp_path / "tensorboard"), size_guidance={"images": 0})
     events.Reload()
-    assert sorted(events.Tags()["images"]) == ["one_latent_many_triangulations", "prior_samples",
-                                               "reconstructions"]
+    assert sorted(events.Tags()["images"]) == ["one_latent_many_triangulations", "prior_samples", "reconstructions"]
     for tag in events.Tags()["images"]:
         [picture] = events.Images(tag)
         assert picture.step == cfg.trainer.max_steps and picture.width > 300
@@ -325,8 +339,17 @@ def test_vae_smoke_run_on_fashion_mnist_writes_its_terms_and_pictures(tmp_path, 
 
 def test_vae_sweep_names_runs_by_model():
     root = Path(__file__).resolve().parents[1]
-    cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(root / "sweeps"), "--config-name", "vae_models",
-           "--cfg", "hydra"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sn.run",
+        "--config-dir",
+        str(root / "sweeps"),
+        "--config-name",
+        "vae_models",
+        "--cfg",
+        "hydra",
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "model: mlp,pointcloud,laplace,dirac" in done.stdout and "task: vae" in done.stdout

@@ -12,8 +12,9 @@ from sn.nn.sparse import apply_operator, apply_quaternion_operator
 
 
 def _batch(patches, operators):
-    return pack_meshes([F for _, F in patches], [len(V) for V, _ in patches],
-                       [mesh_operators(V, F, operators) for V, F in patches])
+    return pack_meshes(
+        [F for _, F in patches], [len(V) for V, _ in patches], [mesh_operators(V, F, operators) for V, F in patches]
+    )
 
 
 def test_mesh_parts_give_back_each_packed_mesh(patches):
@@ -26,8 +27,9 @@ def test_mesh_parts_give_back_each_packed_mesh(patches):
         np.testing.assert_array_equal(faces.numpy(), F)
 
 
-@pytest.mark.parametrize("name,expected", [("mlp", 519_672), ("pointcloud", 1_018_872),
-                                           ("laplace", 1_018_872), ("dirac", 1_018_872)])
+@pytest.mark.parametrize(
+    "name,expected", [("mlp", 519_672), ("pointcloud", 1_018_872), ("laplace", 1_018_872), ("dirac", 1_018_872)]
+)
 def test_parameter_counts_match_table_1(name, expected):
     assert count_parameters(SurfaceNetwork(name, 6, 120, depth=15, width=128)) == expected
 
@@ -87,8 +89,9 @@ def test_batchnorm_statistics_cover_exactly_the_real_vertices(patches):
     net(inputs, packed)
     a = torch.nn.functional.elu(net.input(inputs))
     per_mesh = torch.stack([part.mean(0) for part in torch.split(a, [len(V) for V, _ in patches])])
-    expected = torch.cat([a.mean(0), (per_mesh * torch.tensor([len(V) for V, _ in patches])[:, None]).sum(0)
-                          / packed.num_vertices])
+    expected = torch.cat(
+        [a.mean(0), (per_mesh * torch.tensor([len(V) for V, _ in patches])[:, None]).sum(0) / packed.num_vertices]
+    )
     torch.testing.assert_close(block.half1.norm.running_mean, expected.detach(), rtol=1e-5, atol=1e-6)
 
 
@@ -108,7 +111,7 @@ def test_quaternion_operator_is_the_hamilton_product(patches):
         for k in range(q):
             total = np.zeros(4)
             for j in F[f]:
-                entry = Dd[4 * f:4 * f + 4, 4 * j]  # first column of the block is the quaternion
+                entry = Dd[4 * f : 4 * f + 4, 4 * j]  # first column of the block is the quaternion
                 total += hamilton(entry, x[j, k::q])
             # The packed operator stores float32 values, hence the tolerance.
             np.testing.assert_allclose(got[f, k::q], total, rtol=1e-5, atol=1e-4)
@@ -162,15 +165,18 @@ def test_norm_linear_equals_batchnorm_then_linear_on_the_concatenation(split):
     ref.backward(grad)
     for p, r in zip(parts + [residual], ref_parts + [residual_ref]):
         torch.testing.assert_close(p.grad, r.grad, rtol=1e-5, atol=1e-5)
-    for (name, p), r in zip(fused.named_parameters(), [reference_norm.weight, reference_norm.bias,
-                                                       reference_linear.weight, reference_linear.bias]):
+    for (name, p), r in zip(
+        fused.named_parameters(),
+        [reference_norm.weight, reference_norm.bias, reference_linear.weight, reference_linear.bias],
+    ):
         torch.testing.assert_close(p.grad, r.grad, rtol=1e-5, atol=1e-5, msg=name)
     for key, value in reference_norm.state_dict().items():
         torch.testing.assert_close(fused.norm.state_dict()[key], value, msg=key)
     fused.eval()
     reference_norm.eval()
-    torch.testing.assert_close(fused(parts), reference_linear(reference_norm(torch.cat(parts, dim=1))),
-                               rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(
+        fused(parts), reference_linear(reference_norm(torch.cat(parts, dim=1))), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_norm_linear_on_per_mesh_rows_equals_the_broadcast_reference(patches):
@@ -204,7 +210,9 @@ def test_norm_linear_on_per_mesh_rows_equals_the_broadcast_reference(patches):
         torch.testing.assert_close(
             fused([x, PerMesh(meshes.vertex_mean(x), meshes)]),
             reference_linear(reference_norm(torch.cat([x, meshes.broadcast(meshes.vertex_mean(x))], 1))),
-            rtol=1e-5, atol=1e-5)
+            rtol=1e-5,
+            atol=1e-5,
+        )
 
 
 def test_backbone_on_per_mesh_input_parts_equals_the_broadcast_concatenation(patches):
@@ -249,8 +257,9 @@ def test_folded_norm_linear_passes_gradcheck(training):
 
     def function(*inputs):
         # Momentum 0 keeps the running statistics fixed across gradcheck's repeated calls.
-        return _FoldedNormLinear.apply(((0, 2), (2, 5)), training, 0.0, 1e-5, *inputs[:4],
-                                       running_mean, running_var, *inputs[4:])
+        return _FoldedNormLinear.apply(
+            ((0, 2), (2, 5)), training, 0.0, 1e-5, *inputs[:4], running_mean, running_var, *inputs[4:]
+        )
 
     assert torch.autograd.gradcheck(function, (weight, bias, gamma, beta, residual, *parts))
 
@@ -290,10 +299,16 @@ def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
         _, new_faces = block(x, FaceStream.of(faces), meshes)
         # The quaternion operator acts on the (4 rows a vertex, width / 4) view of the features.
         Dx = (meshes.dirac.dense() @ torch.nn.functional.elu(x).reshape(-1, width // 4)).reshape(-1, width)
-        normed = torch.nn.functional.batch_norm(torch.cat([Dx, torch.nn.functional.elu(faces)], 1), norm.running_mean,
-                                                norm.running_var, norm.weight, norm.bias, eps=norm.eps)
-        from_x = normed[:, :width] @ linear.weight[:, :width].T     # C·D x
-        from_y = normed[:, width:] @ linear.weight[:, width:].T     # E·y
+        normed = torch.nn.functional.batch_norm(
+            torch.cat([Dx, torch.nn.functional.elu(faces)], 1),
+            norm.running_mean,
+            norm.running_var,
+            norm.weight,
+            norm.bias,
+            eps=norm.eps,
+        )
+        from_x = normed[:, :width] @ linear.weight[:, :width].T  # C·D x
+        from_y = normed[:, width:] @ linear.weight[:, width:].T  # E·y
     expected = from_x + from_y + linear.bias + (faces if face_update == "residual" else 0)
     torch.testing.assert_close(new_faces.values, expected, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(new_faces.activated, torch.nn.functional.elu(expected), rtol=1e-5, atol=1e-5)

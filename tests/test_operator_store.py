@@ -1,5 +1,6 @@
 """The operators of fixed meshes are computed once, into a store keyed by the meshes, and read back
 at every draw; draws that make a new mesh compute their own."""
+
 import json
 from dataclasses import fields
 
@@ -13,7 +14,11 @@ from sn.batch import MeshBatch
 from sn.data.cache import CacheError, content_key, read_store as real_read
 from sn.data.collate import pack_meshes
 from sn.data.operators import (
-    OPERATOR_NAMES, FixedMeshList, fixed_mesh_operators, mesh_operators, operator_store_path,
+    OPERATOR_NAMES,
+    FixedMeshList,
+    fixed_mesh_operators,
+    mesh_operators,
+    operator_store_path,
 )
 from sn.nn import OPERATORS
 from sn.train import build_data, build_task, load_config
@@ -31,8 +36,11 @@ def test_the_registry_fills_every_batch_field_that_a_block_reads(patches):
     needed = {name for op in OPERATORS.values() for name in op.needs}
     carried = {f.name for f in fields(MeshBatch) if "SparseOperator" in str(f.type)}
     assert needed == carried == set(OPERATOR_NAMES)
-    batch = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches],
-                        [mesh_operators(V, F, OPERATOR_NAMES) for V, F in patches])
+    batch = pack_meshes(
+        [F for _, F in patches],
+        [len(V) for V, _ in patches],
+        [mesh_operators(V, F, OPERATOR_NAMES) for V, F in patches],
+    )
     assert isinstance(batch, MeshBatch) and all(getattr(batch, name) is not None for name in OPERATOR_NAMES)
     with pytest.raises(ValueError, match="unknown operators"):
         mesh_operators(*patches[0], ["laplace"])
@@ -73,12 +81,15 @@ def test_the_temporal_sets_are_keyed_by_their_stores_content(cache_dir, monkeypa
     datamodule = build_data(cfg, build_task(cfg))
     datamodule.prepare_data()
     read = []
-    monkeypatch.setattr(sn.data.operators, "read_store",
-                        lambda path, *args: read.append(path) or real_read(path, *args))
+    monkeypatch.setattr(
+        sn.data.operators, "read_store", lambda path, *args: read.append(path) or real_read(path, *args)
+    )
     datamodule.setup()
     assert len(read) == len(set(read)) == 2, "training and validation read their shared store once"
-    key = {split: datamodule.datasets[split].fixed_meshes()["last conditioning frames"].key
-           for split in ("train", "val", "test")}
+    key = {
+        split: datamodule.datasets[split].fixed_meshes()["last conditioning frames"].key
+        for split in ("train", "val", "test")
+    }
     assert key["train"] == key["val"] != key["test"]
     manifest = json.loads((datamodule.split("test").path / "manifest.json").read_text())
     assert content_key(manifest) == key["test"][0]
@@ -95,8 +106,10 @@ def test_block_diagonal_packing_equals_scipys(patches):
 
 
 def _shapes_operators(sample):
-    return [(shape["positions"], shape["faces"], shape["operators"]) for shape in
-            ((sample["source"], sample["target"]) if "source" in sample else (sample,))]
+    return [
+        (shape["positions"], shape["faces"], shape["operators"])
+        for shape in ((sample["source"], sample["target"]) if "source" in sample else (sample,))
+    ]
 
 
 READS = {  # task: (how a sample's meshes and operators are read, the splits whose draws are fixed)

@@ -1,4 +1,5 @@
 """Cotangent Laplacian and quaternionic Dirac operator (sn.geometry.operators)."""
+
 import igl
 import numpy as np
 import pytest
@@ -21,8 +22,9 @@ def _height_field_patch(size: int = 14, seed: int = 0) -> tuple[np.ndarray, np.n
 
 SMALL_MESHES = {
     "icosphere": lambda: _arrays(trimesh.creation.icosphere(subdivisions=2, radius=1.3)),
-    "torus": lambda: _arrays(trimesh.creation.torus(major_radius=1.0, minor_radius=0.35,
-                                                    major_sections=24, minor_sections=12)),
+    "torus": lambda: _arrays(
+        trimesh.creation.torus(major_radius=1.0, minor_radius=0.35, major_sections=24, minor_sections=12)
+    ),
     "patch": _height_field_patch,
 }
 
@@ -44,6 +46,7 @@ def any_mesh(request) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --- quaternion reference, written independently of the implementation -----------------------
+
 
 def imaginary(vector: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], vector])
@@ -90,6 +93,7 @@ def test_quaternion_reference_is_consistent():
 
 # --- areas ------------------------------------------------------------------------------------
 
+
 def test_areas_of_known_triangles():
     V = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 3.0]])
     F = np.array([[0, 1, 2], [0, 2, 3]])
@@ -105,6 +109,7 @@ def test_vertex_areas_match_libigl_barycentric_mass(any_mesh):
 
 
 # --- Laplacian --------------------------------------------------------------------------------
+
 
 def test_laplacian_matches_libigl(any_mesh):
     V, F = any_mesh
@@ -146,6 +151,7 @@ def test_laplacian_of_sphere_coordinates_is_twice_mean_curvature_normal(radius):
 
 
 # --- Dirac ------------------------------------------------------------------------------------
+
 
 def test_dirac_shapes_types_and_canonical_csr(any_mesh):
     V, F = any_mesh
@@ -190,8 +196,15 @@ def test_dirac_blocks_are_left_multiplications(small_mesh):
         block = blocks(operator.toarray())
         quaternion = block[..., :, 0]  # a left-multiplication block's first column is q itself
         a, b, c, d = np.moveaxis(quaternion, -1, 0)
-        expected = np.stack([np.stack([a, -b, -c, -d], -1), np.stack([b, a, -d, c], -1),
-                             np.stack([c, d, a, -b], -1), np.stack([d, -c, b, a], -1)], -2)
+        expected = np.stack(
+            [
+                np.stack([a, -b, -c, -d], -1),
+                np.stack([b, a, -d, c], -1),
+                np.stack([c, d, a, -b], -1),
+                np.stack([d, -c, b, a], -1),
+            ],
+            -2,
+        )
         np.testing.assert_array_equal(block, expected)
     # Only the three vertices of each face carry a (purely imaginary) entry.
     support = np.abs(blocks(D.toarray())).sum(axis=(2, 3)) > 0
@@ -201,11 +214,15 @@ def test_dirac_blocks_are_left_multiplications(small_mesh):
     assert np.all(blocks(D.toarray())[..., 0, 0] == 0)
 
 
-@pytest.mark.parametrize("mesh", [
-    lambda: _arrays(trimesh.creation.icosphere(subdivisions=1, radius=0.7)),
-    lambda: _arrays(trimesh.creation.torus(major_radius=1.0, minor_radius=0.4, major_sections=8, minor_sections=6)),
-    lambda: _height_field_patch(size=6, seed=3),
-], ids=["icosphere", "torus", "patch"])
+@pytest.mark.parametrize(
+    "mesh",
+    [
+        lambda: _arrays(trimesh.creation.icosphere(subdivisions=1, radius=0.7)),
+        lambda: _arrays(trimesh.creation.torus(major_radius=1.0, minor_radius=0.4, major_sections=8, minor_sections=6)),
+        lambda: _height_field_patch(size=6, seed=3),
+    ],
+    ids=["icosphere", "torus", "patch"],
+)
 def test_dirac_matches_per_face_quaternion_reference(mesh):
     V, F = mesh()
     D, D_adj = dirac(V, F)
@@ -248,6 +265,7 @@ def test_dirac_scales_inversely_with_size_and_ignores_translation(small_mesh):
 
 
 # --- degenerate input -------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("operator", [laplacian, dirac])
 def test_zero_area_face_raises(operator):

@@ -1,5 +1,6 @@
 """Source meshes and k-ring patches on real CGAL demo meshes (Debian's libcgal-demo must be
 installed: a missing archive fails these tests with the install hint rather than skipping them)."""
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -209,6 +210,7 @@ def test_prepare_source_evens_out_uneven_sampling():
 def test_patch_operators_of_train_and_test_sources_share_one_range(camel):
     """The largest |D| entry of 15-ring patches (∝ 1/shortest edge) of the held-out bull, whose
     raw edge lengths vary most among the CGAL sources, matches the camel's within 25 %."""
+
     def median_max_dirac(V, F):
         rng = np.random.default_rng(0)
         return np.median([abs(dirac(*random_patch(V, F, rng))[0]).max() for _ in range(8)])

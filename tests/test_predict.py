@@ -1,4 +1,5 @@
 """sn.predict: a trained smoke run's predictions as mesh files, re-evaluation, clear errors."""
+
 import json
 
 import numpy as np
@@ -18,8 +19,16 @@ def runs(tmp_path_factory, cache_dir):
     folders = {}
     for task, model in (("temporal", "dirac"), ("vae", "laplace"), ("correspondence", "pointcloud")):
         folder = tmp_path_factory.mktemp(task)
-        cfg = load_config([f"task={task}", f"model={model}", "experiment=smoke", "model.depth=2", "model.width=8",
-                           f"data.cache_dir={cache_dir}"])
+        cfg = load_config(
+            [
+                f"task={task}",
+                f"model={model}",
+                "experiment=smoke",
+                "model.depth=2",
+                "model.width=8",
+                f"data.cache_dir={cache_dir}",
+            ]
+        )
         (folder / ".hydra").mkdir()
         (folder / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
         (folder / ".hydra" / "overrides.yaml").write_text(f"- task={task}\n- model={model}\n")
@@ -57,7 +66,8 @@ def test_user_meshes_and_re_evaluation(runs, tmp_path):
     again, first = json.loads(written.read_text()), json.loads((runs["vae"] / "results.json").read_text())
     assert again["test"]["count"] == first["test"]["count"]
     assert again["test"]["terms"]["posterior_mean_error"]["mean"] == pytest.approx(
-        first["test"]["terms"]["posterior_mean_error"]["mean"], rel=1e-5)
+        first["test"]["terms"]["posterior_mean_error"]["mean"], rel=1e-5
+    )
     assert (tmp_path / "again" / "test_sample_0" / "reconstruction.ply").is_file()
     with pytest.raises(ConfigError, match="takes two mesh files"):
         predict.predict(runs["correspondence"], meshes=[tmp_path / "a.off"])
@@ -65,8 +75,12 @@ def test_user_meshes_and_re_evaluation(runs, tmp_path):
 
 def test_correspondence_test_pair_writes_the_true_map_and_the_error(runs):
     paths = predict.predict(runs["correspondence"], sample=0)
-    assert [p.name for p in paths] == ["target_colour_map.ply", "source_predicted_map.ply", "source_true_map.ply",
-                                       "source_geodesic_error.ply"]
+    assert [p.name for p in paths] == [
+        "target_colour_map.ply",
+        "source_predicted_map.ply",
+        "source_true_map.ply",
+        "source_geodesic_error.ply",
+    ]
     assert len({len(_load(p).vertices) for p in paths[1:]}) == 1
 
 

@@ -1,5 +1,6 @@
 """Runs that fail loudly instead of losing or hiding work: non-finite metrics, run-folder
 collisions."""
+
 import json
 import subprocess
 import sys
@@ -13,18 +14,30 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_a_diverging_run_is_an_error_naming_the_step_and_writes_no_results(tmp_path, cache_dir):
-    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}",
-                       "optimizer.lr=1e6"])
+    cfg = load_config(
+        ["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}", "optimizer.lr=1e6"]
+    )
     with pytest.raises(FloatingPointError, match=r"(loss became|test metric is not finite).*(at step|after) \d+"):
         train(cfg, tmp_path)
     assert not (tmp_path / "results.json").exists()
 
 
 def test_two_runs_started_together_get_their_own_folders(tmp_path, cache_dir):
-    command = [sys.executable, "-m", "sn.run", "task=temporal", "model=mlp", "experiment=smoke",
-               "model.depth=1", "model.width=8", f"data.cache_dir={cache_dir}"]
-    runs = [subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            for _ in range(2)]
+    command = [
+        sys.executable,
+        "-m",
+        "sn.run",
+        "task=temporal",
+        "model=mlp",
+        "experiment=smoke",
+        "model.depth=1",
+        "model.width=8",
+        f"data.cache_dir={cache_dir}",
+    ]
+    runs = [
+        subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
     for run in runs:
         _, err = run.communicate(timeout=600)
         assert run.returncode == 0, err[-3000:]
@@ -54,11 +67,21 @@ def _start_until_first_checkpoint(tmp_path, cache_dir, max_steps, every):
     a full pipe would stall the run)."""
     import time
 
-    command = [sys.executable, "-m", "sn.run", "task=temporal", "model=dirac", "experiment=smoke",
-               f"data.cache_dir={cache_dir}", f"trainer.max_steps={max_steps}",
-               f"trainer.val_check_interval={max_steps // 2}", f"checkpoint_every_n_steps={every}"]
-    run = subprocess.Popen(command, cwd=tmp_path, stdout=open(tmp_path / "out.txt", "w"),
-                           stderr=open(tmp_path / "err.txt", "w"))
+    command = [
+        sys.executable,
+        "-m",
+        "sn.run",
+        "task=temporal",
+        "model=dirac",
+        "experiment=smoke",
+        f"data.cache_dir={cache_dir}",
+        f"trainer.max_steps={max_steps}",
+        f"trainer.val_check_interval={max_steps // 2}",
+        f"checkpoint_every_n_steps={every}",
+    ]
+    run = subprocess.Popen(
+        command, cwd=tmp_path, stdout=open(tmp_path / "out.txt", "w"), stderr=open(tmp_path / "err.txt", "w")
+    )
     deadline = time.monotonic() + 300
     while not list((tmp_path / "outputs").glob("temporal/dirac/*/checkpoints/last.ckpt")):
         assert run.poll() is None, (tmp_path / "err.txt").read_text()[-3000:]
@@ -109,8 +132,13 @@ def test_sigterm_saves_a_checkpoint_and_exits_non_zero_with_the_resume_command(t
 def _run(*overrides, env=None, cwd=None):
     import os
 
-    return subprocess.run([sys.executable, "-m", "sn.run", *overrides], capture_output=True, text=True, cwd=cwd,
-                          env={**os.environ, **(env or {})})
+    return subprocess.run(
+        [sys.executable, "-m", "sn.run", *overrides],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env={**os.environ, **(env or {})},
+    )
 
 
 def test_a_user_error_prints_one_message_and_the_traceback_only_on_request(tmp_path):
@@ -119,8 +147,14 @@ def test_a_user_error_prints_one_message_and_the_traceback_only_on_request(tmp_p
     lines = [line for line in done.stderr.splitlines() if line.strip() and line != "Seed set to 0"]
     assert "Traceback" not in done.stderr and len(lines) == 1, done.stderr
     assert lines[0].startswith("error: model.width=30: the Dirac model"), done.stderr
-    full = _run("task=temporal", "model=dirac", "model.width=30", "experiment=smoke", cwd=tmp_path,
-                env={"HYDRA_FULL_ERROR": "1"})
+    full = _run(
+        "task=temporal",
+        "model=dirac",
+        "model.width=30",
+        "experiment=smoke",
+        cwd=tmp_path,
+        env={"HYDRA_FULL_ERROR": "1"},
+    )
     assert full.returncode == 1 and "Traceback" in full.stderr and "model.width=30" in full.stderr
 
 
@@ -191,10 +225,21 @@ def test_sweep_runs_are_named_by_what_varies_short_and_safe():
     from sn.train import MAX_RUN_NAME, sweep_run_name
 
     sources = "[" + ",".join(f"mesh_number_{k}" for k in range(40)) + "]"
-    argv = ["--multirun", "model=mlp,dirac", "seed=range(2)", f"data.train_sources={sources}",
-            "data.source_folder=/home/me/my meshes/set", "experiment=quick"]
-    job = ["model=dirac", "seed=1", f"data.train_sources={sources}", "data.source_folder=/home/me/my meshes/set",
-           "experiment=quick"]
+    argv = [
+        "--multirun",
+        "model=mlp,dirac",
+        "seed=range(2)",
+        f"data.train_sources={sources}",
+        "data.source_folder=/home/me/my meshes/set",
+        "experiment=quick",
+    ]
+    job = [
+        "model=dirac",
+        "seed=1",
+        f"data.train_sources={sources}",
+        "data.source_folder=/home/me/my meshes/set",
+        "experiment=quick",
+    ]
     assert sweep_run_name(job, None, argv=argv) == "model=dirac,seed=1"
     # The sweep file's own params vary too; a path that varies is made safe.
     assert sweep_run_name(["model=mlp", "seed=0"], {"model": "mlp,dirac"}, argv=["experiment=quick"]) == "model=mlp"
@@ -207,9 +252,19 @@ def test_sweep_runs_are_named_by_what_varies_short_and_safe():
 
 
 def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sample_once(tmp_path, cache_dir):
-    done = _run("task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
-                "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "data.test_sequences=7",
-                f"data.cache_dir={cache_dir}", cwd=tmp_path)
+    done = _run(
+        "task=temporal",
+        "model=mlp",
+        "experiment=smoke",
+        "model.depth=1",
+        "model.width=8",
+        "trainer=ddp",
+        "trainer.accelerator=cpu",
+        "trainer.devices=2",
+        "data.test_sequences=7",
+        f"data.cache_dir={cache_dir}",
+        cwd=tmp_path,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     assert "Initializing distributed: GLOBAL_RANK: 1, MEMBER: 2/2" in done.stderr + done.stdout
     [run_dir] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
@@ -219,9 +274,25 @@ def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sa
 
 def test_a_submitit_sweep_runs_every_job_and_records_the_one_that_fails(tmp_path, cache_dir):
     # Hydra's submitit launcher with submitit's local executor: the SLURM path without a cluster.
-    done = subprocess.run([sys.executable, "-m", "sn.run", "--multirun", "hydra/launcher=submitit_local",
-                           "task=temporal", "model=mlp,dirac", "experiment=smoke", "model.depth=1", "model.width=6",
-                           f"data.cache_dir={cache_dir}"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sn.run",
+            "--multirun",
+            "hydra/launcher=submitit_local",
+            "task=temporal",
+            "model=mlp,dirac",
+            "experiment=smoke",
+            "model.depth=1",
+            "model.width=6",
+            f"data.cache_dir={cache_dir}",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode != 0, "a failed job fails the sweep"
     [sweep] = (tmp_path / "outputs" / "temporal" / "multirun").iterdir()
     results = json.loads((sweep / "model=mlp" / "results.json").read_text())
@@ -238,22 +309,47 @@ def test_a_source_too_small_for_a_patch_names_the_mesh_and_the_keys(tmp_path):
 
     for name in ("ball", "other"):
         trimesh.creation.icosphere(subdivisions=2).export(tmp_path / f"{name}.off")
-    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", f"data.source_folder={tmp_path}",
-                       "data.train_sources=[ball]", "data.test_sources=[other]", "data.source_edge_length=null",
-                       f"data.cache_dir={tmp_path / 'cache'}", "data.generation_workers=1"])
-    with pytest.raises(MeshError, match=r"source 'ball': found no 15-ring patch.*data.source_edge_length.*"
-                                        r"data.patch.rings.*data.patch.min_vertices"):
+    cfg = load_config(
+        [
+            "task=temporal",
+            "model=mlp",
+            "experiment=smoke",
+            f"data.source_folder={tmp_path}",
+            "data.train_sources=[ball]",
+            "data.test_sources=[other]",
+            "data.source_edge_length=null",
+            f"data.cache_dir={tmp_path / 'cache'}",
+            "data.generation_workers=1",
+        ]
+    )
+    with pytest.raises(
+        MeshError,
+        match=r"source 'ball': found no 15-ring patch.*data.source_edge_length.*"
+        r"data.patch.rings.*data.patch.min_vertices",
+    ):
         train(cfg, tmp_path / "run")
 
 
 def test_run_log_holds_the_config_the_data_generation_the_results_and_errors(tmp_path):
-    done = _run("task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
-                f"data.cache_dir={tmp_path / 'cache'}", "data.generation_workers=1", cwd=tmp_path)
+    done = _run(
+        "task=temporal",
+        "model=mlp",
+        "experiment=smoke",
+        "model.depth=1",
+        "model.width=8",
+        f"data.cache_dir={tmp_path / 'cache'}",
+        "data.generation_workers=1",
+        cwd=tmp_path,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     [run_dir] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
     log = (run_dir / "run.log").read_text()
-    for expected in (".hydra/config.yaml", "simulating train sequences: 40 seqs", "`Trainer.fit` stopped",
-                     "test smooth L1, mean per sequence ="):
+    for expected in (
+        ".hydra/config.yaml",
+        "simulating train sequences: 40 seqs",
+        "`Trainer.fit` stopped",
+        "test smooth L1, mean per sequence =",
+    ):
         assert expected in log, (expected, log)
     failed = _run("task=temporal", "model=dirac", "model.width=30", "experiment=smoke", cwd=tmp_path)
     [failed_dir] = (tmp_path / "outputs" / "temporal" / "dirac").iterdir()
@@ -267,8 +363,14 @@ def test_threads_sets_torchs_cpu_threads_for_the_run(tmp_path, cache_dir):
     from sn.errors import ConfigError
 
     before = torch.get_num_threads()
-    smoke = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
-             f"data.cache_dir={cache_dir}"]
+    smoke = [
+        "task=temporal",
+        "model=mlp",
+        "experiment=smoke",
+        "model.depth=1",
+        "model.width=8",
+        f"data.cache_dir={cache_dir}",
+    ]
     try:
         assert train(load_config(smoke + ["threads=1"]), tmp_path / "one")["threads"] == 1
     finally:
@@ -291,9 +393,12 @@ def test_quad_faces_split_on_loading_are_logged(tmp_path, caplog, suffix):
     elif suffix == ".obj":
         text = "".join(f"v {x} {y} {z}\n" for x, y, z in V) + "f 1 2 3 4\nf 1 2 5\n"
     else:
-        text = ("ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\n"
-                "element face 2\nproperty list uchar int vertex_indices\nend_header\n"
-                + "".join(f"{x} {y} {z}\n" for x, y, z in V) + "4 0 1 2 3\n3 0 1 4\n")
+        text = (
+            "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\n"
+            "element face 2\nproperty list uchar int vertex_indices\nend_header\n"
+            + "".join(f"{x} {y} {z}\n" for x, y, z in V)
+            + "4 0 1 2 3\n3 0 1 4\n"
+        )
     path = tmp_path / f"quad{suffix}"
     path.write_text(text)
     with caplog.at_level(logging.WARNING, logger="sn.geometry.mesh"):
@@ -322,7 +427,7 @@ def test_checkpoints_are_replaced_whole_or_not_at_all(tmp_path, cache_dir, monke
     write = local.LocalFileOpener.write
 
     def killed_halfway(self, data):
-        write(self, data[:len(data) // 2])
+        write(self, data[: len(data) // 2])
         raise KeyboardInterrupt("killed while writing")
 
     monkeypatch.setattr(local.LocalFileOpener, "write", killed_halfway)

@@ -1,4 +1,5 @@
 """Headless pictures: truth above prediction, coloured green (small) to red (large error)."""
+
 import numpy as np
 
 from sn.render import prediction_strip
@@ -11,7 +12,7 @@ def _strip(patches, shift):
 
 
 def _reddish_and_greenish(image):
-    bottom = image[image.shape[0] // 2:, : int(0.88 * image.shape[1])].reshape(-1, 3).astype(int)
+    bottom = image[image.shape[0] // 2 :, : int(0.88 * image.shape[1])].reshape(-1, 3).astype(int)
     r, g, b = bottom.T
     red = ((r > g + 60) & (r > b + 60)).sum()
     green = ((g > r + 30) & (g > b + 10)).sum()

@@ -1,4 +1,5 @@
 """sn.report: tables from run folders, seeds pooled, failed and unfinished runs listed, figures."""
+
 import json
 import statistics
 
@@ -9,8 +10,10 @@ import yaml
 from sn import report
 
 
-TARGETS = {"temporal": "sn.tasks.temporal.TemporalPredictor",
-           "correspondence": "sn.tasks.correspondence.SiameseCorrespondence"}
+TARGETS = {
+    "temporal": "sn.tasks.temporal.TemporalPredictor",
+    "correspondence": "sn.tasks.correspondence.SiameseCorrespondence",
+}
 
 
 def _run(folder, overrides, results=None, failure=None, task="temporal"):
@@ -25,8 +28,13 @@ def _run(folder, overrides, results=None, failure=None, task="temporal"):
 
 
 def _results(task, model, mean, **extra):
-    return {"task": task, "model": model, "params": 1000 + len(model), "receptive_field": None if model == "pointcloud"
-            else 8, "test": {"mean": mean, "terms": extra}}
+    return {
+        "task": task,
+        "model": model,
+        "params": 1000 + len(model),
+        "receptive_field": None if model == "pointcloud" else 8,
+        "test": {"mean": mean, "terms": extra},
+    }
 
 
 def test_a_sweep_of_four_models_and_two_seeds_becomes_table_1(tmp_path, capsys):
@@ -34,17 +42,29 @@ def test_a_sweep_of_four_models_and_two_seeds_becomes_table_1(tmp_path, capsys):
     for k, model in enumerate(["dirac", "mlp", "laplace", "pointcloud"]):
         for seed in (0, 1):
             means.setdefault(model, []).append(10.0 * (k + 1) + 0.7 * seed)
-            _run(tmp_path / f"model={model},seed={seed}", [f"model={model}", f"seed={seed}"],
-                 _results("temporal", model, means[model][-1]))
-    _run(tmp_path / "model=dirac,seed=2", ["model=dirac", "seed=2"],
-         failure={"error": "FloatingPointError", "message": "training loss became nan at step 3"})
+            _run(
+                tmp_path / f"model={model},seed={seed}",
+                [f"model={model}", f"seed={seed}"],
+                _results("temporal", model, means[model][-1]),
+            )
+    _run(
+        tmp_path / "model=dirac,seed=2",
+        ["model=dirac", "seed=2"],
+        failure={"error": "FloatingPointError", "message": "training loss became nan at step 3"},
+    )
     _run(tmp_path / "model=mlp,seed=2", ["model=mlp", "seed=2"])
     report.main([str(tmp_path)])
     table = (tmp_path / "table.md").read_text()
     assert table in capsys.readouterr().out
     rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
-    assert [row.split(" | ")[0] for row in rows] == ["| MLP", "| PointCloud", "| Laplace", "| Dirac",
-                                                    "| Dirac (model=dirac,seed=2)", "| MLP (model=mlp,seed=2)"]
+    assert [row.split(" | ")[0] for row in rows] == [
+        "| MLP",
+        "| PointCloud",
+        "| Laplace",
+        "| Dirac",
+        "| Dirac (model=dirac,seed=2)",
+        "| MLP (model=mlp,seed=2)",
+    ]
     for row, model in zip(rows, ["mlp", "pointcloud", "laplace", "dirac"]):
         mean, std = statistics.fmean(means[model]), statistics.stdev(means[model])
         cells = row.strip("| ").split(" | ")
@@ -59,8 +79,10 @@ def test_correspondence_runs_give_their_columns_and_one_plot_of_curves(tmp_path)
     for k, model in enumerate(["mlp", "dirac"]):
         terms = {"accuracy_0.05": {"mean": 0.5 + 0.3 * k}, "auc": {"mean": 0.6 + 0.2 * k}}
         results = _results("correspondence", model, 0.05 - 0.02 * k, **terms)
-        results["test"]["curve"] = {"thresholds": thresholds.tolist(),
-                                    "correct": np.minimum(1, thresholds * (8 + 8 * k)).tolist()}
+        results["test"]["curve"] = {
+            "thresholds": thresholds.tolist(),
+            "correct": np.minimum(1, thresholds * (8 + 8 * k)).tolist(),
+        }
         _run(tmp_path / f"model={model}", [f"model={model}"], results, task="correspondence")
     text = report.report([tmp_path])
     assert "| MLP | 1,003 | 0.500 | 0.600 | 0.0500 | 1 |" in text
@@ -82,22 +104,27 @@ def _welch_by_hand(a, b):
 
     va, vb = statistics.variance(a) / len(a), statistics.variance(b) / len(b)
     t = (statistics.fmean(a) - statistics.fmean(b)) / (va + vb) ** 0.5
-    dof = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
     return 2 * student.sf(abs(t), dof)
 
 
 def test_adjacent_rows_are_tested_on_their_seeds_and_one_seed_rows_are_not(tmp_path):
     # MLP and PointCloud overlap across seeds; Laplace is far below PointCloud; Dirac has one seed.
-    metrics = {"mlp": [10.0, 11.0, 12.5], "pointcloud": [10.5, 11.8, 12.0], "laplace": [5.0, 5.2, 4.9],
-               "dirac": [4.0]}
+    metrics = {"mlp": [10.0, 11.0, 12.5], "pointcloud": [10.5, 11.8, 12.0], "laplace": [5.0, 5.2, 4.9], "dirac": [4.0]}
     for model, values in metrics.items():
         for seed, value in enumerate(values):
-            _run(tmp_path / f"model={model},seed={seed}", [f"model={model}", f"seed={seed}"],
-                 _results("temporal", model, value))
+            _run(
+                tmp_path / f"model={model},seed={seed}",
+                [f"model={model}", f"seed={seed}"],
+                _results("temporal", model, value),
+            )
     table = report.report([tmp_path])
     assert "| Seeds | Welch p vs row above |" in table
-    rows = {line.split(" | ")[0][2:]: line.strip("| ").split(" | ") for line in table.splitlines()
-            if line.startswith("| ") and "---" not in line and not line.startswith("| Model")}
+    rows = {
+        line.split(" | ")[0][2:]: line.strip("| ").split(" | ")
+        for line in table.splitlines()
+        if line.startswith("| ") and "---" not in line and not line.startswith("| Model")
+    }
     close = _welch_by_hand(metrics["mlp"], metrics["pointcloud"])
     far = _welch_by_hand(metrics["pointcloud"], metrics["laplace"])
     assert close > 0.05 and far < 0.05
@@ -110,6 +137,9 @@ def test_adjacent_rows_are_tested_on_their_seeds_and_one_seed_rows_are_not(tmp_p
     three = tmp_path / "three"
     for model, values in list(metrics.items())[:3]:
         for seed, value in enumerate(values):
-            _run(three / f"model={model},seed={seed}", [f"model={model}", f"seed={seed}"],
-                 _results("temporal", model, value))
+            _run(
+                three / f"model={model},seed={seed}",
+                [f"model={model}", f"seed={seed}"],
+                _results("temporal", model, value),
+            )
     assert '"not separated" marks p ≥ 0.05' in report.report([three])

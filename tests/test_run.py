@@ -1,5 +1,6 @@
 """End-to-end: the Hydra entry point, results.json, TensorBoard layout, sweeps, resume,
 checkpoints that rebuild the task, presets per task."""
+
 import json
 import math
 import subprocess
@@ -21,8 +22,20 @@ from sn.errors import ConfigError
 from sn.train import build_data, build_loggers, build_task, load_config, train
 
 ROOT = Path(__file__).resolve().parents[1]
-REQUIRED = {"task", "model", "params", "receptive_field", "depth", "width", "backbones", "steps", "wall_s", "test",
-            "device", "output_dir"}
+REQUIRED = {
+    "task",
+    "model",
+    "params",
+    "receptive_field",
+    "depth",
+    "width",
+    "backbones",
+    "steps",
+    "wall_s",
+    "test",
+    "device",
+    "output_dir",
+}
 
 
 def _scalars(run_dir: Path, tag: str) -> list:
@@ -61,8 +74,10 @@ def test_smoke_run_writes_results(tmp_path, cache_dir):
     assert mesh["COLOR"].shape == mesh["VERTEX"].shape and mesh["FACE"].shape[2] == 3 and mesh["COLOR"].std() > 0
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
     # The HPARAMS tab: model, depth, width and seed against the real test metric.
-    assert _hparams(tmp_path) == ({"task": "temporal", "model": "dirac", "depth": 15.0, "width": 128.0, "seed": 0.0,
-                                   "params": 1_018_872.0}, ["hp/test_metric"])
+    assert _hparams(tmp_path) == (
+        {"task": "temporal", "model": "dirac", "depth": 15.0, "width": 128.0, "seed": 0.0, "params": 1_018_872.0},
+        ["hp/test_metric"],
+    )
     assert [e.value for e in _scalars(tmp_path, "hp/test_metric")] == [pytest.approx(test["mean"], rel=1e-6)]
 
 
@@ -97,9 +112,17 @@ class CountSteps(L.Callback):
 
 def test_callbacks_and_loggers_are_added_by_config_alone(tmp_path, cache_dir):
     steps = tmp_path / "steps.txt"
-    cfg = load_config(["model=mlp", "model.depth=2", "model.width=8", "experiment=smoke",
-                       f"data.cache_dir={cache_dir}", "logger=tensorboard_csv",
-                       f"+callbacks.count={{_target_: test_run.CountSteps, path: '{steps}'}}"])
+    cfg = load_config(
+        [
+            "model=mlp",
+            "model.depth=2",
+            "model.width=8",
+            "experiment=smoke",
+            f"data.cache_dir={cache_dir}",
+            "logger=tensorboard_csv",
+            f"+callbacks.count={{_target_: test_run.CountSteps, path: '{steps}'}}",
+        ]
+    )
     train(cfg, tmp_path / "run")
     assert steps.read_text() == str(cfg.trainer.max_steps)
     assert "train/loss" in (tmp_path / "run" / "csv" / "metrics.csv").read_text().splitlines()[0]
@@ -113,8 +136,9 @@ def test_callbacks_and_loggers_are_added_by_config_alone(tmp_path, cache_dir):
 
 
 def test_checkpoint_rebuilds_the_task_without_the_config(tmp_path, cache_dir, patches):
-    cfg = load_config(["model=laplace", "model.depth=3", "model.width=16", "experiment=smoke",
-                       f"data.cache_dir={cache_dir}"])
+    cfg = load_config(
+        ["model=laplace", "model.depth=3", "model.width=16", "experiment=smoke", f"data.cache_dir={cache_dir}"]
+    )
     train(cfg, tmp_path)
     loaded = TemporalPredictor.load_from_checkpoint(tmp_path / "checkpoints" / "last.ckpt")
     fresh = build_task(cfg)
@@ -124,8 +148,11 @@ def test_checkpoint_rebuilds_the_task_without_the_config(tmp_path, cache_dir, pa
     for key, value in loaded.state_dict().items():
         torch.testing.assert_close(value, trained[key], msg=key)
     # The rebuilt task predicts: eval mode, on real patches, differently from an untrained one.
-    meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches],
-                         [mesh_operators(V, F, loaded.required_operators) for V, F in patches])
+    meshes = pack_meshes(
+        [F for _, F in patches],
+        [len(V) for V, _ in patches],
+        [mesh_operators(V, F, loaded.required_operators) for V, F in patches],
+    )
     batch = loaded.random_batch(meshes)
     loaded.eval()
     fresh.eval()
@@ -135,8 +162,14 @@ def test_checkpoint_rebuilds_the_task_without_the_config(tmp_path, cache_dir, pa
 
 
 def test_resume_continues_from_checkpoint(tmp_path, cache_dir):
-    common = ["model=mlp", "model.depth=2", "model.width=16", "experiment=smoke", f"data.cache_dir={cache_dir}",
-              "schedule=constant"]
+    common = [
+        "model=mlp",
+        "model.depth=2",
+        "model.width=16",
+        "experiment=smoke",
+        f"data.cache_dir={cache_dir}",
+        "schedule=constant",
+    ]
     train(load_config(common), tmp_path / "a")
     checkpoint = tmp_path / "a" / "checkpoints" / "last.ckpt"
     saved = torch.load(checkpoint, weights_only=True)
@@ -192,9 +225,20 @@ def test_presets_are_the_tasks_own():
 
 def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     # The default sweep folder (outputs/<task>/multirun/<time>), as `make sweep` uses it.
-    cmd = [sys.executable, "-m", "sn.run", "--multirun", "--config-dir", str(ROOT / "sweeps"),
-           "--config-name", "temporal_models", "experiment=smoke", "model.depth=3", "model.width=16",
-           f"data.cache_dir={cache_dir}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sn.run",
+        "--multirun",
+        "--config-dir",
+        str(ROOT / "sweeps"),
+        "--config-name",
+        "temporal_models",
+        "experiment=smoke",
+        "model.depth=3",
+        "model.width=16",
+        f"data.cache_dir={cache_dir}",
+    ]
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     [sweep_dir] = (tmp_path / "outputs" / "temporal" / "multirun").iterdir()
@@ -213,8 +257,14 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     from sn.diagnose import diagnose
 
     table = [line for line in report([sweep_dir]).splitlines() if line.startswith("| ") and "---" not in line][1:]
-    assert [row.split(" | ")[0] for row in table] == ["| Zero motion, no learning", "| Constant velocity, no learning",
-                                                      "| MLP", "| PointCloud", "| Laplace", "| Dirac"]
+    assert [row.split(" | ")[0] for row in table] == [
+        "| Zero motion, no learning",
+        "| Constant velocity, no learning",
+        "| MLP",
+        "| PointCloud",
+        "| Laplace",
+        "| Dirac",
+    ]
     # The predictions that need no learning, on the same test sequences as sn.diagnose.
     no_learning = diagnose(["experiment=smoke", f"data.cache_dir={cache_dir}"], [])
     for row, name in zip(table, ["zero", "constant_velocity"]):
@@ -230,8 +280,17 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
 
 
 def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):
-    cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(ROOT / "sweeps"),
-           "--config-name", "temporal_medium", "--cfg", "all"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sn.run",
+        "--config-dir",
+        str(ROOT / "sweeps"),
+        "--config-name",
+        "temporal_medium",
+        "--cfg",
+        "all",
+    ]
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "model: dirac,laplace,pointcloud,mlp" in done.stdout and "seed: 0,1" in done.stdout
@@ -240,14 +299,23 @@ def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):
     assert (medium.trainer.max_steps, medium.model.width, medium.model.depth) == (3000, 64, 15)
     assert medium.data.seed == 0 and medium.seed == 1, "seeds vary training, not the test set"
     quick = load_config(["experiment=quick"])
-    assert {k: medium.data[k] for k in ("train_sequences", "test_sequences", "val_fraction", "seed")} == \
-        {k: quick.data[k] for k in ("train_sequences", "test_sequences", "val_fraction", "seed")}, \
-        "medium reuses the quick data cache"
+    assert {k: medium.data[k] for k in ("train_sequences", "test_sequences", "val_fraction", "seed")} == {
+        k: quick.data[k] for k in ("train_sequences", "test_sequences", "val_fraction", "seed")
+    }, "medium reuses the quick data cache"
 
 
 def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):
-    cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(ROOT / "sweeps"),
-           "--config-name", "temporal_models_slurm", "--cfg", "hydra"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sn.run",
+        "--config-dir",
+        str(ROOT / "sweeps"),
+        "--config-name",
+        "temporal_models_slurm",
+        "--cfg",
+        "hydra",
+    ]
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher" in done.stdout
@@ -257,8 +325,17 @@ def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):
 
 @pytest.mark.parametrize("model", ["laplace", "dirac"])
 def test_training_reduces_the_loss(tmp_path, cache_dir, model):
-    cfg = load_config([f"model={model}", "model.depth=4", "model.width=32", "experiment=smoke",
-                       f"data.cache_dir={cache_dir}", "trainer.max_steps=40", "schedule=constant"])
+    cfg = load_config(
+        [
+            f"model={model}",
+            "model.depth=4",
+            "model.width=32",
+            "experiment=smoke",
+            f"data.cache_dir={cache_dir}",
+            "trainer.max_steps=40",
+            "schedule=constant",
+        ]
+    )
     train(cfg, tmp_path)
     losses = [e.value for e in _scalars(tmp_path, "train/loss")]
     assert len(losses) == 40

@@ -1,5 +1,6 @@
 """ARAP falls of CGAL-mesh patches onto the ground z = 0 (Debian's libcgal-demo must be installed:
 a missing archive fails these tests with the install hint rather than skipping them)."""
+
 from dataclasses import replace
 
 import numpy as np
@@ -39,7 +40,7 @@ def test_random_rotation_is_uniform_on_so3():
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
     # Haar measure: E[R] = 0 and each rotated axis is uniform on the sphere (E[x_i^2] = 1/3).
     assert np.abs(R.mean(0)).max() < 0.05
-    np.testing.assert_allclose((R ** 2).mean(0), 1 / 3, atol=0.03)
+    np.testing.assert_allclose((R**2).mean(0), 1 / 3, atol=0.03)
 
 
 def test_sequence_shape_and_ground(fall):

@@ -1,5 +1,6 @@
 """Laplace eigenpairs against a dense solve and the sphere's spectrum, and the heat kernel signature's
 invariance to rigid motions, scaling, near-isometric poses and remeshing."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -99,8 +100,9 @@ def test_hks_is_normalised_and_invariant_to_rigid_motions_and_scale(man, man_hks
 
 def test_hks_barely_changes_under_an_arap_pose_but_does_under_a_stretch(man, man_hks):
     V, F = man
-    posed = np.median(_relative_errors(heat_kernel_signature(arap_pose(V, F, np.random.default_rng(0), NEAR_ISOMETRIC),
-                                                             F), man_hks))
+    posed = np.median(
+        _relative_errors(heat_kernel_signature(arap_pose(V, F, np.random.default_rng(0), NEAR_ISOMETRIC), F), man_hks)
+    )
     # A volume-preserving stretch along random axes: as large a change as the pose, but not isometric.
     Q = Rotation.random(random_state=1).as_matrix()
     stretched = (V @ Q.T * np.array([1.5, 1.0, 1 / 1.5])) @ Q
@@ -136,9 +138,14 @@ def _not_finite(A, k, **kwargs):
     return np.full(k, np.nan), np.zeros((A.shape[0], k))
 
 
-@pytest.mark.parametrize("eigsh, message", [(_no_convergence, "eigensolver .*failed.*task.hks.eigenpairs"),
-                                            (_arpack_error, "eigensolver .*failed.*task.hks.eigenpairs"),
-                                            (_not_finite, "non-finite eigenpairs")])
+@pytest.mark.parametrize(
+    "eigsh, message",
+    [
+        (_no_convergence, "eigensolver .*failed.*task.hks.eigenpairs"),
+        (_arpack_error, "eigensolver .*failed.*task.hks.eigenpairs"),
+        (_not_finite, "non-finite eigenpairs"),
+    ],
+)
 def test_eigensolver_failures_are_mesh_errors(monkeypatch, eigsh, message):
     monkeypatch.setattr(spectral.spla, "eigsh", eigsh)
     with pytest.raises(MeshError, match=f"642 vertices.*{message}"):

@@ -1,5 +1,6 @@
 """Subjects of a shape family: drawn shapes (per-axis scales and bulges), their distortions, and the flipped and
 self-intersecting face checks that keep them sound."""
+
 import numpy as np
 import pytest
 import trimesh
@@ -9,7 +10,11 @@ from sn.errors import ConfigError
 from sn.geometry.correspondence import PoseParams, arap_pose, edge_distortion
 from sn.geometry.mesh import face_edges, face_normals
 from sn.geometry.subjects import (
-    SubjectParams, area_distortion, flipped_faces, self_intersecting_faces, subject_shape,
+    SubjectParams,
+    area_distortion,
+    flipped_faces,
+    self_intersecting_faces,
+    subject_shape,
 )
 
 # The poses these checks were written for: 25 degrees, near-isometric (the data's default is stronger).
@@ -103,8 +108,16 @@ def test_the_same_seed_gives_the_same_subject(man, subjects):
     assert not np.allclose(subjects[0], subjects[1])
 
 
-@pytest.mark.parametrize("key, value", [("scale_spread", -0.1), ("bulges", -1), ("bulge_radius", 0.0),
-                                        ("bulge_amplitude", 0.5), ("bulge_amplitude", -0.01)])
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("scale_spread", -0.1),
+        ("bulges", -1),
+        ("bulge_radius", 0.0),
+        ("bulge_amplitude", 0.5),
+        ("bulge_amplitude", -0.01),
+    ],
+)
 def test_bad_subject_params_name_their_keys(key, value):
     with pytest.raises(ConfigError, match=f"data.subject.{key}"):
         SubjectParams(**{key: value})

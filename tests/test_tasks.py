@@ -1,4 +1,5 @@
 """The task base class, on a task with two backbones (as the VAE's encoder and decoder)."""
+
 import subprocess
 import sys
 
@@ -57,7 +58,7 @@ def test_the_optimiser_and_schedule_come_from_their_groups():
     assert sum(p.numel() for group in adam.param_groups for p in group["params"]) == count_parameters(task)
     assert optimizers["lr_scheduler"]["interval"] == "step"
     factor = optimizers["lr_scheduler"]["scheduler"].lr_lambdas[0]
-    assert [factor(s) for s in (0, 59, 60, 69, 70, 109)] == [1, 1, 0.5, 0.5, 0.25, 2 ** -5]
+    assert [factor(s) for s in (0, 59, 60, 69, 70, 109)] == [1, 1, 0.5, 0.5, 0.25, 2**-5]
 
 
 def test_non_finite_loss_stops_training_with_the_fix(patches):
@@ -72,8 +73,9 @@ def test_non_finite_loss_stops_training_with_the_fix(patches):
 def test_sample_statistics():
     values = torch.arange(1.0, 11.0)
     stats = sample_statistics(values)
-    assert stats == pytest.approx({"mean": 5.5, "std": float(np.std(np.arange(1, 11), ddof=1)), "median": 5.0,
-                                   "p90": 9.1, "count": 10})
+    assert stats == pytest.approx(
+        {"mean": 5.5, "std": float(np.std(np.arange(1, 11), ddof=1)), "median": 5.0, "p90": 9.1, "count": 10}
+    )
 
 
 def test_sparse_warnings_are_silenced_only_where_they_arise(tmp_path):
@@ -92,9 +94,11 @@ def test_sparse_warnings_are_silenced_only_where_they_arise(tmp_path):
         "V, F = grid_mesh(6)\n"
         "pack_meshes([F], [len(V)], [mesh_operators(V, F, ('laplacian', 'dirac'))]).to(torch.float64)\n"
         "assert warnings.filters == before, 'packing changed the warning filters'\n"
-        "torch.sparse_csr_tensor(torch.tensor([0, 1]), torch.tensor([0]), torch.tensor([1.0]), (1, 1))\n")
-    done = subprocess.run([sys.executable, "-W", "error::UserWarning", str(script)], capture_output=True, text=True,
-                          timeout=120)
+        "torch.sparse_csr_tensor(torch.tensor([0, 1]), torch.tensor([0]), torch.tensor([1.0]), (1, 1))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-W", "error::UserWarning", str(script)], capture_output=True, text=True, timeout=120
+    )
     # Packing passed; torch's own warning, outside packing, is still raised (as an error here).
     assert "UserWarning: Sparse" in done.stderr, done.stderr[-2000:]
     assert done.stderr.count("Traceback") == 1 and "line 11" in done.stderr, done.stderr[-2000:]

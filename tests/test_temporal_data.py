@@ -13,9 +13,20 @@ from sn.geometry.simulate import FallParams, fall_sequence
 
 
 def _module(cache_dir, **overrides):
-    settings = dict(train_sources=["camel"], test_sources=["dino"], condition_frames=2, predict_frames=40,
-                    train_sequences=6, test_sequences=2, val_fraction=0.34, batch_size=2, num_workers=0,
-                    generation_workers=2, simulation={"frames": 42}, cache_dir=str(cache_dir))
+    settings = dict(
+        train_sources=["camel"],
+        test_sources=["dino"],
+        condition_frames=2,
+        predict_frames=40,
+        train_sequences=6,
+        test_sequences=2,
+        val_fraction=0.34,
+        batch_size=2,
+        num_workers=0,
+        generation_workers=2,
+        simulation={"frames": 42},
+        cache_dir=str(cache_dir),
+    )
     settings.update(overrides)
     dm = TemporalDataModule(**settings)
     dm.request_operators(("laplacian", "dirac", "dirac_adj"))
@@ -42,7 +53,7 @@ def test_splits_are_disjoint_and_test_uses_held_out_sources(prepared):
     for split, source in (("train", "camel"), ("test", "dino")):
         arrays, meta = read_store(dm.split(split).path, sn.data.falls.FORMAT_VERSION)
         assert meta["sources"] == [source] and set(arrays["source"]) == {0}
-        (name, V, F), = dm.sources(split)
+        ((name, V, F),) = dm.sources(split)
         frames, faces = fall_sequence(V, F, int(arrays["seeds"][-1]), PatchParams(), FallParams(frames=42))
         v0, f0 = arrays["vertex_offsets"][-2], arrays["face_offsets"][-2]
         np.testing.assert_array_equal(arrays["faces"][f0:], faces)
@@ -75,7 +86,7 @@ def test_batches_pack_inputs_targets_and_operators(prepared):
             assert m.crow_indices().dtype == m.col_indices().dtype == torch.int32
     # Targets are offsets of frames 2..41 from frame 1; inputs are frames 0 and 1.
     one = sample[0]
-    v0, v1 = sample.arrays["vertex_offsets"][i:i + 2]
+    v0, v1 = sample.arrays["vertex_offsets"][i : i + 2]
     frames = np.asarray(sample.arrays["frames"][v0:v1])
     np.testing.assert_allclose(one["inputs"], np.concatenate([frames[:, 0], frames[:, 1]], axis=1))
     np.testing.assert_allclose(one["targets"].reshape(-1, 40, 3), frames[:, 2:42] - frames[:, 1:2], atol=1e-6)
@@ -97,8 +108,14 @@ def test_cache_is_reused_and_a_changed_config_never_is(prepared):
     again = _module(cache)
     again.prepare_data()
     assert (path / "manifest.json").stat().st_mtime_ns == stamp
-    for change in ({"patch": {"rings": 12}}, {"simulation": {"frames": 42, "ym": 1e-3}}, {"train_sequences": 5},
-                   {"seed": 1}, {"train_sources": ["bull"]}, {"source_edge_length": 0.02}):
+    for change in (
+        {"patch": {"rings": 12}},
+        {"simulation": {"frames": 42, "ym": 1e-3}},
+        {"train_sequences": 5},
+        {"seed": 1},
+        {"train_sources": ["bull"]},
+        {"source_edge_length": 0.02},
+    ):
         other = _module(cache, **change)
         assert other.split("train").path != path, change
 
@@ -140,15 +157,21 @@ def test_user_mesh_folder_replaces_the_cgal_archive(tmp_path):
     folder.mkdir()
     trimesh.creation.icosphere(subdivisions=4).export(folder / "ball.obj")
     trimesh.creation.capsule(height=1.0, radius=0.4, count=[48, 48]).export(folder / "pill.ply")
-    dm = _module(tmp_path / "cache", source_folder=str(folder), train_sources=["ball"], test_sources=["pill"],
-                 patch={"rings": 8, "target_vertices": 150, "min_vertices": 60})
+    dm = _module(
+        tmp_path / "cache",
+        source_folder=str(folder),
+        train_sources=["ball"],
+        test_sources=["pill"],
+        patch={"rings": 8, "target_vertices": 150, "min_vertices": 60},
+    )
     dm.prepare_data()
     dm.setup()
     batch = next(iter(dm.test_dataloader()))
     assert batch.inputs.shape[1] == 6 and 60 <= batch.meshes.vertex_counts[0] <= 160
     with pytest.raises(MeshError, match="no mesh named 'cube'"):
-        _module(tmp_path / "cache", source_folder=str(folder), train_sources=["cube"], test_sources=["pill"]
-                ).prepare_data()
+        _module(
+            tmp_path / "cache", source_folder=str(folder), train_sources=["cube"], test_sources=["pill"]
+        ).prepare_data()
 
 
 def test_swapping_two_source_files_never_reuses_the_prepared_sources(tmp_path):
@@ -158,8 +181,9 @@ def test_swapping_two_source_files_never_reuses_the_prepared_sources(tmp_path):
     trimesh.creation.icosphere(subdivisions=3).export(ball)
     trimesh.creation.capsule(height=1.0, radius=0.4, count=[24, 24]).export(pill)
     trimesh.creation.box().export(folder / "box.obj")
-    settings = dict(source_folder=str(folder), train_sources=["ball", "pill"], test_sources=["box"],
-                    source_edge_length=None)
+    settings = dict(
+        source_folder=str(folder), train_sources=["ball", "pill"], test_sources=["box"], source_edge_length=None
+    )
     before = _module(tmp_path / "cache", **settings).split("train").path
     contents = ball.read_bytes(), pill.read_bytes()
     ball.write_bytes(contents[1])

@@ -1,5 +1,6 @@
 """Trust in what a run folder holds: checkpoints that cannot run code, run folders that stay
 inside outputs/."""
+
 import subprocess
 import sys
 from pathlib import Path
@@ -31,8 +32,16 @@ def crafted_run(tmp_path_factory, cache_dir):
     from omegaconf import OmegaConf
 
     folder = tmp_path_factory.mktemp("crafted")
-    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
-                       f"data.cache_dir={cache_dir}"])
+    cfg = load_config(
+        [
+            "task=temporal",
+            "model=mlp",
+            "experiment=smoke",
+            "model.depth=1",
+            "model.width=8",
+            f"data.cache_dir={cache_dir}",
+        ]
+    )
     (folder / ".hydra").mkdir()
     (folder / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     (folder / ".hydra" / "overrides.yaml").write_text("- model=mlp\n")
@@ -53,8 +62,17 @@ def test_a_crafted_checkpoint_is_refused_by_predict_resume_and_report(crafted_ru
     folder, marker = crafted_run
     with pytest.raises(CheckpointError, match=f"{folder / CHECKPOINT} cannot be read as a checkpoint"):
         predict.predict(folder)
-    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
-                       f"data.cache_dir={cache_dir}", f"resume={folder / CHECKPOINT}"])
+    cfg = load_config(
+        [
+            "task=temporal",
+            "model=mlp",
+            "experiment=smoke",
+            "model.depth=1",
+            "model.width=8",
+            f"data.cache_dir={cache_dir}",
+            f"resume={folder / CHECKPOINT}",
+        ]
+    )
     with pytest.raises(CheckpointError, match="cannot be read as a checkpoint"):
         train(cfg, tmp_path / "resumed")
     from sn.report import report
@@ -73,8 +91,12 @@ def test_config_values_in_the_run_folder_cannot_leave_outputs(tmp_path):
     work = tmp_path / "a" / "b" / "c"
     work.mkdir(parents=True)
     # The model name is no model, so the run stops at once, after Hydra made its folder.
-    subprocess.run([sys.executable, "-m", "sn.run", "task=temporal", "experiment=smoke", "model.name=../../../escape"],
-                   capture_output=True, text=True, cwd=work)
+    subprocess.run(
+        [sys.executable, "-m", "sn.run", "task=temporal", "experiment=smoke", "model.name=../../../escape"],
+        capture_output=True,
+        text=True,
+        cwd=work,
+    )
     assert not list(tmp_path.rglob("escape")), "nothing outside outputs/"
     [made] = (work / "outputs" / "temporal").iterdir()
     assert made.name == ".._.._.._escape"
@@ -85,8 +107,14 @@ def _sn_run(cwd, *overrides):
 
 
 def test_a_resume_in_place_keeps_the_runs_config_and_history(tmp_path, cache_dir):
-    smoke = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
-             f"data.cache_dir={cache_dir}"]
+    smoke = [
+        "task=temporal",
+        "model=mlp",
+        "experiment=smoke",
+        "model.depth=1",
+        "model.width=8",
+        f"data.cache_dir={cache_dir}",
+    ]
     first = _sn_run(tmp_path, *smoke)
     assert first.returncode == 0, first.stderr[-2000:]
     [run] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
@@ -135,8 +163,16 @@ def json_error(path: Path) -> str:
 def test_predictions_never_overwrite_an_earlier_call(tmp_path, cache_dir):
     from omegaconf import OmegaConf
 
-    cfg = load_config(["task=correspondence", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
-                       f"data.cache_dir={cache_dir}"])
+    cfg = load_config(
+        [
+            "task=correspondence",
+            "model=mlp",
+            "experiment=smoke",
+            "model.depth=1",
+            "model.width=8",
+            f"data.cache_dir={cache_dir}",
+        ]
+    )
     run = tmp_path / "run"
     (run / ".hydra").mkdir(parents=True)
     (run / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
@@ -162,11 +198,13 @@ def test_generation_workers_end_when_their_parent_is_killed(tmp_path):
     import time
 
     script = tmp_path / "generate.py"
-    script.write_text("import time\n"
-                      "from sn.data.generation import GenerationPool\n"
-                      "if __name__ == '__main__':\n"
-                      "    with GenerationPool(2) as pool:\n"
-                      "        pool.map(time.sleep, [60] * 4, desc='sleeping')\n")
+    script.write_text(
+        "import time\n"
+        "from sn.data.generation import GenerationPool\n"
+        "if __name__ == '__main__':\n"
+        "    with GenerationPool(2) as pool:\n"
+        "        pool.map(time.sleep, [60] * 4, desc='sleeping')\n"
+    )
     parent = subprocess.Popen([sys.executable, str(script)], cwd=ROOT, stderr=subprocess.DEVNULL)
 
     def children() -> list[int]:
@@ -190,11 +228,19 @@ def test_generation_workers_end_when_their_parent_is_killed(tmp_path):
     os.kill(parent.pid, signal.SIGKILL)
     parent.wait()
     deadline = time.time() + 15
-    while any(Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]
-              for pid in workers) and time.time() < deadline:
+    while (
+        any(
+            Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]
+            for pid in workers
+        )
+        and time.time() < deadline
+    ):
         time.sleep(0.2)
-    alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()
-             and Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+    alive = [
+        pid
+        for pid in workers
+        if Path(f"/proc/{pid}").exists() and Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    ]
     assert not alive, f"orphaned workers {alive}"
 
 
@@ -248,8 +294,9 @@ USER_ERRORS = [
 def test_user_errors_print_one_message_naming_the_key_or_file(tmp_path, cache_dir, overrides, named):
     _scaled_mesh(tmp_path)
     overrides = [o.format(tmp=tmp_path) for o in overrides]
-    done = _sn_run(tmp_path, "task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}",
-                   *overrides)
+    done = _sn_run(
+        tmp_path, "task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}", *overrides
+    )
     # Lightning's start-up lines (seed, accelerators, its tip) aside.
     lightning = ("Seed set to", "GPU available", "TPU available", "💡 Tip", "`Trainer(")
     lines = [line for line in done.stderr.splitlines() if line.strip() and not line.startswith(lightning)]
@@ -279,8 +326,11 @@ def test_predict_refuses_a_temporal_mesh_far_from_the_training_scale(tmp_path, c
     write_mesh(tmp_path / "patch.ply", patch["last_frame"], patch["faces"])
     write_mesh(tmp_path / "huge.ply", patch["last_frame"] * 1e12, patch["faces"])
     assert len(predict.predict(run, meshes=[tmp_path / "patch.ply"])) == 40
-    with pytest.raises(ConfigError, match=r"huge.ply: mean edge length .* more than 2x outside what the model was "
-                                          r"trained on; rescale the mesh, or pass --force"):
+    with pytest.raises(
+        ConfigError,
+        match=r"huge.ply: mean edge length .* more than 2x outside what the model was "
+        r"trained on; rescale the mesh, or pass --force",
+    ):
         predict.predict(run, meshes=[tmp_path / "huge.ply"])
     assert not (run / "predictions" / "mesh_huge").exists()
     assert len(predict.predict(run, meshes=[tmp_path / "huge.ply"], force=True)) == 40
@@ -290,8 +340,17 @@ def _one_step_run(task: str, tmp_path, cache_dir) -> Path:
     """A smoke run of `task` (MLP) trained for one step, in its own run folder."""
     from omegaconf import OmegaConf
 
-    cfg = load_config([f"task={task}", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8",
-                       f"data.cache_dir={cache_dir}", "trainer.max_steps=1"])
+    cfg = load_config(
+        [
+            f"task={task}",
+            "model=mlp",
+            "experiment=smoke",
+            "model.depth=1",
+            "model.width=8",
+            f"data.cache_dir={cache_dir}",
+            "trainer.max_steps=1",
+        ]
+    )
     run = tmp_path / "run"
     (run / ".hydra").mkdir(parents=True)
     (run / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))

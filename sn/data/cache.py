@@ -5,6 +5,7 @@ version, the config that produced it, and each array's shape, dtype and sha256.
 It is written into a temporary sibling directory and renamed into place, so a
 crashed or concurrent writer never leaves a half-written store under the key.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -100,8 +101,9 @@ def read_store(path: Path, format_version: int, verify_hashes: bool = True) -> t
     except (OSError, json.JSONDecodeError) as err:
         raise CacheError(f"cache {path} has no readable {MANIFEST} ({err}); {fix}") from err
     if meta.get("format_version") != format_version:
-        raise CacheError(f"cache {path} has format version {meta.get('format_version')}, "
-                         f"this code writes {format_version}; {fix}")
+        raise CacheError(
+            f"cache {path} has format version {meta.get('format_version')}, this code writes {format_version}; {fix}"
+        )
     arrays = {}
     for name, entry in meta["arrays"].items():
         file = path / f"{name}.npy"
@@ -110,16 +112,19 @@ def read_store(path: Path, format_version: int, verify_hashes: bool = True) -> t
         except (OSError, ValueError) as err:
             raise CacheError(f"cache {path}: array {name} is unreadable ({err}); {fix}") from err
         if list(array.shape) != entry["shape"] or array.dtype.str != entry["dtype"]:
-            raise CacheError(f"cache {path}: array {name} is {array.dtype.str}{list(array.shape)}, manifest says "
-                             f"{entry['dtype']}{entry['shape']}; {fix}")
+            raise CacheError(
+                f"cache {path}: array {name} is {array.dtype.str}{list(array.shape)}, manifest says "
+                f"{entry['dtype']}{entry['shape']}; {fix}"
+            )
         if verify_hashes and file_sha256(file) != entry["sha256"]:
             raise CacheError(f"cache {path}: array {name} does not match its checksum (corrupted); {fix}")
         arrays[name] = array
     return arrays, meta
 
 
-def cached_store(path: Path, format_version: int, build: Callable[[], dict[str, np.ndarray]], meta: dict,
-                 verify_hashes: bool = True) -> dict[str, np.ndarray]:
+def cached_store(
+    path: Path, format_version: int, build: Callable[[], dict[str, np.ndarray]], meta: dict, verify_hashes: bool = True
+) -> dict[str, np.ndarray]:
     """The arrays stored at `path`, first built with `build()` and published with `meta` (which
     gets the format version) if no store is there yet."""
     path = Path(path)

@@ -1,6 +1,7 @@
 """Shape classification (SHREC-style): which family a posed, remeshed shape belongs to. The shapes
 are the correspondence generator's (subjects of each CGAL source, ARAP-posed, remeshed on their
 own); the label is the family."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -14,7 +15,11 @@ from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import read_store
 from sn.data.collate import pack_meshes
 from sn.data.shapes import (
-    FORMAT_VERSION, ShapeParams, ShapeStore, TurnedShapes, generated_shape_set,
+    FORMAT_VERSION,
+    ShapeParams,
+    ShapeStore,
+    TurnedShapes,
+    generated_shape_set,
 )
 from sn.data.module import MeshDataModule, parameters
 from sn.data.sources import prepared_sources
@@ -31,28 +36,31 @@ class ClassificationBatch(TensorFields):
     """Shapes packed into one graph, each with its family's index as label."""
 
     meshes: MeshBatch
-    positions: torch.Tensor        # (N, 3)
-    labels: torch.Tensor           # (shapes,)
-    shapes: tuple[int, ...]        # stored shape indices
+    positions: torch.Tensor  # (N, 3)
+    labels: torch.Tensor  # (shapes,)
+    shapes: tuple[int, ...]  # stored shape indices
 
     def __len__(self) -> int:
         return len(self.labels)
 
 
 def collate_shapes(samples: list[dict]) -> ClassificationBatch:
-    meshes = pack_meshes([s["faces"] for s in samples], [len(s["positions"]) for s in samples],
-                         [s["operators"] for s in samples])
+    meshes = pack_meshes(
+        [s["faces"] for s in samples], [len(s["positions"]) for s in samples], [s["operators"] for s in samples]
+    )
     positions = torch.from_numpy(np.concatenate([s["positions"] for s in samples]))
-    return ClassificationBatch(meshes=meshes, positions=positions,
-                               labels=torch.tensor([s["label"] for s in samples], dtype=torch.int64),
-                               shapes=tuple(s["shape"] for s in samples))
+    return ClassificationBatch(
+        meshes=meshes,
+        positions=positions,
+        labels=torch.tensor([s["label"] for s in samples], dtype=torch.int64),
+        shapes=tuple(s["shape"] for s in samples),
+    )
 
 
 class LabelledShapes(TurnedShapes, Dataset):
     """Stored shapes with their family as label, each turned as TurnedShapes says."""
 
-    def __init__(self, store: ShapeStore, shapes: np.ndarray, operators=(), rotation: str = "none",
-                 up_axis: str = "y"):
+    def __init__(self, store: ShapeStore, shapes: np.ndarray, operators=(), rotation: str = "none", up_axis: str = "y"):
         super().__init__(store, operators, rotation, up_axis, None)
         self.shapes = np.asarray(shapes, dtype=np.int64)
 
@@ -76,27 +84,54 @@ class ClassificationDataModule(MeshDataModule):
     `augment.rotation` turns every training shape anew at each draw."""
 
     collate = staticmethod(collate_shapes)
-    TRAINING_ONLY_KEYS = ("augment", "val_fraction", "batch_size", "num_workers", "generation_workers", "cache_dir",
-                          "verify_cache")
+    TRAINING_ONLY_KEYS = (
+        "augment",
+        "val_fraction",
+        "batch_size",
+        "num_workers",
+        "generation_workers",
+        "cache_dir",
+        "verify_cache",
+    )
 
-    def __init__(self, shapes: Sequence[str], subjects: int = 6, test_subjects: int = 2, poses: int = 4,
-                 test_poses: int = 1, holdout: str = "subjects", vertices: int = 1000, subject: dict | None = None,
-                 pose: dict | None = None, augment: dict | None = None, up_axis: str = "y",
-                 source_folder: str | None = None, cgal_archive: str = CGAL_ARCHIVE, source_edge_length: float = 0.01,
-                 val_fraction: float = 0.1, batch_size: int = 8, num_workers: int = 0,
-                 generation_workers: int | None = None, cache_dir: str | None = None, seed: int = 0,
-                 verify_cache: bool = True):
+    def __init__(
+        self,
+        shapes: Sequence[str],
+        subjects: int = 6,
+        test_subjects: int = 2,
+        poses: int = 4,
+        test_poses: int = 1,
+        holdout: str = "subjects",
+        vertices: int = 1000,
+        subject: dict | None = None,
+        pose: dict | None = None,
+        augment: dict | None = None,
+        up_axis: str = "y",
+        source_folder: str | None = None,
+        cgal_archive: str = CGAL_ARCHIVE,
+        source_edge_length: float = 0.01,
+        val_fraction: float = 0.1,
+        batch_size: int = 8,
+        num_workers: int = 0,
+        generation_workers: int | None = None,
+        cache_dir: str | None = None,
+        seed: int = 0,
+        verify_cache: bool = True,
+    ):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
         if len(shapes) < 2 or len(set(shapes)) < len(shapes):
             raise ConfigError(f"data.shapes={list(shapes)}: name at least two different meshes, one class each")
         if holdout not in HOLDOUTS:
-            raise ConfigError(f"data.holdout={holdout!r}: choose 'subjects' (test on held-out subjects) or 'poses' "
-                              "(held-out poses of every subject)")
-        held, of, key = ((test_subjects, subjects, "subjects") if holdout == "subjects"
-                         else (test_poses, poses, "poses"))
+            raise ConfigError(
+                f"data.holdout={holdout!r}: choose 'subjects' (test on held-out subjects) or 'poses' "
+                "(held-out poses of every subject)"
+            )
+        held, of, key = (test_subjects, subjects, "subjects") if holdout == "subjects" else (test_poses, poses, "poses")
         if subjects < 1 or poses < 1 or not 1 <= held < of:
-            raise ConfigError(f"data.test_{key}={held} of data.{key}={of}: hold out at least one and train on at "
-                              f"least one (data.subjects={subjects}, data.poses={poses} must be positive)")
+            raise ConfigError(
+                f"data.test_{key}={held} of data.{key}={of}: hold out at least one and train on at "
+                f"least one (data.subjects={subjects}, data.poses={poses} must be positive)"
+            )
         if vertices < 100:
             raise ConfigError(f"data.vertices={vertices}: remesh to at least 100 vertices")
         augment = dict(augment or {}) if isinstance(augment, (Mapping, type(None))) else None
@@ -109,8 +144,12 @@ class ClassificationDataModule(MeshDataModule):
             raise ConfigError(f"data.up_axis={up_axis!r}: choose one of {', '.join(AXES)}")
         self.shape_names, self.subjects, self.test_subjects = list(shapes), subjects, test_subjects
         self.poses, self.test_poses, self.holdout, self.up_axis = poses, test_poses, holdout, up_axis
-        self.params = ShapeParams(vertices, True, parameters(PoseParams, pose, "data.pose"),
-                                  parameters(SubjectParams, subject, "data.subject"))
+        self.params = ShapeParams(
+            vertices,
+            True,
+            parameters(PoseParams, pose, "data.pose"),
+            parameters(SubjectParams, subject, "data.subject"),
+        )
         self.source_folder, self.cgal_archive, self.source_edge_length = source_folder, cgal_archive, source_edge_length
         self.generation_workers = generation_workers
         self._shape_set = None
@@ -122,10 +161,17 @@ class ClassificationDataModule(MeshDataModule):
 
     def shape_set(self):
         if self._shape_set is None:
-            sources = prepared_sources(self.shape_names, self.cache_dir, self.source_folder, self.cgal_archive,
-                                       self.source_edge_length, self.verify_cache)
-            self._shape_set = generated_shape_set(self.cache_dir / "correspondence", sources, self.subjects,
-                                                  self.poses, self.seed, self.params)
+            sources = prepared_sources(
+                self.shape_names,
+                self.cache_dir,
+                self.source_folder,
+                self.cgal_archive,
+                self.source_edge_length,
+                self.verify_cache,
+            )
+            self._shape_set = generated_shape_set(
+                self.cache_dir / "correspondence", sources, self.subjects, self.poses, self.seed, self.params
+            )
         return self._shape_set
 
     def split_shapes(self) -> dict[str, np.ndarray]:
@@ -146,18 +192,29 @@ class ClassificationDataModule(MeshDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.datasets:
             return
-        self.store = ShapeStore(read_store(self.shape_set().path, FORMAT_VERSION, self.verify_cache)[0],
-                                key=self.shape_set().key)
+        self.store = ShapeStore(
+            read_store(self.shape_set().path, FORMAT_VERSION, self.verify_cache)[0], key=self.shape_set().key
+        )
         splits = self.split_shapes()
         train, val = self.split_validation(len(splits["train"]))
-        shapes = lambda k, **kw: LabelledShapes(self.store, k, self.operators, up_axis=self.up_axis, **kw)  # noqa: E731
-        self.datasets = {"train": shapes(splits["train"][train], rotation=self.augment_rotation),
-                         "val": shapes(splits["train"][val]), "test": shapes(splits["test"])}
+
+        def shapes(chosen, **kw):
+            return LabelledShapes(self.store, chosen, self.operators, up_axis=self.up_axis, **kw)
+
+        self.datasets = {
+            "train": shapes(splits["train"][train], rotation=self.augment_rotation),
+            "val": shapes(splits["train"][val]),
+            "test": shapes(splits["test"]),
+        }
         self.store_fixed_operators()
 
     def summary(self) -> dict:
         """What results.json records of the data: classes, shapes per split, mean vertex count."""
         counts = self.store.vertex_counts()
-        return {"classes": self.class_names, "shapes": {split: len(d) for split, d in self.datasets.items()},
-                "vertices_mean": float(counts.mean()), "holdout": self.holdout,
-                "augment_rotation": self.augment_rotation}
+        return {
+            "classes": self.class_names,
+            "shapes": {split: len(d) for split, d in self.datasets.items()},
+            "vertices_mean": float(counts.mean()),
+            "holdout": self.holdout,
+            "augment_rotation": self.augment_rotation,
+        }

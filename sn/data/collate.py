@@ -1,4 +1,5 @@
 """Packing per-mesh numpy/scipy data into a MeshBatch (runs in DataLoader workers)."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -18,10 +19,13 @@ def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
     index = np.int32 if matrix.nnz < 2**31 and max(matrix.shape) < 2**31 else np.int64
     # scipy already guarantees a valid CSR layout, so torch's checks are skipped.
     with quiet_sparse_csr_warnings():
-        return torch.sparse_csr_tensor(torch.from_numpy(matrix.indptr.astype(index)),
-                                       torch.from_numpy(matrix.indices.astype(index)),
-                                       torch.from_numpy(matrix.data.astype(np.float32)),
-                                       size=matrix.shape, check_invariants=False)
+        return torch.sparse_csr_tensor(
+            torch.from_numpy(matrix.indptr.astype(index)),
+            torch.from_numpy(matrix.indices.astype(index)),
+            torch.from_numpy(matrix.data.astype(np.float32)),
+            size=matrix.shape,
+            check_invariants=False,
+        )
 
 
 def block_diagonal(blocks: Sequence[sp.spmatrix]) -> sp.csr_matrix:
@@ -45,8 +49,9 @@ def block_operator(blocks: Sequence[sp.spmatrix]) -> SparseOperator:
     return SparseOperator(csr_tensor(packed), csr_tensor(packed.T.tocsr()))
 
 
-def pack_meshes(faces: Sequence[np.ndarray], vertex_counts: Sequence[int],
-                operators: Sequence[dict[str, sp.spmatrix]] = ()) -> MeshBatch:
+def pack_meshes(
+    faces: Sequence[np.ndarray], vertex_counts: Sequence[int], operators: Sequence[dict[str, sp.spmatrix]] = ()
+) -> MeshBatch:
     """Concatenate meshes: faces are offset into the packed vertex range and every
     operator becomes block-diagonal in the meshes' order."""
     vertex_counts = np.asarray(vertex_counts, dtype=np.int64)

@@ -1,5 +1,6 @@
 """Shape pairs for dense correspondence: pairs, as indices, of the generated shapes of
 sn.data.shapes (or of MPI-FAUST registrations), with labels from their shared locations."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -16,12 +17,21 @@ from sn.data.collate import pack_meshes
 from sn.data.generation import sample_seeds
 from sn.data.module import MeshDataModule, parameters
 from sn.data.shapes import (
-    FORMAT_VERSION, ShapeParams, ShapeSet, ShapeStore, TurnedShapes, generated_shape_set,
+    FORMAT_VERSION,
+    ShapeParams,
+    ShapeSet,
+    ShapeStore,
+    TurnedShapes,
+    generated_shape_set,
 )
 from sn.data.sources import prepared_sources
 from sn.errors import ConfigError
 from sn.geometry.correspondence import (
-    AXES, ROTATIONS, PoseParams, edge_distortion, random_rotation,
+    AXES,
+    ROTATIONS,
+    PoseParams,
+    edge_distortion,
+    random_rotation,
 )
 from sn.geometry.mesh import MeshError, load_mesh
 from sn.geometry.sources import CGAL_ARCHIVE
@@ -30,9 +40,10 @@ from sn.geometry.subjects import SubjectParams, area_distortion
 
 FAUST_KEY = "data.faust"
 FAUST_SHAPES = 100
-FAUST_POSES = 10          # tr_reg_<10 s + p>: subject s in pose p
+FAUST_POSES = 10  # tr_reg_<10 s + p>: subject s in pose p
 HOLDOUTS = ("subjects", "poses", "shapes")
 INPUT_FEATURES = ("hks",)
+
 
 @dataclass
 class CorrespondenceBatch(TensorFields):
@@ -41,10 +52,10 @@ class CorrespondenceBatch(TensorFields):
     `hks` holds each vertex's heat kernel signature when the task asked for it."""
 
     meshes: MeshBatch
-    positions: torch.Tensor        # (N, 3)
-    labels: torch.Tensor           # (source vertices of all pairs,)
-    shapes: tuple[tuple[int, int], ...]   # (source, target) shape indices of each pair
-    hks: torch.Tensor | None = None       # (N, times)
+    positions: torch.Tensor  # (N, 3)
+    labels: torch.Tensor  # (source vertices of all pairs,)
+    shapes: tuple[tuple[int, int], ...]  # (source, target) shape indices of each pair
+    hks: torch.Tensor | None = None  # (N, times)
 
     def __len__(self) -> int:
         return len(self.shapes)
@@ -63,8 +74,17 @@ class ShapePairs(TurnedShapes, Dataset):
     """Ordered pairs (source, target) of stored shapes, with labels computed when read; each shape
     turned as TurnedShapes says."""
 
-    def __init__(self, store: ShapeStore, pairs: np.ndarray, tolerance: float, operators=(), rotation: str = "none",
-                 up_axis: str = "y", fixed_rotations: dict[int, np.ndarray] | None = None, hks: bool = False):
+    def __init__(
+        self,
+        store: ShapeStore,
+        pairs: np.ndarray,
+        tolerance: float,
+        operators=(),
+        rotation: str = "none",
+        up_axis: str = "y",
+        fixed_rotations: dict[int, np.ndarray] | None = None,
+        hks: bool = False,
+    ):
         super().__init__(store, operators, rotation, up_axis, fixed_rotations)
         self.pairs, self.tolerance = np.asarray(pairs, dtype=np.int64), tolerance
         self.with_hks = hks
@@ -78,8 +98,12 @@ class ShapePairs(TurnedShapes, Dataset):
     def __getitem__(self, item: int) -> dict:
         source, target = map(int, self.pairs[item])
         target_mesh = self.store.mesh(target)
-        return {"source": self.shape(source), "target": self.shape(target, target_mesh),
-                "labels": self.store.labels(source, target, self.tolerance, target_mesh), "shapes": (source, target)}
+        return {
+            "source": self.shape(source),
+            "target": self.shape(target, target_mesh),
+            "labels": self.store.labels(source, target, self.tolerance, target_mesh),
+            "shapes": (source, target),
+        }
 
     def labelled_fraction(self) -> float:
         """The fraction of source vertices with a label, over all pairs."""
@@ -92,13 +116,18 @@ class ShapePairs(TurnedShapes, Dataset):
 
 def collate_pairs(samples: list[dict]) -> CorrespondenceBatch:
     shapes = [shape for s in samples for shape in (s["source"], s["target"])]
-    meshes = pack_meshes([s["faces"] for s in shapes], [len(s["positions"]) for s in shapes],
-                         [s["operators"] for s in shapes])
+    meshes = pack_meshes(
+        [s["faces"] for s in shapes], [len(s["positions"]) for s in shapes], [s["operators"] for s in shapes]
+    )
     hks = torch.from_numpy(np.concatenate([s["hks"] for s in shapes])) if "hks" in shapes[0] else None
     positions = torch.from_numpy(np.concatenate([s["positions"] for s in shapes]))
-    return CorrespondenceBatch(meshes=meshes, positions=positions,
-                               labels=torch.from_numpy(np.concatenate([s["labels"] for s in samples])),
-                               shapes=tuple(s["shapes"] for s in samples), hks=hks)
+    return CorrespondenceBatch(
+        meshes=meshes,
+        positions=positions,
+        labels=torch.from_numpy(np.concatenate([s["labels"] for s in samples])),
+        shapes=tuple(s["shapes"] for s in samples),
+        hks=hks,
+    )
 
 
 def family_pairs(family: np.ndarray, shapes: np.ndarray) -> np.ndarray:
@@ -115,13 +144,17 @@ def faust_registrations(folder: str | Path) -> list[np.ndarray]:
     folder = Path(folder)
     directory = folder / "training" / "registrations"
     if not directory.is_dir():
-        raise MeshError(f"{FAUST_KEY}={folder}: no training/registrations folder; point {FAUST_KEY} at the "
-                        "MPI-FAUST folder that holds training/registrations/tr_reg_000.ply")
+        raise MeshError(
+            f"{FAUST_KEY}={folder}: no training/registrations folder; point {FAUST_KEY} at the "
+            "MPI-FAUST folder that holds training/registrations/tr_reg_000.ply"
+        )
     paths = [directory / f"tr_reg_{k:03d}.ply" for k in range(FAUST_SHAPES)]
     missing = [p.name for p in paths if not p.is_file()]
     if missing:
-        raise MeshError(f"{FAUST_KEY}={folder}: {len(missing)} of the {FAUST_SHAPES} registrations are missing "
-                        f"(first: {directory / missing[0]})")
+        raise MeshError(
+            f"{FAUST_KEY}={folder}: {len(missing)} of the {FAUST_SHAPES} registrations are missing "
+            f"(first: {directory / missing[0]})"
+        )
     return paths
 
 
@@ -134,9 +167,11 @@ def _check_split(what: str, count: int, test: int, other: int) -> None:
     """Each split needs two shapes of a family for a pair: `test` of `count` `what` per family
     are test, each holding `other` shapes."""
     if not (1 <= test < count and test * other >= 2 and (count - test) * other >= 2):
-        raise ConfigError(f"data.test_{what}={test} with data.{what}={count} (and {other} shapes each): test and "
-                          f"training pairs are within one family, so each split needs at least two of its shapes; "
-                          f"hold out between 1 and {count - 1} {what}")
+        raise ConfigError(
+            f"data.test_{what}={test} with data.{what}={count} (and {other} shapes each): test and "
+            f"training pairs are within one family, so each split needs at least two of its shapes; "
+            f"hold out between 1 and {count - 1} {what}"
+        )
 
 
 class CorrespondenceDataModule(MeshDataModule):
@@ -157,23 +192,53 @@ class CorrespondenceDataModule(MeshDataModule):
 
     collate = staticmethod(collate_pairs)
     # Keys that change training or loading but not the test pairs or their frames.
-    TRAINING_ONLY_KEYS = ("augment", "val_fraction", "batch_size", "num_workers", "generation_workers", "cache_dir",
-                          "verify_cache")
+    TRAINING_ONLY_KEYS = (
+        "augment",
+        "val_fraction",
+        "batch_size",
+        "num_workers",
+        "generation_workers",
+        "cache_dir",
+        "verify_cache",
+    )
 
-    def __init__(self, shapes: Sequence[str] = ("man", "armadillo", "homer", "camel", "elephant", "bear"),
-                 subjects: int = 10, test_subjects: int = 2, poses: int = 10, test_poses: int = 2,
-                 holdout: str = "subjects", test_shapes: Sequence[str] = (), subject: dict | None = None,
-                 faust: str | None = None, faust_train: int = 80, vertices: int = 2000, remesh: bool = True,
-                 label_tolerance: float = 0.5, pose: dict | None = None, augment: dict | None = None,
-                 test_rotation: str = "none", up_axis: str = "y", source_folder: str | None = None,
-                 cgal_archive: str = CGAL_ARCHIVE, source_edge_length: float = 0.01, val_fraction: float = 0.05,
-                 batch_size: int = 4, num_workers: int = 2, generation_workers: int | None = None,
-                 cache_dir: str | None = None, seed: int = 0, verify_cache: bool = True):
+    def __init__(
+        self,
+        shapes: Sequence[str] = ("man", "armadillo", "homer", "camel", "elephant", "bear"),
+        subjects: int = 10,
+        test_subjects: int = 2,
+        poses: int = 10,
+        test_poses: int = 2,
+        holdout: str = "subjects",
+        test_shapes: Sequence[str] = (),
+        subject: dict | None = None,
+        faust: str | None = None,
+        faust_train: int = 80,
+        vertices: int = 2000,
+        remesh: bool = True,
+        label_tolerance: float = 0.5,
+        pose: dict | None = None,
+        augment: dict | None = None,
+        test_rotation: str = "none",
+        up_axis: str = "y",
+        source_folder: str | None = None,
+        cgal_archive: str = CGAL_ARCHIVE,
+        source_edge_length: float = 0.01,
+        val_fraction: float = 0.05,
+        batch_size: int = 4,
+        num_workers: int = 2,
+        generation_workers: int | None = None,
+        cache_dir: str | None = None,
+        seed: int = 0,
+        verify_cache: bool = True,
+    ):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
         if holdout not in HOLDOUTS:
-            raise ConfigError(f"data.holdout={holdout!r}: choose 'subjects' (test on held-out subjects, the "
-                              "paper's protocol), 'poses' (held-out poses of every subject) or 'shapes' "
-                              "(held-out shape families, data.test_shapes)")
+            raise ConfigError(
+                f"data.holdout={holdout!r}: choose 'subjects' (test on held-out subjects, the "
+                "paper's protocol), 'poses' (held-out poses of every subject) or 'shapes' "
+                "(held-out shape families, data.test_shapes)"
+            )
         if subjects < 1 or poses < 1:
             raise ConfigError(f"data.subjects={subjects} and data.poses={poses} must be positive")
         if faust is None:
@@ -184,28 +249,35 @@ class CorrespondenceDataModule(MeshDataModule):
             if holdout == "poses":
                 _check_split("poses", poses, test_poses, subjects)
             if holdout == "shapes" and (not test_shapes or not set(test_shapes) < set(shapes)):
-                raise ConfigError(f"data.holdout=shapes needs data.test_shapes, a proper subset of data.shapes "
-                                  f"{list(shapes)}; got {list(test_shapes)}")
+                raise ConfigError(
+                    f"data.holdout=shapes needs data.test_shapes, a proper subset of data.shapes "
+                    f"{list(shapes)}; got {list(test_shapes)}"
+                )
         else:
             if not 2 <= faust_train <= FAUST_SHAPES - 2:
                 raise ConfigError(f"data.faust_train={faust_train} must leave at least two shapes on each side")
             if holdout == "subjects" and faust_train % FAUST_POSES:
-                raise ConfigError(f"data.faust_train={faust_train} with data.holdout=subjects would split subject "
-                                  f"{faust_train // FAUST_POSES} between training and test; give a multiple of "
-                                  f"{FAUST_POSES} (the paper's: 80)")
+                raise ConfigError(
+                    f"data.faust_train={faust_train} with data.holdout=subjects would split subject "
+                    f"{faust_train // FAUST_POSES} between training and test; give a multiple of "
+                    f"{FAUST_POSES} (the paper's: 80)"
+                )
             if holdout == "shapes":
-                raise ConfigError(f"data.holdout=shapes with {FAUST_KEY}: MPI-FAUST is one shape family; hold "
-                                  "out subjects or poses")
+                raise ConfigError(
+                    f"data.holdout=shapes with {FAUST_KEY}: MPI-FAUST is one shape family; hold out subjects or poses"
+                )
             if holdout == "poses":
                 _check_split("poses", FAUST_POSES, test_poses, FAUST_SHAPES // FAUST_POSES)
         if vertices < 100:
             raise ConfigError(f"data.vertices={vertices}: remesh to at least 100 vertices")
         if label_tolerance <= 0:
-            raise ConfigError(f"data.label_tolerance must be positive (in target mean edge lengths), got "
-                              f"{label_tolerance}")
+            raise ConfigError(
+                f"data.label_tolerance must be positive (in target mean edge lengths), got {label_tolerance}"
+            )
         if augment is not None and not isinstance(augment, Mapping):
-            raise ConfigError(f"data.augment={augment!r}: it is a group of keys; set data.augment.rotation=so3 "
-                              "(or vertical, none)")
+            raise ConfigError(
+                f"data.augment={augment!r}: it is a group of keys; set data.augment.rotation=so3 (or vertical, none)"
+            )
         augment = dict(augment or {})
         unknown = set(augment) - {"rotation"}
         if unknown:
@@ -235,8 +307,9 @@ class CorrespondenceDataModule(MeshDataModule):
         """Per-vertex input features beyond positions that the task needs: {"hks": HKSParams}."""
         unknown = set(inputs) - set(INPUT_FEATURES)
         if unknown:
-            raise ConfigError(f"the correspondence data has no input features {sorted(unknown)}; it has "
-                              f"{', '.join(INPUT_FEATURES)}")
+            raise ConfigError(
+                f"the correspondence data has no input features {sorted(unknown)}; it has {', '.join(INPUT_FEATURES)}"
+            )
         if self.datasets:
             raise RuntimeError("request_inputs must come before setup: the datasets are already built")
         self.hks_params = inputs.get("hks")
@@ -252,19 +325,35 @@ class CorrespondenceDataModule(MeshDataModule):
             F = meshes[0][1]
             for path, (_, faces) in zip(paths, meshes):
                 if faces.shape != F.shape or not np.array_equal(faces, F):
-                    raise MeshError(f"{path} does not share tr_reg_000.ply's connectivity; {FAUST_KEY} must "
-                                    "point at MPI-FAUST's registrations")
+                    raise MeshError(
+                        f"{path} does not share tr_reg_000.ply's connectivity; {FAUST_KEY} must "
+                        "point at MPI-FAUST's registrations"
+                    )
             # One scale for all (the first shape's unit bounding-box diagonal), so that poses keep
             # their sizes; each is centred. Each scan is posed already: its "subject" is the template.
             scale = 1.0 / np.linalg.norm(np.ptp(meshes[0][0], axis=0))
             posed = tuple((V - V.mean(0)) * scale for V, _ in meshes)
             subjects = FAUST_SHAPES // FAUST_POSES
-            self._shape_set = ShapeSet(directory, ("faust",), ((posed[0], F),), (0,) * subjects, None,
-                                       tuple(k // FAUST_POSES for k in range(FAUST_SHAPES)),
-                                       tuple(range(FAUST_SHAPES)), posed, self.params)
+            self._shape_set = ShapeSet(
+                directory,
+                ("faust",),
+                ((posed[0], F),),
+                (0,) * subjects,
+                None,
+                tuple(k // FAUST_POSES for k in range(FAUST_SHAPES)),
+                tuple(range(FAUST_SHAPES)),
+                posed,
+                self.params,
+            )
             return self._shape_set
-        sources = prepared_sources(self.shape_names, self.cache_dir, self.source_folder, self.cgal_archive,
-                                   self.source_edge_length, self.verify_cache)
+        sources = prepared_sources(
+            self.shape_names,
+            self.cache_dir,
+            self.source_folder,
+            self.cgal_archive,
+            self.source_edge_length,
+            self.verify_cache,
+        )
         self._shape_set = generated_shape_set(directory, sources, self.subjects, self.poses, self.seed, self.params)
         return self._shape_set
 
@@ -274,7 +363,7 @@ class CorrespondenceDataModule(MeshDataModule):
         index = np.arange(len(shape_set.shape_subject))
         if self.faust is not None:
             if self.holdout == "subjects":
-                return {"train": index[:self.faust_train], "test": index[self.faust_train:]}
+                return {"train": index[: self.faust_train], "test": index[self.faust_train :]}
             test = index % FAUST_POSES >= FAUST_POSES - self.test_poses
         elif self.holdout == "subjects":
             test = np.array(shape_set.shape_subject) % self.subjects >= self.subjects - self.test_subjects
@@ -304,8 +393,9 @@ class CorrespondenceDataModule(MeshDataModule):
         if self.test_rotation == "none":
             return None
         seeds = sample_seeds(self.seed, "test_rotation", int(max(shapes)) + 1)
-        return {int(k): random_rotation(np.random.default_rng(seeds[k]), self.test_rotation, self.up_axis)
-                for k in shapes}
+        return {
+            int(k): random_rotation(np.random.default_rng(seeds[k]), self.test_rotation, self.up_axis) for k in shapes
+        }
 
     def setup(self, stage: str | None = None) -> None:
         if self.datasets:
@@ -320,11 +410,23 @@ class CorrespondenceDataModule(MeshDataModule):
         family = np.asarray(arrays["family"])
         train_pairs, test_pairs = (family_pairs(family, splits[s]) for s in ("train", "test"))
         train, val = self.split_validation(len(train_pairs))
-        pairs = lambda p, **kw: ShapePairs(self.store, p, self.label_tolerance, self.operators,  # noqa: E731
-                                           up_axis=self.up_axis, hks=hks is not None, **kw)
-        self.datasets = {"train": pairs(train_pairs[train], rotation=self.augment_rotation),
-                         "val": pairs(train_pairs[val]),
-                         "test": pairs(test_pairs, fixed_rotations=self.test_rotations(splits["test"]))}
+
+        def pairs(chosen, **kw):
+            return ShapePairs(
+                self.store,
+                chosen,
+                self.label_tolerance,
+                self.operators,
+                up_axis=self.up_axis,
+                hks=hks is not None,
+                **kw,
+            )
+
+        self.datasets = {
+            "train": pairs(train_pairs[train], rotation=self.augment_rotation),
+            "val": pairs(train_pairs[val]),
+            "test": pairs(test_pairs, fixed_rotations=self.test_rotations(splits["test"])),
+        }
         self.store_fixed_operators()
 
     def pair_distortion(self, pairs: np.ndarray) -> dict[str, dict[str, float]]:
@@ -335,9 +437,15 @@ class CorrespondenceDataModule(MeshDataModule):
             (Va, F), (Vb, _) = store.posed(a), store.posed(b)
             kind = "within_subjects" if store.subject(a) == store.subject(b) else "across_subjects"
             by_kind[kind].append((edge_distortion(Va, Vb, F), area_distortion(Va, Vb, F)))
-        return {kind: {"pairs": len(values), "edge": float(np.mean([v[0] for v in values])),
-                       "area": float(np.mean([v[1] for v in values]))}
-                for kind, values in by_kind.items() if values}
+        return {
+            kind: {
+                "pairs": len(values),
+                "edge": float(np.mean([v[0] for v in values])),
+                "area": float(np.mean([v[1] for v in values])),
+            }
+            for kind, values in by_kind.items()
+            if values
+        }
 
     def summary(self) -> dict:
         """What results.json records of the data: shape and pair counts, the subjects' distortion
@@ -349,17 +457,25 @@ class CorrespondenceDataModule(MeshDataModule):
         arrays = self.store.arrays
         counts = self.store.vertex_counts()
         stat = lambda key: {"mean": float(np.mean(arrays[key])), "max": float(np.max(arrays[key]))}  # noqa: E731
-        return {"shapes": len(self.store), "subjects": int(len(np.unique(arrays["subject"]))),
-                "vertices_mean": float(counts.mean()), "holdout": self.holdout,
-                "pairs": {split: len(d) for split, d in self.datasets.items()},
-                "subject_distortion": {"edge": stat("subject_edge"), "area": stat("subject_area")},
-                "pose_distortion": {"edge": stat("pose_edge"), "area": stat("pose_area")},
-                "flipped_faces": int(arrays["pose_flipped"].sum() + arrays["subject_flipped"].sum()),
-                "self_intersecting_faces": int(arrays["pose_intersecting"].sum()
-                                               + arrays["subject_intersecting"].sum()),
-                "rejected_draws": {kind: {"mean": float(np.mean(arrays[f"{kind[:-1]}_draws"] - 1)),
-                                          "max": int(np.max(arrays[f"{kind[:-1]}_draws"] - 1))}
-                                   for kind in ("subjects", "poses")},
-                "test_pair_distortion": self.pair_distortion(self.datasets["test"].pairs),
-                "test_labelled_fraction": self.datasets["test"].labelled_fraction(),
-                "augment_rotation": self.augment_rotation, "test_rotation": self.test_rotation}
+        return {
+            "shapes": len(self.store),
+            "subjects": int(len(np.unique(arrays["subject"]))),
+            "vertices_mean": float(counts.mean()),
+            "holdout": self.holdout,
+            "pairs": {split: len(d) for split, d in self.datasets.items()},
+            "subject_distortion": {"edge": stat("subject_edge"), "area": stat("subject_area")},
+            "pose_distortion": {"edge": stat("pose_edge"), "area": stat("pose_area")},
+            "flipped_faces": int(arrays["pose_flipped"].sum() + arrays["subject_flipped"].sum()),
+            "self_intersecting_faces": int(arrays["pose_intersecting"].sum() + arrays["subject_intersecting"].sum()),
+            "rejected_draws": {
+                kind: {
+                    "mean": float(np.mean(arrays[f"{kind[:-1]}_draws"] - 1)),
+                    "max": int(np.max(arrays[f"{kind[:-1]}_draws"] - 1)),
+                }
+                for kind in ("subjects", "poses")
+            },
+            "test_pair_distortion": self.pair_distortion(self.datasets["test"].pairs),
+            "test_labelled_fraction": self.datasets["test"].labelled_fraction(),
+            "augment_rotation": self.augment_rotation,
+            "test_rotation": self.test_rotation,
+        }

@@ -3,6 +3,7 @@ simulated in parallel and published as one content-keyed store per split.
 
 Kept free of torch so the spawned generator processes start quickly.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -23,15 +24,18 @@ from sn.geometry.simulate import FallParams, fall_sequence
 # have their own version (sn.data.sources) and survive a bump here.
 FORMAT_VERSION = 4
 
+
 def _simulate(task):
     split, source_index, seed, patch, params, name = task
     V, F = shared()[split][source_index]
     try:
         frames, faces = fall_sequence(V, F, seed, patch, params)
     except MeshError as err:
-        raise MeshError(f"{split} source {name!r}: {err}. In the config: a finer data.source_edge_length "
-                        "(or a finer mesh when it is null), more data.patch.rings or a smaller "
-                        "data.patch.min_vertices") from None
+        raise MeshError(
+            f"{split} source {name!r}: {err}. In the config: a finer data.source_edge_length "
+            "(or a finer mesh when it is null), more data.patch.rings or a smaller "
+            "data.patch.min_vertices"
+        ) from None
     return source_index, frames, faces
 
 
@@ -56,9 +60,15 @@ class FallSplit:
 
     def meta(self) -> dict:
         """The settings recorded in the store's manifest."""
-        return {"format_version": FORMAT_VERSION, "split": self.split, "count": self.count, "seed": self.seed,
-                "patch": asdict(self.patch), "simulation": asdict(self.params),
-                "sources": [name for name, _, _ in self.sources]}
+        return {
+            "format_version": FORMAT_VERSION,
+            "split": self.split,
+            "count": self.count,
+            "seed": self.seed,
+            "patch": asdict(self.patch),
+            "simulation": asdict(self.params),
+            "sources": [name for name, _, _ in self.sources],
+        }
 
 
 def generate_falls(splits: list[FallSplit], workers: int | None = None) -> None:
@@ -74,14 +84,24 @@ def generate_falls(splits: list[FallSplit], workers: int | None = None) -> None:
     with GenerationPool(workers, shared=meshes) as pool:
         for split in splits:
             seeds = sample_seeds(split.seed, split.split, split.count)
-            tasks = [(split.split, i % len(split.sources), int(s), split.patch, split.params,
-                      split.sources[i % len(split.sources)][0]) for i, s in enumerate(seeds)]
+            tasks = [
+                (
+                    split.split,
+                    i % len(split.sources),
+                    int(s),
+                    split.patch,
+                    split.params,
+                    split.sources[i % len(split.sources)][0],
+                )
+                for i, s in enumerate(seeds)
+            ]
             results = pool.map(_simulate, tasks, desc=f"simulating {split.split} sequences", unit="seq")
             frames = [f for _, f, _ in results]
             faces = [f for _, _, f in results]
             arrays = {
-                **Ragged.pack([f.transpose(1, 0, 2) for f in frames], np.float32).store_arrays("frames",
-                                                                                              "vertex_offsets"),
+                **Ragged.pack([f.transpose(1, 0, 2) for f in frames], np.float32).store_arrays(
+                    "frames", "vertex_offsets"
+                ),
                 **Ragged.pack(faces, np.int32).store_arrays("faces", "face_offsets"),
                 "source": np.array([s for s, _, _ in results], dtype=np.int64),
                 "seeds": seeds,

@@ -2,6 +2,7 @@
 
 Kept free of torch so the spawned generator processes start quickly.
 """
+
 from __future__ import annotations
 
 import logging
@@ -51,8 +52,12 @@ class GenerationPool:
 
     def __init__(self, workers: int | None = None, shared=None):
         self.workers = workers or os.cpu_count() or 1
-        self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_start_worker, initargs=(os.getpid(), shared))
+        self._pool = ProcessPoolExecutor(
+            self.workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_start_worker,
+            initargs=(os.getpid(), shared),
+        )
 
     def __enter__(self) -> "GenerationPool":
         return self
@@ -79,4 +84,3 @@ def sample_seeds(seed: int, split: str, count: int) -> np.ndarray:
 def split_entropy(seed: int, split: str) -> list[int]:
     """The entropy of a split's random draws: the dataset's seed and the split's name."""
     return [seed, sum(map(ord, split))]
-

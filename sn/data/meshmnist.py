@@ -5,6 +5,7 @@ The triangulations do not depend on the images (the paper's sampling process p(M
 Poisson process on the square), so each split stores one bank of flat triangulations and
 pairs them with images when a sample is read: heights and operators are computed then.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -65,8 +66,10 @@ def generate_banks(banks: list[TriangulationBank], workers: int | None = None) -
         for bank in banks:
             tasks = [(int(s), bank.params) for s in sample_seeds(bank.seed, bank.split, bank.count)]
             meshes = pool.map(_triangulate, tasks, desc=f"triangulating {bank.split} meshes", unit="mesh")
-            arrays = {**Ragged.pack([V for V, _ in meshes]).store_arrays("vertices", "vertex_offsets"),
-                      **Ragged.pack([F for _, F in meshes], np.int32).store_arrays("faces", "face_offsets")}
+            arrays = {
+                **Ragged.pack([V for V, _ in meshes]).store_arrays("vertices", "vertex_offsets"),
+                **Ragged.pack([F for _, F in meshes], np.int32).store_arrays("faces", "face_offsets"),
+            }
             write_store(bank.path, arrays, {**bank.meta(), "format_version": FORMAT_VERSION})
 
 
@@ -77,9 +80,9 @@ class HeightFieldBatch(TensorFields):
 
     surface: MeshBatch
     flat: MeshBatch
-    positions: torch.Tensor       # (N, 3) the 3D vertices
+    positions: torch.Tensor  # (N, 3) the 3D vertices
     flat_positions: torch.Tensor  # (N, 3) the same vertices at z = 0
-    labels: torch.Tensor          # (B,) the images' labels
+    labels: torch.Tensor  # (B,) the images' labels
 
     def __len__(self) -> int:
         return self.surface.num_meshes
@@ -92,8 +95,17 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
     the bank's next triangulation. The flat triangulations are fixed meshes, and so are the 3D
     meshes of a fixed assignment: their operators are read from stores once given."""
 
-    def __init__(self, images: np.ndarray, labels: np.ndarray, bank: list, height: float, min_quality: float,
-                 operators=(), assignment: np.ndarray | None = None, bank_key: str | None = None):
+    def __init__(
+        self,
+        images: np.ndarray,
+        labels: np.ndarray,
+        bank: list,
+        height: float,
+        min_quality: float,
+        operators=(),
+        assignment: np.ndarray | None = None,
+        bank_key: str | None = None,
+    ):
         self.images, self.labels, self.bank = images, labels, bank
         self.height, self.min_quality = height, min_quality
         self.operators = tuple(operators)
@@ -112,8 +124,10 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
             V = height_field(self.images[item], V_flat, self.height)
             if triangle_quality(V, faces).min() >= self.min_quality:
                 return V, V_flat, faces, index
-        raise MeshError(f"image {item}: every triangulation of the bank has a sliver in 3D at data.height="
-                        f"{self.height}; lower data.height or data.triangulation.min_quality")
+        raise MeshError(
+            f"image {item}: every triangulation of the bank has a sliver in 3D at data.height="
+            f"{self.height}; lower data.height or data.triangulation.min_quality"
+        )
 
     def __getitem__(self, item: int) -> dict:
         start = int(torch.randint(len(self.bank), ()) if self.assignment is None else self.assignment[item])
@@ -122,12 +136,16 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
     def fixed_meshes(self) -> dict[str, FixedMeshList]:
         if self.bank_key is None:
             return {}
-        meshes = {"flat triangulations": FixedMeshList((self.bank_key,), len(self.bank),
-                                                       lambda: [(V, F.astype(np.int64)) for V, F in self.bank])}
+        meshes = {
+            "flat triangulations": FixedMeshList(
+                (self.bank_key,), len(self.bank), lambda: [(V, F.astype(np.int64)) for V, F in self.bank]
+            )
+        }
         if self.assignment is not None:
             key = (self.bank_key, self.height, self.min_quality, np.asarray(self.images), self.assignment)
-            meshes["height fields"] = FixedMeshList(key, len(self), lambda: [
-                self.mesh(i, int(t))[::2] for i, t in enumerate(self.assignment)])
+            meshes["height fields"] = FixedMeshList(
+                key, len(self), lambda: [self.mesh(i, int(t))[::2] for i, t in enumerate(self.assignment)]
+            )
         return meshes
 
     def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
@@ -142,27 +160,41 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
         """The bank's triangulation alone, as a sample at z = 0 (for decoding onto it)."""
         V_flat, faces = self.bank[triangulation][0], self.bank[triangulation][1].astype(np.int64)
         flat_operators = self.flat_operators(triangulation, V_flat, faces)
-        return {"positions": V_flat.astype(np.float32), "flat_positions": V_flat.astype(np.float32), "faces": faces,
-                "surface_operators": flat_operators, "flat_operators": flat_operators, "label": -1}
+        return {
+            "positions": V_flat.astype(np.float32),
+            "flat_positions": V_flat.astype(np.float32),
+            "faces": faces,
+            "surface_operators": flat_operators,
+            "flat_operators": flat_operators,
+            "label": -1,
+        }
 
     def sample(self, item: int, triangulation: int) -> dict:
         """Image `item` on the bank's triangulation `triangulation` (or the next sliver-free one)."""
         V, V_flat, faces, used = self.mesh(item, triangulation)
         stored = "height fields" in self.stored and triangulation == self.assignment[item]
         surface = self.stored["height fields"][item] if stored else mesh_operators(V, faces, self.operators)
-        return {"positions": V.astype(np.float32), "flat_positions": V_flat.astype(np.float32), "faces": faces,
-                "surface_operators": surface, "flat_operators": self.flat_operators(used, V_flat, faces),
-                "label": int(self.labels[item])}
+        return {
+            "positions": V.astype(np.float32),
+            "flat_positions": V_flat.astype(np.float32),
+            "faces": faces,
+            "surface_operators": surface,
+            "flat_operators": self.flat_operators(used, V_flat, faces),
+            "label": int(self.labels[item]),
+        }
 
 
 def collate_height_fields(samples: list[dict]) -> HeightFieldBatch:
     faces = [s["faces"] for s in samples]
     counts = [len(s["positions"]) for s in samples]
     cat = lambda key: torch.from_numpy(np.concatenate([s[key] for s in samples]))  # noqa: E731
-    return HeightFieldBatch(surface=pack_meshes(faces, counts, [s["surface_operators"] for s in samples]),
-                            flat=pack_meshes(faces, counts, [s["flat_operators"] for s in samples]),
-                            positions=cat("positions"), flat_positions=cat("flat_positions"),
-                            labels=torch.tensor([s["label"] for s in samples]))
+    return HeightFieldBatch(
+        surface=pack_meshes(faces, counts, [s["surface_operators"] for s in samples]),
+        flat=pack_meshes(faces, counts, [s["flat_operators"] for s in samples]),
+        positions=cat("positions"),
+        flat_positions=cat("flat_positions"),
+        labels=torch.tensor([s["label"] for s in samples]),
+    )
 
 
 class MeshMNISTDataModule(MeshDataModule):
@@ -173,16 +205,31 @@ class MeshMNISTDataModule(MeshDataModule):
 
     collate = staticmethod(collate_height_fields)
 
-    def __init__(self, images: str = FASHION_MNIST, train_images: int | None = None, test_images: int | None = None,
-                 height: float = 1.0, triangulation: dict | None = None, train_triangulations: int = 10000,
-                 test_triangulations: int = 2000, resample: bool = True, val_fraction: float = 0.05,
-                 batch_size: int = 32, num_workers: int = 2, generation_workers: int | None = None,
-                 cache_dir: str | None = None, seed: int = 0, verify_cache: bool = True):
+    def __init__(
+        self,
+        images: str = FASHION_MNIST,
+        train_images: int | None = None,
+        test_images: int | None = None,
+        height: float = 1.0,
+        triangulation: dict | None = None,
+        train_triangulations: int = 10000,
+        test_triangulations: int = 2000,
+        resample: bool = True,
+        val_fraction: float = 0.05,
+        batch_size: int = 32,
+        num_workers: int = 2,
+        generation_workers: int | None = None,
+        cache_dir: str | None = None,
+        seed: int = 0,
+        verify_cache: bool = True,
+    ):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
         if height <= 0:
             raise ConfigError(f"data.height must be positive (z = height · grey value), got {height}")
-        for key, value in (("train_triangulations", train_triangulations),
-                           ("test_triangulations", test_triangulations)):
+        for key, value in (
+            ("train_triangulations", train_triangulations),
+            ("test_triangulations", test_triangulations),
+        ):
             if value < 1:
                 raise ConfigError(f"data.{key} must be at least 1, got {value}")
         self.images_folder = images
@@ -201,23 +248,25 @@ class MeshMNISTDataModule(MeshDataModule):
         images, labels = load_idx_split(self.images_folder, split, key="data.images")
         expected = (int(round(self.params.side)) + 1,) * 2
         if images.shape[1:] != expected:
-            raise ConfigError(f"data.images={self.images_folder}: the {split} images are {images.shape[1:]} pixels, "
-                              f"but data.triangulation.side={self.params.side} needs {expected}; set the side to "
-                              "the image width minus 1")
+            raise ConfigError(
+                f"data.images={self.images_folder}: the {split} images are {images.shape[1:]} pixels, "
+                f"but data.triangulation.side={self.params.side} needs {expected}; set the side to "
+                "the image width minus 1"
+            )
         count = self.counts[split]
         if count is not None:
             if count < 1:
                 raise ConfigError(f"data.{split}_images must be positive or null (all), got {count}")
             if count > len(images):
-                raise ConfigError(f"data.{split}_images={count}, but {self.images_folder} holds {len(images)} "
-                                  f"{split} images")
+                raise ConfigError(
+                    f"data.{split}_images={count}, but {self.images_folder} holds {len(images)} {split} images"
+                )
             images, labels = images[:count], labels[:count]
         return images, labels
 
     def bank(self, split: str) -> TriangulationBank:
         """What the split's stored triangulations are, and where they are stored."""
-        return TriangulationBank(self.cache_dir / "meshmnist", split, self.bank_sizes[split], self.seed,
-                                 self.params)
+        return TriangulationBank(self.cache_dir / "meshmnist", split, self.bank_sizes[split], self.seed, self.params)
 
     def prepare_data(self) -> None:
         for split in ("train", "test"):
@@ -237,15 +286,28 @@ class MeshMNISTDataModule(MeshDataModule):
             return np.random.default_rng(split_entropy(self.seed, split)).integers(len(bank), size=count)
 
         def dataset(images, labels, bank, assignment, split):
-            return HeightFieldMeshes(images, labels, bank, self.height, self.params.min_quality, self.operators,
-                                     assignment, bank_key=self.bank(split).path.name)
+            return HeightFieldMeshes(
+                images,
+                labels,
+                bank,
+                self.height,
+                self.params.min_quality,
+                self.operators,
+                assignment,
+                bank_key=self.bank(split).path.name,
+            )
 
         self.datasets = {
-            "train": dataset(train_images[train], train_labels[train], train_bank,
-                             None if self.resample else fixed("train", len(train), train_bank), "train"),
-            "val": dataset(train_images[val], train_labels[val], train_bank, fixed("val", len(val), train_bank),
-                           "train"),
-            "test": dataset(test_images, test_labels, test_bank, fixed("test", len(test_images), test_bank),
-                            "test"),
+            "train": dataset(
+                train_images[train],
+                train_labels[train],
+                train_bank,
+                None if self.resample else fixed("train", len(train), train_bank),
+                "train",
+            ),
+            "val": dataset(
+                train_images[val], train_labels[val], train_bank, fixed("val", len(val), train_bank), "train"
+            ),
+            "test": dataset(test_images, test_labels, test_bank, fixed("test", len(test_images), test_bank), "test"),
         }
         self.store_fixed_operators()

@@ -1,5 +1,6 @@
 """What every task's LightningDataModule shares: the operators to compute, the
 train/validation split, and the loaders over packed batches."""
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
@@ -38,8 +39,15 @@ class MeshDataModule(L.LightningDataModule):
     collate: Callable[[list], object]
     generation_workers: int | None = None
 
-    def __init__(self, batch_size: int, num_workers: int, val_fraction: float, cache_dir: str | None, seed: int,
-                 verify_cache: bool = True):
+    def __init__(
+        self,
+        batch_size: int,
+        num_workers: int,
+        val_fraction: float,
+        cache_dir: str | None,
+        seed: int,
+        verify_cache: bool = True,
+    ):
         super().__init__()
         if batch_size < 1:
             raise ConfigError(f"data.batch_size must be positive, got {batch_size}")
@@ -71,8 +79,10 @@ class MeshDataModule(L.LightningDataModule):
         order = np.random.default_rng(self.seed).permutation(count)
         n_val = int(round(self.val_fraction * count))
         if count - n_val < self.batch_size:
-            raise ConfigError(f"{count} training samples leave {count - n_val} after validation, fewer than "
-                              f"data.batch_size={self.batch_size}; generate more or lower data.batch_size")
+            raise ConfigError(
+                f"{count} training samples leave {count - n_val} after validation, fewer than "
+                f"data.batch_size={self.batch_size}; generate more or lower data.batch_size"
+            )
         return np.sort(order[n_val:]), np.sort(order[:n_val])
 
     def store_fixed_operators(self) -> None:
@@ -87,8 +97,9 @@ class MeshDataModule(L.LightningDataModule):
                 for kind, meshes in dataset.fixed_meshes().items():
                     path = operator_store_path(self.cache_dir / "operators", meshes, self.operators)
                     if path not in opened:
-                        opened[path] = fixed_mesh_operators(path, meshes, self.operators, f"{split} {kind}",
-                                                            self.generation_workers, self.verify_cache)
+                        opened[path] = fixed_mesh_operators(
+                            path, meshes, self.operators, f"{split} {kind}", self.generation_workers, self.verify_cache
+                        )
                     dataset.use_stored_operators(kind, opened[path])
 
     def summary(self) -> dict:
@@ -96,9 +107,17 @@ class MeshDataModule(L.LightningDataModule):
         return {}
 
     def _loader(self, split: str, shuffle: bool, sampler=None) -> DataLoader:
-        return DataLoader(self.datasets[split], batch_size=self.batch_size, shuffle=shuffle, drop_last=shuffle,
-                          num_workers=self.num_workers, collate_fn=self.collate, sampler=sampler,
-                          pin_memory=torch.cuda.is_available(), persistent_workers=self.num_workers > 0)
+        return DataLoader(
+            self.datasets[split],
+            batch_size=self.batch_size,
+            shuffle=shuffle,
+            drop_last=shuffle,
+            num_workers=self.num_workers,
+            collate_fn=self.collate,
+            sampler=sampler,
+            pin_memory=torch.cuda.is_available(),
+            persistent_workers=self.num_workers > 0,
+        )
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)
@@ -112,6 +131,7 @@ class MeshDataModule(L.LightningDataModule):
         trainer = self.trainer
         if trainer is None or trainer.world_size == 1:
             return self._loader("test", shuffle=False)
-        sampler = UnrepeatedDistributedSampler(self.datasets["test"], num_replicas=trainer.world_size,
-                                               rank=trainer.global_rank, shuffle=False)
+        sampler = UnrepeatedDistributedSampler(
+            self.datasets["test"], num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False
+        )
         return self._loader("test", shuffle=False, sampler=sampler)

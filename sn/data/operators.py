@@ -3,6 +3,7 @@ MeshBatch field that carries it, and how it is computed; and stores of the opera
 meshes, computed once per mesh and read back at every draw.
 
 Kept free of torch so the spawned processes that compute operators start quickly."""
+
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
@@ -94,10 +95,15 @@ class StoredOperators:
 
     def __init__(self, arrays: dict[str, np.ndarray], names: Sequence[str]):
         self.names = tuple(names)
-        self._parts = {name: (Ragged.of(arrays, f"{name}_data", f"{name}_entry_offsets"),
-                              Ragged.of(arrays, f"{name}_indices", f"{name}_entry_offsets"),
-                              Ragged.of(arrays, f"{name}_indptr", f"{name}_row_offsets"), arrays[f"{name}_shape"])
-                       for name in self.names}
+        self._parts = {
+            name: (
+                Ragged.of(arrays, f"{name}_data", f"{name}_entry_offsets"),
+                Ragged.of(arrays, f"{name}_indices", f"{name}_entry_offsets"),
+                Ragged.of(arrays, f"{name}_indptr", f"{name}_row_offsets"),
+                arrays[f"{name}_shape"],
+            )
+            for name in self.names
+        }
 
     def __len__(self) -> int:
         return len(self._parts[self.names[0]][3])
@@ -113,11 +119,17 @@ class StoredOperators:
         arrays = {}
         for name in names:
             matrices = [ops[name] for ops in per_mesh]
-            arrays.update(Ragged.pack([m.data for m in matrices], np.float32).store_arrays(
-                f"{name}_data", f"{name}_entry_offsets"))
+            arrays.update(
+                Ragged.pack([m.data for m in matrices], np.float32).store_arrays(
+                    f"{name}_data", f"{name}_entry_offsets"
+                )
+            )
             arrays[f"{name}_indices"] = Ragged.pack([m.indices for m in matrices], np.int32).values
-            arrays.update(Ragged.pack([m.indptr for m in matrices], np.int64).store_arrays(
-                f"{name}_indptr", f"{name}_row_offsets"))
+            arrays.update(
+                Ragged.pack([m.indptr for m in matrices], np.int64).store_arrays(
+                    f"{name}_indptr", f"{name}_row_offsets"
+                )
+            )
             arrays[f"{name}_shape"] = np.array([m.shape for m in matrices], dtype=np.int64).reshape(-1, 2)
         return arrays
 
@@ -132,8 +144,9 @@ def _store_meta(meshes: FixedMeshList, names: Sequence[str]) -> dict:
     return {"format_version": OPERATOR_STORE_VERSION, "operators": list(names), "meshes": meshes.count}
 
 
-def fixed_mesh_operators(path: Path, meshes: FixedMeshList, names: Sequence[str], what: str,
-                         workers: int | None = None, verify: bool = True) -> StoredOperators | None:
+def fixed_mesh_operators(
+    path: Path, meshes: FixedMeshList, names: Sequence[str], what: str, workers: int | None = None, verify: bool = True
+) -> StoredOperators | None:
     """The operators `names` of every mesh of `meshes` from the store at `path`
     (operator_store_path), computed into it first if it is not there. None when no operator is
     asked for."""
@@ -151,10 +164,13 @@ def fixed_mesh_operators(path: Path, meshes: FixedMeshList, names: Sequence[str]
         else:
             with GenerationPool(workers) as pool:
                 per_mesh = pool.map(_operators_of, tasks, desc=f"operators of {what}", unit="mesh")
-        write_store(path, StoredOperators.arrays(per_mesh, names), {**_store_meta(meshes, names),
-                                                                    "first_written_for": what})
+        write_store(
+            path, StoredOperators.arrays(per_mesh, names), {**_store_meta(meshes, names), "first_written_for": what}
+        )
     stored = StoredOperators(read_store(path, OPERATOR_STORE_VERSION, verify)[0], names)
     if len(stored) != meshes.count:
-        raise CacheError(f"cache {path} holds the operators of {len(stored)} meshes, its key says {meshes.count}; "
-                         f"delete {path} to compute them again")
+        raise CacheError(
+            f"cache {path} holds the operators of {len(stored)} meshes, its key says {meshes.count}; "
+            f"delete {path} to compute them again"
+        )
     return stored

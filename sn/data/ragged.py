@@ -1,5 +1,6 @@
 """Variable-length arrays stored back to back, with offsets: how every store here keeps its meshes,
 sequences and operators without padding."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -40,7 +41,7 @@ class Ragged:
         if not -len(self) <= k < len(self):
             raise IndexError(f"row {k} of a ragged array of {len(self)} rows")
         k = k % len(self)
-        return np.asarray(self.values[self.offsets[k]:self.offsets[k + 1]])
+        return np.asarray(self.values[self.offsets[k] : self.offsets[k + 1]])
 
     def lengths(self) -> np.ndarray:
         return np.diff(self.offsets)

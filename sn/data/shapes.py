@@ -7,6 +7,7 @@ Every subject and pose of a family keeps the family source's connectivity, so a 
 names the same material point on any other: that is the ground truth between shapes, within and
 across subjects.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -24,15 +25,25 @@ from sn.data.operators import FixedMeshes, FixedMeshList, StoredOperators, mesh_
 from sn.data.generation import GenerationPool, sample_seeds, shared
 from sn.data.ragged import Ragged
 from sn.geometry.correspondence import (
-    HEAT_TIME_COEFFICIENT, PoseParams, arap_pose, edge_distortion, geodesic_distances, located_points, nearest_labels,
-    random_rotation, remesh, rotate_about_centroid, surface_locations, vertex_locations,
+    HEAT_TIME_COEFFICIENT,
+    PoseParams,
+    arap_pose,
+    edge_distortion,
+    geodesic_distances,
+    located_points,
+    nearest_labels,
+    random_rotation,
+    remesh,
+    rotate_about_centroid,
+    surface_locations,
+    vertex_locations,
 )
 from sn.geometry.mesh import MeshError, mean_edge_length
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.geometry.subjects import SubjectParams, area_distortion, flipped_faces, self_intersecting_faces, subject_shape
 
 # Bump when the stored shapes or geodesics change meaning (part of every store's key).
-FORMAT_VERSION = 3          # 3: remeshed shapes have no sliver (geometry.correspondence.remesh)
+FORMAT_VERSION = 3  # 3: remeshed shapes have no sliver (geometry.correspondence.remesh)
 # Part of the heat kernel signatures' key: bump when sn.geometry.spectral changes their values.
 HKS_VERSION = 1
 
@@ -53,9 +64,12 @@ SOUND_DRAWS = 100
 def soundness(before: np.ndarray, after: np.ndarray, F: np.ndarray) -> dict[str, float]:
     """How far one embedding of a mesh is from another, and whether it stayed a sound surface:
     edge-length and area distortion, flipped faces, self-intersecting faces."""
-    return {"edge": edge_distortion(before, after, F), "area": area_distortion(before, after, F),
-            "flipped": int(flipped_faces(before, after, F).sum()),
-            "intersecting": int(self_intersecting_faces(after, F).sum())}
+    return {
+        "edge": edge_distortion(before, after, F),
+        "area": area_distortion(before, after, F),
+        "flipped": int(flipped_faces(before, after, F).sum()),
+        "intersecting": int(self_intersecting_faces(after, F).sum()),
+    }
 
 
 def sound_draw(draw, before: np.ndarray, F: np.ndarray, what: str, fix: str) -> tuple[np.ndarray, dict]:
@@ -77,8 +91,9 @@ def _build_shape(task):
     S, F = shared()[subject]
     if posed is None:
         rng = np.random.default_rng(seed)
-        U, checks = sound_draw(lambda: arap_pose(S, F, rng, params.pose), S, F, f"poses of subject {subject}",
-                               "lower data.pose.max_angle")
+        U, checks = sound_draw(
+            lambda: arap_pose(S, F, rng, params.pose), S, F, f"poses of subject {subject}", "lower data.pose.max_angle"
+        )
     else:
         U, checks = posed, {**soundness(S, posed, F), "draws": 1}
     if params.remesh:
@@ -124,10 +139,16 @@ class ShapeSet:
         return tuple(self.subject_family[s] for s in self.shape_subject)
 
     def meta(self) -> dict:
-        return {"format_version": FORMAT_VERSION, "families": list(self.family_names),
-                "subject_family": list(self.subject_family), "subject_seeds": self.subject_seeds,
-                "shape_subject": list(self.shape_subject), "shape_seeds": list(self.shape_seeds),
-                "registrations": self.registrations is not None, "shape": asdict(self.params)}
+        return {
+            "format_version": FORMAT_VERSION,
+            "families": list(self.family_names),
+            "subject_family": list(self.subject_family),
+            "subject_seeds": self.subject_seeds,
+            "shape_subject": list(self.shape_subject),
+            "shape_seeds": list(self.shape_seeds),
+            "registrations": self.registrations is not None,
+            "shape": asdict(self.params),
+        }
 
     def subject_meshes(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[dict]]:
         """Each subject's (V, F): its family's source under its own sound deformation (the source
@@ -140,8 +161,13 @@ class ShapeSet:
         for k, family in enumerate(self.subject_family):
             V, F = self.families[family]
             rng = np.random.default_rng(self.subject_seeds[k])
-            S, check = sound_draw(lambda: subject_shape(V, F, rng, self.params.subject), V, F,
-                                  f"subjects of {self.family_names[family]}", "lower data.subject.bulge_amplitude")
+            S, check = sound_draw(
+                lambda: subject_shape(V, F, rng, self.params.subject),
+                V,
+                F,
+                f"subjects of {self.family_names[family]}",
+                "lower data.subject.bulge_amplitude",
+            )
             subjects.append((S, F))
             checks.append(check)
         return subjects, checks
@@ -168,17 +194,21 @@ class ShapeSet:
         with GenerationPool(workers, shared=subjects) as pool:
             shapes = pool.map(_build_shape, tasks, desc="posing and remeshing shapes", unit="shape")
         U, R, RF, faces, bary, pose_checks = zip(*shapes)
-        column = lambda checks, key: np.array([c[key] for c in checks], dtype=np.float64)  # noqa: E731
+
+        def column(checks, key):
+            return np.array([c[key] for c in checks], dtype=np.float64)
+
         # The vertices' locations share the vertices' offsets.
-        arrays = {**Ragged.pack(R, np.float32).store_arrays("vertices", "vertex_offsets"),
-                  **Ragged.pack(RF, np.int32).store_arrays("faces", "face_offsets"),
-                  **Ragged.pack(U, np.float32).store_arrays("posed", "posed_offsets"),
-                  "location_face": np.concatenate(faces).astype(np.int32),
-                  "location_bary": np.concatenate(bary).astype(np.float32),
-                  "family": np.array(self.shape_family, dtype=np.int64),
-                  "subject": np.array(self.shape_subject, dtype=np.int64),
-                  **Ragged.pack([F for _, F in self.families], np.int32).store_arrays("family_faces",
-                                                                                       "family_face_offsets")}
+        arrays = {
+            **Ragged.pack(R, np.float32).store_arrays("vertices", "vertex_offsets"),
+            **Ragged.pack(RF, np.int32).store_arrays("faces", "face_offsets"),
+            **Ragged.pack(U, np.float32).store_arrays("posed", "posed_offsets"),
+            "location_face": np.concatenate(faces).astype(np.int32),
+            "location_bary": np.concatenate(bary).astype(np.float32),
+            "family": np.array(self.shape_family, dtype=np.int64),
+            "subject": np.array(self.shape_subject, dtype=np.int64),
+            **Ragged.pack([F for _, F in self.families], np.int32).store_arrays("family_faces", "family_face_offsets"),
+        }
         for key in ("edge", "area", "flipped", "intersecting", "draws"):
             arrays[f"pose_{key}"] = column(pose_checks, key)
             arrays[f"subject_{key}"] = column(subject_checks, key)
@@ -187,11 +217,14 @@ class ShapeSet:
     def generate_geodesics(self, store: "ShapeStore", shapes: Sequence[int], workers: int | None = None) -> None:
         """All-pairs geodesic distances (float16) of `shapes`, one after the other, in one store."""
         with GenerationPool(workers) as pool:
-            matrices = pool.map(_geodesics, [store.mesh(s) for s in shapes], desc="geodesics of test shapes",
-                                unit="shape")
-        arrays = {**Ragged.pack([m.reshape(-1) for m in matrices]).store_arrays("distances", "offsets"),
-                  "diameters": np.array([float(m.max()) for m in matrices]),
-                  "shapes": np.array(shapes, dtype=np.int64)}
+            matrices = pool.map(
+                _geodesics, [store.mesh(s) for s in shapes], desc="geodesics of test shapes", unit="shape"
+            )
+        arrays = {
+            **Ragged.pack([m.reshape(-1) for m in matrices]).store_arrays("distances", "offsets"),
+            "diameters": np.array([float(m.max()) for m in matrices]),
+            "shapes": np.array(shapes, dtype=np.int64),
+        }
         write_store(self.geodesics_path(shapes), arrays, {"format_version": FORMAT_VERSION, "shapes": list(shapes)})
 
     def hks_path(self, params: HKSParams) -> Path:
@@ -201,14 +234,22 @@ class ShapeSet:
     def generate_hks(self, store: "ShapeStore", params: HKSParams, workers: int | None = None) -> None:
         """The heat kernel signature of every shape (float32), in one store."""
         with GenerationPool(workers) as pool:
-            signatures = pool.map(_hks, [(k, store.mesh(k), params) for k in range(len(store))],
-                                  desc="heat kernel signatures", unit="shape")
-        write_store(self.hks_path(params), {"hks": np.concatenate(signatures)},
-                    {"format_version": FORMAT_VERSION, "hks": asdict(params)})
+            signatures = pool.map(
+                _hks,
+                [(k, store.mesh(k), params) for k in range(len(store))],
+                desc="heat kernel signatures",
+                unit="shape",
+            )
+        write_store(
+            self.hks_path(params),
+            {"hks": np.concatenate(signatures)},
+            {"format_version": FORMAT_VERSION, "hks": asdict(params)},
+        )
 
 
-def generated_shape_set(directory: Path, sources, subjects: int, poses: int, seed: int,
-                        params: ShapeParams) -> ShapeSet:
+def generated_shape_set(
+    directory: Path, sources, subjects: int, poses: int, seed: int, params: ShapeParams
+) -> ShapeSet:
     """`subjects` subjects of each prepared source [(name, V, F)], each in `poses` poses: subject s
     of family f is shape set subject f · subjects + s, and its poses follow one another."""
     families = tuple((V, F) for _, V, F in sources)
@@ -216,18 +257,34 @@ def generated_shape_set(directory: Path, sources, subjects: int, poses: int, see
     shape_subject = tuple(s for s in range(len(subject_family)) for _ in range(poses))
     subject_seeds = tuple(int(s) for s in sample_seeds(seed, "subjects", len(subject_family)))
     seeds = tuple(int(s) for s in sample_seeds(seed, "correspondence", len(shape_subject)))
-    return ShapeSet(directory, tuple(name for name, _, _ in sources), families, subject_family, subject_seeds,
-                    shape_subject, seeds, None, params)
+    return ShapeSet(
+        directory,
+        tuple(name for name, _, _ in sources),
+        families,
+        subject_family,
+        subject_seeds,
+        shape_subject,
+        seeds,
+        None,
+        params,
+    )
 
 
 class ShapeStore:
     """Read access to a published ShapeSet (memory-mapped arrays)."""
 
-    def __init__(self, arrays: dict[str, np.ndarray], geodesics: dict[str, np.ndarray] | None = None,
-                 hks: np.ndarray | None = None, key: str | None = None):
+    def __init__(
+        self,
+        arrays: dict[str, np.ndarray],
+        geodesics: dict[str, np.ndarray] | None = None,
+        hks: np.ndarray | None = None,
+        key: str | None = None,
+    ):
         self.arrays, self.key = arrays, key  # key: the ShapeSet's, naming the stored shapes
-        self.vertices, self.faces = Ragged.of(arrays, "vertices", "vertex_offsets"), Ragged.of(arrays, "faces",
-                                                                                              "face_offsets")
+        self.vertices, self.faces = (
+            Ragged.of(arrays, "vertices", "vertex_offsets"),
+            Ragged.of(arrays, "faces", "face_offsets"),
+        )
         self.posed_vertices = Ragged.of(arrays, "posed", "posed_offsets")
         self.family_faces = Ragged.of(arrays, "family_faces", "family_face_offsets")
         self.location_face = Ragged.of(arrays, "location_face", "vertex_offsets")
@@ -268,8 +325,9 @@ class ShapeStore:
         U, F = self.posed(on)
         return located_points(self.location_face[k].astype(np.int64), self.location_bary[k].astype(np.float64), U, F)
 
-    def labels(self, source: int, target: int, tolerance: float,
-               target_mesh: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    def labels(
+        self, source: int, target: int, tolerance: float, target_mesh: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> np.ndarray:
         """For each vertex of `source`, its corresponding vertex of `target` (-1: none within
         `tolerance` target mean edge lengths); `target_mesh` is self.mesh(target) if already read."""
         if self.family(source) != self.family(target):
@@ -285,8 +343,9 @@ class ShapeStore:
         return self.geodesics[g].reshape(n, n), float(self.diameters[g])
 
 
-def shape_sample(V: np.ndarray, F: np.ndarray, operators: dict[str, sp.csr_matrix],
-                 hks: np.ndarray | None = None) -> dict:
+def shape_sample(
+    V: np.ndarray, F: np.ndarray, operators: dict[str, sp.csr_matrix], hks: np.ndarray | None = None
+) -> dict:
     """One shape as collate_pairs and collate_shapes take it: positions, faces and the operators of
     these positions."""
     sample = {"positions": V.astype(np.float32), "faces": F, "operators": operators}
@@ -307,8 +366,14 @@ class TurnedShapes(FixedMeshes):
     read. Unless every draw turns them anew, the shapes are fixed meshes, and their operators are
     read from a store (the Dirac operator follows a rotation, so turned draws compute theirs)."""
 
-    def __init__(self, store: ShapeStore, operators: Sequence[str], rotation: str, up_axis: str,
-                 fixed_rotations: dict[int, np.ndarray] | None):
+    def __init__(
+        self,
+        store: ShapeStore,
+        operators: Sequence[str],
+        rotation: str,
+        up_axis: str,
+        fixed_rotations: dict[int, np.ndarray] | None,
+    ):
         self.store, self.operators = store, tuple(operators)
         self.rotation, self.up_axis, self.fixed_rotations = rotation, up_axis, fixed_rotations
         self._stored: tuple[dict[int, int], StoredOperators] | None = None
@@ -322,8 +387,7 @@ class TurnedShapes(FixedMeshes):
             return V
         return rotate_about_centroid(V, drawn_rotation(self.rotation, self.up_axis))
 
-    def turned_shape(self, k: int, mesh: tuple[np.ndarray, np.ndarray] | None = None,
-                     hks: bool = False) -> dict:
+    def turned_shape(self, k: int, mesh: tuple[np.ndarray, np.ndarray] | None = None, hks: bool = False) -> dict:
         """Shape k (`mesh` if already read) as shape_sample gives it, turned and with its operators."""
         V, F = self.store.mesh(k) if mesh is None else mesh
         V = self.positions(k, V)
@@ -343,8 +407,13 @@ class TurnedShapes(FixedMeshes):
             return {}
         shapes = self._fixed_shapes()
         turns = () if self.fixed_rotations is None else (np.stack([self.fixed_rotations[k] for k in shapes]),)
-        return {"shapes": FixedMeshList((self.store.key, shapes, *turns), len(shapes),
-                                        lambda: [(self.positions(k), self.store.mesh(k)[1]) for k in shapes])}
+        return {
+            "shapes": FixedMeshList(
+                (self.store.key, shapes, *turns),
+                len(shapes),
+                lambda: [(self.positions(k), self.store.mesh(k)[1]) for k in shapes],
+            )
+        }
 
     def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
         self._stored = ({k: row for row, k in enumerate(self._fixed_shapes())}, operators)

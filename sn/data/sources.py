@@ -1,5 +1,6 @@
 """Source meshes prepared for dataset generation (normalised and remeshed, see
 sn.geometry.sources.prepare_source), cached on disk since remeshing takes seconds per mesh."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -25,17 +26,26 @@ def source_file(name: str, source_folder: str | None, cgal_archive: str | Path =
         return Path(cgal_archive)
     matches = [p for p in list_mesh_folder(source_folder) if p.stem == name]
     if not matches:
-        raise MeshError(f"data.source_folder={source_folder} has no mesh named {name!r} "
-                        "(the data config's source lists name files by stem)")
+        raise MeshError(
+            f"data.source_folder={source_folder} has no mesh named {name!r} "
+            "(the data config's source lists name files by stem)"
+        )
     if len(matches) > 1:
-        raise MeshError(f"data.source_folder={source_folder}: {name!r} names {len(matches)} files, "
-                        f"{', '.join(p.name for p in matches)}; keep one of them")
+        raise MeshError(
+            f"data.source_folder={source_folder}: {name!r} names {len(matches)} files, "
+            f"{', '.join(p.name for p in matches)}; keep one of them"
+        )
     return matches[0]
 
 
-def prepared_sources(names: Sequence[str], cache_dir: str | Path, source_folder: str | None = None,
-                     cgal_archive: str | Path = CGAL_ARCHIVE, edge_length: float | None = 0.01,
-                     verify: bool = True) -> list[SourceMesh]:
+def prepared_sources(
+    names: Sequence[str],
+    cache_dir: str | Path,
+    source_folder: str | None = None,
+    cgal_archive: str | Path = CGAL_ARCHIVE,
+    edge_length: float | None = 0.01,
+    verify: bool = True,
+) -> list[SourceMesh]:
     """[(name, V, F)] for each source name, normalised and remeshed to `edge_length`.
 
     Stored under `<cache_dir>/sources/<key>`, the key covering the names, the edge length, the
@@ -48,14 +58,23 @@ def prepared_sources(names: Sequence[str], cache_dir: str | Path, source_folder:
     key = content_key(FORMAT_VERSION, names, edge_length, version("gpytoolbox"), [hashes.get(f) for f in files])
 
     def prepare() -> dict[str, np.ndarray]:
-        raw = (load_cgal_meshes(names, cgal_archive) if source_folder is None
-               else {name: load_mesh(file) for name, file in zip(names, files)})
+        raw = (
+            load_cgal_meshes(names, cgal_archive)
+            if source_folder is None
+            else {name: load_mesh(file) for name, file in zip(names, files)}
+        )
         arrays = {}
         for i, name in enumerate(names):
-            arrays[f"V{i}"], arrays[f"F{i}"] = prepare_source(*raw[name], edge_length=edge_length,
-                                                              name=f"source mesh {name!r}")
+            arrays[f"V{i}"], arrays[f"F{i}"] = prepare_source(
+                *raw[name], edge_length=edge_length, name=f"source mesh {name!r}"
+            )
         return arrays
 
-    arrays = cached_store(Path(cache_dir) / "sources" / key, FORMAT_VERSION, prepare,
-                          {"sources": names, "edge_length": edge_length}, verify)
+    arrays = cached_store(
+        Path(cache_dir) / "sources" / key,
+        FORMAT_VERSION,
+        prepare,
+        {"sources": names, "edge_length": edge_length},
+        verify,
+    )
     return [(name, np.asarray(arrays[f"V{i}"]), np.asarray(arrays[f"F{i}"])) for i, name in enumerate(names)]

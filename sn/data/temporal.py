@@ -1,4 +1,5 @@
 """Falling elastic patches (Sec. 6.2): the batch, the dataset and the LightningDataModule."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -45,12 +46,21 @@ class TemporalSequences(FixedMeshes, Dataset):
     sequence (read from a store once use_stored_operators has given one).
     """
 
-    def __init__(self, arrays: dict[str, np.ndarray], indices: Sequence[int], condition: int, predict: int,
-                 operators: Sequence[str] = (), store_key: str | None = None):
+    def __init__(
+        self,
+        arrays: dict[str, np.ndarray],
+        indices: Sequence[int],
+        condition: int,
+        predict: int,
+        operators: Sequence[str] = (),
+        store_key: str | None = None,
+    ):
         frames_stored = arrays["frames"].shape[1]
         if condition + predict > frames_stored:
-            raise ConfigError(f"task.condition_frames + task.predict_frames = {condition + predict} exceeds the "
-                              f"{frames_stored} simulated frames; raise data.simulation.frames")
+            raise ConfigError(
+                f"task.condition_frames + task.predict_frames = {condition + predict} exceeds the "
+                f"{frames_stored} simulated frames; raise data.simulation.frames"
+            )
         self.arrays = arrays
         self.frames = Ragged.of(arrays, "frames", "vertex_offsets")
         self.faces = Ragged.of(arrays, "faces", "face_offsets")
@@ -76,9 +86,13 @@ class TemporalSequences(FixedMeshes, Dataset):
             return {}
         # Every stored sequence, not only this set's: training and validation share one store.
         count = len(self.frames)
-        return {"last conditioning frames": FixedMeshList(
-            (self.store_key, "last conditioning frame", self.condition), count,
-            lambda: [self.last_condition_frame(k) for k in range(count)])}
+        return {
+            "last conditioning frames": FixedMeshList(
+                (self.store_key, "last conditioning frame", self.condition),
+                count,
+                lambda: [self.last_condition_frame(k) for k in range(count)],
+            )
+        }
 
     def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
         self.stored_operators = operators
@@ -91,20 +105,24 @@ class TemporalSequences(FixedMeshes, Dataset):
         frames = self.stored_frames(item)  # (n, T, 3)
         faces = self.faces[self.indices[item]].astype(np.int64)
         last = frames[:, self.condition - 1]
-        future = frames[:, self.condition:self.condition + self.predict] - last[:, None]
+        future = frames[:, self.condition : self.condition + self.predict] - last[:, None]
         return {
-            "inputs": frames[:, :self.condition].reshape(len(frames), -1),
+            "inputs": frames[:, : self.condition].reshape(len(frames), -1),
             "targets": future.reshape(len(frames), -1),
             "last_frame": last,
             "faces": faces,
-            "operators": (mesh_operators(last.astype(np.float64), faces, self.operators)
-                          if self.stored_operators is None else self.stored_operators[self.indices[item]]),
+            "operators": (
+                mesh_operators(last.astype(np.float64), faces, self.operators)
+                if self.stored_operators is None
+                else self.stored_operators[self.indices[item]]
+            ),
         }
 
 
 def collate_temporal(samples: list[dict]) -> TemporalBatch:
-    meshes = pack_meshes([s["faces"] for s in samples], [len(s["inputs"]) for s in samples],
-                         [s["operators"] for s in samples])
+    meshes = pack_meshes(
+        [s["faces"] for s in samples], [len(s["inputs"]) for s in samples], [s["operators"] for s in samples]
+    )
     cat = lambda key: torch.from_numpy(np.concatenate([s[key] for s in samples]))  # noqa: E731
     return TemporalBatch(meshes=meshes, inputs=cat("inputs"), targets=cat("targets"), last_frame=cat("last_frame"))
 
@@ -118,25 +136,44 @@ class TemporalDataModule(MeshDataModule):
 
     collate = staticmethod(collate_temporal)
 
-    def __init__(self, train_sources: Sequence[str], test_sources: Sequence[str], condition_frames: int,
-                 predict_frames: int, source_folder: str | None = None, cgal_archive: str = CGAL_ARCHIVE,
-                 source_edge_length: float | None = 0.01, train_sequences: int = 8000, test_sequences: int = 2000,
-                 val_fraction: float = 0.05, patch: dict | None = None, simulation: dict | None = None,
-                 batch_size: int = 32, num_workers: int = 2, generation_workers: int | None = None,
-                 cache_dir: str | None = None, seed: int = 0, verify_cache: bool = True):
+    def __init__(
+        self,
+        train_sources: Sequence[str],
+        test_sources: Sequence[str],
+        condition_frames: int,
+        predict_frames: int,
+        source_folder: str | None = None,
+        cgal_archive: str = CGAL_ARCHIVE,
+        source_edge_length: float | None = 0.01,
+        train_sequences: int = 8000,
+        test_sequences: int = 2000,
+        val_fraction: float = 0.05,
+        patch: dict | None = None,
+        simulation: dict | None = None,
+        batch_size: int = 32,
+        num_workers: int = 2,
+        generation_workers: int | None = None,
+        cache_dir: str | None = None,
+        seed: int = 0,
+        verify_cache: bool = True,
+    ):
         super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
         if not train_sources or not test_sources:
             raise ConfigError("data.train_sources and data.test_sources must both name at least one mesh")
         overlap = set(train_sources) & set(test_sources)
         if overlap:
-            raise ConfigError(f"data.train_sources and data.test_sources share {sorted(overlap)}; "
-                              "the split is by source mesh, so they must be disjoint")
+            raise ConfigError(
+                f"data.train_sources and data.test_sources share {sorted(overlap)}; "
+                "the split is by source mesh, so they must be disjoint"
+            )
         for key, count in (("train_sequences", train_sequences), ("test_sequences", test_sequences)):
             if count < 1:
                 raise ConfigError(f"data.{key}={count}: generate at least one sequence")
         if source_edge_length is not None and source_edge_length <= 0:
-            raise ConfigError(f"data.source_edge_length={source_edge_length}: give a positive edge length (unit "
-                              "bounding-box diagonal), or null to keep each mesh's own sampling")
+            raise ConfigError(
+                f"data.source_edge_length={source_edge_length}: give a positive edge length (unit "
+                "bounding-box diagonal), or null to keep each mesh's own sampling"
+            )
         self.source_names = {"train": list(train_sources), "test": list(test_sources)}
         self.source_folder, self.cgal_archive = source_folder, cgal_archive
         self.source_edge_length = source_edge_length
@@ -150,14 +187,27 @@ class TemporalDataModule(MeshDataModule):
     def sources(self, split: str) -> list[SourceMesh]:
         """The split's source meshes [(name, V, F)], normalised and remeshed (cached)."""
         if split not in self._sources:
-            self._sources[split] = prepared_sources(self.source_names[split], self.cache_dir, self.source_folder,
-                                                    self.cgal_archive, self.source_edge_length, self.verify_cache)
+            self._sources[split] = prepared_sources(
+                self.source_names[split],
+                self.cache_dir,
+                self.source_folder,
+                self.cgal_archive,
+                self.source_edge_length,
+                self.verify_cache,
+            )
         return self._sources[split]
 
     def split(self, split: str) -> FallSplit:
         """What the stored `split` ("train" or "test") holds, and where it is stored."""
-        return FallSplit(self.cache_dir / "temporal", split, self.counts[split], self.seed, self.patch,
-                         self.params, self.sources(split))
+        return FallSplit(
+            self.cache_dir / "temporal",
+            split,
+            self.counts[split],
+            self.seed,
+            self.patch,
+            self.params,
+            self.sources(split),
+        )
 
     def prepare_data(self) -> None:
         missing = [s for s in map(self.split, ("train", "test")) if not s.path.exists()]
@@ -167,12 +217,15 @@ class TemporalDataModule(MeshDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.datasets:  # Lightning calls setup again for trainer.test; the stores are verified once
             return
-        (train, train_meta), (test, test_meta) = (read_store(self.split(split).path, FORMAT_VERSION, self.verify_cache)
-                                                  for split in ("train", "test"))
+        (train, train_meta), (test, test_meta) = (
+            read_store(self.split(split).path, FORMAT_VERSION, self.verify_cache) for split in ("train", "test")
+        )
         train_indices, val_indices = self.split_validation(len(train["seeds"]))
-        self.datasets = {"train": self._dataset(train, train_meta, train_indices),
-                         "val": self._dataset(train, train_meta, val_indices),
-                         "test": self._dataset(test, test_meta, np.arange(len(test["seeds"])))}
+        self.datasets = {
+            "train": self._dataset(train, train_meta, train_indices),
+            "val": self._dataset(train, train_meta, val_indices),
+            "test": self._dataset(test, test_meta, np.arange(len(test["seeds"]))),
+        }
         self.store_fixed_operators()
 
     def _dataset(self, arrays, meta, indices) -> TemporalSequences:

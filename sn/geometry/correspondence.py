@@ -1,6 +1,7 @@
 """Shapes for dense correspondence (numpy, scipy, libigl and potpourri3d; no torch): near-isometric poses by ARAP with
 handles, surface locations that carry correspondences through a common source mesh, labels
 between independently meshed shapes, and geodesic distances."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -98,41 +99,47 @@ def target_edge_length(V: np.ndarray, F: np.ndarray, vertices: int) -> float:
 # REMESH_ATTEMPTS times, each REMESH_EDGE_STEP of the last. Thin parts (an elk's legs) left an
 # occasional sliver, whose cotangent weights lay far beyond every other shape's and made an
 # eval-mode Laplace or Dirac model's output explode (docs/classification.md).
-REMESH_MIN_QUALITY = 0.1   # as the temporal patches' PatchParams.min_quality
+REMESH_MIN_QUALITY = 0.1  # as the temporal patches' PatchParams.min_quality
 REMESH_ATTEMPTS = 6
 REMESH_EDGE_STEP = 0.95
 
 
-def remesh(V: np.ndarray, F: np.ndarray, vertices: int, iterations: int = 10,
-           name: str = "shape") -> tuple[np.ndarray, np.ndarray]:
+def remesh(
+    V: np.ndarray, F: np.ndarray, vertices: int, iterations: int = 10, name: str = "shape"
+) -> tuple[np.ndarray, np.ndarray]:
     """An isotropic remeshing (gpytoolbox's remesh_botsch, projected onto the input) of about
     `vertices` vertices, with a connectivity of its own and no sliver (REMESH_MIN_QUALITY)."""
     import gpytoolbox
 
     h = target_edge_length(V, F, vertices)
     for attempt in range(REMESH_ATTEMPTS):
-        R, RF = gpytoolbox.remesh_botsch(V, F.astype(np.int32), i=iterations, h=h * REMESH_EDGE_STEP ** attempt,
-                                         project=True)
+        R, RF = gpytoolbox.remesh_botsch(
+            V, F.astype(np.int32), i=iterations, h=h * REMESH_EDGE_STEP**attempt, project=True
+        )
         R, RF = np.ascontiguousarray(R, dtype=np.float64), np.ascontiguousarray(RF, dtype=np.int64)
         validate_mesh(R, RF, name=f"{name} after remeshing")
         worst = float(triangle_quality(R, RF).min())
         if worst >= REMESH_MIN_QUALITY:
             return R, RF
-    raise MeshError(f"{name}: every one of {REMESH_ATTEMPTS} remeshings to about {vertices} vertices left a sliver "
-                    f"(triangle quality {worst:.3f} < {REMESH_MIN_QUALITY}); raise data.vertices")
+    raise MeshError(
+        f"{name}: every one of {REMESH_ATTEMPTS} remeshings to about {vertices} vertices left a sliver "
+        f"(triangle quality {worst:.3f} < {REMESH_MIN_QUALITY}); raise data.vertices"
+    )
 
 
-def surface_locations(points: np.ndarray, V: np.ndarray, F: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def surface_locations(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each point, the closest point of the mesh (V, F) as (face index, barycentric
     coordinates (n, 3)) and its distance."""
     import igl
 
-    squared, faces, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(points, dtype=np.float64),
-                                                              V, F)
+    squared, faces, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(points, dtype=np.float64), V, F)
     corners = V[F[faces]]
-    bary = igl.barycentric_coordinates(closest, np.ascontiguousarray(corners[:, 0]),
-                                       np.ascontiguousarray(corners[:, 1]), np.ascontiguousarray(corners[:, 2]))
+    bary = igl.barycentric_coordinates(
+        closest,
+        np.ascontiguousarray(corners[:, 0]),
+        np.ascontiguousarray(corners[:, 1]),
+        np.ascontiguousarray(corners[:, 2]),
+    )
     bary = np.clip(bary, 0, None)
     bary /= bary.sum(1, keepdims=True)
     return faces.astype(np.int64), bary, np.sqrt(squared)
@@ -179,9 +186,9 @@ def geodesic_distances(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     (closed, one component, minimum triangle quality 0.77), so it is not used."""
     import potpourri3d
 
-    solver = potpourri3d.MeshHeatMethodDistanceSolver(np.ascontiguousarray(V, dtype=np.float64),
-                                                      np.ascontiguousarray(F, dtype=np.int64),
-                                                      t_coef=HEAT_TIME_COEFFICIENT)
+    solver = potpourri3d.MeshHeatMethodDistanceSolver(
+        np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int64), t_coef=HEAT_TIME_COEFFICIENT
+    )
     D = np.stack([solver.compute_distance(source) for source in range(len(V))]).astype(np.float32)
     D = 0.5 * (D + D.T)
     np.fill_diagonal(D, 0)
@@ -204,9 +211,13 @@ def random_rotation(rng: np.random.Generator, kind: str, up_axis: str = "y") -> 
         return _rotation(np.eye(3)[AXES.index(up_axis)], rng.uniform(0, 2 * np.pi))
     if kind == "so3":
         w, x, y, z = (q := rng.standard_normal(4)) / np.linalg.norm(q)
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
     raise ConfigError(f"unknown rotation {kind!r}; choose one of {', '.join(ROTATIONS)}")
 
 
@@ -235,4 +246,3 @@ def benchmark_shapes(count: int, vertices: int) -> list[tuple[np.ndarray, np.nda
     vertices, as the correspondence and classification shapes are."""
     sources = benchmark_sources()
     return [remesh(*sources[i % len(sources)], vertices) for i in range(count)]
-

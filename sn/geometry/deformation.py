@@ -11,6 +11,7 @@ E and E' the source and deformed edge vectors. The theorem's two measures are, p
   bending turns the faces against one another, so it is not zero for a bend. The Dirac operator
   sees the embedding, so it feels this one.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -35,7 +36,7 @@ def deformation_gradients(V: np.ndarray, deformed: np.ndarray, F: np.ndarray) ->
     V, deformed = np.asarray(V, dtype=np.float64), np.asarray(deformed, dtype=np.float64)
     frames, edges = _tangent_frames(V, F)
     _, moved_edges = _tangent_frames(deformed, F)
-    local = np.einsum("mki,mkj->mij", frames, edges)          # Bᵀ E, (m, 2, 2)
+    local = np.einsum("mki,mkj->mij", frames, edges)  # Bᵀ E, (m, 2, 2)
     return np.einsum("mki,mij->mkj", moved_edges, np.linalg.inv(local)), frames
 
 
@@ -47,5 +48,7 @@ def deformation_measures(V: np.ndarray, deformed: np.ndarray, F: np.ndarray) -> 
     aligned = deformed @ R.T + t
     gradient, frames = deformation_gradients(V, aligned, F)
     metric = np.einsum("mki,mkj->mij", gradient, gradient) - np.eye(2)
-    return {"metric": np.linalg.norm(metric, ord=2, axis=(1, 2)),
-            "gradient": np.linalg.norm(gradient - frames, ord=2, axis=(1, 2))}
+    return {
+        "metric": np.linalg.norm(metric, ord=2, axis=(1, 2)),
+        "gradient": np.linalg.norm(gradient - frames, ord=2, axis=(1, 2)),
+    }

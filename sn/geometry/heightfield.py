@@ -1,5 +1,6 @@
 """Height-field meshes of images (Sec. 6.1, MeshMNIST): Poisson-disk points on the image's
 square, their Delaunay triangulation, and heights interpolated from the grey values."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,17 +20,20 @@ class TriangulationParams:
 
     side: float = 27.0
     radius: float = 1.0
-    candidates: int = 30      # Bridson's k: tries around each active point
+    candidates: int = 30  # Bridson's k: tries around each active point
     min_quality: float = 0.2
     max_tries: int = 20
 
     def __post_init__(self):
         if not 0 < self.radius <= self.side / 4:
-            raise ConfigError(f"data.triangulation.radius must be in (0, side / 4 = {self.side / 4}], "
-                              f"got {self.radius}")
+            raise ConfigError(
+                f"data.triangulation.radius must be in (0, side / 4 = {self.side / 4}], got {self.radius}"
+            )
         if self.candidates < 1 or self.max_tries < 1:
-            raise ConfigError(f"data.triangulation.candidates and max_tries must be positive, got "
-                              f"{self.candidates} and {self.max_tries}")
+            raise ConfigError(
+                f"data.triangulation.candidates and max_tries must be positive, got "
+                f"{self.candidates} and {self.max_tries}"
+            )
         if not 0 <= self.min_quality < 1:
             raise ConfigError(f"data.triangulation.min_quality must be in [0, 1), got {self.min_quality}")
 
@@ -41,9 +45,14 @@ def poisson_disk(side: float, radius: float, rng: np.random.Generator, candidate
     the convex hull is the square itself and Delaunay makes no slivers along it."""
     per_edge = max(1, int(np.floor(side / radius)))
     t = np.linspace(0.0, side, per_edge + 1)[:-1]
-    boundary = np.concatenate([np.stack([t, np.zeros_like(t)], 1), np.stack([np.full_like(t, side), t], 1),
-                               np.stack([side - t, np.full_like(t, side)], 1),
-                               np.stack([np.zeros_like(t), side - t], 1)])
+    boundary = np.concatenate(
+        [
+            np.stack([t, np.zeros_like(t)], 1),
+            np.stack([np.full_like(t, side), t], 1),
+            np.stack([side - t, np.full_like(t, side)], 1),
+            np.stack([np.zeros_like(t), side - t], 1),
+        ]
+    )
     cell = radius / np.sqrt(2.0)  # at most one point per grid cell
     cells = int(np.ceil(side / cell)) + 1
     grid = np.full((cells + 4, cells + 4), -1, dtype=np.int64)  # two empty cells of margin around
@@ -77,7 +86,7 @@ def poisson_disk(side: float, radius: float, rng: np.random.Generator, candidate
         near = grid[i[:, None, None] + window[None, :, None], j[:, None, None] + window[None, None, :]]
         near = near.reshape(len(trial), -1)
         gaps = ((points[np.maximum(near, 0)] - trial[:, None]) ** 2).sum(-1)
-        free = np.flatnonzero(((gaps >= radius ** 2) | (near < 0)).all(1))
+        free = np.flatnonzero(((gaps >= radius**2) | (near < 0)).all(1))
         if len(free):
             insert(trial[free[0]])
             active.append(count - 1)
@@ -100,8 +109,9 @@ def flat_vertices(points: np.ndarray) -> np.ndarray:
     return np.concatenate([points, np.zeros((len(points), 1))], axis=1)
 
 
-def random_triangulation(rng: np.random.Generator, params: TriangulationParams = TriangulationParams()
-                         ) -> tuple[np.ndarray, np.ndarray]:
+def random_triangulation(
+    rng: np.random.Generator, params: TriangulationParams = TriangulationParams()
+) -> tuple[np.ndarray, np.ndarray]:
     """A flat Poisson-disk Delaunay mesh (V (n, 3) with z = 0, F (m, 3)), redrawn while any
     triangle's quality is below params.min_quality."""
     for _ in range(params.max_tries):
@@ -115,8 +125,10 @@ def random_triangulation(rng: np.random.Generator, params: TriangulationParams =
         except MeshError:  # e.g. a point Qhull left out of every triangle: draw again
             continue
         return V, faces
-    raise MeshError(f"no Poisson-disk triangulation of radius {params.radius} reached min_quality="
-                    f"{params.min_quality} in {params.max_tries} tries; lower data.triangulation.min_quality")
+    raise MeshError(
+        f"no Poisson-disk triangulation of radius {params.radius} reached min_quality="
+        f"{params.min_quality} in {params.max_tries} tries; lower data.triangulation.min_quality"
+    )
 
 
 def bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:

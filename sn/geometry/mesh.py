@@ -1,4 +1,5 @@
 """Triangle mesh I/O, validation and normalisation (numpy only)."""
+
 from __future__ import annotations
 
 import logging
@@ -40,12 +41,16 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     elif is_triangle_soup(mesh.vertices, mesh.faces):
         welded = len(mesh.vertices)
         mesh.merge_vertices()
-        log.warning(f"{path}: a triangle soup (every face has corners of its own, {welded} vertices); welded "
-                    f"coincident corners into {len(mesh.vertices)} vertices, so vertex order is not the file's")
+        log.warning(
+            f"{path}: a triangle soup (every face has corners of its own, {welded} vertices); welded "
+            f"coincident corners into {len(mesh.vertices)} vertices, so vertex order is not the file's"
+        )
     declared = declared_face_count(path)
     if declared is not None and len(mesh.faces) > declared:
-        log.warning(f"{path}: its {declared} faces include polygons of more than 3 corners, split into "
-                    f"{len(mesh.faces)} triangles")
+        log.warning(
+            f"{path}: its {declared} faces include polygons of more than 3 corners, split into "
+            f"{len(mesh.faces)} triangles"
+        )
     return mesh_arrays(mesh, name=str(path))
 
 
@@ -93,9 +98,14 @@ def mesh_arrays(mesh, name: str) -> tuple[np.ndarray, np.ndarray]:
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross products of two (m, 3) arrays."""
     # Several times faster than np.cross on (m, 3) arrays.
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    return np.stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ],
+        axis=1,
+    )
 
 
 def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -131,14 +141,18 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
     if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
         raise MeshError(f"{name}: vertices must be a non-empty (n, 3) array, got shape {V.shape}")
     if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise MeshError(f"{name}: faces must be a non-empty (m, 3) triangle array, got shape {F.shape}; "
-                        "triangulate quads or polygons first")
+        raise MeshError(
+            f"{name}: faces must be a non-empty (m, 3) triangle array, got shape {F.shape}; "
+            "triangulate quads or polygons first"
+        )
     if not np.isfinite(V).all():
         raise MeshError(f"{name}: {int((~np.isfinite(V)).any(1).sum())} vertices have NaN/inf coordinates")
     # Squared lengths (areas, cotangents) must stay finite in float64, with room for products of them.
     if np.abs(V).max() > MAX_COORDINATE:
-        raise MeshError(f"{name}: coordinates reach {np.abs(V).max():.3g}, beyond {MAX_COORDINATE:.0e}, where areas "
-                        "overflow; rescale the mesh (its units)")
+        raise MeshError(
+            f"{name}: coordinates reach {np.abs(V).max():.3g}, beyond {MAX_COORDINATE:.0e}, where areas "
+            "overflow; rescale the mesh (its units)"
+        )
     if F.min() < 0 or F.max() >= len(V):
         raise MeshError(f"{name}: face indices must lie in [0, {len(V)}), found [{F.min()}, {F.max()}]")
     if (F[:, 0] == F[:, 1]).any() or (F[:, 1] == F[:, 2]).any() or (F[:, 0] == F[:, 2]).any():
@@ -147,8 +161,10 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
     check_vertices_referenced(np.bincount(F.ravel(), minlength=len(V)), name=name)
     counts = edge_face_counts(F)
     if (counts > 2).any():
-        raise MeshError(f"{name}: {int((counts > 2).sum())} edges are shared by more than two faces "
-                        "(non-manifold); the operators need an edge-manifold mesh")
+        raise MeshError(
+            f"{name}: {int((counts > 2).sum())} edges are shared by more than two faces "
+            "(non-manifold); the operators need an edge-manifold mesh"
+        )
 
 
 def check_face_areas(V: np.ndarray, areas: np.ndarray, name: str = "mesh", min_area: float = 0.0) -> None:
@@ -156,10 +172,12 @@ def check_face_areas(V: np.ndarray, areas: np.ndarray, name: str = "mesh", min_a
     faces, area ~1e-20 rather than exactly 0, are caught too): the cotangent weights and the
     Dirac operator divide by it."""
     extent = max(float(np.ptp(V[:, axis])) for axis in range(V.shape[1]))  # per column: faster than axis=0
-    tiny = areas <= max(min_area, 1e-14 * extent ** 2)
+    tiny = areas <= max(min_area, 1e-14 * extent**2)
     if tiny.any():
-        raise MeshError(f"{name}: {int(tiny.sum())} faces have zero area (first: face {int(np.argmax(tiny))}); "
-                        "remove or collapse degenerate triangles")
+        raise MeshError(
+            f"{name}: {int(tiny.sum())} faces have zero area (first: face {int(np.argmax(tiny))}); "
+            "remove or collapse degenerate triangles"
+        )
 
 
 def check_vertices_referenced(vertex_weights: np.ndarray, name: str = "mesh") -> None:
@@ -168,8 +186,10 @@ def check_vertices_referenced(vertex_weights: np.ndarray, name: str = "mesh") ->
     divides by it."""
     used = vertex_weights > 0
     if not used.all():
-        raise MeshError(f"{name}: {int((~used).sum())} vertices are not referenced by any face "
-                        f"(first: vertex {int(np.argmin(used))}); remove unreferenced vertices")
+        raise MeshError(
+            f"{name}: {int((~used).sum())} vertices are not referenced by any face "
+            f"(first: vertex {int(np.argmin(used))}); remove unreferenced vertices"
+        )
 
 
 def grid_mesh(side: int, heights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -4,6 +4,7 @@ Quaternions q = a + bi + cj + dk are stored as the 4 reals (a, b, c, d); a quate
 is stored as a real matrix whose 4x4 blocks are the left-multiplication matrices of its
 entries, so that `D @ x.reshape(-1)` applies D to a signal x of shape (|V|, 4).
 """
+
 from __future__ import annotations
 
 import numpy as np

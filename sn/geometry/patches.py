@@ -1,4 +1,5 @@
 """Topological k-ring patches of a mesh, resampled to a target size (Sec. 6.2's 15-ring patches)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -55,8 +56,7 @@ def _edge_connected_components(F: np.ndarray) -> np.ndarray:
     return connected_components(incidence @ incidence.T, directed=False)[1]
 
 
-def grow_ring_patch(V: np.ndarray, F: np.ndarray, center: int, rings: int
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def grow_ring_patch(V: np.ndarray, F: np.ndarray, center: int, rings: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The `rings`-ring patch around vertex `center`: faces with all three corners within `rings`
     edge hops, restricted to the connected piece holding `center`, compactly reindexed.
 
@@ -102,15 +102,20 @@ def _is_open_manifold(F: np.ndarray) -> bool:
     return bool((counts <= 2).all() and (counts == 1).any() and igl.is_vertex_manifold(F).all())
 
 
-def random_patch(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, params: PatchParams = PatchParams(),
-                 max_tries: int = 100) -> tuple[np.ndarray, np.ndarray]:
+def random_patch(
+    V: np.ndarray, F: np.ndarray, rng: np.random.Generator, params: PatchParams = PatchParams(), max_tries: int = 100
+) -> tuple[np.ndarray, np.ndarray]:
     """A `params.rings`-ring patch around a random vertex with at least `params.min_vertices`
     vertices, decimated to about `params.target_vertices` when larger. Patches that are closed,
     non-manifold or degenerate are redrawn, and so are patches with a sliver: their cotangent
     weights and inverse areas explode (|Δ| up to 1e10 on triceratops patches, after which a
     Laplace model's eval-mode loss reached 1e17)."""
-    rings, target_vertices, min_vertices, min_quality = (params.rings, params.target_vertices,
-                                                         params.min_vertices, params.min_quality)
+    rings, target_vertices, min_vertices, min_quality = (
+        params.rings,
+        params.target_vertices,
+        params.min_vertices,
+        params.min_quality,
+    )
     for _ in range(max_tries):
         Vp, Fp, _ = grow_ring_patch(V, F, int(rng.integers(len(V))), rings)
         if len(Vp) < min_vertices or not _is_open_manifold(Fp):
@@ -127,9 +132,11 @@ def random_patch(V: np.ndarray, F: np.ndarray, rng: np.random.Generator, params:
         if triangle_quality(Vp, Fp).min() < min_quality:
             continue
         return Vp, Fp
-    raise MeshError(f"found no {rings}-ring patch with {min_vertices}-{target_vertices} vertices that is "
-                    f"an open manifold without slivers (triangle quality < {min_quality}) in {max_tries} "
-                    f"random tries on a {len(V)}-vertex mesh")
+    raise MeshError(
+        f"found no {rings}-ring patch with {min_vertices}-{target_vertices} vertices that is "
+        f"an open manifold without slivers (triangle quality < {min_quality}) in {max_tries} "
+        f"random tries on a {len(V)}-vertex mesh"
+    )
 
 
 def benchmark_patches(count: int, vertices: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -138,4 +145,3 @@ def benchmark_patches(count: int, vertices: int, seed: int = 0) -> list[tuple[np
     rng = np.random.default_rng(seed)
     params = PatchParams(target_vertices=vertices, min_vertices=int(0.8 * vertices))
     return [random_patch(*sources[i % len(sources)], rng, params) for i in range(count)]
-

@@ -1,4 +1,5 @@
 """The best rigid motion of one point set onto another (Kabsch)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,6 @@
 """Elastic patches falling onto the ground (Sec. 6.2's temporal dataset), simulated with libigl's
 As-Rigid-As-Possible dynamics plus gravity; z is up and the ground is the plane z = 0."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -44,15 +45,18 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """A rotation matrix uniform on SO(3): a normalised Gaussian quaternion is uniform on S^3."""
     q = rng.standard_normal(4)
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
-def simulate_fall(V: np.ndarray, F: np.ndarray, rng: np.random.Generator,
-                  params: FallParams = FallParams()) -> np.ndarray:
+def simulate_fall(
+    V: np.ndarray, F: np.ndarray, rng: np.random.Generator, params: FallParams = FallParams()
+) -> np.ndarray:
     """Randomly rotate the patch (V, F), hold its lowest vertex a random gap above the ground and
     let it fall, land and settle; returns the vertex positions of every frame, (frames, n, 3)."""
     import igl
@@ -65,7 +69,7 @@ def simulate_fall(V: np.ndarray, F: np.ndarray, rng: np.random.Generator,
     data = igl.ARAPData()
     data.with_dynamics = True
     data.h = step
-    data.ym = params.ym / params.substeps ** 2
+    data.ym = params.ym / params.substeps**2
     data.max_iter = params.max_iter
     igl.arap_precomputation(rest, F, 3, np.zeros(0, dtype=np.int32), data)
     # libigl solves M (U - U0 - step vel) / step^2 = f_ext + elastic forces with its own (Voronoi)
@@ -97,8 +101,9 @@ def _cross_matrix(a: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
-def _ground_contact(U_prev: np.ndarray, U: np.ndarray, mass: np.ndarray, step: float,
-                    params: FallParams) -> tuple[np.ndarray, np.ndarray]:
+def _ground_contact(
+    U_prev: np.ndarray, U: np.ndarray, mass: np.ndarray, step: float, params: FallParams
+) -> tuple[np.ndarray, np.ndarray]:
     """Resolve penetration of the ground after one ARAP step; returns positions and velocities.
 
     Projecting only the penetrating vertices removes just their own momentum, so the rest of the
@@ -140,8 +145,9 @@ def _ground_contact(U_prev: np.ndarray, U: np.ndarray, mass: np.ndarray, step: f
     return U, vel * np.exp(-params.contact_damping * step)
 
 
-def fall_sequence(V: np.ndarray, F: np.ndarray, seed: int, patch: PatchParams = PatchParams(),
-                  params: FallParams = FallParams()) -> tuple[np.ndarray, np.ndarray]:
+def fall_sequence(
+    V: np.ndarray, F: np.ndarray, seed: int, patch: PatchParams = PatchParams(), params: FallParams = FallParams()
+) -> tuple[np.ndarray, np.ndarray]:
     """One dataset sample from a prepared source mesh (see sources.prepare_source): a random ring
     patch and its fall, both drawn from `seed`. Returns (frames (T, n, 3) float32, faces (m, 3) int64)."""
     rng = np.random.default_rng(seed)

@@ -1,4 +1,5 @@
 """Source meshes for the synthetic datasets: CGAL's demo meshes or a user folder (numpy/libigl only)."""
+
 from __future__ import annotations
 
 import difflib
@@ -11,8 +12,19 @@ from sn.geometry.mesh import MESH_SUFFIXES, MeshError, mesh_arrays, normalise, v
 
 CGAL_ARCHIVE = "/usr/share/doc/libcgal-dev/data.tar.gz"
 # Closed manifold meshes of the archive with 2.8k-44k vertices, checked to load and validate.
-CGAL_SOURCE_MESHES = ("man", "armadillo", "camel", "bear", "bunny00", "refined_elephant", "homer",
-                      "bull", "dino", "triceratops", "elephant")
+CGAL_SOURCE_MESHES = (
+    "man",
+    "armadillo",
+    "camel",
+    "bear",
+    "bunny00",
+    "refined_elephant",
+    "homer",
+    "bull",
+    "dino",
+    "triceratops",
+    "elephant",
+)
 MESH_FOLDER_KEY = "data.source_folder"
 _CGAL_MESH_DIR = "data/meshes/"
 
@@ -24,8 +36,10 @@ def load_cgal_meshes(names: list[str], archive: str | Path = CGAL_ARCHIVE) -> di
 
     archive = Path(archive)
     if not archive.is_file():
-        raise MeshError(f"CGAL mesh archive {archive} not found; install Debian's libcgal-demo "
-                        f"(apt-get install libcgal-demo), or set {MESH_FOLDER_KEY} to a folder of meshes")
+        raise MeshError(
+            f"CGAL mesh archive {archive} not found; install Debian's libcgal-demo "
+            f"(apt-get install libcgal-demo), or set {MESH_FOLDER_KEY} to a folder of meshes"
+        )
     wanted = {f"{_CGAL_MESH_DIR}{name}.off": name for name in names}
     meshes, available = {}, []
     with tarfile.open(archive, "r:gz") as tar:
@@ -39,9 +53,11 @@ def load_cgal_meshes(names: list[str], archive: str | Path = CGAL_ARCHIVE) -> di
     for name in names:
         if name not in meshes:
             closest = difflib.get_close_matches(name, available, n=5)
-            raise MeshError(f"mesh {name!r} is not among the {len(available)} meshes in {archive}; "
-                            f"closest names: {', '.join(closest) or 'none'}; good sources: "
-                            f"{', '.join(CGAL_SOURCE_MESHES)}")
+            raise MeshError(
+                f"mesh {name!r} is not among the {len(available)} meshes in {archive}; "
+                f"closest names: {', '.join(closest) or 'none'}; good sources: "
+                f"{', '.join(CGAL_SOURCE_MESHES)}"
+            )
     return meshes
 
 
@@ -57,13 +73,15 @@ def list_mesh_folder(folder: str | Path) -> list[Path]:
         raise MeshError(f"mesh folder {folder} does not exist; check {MESH_FOLDER_KEY} in your config")
     paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
     if not paths:
-        raise MeshError(f"mesh folder {folder} holds no {'/'.join(MESH_SUFFIXES)} files; "
-                        f"check {MESH_FOLDER_KEY} in your config")
+        raise MeshError(
+            f"mesh folder {folder} holds no {'/'.join(MESH_SUFFIXES)} files; check {MESH_FOLDER_KEY} in your config"
+        )
     return paths
 
 
-def prepare_source(V: np.ndarray, F: np.ndarray, edge_length: float | None = 0.01, iterations: int = 10,
-                   name: str = "source mesh") -> tuple[np.ndarray, np.ndarray]:
+def prepare_source(
+    V: np.ndarray, F: np.ndarray, edge_length: float | None = 0.01, iterations: int = 10, name: str = "source mesh"
+) -> tuple[np.ndarray, np.ndarray]:
     """Scale to a unit bounding-box diagonal and remesh isotropically (Botsch & Kobbelt 2004,
     gpytoolbox's `remesh_botsch`, projected onto the input) to edges of `edge_length`; with
     `edge_length=None` the mesh keeps its own sampling (e.g. FAUST's, which is already even).
@@ -75,8 +93,9 @@ def prepare_source(V: np.ndarray, F: np.ndarray, edge_length: float | None = 0.0
     FAUST's vertex count (docs/performance.md, design measurements).
     """
     if edge_length is not None and not 0 < edge_length < 0.5:
-        raise ValueError(f"edge_length is relative to the unit bounding-box diagonal and must be in "
-                         f"(0, 0.5), got {edge_length}")
+        raise ValueError(
+            f"edge_length is relative to the unit bounding-box diagonal and must be in (0, 0.5), got {edge_length}"
+        )
     F = np.ascontiguousarray(F, dtype=np.int64)
     # The remesher assumes a valid manifold: check first so a bad file fails with its name.
     validate_mesh(V, F, name=name)
@@ -99,4 +118,3 @@ BENCH_SOURCES = ("camel", "man", "armadillo", "bear")
 def benchmark_sources() -> list[tuple[np.ndarray, np.ndarray]]:
     """The BENCH_SOURCES meshes, normalised and remeshed by prepare_source."""
     return [prepare_source(*mesh) for mesh in load_cgal_meshes(list(BENCH_SOURCES)).values()]
-

@@ -1,6 +1,7 @@
 """Laplace-Beltrami eigenpairs and the heat kernel signature (Sun, Ovsjanikov & Guibas 2009) of a
 triangle mesh (numpy/scipy only): an intrinsic per-vertex descriptor, unchanged by rigid motions and
 nearly so by near-isometric deformations, for inputs or baselines of correspondence."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -36,8 +37,9 @@ class HKSParams:
 
     def __post_init__(self):
         if self.eigenpairs < 2:
-            raise ConfigError(f"task.hks.eigenpairs must be at least 2 (the constant one and λ_1), "
-                              f"got {self.eigenpairs}")
+            raise ConfigError(
+                f"task.hks.eigenpairs must be at least 2 (the constant one and λ_1), got {self.eigenpairs}"
+            )
         if self.times < 1:
             raise ConfigError(f"task.hks.times must be positive, got {self.times}")
         if not 0 < self.decay < 1:
@@ -50,8 +52,10 @@ def laplace_eigenpairs(V: np.ndarray, F: np.ndarray, k: int) -> tuple[np.ndarray
     ≈ 0 and eigenvectors (n, k), M-orthonormal (Φᵀ M Φ = I), both float64."""
     n = len(V)
     if not 1 <= k < n - 1:
-        raise MeshError(f"mesh of {n} vertices: {k} Laplace eigenpairs asked for, but only 1 to {n - 2} can be "
-                        f"computed; lower task.hks.eigenpairs or use a finer mesh")
+        raise MeshError(
+            f"mesh of {n} vertices: {k} Laplace eigenpairs asked for, but only 1 to {n - 2} can be "
+            f"computed; lower task.hks.eigenpairs or use a finer mesh"
+        )
     masses = vertex_areas(V, F)
     M = sp.diags(masses, format="csc")
     # Δ's rows carry M⁻¹; M Δ is the symmetric stiffness U − W up to rounding, which symmetrising removes.
@@ -61,12 +65,16 @@ def laplace_eigenpairs(V: np.ndarray, F: np.ndarray, k: int) -> tuple[np.ndarray
     try:
         eigenvalues, eigenvectors = spla.eigsh(S, k=k, M=M, sigma=-_SHIFT / masses.sum(), which="LM", v0=v0)
     except (spla.ArpackNoConvergence, spla.ArpackError) as err:
-        raise MeshError(f"mesh of {n} vertices: the Laplace eigensolver (ARPACK) failed for {k} eigenpairs "
-                        f"({err}); lower task.hks.eigenpairs, or clean the mesh (remove slivers and "
-                        f"near-duplicate vertices, e.g. by remeshing)") from err
+        raise MeshError(
+            f"mesh of {n} vertices: the Laplace eigensolver (ARPACK) failed for {k} eigenpairs "
+            f"({err}); lower task.hks.eigenpairs, or clean the mesh (remove slivers and "
+            f"near-duplicate vertices, e.g. by remeshing)"
+        ) from err
     if not (np.isfinite(eigenvalues).all() and np.isfinite(eigenvectors).all()):
-        raise MeshError(f"mesh of {n} vertices: the Laplace eigensolver gave non-finite eigenpairs; clean the "
-                        f"mesh (remove slivers and near-duplicate vertices, e.g. by remeshing)")
+        raise MeshError(
+            f"mesh of {n} vertices: the Laplace eigensolver gave non-finite eigenpairs; clean the "
+            f"mesh (remove slivers and near-duplicate vertices, e.g. by remeshing)"
+        )
     order = np.argsort(eigenvalues)
     return eigenvalues[order], eigenvectors[:, order]
 
@@ -75,8 +83,10 @@ def diffusion_times(eigenvalues: np.ndarray, params: HKSParams) -> np.ndarray:
     """The `params.times` log-spaced diffusion times (ascending) for these eigenvalues (see HKSParams)."""
     nonzero = eigenvalues[eigenvalues > 1e-8 * eigenvalues[-1]]
     if len(nonzero) == 0:
-        raise MeshError(f"all {len(eigenvalues)} Laplace eigenvalues are zero (a mesh of as many connected "
-                        f"components or more); keep its largest component or raise task.hks.eigenpairs")
+        raise MeshError(
+            f"all {len(eigenvalues)} Laplace eigenvalues are zero (a mesh of as many connected "
+            f"components or more); keep its largest component or raise task.hks.eigenpairs"
+        )
     span = -np.log(params.decay)
     return np.geomspace(span / eigenvalues[-1], span / nonzero[0], params.times)
 

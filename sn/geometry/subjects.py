@@ -1,6 +1,7 @@
 """Subjects of one shape family (numpy and scipy; no torch): bodies that differ from a source mesh in shape,
 not pose, by per-axis scales and smooth bulges; and the checks that keep them sound meshes (no flipped or
 self-intersecting faces) and measure how far from isometric they are."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,11 +32,14 @@ class SubjectParams:
         if self.bulges < 0:
             raise ConfigError(f"data.subject.bulges must be zero or more, got {self.bulges}")
         if not 0 < self.bulge_radius <= 1:
-            raise ConfigError(f"data.subject.bulge_radius must be in (0, 1] of the bounding-box diagonal, "
-                              f"got {self.bulge_radius}")
+            raise ConfigError(
+                f"data.subject.bulge_radius must be in (0, 1] of the bounding-box diagonal, got {self.bulge_radius}"
+            )
         if not 0 <= self.bulge_amplitude < self.bulge_radius:
-            raise ConfigError(f"data.subject.bulge_amplitude must be in [0, data.subject.bulge_radius="
-                              f"{self.bulge_radius}) so that bulges stay smooth, got {self.bulge_amplitude}")
+            raise ConfigError(
+                f"data.subject.bulge_amplitude must be in [0, data.subject.bulge_radius="
+                f"{self.bulge_radius}) so that bulges stay smooth, got {self.bulge_amplitude}"
+            )
 
 
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:

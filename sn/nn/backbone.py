@@ -1,4 +1,5 @@
 """The four backbones of Sec. 6, all built from `SurfaceBlock`."""
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -11,9 +12,10 @@ from sn.errors import ConfigError
 from sn.nn.blocks import OPERATORS, FaceStream, PerMesh, SurfaceBlock
 from sn.nn.fused import elu
 
+
 class ModelKind(NamedTuple):
-    label: str                   # in tables and figures
-    pattern: tuple[str, ...]     # the operator of each block, repeated over the depth
+    label: str  # in tables and figures
+    pattern: tuple[str, ...]  # the operator of each block, repeated over the depth
 
 
 # The models, in the paper's order (Table 1's rows). Laplace and Dirac blocks alternate with
@@ -44,8 +46,15 @@ class SurfaceNetwork(nn.Module):
     counts: 519,672 (mlp) and 1,018,872 (pointcloud, laplace, dirac).
     """
 
-    def __init__(self, name: str, in_channels: int, out_channels: int, depth: int = 15, width: int = 128,
-                 face_update: str = "replace"):
+    def __init__(
+        self,
+        name: str,
+        in_channels: int,
+        out_channels: int,
+        depth: int = 15,
+        width: int = 128,
+        face_update: str = "replace",
+    ):
         super().__init__()
         if name not in MODELS:
             raise ConfigError(f"unknown model {name!r}; choose one of {list(MODELS)}")
@@ -54,8 +63,10 @@ class SurfaceNetwork(nn.Module):
         pattern = MODELS[name].pattern
         operators = [OPERATORS[pattern[i % len(pattern)]] for i in range(depth)]
         if any(op.carries_faces for op in operators) and width % 4:
-            raise ConfigError(f"model.width={width}: the Dirac model splits features into quaternions, "
-                              "so the width must be a multiple of 4 (the paper uses 128)")
+            raise ConfigError(
+                f"model.width={width}: the Dirac model splits features into quaternions, "
+                "so the width must be a multiple of 4 (the paper uses 128)"
+            )
         self.name = name
         self.width = width
         self.input = nn.Linear(in_channels, width)
@@ -96,7 +107,7 @@ class SurfaceNetwork(nn.Module):
     def _project_parts(self, parts: list[torch.Tensor | PerMesh]) -> torch.Tensor:
         weight, out, per_mesh, meshes, start = self.input.weight, None, None, None, 0
         for part in parts:
-            w = weight[:, start:start + part.shape[1]].t()
+            w = weight[:, start : start + part.shape[1]].t()
             start += part.shape[1]
             if isinstance(part, PerMesh):
                 per_mesh = part.values @ w if per_mesh is None else per_mesh + part.values @ w
@@ -104,8 +115,9 @@ class SurfaceNetwork(nn.Module):
             else:
                 out = torch.addmm(self.input.bias, part, w) if out is None else out.addmm(part, w)
         if start != self.input.in_features:
-            raise ValueError(f"the input parts have {start} channels together; the backbone takes "
-                             f"{self.input.in_features}")
+            raise ValueError(
+                f"the input parts have {start} channels together; the backbone takes {self.input.in_features}"
+            )
         if per_mesh is None:
             return out
         per_mesh = meshes.broadcast(per_mesh)

@@ -9,6 +9,7 @@ two halves concatenate and which stream (vertices or faces) each half writes:
     average         x -> [x, mean_mesh(x)]  (PointCloud / set2set pooling)
     dirac           vertices -> faces -> vertices with D then D* (Eqs. 3-4)
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -56,8 +57,8 @@ class Operator:
     return the parts of each half's input, which the block treats as concatenated."""
 
     name: str
-    widen: int = 2         # channel multiplier of each half's input
-    rings: int = 0         # mesh rings one block reaches
+    widen: int = 2  # channel multiplier of each half's input
+    rings: int = 0  # mesh rings one block reaches
     needs: tuple[str, ...] = ()
     carries_faces: bool = False
 
@@ -142,8 +143,9 @@ class NormLinear(nn.Module):
             start = stop
         if start != self.linear.in_features:
             # A missing or extra part would silently use a slice of the weight.
-            raise ValueError(f"NormLinear parts have {start} channels in all, its weight takes "
-                             f"{self.linear.in_features}")
+            raise ValueError(
+                f"NormLinear parts have {start} channels in all, its weight takes {self.linear.in_features}"
+            )
         out = folded_norm_linear(dense, spans, norm, self.linear, factor, residual)
         # In place: the folded product's output is not saved for its backward.
         return out if per_mesh is None else out.add_(meshes.broadcast(per_mesh))

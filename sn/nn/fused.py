@@ -17,6 +17,7 @@ work, plus one elementwise pass over x for the statistics' share:
 where dy = dout·W is the gradient of BN's output and x̂ = (x − μ)s, whose sums over
 rows are Σ dy = (Σ dout)·W and Σ(dy x̂) = Σ_m W ⊙ (s ⊙ (xᵀdout − μ Σdout))ᵀ.
 """
+
 from __future__ import annotations
 
 import torch
@@ -33,8 +34,9 @@ class _FoldedNormLinear(torch.autograd.Function):
     starts the GEMMs' accumulator, which saves a pass over the rows to add it afterwards."""
 
     @staticmethod
-    def forward(ctx, spans, training, momentum, eps, weight, bias, gamma, beta,
-                running_mean, running_var, residual, *parts):
+    def forward(
+        ctx, spans, training, momentum, eps, weight, bias, gamma, beta, running_mean, running_var, residual, *parts
+    ):
         shift = bias.clone()
         scaled_weights, stats = [], []
         for (start, stop), x in zip(spans, parts):
@@ -42,8 +44,9 @@ class _FoldedNormLinear(torch.autograd.Function):
                 # ATen's fused statistics kernel (CPU and CUDA): the batch mean and biased variance,
                 # with the running statistics updated in place (unbiased variance, as BatchNorm
                 # does); on CPU far faster than torch.var_mean over dim 0 (docs/performance.md).
-                mean, var = torch.batch_norm_update_stats(x, running_mean[start:stop], running_var[start:stop],
-                                                          momentum)
+                mean, var = torch.batch_norm_update_stats(
+                    x, running_mean[start:stop], running_var[start:stop], momentum
+                )
             else:
                 mean, var = running_mean[start:stop], running_var[start:stop]
             invstd = torch.rsqrt(var + eps)
@@ -75,8 +78,8 @@ class _FoldedNormLinear(torch.autograd.Function):
             w = weight[:, start:stop]
             # x̂ᵀ·dout without centring x: (xᵀdout − μ Σdout) s.
             xhat_dout = (x.t() @ dout - mean[:, None] * dout_sum) * invstd[:, None]  # (k, m)
-            dy_sum = dout_sum @ w                                                  # Σ dy, (k,)
-            dy_xhat_sum = (xhat_dout * w.t()).sum(1)                              # Σ dy x̂, (k,)
+            dy_sum = dout_sum @ w  # Σ dy, (k,)
+            dy_xhat_sum = (xhat_dout * w.t()).sum(1)  # Σ dy x̂, (k,)
             grad_gamma[start:stop] = dy_xhat_sum
             grad_beta[start:stop] = dy_sum
             g = gamma[start:stop]
@@ -96,8 +99,20 @@ class _FoldedNormLinear(torch.autograd.Function):
                 dx = dout @ (w * scale)
             grad_parts.append(dx)
         grad_residual = dout if ctx.needs_input_grad[_RESIDUAL_ARGUMENT] else None
-        return (None, None, None, None, grad_weight, dout_sum, grad_gamma, grad_beta, None, None, grad_residual,
-                *grad_parts)
+        return (
+            None,
+            None,
+            None,
+            None,
+            grad_weight,
+            dout_sum,
+            grad_gamma,
+            grad_beta,
+            None,
+            None,
+            grad_residual,
+            *grad_parts,
+        )
 
 
 class _ELU(torch.autograd.Function):
@@ -125,10 +140,27 @@ def elu(x: torch.Tensor) -> torch.Tensor:
     return _ELU.apply(x) if x.device.type == "cpu" else torch.nn.functional.elu(x)
 
 
-def folded_norm_linear(parts: list[torch.Tensor], spans: list[tuple[int, int]], norm: torch.nn.BatchNorm1d,
-                       linear: torch.nn.Linear, momentum: float, residual: torch.Tensor | None = None
-                       ) -> torch.Tensor:
+def folded_norm_linear(
+    parts: list[torch.Tensor],
+    spans: list[tuple[int, int]],
+    norm: torch.nn.BatchNorm1d,
+    linear: torch.nn.Linear,
+    momentum: float,
+    residual: torch.Tensor | None = None,
+) -> torch.Tensor:
     """residual + Linear(BatchNorm(concatenation of `parts`)) restricted to the channel ranges
     `spans` of `norm` and `linear`, updating norm's running statistics in training mode."""
-    return _FoldedNormLinear.apply(tuple(spans), norm.training, momentum, norm.eps, linear.weight, linear.bias,
-                                   norm.weight, norm.bias, norm.running_mean, norm.running_var, residual, *parts)
+    return _FoldedNormLinear.apply(
+        tuple(spans),
+        norm.training,
+        momentum,
+        norm.eps,
+        linear.weight,
+        linear.bias,
+        norm.weight,
+        norm.bias,
+        norm.running_mean,
+        norm.running_var,
+        residual,
+        *parts,
+    )

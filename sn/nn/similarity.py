@@ -1,5 +1,6 @@
 """The Siamese similarity s_ij = softmax_j ⟨E1_i, E2_j⟩ of the correspondence task, computed in
 row chunks so that the N1 × N2 logits of a pair never exist at once."""
+
 from __future__ import annotations
 
 import torch
@@ -44,8 +45,9 @@ class _ChunkedCrossEntropy(torch.autograd.Function):
         return dE1 * grad, dE2 * grad, None, None, None
 
 
-def correspondence_cross_entropy(E1: torch.Tensor, E2: torch.Tensor, labels: torch.Tensor,
-                                 chunk: int = 1024) -> torch.Tensor:
+def correspondence_cross_entropy(
+    E1: torch.Tensor, E2: torch.Tensor, labels: torch.Tensor, chunk: int = 1024
+) -> torch.Tensor:
     """The cross-entropy of s_ij = softmax_j ⟨E1_i, E2_j⟩ against `labels` (target vertex of each
     row of E1, -1 where unlabelled), averaged over labelled rows; peak memory grows with
     chunk × N2, not N1 × N2."""
@@ -60,4 +62,4 @@ def correspondence_cross_entropy(E1: torch.Tensor, E2: torch.Tensor, labels: tor
 @torch.no_grad()
 def most_similar(E1: torch.Tensor, E2: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
     """ĵ(i) = argmax_j s_ij = argmax_j ⟨E1_i, E2_j⟩ (the softmax keeps the order), in row chunks."""
-    return torch.cat([(E1[start:start + chunk] @ E2.t()).argmax(1) for start in range(0, len(E1), chunk)])
+    return torch.cat([(E1[start : start + chunk] @ E2.t()).argmax(1) for start in range(0, len(E1), chunk)])

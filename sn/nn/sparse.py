@@ -1,4 +1,5 @@
 """Products of packed sparse operators with dense features."""
+
 from __future__ import annotations
 
 import torch

@@ -1,6 +1,7 @@
 """The base LightningModule of every task: backbones built from the model config, the
 non-finite loss guard, per-sample test metrics gathered across ranks, and the optimiser
 and schedule from their config groups."""
+
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
@@ -24,8 +25,13 @@ def sample_statistics(values: torch.Tensor) -> dict[str, float]:
     """Mean, std, median and 90th percentile of per-sample values (the median and p90 show how
     heavy the tail of hard samples is), and their count."""
     values = values.double()
-    return {"mean": values.mean().item(), "std": values.std().item(), "median": values.median().item(),
-            "p90": values.quantile(0.9).item(), "count": values.numel()}
+    return {
+        "mean": values.mean().item(),
+        "std": values.std().item(),
+        "median": values.median().item(),
+        "p90": values.quantile(0.9).item(),
+        "count": values.numel(),
+    }
 
 
 def spread_indices(count: int, length: int) -> np.ndarray:
@@ -41,7 +47,7 @@ class Column:
     title: str
     value: Callable[[dict], float | int | str | None]
     digits: int = 2
-    spread: bool = True   # mean (std) over seeds; False: the first seed's value
+    spread: bool = True  # mean (std) over seeds; False: the first seed's value
 
 
 def term(name: str) -> Callable[[dict], float]:
@@ -116,9 +122,11 @@ class Task(L.LightningModule):
         """ConfigError unless `datamodule` offers all that data_interface names."""
         missing = [name for name in interface_names(cls.data_interface) if not hasattr(datamodule, name)]
         if missing:
-            raise ConfigError(f"data: the {cls.name} task reads {', '.join(missing)} of its data module, and "
-                              f"{type(datamodule).__name__} has none; give the task its own data (data=<the "
-                              f"task's data config>) or a data module that offers them")
+            raise ConfigError(
+                f"data: the {cls.name} task reads {', '.join(missing)} of its data module, and "
+                f"{type(datamodule).__name__} has none; give the task its own data (data=<the "
+                f"task's data config>) or a data module that offers them"
+            )
 
     @property
     def data(self):
@@ -148,9 +156,15 @@ class Task(L.LightningModule):
         by attribute name), and the depth, width and receptive field that they share."""
         names = {id(module): name for name, module in self.named_modules()}
         first = self._backbones[0]
-        return {"task": self.name, "model": first.name, "params": count_parameters(self),
-                "receptive_field": first.receptive_field, "depth": first.depth, "width": first.width,
-                "backbones": {names[id(b)]: count_parameters(b) for b in self._backbones}}
+        return {
+            "task": self.name,
+            "model": first.name,
+            "params": count_parameters(self),
+            "receptive_field": first.receptive_field,
+            "depth": first.depth,
+            "width": first.width,
+            "backbones": {names[id(b)]: count_parameters(b) for b in self._backbones},
+        }
 
     def loss(self, batch) -> torch.Tensor:
         """The training loss of each sample of the batch, (len(batch),)."""
@@ -197,8 +211,10 @@ class Task(L.LightningModule):
     @classmethod
     def diagnosis_text(cls, report: dict) -> str:
         """`diagnose`'s report as text."""
-        return "\n".join(f"{key:<24} {value:.4g}" if isinstance(value, float) else f"{key:<24} {value}"
-                         for key, value in report.items())
+        return "\n".join(
+            f"{key:<24} {value:.4g}" if isinstance(value, float) else f"{key:<24} {value}"
+            for key, value in report.items()
+        )
 
     @classmethod
     def bench_meshes(cls, count: int, vertices: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -223,8 +239,9 @@ class Task(L.LightningModule):
     def training_step(self, batch, batch_idx: int) -> torch.Tensor:
         loss = self.loss(batch).mean()
         if not torch.isfinite(loss):
-            raise FloatingPointError(f"training loss became {loss.item()} at step {self.global_step}; "
-                                     "lower optimizer.lr or check the data")
+            raise FloatingPointError(
+                f"training loss became {loss.item()} at step {self.global_step}; lower optimizer.lr or check the data"
+            )
         self.log("train/loss", loss, prog_bar=True, batch_size=len(batch))
         return loss
 
@@ -258,8 +275,10 @@ class Task(L.LightningModule):
             return
         value = self.trainer.callback_metrics.get("val/loss")
         if value is not None and not torch.isfinite(value):
-            raise FloatingPointError(f"validation loss became {value.item()} at step {self.global_step}; "
-                                     "lower optimizer.lr or check the data")
+            raise FloatingPointError(
+                f"validation loss became {value.item()} at step {self.global_step}; "
+                "lower optimizer.lr or check the data"
+            )
         self.log_images(self.validation_images)
         self.log_meshes(self.validation_meshes)
 
@@ -277,9 +296,13 @@ class Task(L.LightningModule):
         if not self.trainer.is_global_zero or not hasattr(experiment, "add_mesh"):
             return
         for tag, (V, F, colours) in draw().items():
-            experiment.add_mesh(tag, vertices=torch.as_tensor(V, dtype=torch.float32)[None],
-                                colors=torch.as_tensor(np.round(255 * np.clip(colours, 0, 1)), dtype=torch.uint8)[None],
-                                faces=torch.as_tensor(F, dtype=torch.int32)[None], global_step=self.global_step)
+            experiment.add_mesh(
+                tag,
+                vertices=torch.as_tensor(V, dtype=torch.float32)[None],
+                colors=torch.as_tensor(np.round(255 * np.clip(colours, 0, 1)), dtype=torch.uint8)[None],
+                faces=torch.as_tensor(F, dtype=torch.int32)[None],
+                global_step=self.global_step,
+            )
 
     def on_test_epoch_start(self) -> None:
         self._test_values = []
@@ -300,7 +323,7 @@ class Task(L.LightningModule):
             return values
         counts = self.all_gather(torch.tensor(len(values), device=values.device)).reshape(-1).tolist()
         padded = values.new_zeros((max(counts), *values.shape[1:]))
-        padded[:len(values)] = values
+        padded[: len(values)] = values
         gathered = self.all_gather(padded)
         return torch.cat([gathered[rank, :count] for rank, count in enumerate(counts)])
 
@@ -309,9 +332,11 @@ class Task(L.LightningModule):
             values = self.gather_samples(torch.cat([step[name] for step in self._test_values])).reshape(-1)
             if not torch.isfinite(values).all():
                 bad = int((~torch.isfinite(values)).sum())
-                raise FloatingPointError(f"the test {name or 'metric'} is not finite for {bad} of {len(values)} "
-                                         f"samples after {self.global_step} steps; lower optimizer.lr or check "
-                                         "the data")
+                raise FloatingPointError(
+                    f"the test {name or 'metric'} is not finite for {bad} of {len(values)} "
+                    f"samples after {self.global_step} steps; lower optimizer.lr or check "
+                    "the data"
+                )
             prefix = f"test/{name}/" if name else "test/"
             for key, value in sample_statistics(values).items():
                 # Every rank holds the gathered values, so no further reduction.

@@ -1,5 +1,6 @@
 """Shape classification: a Surface Network over the whole mesh, mean-pooled over its real vertices,
 then a linear head over the classes; trained on the cross-entropy, tested by accuracy."""
+
 from __future__ import annotations
 
 import json
@@ -72,8 +73,15 @@ def confusion_figure(matrices: dict[str, np.ndarray], class_names: list[str], ti
             ax.set_ylabel("true", fontsize=7)
         for (row, column), shapes in np.ndenumerate(matrix):
             if shapes:
-                ax.text(column, row, str(shapes), ha="center", va="center", fontsize=5,
-                        color="white" if rates[row, column] > 0.5 else "black")
+                ax.text(
+                    column,
+                    row,
+                    str(shapes),
+                    ha="center",
+                    va="center",
+                    fontsize=5,
+                    color="white" if rates[row, column] > 0.5 else "black",
+                )
     fig.subplots_adjust(top=0.8, bottom=0.24, left=0.12, right=0.9, wspace=0.15)
     fig.colorbar(image, ax=fig.axes, fraction=0.02, pad=0.02).ax.tick_params(labelsize=6)
     fig.suptitle(title, fontsize=9)
@@ -84,8 +92,8 @@ def confusion_figure(matrices: dict[str, np.ndarray], class_names: list[str], ti
 class LabelledShapeData(TaskData, Protocol):
     """What the classification task reads of its data module."""
 
-    store: object           # sn.data.shapes.ShapeStore
-    class_names: list       # the label of class k is class_names[k]
+    store: object  # sn.data.shapes.ShapeStore
+    class_names: list  # the label of class k is class_names[k]
 
 
 class ShapeClassifier(Task):
@@ -96,19 +104,27 @@ class ShapeClassifier(Task):
 
     name = "classification"
     metric = "cross-entropy per shape (nats)"
-    report_columns = (PARAMETERS, Column("Accuracy", term("correct"), 3),
-                      Column("Cross-entropy (nats)", lambda r: r["test"]["mean"], 3))
-    no_learning = {"chance": ("Chance", "a uniformly random class: accuracy 1 / classes, cross-entropy log(classes)"),
-                   "nearest_descriptor": ("Nearest D1 descriptor", "the class of the training shape nearest in the "
-                                          "histogram of vertex distances to the centroid (scale-free)")}
+    report_columns = (
+        PARAMETERS,
+        Column("Accuracy", term("correct"), 3),
+        Column("Cross-entropy (nats)", lambda r: r["test"]["mean"], 3),
+    )
+    no_learning = {
+        "chance": ("Chance", "a uniformly random class: accuracy 1 / classes, cross-entropy log(classes)"),
+        "nearest_descriptor": (
+            "Nearest D1 descriptor",
+            "the class of the training shape nearest in the histogram of vertex distances to the centroid (scale-free)",
+        ),
+    }
     bench_batch = (8, 1000)
 
-    def __init__(self, classes: Sequence[str], features: int, model: Mapping, optimizer: Mapping,
-                 schedule: Mapping):
+    def __init__(self, classes: Sequence[str], features: int, model: Mapping, optimizer: Mapping, schedule: Mapping):
         super().__init__(model, optimizer, schedule)
         if len(classes) < 2 or features < 1:
-            raise ConfigError(f"task.classes={list(classes)} must name at least 2 classes and task.features={features} "
-                              "must be positive")
+            raise ConfigError(
+                f"task.classes={list(classes)} must name at least 2 classes and task.features={features} "
+                "must be positive"
+            )
         self.class_names = list(classes)
         self.backbone = self.build_backbone(3, features)
         self.head = nn.Linear(features, len(classes))
@@ -126,9 +142,12 @@ class ShapeClassifier(Task):
         return F.cross_entropy(logits, batch.labels, reduction="none"), {"correct": correct}
 
     def random_batch(self, meshes: MeshBatch) -> ClassificationBatch:
-        return ClassificationBatch(meshes=meshes, positions=torch.randn(meshes.num_vertices, 3),
-                                   labels=torch.randint(len(self.class_names), (meshes.num_meshes,)),
-                                   shapes=tuple(range(meshes.num_meshes)))
+        return ClassificationBatch(
+            meshes=meshes,
+            positions=torch.randn(meshes.num_vertices, 3),
+            labels=torch.randint(len(self.class_names), (meshes.num_meshes,)),
+            shapes=tuple(range(meshes.num_meshes)),
+        )
 
     def test_guesses(self, datamodule) -> tuple[np.ndarray, np.ndarray]:
         """(true labels, predicted labels) of the data module's test shapes (after setup)."""
@@ -145,8 +164,13 @@ class ShapeClassifier(Task):
         datamodule = self.trainer.datamodule
         truth, guess = self.test_guesses(datamodule)
         matrix = confusion_matrix(truth, guess, len(self.class_names))
-        return {"test_confusion": confusion_figure({model_label(self.hparams.model["name"]): matrix},
-                                                   self.class_names, f"test shapes, step {self.global_step}")}
+        return {
+            "test_confusion": confusion_figure(
+                {model_label(self.hparams.model["name"]): matrix},
+                self.class_names,
+                f"test shapes, step {self.global_step}",
+            )
+        }
 
     def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """The first test shape, coloured by the probability the model gives its true class
@@ -179,8 +203,11 @@ class ShapeClassifier(Task):
             probabilities = torch.softmax(self(collate_shapes([sample]).to(self.device)), 1)[0].cpu().numpy()
         names = self.class_names
         order = np.argsort(-probabilities)
-        prediction = {"class": names[order[0]], "probability": float(probabilities[order[0]]),
-                      "probabilities": {names[k]: round(float(probabilities[k]), 6) for k in order}}
+        prediction = {
+            "class": names[order[0]],
+            "probability": float(probabilities[order[0]]),
+            "probabilities": {names[k]: round(float(probabilities[k]), 6) for k in order},
+        }
         if sample["label"] >= 0:
             prediction["true_class"] = names[sample["label"]]
         folder.mkdir(parents=True, exist_ok=True)
@@ -192,12 +219,17 @@ class ShapeClassifier(Task):
         classes = len(datamodule.class_names)
         train, test = datamodule.datasets["train"], datamodule.datasets["test"]
         store = datamodule.store
-        guess = nearest_descriptor_labels([store.mesh(int(k))[0] for k in train.shapes], train.labels(),
-                                          [store.mesh(int(k))[0] for k in test.shapes])
+        guess = nearest_descriptor_labels(
+            [store.mesh(int(k))[0] for k in train.shapes], train.labels(), [store.mesh(int(k))[0] for k in test.shapes]
+        )
         chance = {"mean": math.log(classes), "terms": {"correct": {"mean": 1 / classes}}}
-        return {"chance": {"params": 0, "test": chance},
-                "nearest_descriptor": {"params": 0, "test": {"mean": "-", "terms": {
-                    "correct": {"mean": float((guess == test.labels()).mean())}}}}}
+        return {
+            "chance": {"params": 0, "test": chance},
+            "nearest_descriptor": {
+                "params": 0,
+                "test": {"mean": "-", "terms": {"correct": {"mean": float((guess == test.labels()).mean())}}},
+            },
+        }
 
     @classmethod
     def report_figure(cls, runs) -> np.ndarray | None:
@@ -215,13 +247,18 @@ class ShapeClassifier(Task):
     def diagnose(cls, datamodule, checkpoints: list[str], figure: str | None) -> dict:
         """The classifiers that need no learning, on the configured test shapes."""
         if checkpoints or figure:
-            raise ConfigError("sn.diagnose task=classification takes no --checkpoint or --figure: evaluate a run "
-                              "with python -m sn.predict <run> --test")
+            raise ConfigError(
+                "sn.diagnose task=classification takes no --checkpoint or --figure: evaluate a run "
+                "with python -m sn.predict <run> --test"
+            )
         datamodule.prepare_data()
         datamodule.setup()
         found = cls.no_learning_results(datamodule)
-        return {"classes": len(datamodule.class_names), "test_shapes": len(datamodule.datasets["test"]),
-                **{f"{name}_accuracy": results["test"]["terms"]["correct"]["mean"] for name, results in found.items()}}
+        return {
+            "classes": len(datamodule.class_names),
+            "test_shapes": len(datamodule.datasets["test"]),
+            **{f"{name}_accuracy": results["test"]["terms"]["correct"]["mean"] for name, results in found.items()},
+        }
 
     @classmethod
     def bench_meshes(cls, count: int, vertices: int) -> list[tuple[np.ndarray, np.ndarray]]:

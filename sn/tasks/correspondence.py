@@ -1,6 +1,7 @@
 """Dense shape correspondence with a Siamese Surface Network (the supplement's metric-learning
 study): one backbone embeds both shapes, s_ij = softmax_j ⟨E1_i, E2_j⟩, ĵ(i) = argmax_j s_ij;
 and the matchers that need no learning, measured the same way."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -21,7 +22,12 @@ from sn.geometry.correspondence import aligned_nearest_position_map, benchmark_s
 from sn.geometry.mesh import write_mesh
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.render import (
-    accuracy_curves, correspondence_panels, geodesic_error_colours, position_colours, shape_grid, true_map_colours,
+    accuracy_curves,
+    correspondence_panels,
+    geodesic_error_colours,
+    position_colours,
+    shape_grid,
+    true_map_colours,
 )
 from sn.errors import ConfigError
 from sn.nn import model_label
@@ -63,9 +69,10 @@ def pair_metrics(errors: list[np.ndarray]) -> tuple[np.ndarray, dict[str, np.nda
 NO_LEARNING_MATCHERS = {
     "random": ("Random target vertex", "a uniformly random target vertex (the floor)"),
     "nearest_position": ("Nearest position", "the target vertex nearest in R³"),
-    "aligned_nearest_position": ("Nearest position, rigidly aligned (oracle)",
-                                 "the nearest target vertex after the best rigid motion onto the target (an oracle: "
-                                 "fitted to the true matches)"),
+    "aligned_nearest_position": (
+        "Nearest position, rigidly aligned (oracle)",
+        "the nearest target vertex after the best rigid motion onto the target (an oracle: fitted to the true matches)",
+    ),
 }
 
 
@@ -80,15 +87,21 @@ def no_learning_matchers(datamodule, seed: int = 0) -> dict[str, dict[str, float
         source, target = int(source), int(target)
         V1, V2 = dataset.positions(source), dataset.positions(target)
         truth = store.labels(source, target, dataset.tolerance)
-        guesses = {"random": rng.integers(len(V2), size=len(V1)), "nearest_position": nearest_position_map(V1, V2),
-                   "aligned_nearest_position": aligned_nearest_position_map(V1, V2, truth)}
+        guesses = {
+            "random": rng.integers(len(V2), size=len(V1)),
+            "nearest_position": nearest_position_map(V1, V2),
+            "aligned_nearest_position": aligned_nearest_position_map(V1, V2, truth),
+        }
         for name, guess in guesses.items():
             errors[name].append(pair_errors(store, target, truth, guess))
     found = {}
     for name, pair_error in errors.items():
         metric, terms, curves = pair_metrics(pair_error)
-        found[name] = {"mean": float(metric.mean()), **{k: float(v.mean()) for k, v in terms.items()},
-                       "curve": curves.mean(0).round(6).tolist()}
+        found[name] = {
+            "mean": float(metric.mean()),
+            **{k: float(v.mean()) for k, v in terms.items()},
+            "curve": curves.mean(0).round(6).tolist(),
+        }
     return found
 
 
@@ -104,17 +117,20 @@ def family_picture(datamodule, family: int = 0) -> np.ndarray:
     test = set(datamodule.split_shapes()["test"].tolist())
     rows = [[(*store.mesh(k), c) for k, c in zip(shapes, colours) if store.subject(k) == s] for s in subjects]
     tested = {store.subject(k) for k in shapes if k in test}
-    labels = [f"subject {s - subjects[0]}{' (test)' if s in tested else ''}"
-              for s in subjects]
+    labels = [f"subject {s - subjects[0]}{' (test)' if s in tested else ''}" for s in subjects]
     name = datamodule.shape_set().family_names[family]
-    return shape_grid(rows, labels, [f"pose {p}" for p in range(max(len(r) for r in rows))],
-                      f"{name}: subjects (rows) in poses (columns), coloured by material point")
+    return shape_grid(
+        rows,
+        labels,
+        [f"pose {p}" for p in range(max(len(r) for r in rows))],
+        f"{name}: subjects (rows) in poses (columns), coloured by material point",
+    )
 
 
 class ShapePairData(TaskData, Protocol):
     """What the correspondence task reads of its data module."""
 
-    store: object          # sn.data.shapes.ShapeStore: the shapes, their labels and test geodesics
+    store: object  # sn.data.shapes.ShapeStore: the shapes, their labels and test geodesics
     holdout: str
     test_rotation: str
 
@@ -133,9 +149,12 @@ class SiameseCorrespondence(Task):
 
     name = "correspondence"
     metric = "mean geodesic error / target diameter, per pair"
-    report_columns = (PARAMETERS, Column("Accuracy at 0.05", term("accuracy_0.05"), 3),
-                      Column("AUC to 0.25", term("auc"), 3),
-                      Column("Mean geodesic error", lambda r: r["test"]["mean"], 4))
+    report_columns = (
+        PARAMETERS,
+        Column("Accuracy at 0.05", term("accuracy_0.05"), 3),
+        Column("AUC to 0.25", term("auc"), 3),
+        Column("Mean geodesic error", lambda r: r["test"]["mean"], 4),
+    )
     no_learning = NO_LEARNING_MATCHERS
     bench_batch = (2, 5000)  # one pair of whole shapes
 
@@ -160,32 +179,45 @@ class SiameseCorrespondence(Task):
                 lines[model_label(model)] = np.mean(curves, axis=0)
         if not lines:
             return None
-        baselines = {NO_LEARNING_MATCHERS[name][0]: np.array(results["test"]["curve"]["correct"])
-                     for name, results in runs.no_learning().items() if name != "random"}
-        return accuracy_curves(thresholds, {**lines, **baselines}, "correct correspondences, test pairs",
-                               dashed=set(baselines))
+        baselines = {
+            NO_LEARNING_MATCHERS[name][0]: np.array(results["test"]["curve"]["correct"])
+            for name, results in runs.no_learning().items()
+            if name != "random"
+        }
+        return accuracy_curves(
+            thresholds, {**lines, **baselines}, "correct correspondences, test pairs", dashed=set(baselines)
+        )
 
     @classmethod
     def diagnose(cls, datamodule, checkpoints: list[str], figure: str | None) -> dict:
         """The no-learning matchers on the configured test pairs; with `figure`, a picture of the
         first family's subjects and poses written there."""
         if checkpoints:
-            raise ConfigError("sn.diagnose task=correspondence takes no --checkpoint: evaluate a run with "
-                              "python -m sn.predict <run> --test")
+            raise ConfigError(
+                "sn.diagnose task=correspondence takes no --checkpoint: evaluate a run with "
+                "python -m sn.predict <run> --test"
+            )
         datamodule.prepare_data()
         datamodule.setup()
         if figure is not None:
             imsave(figure, family_picture(datamodule))
-        return {"test_pairs": len(datamodule.datasets["test"]), "holdout": datamodule.holdout,
-                "test_rotation": datamodule.test_rotation, "matchers": no_learning_matchers(datamodule)}
+        return {
+            "test_pairs": len(datamodule.datasets["test"]),
+            "holdout": datamodule.holdout,
+            "test_rotation": datamodule.test_rotation,
+            "matchers": no_learning_matchers(datamodule),
+        }
 
     @classmethod
     def diagnosis_text(cls, report: dict) -> str:
         """The no-learning matchers as a Markdown table with results.json's metrics."""
         terms = [f"accuracy_{t:g}" for t in REPORTED_THRESHOLDS] + ["auc"]
-        lines = [f"{report['test_pairs']} test pairs, holdout={report['holdout']}, "
-                 f"test_rotation={report['test_rotation']}", "",
-                 "| matcher | " + " | ".join(terms) + " | mean error |", "|---" * (len(terms) + 2) + "|"]
+        lines = [
+            f"{report['test_pairs']} test pairs, holdout={report['holdout']}, test_rotation={report['test_rotation']}",
+            "",
+            "| matcher | " + " | ".join(terms) + " | mean error |",
+            "|---" * (len(terms) + 2) + "|",
+        ]
         for name, values in report["matchers"].items():
             lines.append(f"| {name} | " + " | ".join(f"{values[t]:.3f}" for t in terms) + f" | {values['mean']:.4f} |")
         lines += ["", *(f"{name}: {what}" for name, (_, what) in NO_LEARNING_MATCHERS.items())]
@@ -197,8 +229,17 @@ class SiameseCorrespondence(Task):
         order, as the task's shapes are."""
         return benchmark_shapes(count, vertices)
 
-    def __init__(self, features: int, chunk: int, model: Mapping, optimizer: Mapping, schedule: Mapping,
-                 pictured_pairs: int, inputs: str = "positions", hks: Mapping | None = None):
+    def __init__(
+        self,
+        features: int,
+        chunk: int,
+        model: Mapping,
+        optimizer: Mapping,
+        schedule: Mapping,
+        pictured_pairs: int,
+        inputs: str = "positions",
+        hks: Mapping | None = None,
+    ):
         super().__init__(model, optimizer, schedule)
         if features < 1 or chunk < 1:
             raise ConfigError(f"task.features and task.chunk must be positive, got {features} and {chunk}")
@@ -231,21 +272,25 @@ class SiameseCorrespondence(Task):
 
     def loss(self, batch: CorrespondenceBatch) -> torch.Tensor:
         chunk = self.hparams.chunk
-        return torch.stack([correspondence_cross_entropy(E1, E2, labels, chunk)
-                            for E1, E2, labels in self.embed(batch)])
+        return torch.stack(
+            [correspondence_cross_entropy(E1, E2, labels, chunk) for E1, E2, labels in self.embed(batch)]
+        )
 
     def predict(self, batch: CorrespondenceBatch) -> list[torch.Tensor]:
         """ĵ for every source vertex of each pair (no refinement, as in the paper)."""
         return [most_similar(E1, E2, self.hparams.chunk) for E1, E2, _ in self.embed(batch)]
 
-    def geodesic_errors(self, batch: CorrespondenceBatch, predicted: list[torch.Tensor], store=None
-                        ) -> list[np.ndarray]:
+    def geodesic_errors(
+        self, batch: CorrespondenceBatch, predicted: list[torch.Tensor], store=None
+    ) -> list[np.ndarray]:
         """Per pair: each source vertex's geodesic distance on the target between ĵ(i) and its true
         match, over the target's geodesic diameter (NaN where unlabelled), from the shapes' store
         (by default the trainer's data module's)."""
         store = self.data.store if store is None else store
-        return [pair_errors(store, target, batch.labels[rows].cpu().numpy(), guess.cpu().numpy())
-                for (_, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted)]
+        return [
+            pair_errors(store, target, batch.labels[rows].cpu().numpy(), guess.cpu().numpy())
+            for (_, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted)
+        ]
 
     def evaluate(self, batch: CorrespondenceBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         metric, terms, _ = self._evaluate(batch)
@@ -274,12 +319,19 @@ class SiameseCorrespondence(Task):
         # The mean over test pairs (of every rank) of each pair's fraction of correct correspondences.
         curves = self.gather_samples(torch.cat(self._test_curves))
         self._curve = curve = curves.mean(0).cpu().numpy()
-        self.log_images(lambda: {"test_curve": accuracy_curves(
-            CURVE_THRESHOLDS, {self.backbone.name: curve}, f"{len(curves)} test pairs, step {self.global_step}")})
+        self.log_images(
+            lambda: {
+                "test_curve": accuracy_curves(
+                    CURVE_THRESHOLDS, {self.backbone.name: curve}, f"{len(curves)} test pairs, step {self.global_step}"
+                )
+            }
+        )
 
     def test_report(self, logged: Mapping[str, float]) -> dict:
-        return {**super().test_report(logged),
-                "curve": {"thresholds": CURVE_THRESHOLDS.round(6).tolist(), "correct": self._curve.round(6).tolist()}}
+        return {
+            **super().test_report(logged),
+            "curve": {"thresholds": CURVE_THRESHOLDS.round(6).tolist(), "correct": self._curve.round(6).tolist()},
+        }
 
     @property
     def gemm_rows(self) -> int:
@@ -298,8 +350,13 @@ class SiameseCorrespondence(Task):
             raise ValueError("a correspondence batch pairs meshes: give an even number")
         labels = torch.cat([torch.randint(counts[2 * p + 1], (counts[2 * p],)) for p in range(len(counts) // 2)])
         hks = None if self.hks_params is None else torch.rand(meshes.num_vertices, self.hks_params.times)
-        return CorrespondenceBatch(meshes=meshes, positions=torch.randn(meshes.num_vertices, 3), labels=labels,
-                                   shapes=tuple((2 * p, 2 * p + 1) for p in range(len(counts) // 2)), hks=hks)
+        return CorrespondenceBatch(
+            meshes=meshes,
+            positions=torch.randn(meshes.num_vertices, 3),
+            labels=labels,
+            shapes=tuple((2 * p, 2 * p + 1) for p in range(len(counts) // 2)),
+            hks=hks,
+        )
 
     def sample_from_meshes(self, meshes, operators) -> dict:
         """A pair of the user's meshes, source then target, without ground truth."""
@@ -307,8 +364,12 @@ class SiameseCorrespondence(Task):
             raise ConfigError(f"the correspondence task takes two mesh files (source, target), got {len(meshes)}")
         signature = lambda V, F: None if self.hks_params is None else heat_kernel_signature(V, F, self.hks_params)  # noqa: E731
         shape = lambda V, F: shape_sample(V, F, mesh_operators(V, F, operators), signature(V, F))  # noqa: E731
-        return {"source": shape(*meshes[0]), "target": shape(*meshes[1]),
-                "labels": np.full(len(meshes[0][0]), -1), "shapes": (-1, -1)}
+        return {
+            "source": shape(*meshes[0]),
+            "target": shape(*meshes[1]),
+            "labels": np.full(len(meshes[0][0]), -1),
+            "shapes": (-1, -1),
+        }
 
     def export(self, sample: dict, folder: Path, datamodule=None) -> list[Path]:
         """The target with its colour map, the source with it transferred through ĵ, and, with
@@ -318,13 +379,14 @@ class SiameseCorrespondence(Task):
             guess = self.predict(batch)[0].cpu().numpy()
         (V1, F1), (V2, F2) = ((s["positions"], s["faces"]) for s in (sample["source"], sample["target"]))
         colours, truth = position_colours(V2), sample["labels"]
-        paths = [write_mesh(folder / "target_colour_map.ply", V2, F2, colours),
-                 write_mesh(folder / "source_predicted_map.ply", V1, F1, colours[guess])]
+        paths = [
+            write_mesh(folder / "target_colour_map.ply", V2, F2, colours),
+            write_mesh(folder / "source_predicted_map.ply", V1, F1, colours[guess]),
+        ]
         if (truth >= 0).any():
             paths.append(write_mesh(folder / "source_true_map.ply", V1, F1, true_map_colours(colours, truth)))
             error = self.geodesic_errors(batch, [torch.from_numpy(guess)], datamodule.store)[0]
-            paths.append(write_mesh(folder / "source_geodesic_error.ply", V1, F1,
-                                    geodesic_error_colours(error, truth)))
+            paths.append(write_mesh(folder / "source_geodesic_error.ply", V1, F1, geodesic_error_colours(error, truth)))
         return paths
 
     def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -336,8 +398,13 @@ class SiameseCorrespondence(Task):
         with torch.no_grad():
             guess = self.predict(collate_pairs([sample]).to(self.device))[0].cpu().numpy()
         source, target = sample["source"], sample["target"]
-        return {f"test_pair_{index}_source": (source["positions"], source["faces"],
-                                                   position_colours(target["positions"])[guess])}
+        return {
+            f"test_pair_{index}_source": (
+                source["positions"],
+                source["faces"],
+                position_colours(target["positions"])[guess],
+            )
+        }
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """The first `pictured_pairs` test pairs (spread over the test set): the colour map of each
@@ -358,10 +425,16 @@ class SiameseCorrespondence(Task):
             source, target = batch.shapes[p]
             truth = batch.labels[batch.pair_parts()[p][2]].cpu().numpy()
             images[f"test_pair_{index}"] = correspondence_panels(
-                (V[rows1], F1.cpu().numpy()), (V[rows2], F2.cpu().numpy()), guess.cpu().numpy(), truth, error,
+                (V[rows1], F1.cpu().numpy()),
+                (V[rows2], F2.cpu().numpy()),
+                guess.cpu().numpy(),
+                truth,
+                error,
                 f"test pair {index}: shape {source} to shape {target}, step {self.global_step}, "
-                f"mean error {np.nanmean(error):.3f}")
+                f"mean error {np.nanmean(error):.3f}",
+            )
             curves[f"pair {index}"] = correct_fractions(error)
-        images["test_pairs_curve"] = accuracy_curves(CURVE_THRESHOLDS, curves,
-                                                     f"{self.backbone.name}, step {self.global_step}")
+        images["test_pairs_curve"] = accuracy_curves(
+            CURVE_THRESHOLDS, curves, f"{self.backbone.name}, step {self.global_step}"
+        )
         return images

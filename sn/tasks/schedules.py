@@ -1,4 +1,5 @@
 """Learning-rate schedules, built by Hydra as `_partial_` callables of the optimiser."""
+
 from __future__ import annotations
 
 from functools import partial
@@ -15,8 +16,14 @@ def _halving_factor(step: int, constant_steps: int, every: int, factor: float) -
     return factor ** ((step - constant_steps) // every + 1)
 
 
-def step_halving(optimizer: Optimizer, total_steps: int, constant_steps: int = 60_000, every: int = 10_000,
-                 factor: float = 0.5, reference_steps: int = 110_000) -> LambdaLR:
+def step_halving(
+    optimizer: Optimizer,
+    total_steps: int,
+    constant_steps: int = 60_000,
+    every: int = 10_000,
+    factor: float = 0.5,
+    reference_steps: int = 110_000,
+) -> LambdaLR:
     """The paper's schedule (Sec. 6.2): constant for 60k of 110k steps, then multiplied
     by `factor` at 60k and every 10k steps after.
 
@@ -25,12 +32,21 @@ def step_halving(optimizer: Optimizer, total_steps: int, constant_steps: int = 6
     shape; at the paper's 110k steps they apply as written.
     """
     if min(total_steps, reference_steps) <= 0 or constant_steps < 0 or every <= 0 or not 0 < factor <= 1:
-        raise ConfigError("schedule needs total_steps (trainer.max_steps) > 0, reference_steps > 0, constant_steps "
-                          ">= 0, every > 0 and 0 < factor <= 1; got "
-                          f"{total_steps}, {reference_steps}, {constant_steps}, {every}, {factor}")
+        raise ConfigError(
+            "schedule needs total_steps (trainer.max_steps) > 0, reference_steps > 0, constant_steps "
+            ">= 0, every > 0 and 0 < factor <= 1; got "
+            f"{total_steps}, {reference_steps}, {constant_steps}, {every}, {factor}"
+        )
     scale = total_steps / reference_steps
-    return LambdaLR(optimizer, partial(_halving_factor, constant_steps=round(constant_steps * scale),
-                                       every=max(1, round(every * scale)), factor=factor))
+    return LambdaLR(
+        optimizer,
+        partial(
+            _halving_factor,
+            constant_steps=round(constant_steps * scale),
+            every=max(1, round(every * scale)),
+            factor=factor,
+        ),
+    )
 
 
 def constant(optimizer: Optimizer) -> LambdaLR:

@@ -1,4 +1,5 @@
 """Temporal prediction of falling patches (Sec. 6.2, Table 1)."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -56,7 +57,7 @@ def sequence_statistics(frames: np.ndarray, condition: int, predict: int) -> dic
         that bounds what a model that gets only the rigid motion right reaches."""
     frames = frames.astype(np.float64).transpose(1, 0, 2)  # (T, n, 3)
     last, previous = frames[condition - 1], frames[condition - 2] if condition > 1 else frames[condition - 1]
-    future = frames[condition:condition + predict]
+    future = frames[condition : condition + predict]
     target = future - last
     steps = np.arange(1, predict + 1)[:, None, None]
     rigid = rigid_fits(last, future)
@@ -82,7 +83,7 @@ class FallData(TaskData, Protocol):
     """What the temporal task reads of its data module."""
 
     condition: int  # frames in
-    predict: int    # frames out
+    predict: int  # frames out
 
 
 class TemporalPredictor(Task):
@@ -95,18 +96,33 @@ class TemporalPredictor(Task):
     name = "temporal"
     metric = "smooth L1, mean per sequence"
     # Table 1's columns.
-    report_columns = (Column("Receptive field", lambda r: "-" if r["receptive_field"] is None else r["receptive_field"],
-                             spread=False),
-                      PARAMETERS, Column("Smooth L1 (mean per sequence (std))", lambda r: r["test"]["mean"]))
-    no_learning = {"zero": ("Zero motion", "no motion after the last conditioning frame"),
-                   "constant_velocity": ("Constant velocity", "the last conditioning step's motion, repeated")}
+    report_columns = (
+        Column(
+            "Receptive field", lambda r: "-" if r["receptive_field"] is None else r["receptive_field"], spread=False
+        ),
+        PARAMETERS,
+        Column("Smooth L1 (mean per sequence (std))", lambda r: r["test"]["mean"]),
+    )
+    no_learning = {
+        "zero": ("Zero motion", "no motion after the last conditioning frame"),
+        "constant_velocity": ("Constant velocity", "the last conditioning step's motion, repeated"),
+    }
 
-    def __init__(self, condition_frames: int, predict_frames: int, model: Mapping, optimizer: Mapping,
-                 schedule: Mapping, pictured_sequences: int):
+    def __init__(
+        self,
+        condition_frames: int,
+        predict_frames: int,
+        model: Mapping,
+        optimizer: Mapping,
+        schedule: Mapping,
+        pictured_sequences: int,
+    ):
         super().__init__(model, optimizer, schedule)
         if condition_frames < 1 or predict_frames < 1:
-            raise ConfigError(f"task.condition_frames and task.predict_frames must be positive, got "
-                              f"{condition_frames} and {predict_frames}")
+            raise ConfigError(
+                f"task.condition_frames and task.predict_frames must be positive, got "
+                f"{condition_frames} and {predict_frames}"
+            )
         if pictured_sequences < 0:
             raise ConfigError(f"task.pictured_sequences must be >= 0, got {pictured_sequences}")
         self.backbone = self.build_backbone(3 * condition_frames, 3 * predict_frames)
@@ -119,24 +135,33 @@ class TemporalPredictor(Task):
 
     def random_batch(self, meshes: MeshBatch) -> TemporalBatch:
         n, hparams = meshes.num_vertices, self.hparams
-        return TemporalBatch(meshes=meshes, inputs=torch.randn(n, 3 * hparams.condition_frames),
-                             targets=torch.randn(n, 3 * hparams.predict_frames), last_frame=torch.zeros(n, 3))
+        return TemporalBatch(
+            meshes=meshes,
+            inputs=torch.randn(n, 3 * hparams.condition_frames),
+            targets=torch.randn(n, 3 * hparams.predict_frames),
+            last_frame=torch.zeros(n, 3),
+        )
 
     def sample_from_meshes(self, meshes, operators) -> dict:
         """The conditioning frames from mesh files of one connectivity: task.condition_frames of
         them, or one (a patch at rest, every conditioning frame the same)."""
         condition = self.hparams.condition_frames
         if len(meshes) not in (1, condition):
-            raise ConfigError(f"the temporal task takes 1 or task.condition_frames={condition} mesh files, "
-                              f"got {len(meshes)}")
+            raise ConfigError(
+                f"the temporal task takes 1 or task.condition_frames={condition} mesh files, got {len(meshes)}"
+            )
         frames = [meshes[0]] * condition if len(meshes) == 1 else meshes
         faces = frames[0][1]
         if any(len(V) != len(frames[0][0]) or not np.array_equal(F, faces) for V, F in frames):
             raise ConfigError("the conditioning meshes must share one connectivity (the frames of one patch)")
         last = frames[-1][0]
-        return {"inputs": np.concatenate([V for V, _ in frames], axis=1).astype(np.float32),
-                "targets": None, "last_frame": last.astype(np.float32), "faces": faces,
-                "operators": mesh_operators(last, faces, operators)}
+        return {
+            "inputs": np.concatenate([V for V, _ in frames], axis=1).astype(np.float32),
+            "targets": None,
+            "last_frame": last.astype(np.float32),
+            "faces": faces,
+            "operators": mesh_operators(last, faces, operators),
+        }
 
     def input_measures(self, sample: dict) -> dict[str, float]:
         """The mean edge length of the last conditioning frame: the offsets are learnt in the
@@ -180,8 +205,13 @@ class TemporalPredictor(Task):
             truth, labels = pictured_frames(last, batch.targets[rows].cpu().numpy())
             guess, _ = pictured_frames(last, predicted[rows])
             images[f"test_sequence_{index}"] = prediction_strip(
-                truth, guess, faces.cpu().numpy(), labels, error_scale=error_scale(last),
-                title=f"test sequence {index}, step {self.global_step}")
+                truth,
+                guess,
+                faces.cpu().numpy(),
+                labels,
+                error_scale=error_scale(last),
+                title=f"test sequence {index}, step {self.global_step}",
+            )
         return images
 
     def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -200,8 +230,10 @@ class TemporalPredictor(Task):
     @classmethod
     def no_learning_results(cls, datamodule) -> dict[str, dict]:
         stats = test_statistics(datamodule)
-        return {name: {"params": 0, "receptive_field": None,
-                       "test": {"mean": float(np.mean([s[name] for s in stats]))}} for name in cls.no_learning}
+        return {
+            name: {"params": 0, "receptive_field": None, "test": {"mean": float(np.mean([s[name] for s in stats]))}}
+            for name in cls.no_learning
+        }
 
     @classmethod
     def report_figure(cls, runs, index: int = 0) -> np.ndarray | None:
@@ -251,8 +283,10 @@ class TemporalPredictor(Task):
             task = cls.load_from_checkpoint(path, map_location="cpu", weights_only=True)
             window = (task.hparams.condition_frames, task.hparams.predict_frames)
             if window != (condition, predict):
-                raise ConfigError(f"{path} was trained on {window[0]} frames in, {window[1]} out; pass "
-                                  f"task.condition_frames={window[0]} task.predict_frames={window[1]} to diagnose it")
+                raise ConfigError(
+                    f"{path} was trained on {window[0]} frames in, {window[1]} out; pass "
+                    f"task.condition_frames={window[0]} task.predict_frames={window[1]} to diagnose it"
+                )
             errors = per_frame_errors(task, datamodule.datasets["test"].with_operators(task.required_operators))
             report["models"][path] = {
                 "model": task.hparams.model["name"],
@@ -267,9 +301,11 @@ class TemporalPredictor(Task):
         lines = [super().diagnosis_text({k: v for k, v in report.items() if k != "models"})]
         number = lambda value: "-" if value is None else f"{value:.4g}"  # noqa: E731
         for path, errors in report["models"].items():
-            lines.append(f"{errors['model']:<11} test mean {number(errors['mean'])}; per frame before contact "
-                         f"{number(errors['per_frame_before_contact'])}, after "
-                         f"{number(errors['per_frame_after_contact'])}  ({path})")
+            lines.append(
+                f"{errors['model']:<11} test mean {number(errors['mean'])}; per frame before contact "
+                f"{number(errors['per_frame_before_contact'])}, after "
+                f"{number(errors['per_frame_after_contact'])}  ({path})"
+            )
         return "\n".join(lines)
 
 
@@ -278,8 +314,10 @@ def test_statistics(datamodule) -> list[dict[str, float]]:
     datamodule.prepare_data()
     datamodule.setup()
     dataset = datamodule.datasets["test"]
-    return [sequence_statistics(dataset.stored_frames(i), datamodule.condition, datamodule.predict)
-            for i in range(len(dataset))]
+    return [
+        sequence_statistics(dataset.stored_frames(i), datamodule.condition, datamodule.predict)
+        for i in range(len(dataset))
+    ]
 
 
 def per_frame_errors(task: TemporalPredictor, dataset, batch_size: int = 16) -> np.ndarray:

@@ -1,5 +1,6 @@
 """The height-field VAE of Secs. 5 and 6.1 (MeshMNIST): a Surface Network encoder over the
 3D mesh and decoder over the flat one, trained on the negative ELBO."""
+
 from __future__ import annotations
 
 import math
@@ -40,19 +41,36 @@ class HeightFieldVAE(Task):
 
     name = "vae"
     metric = "negative ELBO per mesh (nats)"
-    report_columns = (PARAMETERS, Column("Negative ELBO (nats)", lambda r: r["test"]["mean"], 1),
-                      Column("NLL", term("nll"), 1), Column("KL", term("kl"), 1),
-                      Column("Posterior-mean error (px)", term("posterior_mean_error"), 3))
+    report_columns = (
+        PARAMETERS,
+        Column("Negative ELBO (nats)", lambda r: r["test"]["mean"], 1),
+        Column("NLL", term("nll"), 1),
+        Column("KL", term("kl"), 1),
+        Column("Posterior-mean error (px)", term("posterior_mean_error"), 3),
+    )
 
-    def __init__(self, latent: int, encoder_depth: int, decoder_depth: int, kl_warmup_steps: int,
-                 model: Mapping, optimizer: Mapping, schedule: Mapping, pictured_meshes: int):
+    def __init__(
+        self,
+        latent: int,
+        encoder_depth: int,
+        decoder_depth: int,
+        kl_warmup_steps: int,
+        model: Mapping,
+        optimizer: Mapping,
+        schedule: Mapping,
+        pictured_meshes: int,
+    ):
         super().__init__(model, optimizer, schedule)
         if latent < 1 or encoder_depth < 1 or decoder_depth < 1:
-            raise ConfigError(f"task.latent, task.encoder_depth and task.decoder_depth must be positive, got "
-                              f"{latent}, {encoder_depth} and {decoder_depth}")
+            raise ConfigError(
+                f"task.latent, task.encoder_depth and task.decoder_depth must be positive, got "
+                f"{latent}, {encoder_depth} and {decoder_depth}"
+            )
         if kl_warmup_steps < 0 or pictured_meshes < 0:
-            raise ConfigError(f"task.kl_warmup_steps and task.pictured_meshes must be >= 0, got "
-                              f"{kl_warmup_steps} and {pictured_meshes}")
+            raise ConfigError(
+                f"task.kl_warmup_steps and task.pictured_meshes must be >= 0, got "
+                f"{kl_warmup_steps} and {pictured_meshes}"
+            )
         width = model["width"]
         self.encoder = self.build_backbone(3, width, depth=encoder_depth)
         self.posterior = nn.Linear(width, 2 * latent)
@@ -69,8 +87,7 @@ class HeightFieldVAE(Task):
         """The decoded mean vertices (N, 3) of latents (meshes, latent) on flat meshes."""
         return flat_positions + self.decoder([flat_positions[:, :2], PerMesh(latent, flat)], flat)
 
-    def terms(self, batch: HeightFieldBatch, mean: torch.Tensor, log_variance: torch.Tensor
-              ) -> dict[str, torch.Tensor]:
+    def terms(self, batch: HeightFieldBatch, mean: torch.Tensor, log_variance: torch.Tensor) -> dict[str, torch.Tensor]:
         """Per mesh: the Gaussian negative log-likelihood of its vertices (all three coordinates)
         under one posterior sample (reparameterised) and the KL divergence of the posterior
         q = N(mean, exp(log_variance)) from the prior, in nats."""
@@ -78,7 +95,7 @@ class HeightFieldVAE(Task):
         decoded = self.decode(latent, batch.flat, batch.flat_positions)
         squared = ((batch.positions - decoded) ** 2).sum(1, keepdim=True)
         nll = 0.5 * squared * torch.exp(-2 * self.log_sigma) + 3 * (self.log_sigma + 0.5 * math.log(2 * math.pi))
-        kl = 0.5 * (mean ** 2 + log_variance.exp() - 1 - log_variance).sum(1)
+        kl = 0.5 * (mean**2 + log_variance.exp() - 1 - log_variance).sum(1)
         return {"nll": batch.surface.vertex_sum(nll).squeeze(1), "kl": kl}
 
     def prior_samples(self, count: int) -> torch.Tensor:
@@ -110,8 +127,13 @@ class HeightFieldVAE(Task):
         side = TriangulationParams().side  # the flat meshes span the image's grid
         flat = torch.cat([side * torch.rand(n, 2), torch.zeros(n, 1)], dim=1)
         lifted = torch.cat([flat[:, :2], torch.rand(n, 1)], dim=1)
-        return HeightFieldBatch(surface=meshes, flat=meshes, positions=lifted, flat_positions=flat,
-                                labels=torch.zeros(meshes.num_meshes, dtype=torch.int64))
+        return HeightFieldBatch(
+            surface=meshes,
+            flat=meshes,
+            positions=lifted,
+            flat_positions=flat,
+            labels=torch.zeros(meshes.num_meshes, dtype=torch.int64),
+        )
 
     def sample_from_meshes(self, meshes, operators) -> dict:
         """A height-field mesh of the user's (z up), decoded on its own flat triangulation."""
@@ -124,12 +146,18 @@ class HeightFieldVAE(Task):
         upright = np.sign(np.median(signed))
         bad = int((signed * upright <= 1e-12 * np.ptp(flat[:, :2], axis=0).max() ** 2).sum())
         if bad:
-            raise MeshError(f"not a height field over the x-y plane (z up): {bad} of {len(F)} faces fold over or stand "
-                            "vertical when flattened; give a mesh z = f(x, y), as MeshMNIST's")
-        return {"positions": V.astype(np.float32), "flat_positions": flat.astype(np.float32), "faces": F,
-                "surface_operators": mesh_operators(V, F, operators),
-                "flat_operators": mesh_operators(flat, F, operators),
-                "label": -1}
+            raise MeshError(
+                f"not a height field over the x-y plane (z up): {bad} of {len(F)} faces fold over or stand "
+                "vertical when flattened; give a mesh z = f(x, y), as MeshMNIST's"
+            )
+        return {
+            "positions": V.astype(np.float32),
+            "flat_positions": flat.astype(np.float32),
+            "faces": F,
+            "surface_operators": mesh_operators(V, F, operators),
+            "flat_operators": mesh_operators(flat, F, operators),
+            "label": -1,
+        }
 
     def export(self, sample: dict, folder: Path, datamodule=None, prior_samples: int = 4) -> list[Path]:
         """The input mesh, its reconstruction from the posterior mean (vertices coloured by their
@@ -143,11 +171,15 @@ class HeightFieldVAE(Task):
             flats = collate_height_fields([sample] * prior_samples).to(self.device)
             decoded = self.decode(prior, flats.flat, flats.flat_positions).cpu().numpy()
         error = np.linalg.norm(reconstruction - sample["positions"], axis=1)
-        paths = [write_mesh(folder / "input.ply", sample["positions"], faces),
-                 write_mesh(folder / "reconstruction.ply", reconstruction, faces, ERROR_COLOURS(np.clip(error, 0, 1)))]
+        paths = [
+            write_mesh(folder / "input.ply", sample["positions"], faces),
+            write_mesh(folder / "reconstruction.ply", reconstruction, faces, ERROR_COLOURS(np.clip(error, 0, 1))),
+        ]
         n = len(sample["positions"])
-        paths += [write_mesh(folder / f"prior_sample_{k}.ply", decoded[k * n:(k + 1) * n], faces)
-                  for k in range(prior_samples)]
+        paths += [
+            write_mesh(folder / f"prior_sample_{k}.ply", decoded[k * n : (k + 1) * n], faces)
+            for k in range(prior_samples)
+        ]
         return paths
 
     def validation_images(self) -> dict[str, np.ndarray]:
@@ -160,8 +192,9 @@ class HeightFieldVAE(Task):
         if not len(indices):
             return {}
         batch = collate_height_fields([dataset[i] for i in indices]).to(self.device)
-        same_image = collate_height_fields([dataset.flat_sample(t) for t in spread_indices(count, len(dataset.bank))]
-                                           ).to(self.device)
+        same_image = collate_height_fields(
+            [dataset.flat_sample(t) for t in spread_indices(count, len(dataset.bank))]
+        ).to(self.device)
         with torch.no_grad():
             samples = self.decode(self.prior_samples(len(batch)), batch.flat, batch.flat_positions)
             posterior_mean = self.encode(batch)[0]
@@ -172,19 +205,28 @@ class HeightFieldVAE(Task):
         data = _meshes(batch.positions, batch.surface)
         labelled = [[f"label {label}" for label in batch.labels.tolist()], [""] * len(batch)]
         return {
-            "prior_samples": height_field_grid([data, _meshes(samples, batch.flat)], ["test data", "prior"],
-                                               height, f"test meshes and prior samples, step {step}",
-                                               panel_titles=labelled),
+            "prior_samples": height_field_grid(
+                [data, _meshes(samples, batch.flat)],
+                ["test data", "prior"],
+                height,
+                f"test meshes and prior samples, step {step}",
+                panel_titles=labelled,
+            ),
             "one_latent_many_triangulations": height_field_grid(
-                [_meshes(discretisations, same_image.flat)], ["one latent"], height,
+                [_meshes(discretisations, same_image.flat)],
+                ["one latent"],
+                height,
                 f"the latent of test mesh {indices[0]} decoded on {len(same_image)} triangulations, step {step}",
-                edges=True),
-            "reconstructions": height_field_grid([data, _meshes(reconstructions, batch.flat)],
-                                                 ["input", "posterior mean"], height,
-                                                 f"test meshes and their reconstructions, step {step}",
-                                                 panel_titles=labelled),
+                edges=True,
+            ),
+            "reconstructions": height_field_grid(
+                [data, _meshes(reconstructions, batch.flat)],
+                ["input", "posterior mean"],
+                height,
+                f"test meshes and their reconstructions, step {step}",
+                panel_titles=labelled,
+            ),
         }
-
 
     def validation_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """The first pictured test mesh decoded from its posterior mean, coloured by its distance to
@@ -197,8 +239,9 @@ class HeightFieldVAE(Task):
         with torch.no_grad():
             decoded = self.decode(self.encode(batch)[0], batch.flat, batch.flat_positions).cpu().numpy()
         error = np.linalg.norm(decoded - sample["positions"], axis=1)
-        return {f"test_mesh_{index}_reconstruction": (decoded, sample["faces"],
-                                                           ERROR_COLOURS(np.clip(error, 0, 1))[:, :3])}
+        return {
+            f"test_mesh_{index}_reconstruction": (decoded, sample["faces"], ERROR_COLOURS(np.clip(error, 0, 1))[:, :3])
+        }
 
     @classmethod
     def report_figure(cls, runs, samples: int = 8) -> np.ndarray | None:

@@ -43,7 +43,15 @@ def test_operator_benchmark_on_a_grid(capsys):
     assert set(result) == {"vertices", "faces", "laplacian_s", "dirac_s"}
 
 
-@pytest.mark.parametrize("task", ["temporal", "vae", "correspondence", "classification"])
+@pytest.mark.parametrize(
+    "task",
+    [
+        pytest.param("temporal", marks=pytest.mark.slow),
+        "vae",
+        pytest.param("correspondence", marks=pytest.mark.slow),
+        "classification",
+    ],
+)
 def test_data_benchmark_runs_each_tasks_own_loader(task, cache_dir, capsys):
     bench.main(
         [
@@ -67,6 +75,7 @@ def test_data_benchmark_runs_each_tasks_own_loader(task, cache_dir, capsys):
     assert result["wait_s_per_step"] > 0 and result["compute_s_per_step"] > 0 and result["prepare_s"] > 0
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_step_benchmark_of_correspondence_counts_the_similarity_as_gemm_work():
     result = bench.bench_step(
         "correspondence", "laplace", batch=2, vertices=300, depth=3, width=8, device="cpu", repeats=2, warmup=1

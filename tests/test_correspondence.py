@@ -206,6 +206,7 @@ def _faust_module(folder, tmp_path, **overrides):
     )
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_faust_registrations_give_the_identity_and_remeshing_the_nearest_neighbours(tmp_path):
     folder = _write_faust(tmp_path / "faust")
     plain = _faust_module(folder, tmp_path, remesh=False)

@@ -165,6 +165,7 @@ def test_split_settings_that_leave_no_pairs_name_the_keys(tmp_path):
         _module(tmp_path, subject={"scale_spread": -1})
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_rotated_shapes_carry_their_own_dirac_operator_and_unchanged_labels(tmp_path):
     cfg = load_config(
         [
@@ -203,6 +204,7 @@ def test_rotated_shapes_carry_their_own_dirac_operator_and_unchanged_labels(tmp_
     np.testing.assert_array_equal(again.datasets["test"][0]["source"]["positions"], test[0]["source"]["positions"])
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_diagnose_prints_the_matchers_that_need_no_learning(tmp_path):
     overrides = [*SMOKE, f"data.cache_dir={tmp_path}", "data.generation_workers=1"]
     report = diagnose(overrides, [])
@@ -231,6 +233,7 @@ def test_diagnose_prints_the_matchers_that_need_no_learning(tmp_path):
     assert picture.shape[0] > 400 and picture[..., :3].std() > 0.05
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_heat_kernel_signatures_are_cached_with_the_data_and_fed_to_the_backbone(tmp_path):
     cfg = load_config(
         [

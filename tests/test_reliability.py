@@ -22,6 +22,7 @@ def test_a_diverging_run_is_an_error_naming_the_step_and_writes_no_results(tmp_p
     assert not (tmp_path / "results.json").exists()
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_two_runs_started_together_get_their_own_folders(tmp_path, cache_dir):
     command = [
         sys.executable,
@@ -90,6 +91,7 @@ def _start_until_first_checkpoint(tmp_path, cache_dir, max_steps, every):
     return run, command
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_a_killed_run_resumes_in_place_from_its_periodic_checkpoint(tmp_path, cache_dir):
     import signal
 
@@ -111,6 +113,7 @@ def test_a_killed_run_resumes_in_place_from_its_periodic_checkpoint(tmp_path, ca
     assert before[0] == 0 and after[0] == saved and after[-1] == 39, (saved, before, after)
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_sigterm_saves_a_checkpoint_and_exits_non_zero_with_the_resume_command(tmp_path, cache_dir):
     import signal
     import time
@@ -141,6 +144,7 @@ def _run(*overrides, env=None, cwd=None):
     )
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_a_user_error_prints_one_message_and_the_traceback_only_on_request(tmp_path):
     done = _run("task=temporal", "model=dirac", "model.width=30", "experiment=smoke", cwd=tmp_path)
     assert done.returncode == 1
@@ -251,6 +255,7 @@ def test_sweep_runs_are_named_by_what_varies_short_and_safe():
     assert long != other
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sample_once(tmp_path, cache_dir):
     done = _run(
         "task=temporal",
@@ -272,6 +277,7 @@ def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sa
     assert results["test"]["count"] == 7 and results["steps"] == 4
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_a_submitit_sweep_runs_every_job_and_records_the_one_that_fails(tmp_path, cache_dir):
     # Hydra's submitit launcher with submitit's local executor: the SLURM path without a cluster.
     done = subprocess.run(
@@ -330,6 +336,7 @@ def test_a_source_too_small_for_a_patch_names_the_mesh_and_the_keys(tmp_path):
         train(cfg, tmp_path / "run")
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_run_log_holds_the_config_the_data_generation_the_results_and_errors(tmp_path):
     done = _run(
         "task=temporal",

@@ -223,6 +223,7 @@ def test_presets_are_the_tasks_own():
             assert load_config([f"task={task}", f"experiment={experiment}"]).trainer.max_steps > 0
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     # The default sweep folder (outputs/<task>/multirun/<time>), as `make sweep` uses it.
     cmd = [

@@ -106,6 +106,7 @@ def _sn_run(cwd, *overrides):
     return subprocess.run([sys.executable, "-m", "sn.run", *overrides], cwd=cwd, capture_output=True, text=True)
 
 
+@pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_a_resume_in_place_keeps_the_runs_config_and_history(tmp_path, cache_dir):
     smoke = [
         "task=temporal",

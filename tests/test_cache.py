@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from sn.data.cache import CacheError, content_key, read_store, write_store
+from sn.data.cache import CacheError, content_key, read_store, store_key, write_store
 
 
 def _arrays():
@@ -60,3 +60,52 @@ def test_existing_store_is_not_overwritten(tmp_path):
     write_store(tmp_path / "s", _arrays(), {"format_version": 1, "writer": "first"})
     write_store(tmp_path / "s", _arrays(), {"format_version": 1, "writer": "second"})
     assert json.loads((tmp_path / "s" / "manifest.json").read_text())["writer"] == "first"
+
+
+def _as_written_before_crc32(path):
+    """Rewrite a store's manifest as stores written before CRC-32s were: sha256 per array."""
+    import hashlib
+
+    manifest = json.loads((path / "manifest.json").read_text())
+    for name, entry in manifest["arrays"].items():
+        del entry["crc32"]
+        entry["sha256"] = hashlib.sha256((path / f"{name}.npy").read_bytes()).hexdigest()
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    return manifest
+
+
+def test_stores_record_crc32_and_older_sha256_stores_are_verified_then_upgraded(tmp_path):
+    import zlib
+
+    write_store(tmp_path / "s", _arrays(), {"format_version": 1})
+    manifest = json.loads((tmp_path / "s" / "manifest.json").read_text())
+    crc = zlib.crc32((tmp_path / "s" / "frames.npy").read_bytes())
+    assert manifest["arrays"]["frames"]["crc32"] == f"{crc:08x}" and "sha256" not in manifest["arrays"]["frames"]
+
+    old = _as_written_before_crc32(tmp_path / "s")
+    key = store_key(old)
+    arrays, meta = read_store(tmp_path / "s", format_version=1)
+    np.testing.assert_array_equal(arrays["frames"], _arrays()["frames"])
+    upgraded = json.loads((tmp_path / "s" / "manifest.json").read_text())
+    assert upgraded["arrays"]["frames"]["crc32"] == f"{crc:08x}"
+    assert upgraded["arrays"]["frames"]["sha256"] == old["arrays"]["frames"]["sha256"]
+    assert store_key(upgraded) == key == store_key(meta)
+    assert not [p for p in (tmp_path / "s").iterdir() if p.name.startswith(".")]
+
+    # An old store whose array was damaged is refused, and its manifest is left as it was.
+    write_store(tmp_path / "t", _arrays(), {"format_version": 1})
+    _as_written_before_crc32(tmp_path / "t")
+    before = (tmp_path / "t" / "manifest.json").read_text()
+    path = tmp_path / "t" / "frames.npy"
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CacheError, match="checksum"):
+        read_store(tmp_path / "t", format_version=1)
+    assert (tmp_path / "t" / "manifest.json").read_text() == before
+
+
+def test_the_store_key_follows_the_content():
+    meta = {"format_version": 1, "arrays": {"a": {"shape": [2], "dtype": "<f4", "crc32": "0000abcd"}}}
+    other = {"format_version": 1, "arrays": {"a": {"shape": [2], "dtype": "<f4", "crc32": "0000abce"}}}
+    assert store_key(meta) != store_key(other) != store_key({**meta, "format_version": 2})

@@ -1,7 +1,7 @@
 """Content-keyed, atomically written, validated on-disk array stores.
 
 A store is a directory of .npy files plus manifest.json, which records the format
-version, the config that produced it, and each array's shape, dtype and sha256.
+version, the config that produced it, and each array's shape, dtype and checksum (CRC-32).
 It is written into a temporary sibling directory and renamed into place, so a
 crashed or concurrent writer never leaves a half-written store under the key.
 """
@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import tempfile
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -54,11 +55,28 @@ def content_key(*parts) -> str:
 
 
 def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
+    return file_checksums(path, ("sha256",))["sha256"]
+
+
+def file_checksums(path: Path, kinds: tuple[str, ...] = ("crc32",)) -> dict[str, str]:
+    """{kind: hex digest} of the file for each of `kinds` (crc32, sha256), in one pass over it."""
+    sha = hashlib.sha256() if "sha256" in kinds else None
+    crc = 0
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 22), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+            if "crc32" in kinds:
+                crc = zlib.crc32(chunk, crc)
+            if sha is not None:
+                sha.update(chunk)
+    digests = {"crc32": f"{crc:08x}"} if "crc32" in kinds else {}
+    return {**digests, "sha256": sha.hexdigest()} if sha is not None else digests
+
+
+# Stores record CRC-32s: they catch corruption (every burst of up to 32 bits, other damage but for
+# a 2⁻³² chance) at about the speed of reading the file, where sha256 took 4 times as long on a CPU
+# without SHA instructions (docs/performance.md). Stores written before record sha256: that is
+# verified instead, and their manifest then gains the CRC-32s, so the next read is fast.
+CHECKSUM = "crc32"
 
 
 def write_store(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
@@ -75,7 +93,7 @@ def write_store(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
         for name, array in arrays.items():
             file = tmp / f"{name}.npy"
             np.save(file, np.ascontiguousarray(array))
-            entries[name] = {"shape": list(array.shape), "dtype": array.dtype.str, "sha256": file_sha256(file)}
+            entries[name] = {"shape": list(array.shape), "dtype": array.dtype.str, **file_checksums(file)}
         with open(tmp / MANIFEST, "w") as fh:
             json.dump({**meta, "arrays": entries}, fh, indent=1, sort_keys=True, default=str)
             fh.flush()
@@ -104,7 +122,7 @@ def read_store(path: Path, format_version: int, verify_hashes: bool = True) -> t
         raise CacheError(
             f"cache {path} has format version {meta.get('format_version')}, this code writes {format_version}; {fix}"
         )
-    arrays = {}
+    arrays, upgraded = {}, False
     for name, entry in meta["arrays"].items():
         file = path / f"{name}.npy"
         try:
@@ -116,10 +134,43 @@ def read_store(path: Path, format_version: int, verify_hashes: bool = True) -> t
                 f"cache {path}: array {name} is {array.dtype.str}{list(array.shape)}, manifest says "
                 f"{entry['dtype']}{entry['shape']}; {fix}"
             )
-        if verify_hashes and file_sha256(file) != entry["sha256"]:
-            raise CacheError(f"cache {path}: array {name} does not match its checksum (corrupted); {fix}")
+        if verify_hashes:
+            kind = CHECKSUM if CHECKSUM in entry else "sha256"
+            found = file_checksums(file, tuple(dict.fromkeys((kind, CHECKSUM))))
+            if found[kind] != entry[kind]:
+                raise CacheError(f"cache {path}: array {name} does not match its checksum (corrupted); {fix}")
+            if kind != CHECKSUM:
+                entry[CHECKSUM], upgraded = found[CHECKSUM], True
         arrays[name] = array
+    if upgraded:
+        _rewrite_manifest(path, meta)
     return arrays, meta
+
+
+def _rewrite_manifest(path: Path, meta: dict) -> None:
+    """Replace the store's manifest atomically; a cache the user cannot write keeps the old one."""
+    tmp = None
+    try:
+        descriptor, tmp = tempfile.mkstemp(dir=path, prefix=f".{MANIFEST}.")
+        with os.fdopen(descriptor, "w") as fh:
+            json.dump(meta, fh, indent=1, sort_keys=True, default=str)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path / MANIFEST)
+    except OSError:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+
+
+def store_key(meta: dict) -> str:
+    """A content key of a store from its manifest alone: its settings and each array's shape, dtype
+    and checksum (the sha256 where one is recorded, so that a store's key survives its upgrade)."""
+    arrays = {
+        name: {k: entry[k] for k in ("shape", "dtype")} | {"sum": entry.get("sha256", entry.get(CHECKSUM))}
+        for name, entry in meta["arrays"].items()
+    }
+    return content_key({k: v for k, v in meta.items() if k != "arrays"}, arrays)
 
 
 def cached_store(

@@ -10,7 +10,7 @@ import torch
 from torch.utils.data import Dataset
 
 from sn.batch import MeshBatch, TensorFields
-from sn.data.cache import content_key, read_store
+from sn.data.cache import read_store, store_key
 from sn.data.collate import pack_meshes
 from sn.data.operators import FixedMeshes, FixedMeshList, StoredOperators, mesh_operators
 from sn.data.falls import FORMAT_VERSION, FallSplit, generate_falls
@@ -230,4 +230,4 @@ class TemporalDataModule(MeshDataModule):
 
     def _dataset(self, arrays, meta, indices) -> TemporalSequences:
         # The store's manifest holds its arrays' checksums: a content key without reading them.
-        return TemporalSequences(arrays, indices, self.condition, self.predict, self.operators, content_key(meta))
+        return TemporalSequences(arrays, indices, self.condition, self.predict, self.operators, store_key(meta))

@@ -65,7 +65,7 @@ def _colour_bar(fig: Figure, norm: Normalize, rect: Sequence[float], label: str)
     bar.tick_params(labelsize=7)
 
 
-def _pixels(canvas: FigureCanvasAgg) -> np.ndarray:
+def figure_pixels(canvas: FigureCanvasAgg) -> np.ndarray:
     """The drawn figure as RGB (H, W, 3) uint8."""
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
@@ -101,7 +101,7 @@ def prediction_strip(
         fig.suptitle(title, fontsize=9)
     fig.subplots_adjust(left=0.02, right=0.9, bottom=0.02, top=0.88, wspace=0.0, hspace=0.05)
     _colour_bar(fig, norm, [0.92, 0.08, 0.015, 0.35], "vertex error (m)")
-    return _pixels(canvas)
+    return figure_pixels(canvas)
 
 
 def prediction_columns(
@@ -135,7 +135,7 @@ def prediction_columns(
         fig.suptitle(title, fontsize=10, y=1 - 0.12 / fig.get_figheight())
     fig.subplots_adjust(left=0.03, right=0.9, bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0, hspace=0.02)
     _colour_bar(fig, norm, [0.92, 0.1, 0.015, 0.3], "vertex error")
-    return _pixels(canvas)
+    return figure_pixels(canvas)
 
 
 def height_field_grid(
@@ -184,7 +184,7 @@ def height_field_grid(
         wspace=0.04,
         hspace=0.06,
     )
-    return _pixels(canvas)
+    return figure_pixels(canvas)
 
 
 UNLABELLED_COLOUR = (0.55, 0.55, 0.55)
@@ -242,7 +242,7 @@ def correspondence_panels(
         fig.suptitle(title, fontsize=9)
     fig.subplots_adjust(left=0.0, right=0.93, bottom=0.02, top=0.86, wspace=0.0)
     _colour_bar(fig, Normalize(0.0, GEODESIC_ERROR_SATURATION), [0.945, 0.15, 0.012, 0.6], "geodesic error / diameter")
-    return _pixels(canvas)
+    return figure_pixels(canvas)
 
 
 def accuracy_curves(
@@ -270,7 +270,7 @@ def accuracy_curves(
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    return _pixels(canvas)
+    return figure_pixels(canvas)
 
 
 def shape_grid(
@@ -298,4 +298,4 @@ def shape_grid(
     if title:
         fig.suptitle(title, fontsize=10, y=1 - 0.12 / fig.get_figheight())
     fig.subplots_adjust(left=0.4 / fig.get_figwidth(), right=0.99, bottom=0.0, top=panels, wspace=0.0, hspace=0.0)
-    return _pixels(canvas)
+    return figure_pixels(canvas)

@@ -45,3 +45,19 @@ def tensorboard_meshes(folder) -> dict[str, dict[str, np.ndarray]]:
             if part in ("VERTEX", "FACE", "COLOR"):
                 meshes.setdefault(name, {})[part] = make_ndarray(events.Tensors(tag)[-1].tensor_proto)
     return meshes
+
+
+def tensorboard_images(folder) -> dict[str, tuple[int, int]]:
+    """{tag: (height, width)} of the last image of every image tag in the event files below `folder`."""
+    from pathlib import Path
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    images: dict[str, tuple[int, int]] = {}
+    for events_file in Path(folder).rglob("events.out.tfevents.*"):
+        events = EventAccumulator(str(events_file), size_guidance={"images": 0})
+        events.Reload()
+        for tag in events.Tags()["images"]:
+            last = events.Images(tag)[-1]
+            images[tag] = (last.height, last.width)
+    return images

@@ -10,12 +10,17 @@ E and E' the source and deformed edge vectors. The theorem's two measures are, p
   the best global rigid motion of τ(M) onto M (a rigid motion moves neither operator's spectrum);
   bending turns the faces against one another, so it is not zero for a bend. The Dirac operator
   sees the embedding, so it feels this one.
+
+The deformations that sn.stability applies come in two families, each scaled by one magnitude:
+bending (ARAP handle posing, near-isometric) and stretching (per-axis scales and smooth local
+dilations, non-isometric).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from sn.geometry.correspondence import PoseParams, arap_pose
 from sn.geometry.mesh import cross_rows
 from sn.geometry.rigid import best_rigid_motion
 
@@ -52,3 +57,53 @@ def deformation_measures(V: np.ndarray, deformed: np.ndarray, F: np.ndarray) -> 
         "metric": np.linalg.norm(metric, ord=2, axis=(1, 2)),
         "gradient": np.linalg.norm(gradient - frames, ord=2, axis=(1, 2)),
     }
+
+
+def rigidly_aligned(V: np.ndarray, deformed: np.ndarray) -> np.ndarray:
+    """`deformed` moved by its best rigid motion onto V: what is left of τ once the rigid part,
+    which neither measure counts, is taken out."""
+    R, t = best_rigid_motion(deformed, V)
+    return deformed @ R.T + t
+
+
+def bend(V: np.ndarray, F: np.ndarray, angle: float, seed: int, handles: int = 6) -> np.ndarray:
+    """A near-isometric bend: ARAP posing (arap_pose) whose handles turn by up to `angle`
+    degrees. One seed draws the same handles, axes and angle fractions at every `angle`."""
+    return arap_pose(V, F, np.random.default_rng(seed), PoseParams(handles=handles, max_angle=angle))
+
+
+def _random_frame(rng: np.random.Generator) -> np.ndarray:
+    Q, R = np.linalg.qr(rng.standard_normal((3, 3)))
+    return Q * np.sign(np.diag(R))
+
+
+def axis_stretch(V: np.ndarray, amount: float, seed: int) -> np.ndarray:
+    """Scales 1 + amount·u_k about the centroid along three random orthogonal axes, u_k uniform in
+    [−1, 1] (drawn by the seed alone): a linear map, non-isometric unless amount is 0."""
+    rng = np.random.default_rng(seed)
+    Q = _random_frame(rng)
+    scales = 1 + amount * rng.uniform(-1, 1, 3)
+    centre = V.mean(0)
+    return centre + ((V - centre) @ Q) * scales @ Q.T
+
+
+def bulge(V: np.ndarray, amount: float, seed: int, bumps: int = 3, radius: float = 0.2) -> np.ndarray:
+    """Smooth local dilations: V + amount Σ_k exp(−|V − c_k|² / 2r²)(V − c_k), about `bumps` random
+    vertices c_k, r = `radius` × the bounding-box diagonal. Near a centre the surface grows by
+    about 1 + amount in every direction: first-order non-isometric."""
+    rng = np.random.default_rng(seed)
+    centres = V[rng.choice(len(V), size=bumps, replace=False)]
+    r = radius * np.linalg.norm(V.max(0) - V.min(0))
+    offsets = V[:, None, :] - centres[None]
+    weights = np.exp(-(offsets**2).sum(2) / (2 * r * r))
+    return V + amount * (weights[:, :, None] * offsets).sum(1)
+
+
+# Each family's kinds: (kind, deform(V, F, magnitude, seed), the magnitudes sn.stability applies).
+DEFORMATIONS = {
+    "bending": (("bend", lambda V, F, m, s: bend(V, F, m, s), (7.5, 15.0, 30.0, 45.0, 60.0, 75.0)),),
+    "stretching": (
+        ("axis stretch", lambda V, F, m, s: axis_stretch(V, m, s), (0.025, 0.05, 0.1, 0.2, 0.3)),
+        ("bulge", lambda V, F, m, s: bulge(V, m, s), (0.05, 0.1, 0.2, 0.4, 0.6)),
+    ),
+}

@@ -42,6 +42,7 @@ import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.image import imsave
+from matplotlib.ticker import NullFormatter
 from scipy.stats import spearmanr
 
 from sn.data.collate import pack_meshes
@@ -49,7 +50,8 @@ from sn.data.operators import mesh_operators
 from sn.errors import ConfigError, UserError
 from sn.geometry.correspondence import benchmark_shapes
 from sn.geometry.deformation import DEFORMATIONS, deformation_measures, rigidly_aligned
-from sn.geometry.mesh import MeshError, check_face_areas, face_areas, load_mesh, validate_mesh
+from sn.geometry.mesh import MeshError, check_face_areas, face_areas, load_mesh, triangle_quality, validate_mesh
+from sn.geometry.subjects import flipped_faces
 from sn.nn import MODELS, SurfaceNetwork, model_label, paper_rank
 from sn.render import figure_pixels
 
@@ -198,8 +200,13 @@ def measure(
                         except MeshError as err:
                             skipped.append(str(err))
                             continue
+                        # The theorem's τ is smooth: a fold that turns a face over is not one.
+                        flipped = int(flipped_faces(V, moved, F).sum())
+                        if flipped:
+                            skipped.append(f"{what}: {flipped} faces turned over")
+                            continue
                         measures = deformation_measures(V, moved, F)
-                        summary = {
+                        summary = {"quality_min": float(triangle_quality(moved, F).min())} | {
                             f"{k}_{stat}": float(getattr(v, stat)())
                             for k, v in measures.items()
                             for stat in ("max", "mean")
@@ -327,17 +334,20 @@ def table(rows: list[dict], skipped: list[str]) -> str:
                 cells.append("-" if b is None or s is None or s <= 0 else f"{b / s:.3g}")
         lines.append(f"| {group} | " + " | ".join(cells) + " |")
     if skipped:
-        lines += ["", f"{len(skipped)} deformations skipped, their mesh invalid:"] + [f"- {s}" for s in skipped]
+        lines += ["", f"{len(skipped)} deformations skipped, their mesh invalid or folded:"] + [
+            f"- {s}" for s in skipped
+        ]
     return "\n".join(lines)
 
 
 def figure(group: str, points: list[dict], rows: list[dict]) -> np.ndarray:
     """The relative output change against each measure, its sup over the faces (the theorem's) in
-    the top row and its mean below: a colour per family, a marker per kind, and each family's
-    fitted β as a line."""
+    the top row and its mean below, on log axes: a colour per family, a marker per kind, and each
+    family's fitted β as a line."""
     fig = Figure(figsize=(9, 7), dpi=100)
     FigureCanvasAgg(fig)
     chosen = [p for p in points if p["group"] == group]
+    moved = any(p["change"] > 0 for p in chosen)
     for row, (stat, name) in enumerate((("max", "max over faces"), ("mean", "mean over faces"))):
         for column, measure in enumerate(MEASURES):
             ax = fig.add_subplot(2, 2, 2 * row + column + 1)
@@ -355,13 +365,26 @@ def figure(group: str, points: list[dict], rows: list[dict]) -> np.ndarray:
                             label=f"{family}: {kind}",
                         )
                 fit = next((r for r in rows if r["group"] == group and r["family"] == family), None)
-                if fit is not None and fit[f"beta_{measure}_{stat}"] is not None:
-                    top, beta = fit[f"{measure}_{stat}_range"][1], fit[f"beta_{measure}_{stat}"]
-                    ax.plot([0, top], [0, beta * top], c=colour, lw=1.2, label=f"{family}: β = {beta:.3g}")
+                if fit is not None and fit[f"beta_{measure}_{stat}"] and moved:
+                    low, high = fit[f"{measure}_{stat}_range"]
+                    beta = fit[f"beta_{measure}_{stat}"]
+                    ax.plot([low, high], [beta * low, beta * high], c=colour, lw=1.2, label=f"{family}: β = {beta:.3g}")
             ax.set_xlabel(f"{MEASURES[measure]} ({name})", fontsize=9)
             ax.set_ylabel("‖Φ(M; x) − Φ(τ(M); x)‖ / ‖x‖", fontsize=9)
-            ax.set_xlim(left=0)
-            ax.set_ylim(bottom=0)
+            if moved:  # proportional changes show as lines of slope 1
+                ax.set_xscale("log")
+                ax.set_yscale("log")
+                ax.xaxis.set_minor_formatter(NullFormatter())
+            else:
+                ax.set_xlim(left=0)
+                ax.text(
+                    0.5,
+                    0.75,
+                    "no change: this backbone never reads the geometry",
+                    transform=ax.transAxes,
+                    ha="center",
+                    fontsize=8,
+                )
             ax.legend(fontsize=6)
             ax.tick_params(labelsize=7)
     fig.suptitle(f"{group}: output change against the deformation measures", fontsize=10)

@@ -167,3 +167,36 @@ def test_the_tool_writes_its_table_json_pictures_and_tensorboard(tmp_path, sheet
     assert set(images) == {f"stability/{g}" for g in groups} and min(min(size) for size in images.values()) > 300
     with pytest.raises(SystemExit, match="already holds files"):
         main(["--mesh", str(mesh), "--depth", "2", "--width", "8", "--inits", "1", "--out", str(out)])
+
+
+def test_a_trained_run_is_measured_on_its_own_test_meshes_with_its_weights_untouched(tmp_path, cache_dir):
+    from omegaconf import OmegaConf
+
+    from sn.train import load_config, train
+
+    run = tmp_path / "run"
+    overrides = ["task=temporal", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
+    cfg = load_config(overrides + [f"data.cache_dir={cache_dir}"])
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    (run / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    train(cfg, run)
+    out = tmp_path / "stability"
+    main(["--runs", str(run), "--meshes", "1", "--inits", "1", "--out", str(out), "--threads", "1"])
+    saved = json.loads((out / "stability.json").read_text())
+    groups = {p["group"] for p in saved["points"]}
+    assert groups == {"Laplace backbone (run), trained", "Laplace backbone (run), random"}
+    assert {p["mesh"] for p in saved["points"]} == {"run test last conditioning frames 0"}
+    changes = {g: [p["change"] for p in saved["points"] if p["group"] == g] for g in groups}
+    assert all(c > 0 for values in changes.values() for c in values)
+    assert changes["Laplace backbone (run), trained"] != changes["Laplace backbone (run), random"]
+    # The trained network is the checkpoint's backbone, untouched by the re-initialised copies.
+    from sn.stability import run_studies
+    from sn.train import CHECKPOINT, load_checkpoint
+
+    [study] = run_studies([run], [], count=1, inits=1, seed=0)
+    trained, random = (next(n.module for n in study.networks if n.weights == w) for w in ("trained", "random"))
+    saved = load_checkpoint(run / CHECKPOINT)["state_dict"]
+    for name, value in trained.state_dict().items():
+        assert torch.equal(value, saved[f"backbone.{name}"]), name
+    assert not torch.equal(random.input.weight, trained.input.weight)

@@ -100,10 +100,13 @@ def bulge(V: np.ndarray, amount: float, seed: int, bumps: int = 3, radius: float
 
 
 # Each family's kinds: (kind, deform(V, F, magnitude, seed), the magnitudes sn.stability applies).
+# The magnitudes stay where the theorem's first-order bound speaks: on the benchmark shapes, bends of
+# 60-75 degrees moved random Laplace networks' outputs by up to 29 ‖x‖, against 0.016 ‖x‖ up to 45
+# degrees (docs/stability.md). A bulge of 0.4 grows the surface at its centres by about 40 %.
 DEFORMATIONS = {
-    "bending": (("bend", lambda V, F, m, s: bend(V, F, m, s), (7.5, 15.0, 30.0, 45.0, 60.0, 75.0)),),
+    "bending": (("bend", lambda V, F, m, s: bend(V, F, m, s), (5.0, 10.0, 15.0, 22.5, 30.0, 45.0)),),
     "stretching": (
         ("axis stretch", lambda V, F, m, s: axis_stretch(V, m, s), (0.025, 0.05, 0.1, 0.2, 0.3)),
-        ("bulge", lambda V, F, m, s: bulge(V, m, s), (0.05, 0.1, 0.2, 0.4, 0.6)),
+        ("bulge", lambda V, F, m, s: bulge(V, m, s), (0.05, 0.1, 0.2, 0.3, 0.4)),
     ),
 }

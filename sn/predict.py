@@ -47,24 +47,27 @@ def load_run(run: Path):
     return cfg, task.eval(), checkpoint, state.get("global_step")
 
 
-def evaluate(cfg, task, datamodule, checkpoint: Path, steps, out: Path) -> Path:
-    """The test set again: the results.json fields of a run, into `out`/results.json."""
+def evaluate(cfg, task, datamodule, checkpoint: Path, steps, out: Path, **fields) -> Path:
+    """The test set again: the results.json fields of a run, with `fields`, into `out`/results.json."""
     trainer = L.Trainer(
         logger=False,
         enable_checkpointing=False,
         enable_model_summary=False,
+        enable_progress_bar=False,  # stdout carries the paths written
         accelerator=cfg.trainer.accelerator,
         devices=1,
     )
-    return write_results(test_results(trainer, task, datamodule, steps=steps, checkpoint=str(checkpoint)), out)
+    return write_results(
+        test_results(trainer, task, datamodule, steps=steps, checkpoint=str(checkpoint), **fields), out
+    )
 
 
-def fresh_folder(folder: Path, force: bool) -> Path:
-    """`folder`, refused when it already holds files (earlier predictions) unless `force`."""
+def fresh_folder(
+    folder: Path, force: bool, what: str = "predictions", elsewhere: str = ", or --out for another folder"
+) -> Path:
+    """`folder`, refused when it already holds files (an earlier call's `what`) unless `force`."""
     if folder.is_dir() and any(folder.iterdir()) and not force:
-        raise ConfigError(
-            f"{folder} already holds predictions; pass --force to overwrite them, or --out for another folder"
-        )
+        raise ConfigError(f"{folder} already holds {what}; pass --force to overwrite them{elsewhere}")
     return folder
 
 

@@ -21,6 +21,7 @@ from matplotlib.image import imsave
 
 from sn.nn import model_label, paper_rank
 from sn.tasks.base import Column, Task
+from sn.evaluate import AS_TRAINED, EVALUATIONS
 from sn.train import CHECKPOINT
 
 
@@ -258,6 +259,50 @@ def task_table(runs: ReportRuns) -> str:
     return "\n".join(lines)
 
 
+def robustness_table(runs: ReportRuns) -> str | None:
+    """The test metric of each configuration (seeds pooled) on its clean test and on every
+    evaluation of its runs (sn.evaluate, `<run>/evaluations/<name>/results.json`), each with its
+    ratio to the clean test of the same seeds; None when no run has an evaluation."""
+    metric = runs.task.metric
+    found: dict[tuple, dict[str, list[tuple[float, float]]]] = {}  # group -> name -> (clean, evaluated)
+    for run in runs.runs:
+        if not run.results:
+            continue
+        for path in sorted((run.folder / EVALUATIONS).glob("*/results.json")):
+            try:
+                evaluated = json.loads(path.read_text())["test"]["mean"]
+            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
+                runs.damaged.append(f"{path}: not an evaluation's results ({err})")
+                continue
+            pairs = found.setdefault(run.group, {}).setdefault(path.parent.name, [])
+            pairs.append((run.results["test"]["mean"], evaluated))
+    if not found:
+        return None
+    names = sorted({name for by_name in found.values() for name in by_name}, key=lambda n: (n != AS_TRAINED, n))
+    groups = {run.group: run for run in runs.runs if run.results}
+    lines = [
+        f"Test {metric} on other test data (sn.evaluate), mean over seeds, (× the clean test of the same seeds):",
+        "",
+        "| Model | clean | " + " | ".join(names) + " |",
+        "|---" * (len(names) + 2) + "|",
+    ]
+    for group in sorted(groups, key=lambda g: (paper_rank(groups[g].model), g)):
+        clean = [r.results["test"]["mean"] for r in runs.runs if r.results and r.group == group]
+        cells = [f"{statistics.fmean(clean):.4g} ({len(clean)})"]
+        for name in names:
+            pairs = found.get(group, {}).get(name, [])
+            if not pairs:
+                cells.append("-")
+                continue
+            mean_clean = statistics.fmean(c for c, _ in pairs)
+            mean = statistics.fmean(e for _, e in pairs)
+            ratio = f"× {mean / mean_clean:.3g}" if mean_clean else "-"
+            cells.append(f"{mean:.4g} ({ratio}, {len(pairs)})")
+        lines.append(f"| {model_label(groups[group].model)} | " + " | ".join(cells) + " |")
+    lines.append("\nIn brackets: the ratio to the clean test, and the number of seeds.")
+    return "\n".join(lines)
+
+
 def _unfinished_row(run: Run, columns: int) -> str:
     why = (
         f": {run.damage}"
@@ -281,6 +326,9 @@ def report(folders: Sequence[Path]) -> str:
     for task in sorted(by_task, key=lambda t: t.name):
         task_runs = ReportRuns(task, by_task[task])
         parts.append(f"## {task.name}\n\n{task_table(task_runs)}\n")
+        robustness = robustness_table(task_runs)
+        if robustness:
+            parts.append(robustness + "\n")
         image = task.report_figure(task_runs)
         parts += [f"Not drawn, damaged: {reason}\n" for reason in task_runs.damaged]
         if image is not None:

@@ -1,0 +1,134 @@
+"""A trained run's checkpoint on other test data: `python -m sn.evaluate <run> [data overrides ...]`.
+
+    python -m sn.evaluate outputs/temporal/dirac/<time> data.test_sources=[cow,elk]
+    python -m sn.evaluate outputs/correspondence/dirac/<time> data.vertices=1000,2000   # one per value
+    python -m sn.evaluate --sweep outputs/temporal/multirun/<time> data.source_edge_length=0.02
+
+The run's own config (`.hydra/config.yaml`) describes its test data; the overrides change keys of
+its data group only (Hydra's syntax: a comma-separated value gives one evaluation per value). An
+override of anything else (the model, the task, training) is refused with its key named: the
+checkpoint was trained with those. Each evaluation goes to `<run>/evaluations/<name>/results.json`,
+named by its overrides, with the overrides recorded in it; the run's own results.json is never
+touched. `sn.report` shows the evaluations beside the clean test (its robustness table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from sn.errors import ConfigError, UserError
+from sn.predict import evaluate, fresh_folder, load_run
+from sn.train import build_data, safe_path_part
+
+EVALUATIONS = "evaluations"
+# The evaluation of a run with no override: its own test data again.
+AS_TRAINED = "as-trained"
+
+
+def parse_overrides(overrides: Sequence[str]) -> list[list[tuple[str, object, str]]]:
+    """Every combination of the overrides' values (a sweep override gives one per value), each a list
+    of (key, value, its text); ConfigError for a key outside `data.`."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(list(overrides))
+    except HydraException as err:
+        raise ConfigError(f"cannot read the overrides {' '.join(overrides)}: {err}") from None
+    choices = []
+    for override in parsed:
+        key = override.key_or_group
+        if key.startswith("data.") and (override.is_add() or override.is_force_add() or override.is_delete()):
+            raise ConfigError(
+                f"{override.input_line}: sn.evaluate replaces keys that the run's data config has "
+                f"(data.<key>=<value>); it neither adds nor removes them"
+            )
+        if override.get_key_element() != key or not key.startswith("data.") or override.package:
+            raise ConfigError(
+                f"{override.input_line}: sn.evaluate changes the test data only (data.<key>=<value>); "
+                "the model, the task and the training are the checkpoint's own"
+            )
+        values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
+        choices.append([(key, value, f"{key}={_text(value)}") for value in values])
+    return [list(combination) for combination in itertools.product(*choices)]
+
+
+def _text(value) -> str:
+    if isinstance(value, list):
+        return "[" + ",".join(_text(v) for v in value) + "]"
+    return str(value)
+
+
+def evaluation_config(cfg, overrides: Sequence[tuple[str, object, str]]):
+    """The run's config with data keys replaced; ConfigError naming a key the data group lacks."""
+    cfg = cfg.copy()
+    for key, value, text in overrides:
+        parent, _, name = key.rpartition(".")
+        node = OmegaConf.select(cfg, parent)
+        if node is None or name not in node:
+            known = ", ".join(sorted(k for k in cfg.data if not k.startswith("_")))
+            raise ConfigError(f"{text}: the run's data config has no key {key}; it has data.{{{known}}}")
+        OmegaConf.update(cfg, key, value, merge=False)
+    return cfg
+
+
+def evaluate_run(run: Path, overrides: Sequence[tuple[str, object, str]], force: bool = False) -> Path:
+    """One evaluation of `run` (see the module's docstring): the path of its results.json."""
+    cfg, task, checkpoint, steps = load_run(run)
+    cfg = evaluation_config(cfg, overrides)
+    texts = [text for _, _, text in overrides]
+    name = safe_path_part(",".join(texts)) if texts else AS_TRAINED
+    out = fresh_folder(run / EVALUATIONS / name, force, "an evaluation", elsewhere="")
+    datamodule = build_data(cfg, task)
+    datamodule.prepare_data()
+    datamodule.setup()
+    return evaluate(
+        cfg, task, datamodule, checkpoint, steps, out, evaluation={"run": str(run), "name": name, "overrides": texts}
+    )
+
+
+def run_folders(run: Path | None, sweep: Path | None) -> list[Path]:
+    if (run is None) == (sweep is None):
+        raise ConfigError("give one run folder, or --sweep <folder of runs>")
+    if run is not None:
+        return [run]
+    from sn.report import find_runs
+    from sn.train import CHECKPOINT
+
+    found = [r.folder for r in find_runs([sweep]) if (r.folder / CHECKPOINT).is_file()]
+    if not found:
+        raise ConfigError(f"--sweep {sweep}: no run below it has a checkpoint")
+    return found
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m sn.evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("run", type=Path, nargs="?", help="a run folder (holding .hydra/ and checkpoints/)")
+    parser.add_argument("overrides", nargs="*", help="data overrides, as for python -m sn.run")
+    parser.add_argument("--sweep", type=Path, help="evaluate every run with a checkpoint below this folder")
+    parser.add_argument("--force", action="store_true", help="overwrite an earlier evaluation of the same name")
+    args = parser.parse_args(argv)
+    overrides = list(args.overrides)
+    if args.sweep is not None and args.run is not None and "=" in str(args.run):
+        overrides.insert(0, str(args.run))  # with --sweep, the first positional is an override
+        args.run = None
+    try:
+        combinations = parse_overrides(overrides)
+        for run in run_folders(args.run, args.sweep):
+            for combination in combinations:
+                print(evaluate_run(run, combination, args.force))
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,86 @@
+"""sn.evaluate: a run's checkpoint on its own test data changed by data overrides, into
+<run>/evaluations/, and sn.report's robustness table."""
+
+import json
+
+import pytest
+
+from sn.evaluate import AS_TRAINED, EVALUATIONS, evaluate_run, main, parse_overrides
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, cache_dir):
+    """A temporal smoke run in a sweep folder, with the config Hydra would save."""
+    from omegaconf import OmegaConf
+
+    from sn.train import load_config, train
+
+    folder = tmp_path_factory.mktemp("sweep") / "model=laplace"
+    overrides = ["task=temporal", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
+    cfg = load_config(overrides + [f"data.cache_dir={cache_dir}"])
+    (folder / ".hydra").mkdir(parents=True)
+    (folder / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    (folder / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    train(cfg, folder)
+    return folder
+
+
+def test_no_override_reproduces_the_runs_own_test_and_never_touches_its_results(run):
+    own = (run / "results.json").read_bytes()
+    [combination] = parse_overrides([])
+    path = evaluate_run(run, combination)
+    assert path == run / EVALUATIONS / AS_TRAINED / "results.json"
+    evaluated, trained = json.loads(path.read_text()), json.loads(own)
+    assert evaluated["test"] == trained["test"]
+    assert evaluated["evaluation"] == {"run": str(run), "name": AS_TRAINED, "overrides": []}
+    assert (run / "results.json").read_bytes() == own
+
+
+def test_a_data_override_evaluates_other_test_data_and_is_recorded(run, capsys):
+    own = (run / "results.json").read_bytes()
+    main([str(run), "data.test_sequences=4,6"])
+    printed = capsys.readouterr().out.split()
+    assert printed == [str(run / EVALUATIONS / f"data.test_sequences={n}" / "results.json") for n in (4, 6)]
+    counts = {}
+    for n, path in zip((4, 6), printed):
+        results = json.loads(open(path).read())
+        assert results["evaluation"]["overrides"] == [f"data.test_sequences={n}"]
+        counts[n] = results["test"]["count"]
+    assert counts[6] * 4 == counts[4] * 6 and counts[4] > 0  # test samples in proportion to the sequences
+    assert (run / "results.json").read_bytes() == own
+    # sn.report puts the evaluations beside the clean test, with their ratio to it.
+    from sn.report import report
+
+    text = report([run.parent])
+    clean = json.loads(own)["test"]["mean"]
+    four = json.loads(open(printed[0]).read())["test"]["mean"]
+    assert "| Model | clean | as-trained | data.test_sequences=4 | data.test_sequences=6 |" in text
+    assert f"{four:.4g} (× {four / clean:.3g}, 1)" in text
+
+
+@pytest.mark.parametrize(
+    "override, named",
+    [
+        ("model.depth=3", "model.depth=3: sn.evaluate changes the test data only"),
+        ("task.condition_frames=3", "task.condition_frames=3: sn.evaluate changes the test data only"),
+        ("+data.extra=1", "+data.extra=1: sn.evaluate replaces keys"),
+        ("data.no_such_key=1", "data.no_such_key=1: the run's data config has no key data.no_such_key"),
+    ],
+)
+def test_overrides_outside_the_data_are_refused_naming_them(run, override, named, capsys):
+    before = sorted(p.name for p in (run / EVALUATIONS).iterdir()) if (run / EVALUATIONS).is_dir() else []
+    with pytest.raises(SystemExit) as exit:
+        main([str(run), override])
+    assert exit.value.code == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {named}") and "Traceback" not in err
+    after = sorted(p.name for p in (run / EVALUATIONS).iterdir()) if (run / EVALUATIONS).is_dir() else []
+    assert after == before
+
+
+def test_a_sweep_evaluates_every_run_below_it_and_an_evaluation_is_never_overwritten(run, capsys):
+    main(["--sweep", str(run.parent), "data.test_sequences=5"])
+    assert capsys.readouterr().out.split() == [str(run / EVALUATIONS / "data.test_sequences=5" / "results.json")]
+    with pytest.raises(SystemExit):
+        main(["--sweep", str(run.parent), "data.test_sequences=5"])
+    assert "already holds" in capsys.readouterr().err

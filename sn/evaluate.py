@@ -24,11 +24,8 @@ from omegaconf import OmegaConf
 
 from sn.errors import ConfigError, UserError
 from sn.predict import evaluate, fresh_folder, load_run
-from sn.train import build_data, safe_path_part
-
-EVALUATIONS = "evaluations"
-# The evaluation of a run with no override: its own test data again.
-AS_TRAINED = "as-trained"
+from sn.report import AS_TRAINED, EVALUATIONS, find_runs
+from sn.train import CHECKPOINT, build_data, safe_path_part
 
 
 def parse_overrides(overrides: Sequence[str]) -> list[list[tuple[str, object, str]]]:
@@ -98,9 +95,6 @@ def run_folders(run: Path | None, sweep: Path | None) -> list[Path]:
         raise ConfigError("give one run folder, or --sweep <folder of runs>")
     if run is not None:
         return [run]
-    from sn.report import find_runs
-    from sn.train import CHECKPOINT
-
     found = [r.folder for r in find_runs([sweep]) if (r.folder / CHECKPOINT).is_file()]
     if not found:
         raise ConfigError(f"--sweep {sweep}: no run below it has a checkpoint")

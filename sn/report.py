@@ -21,8 +21,12 @@ from matplotlib.image import imsave
 
 from sn.nn import model_label, paper_rank
 from sn.tasks.base import Column, Task
-from sn.evaluate import AS_TRAINED, EVALUATIONS
 from sn.train import CHECKPOINT
+
+# sn.evaluate writes a run's evaluations on other test data to <run>/EVALUATIONS/<name>/results.json;
+# the one with no override, the run's own test data again, is AS_TRAINED.
+EVALUATIONS = "evaluations"
+AS_TRAINED = "as-trained"
 
 
 @dataclass

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -79,18 +80,19 @@ class Study:
     networks: list[Network] = field(default_factory=list)
 
 
-SIGNALS = ("coordinates", "noise")
+SIGNALS = ("coordinates", "positions", "noise")
 
 
 def fixed_signal(V: np.ndarray, channels: int, kind: str = "coordinates", seed: int = 0) -> np.ndarray:
-    """x on the undeformed mesh: its coordinates standardised per axis and repeated to `channels`
-    columns (a smooth signal), or standard Gaussian noise per vertex and channel."""
+    """x on the undeformed mesh, repeated to `channels` columns: its coordinates standardised per
+    axis ("coordinates", a smooth signal of unit scale), its positions as they are ("positions":
+    for a temporal run, the input of the patch at rest), or Gaussian noise per vertex and channel."""
     if kind == "noise":
         return np.random.default_rng(seed).standard_normal((len(V), channels)).astype(np.float32)
-    if kind != "coordinates":
+    if kind not in SIGNALS:
         raise ConfigError(f"--signal {kind}: choose one of {SIGNALS}")
-    standard = (V - V.mean(0)) / np.maximum(V.std(0), 1e-12)
-    return np.ascontiguousarray(np.tile(standard, (1, -(-channels // 3)))[:, :channels], dtype=np.float32)
+    signal = V if kind == "positions" else (V - V.mean(0)) / np.maximum(V.std(0), 1e-12)
+    return np.ascontiguousarray(np.tile(signal, (1, -(-channels // 3)))[:, :channels], dtype=np.float32)
 
 
 def rms(a: np.ndarray) -> float:
@@ -434,7 +436,7 @@ def _model_of(points: list[dict], group: str) -> str:
 
 
 def _file_part(group: str) -> str:
-    return "".join(c if c.isalnum() else "-" for c in group.lower()).strip("-").replace("--", "-")
+    return re.sub("-+", "-", "".join(c if c.isalnum() else "-" for c in group.lower())).strip("-")
 
 
 def main(argv=None) -> None:

@@ -61,3 +61,18 @@ def tensorboard_images(folder) -> dict[str, tuple[int, int]]:
             last = events.Images(tag)[-1]
             images[tag] = (last.height, last.width)
     return images
+
+
+def smoke_run(folder, overrides, cache_dir):
+    """Train the config of `overrides` (with the shared data cache) into the run folder `folder`,
+    with the .hydra files that Hydra would save; returns the folder."""
+    from omegaconf import OmegaConf
+
+    from sn.train import load_config, train
+
+    cfg = load_config(list(overrides) + [f"data.cache_dir={cache_dir}"])
+    (folder / ".hydra").mkdir(parents=True)
+    (folder / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    (folder / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    train(cfg, folder)
+    return folder

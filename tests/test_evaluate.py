@@ -4,25 +4,17 @@
 import json
 
 import pytest
+from conftest import smoke_run
 
-from sn.evaluate import AS_TRAINED, EVALUATIONS, evaluate_run, main, parse_overrides
+from sn.evaluate import evaluate_run, main, parse_overrides
+from sn.report import AS_TRAINED, EVALUATIONS
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory, cache_dir):
-    """A temporal smoke run in a sweep folder, with the config Hydra would save."""
-    from omegaconf import OmegaConf
-
-    from sn.train import load_config, train
-
-    folder = tmp_path_factory.mktemp("sweep") / "model=laplace"
+    """A temporal smoke run in a sweep folder."""
     overrides = ["task=temporal", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
-    cfg = load_config(overrides + [f"data.cache_dir={cache_dir}"])
-    (folder / ".hydra").mkdir(parents=True)
-    (folder / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
-    (folder / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
-    train(cfg, folder)
-    return folder
+    return smoke_run(tmp_path_factory.mktemp("sweep") / "model=laplace", overrides, cache_dir)
 
 
 def test_no_override_reproduces_the_runs_own_test_and_never_touches_its_results(run):

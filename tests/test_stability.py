@@ -12,7 +12,7 @@ from sn.geometry.deformation import axis_stretch, bend, bulge, deformation_measu
 from sn.geometry.mesh import grid_mesh, write_mesh
 from sn.nn import SurfaceNetwork
 from sn.stability import Network, Study, _mesh_batch, calibrate, fits, fixed_signal, main, measure
-from conftest import tensorboard_images
+from conftest import smoke_run, tensorboard_images
 
 
 @pytest.fixture(scope="module")
@@ -170,17 +170,8 @@ def test_the_tool_writes_its_table_json_pictures_and_tensorboard(tmp_path, sheet
 
 
 def test_a_trained_run_is_measured_on_its_own_test_meshes_with_its_weights_untouched(tmp_path, cache_dir):
-    from omegaconf import OmegaConf
-
-    from sn.train import load_config, train
-
-    run = tmp_path / "run"
     overrides = ["task=temporal", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
-    cfg = load_config(overrides + [f"data.cache_dir={cache_dir}"])
-    (run / ".hydra").mkdir(parents=True)
-    (run / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
-    (run / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
-    train(cfg, run)
+    run = smoke_run(tmp_path / "run", overrides, cache_dir)
     out = tmp_path / "stability"
     main(["--runs", str(run), "--meshes", "1", "--inits", "1", "--out", str(out), "--threads", "1"])
     saved = json.loads((out / "stability.json").read_text())

@@ -6,6 +6,7 @@ from sn import bench
 from sn.nn import SurfaceNetwork, count_parameters
 
 
+@pytest.mark.slow  # 16-18 s on 2 cores: keeps the default suite under 10 min
 def test_step_benchmark_builds_the_task_as_a_run_does():
     result = bench.bench_step(
         "temporal", "dirac", batch=2, vertices=120, depth=3, width=8, device="cpu", repeats=2, warmup=1
@@ -21,6 +22,7 @@ def test_step_benchmark_builds_the_task_as_a_run_does():
     assert result["operators"] == ["dirac", "dirac_adj"]
 
 
+@pytest.mark.slow  # 16-18 s on 2 cores: keeps the default suite under 10 min
 def test_step_benchmark_of_the_vae_runs_encoder_and_decoder():
     result = bench.bench_step(
         "vae", "laplace", batch=2, vertices=120, depth=None, width=8, device="cpu", repeats=2, warmup=1
@@ -47,7 +49,7 @@ def test_operator_benchmark_on_a_grid(capsys):
     "task",
     [
         pytest.param("temporal", marks=pytest.mark.slow),
-        "vae",
+        pytest.param("vae", marks=pytest.mark.slow),
         pytest.param("correspondence", marks=pytest.mark.slow),
         "classification",
     ],

@@ -11,7 +11,8 @@ import sn.data.operators
 import sn.data.shapes
 import sn.data.temporal
 from sn.batch import MeshBatch
-from sn.data.cache import CacheError, content_key, read_store as real_read
+from sn.data.cache import CacheError, store_key
+from sn.data.cache import read_store as real_read
 from sn.data.collate import pack_meshes
 from sn.data.operators import (
     OPERATOR_NAMES,
@@ -92,7 +93,7 @@ def test_the_temporal_sets_are_keyed_by_their_stores_content(cache_dir, monkeypa
     }
     assert key["train"] == key["val"] != key["test"]
     manifest = json.loads((datamodule.split("test").path / "manifest.json").read_text())
-    assert content_key(manifest) == key["test"][0]
+    assert store_key(manifest) == key["test"][0]
 
 
 def test_block_diagonal_packing_equals_scipys(patches):

@@ -269,15 +269,19 @@ def robustness_table(runs: ReportRuns) -> str | None:
     ratio to the clean test of the same seeds; None when no run has an evaluation."""
     metric = runs.task.metric
     found: dict[tuple, dict[str, list[tuple[float, float]]]] = {}  # group -> name -> (clean, evaluated)
+    labels: dict[str, str] = {}  # folder name -> the overrides as given
     for run in runs.runs:
         if not run.results:
             continue
         for path in sorted((run.folder / EVALUATIONS).glob("*/results.json")):
             try:
-                evaluated = json.loads(path.read_text())["test"]["mean"]
+                results = json.loads(path.read_text())
+                evaluated = results["test"]["mean"]
             except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
                 runs.damaged.append(f"{path}: not an evaluation's results ({err})")
                 continue
+            overrides = results.get("evaluation", {}).get("overrides")
+            labels[path.parent.name] = " ".join(overrides) if overrides else path.parent.name
             pairs = found.setdefault(run.group, {}).setdefault(path.parent.name, [])
             pairs.append((run.results["test"]["mean"], evaluated))
     if not found:
@@ -287,7 +291,7 @@ def robustness_table(runs: ReportRuns) -> str | None:
     lines = [
         f"Test {metric} on other test data (sn.evaluate), mean over seeds, (× the clean test of the same seeds):",
         "",
-        "| Model | clean | " + " | ".join(names) + " |",
+        "| Model | clean | " + " | ".join(labels[name] for name in names) + " |",
         "|---" * (len(names) + 2) + "|",
     ]
     for group in sorted(groups, key=lambda g: (paper_rank(groups[g].model), g)):

@@ -182,61 +182,69 @@ def measure(
     points, skipped = [], []
     for index, (mesh, V, F) in enumerate(study.meshes):
         V = np.asarray(V, dtype=np.float64)
-        signals = {n.module.input.in_features: None for n in study.networks}
-        signals = {c: torch.from_numpy(fixed_signal(V, c, signal, seed + index)) for c in signals}
+        channels = {n.module.input.in_features for n in study.networks}
+        signals = {c: torch.from_numpy(fixed_signal(V, c, signal, seed + index)) for c in channels}
         scale = {c: rms(x.numpy()) for c, x in signals.items()}
-        meshes = _mesh_batch(V, F, names)
+        operators = _operators(V, F, names)
         for network in study.networks:
             if network.weights == "random":
-                calibrate(network.module, V, F, names, seed + 7919 * (index + 1))
+                calibrate(network.module, V, F, operators, seed + 7919 * (index + 1))
+        meshes = _packed(F, len(V), operators)
         before = [_outputs(n.module, signals, meshes) for n in study.networks]
-        for family, kinds in families.items():
-            for kind, deform, magnitudes in kinds:
-                for magnitude in magnitudes:
-                    for draw in range(draws):
-                        what = f"{mesh}: {kind} {magnitude:g}, draw {draw}"
-                        try:
-                            moved = rigidly_aligned(V, deform(V, F, magnitude, seed + 1000 * index + draw))
-                            # The connectivity is the mesh's own: only degenerate or non-finite faces can appear.
-                            check_face_areas(moved, face_areas(moved, F), name=what)
-                        except MeshError as err:
-                            skipped.append(str(err))
-                            continue
-                        # The theorem's τ is smooth: a fold that turns a face over is not one.
-                        flipped = int(flipped_faces(V, moved, F).sum())
-                        if flipped:
-                            skipped.append(f"{what}: {flipped} faces turned over")
-                            continue
-                        measures = deformation_measures(V, moved, F)
-                        summary = {"quality_min": float(triangle_quality(moved, F).min())} | {
-                            f"{k}_{stat}": float(getattr(v, stat)())
-                            for k, v in measures.items()
-                            for stat in ("max", "mean")
+        for family, kind, deform, magnitude in _deformations(families):
+            for draw in range(draws):
+                what = f"{mesh}: {kind} {magnitude:g}, draw {draw}"
+                try:
+                    moved = rigidly_aligned(V, deform(V, F, magnitude, seed + 1000 * index + draw))
+                    # The connectivity is the mesh's own: only degenerate or non-finite faces can appear.
+                    check_face_areas(moved, face_areas(moved, F), name=what)
+                except MeshError as err:
+                    skipped.append(str(err))
+                    continue
+                # The theorem's τ is smooth: a fold that turns a face over is not one.
+                flipped = int(flipped_faces(V, moved, F).sum())
+                if flipped:
+                    skipped.append(f"{what}: {flipped} faces turned over")
+                    continue
+                measures = deformation_measures(V, moved, F)
+                summary = {"quality_min": float(triangle_quality(moved, F).min())} | {
+                    f"{k}_{stat}": float(getattr(v, stat)()) for k, v in measures.items() for stat in ("max", "mean")
+                }
+                deformed = _packed(F, len(V), _operators(moved, F, names))
+                for network, output in zip(study.networks, before):
+                    change = _outputs(network.module, signals, deformed) - output
+                    points.append(
+                        {
+                            "mesh": mesh,
+                            "family": family,
+                            "kind": kind,
+                            "magnitude": magnitude,
+                            "draw": draw,
+                            "model": network.model,
+                            "weights": network.weights,
+                            "group": network.group,
+                            **summary,
+                            "change": rms(change) / scale[network.module.input.in_features],
                         }
-                        deformed = _mesh_batch(moved, F, names)
-                        for network, output in zip(study.networks, before):
-                            channels = network.module.input.in_features
-                            change = _outputs(network.module, signals, deformed) - output
-                            points.append(
-                                {
-                                    "mesh": mesh,
-                                    "family": family,
-                                    "kind": kind,
-                                    "magnitude": magnitude,
-                                    "draw": draw,
-                                    "model": network.model,
-                                    "weights": network.weights,
-                                    "group": network.group,
-                                    **summary,
-                                    "change": rms(change) / scale[channels],
-                                }
-                            )
+                    )
     return points, skipped
 
 
-def _mesh_batch(V, F, names):
-    operators = mesh_operators(V, F, names) if names else {}
-    return pack_meshes([F], [len(V)], [operators] if operators else ())
+def _deformations(families):
+    """(family, kind, deform, magnitude) for every magnitude of every kind of `families`."""
+    for family, kinds in families.items():
+        for kind, deform, magnitudes in kinds:
+            for magnitude in magnitudes:
+                yield family, kind, deform, magnitude
+
+
+def _operators(V, F, names) -> dict:
+    return mesh_operators(V, F, names) if names else {}
+
+
+def _packed(F, vertices: int, operators: dict, copies: int = 1):
+    """`copies` of one mesh packed in a batch, with its operators."""
+    return pack_meshes([F] * copies, [vertices] * copies, [operators] * copies if operators else ())
 
 
 def _outputs(module, signals, meshes) -> np.ndarray:
@@ -247,15 +255,12 @@ def _outputs(module, signals, meshes) -> np.ndarray:
 CALIBRATION_SIGNALS = 8
 
 
-def calibrate(module: torch.nn.Module, V: np.ndarray, F: np.ndarray, names, seed: int) -> None:
+def calibrate(module: torch.nn.Module, V: np.ndarray, F: np.ndarray, operators: dict, seed: int) -> None:
     """Set `module`'s BatchNorm statistics to those of one pass over CALIBRATION_SIGNALS copies of
-    (V, F) packed in one batch, each with its own Gaussian signal."""
+    (V, F) with its `operators`, packed in one batch, each with its own Gaussian signal."""
     channels = module.input.in_features
     signals = [fixed_signal(V, channels, "noise", seed + k) for k in range(CALIBRATION_SIGNALS)]
-    operators = mesh_operators(V, F, names) if names else {}
-    meshes = pack_meshes(
-        [F] * CALIBRATION_SIGNALS, [len(V)] * CALIBRATION_SIGNALS, [operators] * bool(names) * CALIBRATION_SIGNALS
-    )
+    meshes = _packed(F, len(V), operators, CALIBRATION_SIGNALS)
     norms = [m for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     for norm in norms:
         norm.reset_running_stats()

@@ -11,7 +11,7 @@ import torch
 from sn.geometry.deformation import axis_stretch, bend, bulge, deformation_measures, rigidly_aligned
 from sn.geometry.mesh import grid_mesh, write_mesh
 from sn.nn import SurfaceNetwork
-from sn.stability import Network, Study, _mesh_batch, calibrate, fits, fixed_signal, main, measure
+from sn.stability import Network, Study, _operators, _packed, calibrate, fits, fixed_signal, main, measure
 from conftest import smoke_run, tensorboard_images
 
 
@@ -110,12 +110,13 @@ def test_calibration_gives_every_batchnorm_channel_a_spread(sheet):
 
     torch.manual_seed(0)
     network = SurfaceNetwork("laplace", 3, 8, depth=4, width=16)
+    operators = _operators(V, F, network.required_operators)
     alone = copy.deepcopy(network)
     for norm in (m for m in alone.modules() if isinstance(m, torch.nn.BatchNorm1d)):
         norm.momentum = None
     with torch.no_grad():
-        alone(torch.from_numpy(fixed_signal(V, 3, "noise")), _mesh_batch(V, F, alone.required_operators))
-    calibrate(network, V, F, network.required_operators, seed=0)
+        alone(torch.from_numpy(fixed_signal(V, 3, "noise")), _packed(F, len(V), operators))
+    calibrate(network, V, F, operators, seed=0)
     assert not network.training
     assert smallest_variance(alone) < 1e-6 and smallest_variance(network) > 1e-5
     x = fixed_signal(V, 6)

@@ -10,11 +10,20 @@ override of anything else (the model, the task, training) is refused with its ke
 checkpoint was trained with those. Each evaluation goes to `<run>/evaluations/<name>/results.json`,
 named by its overrides, with the overrides recorded in it; the run's own results.json is never
 touched. `sn.report` shows the evaluations beside the clean test (its robustness table).
+
+    python -m sn.evaluate <run> perturb=remesh,noise,rotation,decimate
+    python -m sn.evaluate <run> perturb=noise perturb.sigma=0.5
+
+`perturb=<name>` (conf/perturb/) perturbs the test meshes only (sn.geometry.perturb): a new
+connectivity, decimation, noise along the normals or a rigid motion, with its ground truth carried
+along; `perturb.<key>=<value>` sets its parameters. The evaluation records the perturbation, and the
+task's predictors that need no learning on the same perturbed test set.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.resources
 import itertools
 import sys
 from collections.abc import Sequence
@@ -24,8 +33,11 @@ from omegaconf import OmegaConf
 
 from sn.errors import ConfigError, UserError
 from sn.predict import evaluate, fresh_folder, load_run
+from sn.geometry.perturb import Perturbation
 from sn.report import AS_TRAINED, EVALUATIONS, find_runs
-from sn.train import CHECKPOINT, build_data, safe_path_part
+from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, instantiate, safe_path_part
+
+PERTURB = "perturb"  # the config group of perturbations (conf/perturb/)
 
 
 def parse_overrides(overrides: Sequence[str]) -> list[list[tuple[str, object, str]]]:
@@ -41,15 +53,18 @@ def parse_overrides(overrides: Sequence[str]) -> list[list[tuple[str, object, st
     choices = []
     for override in parsed:
         key = override.key_or_group
-        if key.startswith("data.") and (override.is_add() or override.is_force_add() or override.is_delete()):
+        if key == PERTURB or key.startswith(PERTURB + "."):
+            if override.package or override.is_add() or override.is_force_add() or override.is_delete():
+                raise ConfigError(f"{override.input_line}: give perturb=<name> and perturb.<key>=<value>")
+        elif key.startswith("data.") and (override.is_add() or override.is_force_add() or override.is_delete()):
             raise ConfigError(
                 f"{override.input_line}: sn.evaluate replaces keys that the run's data config has "
                 f"(data.<key>=<value>); it neither adds nor removes them"
             )
-        if override.get_key_element() != key or not key.startswith("data.") or override.package:
+        if override.get_key_element() != key or not key.startswith(("data.", PERTURB)) or override.package:
             raise ConfigError(
-                f"{override.input_line}: sn.evaluate changes the test data only (data.<key>=<value>); "
-                "the model, the task and the training are the checkpoint's own"
+                f"{override.input_line}: sn.evaluate changes the test data only (data.<key>=<value>, "
+                "perturb=<name>); the model, the task and the training are the checkpoint's own"
             )
         values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
         choices.append([(key, value, f"{key}={_text(value)}") for value in values])
@@ -62,10 +77,40 @@ def _text(value) -> str:
     return str(value)
 
 
+def perturbation(overrides: Sequence[tuple[str, object, str]]) -> Perturbation | None:
+    """The perturbation that `perturb=<name>` and `perturb.<key>=<value>` describe (conf/perturb/<name>.yaml
+    with those keys replaced), or None."""
+    names = [value for key, value, _ in overrides if key == PERTURB]
+    keys = [(key, value, text) for key, value, text in overrides if key.startswith(PERTURB + ".")]
+    if not names:
+        if keys:
+            raise ConfigError(f"{keys[0][2]}: choose a perturbation first, perturb=<{'|'.join(perturbations())}>")
+        return None
+    name = str(names[-1])
+    if name not in perturbations():
+        raise ConfigError(f"perturb={name}: no such perturbation; choose one of {', '.join(perturbations())}")
+    node = OmegaConf.load(str(importlib.resources.files(CONFIG_MODULE) / PERTURB / f"{name}.yaml"))
+    for key, value, text in keys:
+        field = key.removeprefix(PERTURB + ".")
+        if field not in node or field == "_target_":
+            known = ", ".join(k for k in node if k != "_target_")
+            raise ConfigError(f"{text}: perturb={name} has no key {field}; it has perturb.{{{known}}}")
+        node[field] = value
+    return instantiate(node, PERTURB)
+
+
+def perturbations() -> list[str]:
+    """The perturbations of conf/perturb/, by name."""
+    folder = importlib.resources.files(CONFIG_MODULE) / PERTURB
+    return sorted(p.name.removesuffix(".yaml") for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
 def evaluation_config(cfg, overrides: Sequence[tuple[str, object, str]]):
     """The run's config with data keys replaced; ConfigError naming a key the data group lacks."""
     cfg = cfg.copy()
     for key, value, text in overrides:
+        if not key.startswith("data."):
+            continue
         parent, _, name = key.rpartition(".")
         node = OmegaConf.select(cfg, parent)
         if node is None or name not in node:
@@ -81,12 +126,25 @@ def evaluate_run(run: Path, overrides: Sequence[tuple[str, object, str]], force:
     cfg = evaluation_config(cfg, overrides)
     texts = [text for _, _, text in overrides]
     name = safe_path_part(",".join(texts)) if texts else AS_TRAINED
+    perturbing = perturbation(overrides)
     out = fresh_folder(run / EVALUATIONS / name, force, "an evaluation", elsewhere="")
     datamodule = build_data(cfg, task)
+    if perturbing is not None:
+        datamodule.perturb_test(perturbing)
     datamodule.prepare_data()
     datamodule.setup()
+    record = {"run": str(run), "name": name, "overrides": texts}
+    if perturbing is not None:
+        record["perturbation"] = perturbing.record()
     return evaluate(
-        cfg, task, datamodule, checkpoint, steps, out, evaluation={"run": str(run), "name": name, "overrides": texts}
+        cfg,
+        task,
+        datamodule,
+        checkpoint,
+        steps,
+        out,
+        evaluation=record,
+        no_learning=task.no_learning_results(datamodule),
     )
 
 

@@ -3,6 +3,7 @@
 
 import json
 
+import numpy as np
 import pytest
 from conftest import smoke_run
 
@@ -76,3 +77,20 @@ def test_a_sweep_evaluates_every_run_below_it_and_an_evaluation_is_never_overwri
     with pytest.raises(SystemExit):
         main(["--sweep", str(run.parent), "data.test_sequences=5"])
     assert "already holds" in capsys.readouterr().err
+
+
+def test_an_evaluation_under_a_perturbation_records_it_and_its_no_learning_results(run, capsys):
+    capsys.readouterr()
+    own = (run / "results.json").read_bytes()
+    main([str(run), "perturb=rotation,noise"])
+    printed = capsys.readouterr().out.split()
+    assert printed == [str(run / EVALUATIONS / f"perturb={name}" / "results.json") for name in ("rotation", "noise")]
+    for name, path in zip(("rotation", "noise"), printed):
+        results = json.loads(open(path).read())
+        assert results["evaluation"]["perturbation"]["name"] == name
+        assert set(results["no_learning"]) == {"zero", "constant_velocity"}
+        assert np.isfinite(results["test"]["mean"])
+    assert (run / "results.json").read_bytes() == own
+    path = evaluate_run(run, parse_overrides(["perturb=rotation", "perturb.kind=vertical"])[0])
+    recorded = json.loads(path.read_text())["evaluation"]["perturbation"]
+    assert recorded == {"name": "rotation", "seed": 0, "kind": "vertical"}

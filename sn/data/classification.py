@@ -16,6 +16,7 @@ from sn.data.cache import read_store
 from sn.data.collate import pack_meshes
 from sn.data.shapes import (
     FORMAT_VERSION,
+    PerturbedShapes,
     ShapeParams,
     ShapeStore,
     TurnedShapes,
@@ -83,6 +84,7 @@ class ClassificationDataModule(MeshDataModule):
     every subject ("poses"). Validation is a held-out fraction of the training shapes.
     `augment.rotation` turns every training shape anew at each draw."""
 
+    perturbs_test = True
     collate = staticmethod(collate_shapes)
     TRAINING_ONLY_KEYS = (
         "augment",
@@ -198,13 +200,17 @@ class ClassificationDataModule(MeshDataModule):
         splits = self.split_shapes()
         train, val = self.split_validation(len(splits["train"]))
 
-        def shapes(chosen, **kw):
-            return LabelledShapes(self.store, chosen, self.operators, up_axis=self.up_axis, **kw)
+        def shapes(chosen, store=self.store, **kw):
+            return LabelledShapes(store, chosen, self.operators, up_axis=self.up_axis, **kw)
 
+        test_store = self.store
+        if self.test_perturbation is not None:  # the label, a family, needs no carrying
+            seeds = self.perturbation_seeds(len(self.store))
+            test_store = PerturbedShapes(self.store, splits["test"], self.test_perturbation, seeds, self.up_axis)
         self.datasets = {
             "train": shapes(splits["train"][train], rotation=self.augment_rotation),
             "val": shapes(splits["train"][val]),
-            "test": shapes(splits["test"]),
+            "test": shapes(splits["test"], test_store),
         }
         self.store_fixed_operators()
 

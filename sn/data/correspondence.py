@@ -18,6 +18,7 @@ from sn.data.generation import sample_seeds
 from sn.data.module import MeshDataModule, parameters
 from sn.data.shapes import (
     FORMAT_VERSION,
+    PerturbedShapes,
     ShapeParams,
     ShapeSet,
     ShapeStore,
@@ -191,6 +192,7 @@ class CorrespondenceDataModule(MeshDataModule):
     """
 
     collate = staticmethod(collate_pairs)
+    perturbs_test = True
     # Keys that change training or loading but not the test pairs or their frames.
     TRAINING_ONLY_KEYS = (
         "augment",
@@ -391,7 +393,8 @@ class CorrespondenceDataModule(MeshDataModule):
         """Each test shape's fixed rigid motion (data.test_rotation), drawn from data.seed and the
         shape's index alone, so that every run and matcher sees the same moved shapes."""
         if self.test_rotation == "none":
-            return None
+            # Perturbed shapes are fixed meshes of this set alone: identity turns store their operators apart.
+            return None if self.test_perturbation is None else {int(k): np.eye(3) for k in shapes}
         seeds = sample_seeds(self.seed, "test_rotation", int(max(shapes)) + 1)
         return {
             int(k): random_rotation(np.random.default_rng(seeds[k]), self.test_rotation, self.up_axis) for k in shapes
@@ -406,14 +409,15 @@ class CorrespondenceDataModule(MeshDataModule):
         hks = None
         if self.hks_params is not None:
             hks = read_store(shape_set.hks_path(self.hks_params), FORMAT_VERSION, self.verify_cache)[0]["hks"]
-        self.store = ShapeStore(arrays, geodesics, hks, key=shape_set.key)
+        clean = ShapeStore(arrays, geodesics, hks, key=shape_set.key)
+        self.store = clean if self.test_perturbation is None else self.perturbed(clean, splits["test"])
         family = np.asarray(arrays["family"])
         train_pairs, test_pairs = (family_pairs(family, splits[s]) for s in ("train", "test"))
         train, val = self.split_validation(len(train_pairs))
 
-        def pairs(chosen, **kw):
+        def pairs(chosen, store=clean, **kw):
             return ShapePairs(
-                self.store,
+                store,
                 chosen,
                 self.label_tolerance,
                 self.operators,
@@ -425,9 +429,14 @@ class CorrespondenceDataModule(MeshDataModule):
         self.datasets = {
             "train": pairs(train_pairs[train], rotation=self.augment_rotation),
             "val": pairs(train_pairs[val]),
-            "test": pairs(test_pairs, fixed_rotations=self.test_rotations(splits["test"])),
+            "test": pairs(test_pairs, self.store, fixed_rotations=self.test_rotations(splits["test"])),
         }
         self.store_fixed_operators()
+
+    def perturbed(self, store: ShapeStore, test: np.ndarray) -> PerturbedShapes:
+        """The store with its test shapes perturbed (perturb_test), each drawn from its own seed."""
+        seeds = self.perturbation_seeds(len(store))
+        return PerturbedShapes(store, test, self.test_perturbation, seeds, self.up_axis, self.hks_params)
 
     def pair_distortion(self, pairs: np.ndarray) -> dict[str, dict[str, float]]:
         """Mean edge-length and area distortion between the posed subjects of `pairs` (same

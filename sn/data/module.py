@@ -14,8 +14,10 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from sn.data.cache import user_cache_dir
+from sn.data.generation import sample_seeds
 from sn.data.operators import FixedMeshes, check_operator_names, fixed_mesh_operators, operator_store_path
 from sn.errors import ConfigError
+from sn.geometry.perturb import Perturbation
 
 
 def parameters(kind, given: Mapping | None, key: str):
@@ -58,6 +60,26 @@ class MeshDataModule(L.LightningDataModule):
         self.seed, self.verify_cache = seed, verify_cache
         self.operators: tuple[str, ...] = ()
         self.datasets: dict[str, Dataset] = {}
+        self.test_perturbation: Perturbation | None = None
+
+    # Data modules whose setup applies `test_perturbation` to the test meshes say so here.
+    perturbs_test = False
+
+    def perturb_test(self, perturbation: Perturbation) -> None:
+        """Perturb every test mesh (sn.geometry.perturb) when setup builds the test set; training and
+        validation stay as they are. Call before setup."""
+        if not self.perturbs_test:
+            raise ConfigError(
+                f"perturb={perturbation.name}: {type(self).__name__} does not perturb its test meshes; "
+                "the temporal, correspondence and classification data do"
+            )
+        if self.datasets:
+            raise RuntimeError("perturb_test must come before setup: the datasets are already built")
+        self.test_perturbation = perturbation
+
+    def perturbation_seeds(self, count: int) -> np.ndarray:
+        """One seed per test mesh for the perturbation's draws, from its seed and name alone."""
+        return sample_seeds(self.test_perturbation.seed, f"perturb {self.test_perturbation.name}", count)
 
     def request_operators(self, names: Sequence[str]) -> None:
         """Compute these operators (of sn.data.operators.OPERATOR_NAMES) for every sample: the

@@ -39,6 +39,7 @@ from sn.geometry.correspondence import (
     vertex_locations,
 )
 from sn.geometry.mesh import MeshError, mean_edge_length
+from sn.geometry.perturb import Perturbation, Resampling
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.geometry.subjects import SubjectParams, area_distortion, flipped_faces, self_intersecting_faces, subject_shape
 
@@ -341,6 +342,93 @@ class ShapeStore:
             raise KeyError(f"shape {k} has no stored geodesics (only test shapes do)")
         g, n = self._geodesic_index[k], int(self.vertices.lengths()[k])
         return self.geodesics[g].reshape(n, n), float(self.diameters[g])
+
+
+class PerturbedShapes:
+    """A ShapeStore with some of its shapes perturbed (sn.geometry.perturb), read as the store is.
+
+    A perturbed shape's vertices lie at planned locations on its stored mesh, so its correspondence
+    locations, and so its labels, follow by location; labels are found on the located positions
+    before noise and motion, as data.test_rotation's are. Its geodesics are the stored ones between
+    each new vertex's nearest stored vertex (within an edge of exact on an even remeshing; noise
+    of a fraction of an edge leaves them as they were), not recomputed. Its heat kernel signature
+    is recomputed when the perturbation changes the geometry."""
+
+    def __init__(
+        self,
+        store: ShapeStore,
+        shapes: Sequence[int],
+        perturbation: Perturbation,
+        seeds: np.ndarray,
+        up_axis: str,
+        hks_params: HKSParams | None = None,
+    ):
+        self.base, self.perturbation = store, perturbation
+        self.arrays, self.diameters = store.arrays, store.diameters
+        self.key = content_key(store.key, perturbation.record(), [int(k) for k in shapes])
+        self.plans: dict[int, Resampling] = {}
+        self._hks: dict[int, np.ndarray] = {}
+        for k in map(int, shapes):
+            V, F = store.mesh(k)
+            self.plans[k] = perturbation.plan(V, F, np.random.default_rng(seeds[k]), up_axis)
+            if hks_params is not None and perturbation.changes_geometry:
+                self._hks[k] = heat_kernel_signature(*self.mesh(k), hks_params).astype(np.float32)
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def vertex_counts(self) -> np.ndarray:
+        counts = self.base.vertex_counts().copy()
+        for k, plan in self.plans.items():
+            counts[k] = plan.vertices
+        return counts
+
+    def family(self, k: int) -> int:
+        return self.base.family(k)
+
+    def subject(self, k: int) -> int:
+        return self.base.subject(k)
+
+    def posed(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.base.posed(k)
+
+    def mesh(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        if k not in self.plans:
+            return self.base.mesh(k)
+        V, F = self.base.mesh(k)
+        return self.plans[k].positions(V, F), self.plans[k].faces
+
+    def located_mesh(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Shape k's new vertices where they lie on its stored surface: before noise and motion."""
+        if k not in self.plans:
+            return self.base.mesh(k)
+        V, F = self.base.mesh(k)
+        return self.plans[k].located(V, F), self.plans[k].faces
+
+    def hks(self, k: int) -> np.ndarray:
+        if k in self._hks:
+            return self._hks[k]
+        signature = self.base.hks(k)
+        return signature if k not in self.plans else self.plans[k].located(signature, self.base.mesh(k)[1])
+
+    def source_points(self, k: int, on: int) -> np.ndarray:
+        points = self.base.source_points(k, on)
+        return points if k not in self.plans else self.plans[k].located(points, self.base.mesh(k)[1])
+
+    def labels(
+        self, source: int, target: int, tolerance: float, target_mesh: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> np.ndarray:
+        if self.family(source) != self.family(target):
+            raise ValueError(f"shapes {source} and {target} are of different families: no ground truth")
+        V, F = self.located_mesh(target)
+        return nearest_labels(self.source_points(source, target), V, tolerance * mean_edge_length(V, F))[0]
+
+    def geodesic_matrix(self, k: int) -> tuple[np.ndarray, float]:
+        distances, diameter = self.base.geodesic_matrix(k)
+        if k not in self.plans:
+            return distances, diameter
+        nearest = self.plans[k].nearest_old_vertices(self.base.mesh(k)[1])
+        return distances[np.ix_(nearest, nearest)], diameter
 
 
 def shape_sample(

@@ -135,6 +135,7 @@ class TemporalDataModule(MeshDataModule):
     """
 
     collate = staticmethod(collate_temporal)
+    perturbs_test = True
 
     def __init__(
         self,
@@ -221,12 +222,36 @@ class TemporalDataModule(MeshDataModule):
             read_store(self.split(split).path, FORMAT_VERSION, self.verify_cache) for split in ("train", "test")
         )
         train_indices, val_indices = self.split_validation(len(train["seeds"]))
+        test_indices = np.arange(len(test["seeds"]))
         self.datasets = {
             "train": self._dataset(train, train_meta, train_indices),
             "val": self._dataset(train, train_meta, val_indices),
-            "test": self._dataset(test, test_meta, np.arange(len(test["seeds"]))),
+            "test": (
+                self._dataset(test, test_meta, test_indices)
+                if self.test_perturbation is None
+                else TemporalSequences(self.perturbed(test), test_indices, self.condition, self.predict, self.operators)
+            ),
         }
         self.store_fixed_operators()
+
+    def perturbed(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The test sequences, each perturbed as planned on its first frame (the patch at rest) and
+        alike in every frame: one connectivity, one rigid motion, noise moving with the material.
+        The targets are the perturbed later frames, so the ground truth follows by location. Held in
+        memory, with operators computed per read (no operator store: these meshes are not cached)."""
+        frames, faces = Ragged.of(arrays, "frames", "vertex_offsets"), Ragged.of(arrays, "faces", "face_offsets")
+        seeds = self.perturbation_seeds(len(frames))
+        new_frames, new_faces = [], []
+        for k in range(len(frames)):
+            sequence, F = frames[k].astype(np.float64), faces[k].astype(np.int64)
+            plan = self.test_perturbation.plan(sequence[:, 0], F, np.random.default_rng(seeds[k]), up_axis="z")
+            new_frames.append(plan.frames(sequence, F))
+            new_faces.append(plan.faces)
+        return {
+            **Ragged.pack(new_frames, np.float32).store_arrays("frames", "vertex_offsets"),
+            **Ragged.pack(new_faces, np.int32).store_arrays("faces", "face_offsets"),
+            "seeds": arrays["seeds"],
+        }
 
     def _dataset(self, arrays, meta, indices) -> TemporalSequences:
         # The store's manifest holds its arrays' checksums: a content key without reading them.

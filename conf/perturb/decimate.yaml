@@ -1,0 +1,4 @@
+# Quadric edge collapses to a fraction of the vertices: a coarser, uneven mesh of the same shape.
+_target_: sn.geometry.perturb.Decimate
+fraction: 0.5
+seed: 0

@@ -25,11 +25,12 @@ from __future__ import annotations
 import argparse
 import importlib.resources
 import itertools
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from sn.errors import ConfigError, UserError
 from sn.predict import evaluate, fresh_folder, load_run
@@ -148,6 +149,18 @@ def evaluate_run(run: Path, overrides: Sequence[tuple[str, object, str]], force:
     )
 
 
+def plan_lines(path: Path, extra: Sequence[str]) -> list[list[str]]:
+    """The evaluations of a sweep file (`evaluations:`, a list of override lines), each with `extra`."""
+    try:
+        plan = OmegaConf.load(path)
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"--plan {path}: cannot read it ({err})") from None
+    entries = plan.get("evaluations") if isinstance(plan, DictConfig) else None
+    if not entries or not all(isinstance(e, str) for e in entries):
+        raise ConfigError(f"--plan {path}: give `evaluations:`, a list of override lines such as 'perturb=noise'")
+    return [[*shlex.split(entry), *extra] for entry in entries]
+
+
 def run_folders(run: Path | None, sweep: Path | None) -> list[Path]:
     if (run is None) == (sweep is None):
         raise ConfigError("give one run folder, or --sweep <folder of runs>")
@@ -167,13 +180,17 @@ def main(argv=None) -> None:
     parser.add_argument("overrides", nargs="*", help="data overrides, as for python -m sn.run")
     parser.add_argument("--sweep", type=Path, help="evaluate every run with a checkpoint below this folder")
     parser.add_argument("--force", action="store_true", help="overwrite an earlier evaluation of the same name")
+    parser.add_argument(
+        "--plan", type=Path, help="a sweep file (sweeps/*_robustness.yaml): its evaluations, one override line each"
+    )
     args = parser.parse_args(argv)
     overrides = list(args.overrides)
     if args.sweep is not None and args.run is not None and "=" in str(args.run):
         overrides.insert(0, str(args.run))  # with --sweep, the first positional is an override
         args.run = None
     try:
-        combinations = parse_overrides(overrides)
+        lines = [overrides] if args.plan is None else plan_lines(args.plan, overrides)
+        combinations = [combination for line in lines for combination in parse_overrides(line)]
         for run in run_folders(args.run, args.sweep):
             for combination in combinations:
                 print(evaluate_run(run, combination, args.force))

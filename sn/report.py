@@ -270,6 +270,7 @@ def robustness_table(runs: ReportRuns) -> str | None:
     metric = runs.task.metric
     found: dict[tuple, dict[str, list[tuple[float, float]]]] = {}  # group -> name -> (clean, evaluated)
     labels: dict[str, str] = {}  # folder name -> the overrides as given
+    baselines: dict[str, dict[str, float]] = {}  # no-learning predictor -> evaluation name -> metric
     for run in runs.runs:
         if not run.results:
             continue
@@ -282,6 +283,8 @@ def robustness_table(runs: ReportRuns) -> str | None:
                 continue
             overrides = results.get("evaluation", {}).get("overrides")
             labels[path.parent.name] = " ".join(overrides) if overrides else path.parent.name
+            for predictor, entry in (results.get("no_learning") or {}).items():
+                baselines.setdefault(predictor, {})[path.parent.name] = entry["test"]["mean"]
             pairs = found.setdefault(run.group, {}).setdefault(path.parent.name, [])
             pairs.append((run.results["test"]["mean"], evaluated))
     if not found:
@@ -294,6 +297,17 @@ def robustness_table(runs: ReportRuns) -> str | None:
         "| Model | clean | " + " | ".join(labels[name] for name in names) + " |",
         "|---" * (len(names) + 2) + "|",
     ]
+    clean_baselines = runs.no_learning()
+    for predictor in runs.task.no_learning:
+        if predictor not in baselines:
+            continue
+        clean = clean_baselines.get(predictor, {}).get("test", {}).get("mean")
+        cells = [f"{clean:.4g}" if clean is not None else "-"]
+        for name in names:
+            value = baselines[predictor].get(name)
+            ratio = f" (× {value / clean:.3g})" if value is not None and clean else ""
+            cells.append("-" if value is None else f"{value:.4g}{ratio}")
+        lines.append(f"| {runs.task.no_learning[predictor][0]}, no learning | " + " | ".join(cells) + " |")
     for group in sorted(groups, key=lambda g: (paper_rank(groups[g].model), g)):
         clean = [r.results["test"]["mean"] for r in runs.runs if r.results and r.group == group]
         cells = [f"{statistics.fmean(clean):.4g} ({len(clean)})"]
@@ -307,7 +321,10 @@ def robustness_table(runs: ReportRuns) -> str | None:
             ratio = f"× {mean / mean_clean:.3g}" if mean_clean else "-"
             cells.append(f"{mean:.4g} ({ratio}, {len(pairs)})")
         lines.append(f"| {model_label(groups[group].model)} | " + " | ".join(cells) + " |")
-    lines.append("\nIn brackets: the ratio to the clean test, and the number of seeds.")
+    lines.append(
+        "\nIn brackets: the ratio to the clean test, and the number of seeds. The no-learning rows are "
+        "computed on each evaluation's own test data."
+    )
     return "\n".join(lines)
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import smoke_run
 
-from sn.evaluate import evaluate_run, main, parse_overrides
+from sn.evaluate import evaluate_run, main, parse_overrides, perturbation
 from sn.report import AS_TRAINED, EVALUATIONS
 
 
@@ -94,3 +94,33 @@ def test_an_evaluation_under_a_perturbation_records_it_and_its_no_learning_resul
     path = evaluate_run(run, parse_overrides(["perturb=rotation", "perturb.kind=vertical"])[0])
     recorded = json.loads(path.read_text())["evaluation"]["perturbation"]
     assert recorded == {"name": "rotation", "seed": 0, "kind": "vertical"}
+
+
+def test_a_sweep_file_runs_its_evaluations_and_the_robustness_table_shows_no_learning_on_each(run, tmp_path, capsys):
+    from sn.report import report
+
+    plan = tmp_path / "plan.yaml"
+    plan.write_text("evaluations:\n  - perturb=rotation perturb.seed=1\n  - data.test_sequences=3\n")
+    capsys.readouterr()
+    main(["--sweep", str(run.parent), "--plan", str(plan)])
+    printed = capsys.readouterr().out.split()
+    names = ("perturb=rotation,perturb.seed=1", "data.test_sequences=3")
+    assert printed == [str(run / EVALUATIONS / name / "results.json") for name in names]
+    zero = json.loads(open(printed[0]).read())["no_learning"]["zero"]["test"]["mean"]
+    robustness = report([run.parent]).split("on other test data (sn.evaluate)")[1]
+    [row] = [line for line in robustness.splitlines() if line.startswith("| Zero motion, no learning |")]
+    assert f" {zero:.4g} (× " in row
+
+
+def test_every_sweep_file_of_evaluations_parses_into_data_overrides_and_perturbations():
+    from pathlib import Path
+
+    from sn.evaluate import plan_lines
+
+    files = sorted((Path(__file__).parents[1] / "sweeps").glob("*_robustness.yaml"))
+    assert {f.name for f in files} >= {"temporal_robustness.yaml", "correspondence_robustness.yaml"}
+    for path in files:
+        for line in plan_lines(path, []):
+            for combination in parse_overrides(line):
+                perturbing = perturbation(combination)
+                assert perturbing is not None or all(key.startswith("data.") for key, _, _ in combination)

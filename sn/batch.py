@@ -106,8 +106,11 @@ class MeshBatch(TensorFields):
     # Per-mesh reductions split the contiguous ranges: faster than index_add_, whose backward
     # contends on few rows (docs/performance.md, design measurements).
     def vertex_mean(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-mesh mean of vertex features, (num_meshes, C), over real vertices only."""
-        return torch.stack([part.mean(0) for part in torch.split(x, self.vertex_counts)])
+        """Per-mesh mean of vertex features, (num_meshes, C), over real vertices only; at least in
+        float32 (bfloat16 features under mixed precision are summed in float32 and stay so: BatchNorm
+        of the pooled rows would magnify the rounding of their small differences between meshes)."""
+        dtype = torch.promote_types(x.dtype, torch.float32)
+        return torch.stack([part.mean(0, dtype=dtype) for part in torch.split(x, self.vertex_counts)])
 
     def vertex_sum(self, x: torch.Tensor) -> torch.Tensor:
         """Per-mesh sum of vertex features, (num_meshes, C)."""

@@ -328,6 +328,7 @@ def test_results(trainer: L.Trainer, task: Task, datamodule: MeshDataModule, **f
         "test": task.test_report(logged),
         "data": datamodule.summary(),
         "device": str(trainer.strategy.root_device),
+        "precision": str(trainer.precision),
         "threads": torch.get_num_threads(),
     }
 

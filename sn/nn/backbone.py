@@ -102,7 +102,8 @@ class SurfaceNetwork(nn.Module):
             faces = FaceStream(zeros, zeros)
         for block in self.blocks:
             x, faces = block(x, faces, meshes)
-        return self.head(self.head_norm(elu(x)))
+        # Under mixed precision the outputs leave in float32, so that every loss computes in it.
+        return self.head(self.head_norm(elu(x))).float()
 
     def _project_parts(self, parts: list[torch.Tensor | PerMesh]) -> torch.Tensor:
         weight, out, per_mesh, meshes, start = self.input.weight, None, None, None, 0

@@ -152,7 +152,8 @@ class NormLinear(nn.Module):
 
     def _per_mesh_norm(self, part: PerMesh, channels: slice, factor: float) -> torch.Tensor:
         """BatchNorm of the broadcast rows, computed on the per-mesh rows."""
-        norm, values = self.norm, part.values
+        # In float32 under mixed precision too: a few rows, and BatchNorm's statistics.
+        norm, values = self.norm, part.values.float()
         if norm.training:
             counts = values.new_tensor(part.meshes.vertex_counts).unsqueeze(1)
             rows = counts.sum()

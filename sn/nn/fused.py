@@ -37,6 +37,34 @@ class _FoldedNormLinear(torch.autograd.Function):
     def forward(
         ctx, spans, training, momentum, eps, weight, bias, gamma, beta, running_mean, running_var, residual, *parts
     ):
+        # Mixed precision: the rows' dtype (bfloat16 under autocast) is the GEMMs'; the statistics,
+        # the folded weights and the shift are computed in the parameters' float32 and only the
+        # (k, m) folded weights and the shift are cast. Autocast is off inside: every dtype is explicit.
+        compute = parts[0].dtype
+        if any(x.dtype != compute for x in parts) or (residual is not None and residual.dtype != compute):
+            raise TypeError(f"NormLinear's parts and residual must share one dtype, got {[x.dtype for x in parts]}")
+        with torch.autocast(parts[0].device.type, enabled=False):
+            return _FoldedNormLinear._forward(
+                ctx,
+                spans,
+                training,
+                momentum,
+                eps,
+                weight,
+                bias,
+                gamma,
+                beta,
+                running_mean,
+                running_var,
+                residual,
+                parts,
+            )
+
+    @staticmethod
+    def _forward(
+        ctx, spans, training, momentum, eps, weight, bias, gamma, beta, running_mean, running_var, residual, parts
+    ):
+        compute = parts[0].dtype
         shift = bias.clone()
         scaled_weights, stats = [], []
         for (start, stop), x in zip(spans, parts):
@@ -53,8 +81,9 @@ class _FoldedNormLinear(torch.autograd.Function):
             scale = gamma[start:stop] * invstd
             w = weight[:, start:stop]
             shift += w @ (beta[start:stop] - mean * scale)
-            scaled_weights.append((w * scale).t())
+            scaled_weights.append((w * scale).t().to(compute))
             stats.append((mean, invstd))
+        shift = shift.to(compute)
         out = shift.expand(parts[0].shape[0], -1).clone() if residual is None else residual + shift
         for x, scaled in zip(parts, scaled_weights):
             out.addmm_(x, scaled)
@@ -68,7 +97,9 @@ class _FoldedNormLinear(torch.autograd.Function):
         weight, gamma, beta, *rest = ctx.saved_tensors
         parts, stats = rest[:count], rest[count:]
         dout = dout.contiguous()
-        dout_sum = dout.sum(0)
+        compute = dout.dtype  # the forward's rows' dtype; sums and statistics in the parameters'
+        exact = torch.promote_types(compute, weight.dtype)
+        dout_sum = dout.sum(0, dtype=exact)
         # Channels outside `spans` (per-mesh parts) get their gradients through autograd.
         grad_weight = torch.zeros_like(weight)
         grad_gamma, grad_beta = torch.zeros_like(gamma), torch.zeros_like(beta)
@@ -77,7 +108,7 @@ class _FoldedNormLinear(torch.autograd.Function):
             mean, invstd = stats[2 * i], stats[2 * i + 1]
             w = weight[:, start:stop]
             # x̂ᵀ·dout without centring x: (xᵀdout − μ Σdout) s.
-            xhat_dout = (x.t() @ dout - mean[:, None] * dout_sum) * invstd[:, None]  # (k, m)
+            xhat_dout = ((x.t() @ dout).to(exact) - mean[:, None] * dout_sum) * invstd[:, None]  # (k, m)
             dy_sum = dout_sum @ w  # Σ dy, (k,)
             dy_xhat_sum = (xhat_dout * w.t()).sum(1)  # Σ dy x̂, (k,)
             grad_gamma[start:stop] = dy_xhat_sum
@@ -94,9 +125,9 @@ class _FoldedNormLinear(torch.autograd.Function):
                 offset = scale * (mean * invstd * dy_xhat_sum - dy_sum) / rows
                 # The statistics' share first, then the GEMM accumulates onto it: one pass fewer
                 # over the rows than adding both shares to the GEMM's result.
-                dx = torch.addcmul(offset, x, alpha).addmm_(dout, w * scale)
+                dx = torch.addcmul(offset.to(compute), x, alpha.to(compute)).addmm_(dout, (w * scale).to(compute))
             else:
-                dx = dout @ (w * scale)
+                dx = dout @ (w * scale).to(compute)
             grad_parts.append(dx)
         grad_residual = dout if ctx.needs_input_grad[_RESIDUAL_ARGUMENT] else None
         return (

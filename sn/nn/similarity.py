@@ -56,7 +56,11 @@ def correspondence_cross_entropy(
         raise ConfigError("a pair has no labelled vertices: raise data.label_tolerance")
     # ctx.needs_input_grad ignores torch.no_grad(), so the caller decides (validation wants no gradient).
     with_grad = torch.is_grad_enabled() and (E1.requires_grad or E2.requires_grad)
-    return _ChunkedCrossEntropy.apply(E1[keep], E2, labels[keep], chunk, with_grad)
+    # An fp32 island under mixed precision: the log-sum-exp over thousands of logits, and the
+    # softmax probabilities of about 1/N2 that its gradient subtracts from one-hot labels, need
+    # float32; autocast would run the logits' product, and so all that follows, in bfloat16.
+    with torch.autocast(E1.device.type, enabled=False):
+        return _ChunkedCrossEntropy.apply(E1[keep].float(), E2.float(), labels[keep], chunk, with_grad)
 
 
 @torch.no_grad()

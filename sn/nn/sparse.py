@@ -20,15 +20,23 @@ def csr_product(matrix: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None 
 
 
 class _SparseProduct(torch.autograd.Function):
+    """An fp32 island under mixed precision: the operators are stored in float32 and torch has no
+    bfloat16 or half sparse CSR product on CPU (MKL's addmm_out_sparse_csr_impl_mkl) nor on several
+    CUDA backends (PyTorch issue 56231). Features of another dtype are cast to the operator's for
+    the product and the result back to theirs, forward and backward: two casts each way."""
+
     @staticmethod
     def forward(ctx, x, matrix, transpose):
         ctx.save_for_backward(transpose)
-        return csr_product(matrix, x)
+        ctx.dtype = x.dtype
+        with torch.autocast(x.device.type, enabled=False):
+            return csr_product(matrix, x.to(matrix.dtype)).to(x.dtype)
 
     @staticmethod
     def backward(ctx, grad):
         (transpose,) = ctx.saved_tensors
-        return csr_product(transpose, grad.contiguous()), None, None
+        with torch.autocast(grad.device.type, enabled=False):
+            return csr_product(transpose, grad.to(transpose.dtype).contiguous()).to(ctx.dtype), None, None
 
 
 def apply_operator(op: SparseOperator, x: torch.Tensor) -> torch.Tensor:

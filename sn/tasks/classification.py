@@ -130,8 +130,8 @@ class ShapeClassifier(Task):
         self.head = nn.Linear(features, len(classes))
 
     def forward(self, batch: ClassificationBatch) -> torch.Tensor:
-        """Logits (shapes, classes)."""
-        return self.head(batch.meshes.vertex_mean(self.backbone(batch.positions, batch.meshes)))
+        """Logits (shapes, classes), in float32 under mixed precision too (the cross-entropy's log-sum-exp)."""
+        return self.head(batch.meshes.vertex_mean(self.backbone(batch.positions, batch.meshes))).float()
 
     def loss(self, batch: ClassificationBatch) -> torch.Tensor:
         return F.cross_entropy(self(batch), batch.labels, reduction="none")

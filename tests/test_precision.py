@@ -1,0 +1,115 @@
+"""bf16 mixed precision (trainer.precision=bf16-mixed, torch.autocast): each task's training step
+against float32, the float32 islands (sparse products, statistics, losses) and the casts a step makes."""
+
+import json
+import math
+
+import pytest
+import torch
+from conftest import smoke_run
+from torch.utils._python_dispatch import TorchDispatchMode
+
+import sn.nn.sparse
+from sn.data.collate import pack_meshes
+from sn.data.operators import mesh_operators
+from sn.nn import MODELS
+from sn.train import build_task, load_config
+
+TASKS = ("temporal", "correspondence", "vae", "classification")
+# One step of a fresh network at width 32, depth 4, on 8 real patches: bfloat16's 8-bit mantissa
+# moves the loss by well under 1 %.
+LOSS_TOLERANCE = 1e-2
+GRADIENT_COSINE = 0.99
+
+
+def _net_and_batch(task: str, model: str, patches, meshes: int = 8):
+    """A fresh network of `task` and a random batch of it on `meshes` real patches (the three of
+    conftest in turn: 120 to 330 vertices)."""
+    torch.manual_seed(0)
+    net = build_task(load_config([f"task={task}", f"model={model}", "model.width=32", "model.depth=4"]))
+    patches = [patches[k % len(patches)][:2] for k in range(meshes)]
+    ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
+    packed = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
+    return net, net.random_batch(packed), packed
+
+
+def _step(net, batch, bf16: bool) -> tuple[float, torch.Tensor]:
+    net.zero_grad(set_to_none=True)
+    torch.manual_seed(1)  # the VAE's posterior sample
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        loss = net.loss(batch).mean()
+    assert loss.dtype == torch.float32
+    loss.backward()
+    grads = [p.grad.flatten() for p in net.parameters() if p.grad is not None]
+    assert all(p.grad.dtype == torch.float32 for p in net.parameters() if p.grad is not None)
+    return float(loss), torch.cat(grads)
+
+
+@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("model", list(MODELS))
+def test_a_bf16_mixed_step_gives_the_float32_loss_and_gradient(task, model, patches):
+    net, batch, _ = _net_and_batch(task, model, patches)
+    loss32, grad32 = _step(net, batch, bf16=False)
+    loss16, grad16 = _step(net, batch, bf16=True)
+    assert math.isfinite(loss16) and abs(loss16 / loss32 - 1) < LOSS_TOLERANCE
+    assert torch.nn.functional.cosine_similarity(grad32, grad16, dim=0) > GRADIENT_COSINE
+    assert all(p.dtype == torch.float32 for p in net.parameters())  # parameters stay float32
+
+
+def test_the_sparse_products_compute_in_float32_under_autocast(monkeypatch, patches):
+    seen = []
+    product = sn.nn.sparse.csr_product
+
+    def recording(matrix, x, out=None):
+        seen.append((matrix.dtype, x.dtype))
+        return product(matrix, x, out)
+
+    monkeypatch.setattr(sn.nn.sparse, "csr_product", recording)
+    for model in ("laplace", "dirac"):
+        net, batch, _ = _net_and_batch("temporal", model, patches, meshes=4)
+        _step(net, batch, bf16=True)
+    assert len(seen) == 2 * 2 * 4  # per model: 2 blocks of its operator, 2 products each, forward and backward
+    assert set(seen) == {(torch.float32, torch.float32)}
+
+
+class _RowCasts(TorchDispatchMode):
+    """The dtype casts of tensors with a row per vertex or face (or per quaternion component)."""
+
+    def __init__(self, rows: set[int]):
+        super().__init__()
+        self.rows, self.casts = rows, []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        if func is torch.ops.aten._to_copy.default and args[0].dim() and args[0].shape[0] in self.rows:
+            self.casts.append((tuple(args[0].shape), args[0].dtype, out.dtype))
+        return out
+
+
+@pytest.mark.parametrize("model", list(MODELS))
+def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches):
+    net, batch, packed = _net_and_batch("temporal", model, patches, meshes=4)
+    n, f = packed.num_vertices, packed.num_faces
+    counter = _RowCasts({n, f, 4 * n, 4 * f})
+    with counter:
+        _step(net, batch, bf16=True)
+    products = sum(2 for block in net.backbone.blocks if block.operator.needs)
+    # The input to bfloat16, the output to float32 and its gradient back; each sparse product's
+    # features to float32 and back, forward and backward. The stream is bfloat16 everywhere else.
+    assert len(counter.casts) == 3 + 4 * products, counter.casts
+
+
+def test_a_bf16_mixed_smoke_run_writes_finite_results(tmp_path, cache_dir):
+    overrides = ["task=temporal", "model=dirac", "experiment=smoke", "trainer.precision=bf16-mixed"]
+    run = smoke_run(tmp_path / "bf16", overrides, cache_dir)
+    results = json.loads((run / "results.json").read_text())
+    assert math.isfinite(results["test"]["mean"]) and results["precision"] == "bf16-mixed"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["correspondence", "vae", "classification"])
+def test_a_bf16_mixed_smoke_run_of_every_other_task_writes_finite_results(task, tmp_path, cache_dir):
+    overrides = [f"task={task}", "model=dirac", "experiment=smoke", "trainer.precision=bf16-mixed"]
+    run = smoke_run(tmp_path / "bf16", overrides, cache_dir)
+    results = json.loads((run / "results.json").read_text())
+    assert math.isfinite(results["test"]["mean"]) and results["precision"] == "bf16-mixed"

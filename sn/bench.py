@@ -62,6 +62,25 @@ def task_class(task: str) -> type[Task]:
     return get_class(load_config([f"task={task}"]).task._target_)
 
 
+PRECISIONS = ("32-true", "bf16-mixed")  # Lightning's names of what sn.bench step can time
+
+
+def cpu_name_and_bf16_flags() -> dict:
+    """The CPU's model name and its bfloat16 flags (/proc/cpuinfo): AMX and AVX-512 BF16 multiply
+    bf16 matrices in hardware; without either, bf16 GEMMs are emulated in float32 units."""
+    name, flags = "unknown", set()
+    try:
+        for line in open("/proc/cpuinfo"):
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                name = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+    except OSError:
+        pass
+    return {"cpu": name, "cpu_bf16_flags": sorted(flags & {"amx_bf16", "avx512_bf16"})}
+
+
 def bench_step(
     task: str,
     model: str,
@@ -72,12 +91,19 @@ def bench_step(
     device: str,
     repeats: int,
     warmup: int,
+    precisions: Sequence[str] = ("32-true",),
 ) -> dict:
     """One training step of `task` with `model` (forward, backward, optimiser) on `batch` real
     meshes of about `vertices` vertices (Task.bench_meshes; None: Task.bench_batch), built as
     `python -m sn.run` builds them, against its Linear layers' GEMMs and the task's own GEMM work
     (Task.gemm_work) alone; with the process's peak memory.
-    `depth` None keeps the task's own depth (its config's)."""
+    `depth` None keeps the task's own depth (its config's). Each of `precisions` gets its own step
+    time and GEMM bound, all interleaved; under "bf16-mixed" the step runs in torch.autocast as
+    Lightning's bf16-mixed does, and its bound has the Linear layers' GEMMs in bfloat16 and the task's
+    own products in float32, where the step keeps them (sn.nn.similarity)."""
+    unknown = set(precisions) - set(PRECISIONS)
+    if unknown or not precisions:
+        raise ValueError(f"--precision {' '.join(precisions)}: choose from {', '.join(PRECISIONS)}")
     device = torch.device(device)
     torch.manual_seed(0)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -92,22 +118,27 @@ def bench_step(
     data = net.random_batch(meshes).to(device)
     optimizer = net.configure_optimizers()["optimizer"]
 
-    def step():
-        loss = net.loss(data).mean()
+    def step(precision: str = "32-true"):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16-mixed"):
+            loss = net.loss(data).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
 
     shapes = _linear_shapes(net, step)
     rss_step = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before the bound's own tensors
-    weights = [
-        (
-            torch.randn(n, i, device=device, requires_grad=True),
-            torch.nn.Linear(i, o, device=device),
-            torch.randn(n, o, device=device),
-        )
-        for n, i, o in shapes
-    ]
+
+    def layers(dtype):
+        return [
+            (
+                torch.randn(n, i, device=device, dtype=dtype, requires_grad=True),
+                torch.nn.Linear(i, o, device=device, dtype=dtype),
+                torch.randn(n, o, device=device, dtype=dtype),
+            )
+            for n, i, o in shapes
+        ]
+
+    weights = {p: layers(torch.bfloat16 if p == "bf16-mixed" else torch.float32) for p in precisions}
     # The task's own GEMM work beyond its layers (the correspondence loss's N1 x d x N2 products):
     # the forward product and the two of its backward, in row blocks written into buffers made
     # once, so that the bound holds GEMM time only, not the first touch of an N1 x N2 result.
@@ -123,8 +154,8 @@ def bench_step(
         for m, k, n in net.gemm_work(data)
     ]
 
-    def linears_only():
-        for x, linear, grad in weights:
+    def linears_only(precision: str = "32-true"):
+        for x, linear, grad in weights[precision]:
             linear(x).backward(grad)
         for a, b, grad_a, grad_b, block in products:
             grad_b.zero_()
@@ -135,24 +166,36 @@ def bench_step(
                 torch.mm(out, b.t(), out=grad_a[rows])
                 grad_b.addmm_(a[rows].t(), out)
 
-    def timed(fn) -> float:
+    def timed(fn, precision) -> float:
         # Each timed call follows an untimed call of the same function, as a training step follows
         # a step: what the other function allocated or evicted is not charged to this one.
-        fn()
+        fn(precision)
         _sync(device)
         start = time.perf_counter()
-        fn()
+        fn(precision)
         _sync(device)
         return time.perf_counter() - start
 
     for _ in range(warmup):
-        step()
-        linears_only()
-    step_times, bound_times = [], []
-    for _ in range(repeats):  # interleaved, so drift hits both alike
-        step_times.append(timed(step))
-        bound_times.append(timed(linears_only))
-    step_s, bound_s = statistics.median(step_times), statistics.median(bound_times)
+        for precision in precisions:
+            step(precision)
+            linears_only(precision)
+    step_times = {p: [] for p in precisions}
+    bound_times = {p: [] for p in precisions}
+    for _ in range(repeats):  # interleaved, so drift hits all alike
+        for precision in precisions:
+            step_times[precision].append(timed(step, precision))
+            bound_times[precision].append(timed(linears_only, precision))
+    times = {p: (statistics.median(step_times[p]), statistics.median(bound_times[p])) for p in precisions}
+    first = precisions[0]
+    step_s, bound_s = times[first]
+    by_precision = {}
+    if len(precisions) > 1:
+        by_precision = {"precisions": list(precisions)}
+        for p, (s, b) in times.items():
+            by_precision.update({f"step_s_{p}": s, f"gemm_bound_s_{p}": b, f"ratio_{p}": s / b})
+            if p != first:
+                by_precision[f"step_{p}_over_{first}"] = s / step_s
     peak = (
         {"peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20}
         if device.type == "cuda"
@@ -170,10 +213,13 @@ def bench_step(
         "width": width,
         "device": str(device),
         "threads": torch.get_num_threads(),
+        **(cpu_name_and_bf16_flags() if device.type == "cpu" else {"gpu": torch.cuda.get_device_name(device)}),
+        "precision": first,
         "step_s": step_s,
         "gemm_bound_s": bound_s,
         "ratio": step_s / bound_s,
-        "step_s_all": step_times,
+        "step_s_all": step_times[first],
+        **by_precision,
         "linear_calls": len(shapes),
         "task_products": len(products),
         **peak,
@@ -288,6 +334,13 @@ def main(argv=None) -> None:
     step.add_argument("--repeats", type=int, default=5)
     step.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     step.add_argument("--warmup", type=int, default=2)
+    step.add_argument(
+        "--precision",
+        nargs="+",
+        default=["32-true"],
+        choices=PRECISIONS,
+        help="one or more, timed side by side (e.g. --precision 32-true bf16-mixed); the first is the reference",
+    )
     ops = sub.add_parser("operators", help="time laplacian() and dirac() on a mesh of about N vertices")
     ops.add_argument("--vertices", type=int, default=6890)
     ops.add_argument("--repeats", type=int, default=5)
@@ -315,6 +368,7 @@ def main(argv=None) -> None:
             args.device,
             args.repeats,
             args.warmup,
+            args.precision,
         )
     elif args.command == "operators":
         result = bench_operators(args.vertices, args.repeats)

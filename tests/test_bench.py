@@ -86,3 +86,28 @@ def test_step_benchmark_of_correspondence_counts_the_similarity_as_gemm_work():
     # One pair: its logits are the task's one product beyond the backbone's layers.
     assert result["task_products"] == 1 and result["linear_calls"] == 2 + 2 * 3
     assert result["peak_rss_mb"] >= result["rss_before_mb"] > 0
+
+
+@pytest.mark.slow  # 16-18 s on 2 cores, as the step benchmarks above
+def test_step_benchmark_times_each_precision_side_by_side_and_names_the_cpu():
+    result = bench.bench_step(
+        "temporal",
+        "laplace",
+        batch=2,
+        vertices=120,
+        depth=2,
+        width=8,
+        device="cpu",
+        repeats=2,
+        warmup=1,
+        precisions=("32-true", "bf16-mixed"),
+    )
+    assert result["precisions"] == ["32-true", "bf16-mixed"] and result["precision"] == "32-true"
+    assert result["step_s"] == result["step_s_32-true"] > 0 and result["gemm_bound_s_bf16-mixed"] > 0
+    assert result["step_bf16-mixed_over_32-true"] == result["step_s_bf16-mixed"] / result["step_s_32-true"]
+    assert result["cpu"] and set(result["cpu_bf16_flags"]) <= {"amx_bf16", "avx512_bf16"}
+
+
+def test_step_benchmark_refuses_a_precision_it_cannot_time():
+    with pytest.raises(ValueError, match="--precision 16-mixed: choose from 32-true, bf16-mixed"):
+        bench.bench_step("temporal", "mlp", 2, 120, 1, 8, "cpu", 1, 0, precisions=("16-mixed",))

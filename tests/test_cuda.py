@@ -80,3 +80,26 @@ def test_a_training_step_on_cuda_matches_the_cpu(task, model, monkeypatch):
     for g_cpu, g_gpu in zip(grads_cpu, grads_gpu):
         if g_cpu is not None:
             assert _close(g_gpu, g_cpu) < 1e-3
+
+
+@pytest.mark.parametrize("model", list(MODELS))
+@pytest.mark.parametrize("task", TASKS)
+def test_a_bf16_mixed_step_on_cuda_gives_the_float32_loss_and_gradient(task, model, monkeypatch, patches):
+    """tests/test_precision.py's step test, on CUDA: bf16 autocast against float32 on the GPU."""
+    from test_precision import GRADIENT_COSINE, LOSS_TOLERANCE, _net_and_batch
+
+    cpu_normal = torch.randn_like
+    monkeypatch.setattr(torch, "randn_like", lambda x: cpu_normal(x, device="cpu").to(x.device))
+    net, batch, _ = _net_and_batch(task, model, patches)
+    net, batch = net.cuda(), batch.to("cuda")
+    found = {}
+    for bf16 in (False, True):
+        net.zero_grad(set_to_none=True)
+        torch.manual_seed(1)
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
+            loss = net.loss(batch).mean()
+        loss.backward()
+        found[bf16] = float(loss), torch.cat([p.grad.flatten() for p in net.parameters() if p.grad is not None])
+    (loss32, grad32), (loss16, grad16) = found[False], found[True]
+    assert abs(loss16 / loss32 - 1) < LOSS_TOLERANCE
+    assert torch.nn.functional.cosine_similarity(grad32, grad16, dim=0) > GRADIENT_COSINE

@@ -6,9 +6,10 @@ import igl
 import numpy as np
 import pytest
 import torch
+from test_temporal_data import _module as temporal_module
 
 from sn.data.operators import mesh_operators
-from sn.data.temporal import TemporalDataModule, collate_temporal
+from sn.data.temporal import collate_temporal
 from sn.errors import ConfigError
 from sn.evaluate import parse_overrides, perturbation
 from sn.geometry.mesh import mean_edge_length
@@ -83,21 +84,7 @@ def falls(tmp_path_factory):
     cache = tmp_path_factory.mktemp("falls")
 
     def module(turned: bool):
-        dm = TemporalDataModule(
-            train_sources=["camel"],
-            test_sources=["dino"],
-            condition_frames=2,
-            predict_frames=40,
-            train_sequences=6,
-            test_sequences=2,
-            val_fraction=0.34,
-            batch_size=2,
-            num_workers=0,
-            generation_workers=1,
-            simulation={"frames": 42},
-            cache_dir=str(cache),
-        )
-        dm.request_operators(("laplacian",))
+        dm = temporal_module(cache)  # test_temporal_data's tiny set: 6 training and 2 test sequences
         if turned:
             dm.perturb_test(Rotation("so3", seed=3))
         dm.prepare_data()

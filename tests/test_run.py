@@ -294,7 +294,7 @@ def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):
     ]
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "model: dirac,laplace,pointcloud,mlp" in done.stdout and "seed: 0,1" in done.stdout
+    assert "model: dirac,laplace,pointcloud,mlp" in done.stdout and "seed: 0,1,2" in done.stdout
     assert "experiment: medium" in done.stdout
     medium = load_config(["experiment=medium", "seed=1"])
     assert (medium.trainer.max_steps, medium.model.width, medium.model.depth) == (3000, 64, 15)

@@ -233,6 +233,7 @@ def test_faust_registrations_give_the_identity_and_remeshing_the_nearest_neighbo
     assert len(sample["source"]["positions"]) != 162
 
 
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_faust_splits_are_by_subject_or_by_pose(tmp_path):
     folder = _write_faust(tmp_path / "faust")
     subjects = _faust_module(folder, tmp_path, remesh=False)
@@ -309,6 +310,7 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
     ]
 
 
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_correspondence_sweep_names_runs_by_model():
     root = Path(__file__).resolve().parents[1]
     cmd = [

@@ -47,6 +47,7 @@ def test_smooth_l1_matches_torch():
     np.testing.assert_allclose(smooth_l1(x), expected, rtol=1e-12)
 
 
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_report_on_the_smoke_data_with_a_checkpoint(tmp_path, cache_dir, capsys):
     overrides = ["experiment=smoke", f"data.cache_dir={cache_dir}"]
     train(load_config(["model=mlp", "model.depth=2", "model.width=16", *overrides]), tmp_path / "run")

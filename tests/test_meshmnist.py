@@ -337,6 +337,7 @@ def test_vae_smoke_run_on_fashion_mnist_writes_its_terms_and_pictures(tmp_path, 
     assert mesh["FACE"].max() < mesh["VERTEX"].shape[1]
 
 
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_vae_sweep_names_runs_by_model():
     root = Path(__file__).resolve().parents[1]
     cmd = [

@@ -100,7 +100,8 @@ def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches
 
 
 def test_a_bf16_mixed_smoke_run_writes_finite_results(tmp_path, cache_dir):
-    overrides = ["task=temporal", "model=dirac", "experiment=smoke", "trainer.precision=bf16-mixed"]
+    overrides = ["task=temporal", "model=dirac", "experiment=smoke", "model.depth=2", "model.width=8"]
+    overrides.append("trainer.precision=bf16-mixed")
     run = smoke_run(tmp_path / "bf16", overrides, cache_dir)
     results = json.loads((run / "results.json").read_text())
     assert math.isfinite(results["test"]["mean"]) and results["precision"] == "bf16-mixed"

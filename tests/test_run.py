@@ -280,6 +280,7 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     assert picture.shape[:2] == (1020, 1090) and picture[..., :3].std() > 0.02
 
 
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):
     cmd = [
         sys.executable,
@@ -305,6 +306,7 @@ def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):
     }, "medium reuses the quick data cache"
 
 
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):
     cmd = [
         sys.executable,

@@ -10,7 +10,7 @@ from torch import nn
 from sn.batch import MeshBatch
 from sn.errors import ConfigError
 from sn.nn.blocks import OPERATORS, FaceStream, PerMesh, SurfaceBlock
-from sn.nn.fused import elu
+from sn.nn.fused import elu, widened
 
 
 class ModelKind(NamedTuple):
@@ -103,7 +103,7 @@ class SurfaceNetwork(nn.Module):
         for block in self.blocks:
             x, faces = block(x, faces, meshes)
         # Under mixed precision the outputs leave in float32, so that every loss computes in it.
-        return self.head(self.head_norm(elu(x))).float()
+        return widened(self.head(self.head_norm(elu(x))))
 
     def _project_parts(self, parts: list[torch.Tensor | PerMesh]) -> torch.Tensor:
         weight, out, per_mesh, meshes, start = self.input.weight, None, None, None, 0

@@ -20,7 +20,7 @@ from torch import nn
 
 from sn.batch import MeshBatch
 from sn.errors import ConfigError
-from sn.nn.fused import elu, folded_norm_linear
+from sn.nn.fused import elu, folded_norm_linear, widened
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
 
 
@@ -153,7 +153,7 @@ class NormLinear(nn.Module):
     def _per_mesh_norm(self, part: PerMesh, channels: slice, factor: float) -> torch.Tensor:
         """BatchNorm of the broadcast rows, computed on the per-mesh rows."""
         # In float32 under mixed precision too: a few rows, and BatchNorm's statistics.
-        norm, values = self.norm, part.values.float()
+        norm, values = self.norm, widened(part.values)
         if norm.training:
             counts = values.new_tensor(part.meshes.vertex_counts).unsqueeze(1)
             rows = counts.sum()

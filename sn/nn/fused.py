@@ -165,6 +165,12 @@ class _ELU(torch.autograd.Function):
         return torch.ops.aten.elu_backward(grad, 1.0, 1.0, 1.0, True, y)
 
 
+def widened(x: torch.Tensor) -> torch.Tensor:
+    """x in float32 when it is in a narrower type (bfloat16 under mixed precision), else x as it is
+    (float64 in the gradient checks): what the float32 islands compute in."""
+    return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
+
+
 def elu(x: torch.Tensor) -> torch.Tensor:
     """F.elu with α = 1: the exp form on CPU (see _ELU); elsewhere F.elu, which is one fused
     kernel on CUDA where the exp form would be four."""

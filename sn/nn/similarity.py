@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 
 from sn.errors import ConfigError
+from sn.nn.fused import widened
 
 
 class _ChunkedCrossEntropy(torch.autograd.Function):
@@ -60,7 +61,7 @@ def correspondence_cross_entropy(
     # softmax probabilities of about 1/N2 that its gradient subtracts from one-hot labels, need
     # float32; autocast would run the logits' product, and so all that follows, in bfloat16.
     with torch.autocast(E1.device.type, enabled=False):
-        return _ChunkedCrossEntropy.apply(E1[keep].float(), E2.float(), labels[keep], chunk, with_grad)
+        return _ChunkedCrossEntropy.apply(widened(E1[keep]), widened(E2), labels[keep], chunk, with_grad)
 
 
 @torch.no_grad()

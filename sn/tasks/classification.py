@@ -24,6 +24,7 @@ from sn.errors import ConfigError
 from sn.geometry.correspondence import benchmark_shapes
 from sn.geometry.mesh import mean_edge_length, normalise, write_mesh
 from sn.nn import model_label
+from sn.nn.fused import widened
 from sn.render import ERROR_COLOURS
 from sn.tasks.base import PARAMETERS, Column, Task, TaskData, term
 
@@ -131,7 +132,7 @@ class ShapeClassifier(Task):
 
     def forward(self, batch: ClassificationBatch) -> torch.Tensor:
         """Logits (shapes, classes), in float32 under mixed precision too (the cross-entropy's log-sum-exp)."""
-        return self.head(batch.meshes.vertex_mean(self.backbone(batch.positions, batch.meshes))).float()
+        return widened(self.head(batch.meshes.vertex_mean(self.backbone(batch.positions, batch.meshes))))
 
     def loss(self, batch: ClassificationBatch) -> torch.Tensor:
         return F.cross_entropy(self(batch), batch.labels, reduction="none")

@@ -91,6 +91,7 @@ def _module(tmp_path, **overrides):
     return CorrespondenceDataModule(**{**settings, **overrides})
 
 
+@pytest.mark.slow  # 13-40 s on 2 cores: keeps the default suite under 10 min
 def test_subjects_split_holds_out_the_last_subjects_and_pairs_test_shapes_across_them(tmp_path):
     datamodule = _module(tmp_path)
     shape_set = datamodule.shape_set()

@@ -172,6 +172,7 @@ def test_a_lift_with_slivers_moves_to_the_next_triangulation():
         tall.mesh(0, 0)
 
 
+@pytest.mark.slow  # 13-40 s on 2 cores: keeps the default suite under 10 min
 def test_banks_are_keyed_by_their_settings_and_reused(tmp_path):
     bank = TriangulationBank(tmp_path, "train", 3, 0, TriangulationParams())
     for other in (
@@ -206,6 +207,7 @@ def _vae_config(idx_folder, cache_dir, model="dirac", *overrides):
     )
 
 
+@pytest.mark.slow  # 13-40 s on 2 cores: keeps the default suite under 10 min
 def test_data_module_pairs_images_with_triangulations(idx_folder, tmp_path, monkeypatch):
     cfg = _vae_config(idx_folder, tmp_path / "cache", "dirac", "data.train_images=50", "data.test_images=10")
     datamodule = build_data(cfg, build_task(cfg))

@@ -326,7 +326,8 @@ def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):
     assert "gpus_per_node: 1" in done.stdout
 
 
-@pytest.mark.parametrize("model", ["laplace", "dirac"])
+# Dirac is slow-marked (31-40 s on 2 cores): keeps the default suite under 10 min.
+@pytest.mark.parametrize("model", ["laplace", pytest.param("dirac", marks=pytest.mark.slow)])
 def test_training_reduces_the_loss(tmp_path, cache_dir, model):
     cfg = load_config(
         [

@@ -367,10 +367,11 @@ class PerturbedShapes:
         self.arrays, self.diameters = store.arrays, store.diameters
         self.key = content_key(store.key, perturbation.record(), [int(k) for k in shapes])
         self.plans: dict[int, Resampling] = {}
+        self.old_faces: dict[int, np.ndarray] = {}  # each perturbed shape's stored faces, read once
         self._hks: dict[int, np.ndarray] = {}
         for k in map(int, shapes):
             V, F = store.mesh(k)
-            self.plans[k] = perturbation.plan(V, F, np.random.default_rng(seeds[k]), up_axis)
+            self.plans[k], self.old_faces[k] = perturbation.plan(V, F, np.random.default_rng(seeds[k]), up_axis), F
             if hks_params is not None and perturbation.changes_geometry:
                 self._hks[k] = heat_kernel_signature(*self.mesh(k), hks_params).astype(np.float32)
 
@@ -409,11 +410,11 @@ class PerturbedShapes:
         if k in self._hks:
             return self._hks[k]
         signature = self.base.hks(k)
-        return signature if k not in self.plans else self.plans[k].located(signature, self.base.mesh(k)[1])
+        return signature if k not in self.plans else self.plans[k].located(signature, self.old_faces[k])
 
     def source_points(self, k: int, on: int) -> np.ndarray:
         points = self.base.source_points(k, on)
-        return points if k not in self.plans else self.plans[k].located(points, self.base.mesh(k)[1])
+        return points if k not in self.plans else self.plans[k].located(points, self.old_faces[k])
 
     def labels(
         self, source: int, target: int, tolerance: float, target_mesh: tuple[np.ndarray, np.ndarray] | None = None
@@ -427,7 +428,7 @@ class PerturbedShapes:
         distances, diameter = self.base.geodesic_matrix(k)
         if k not in self.plans:
             return distances, diameter
-        nearest = self.plans[k].nearest_old_vertices(self.base.mesh(k)[1])
+        nearest = self.plans[k].nearest_old_vertices(self.old_faces[k])
         return distances[np.ix_(nearest, nearest)], diameter
 
 

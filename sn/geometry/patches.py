@@ -79,8 +79,8 @@ def grow_ring_patch(V: np.ndarray, F: np.ndarray, center: int, rings: int) -> tu
     return V[vertex_ids], new_index[faces], vertex_ids
 
 
-def _decimate_patch(V: np.ndarray, F: np.ndarray, target_vertices: int) -> tuple[np.ndarray, np.ndarray]:
-    """Collapse edges of an open patch until it has about `target_vertices` vertices."""
+def decimated(V: np.ndarray, F: np.ndarray, target_vertices: float) -> tuple[np.ndarray, np.ndarray]:
+    """Collapse edges of a mesh (an open patch, or closed) until it has about `target_vertices` vertices."""
     import igl
 
     counts = edge_face_counts(F)
@@ -122,7 +122,7 @@ def random_patch(
             continue
         if len(Vp) > target_vertices:
             # Edge collapses can pinch the boundary or flatten triangles, hence the checks below.
-            Vp, Fp = _decimate_patch(Vp, Fp, target_vertices)
+            Vp, Fp = decimated(Vp, Fp, target_vertices)
         if not min_vertices <= len(Vp) <= 1.05 * target_vertices or not _is_open_manifold(Fp):
             continue
         try:

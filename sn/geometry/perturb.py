@@ -10,7 +10,7 @@ vertices (positions of later frames, correspondence locations) follows by locati
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -23,7 +23,8 @@ from sn.geometry.correspondence import (
     surface_locations,
     vertex_locations,
 )
-from sn.geometry.mesh import edge_face_counts, mean_edge_length, validate_mesh
+from sn.geometry.mesh import mean_edge_length, validate_mesh
+from sn.geometry.patches import decimated
 from sn.geometry.subjects import vertex_normals
 
 
@@ -89,7 +90,7 @@ class Perturbation:
 
     def record(self) -> dict:
         """What results.json records: the name and every parameter."""
-        return {"name": self.name, **{k: v for k, v in vars(self).items()}}
+        return {"name": self.name, **vars(self)}
 
 
 class Remesh(Perturbation):
@@ -124,17 +125,7 @@ class Decimate(Perturbation):
         self.fraction = float(fraction)
 
     def plan(self, V, F, rng, up_axis):
-        import igl
-
-        counts = edge_face_counts(F)
-        boundary = int((counts == 1).sum())
-        euler = len(V) - len(counts) + len(F)
-        target = self.fraction * len(V)
-        # Euler's formula: faces = 2 (vertices - euler) - boundary edges, the boundary shortening with
-        # the square root of the vertex ratio (as the patches' own decimation counts them).
-        max_faces = int(round(2 * (target - euler) - boundary * np.sqrt(self.fraction)))
-        U, G, _, _ = igl.decimate(np.asfortranarray(V), np.asfortranarray(F.astype(np.int32)), max_faces)
-        U, G = np.ascontiguousarray(U, dtype=np.float64), np.ascontiguousarray(G, dtype=np.int64)
+        U, G = decimated(V, F, self.fraction * len(V))
         validate_mesh(U, G, name="the test mesh after decimation")
         return _relocated(V, F, U, G)
 
@@ -151,9 +142,8 @@ class Noise(Perturbation):
         self.sigma = float(sigma)
 
     def plan(self, V, F, rng, up_axis):
-        plan = _unchanged(V, F)
         offsets = rng.standard_normal(len(V)) * self.sigma * mean_edge_length(V, F)
-        return Resampling(plan.faces, plan.located_face, plan.located_bary, offsets, plan.rotation, plan.centre)
+        return replace(_unchanged(V, F), normal_offsets=offsets)
 
 
 class Rotation(Perturbation):
@@ -170,6 +160,4 @@ class Rotation(Perturbation):
         self.kind = kind
 
     def plan(self, V, F, rng, up_axis):
-        plan = _unchanged(V, F)
-        turn = random_rotation(rng, self.kind, up_axis)
-        return Resampling(plan.faces, plan.located_face, plan.located_bary, plan.normal_offsets, turn, plan.centre)
+        return replace(_unchanged(V, F), rotation=random_rotation(rng, self.kind, up_axis))

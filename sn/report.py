@@ -119,6 +119,104 @@ def _cell(values: list, column: Column) -> str:
     return f"{mean:.{column.digits}f} ({statistics.stdev(values):.{column.digits}f})"
 
 
+# Whether a run had stopped improving: lines fitted to its losses over the last fifth of its steps.
+# The validation sets are small (40 temporal sequences, validated 4-6 times a run), so the training
+# loss, logged every few steps, carries the test of the slope (scipy's linregress, two-sided).
+LAST_FIFTH = 0.8
+TRENDS = {"validation": "val/loss", "training": "train/loss"}
+
+
+@dataclass
+class Trend:
+    """One loss over the last fifth of a run: its points, the fitted line's change across that
+    stretch relative to the line's final value, and the two-sided p-value of the slope."""
+
+    points: list[tuple[int, float]]
+    change: float | None
+    p: float | None
+
+
+def logged_losses(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    """The (step, value) points of each of TRENDS logged to the run's TensorBoard folder, in step
+    order; a step logged twice (a resumed run) keeps its last value."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    folder = run_dir / "tensorboard"
+    if not folder.is_dir():
+        return {}
+    events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    found = {}
+    for name, tag in TRENDS.items():
+        if tag in tags:
+            by_step = {event.step: event.value for event in events.Scalars(tag)}
+            found[name] = sorted(by_step.items())
+    return found
+
+
+def last_fifth_trend(points: list[tuple[int, float]], last_step: int, with_point_before: bool) -> Trend:
+    """The least-squares line through the points at or after LAST_FIFTH of `last_step` (and, for
+    sparse points, the one before, so that the line spans the whole last fifth)."""
+    from scipy.stats import linregress
+
+    start = LAST_FIFTH * last_step
+    first = next((i for i, (step, _) in enumerate(points) if step >= start), len(points))
+    chosen = points[max(first - 1, 0) if with_point_before else first :]
+    if len(chosen) < 2:
+        return Trend(chosen, None, None)
+    steps, values = zip(*chosen)
+    line = linregress(steps, values)
+    final = line.intercept + line.slope * steps[-1]
+    change = line.slope * (steps[-1] - steps[0]) / abs(final) if final else None
+    p = float(line.pvalue) if len(chosen) > 2 else None
+    return Trend(chosen, change, p)
+
+
+def trend_table(runs: ReportRuns) -> str | None:
+    """Per finished run: its validation loss over the last fifth of training and both losses'
+    fitted change there, with the test of the training loss's slope; None when no run logged one."""
+    lines = [
+        "Still improving? Each loss's fitted line over the last fifth of the run's steps:",
+        "",
+        "| Run | Steps | Validation loss there | Validation change | Training loss change | Training slope |",
+        "|---|---|---|---|---|---|",
+    ]
+    shown = 0
+    for run in sorted((r for r in runs.runs if r.results), key=lambda r: (paper_rank(r.model), str(r.folder))):
+        losses = logged_losses(run.folder)
+        if not losses:
+            continue
+        last_step = max(step for points in losses.values() for step, _ in points)
+        validation = last_fifth_trend(losses.get("validation", []), last_step, with_point_before=True)
+        training = last_fifth_trend(losses.get("training", []), last_step, with_point_before=False)
+        values = " / ".join(f"{v:.4g} ({s})" for s, v in validation.points) or "-"
+        if training.p is None:
+            verdict = "-"
+        elif training.p >= SEPARATED_AT:
+            verdict = f"no trend (p = {training.p:.2g})"
+        else:
+            verdict = f"{'still falling' if training.change < 0 else 'rising'} (p = {training.p:.2g})"
+        lines.append(
+            f"| {model_label(run.model)} ({run.folder.name}) | {last_step + 1} | {values} | "
+            f"{_percent(validation.change)} | {_percent(training.change)} | {verdict} |"
+        )
+        shown += 1
+    if not shown:
+        return None
+    lines.append(
+        f"\nValidation loss at each validation (step) from the last one before {LAST_FIFTH:.0%} of the run; a "
+        "change is the fitted line's across the last fifth, over its final value; the training slope is tested "
+        f"against zero (linregress, two-sided, p < {SEPARATED_AT}). A ranking of runs that are still falling is "
+        "provisional."
+    )
+    return "\n".join(lines)
+
+
+def _percent(change: float | None) -> str:
+    return "-" if change is None else f"{change:+.1%}"
+
+
 # Two rows whose seeds' means Welch's t-test does not tell apart at this level are marked.
 SEPARATED_AT = 0.05
 
@@ -354,6 +452,9 @@ def report(folders: Sequence[Path]) -> str:
         robustness = robustness_table(task_runs)
         if robustness:
             parts.append(robustness + "\n")
+        trends = trend_table(task_runs)
+        if trends:
+            parts.append(trends + "\n")
         image = task.report_figure(task_runs)
         parts += [f"Not drawn, damaged: {reason}\n" for reason in task_runs.damaged]
         if image is not None:

@@ -143,3 +143,47 @@ def test_adjacent_rows_are_tested_on_their_seeds_and_one_seed_rows_are_not(tmp_p
                 _results("temporal", model, value),
             )
     assert '"not separated" marks p ≥ 0.05' in report.report([three])
+
+
+def _log(folder, tag, points):
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(folder / "tensorboard"))
+    for step, value in points:
+        writer.add_scalar(tag, value, step)
+    writer.close()
+
+
+def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_path):
+    from scipy.stats import linregress
+
+    rng = np.random.default_rng(0)
+    train_steps = np.arange(9, 1000, 10)
+    falling, flat = tmp_path / "model=dirac", tmp_path / "model=mlp"
+    for folder, model, slope in ((falling, "dirac", -0.05), (flat, "mlp", 0.0)):
+        _run(folder, [f"model={model}"], _results("temporal", model, 50.0))
+        _log(folder, "train/loss", [(s, 100 + slope * s + rng.normal(0, 0.5)) for s in train_steps])
+        _log(folder, "val/loss", [(s, 100 + slope * s) for s in (249, 499, 749, 999)])
+    # A resumed run logs its last validation again: the later value counts.
+    _log(falling, "val/loss", [(999, 40.0)])
+
+    table = report.report([tmp_path])
+    rows = {line.split(" | ")[0][2:]: line.strip("| ").split(" | ") for line in table.splitlines() if "(model=" in line}
+    dirac, mlp = rows["Dirac (model=dirac)"], rows["MLP (model=mlp)"]
+    assert dirac[1] == mlp[1] == "1000"
+    # Validation from the last point before step 800 (749) to the end; the fit is the two points.
+    assert dirac[2] == "62.55 (749) / 40 (999)"
+    assert dirac[3] == f"{(40.0 - 62.55) / 40.0:+.1%}"
+    assert mlp[3] == "+0.0%"
+    # Training: only the points at or after step 800, tested on their slope.
+    late = train_steps >= 800
+    for row, folder in ((dirac, falling), (mlp, flat)):
+        steps, values = zip(*report.logged_losses(folder)["training"])
+        steps, values = np.array(steps)[late], np.array(values)[late]
+        slope, intercept = np.polyfit(steps, values, 1)
+        change = slope * (steps[-1] - steps[0]) / abs(intercept + slope * steps[-1])
+        assert row[4] == f"{change:+.1%}"
+        p = linregress(steps, values).pvalue
+        assert row[5] == (f"still falling (p = {p:.2g})" if folder == falling else f"no trend (p = {p:.2g})")
+    assert p > 0.05
+    assert "A ranking of runs that are still falling is provisional" in table

@@ -114,3 +114,19 @@ def test_a_bf16_mixed_smoke_run_of_every_other_task_writes_finite_results(task, 
     run = smoke_run(tmp_path / "bf16", overrides, cache_dir)
     results = json.loads((run / "results.json").read_text())
     assert math.isfinite(results["test"]["mean"]) and results["precision"] == "bf16-mixed"
+
+
+def test_the_predicted_correspondences_are_argmaxes_of_float32_logits_under_autocast():
+    from sn.nn.similarity import most_similar
+
+    # Smooth embeddings along a curve, logits of about 70: bfloat16 would round neighbouring
+    # targets' logits to one value.
+    t = torch.linspace(0, 1, 2000)
+    E2 = torch.stack([torch.cos(2 * math.pi * k * t) for k in range(1, 33)], 1) * 2.0
+    E1 = E2[::2] + 0.01 * torch.randn(1000, 32, generator=torch.Generator().manual_seed(0))
+    exact = (E1 @ E2.t()).argmax(1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        rounded = (E1 @ E2.t()).argmax(1)
+        predicted = most_similar(E1, E2, chunk=300)
+    assert (rounded != exact).float().mean() > 0.5, "bfloat16 logits would change most predictions"
+    assert torch.equal(predicted, exact)

@@ -66,5 +66,9 @@ def correspondence_cross_entropy(
 
 @torch.no_grad()
 def most_similar(E1: torch.Tensor, E2: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
-    """ĵ(i) = argmax_j s_ij = argmax_j ⟨E1_i, E2_j⟩ (the softmax keeps the order), in row chunks."""
-    return torch.cat([(E1[start : start + chunk] @ E2.t()).argmax(1) for start in range(0, len(E1), chunk)])
+    """ĵ(i) = argmax_j s_ij = argmax_j ⟨E1_i, E2_j⟩ (the softmax keeps the order), in row chunks.
+    In float32 under mixed precision, as the loss: bfloat16 logits of about 70 lie 0.5 apart, so
+    neighbouring target vertices would tie and the argmax would pick among them."""
+    with torch.autocast(E1.device.type, enabled=False):
+        E1, E2 = widened(E1), widened(E2)
+        return torch.cat([(E1[start : start + chunk] @ E2.t()).argmax(1) for start in range(0, len(E1), chunk)])

@@ -128,12 +128,14 @@ TRENDS = {"validation": "val/loss", "training": "train/loss"}
 
 @dataclass
 class Trend:
-    """One loss over the last fifth of a run: its points, the fitted line's change across that
-    stretch relative to the line's final value, and the two-sided p-value of the slope."""
+    """One loss over the last fifth of a run: its points, the fitted line's slope, its change across
+    that stretch relative to the points' mean magnitude (the VAE's loss can be near zero or below),
+    and the two-sided p-value of the slope (None for two points)."""
 
     points: list[tuple[int, float]]
-    change: float | None
-    p: float | None
+    slope: float | None = None
+    change: float | None = None
+    p: float | None = None
 
 
 def logged_losses(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
@@ -155,22 +157,31 @@ def logged_losses(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     return found
 
 
-def last_fifth_trend(points: list[tuple[int, float]], last_step: int, with_point_before: bool) -> Trend:
-    """The least-squares line through the points at or after LAST_FIFTH of `last_step` (and, for
-    sparse points, the one before, so that the line spans the whole last fifth)."""
+def last_fifth_trend(points: list[tuple[int, float]], steps: int, with_point_before: bool) -> Trend:
+    """The least-squares line through the points of a run of `steps` steps that lie in its last
+    fifth (and, for sparse points, the one before, so that the line spans the whole last fifth).
+    Lightning logs step s - 1 for the s-th step; points at or past `steps` (an attempt resumed with
+    fewer steps) are dropped."""
     from scipy.stats import linregress
 
-    start = LAST_FIFTH * last_step
-    first = next((i for i, (step, _) in enumerate(points) if step >= start), len(points))
+    points = [(step, value) for step, value in points if step < steps]
+    first = next((i for i, (step, _) in enumerate(points) if step + 1 >= LAST_FIFTH * steps), len(points))
     chosen = points[max(first - 1, 0) if with_point_before else first :]
     if len(chosen) < 2:
-        return Trend(chosen, None, None)
-    steps, values = zip(*chosen)
-    line = linregress(steps, values)
-    final = line.intercept + line.slope * steps[-1]
-    change = line.slope * (steps[-1] - steps[0]) / abs(final) if final else None
-    p = float(line.pvalue) if len(chosen) > 2 else None
-    return Trend(chosen, change, p)
+        return Trend(chosen)
+    at, values = zip(*chosen)
+    line = linregress(at, values)
+    scale = statistics.fmean(abs(v) for v in values)
+    change = line.slope * (at[-1] - at[0]) / scale if scale else None
+    return Trend(chosen, float(line.slope), change, float(line.pvalue) if len(chosen) > 2 else None)
+
+
+def _verdict(trend: Trend) -> str:
+    if trend.p is None:
+        return "-"
+    if trend.p >= SEPARATED_AT:
+        return f"no trend (p = {trend.p:.2g})"
+    return f"{'still falling' if trend.slope < 0 else 'rising'} (p = {trend.p:.2g})"
 
 
 def trend_table(runs: ReportRuns) -> str | None:
@@ -179,7 +190,7 @@ def trend_table(runs: ReportRuns) -> str | None:
     lines = [
         "Still improving? Each loss's fitted line over the last fifth of the run's steps:",
         "",
-        "| Run | Steps | Validation loss there | Validation change | Training loss change | Training slope |",
+        "| Run | Steps | Validation loss there (at step) | Validation change | Training loss change | Training slope |",
         "|---|---|---|---|---|---|",
     ]
     shown = 0
@@ -187,28 +198,22 @@ def trend_table(runs: ReportRuns) -> str | None:
         losses = logged_losses(run.folder)
         if not losses:
             continue
-        last_step = max(step for points in losses.values() for step, _ in points)
-        validation = last_fifth_trend(losses.get("validation", []), last_step, with_point_before=True)
-        training = last_fifth_trend(losses.get("training", []), last_step, with_point_before=False)
-        values = " / ".join(f"{v:.4g} ({s})" for s, v in validation.points) or "-"
-        if training.p is None:
-            verdict = "-"
-        elif training.p >= SEPARATED_AT:
-            verdict = f"no trend (p = {training.p:.2g})"
-        else:
-            verdict = f"{'still falling' if training.change < 0 else 'rising'} (p = {training.p:.2g})"
+        steps = run.results.get("steps") or 1 + max(step for points in losses.values() for step, _ in points)
+        validation = last_fifth_trend(losses.get("validation", []), steps, with_point_before=True)
+        training = last_fifth_trend(losses.get("training", []), steps, with_point_before=False)
+        values = " / ".join(f"{v:.4g} ({s + 1})" for s, v in validation.points) or "-"
         lines.append(
-            f"| {model_label(run.model)} ({run.folder.name}) | {last_step + 1} | {values} | "
-            f"{_percent(validation.change)} | {_percent(training.change)} | {verdict} |"
+            f"| {model_label(run.model)} ({run.folder.name}) | {steps} | {values} | "
+            f"{_percent(validation.change)} | {_percent(training.change)} | {_verdict(training)} |"
         )
         shown += 1
     if not shown:
         return None
     lines.append(
-        f"\nValidation loss at each validation (step) from the last one before {LAST_FIFTH:.0%} of the run; a "
-        "change is the fitted line's across the last fifth, over its final value; the training slope is tested "
-        f"against zero (linregress, two-sided, p < {SEPARATED_AT}). A ranking of runs that are still falling is "
-        "provisional."
+        f"\nValidation loss at each validation from the last one before {LAST_FIFTH:.0%} of the run's steps; a "
+        "change is the fitted line's across the last fifth, over the mean magnitude of its points; the training "
+        f"slope is tested against zero (linregress, two-sided, p < {SEPARATED_AT}). A ranking of runs that are "
+        "still falling is provisional."
     )
     return "\n".join(lines)
 

@@ -158,32 +158,36 @@ def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_pat
     from scipy.stats import linregress
 
     rng = np.random.default_rng(0)
-    train_steps = np.arange(9, 1000, 10)
-    falling, flat = tmp_path / "model=dirac", tmp_path / "model=mlp"
-    for folder, model, slope in ((falling, "dirac", -0.05), (flat, "mlp", 0.0)):
-        _run(folder, [f"model={model}"], _results("temporal", model, 50.0))
-        _log(folder, "train/loss", [(s, 100 + slope * s + rng.normal(0, 0.5)) for s in train_steps])
-        _log(folder, "val/loss", [(s, 100 + slope * s) for s in (249, 499, 749, 999)])
-    # A resumed run logs its last validation again: the later value counts.
-    _log(falling, "val/loss", [(999, 40.0)])
+    train_steps = np.arange(9, 1000, 10)  # Lightning logs step s - 1 for the s-th step
+    runs = {  # model: (slope, offset); the rising run's loss crosses zero, as a negative ELBO may
+        "dirac": (-0.05, 100.0, "still falling"),
+        "mlp": (0.0, 100.0, "no trend"),
+        "pointcloud": (0.02, -18.0, "rising"),
+    }
+    for model, (slope, offset, _) in runs.items():
+        folder = tmp_path / f"model={model}"
+        _run(folder, [f"model={model}"], {**_results("temporal", model, 50.0), "steps": 1000})
+        _log(folder, "train/loss", [(s, offset + slope * s + rng.normal(0, 0.5)) for s in train_steps])
+        _log(folder, "val/loss", [(s, offset + slope * s) for s in (249, 499, 749, 999)])
+    # A resumed run logs its last validation again (the later value counts), and an earlier
+    # attempt that went past the run's steps left a point that does not count.
+    _log(tmp_path / "model=dirac", "val/loss", [(999, 40.0), (1499, 1e6)])
 
     table = report.report([tmp_path])
     rows = {line.split(" | ")[0][2:]: line.strip("| ").split(" | ") for line in table.splitlines() if "(model=" in line}
-    dirac, mlp = rows["Dirac (model=dirac)"], rows["MLP (model=mlp)"]
-    assert dirac[1] == mlp[1] == "1000"
-    # Validation from the last point before step 800 (749) to the end; the fit is the two points.
-    assert dirac[2] == "62.55 (749) / 40 (999)"
-    assert dirac[3] == f"{(40.0 - 62.55) / 40.0:+.1%}"
-    assert mlp[3] == "+0.0%"
-    # Training: only the points at or after step 800, tested on their slope.
-    late = train_steps >= 800
-    for row, folder in ((dirac, falling), (mlp, flat)):
-        steps, values = zip(*report.logged_losses(folder)["training"])
+    dirac = rows["Dirac (model=dirac)"]
+    assert all(row[1] == "1000" for row in rows.values())
+    # Validation from the last point before step 800 (the 750th step) to the end: two points.
+    assert dirac[2] == "62.55 (750) / 40 (1000)"
+    assert dirac[3] == f"{(40.0 - 62.55) / ((62.55 + 40.0) / 2):+.1%}"
+    assert rows["MLP (model=mlp)"][3] == "+0.0%"
+    # Training: only the points of the last fifth (steps 800 to 1000), their slope tested.
+    late = train_steps + 1 >= 800
+    for model, (_, _, verdict) in runs.items():
+        row = rows[f"{report.model_label(model)} (model={model})"]
+        steps, values = zip(*report.logged_losses(tmp_path / f"model={model}")["training"])
         steps, values = np.array(steps)[late], np.array(values)[late]
-        slope, intercept = np.polyfit(steps, values, 1)
-        change = slope * (steps[-1] - steps[0]) / abs(intercept + slope * steps[-1])
-        assert row[4] == f"{change:+.1%}"
-        p = linregress(steps, values).pvalue
-        assert row[5] == (f"still falling (p = {p:.2g})" if folder == falling else f"no trend (p = {p:.2g})")
-    assert p > 0.05
+        slope, _ = np.polyfit(steps, values, 1)
+        assert row[4] == f"{slope * (steps[-1] - steps[0]) / np.abs(values).mean():+.1%}"
+        assert row[5] == f"{verdict} (p = {linregress(steps, values).pvalue:.2g})"
     assert "A ranking of runs that are still falling is provisional" in table

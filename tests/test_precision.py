@@ -9,6 +9,7 @@ import torch
 from conftest import smoke_run
 from torch.utils._python_dispatch import TorchDispatchMode
 
+import sn.nn.blocks
 import sn.nn.sparse
 from sn.data.collate import pack_meshes
 from sn.data.operators import mesh_operators
@@ -87,16 +88,26 @@ class _RowCasts(TorchDispatchMode):
 
 
 @pytest.mark.parametrize("model", list(MODELS))
-def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches):
+def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches, monkeypatch):
     net, batch, packed = _net_and_batch("temporal", model, patches, meshes=4)
     n, f = packed.num_vertices, packed.num_faces
+    fused_parts = []
+    folded = sn.nn.blocks.folded_norm_linear
+
+    def counting(parts, *args, **kwargs):
+        fused_parts.append(len(parts))
+        return folded(parts, *args, **kwargs)
+
+    monkeypatch.setattr(sn.nn.blocks, "folded_norm_linear", counting)
     counter = _RowCasts({n, f, 4 * n, 4 * f})
     with counter:
         _step(net, batch, bf16=True)
     products = sum(2 for block in net.backbone.blocks if block.operator.needs)
     # The input to bfloat16, the output to float32 and its gradient back; each sparse product's
-    # features to float32 and back, forward and backward. The stream is bfloat16 everywhere else.
-    assert len(counter.casts) == 3 + 4 * products, counter.casts
+    # features to float32 and back, forward and backward; each fused BatchNorm-GEMM's rows to
+    # float32 and back, to be centred. The stream is bfloat16 everywhere else.
+    assert fused_parts
+    assert len(counter.casts) == 3 + 4 * products + 2 * sum(fused_parts), counter.casts
 
 
 def test_a_bf16_mixed_smoke_run_writes_finite_results(tmp_path, cache_dir):
@@ -130,3 +141,36 @@ def test_the_predicted_correspondences_are_argmaxes_of_float32_logits_under_auto
         predicted = most_similar(E1, E2, chunk=300)
     assert (rounded != exact).float().mean() > 0.5, "bfloat16 logits would change most predictions"
     assert torch.equal(predicted, exact)
+
+
+@pytest.mark.parametrize("mean", [0.0, 30.0])
+def test_the_fused_batchnorm_gemm_in_bf16_is_as_accurate_when_channel_means_dwarf_their_spread(mean):
+    """Against float64 on the same bfloat16 rows: output, weight, γ and input gradients within a
+    few bfloat16 roundings (2⁻⁸ = 3.9e-3), whatever the channels' mean. Folding the mean into the
+    shift without centring gave 8e-2, 5e-2, 6e-2 and 4e-3 at a mean of 30 σ."""
+    from sn.nn.fused import folded_norm_linear
+
+    torch.manual_seed(0)
+    norm, linear = torch.nn.BatchNorm1d(64), torch.nn.Linear(64, 64)
+    with torch.no_grad():
+        norm.weight.uniform_(0.5, 1.5)
+        norm.bias.uniform_(-1, 1)
+    x = (torch.randn(2000, 64) * torch.rand(64).add(0.5) + mean).to(torch.bfloat16).requires_grad_()
+    dout = torch.randn(2000, 64)
+    out = folded_norm_linear([x], [(0, 64)], norm, linear, 0.1)
+    assert out.dtype == torch.bfloat16
+    out.backward(dout.to(out.dtype))
+
+    w, g, b = (t.detach().double().requires_grad_() for t in (linear.weight, norm.weight, norm.bias))
+    x64 = x.detach().double().requires_grad_()
+    reference = torch.nn.functional.batch_norm(x64, None, None, g, b, training=True, eps=norm.eps) @ w.t()
+    (reference + linear.bias.detach().double()).backward(dout.double())
+    pairs = {
+        "output": (out, reference + linear.bias.detach().double()),
+        "weight gradient": (linear.weight.grad, w.grad),
+        "gamma gradient": (norm.weight.grad, g.grad),
+        "input gradient": (x.grad, x64.grad),
+    }
+    for name, (value, exact) in pairs.items():
+        error = float((value.detach().double() - exact.detach()).norm() / exact.detach().norm())
+        assert error < 3.9e-3, f"{name}: relative error {error:.1e}"

@@ -23,6 +23,9 @@ from __future__ import annotations
 import torch
 
 
+# Row dtypes whose mantissa cannot hold the folded mean's cancellation (see _FoldedNormLinear).
+_NARROW = (torch.bfloat16, torch.float16)
+
 # forward's argument positions (ctx.needs_input_grad is indexed by them): the residual, then the parts.
 _RESIDUAL_ARGUMENT = 10
 _FIRST_PART_ARGUMENT = 11
@@ -39,7 +42,8 @@ class _FoldedNormLinear(torch.autograd.Function):
     ):
         # Mixed precision: the rows' dtype (bfloat16 under autocast) is the GEMMs'; the statistics,
         # the folded weights and the shift are computed in the parameters' float32 and only the
-        # (k, m) folded weights and the shift are cast. Autocast is off inside: every dtype is explicit.
+        # (k, m) folded weights, the shift and the centred rows are cast. Autocast is off inside:
+        # every dtype is explicit.
         compute = parts[0].dtype
         if any(x.dtype != compute for x in parts) or (residual is not None and residual.dtype != compute):
             raise TypeError(f"NormLinear's parts and residual must share one dtype, got {[x.dtype for x in parts]}")
@@ -66,7 +70,7 @@ class _FoldedNormLinear(torch.autograd.Function):
     ):
         compute = parts[0].dtype
         shift = bias.clone()
-        scaled_weights, stats = [], []
+        scaled_weights, stats, gemm_rows = [], [], []
         for (start, stop), x in zip(spans, parts):
             if training:
                 # ATen's fused statistics kernel (CPU and CUDA): the batch mean and biased variance,
@@ -77,6 +81,13 @@ class _FoldedNormLinear(torch.autograd.Function):
                 )
             else:
                 mean, var = running_mean[start:stop], running_var[start:stop]
+            if compute in _NARROW:
+                # Folding μ into the shift cancels x·Ŵ against μ·Ŵ, terms |μ|/σ times the output,
+                # which an 8-bit mantissa rounds away (2 % error at |μ| = 10σ); narrow rows are
+                # centred in float32 first, and the formulas below then see a mean of zero.
+                x = (x.to(mean.dtype) - mean).to(compute)
+                mean = torch.zeros_like(mean)
+            gemm_rows.append(x)
             invstd = torch.rsqrt(var + eps)
             scale = gamma[start:stop] * invstd
             w = weight[:, start:stop]
@@ -85,10 +96,10 @@ class _FoldedNormLinear(torch.autograd.Function):
             stats.append((mean, invstd))
         shift = shift.to(compute)
         out = shift.expand(parts[0].shape[0], -1).clone() if residual is None else residual + shift
-        for x, scaled in zip(parts, scaled_weights):
+        for x, scaled in zip(gemm_rows, scaled_weights):
             out.addmm_(x, scaled)
         ctx.spans, ctx.training = spans, training
-        ctx.save_for_backward(weight, gamma, beta, *parts, *(t for pair in stats for t in pair))
+        ctx.save_for_backward(weight, gamma, beta, *gemm_rows, *(t for pair in stats for t in pair))
         return out
 
     @staticmethod

@@ -12,6 +12,7 @@ from sn.data.operators import mesh_operators
 from sn.data.temporal import collate_temporal
 from sn.errors import ConfigError
 from sn.evaluate import parse_overrides, perturbation
+from sn.geometry.correspondence import geodesic_distances
 from sn.geometry.mesh import mean_edge_length
 from sn.geometry.perturb import Decimate, Noise, Remesh, Rotation
 from sn.nn import SurfaceNetwork
@@ -169,6 +170,11 @@ def test_correspondence_labels_follow_a_remeshing_and_a_rotation_by_location(sha
         assert np.array_equal(labels[labelled], nearest)
         distances, diameter = remeshed.store.geodesic_matrix(target)
         assert distances.shape == (len(U), len(U)) and diameter == clean.store.geodesic_matrix(target)[1]
+        # The remeshed shape's own geodesics on the clean surface: no two vertices 0 apart, as two
+        # new vertices nearest one old vertex would be in the clean shape's.
+        own = geodesic_distances(*remeshed.store.located_mesh(target))
+        np.testing.assert_allclose(distances, own, rtol=2e-3, atol=1e-4)
+        assert (distances + np.eye(len(U)) * diameter).min() > 0
     sample, turned_sample = clean.datasets["test"][0], turned.datasets["test"][0]
     V1, V2 = sample["source"]["positions"], turned_sample["source"]["positions"]
     assert not np.allclose(V1, V2, atol=1e-3)

@@ -436,7 +436,16 @@ class CorrespondenceDataModule(MeshDataModule):
     def perturbed(self, store: ShapeStore, test: np.ndarray) -> PerturbedShapes:
         """The store with its test shapes perturbed (perturb_test), each drawn from its own seed."""
         seeds = self.perturbation_seeds(len(store))
-        return PerturbedShapes(store, test, self.test_perturbation, seeds, self.up_axis, self.hks_params)
+        return PerturbedShapes(
+            store,
+            test,
+            self.test_perturbation,
+            seeds,
+            self.up_axis,
+            self.hks_params,
+            geodesics=True,
+            workers=self.generation_workers,
+        )
 
     def pair_distortion(self, pairs: np.ndarray) -> dict[str, dict[str, float]]:
         """Mean edge-length and area distortion between the posed subjects of `pairs` (same

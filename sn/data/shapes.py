@@ -349,10 +349,10 @@ class PerturbedShapes:
 
     A perturbed shape's vertices lie at planned locations on its stored mesh, so its correspondence
     locations, and so its labels, follow by location; labels are found on the located positions
-    before noise and motion, as data.test_rotation's are. Its geodesics are the stored ones between
-    each new vertex's nearest stored vertex (within an edge of exact on an even remeshing; noise
-    of a fraction of an edge leaves them as they were), not recomputed. Its heat kernel signature
-    is recomputed when the perturbation changes the geometry."""
+    before noise and motion, as data.test_rotation's are. With `geodesics`, a perturbation that
+    makes new vertices (remeshing, decimation) gets the heat geodesics of the located mesh, on the
+    stored surface; others keep the stored ones (noise of a fraction of an edge leaves them as they
+    were). Its heat kernel signature is recomputed when the perturbation changes the geometry."""
 
     def __init__(
         self,
@@ -362,10 +362,13 @@ class PerturbedShapes:
         seeds: np.ndarray,
         up_axis: str,
         hks_params: HKSParams | None = None,
+        geodesics: bool = False,
+        workers: int | None = None,
     ):
         self.base, self.perturbation = store, perturbation
         self.arrays, self.diameters = store.arrays, store.diameters
-        self.key = content_key(store.key, perturbation.record(), [int(k) for k in shapes])
+        # The up axis picks a vertical turn's axis, which record() does not hold.
+        self.key = content_key(store.key, perturbation.record(), up_axis, [int(k) for k in shapes])
         self.plans: dict[int, Resampling] = {}
         self.old_faces: dict[int, np.ndarray] = {}  # each perturbed shape's stored faces, read once
         self._hks: dict[int, np.ndarray] = {}
@@ -374,6 +377,18 @@ class PerturbedShapes:
             self.plans[k], self.old_faces[k] = perturbation.plan(V, F, np.random.default_rng(seeds[k]), up_axis), F
             if hks_params is not None and perturbation.changes_geometry:
                 self._hks[k] = heat_kernel_signature(*self.mesh(k), hks_params).astype(np.float32)
+        # New vertices have no rows in the clean shape's geodesics (two new vertices nearest one old
+        # vertex would lie 0 apart): they get their own, on the clean surface (before noise and motion).
+        self._geodesics: dict[int, np.ndarray] = {}
+        if geodesics and perturbation.changes_connectivity and self.plans:
+            with GenerationPool(workers) as pool:
+                matrices = pool.map(
+                    _geodesics,
+                    [self.located_mesh(k) for k in self.plans],
+                    desc="geodesics of perturbed test shapes",
+                    unit="shape",
+                )
+            self._geodesics = dict(zip(self.plans, matrices))
 
     def __len__(self) -> int:
         return len(self.base)
@@ -425,11 +440,9 @@ class PerturbedShapes:
         return nearest_labels(self.source_points(source, target), V, tolerance * mean_edge_length(V, F))[0]
 
     def geodesic_matrix(self, k: int) -> tuple[np.ndarray, float]:
+        # The clean diameter: errors stay relative to the same shape's size as on the clean test.
         distances, diameter = self.base.geodesic_matrix(k)
-        if k not in self.plans:
-            return distances, diameter
-        nearest = self.plans[k].nearest_old_vertices(self.old_faces[k])
-        return distances[np.ix_(nearest, nearest)], diameter
+        return self._geodesics.get(k, distances), diameter
 
 
 def shape_sample(

@@ -59,10 +59,6 @@ class Resampling:
         """Every frame (n, T, 3) of a sequence, perturbed alike: (m, T, 3)."""
         return np.stack([self.positions(frames[:, t], old_faces) for t in range(frames.shape[1])], axis=1)
 
-    def nearest_old_vertices(self, old_faces: np.ndarray) -> np.ndarray:
-        """Per new vertex, the old vertex of its face nearest to it (the largest barycentric weight)."""
-        return old_faces[self.located_face, self.located_bary.argmax(1)]
-
 
 def _unchanged(V: np.ndarray, F: np.ndarray) -> Resampling:
     faces, bary = vertex_locations(F, len(V))
@@ -81,6 +77,7 @@ class Perturbation:
 
     name = "none"
     changes_geometry = True  # False: intrinsic quantities (HKS, geodesics) are unchanged
+    changes_connectivity = False  # True: new vertices, whose geodesics the clean shape's cannot give
 
     def __init__(self, seed: int = 0):
         self.seed = int(seed)
@@ -99,6 +96,7 @@ class Remesh(Perturbation):
     remeshing is deterministic; the seed is recorded for symmetry with the others."""
 
     name = "remesh"
+    changes_connectivity = True
 
     def __init__(self, vertices: int | None = None, seed: int = 0):
         super().__init__(seed)
@@ -112,11 +110,12 @@ class Remesh(Perturbation):
 
 
 class Decimate(Perturbation):
-    """Quadric edge collapses (libigl's decimate) to about `fraction` of the vertices. The new vertices
-    sit where the collapses put them, near but not always on the old surface: they are located at
-    their closest points."""
+    """Shortest-edge collapses to the edges' midpoints (libigl's decimate) to about `fraction` of the
+    vertices. The new vertices sit where the collapses put them, near but not always on the old
+    surface: they are located at their closest points."""
 
     name = "decimate"
+    changes_connectivity = True
 
     def __init__(self, fraction: float = 0.5, seed: int = 0):
         super().__init__(seed)

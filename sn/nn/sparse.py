@@ -22,21 +22,24 @@ def csr_product(matrix: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None 
 class _SparseProduct(torch.autograd.Function):
     """An fp32 island under mixed precision: the operators are stored in float32 and torch has no
     bfloat16 or half sparse CSR product on CPU (MKL's addmm_out_sparse_csr_impl_mkl) nor on several
-    CUDA backends (PyTorch issue 56231). Features of another dtype are cast to the operator's for
-    the product and the result back to theirs, forward and backward: two casts each way."""
+    CUDA backends (PyTorch issue 56231). The product is in the wider of the features' and the
+    operator's dtypes (float64 features, in the gradient checks, widen the operator); narrower
+    features are cast for it and the result back, forward and backward: two casts each way."""
 
     @staticmethod
     def forward(ctx, x, matrix, transpose):
         ctx.save_for_backward(transpose)
         ctx.dtype = x.dtype
+        compute = torch.promote_types(x.dtype, matrix.dtype)
         with torch.autocast(x.device.type, enabled=False):
-            return csr_product(matrix, x.to(matrix.dtype)).to(x.dtype)
+            return csr_product(matrix.to(compute), x.to(compute)).to(x.dtype)
 
     @staticmethod
     def backward(ctx, grad):
         (transpose,) = ctx.saved_tensors
+        compute = torch.promote_types(grad.dtype, transpose.dtype)
         with torch.autocast(grad.device.type, enabled=False):
-            return csr_product(transpose, grad.to(transpose.dtype).contiguous()).to(ctx.dtype), None, None
+            return csr_product(transpose.to(compute), grad.to(compute).contiguous()).to(ctx.dtype), None, None
 
 
 def apply_operator(op: SparseOperator, x: torch.Tensor) -> torch.Tensor:

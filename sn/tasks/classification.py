@@ -132,7 +132,9 @@ class ShapeClassifier(Task):
 
     def forward(self, batch: ClassificationBatch) -> torch.Tensor:
         """Logits (shapes, classes), in float32 under mixed precision too (the cross-entropy's log-sum-exp)."""
-        return widened(self.head(batch.meshes.vertex_mean(self.backbone(batch.positions, batch.meshes))))
+        pooled = batch.meshes.vertex_mean(self.backbone(batch.positions, batch.meshes))
+        with torch.autocast(pooled.device.type, enabled=False):  # a GEMM of one row a shape
+            return self.head(widened(pooled))
 
     def loss(self, batch: ClassificationBatch) -> torch.Tensor:
         return F.cross_entropy(self(batch), batch.labels, reduction="none")

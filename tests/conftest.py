@@ -76,3 +76,12 @@ def smoke_run(folder, overrides, cache_dir):
     (folder / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
     train(cfg, folder)
     return folder
+
+
+def first_table_rows(text: str) -> list[str]:
+    """The body rows of the first Markdown table in `text` (sn.report's model table; the robustness and
+    trend tables follow it), without its header and separator."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    end = next((i for i in range(start, len(lines)) if not lines[i].startswith("|")), len(lines))
+    return lines[start + 2 : end]

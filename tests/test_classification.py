@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import tensorboard_meshes
+from conftest import first_table_rows, tensorboard_meshes
 
 from sn.data.classification import collate_shapes
 from sn.errors import ConfigError
@@ -103,7 +103,7 @@ def test_a_smoke_run_through_report_diagnose_and_predict(tmp_path, cache_dir):
     assert tag == "test_shape_0" and mesh["VERTEX"].shape == mesh["COLOR"].shape and mesh["FACE"].shape[2] == 3
 
     text = report([tmp_path])
-    rows = [line.split(" | ")[0] for line in text.splitlines() if line.startswith("| ")][1:]
+    rows = [line.split(" | ")[0] for line in first_table_rows(text)]
     assert rows == ["| Chance, no learning", "| Nearest D1 descriptor, no learning", "| Laplace"]
     assert "| Chance, no learning | 0 | 0.333 | 1.099 | - |" in text
     found = diagnose([*SMOKE, f"data.cache_dir={cache_dir}"], [])

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import tensorboard_meshes
+from conftest import first_table_rows, tensorboard_meshes
 import torch
 import trimesh
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -298,7 +298,7 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
     (tmp_path / ".hydra").mkdir()
     OmegaConf.save(cfg, tmp_path / ".hydra" / "config.yaml")
     (tmp_path / ".hydra" / "overrides.yaml").write_text("- model=laplace\n")
-    table = [line for line in report([tmp_path]).splitlines() if line.startswith("| ")][1:]
+    table = first_table_rows(report([tmp_path]))
     rows = [line.split(" | ")[0] for line in table]
     matchers = SiameseCorrespondence.diagnose(instantiate(cfg.data), [], None)["matchers"]
     assert f"| {matchers['nearest_position']['accuracy_0.05']:.3f} |" in table[1], "the same test pairs as sn.diagnose"

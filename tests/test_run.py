@@ -9,7 +9,7 @@ from pathlib import Path
 
 import lightning as L
 import pytest
-from conftest import tensorboard_meshes
+from conftest import first_table_rows, tensorboard_meshes
 import torch
 from omegaconf import open_dict
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -257,7 +257,7 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
 
     from sn.diagnose import diagnose
 
-    table = [line for line in report([sweep_dir]).splitlines() if line.startswith("| ") and "---" not in line][1:]
+    table = first_table_rows(report([sweep_dir]))
     assert [row.split(" | ")[0] for row in table] == [
         "| Zero motion, no learning",
         "| Constant velocity, no learning",

@@ -179,7 +179,14 @@ class _ELU(torch.autograd.Function):
 def widened(x: torch.Tensor) -> torch.Tensor:
     """x in float32 when it is in a narrower type (bfloat16 under mixed precision), else x as it is
     (float64 in the gradient checks): what the float32 islands compute in."""
-    return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
+    return x.float() if x.dtype in _NARROW else x
+
+
+def widened_linear(layer: torch.nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """layer(x) with autocast off and x widened: a float32 island for the per-mesh heads (a GEMM of
+    one row a mesh), whose outputs are exponentiated or enter a log-sum-exp."""
+    with torch.autocast(x.device.type, enabled=False):
+        return layer(widened(x))
 
 
 def elu(x: torch.Tensor) -> torch.Tensor:

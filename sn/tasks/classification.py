@@ -24,7 +24,7 @@ from sn.errors import ConfigError
 from sn.geometry.correspondence import benchmark_shapes
 from sn.geometry.mesh import mean_edge_length, normalise, write_mesh
 from sn.nn import model_label
-from sn.nn.fused import widened
+from sn.nn.fused import widened_linear
 from sn.render import ERROR_COLOURS
 from sn.tasks.base import PARAMETERS, Column, Task, TaskData, term
 
@@ -132,9 +132,7 @@ class ShapeClassifier(Task):
 
     def forward(self, batch: ClassificationBatch) -> torch.Tensor:
         """Logits (shapes, classes), in float32 under mixed precision too (the cross-entropy's log-sum-exp)."""
-        pooled = batch.meshes.vertex_mean(self.backbone(batch.positions, batch.meshes))
-        with torch.autocast(pooled.device.type, enabled=False):  # a GEMM of one row a shape
-            return self.head(widened(pooled))
+        return widened_linear(self.head, batch.meshes.vertex_mean(self.backbone(batch.positions, batch.meshes)))
 
     def loss(self, batch: ClassificationBatch) -> torch.Tensor:
         return F.cross_entropy(self(batch), batch.labels, reduction="none")

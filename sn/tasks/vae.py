@@ -20,7 +20,7 @@ from sn.geometry.mesh import MeshError, write_mesh
 from sn.nn.blocks import PerMesh
 from sn.render import ERROR_COLOURS, height_field_grid
 from sn.nn import model_label
-from sn.nn.fused import widened
+from sn.nn.fused import widened_linear
 from sn.tasks.base import PARAMETERS, Column, Task, TaskData, spread_indices, term
 from sn.errors import ConfigError
 
@@ -81,10 +81,8 @@ class HeightFieldVAE(Task):
     def encode(self, batch: HeightFieldBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """The posterior's mean and log-variance, each (meshes, latent)."""
         pooled = batch.surface.vertex_mean(self.encoder(batch.positions, batch.surface))
-        # In float32 under mixed precision too (a GEMM of one row a mesh): the KL and the
-        # reparameterised sample exponentiate them.
-        with torch.autocast(pooled.device.type, enabled=False):
-            mean, log_variance = self.posterior(widened(pooled)).chunk(2, dim=1)
+        # In float32 under mixed precision too: the KL and the reparameterised sample exponentiate them.
+        mean, log_variance = widened_linear(self.posterior, pooled).chunk(2, dim=1)
         return mean, log_variance
 
     def decode(self, latent: torch.Tensor, flat: MeshBatch, flat_positions: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,7 @@ written is printed.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from sn.train import CHECKPOINT, build_data, build_task, load_checkpoint, safe_p
 
 
 def load_run(run: Path):
-    """(config, task with the checkpoint's weights, checkpoint path) of a run folder."""
+    """(config, task with the checkpoint's weights, checkpoint path, its step) of a run folder."""
     config, checkpoint = run / ".hydra" / "config.yaml", run / CHECKPOINT
     if not config.is_file():
         raise ConfigError(f"{run} is not a run folder: it has no .hydra/config.yaml")
@@ -44,7 +45,20 @@ def load_run(run: Path):
         task.load_state_dict(state["state_dict"])
     except RuntimeError as err:
         raise ConfigError(f"{checkpoint} does not fit the model of {config}: {str(err).splitlines()[0]}") from None
-    return cfg, task.eval(), checkpoint, state.get("global_step")
+    steps, finished = state.get("global_step"), _finished_steps(run)
+    if finished is not None and steps is not None and steps < finished:
+        raise ConfigError(
+            f"{checkpoint} holds step {steps}, but the run finished at step {finished} (its results.json): "
+            "runs trained before the end-of-training checkpoint fix kept only their last periodic "
+            "checkpoint, so the final weights are gone; train the run again to evaluate them"
+        )
+    return cfg, task.eval(), checkpoint, steps
+
+
+def _finished_steps(run: Path) -> int | None:
+    """The steps of a finished run's results.json; None for a run that has not finished."""
+    results = run / "results.json"
+    return json.loads(results.read_text()).get("steps") if results.is_file() else None
 
 
 def evaluate(cfg, task, datamodule, checkpoint: Path, steps, out: Path, **fields) -> Path:

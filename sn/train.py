@@ -176,6 +176,12 @@ class RunCheckpoints(ModelCheckpoint):
             save_on_exception=True,
         )
 
+    def on_train_end(self, trainer, pl_module) -> None:
+        # Lightning saves `last` at the end only when it has never saved one, so a run of 700
+        # steps with a checkpoint every 500 kept its step-500 weights: save the final step too.
+        if trainer.global_step != self._last_global_step_saved:
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+
     def on_exception(self, trainer, pl_module, exception) -> None:
         if isinstance(exception, SIGTERMException):
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))

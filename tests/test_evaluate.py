@@ -13,8 +13,16 @@ from sn.report import AS_TRAINED, EVALUATIONS
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory, cache_dir):
-    """A temporal smoke run in a sweep folder."""
-    overrides = ["task=temporal", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
+    """A temporal smoke run in a sweep folder, of 4 steps with a periodic checkpoint at step 3 (so
+    that its checkpoint holds the final weights only if the end of training saves them too)."""
+    overrides = [
+        "task=temporal",
+        "model=laplace",
+        "experiment=smoke",
+        "model.depth=2",
+        "model.width=8",
+        "checkpoint_every_n_steps=3",
+    ]
     return smoke_run(tmp_path_factory.mktemp("sweep") / "model=laplace", overrides, cache_dir)
 
 
@@ -27,6 +35,21 @@ def test_no_override_reproduces_the_runs_own_test_and_never_touches_its_results(
     assert evaluated["test"] == trained["test"]
     assert evaluated["evaluation"] == {"run": str(run), "name": AS_TRAINED, "overrides": []}
     assert (run / "results.json").read_bytes() == own
+
+
+def test_a_checkpoint_older_than_its_finished_run_is_refused_naming_both_steps(run, tmp_path):
+    import shutil
+
+    from sn.errors import ConfigError
+    from sn.predict import load_run
+
+    assert load_run(run)[3] == json.loads((run / "results.json").read_text())["steps"] == 4
+    stale = tmp_path / "stale"
+    shutil.copytree(run, stale, ignore=shutil.ignore_patterns(EVALUATIONS, "tensorboard"))
+    results = json.loads((stale / "results.json").read_text())
+    (stale / "results.json").write_text(json.dumps({**results, "steps": 7}))
+    with pytest.raises(ConfigError, match="holds step 4, but the run finished at step 7"):
+        load_run(stale)
 
 
 def test_a_data_override_evaluates_other_test_data_and_is_recorded(run, capsys):

@@ -18,6 +18,13 @@ touched. `sn.report` shows the evaluations beside the clean test (its robustness
 connectivity, decimation, noise along the normals or a rigid motion, with its ground truth carried
 along; `perturb.<key>=<value>` sets its parameters. The evaluation records the perturbation, and the
 task's predictors that need no learning on the same perturbed test set.
+
+    python -m sn.evaluate <run> --batch-statistics
+
+`--batch-statistics` normalises each test batch by its own BatchNorm statistics instead of the
+running ones learnt in training (named `batch-statistics` among the evaluations): where it helps
+much, the test error comes from the running statistics, e.g. a vertex whose operator entries lie
+far outside the training batches', not from the weights.
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from sn.report import AS_TRAINED, EVALUATIONS, find_runs
 from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, instantiate, safe_path_part
 
 PERTURB = "perturb"  # the config group of perturbations (conf/perturb/)
+BATCH_STATISTICS = "batch-statistics"  # the name part of an evaluation with --batch-statistics
 
 
 def parse_overrides(overrides: Sequence[str]) -> list[list[tuple[str, object, str]]]:
@@ -121,11 +129,13 @@ def evaluation_config(cfg, overrides: Sequence[tuple[str, object, str]]):
     return cfg
 
 
-def evaluate_run(run: Path, overrides: Sequence[tuple[str, object, str]], force: bool = False) -> Path:
+def evaluate_run(
+    run: Path, overrides: Sequence[tuple[str, object, str]], force: bool = False, batch_statistics: bool = False
+) -> Path:
     """One evaluation of `run` (see the module's docstring): the path of its results.json."""
     cfg, task, checkpoint, steps = load_run(run)
     cfg = evaluation_config(cfg, overrides)
-    texts = [text for _, _, text in overrides]
+    texts = [text for _, _, text in overrides] + ([BATCH_STATISTICS] if batch_statistics else [])
     name = safe_path_part(",".join(texts)) if texts else AS_TRAINED
     perturbing = perturbation(overrides)
     out = fresh_folder(run / EVALUATIONS / name, force, "an evaluation", elsewhere="")
@@ -134,7 +144,9 @@ def evaluate_run(run: Path, overrides: Sequence[tuple[str, object, str]], force:
         datamodule.perturb_test(perturbing)
     datamodule.prepare_data()
     datamodule.setup()
-    record = {"run": str(run), "name": name, "overrides": texts}
+    record = {"run": str(run), "name": name, "overrides": [text for _, _, text in overrides]}
+    if batch_statistics:
+        record["batch_statistics"] = True
     if perturbing is not None:
         record["perturbation"] = perturbing.record()
     return evaluate(
@@ -144,6 +156,7 @@ def evaluate_run(run: Path, overrides: Sequence[tuple[str, object, str]], force:
         checkpoint,
         steps,
         out,
+        batch_statistics,
         evaluation=record,
         no_learning=task.no_learning_results(datamodule),
     )
@@ -181,6 +194,11 @@ def main(argv=None) -> None:
     parser.add_argument("--sweep", type=Path, help="evaluate every run with a checkpoint below this folder")
     parser.add_argument("--force", action="store_true", help="overwrite an earlier evaluation of the same name")
     parser.add_argument(
+        "--batch-statistics",
+        action="store_true",
+        help="normalise each test batch by its own BatchNorm statistics, not the running ones (a diagnosis)",
+    )
+    parser.add_argument(
         "--plan", type=Path, help="a sweep file (sweeps/*_robustness.yaml): its evaluations, one override line each"
     )
     args = parser.parse_args(argv)
@@ -193,7 +211,7 @@ def main(argv=None) -> None:
         combinations = [combination for line in lines for combination in parse_overrides(line)]
         for run in run_folders(args.run, args.sweep):
             for combination in combinations:
-                print(evaluate_run(run, combination, args.force))
+                print(evaluate_run(run, combination, args.force, args.batch_statistics))
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import lightning as L
 import numpy as np
+import torch
 from omegaconf import OmegaConf
 
 from sn.errors import ConfigError, UserError
@@ -61,9 +62,26 @@ def _finished_steps(run: Path) -> int | None:
     return json.loads(results.read_text()).get("steps") if results.is_file() else None
 
 
-def evaluate(cfg, task, datamodule, checkpoint: Path, steps, out: Path, **fields) -> Path:
-    """The test set again: the results.json fields of a run, with `fields`, into `out`/results.json."""
+class BatchStatistics(L.Callback):
+    """Test with BatchNorm normalising each test batch by its own statistics instead of the running
+    ones, which stay as trained (training mode at momentum 0): it tells whether a model's test
+    error comes from BatchNorm's running statistics (an outlier vertex, say) rather than its weights."""
+
+    def on_test_start(self, trainer, pl_module) -> None:
+        # After Lightning's eval(), which the test loop calls first.
+        for module in pl_module.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.train()
+                module.momentum = 0.0
+
+
+def evaluate(
+    cfg, task, datamodule, checkpoint: Path, steps, out: Path, batch_statistics: bool = False, **fields
+) -> Path:
+    """The test set again: the results.json fields of a run, with `fields`, into `out`/results.json;
+    with `batch_statistics`, BatchNorm uses each test batch's statistics (BatchStatistics)."""
     trainer = L.Trainer(
+        callbacks=[BatchStatistics()] if batch_statistics else [],
         logger=False,
         enable_checkpointing=False,
         enable_model_summary=False,

@@ -52,6 +52,36 @@ def test_a_checkpoint_older_than_its_finished_run_is_refused_naming_both_steps(r
         load_run(stale)
 
 
+def test_batch_statistics_change_the_test_and_leave_the_running_statistics_as_trained(run, tmp_path):
+    import torch
+
+    from sn.predict import evaluate, load_run
+    from sn.train import build_data
+
+    cfg, task, checkpoint, steps = load_run(run)
+    datamodule = build_data(cfg, task)
+    path = evaluate(cfg, task, datamodule, checkpoint, steps, tmp_path, batch_statistics=True)
+    trained = torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
+    running = {k: v for k, v in task.state_dict().items() if k.endswith(("running_mean", "running_var"))}
+    assert running and all(torch.equal(v, trained[k]) for k, v in running.items())
+    own = json.loads((run / "results.json").read_text())["test"]
+    assert json.loads(path.read_text())["test"]["mean"] != pytest.approx(own["mean"], rel=1e-3)
+
+    import shutil
+
+    # A copy: the shared run's evaluations are the report tests' columns.
+    copy = shutil.copytree(run, tmp_path / "copy", ignore=shutil.ignore_patterns(EVALUATIONS))
+    [combination] = parse_overrides([])
+    recorded = json.loads(evaluate_run(copy, combination, batch_statistics=True).read_text())
+    assert recorded["evaluation"] == {
+        "run": str(copy),
+        "name": "batch-statistics",
+        "overrides": [],
+        "batch_statistics": True,
+    }
+    assert recorded["test"] == json.loads(path.read_text())["test"]
+
+
 def test_a_data_override_evaluates_other_test_data_and_is_recorded(run, capsys):
     own = (run / "results.json").read_bytes()
     main([str(run), "data.test_sequences=4,6"])

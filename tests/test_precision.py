@@ -57,6 +57,17 @@ def test_a_bf16_mixed_step_gives_the_float32_loss_and_gradient(task, model, patc
     assert all(p.dtype == torch.float32 for p in net.parameters())  # parameters stay float32
 
 
+@pytest.mark.parametrize(("task", "head"), [("vae", "posterior"), ("classification", "head")])
+def test_the_per_mesh_heads_run_in_float32_with_autocast_off_in_a_bf16_mixed_step(task, head, patches):
+    net, batch, _ = _net_and_batch(task, "mlp", patches)
+    seen = []
+    getattr(net, head).register_forward_hook(
+        lambda module, inputs, output: seen.append((torch.is_autocast_enabled("cpu"), inputs[0].dtype, output.dtype))
+    )
+    _step(net, batch, bf16=True)
+    assert seen == [(False, torch.float32, torch.float32)]
+
+
 def test_the_sparse_products_compute_in_float32_under_autocast(monkeypatch, patches):
     seen = []
     product = sn.nn.sparse.csr_product

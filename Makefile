@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 DEBIAN_PACKAGES := libcgal-demo dataset-fashion-mnist
 TORCH := torch==2.13.0
 
-.PHONY: install debian demo lint test sweep sweep-medium clean-cache
+.PHONY: install debian demo lint test sweep sweep-medium sweep-seeds clean-cache
 
 install: debian $(STAMP)
 
@@ -43,6 +43,9 @@ sweep: install
 
 sweep-medium: install
 	$(PY) -m sn.run --multirun --config-dir sweeps --config-name temporal_medium
+
+sweep-seeds: install
+	$(PY) -m sn.run --multirun --config-dir sweeps --config-name temporal_seeds
 
 clean-cache:
 	rm -rf "$${XDG_CACHE_HOME:-$$HOME/.cache}/sn"

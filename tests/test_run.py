@@ -307,6 +307,19 @@ def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):
 
 
 @pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
+def test_seeds_sweep_is_the_medium_sweep_at_1500_steps_with_seeds_outermost(tmp_path):
+    cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(ROOT / "sweeps"), "--config-name", "temporal_seeds"]
+    done = subprocess.run(cmd + ["--cfg", "all"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    params = done.stdout.split("params:", 1)[1].split("\n")[1:3]
+    assert [line.strip() for line in params] == ["seed: 0,1,2", "model: dirac,laplace,pointcloud,mlp"]
+    assert "experiment: medium" in done.stdout
+    assert "max_steps: 1500" in done.stdout and "val_check_interval: 250" in done.stdout
+    medium = load_config(["experiment=medium"])
+    assert "width: 64" in done.stdout and medium.model.width == 64
+
+
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_slurm_sweep_composes_the_submitit_launcher(tmp_path):
     cmd = [
         sys.executable,

@@ -1,0 +1,21 @@
+# Table 1's four models with three training seeds each, sized to finish inside one 3-hour
+# session on a 2-core CPU (temporal_medium's twelve runs take about 3.6 h there):
+#   python -m sn.run --multirun --config-dir sweeps --config-name temporal_seeds
+#   python -m sn.report outputs/temporal/multirun/<time>
+# The medium data, width and depth, trained for 1,500 steps instead of 3,000. The paper
+# schedule scales with the steps: constant to step 818, then halved every 136 steps (1/64 by the end).
+# Seeds are the outer loop, so a sweep cut short still holds whole seeds of all four models.
+defaults:
+  - config
+  - override experiment: medium
+  - _self_
+
+trainer:
+  max_steps: 1500
+  val_check_interval: 250
+
+hydra:
+  sweeper:
+    params:
+      seed: 0,1,2
+      model: dirac,laplace,pointcloud,mlp

@@ -49,17 +49,20 @@ def load_run(run: Path):
     steps, finished = state.get("global_step"), _finished_steps(run)
     if finished is not None and steps is not None and steps < finished:
         raise ConfigError(
-            f"{checkpoint} holds step {steps}, but the run finished at step {finished} (its results.json): "
-            "runs trained before the end-of-training checkpoint fix kept only their last periodic "
-            "checkpoint, so the final weights are gone; train the run again to evaluate them"
+            f"{checkpoint} holds step {steps}, but the run finished at step {finished} (its results.json), "
+            "so it is not the final network (runs trained before the end-of-training checkpoint fix "
+            "kept only their last periodic checkpoint); train the run again to evaluate it"
         )
     return cfg, task.eval(), checkpoint, steps
 
 
 def _finished_steps(run: Path) -> int | None:
     """The steps of a finished run's results.json; None for a run that has not finished."""
-    results = run / "results.json"
-    return json.loads(results.read_text()).get("steps") if results.is_file() else None
+    try:
+        steps = json.loads((run / "results.json").read_text()).get("steps")
+    except (OSError, ValueError, AttributeError):  # none, or damaged: sn.report lists a damaged one
+        return None
+    return steps if isinstance(steps, int) else None
 
 
 class BatchStatistics(L.Callback):
@@ -69,10 +72,16 @@ class BatchStatistics(L.Callback):
 
     def on_test_start(self, trainer, pl_module) -> None:
         # After Lightning's eval(), which the test loop calls first.
+        self.momenta = {}
         for module in pl_module.modules():
             if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                self.momenta[module] = module.momentum
                 module.train()
                 module.momentum = 0.0
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        for module, momentum in self.momenta.items():
+            module.momentum = momentum
 
 
 def evaluate(

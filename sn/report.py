@@ -374,6 +374,7 @@ def robustness_table(runs: ReportRuns) -> str | None:
     found: dict[tuple, dict[str, list[tuple[float, float]]]] = {}  # group -> name -> (clean, evaluated)
     labels: dict[str, str] = {}  # folder name -> the overrides as given
     baselines: dict[str, dict[str, float]] = {}  # no-learning predictor -> evaluation name -> metric
+    stale: list[str] = []  # evaluations of another checkpoint than the one the run finished with
     for run in runs.runs:
         if not run.results:
             continue
@@ -384,14 +385,31 @@ def robustness_table(runs: ReportRuns) -> str | None:
             except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
                 runs.damaged.append(f"{path}: not an evaluation's results ({err})")
                 continue
-            overrides = results.get("evaluation", {}).get("overrides")
-            labels[path.parent.name] = " ".join(overrides) if overrides else path.parent.name
+            if results.get("steps") != run.results.get("steps"):
+                stale.append(
+                    f"{path.parent.name} of {run.folder.name} (step {results.get('steps')}; the run "
+                    f"finished at step {run.results.get('steps')})"
+                )
+                continue
+            evaluation = results.get("evaluation", {})
+            overrides = evaluation.get("overrides")
+            label = " ".join(overrides) if overrides else path.parent.name
+            if evaluation.get("batch_statistics") and overrides:
+                label += " --batch-statistics"
+            labels[path.parent.name] = label
             for predictor, entry in (results.get("no_learning") or {}).items():
                 baselines.setdefault(predictor, {})[path.parent.name] = entry["test"]["mean"]
             pairs = found.setdefault(run.group, {}).setdefault(path.parent.name, [])
             pairs.append((run.results["test"]["mean"], evaluated))
+    not_compared = (
+        "\nNot compared, as they tested another checkpoint than the one the run's own test used: "
+        + "; ".join(stale)
+        + "."
+        if stale
+        else ""
+    )
     if not found:
-        return None
+        return not_compared.lstrip() or None
     names = sorted({name for by_name in found.values() for name in by_name}, key=lambda n: (n != AS_TRAINED, n))
     groups = {run.group: run for run in runs.runs if run.results}
     lines = [
@@ -426,7 +444,7 @@ def robustness_table(runs: ReportRuns) -> str | None:
         lines.append(f"| {model_label(groups[group].model)} | " + " | ".join(cells) + " |")
     lines.append(
         "\nIn brackets: the ratio to the clean test, and the number of seeds. The no-learning rows are "
-        "computed on each evaluation's own test data."
+        "computed on each evaluation's own test data." + not_compared
     )
     return "\n".join(lines)
 

@@ -123,6 +123,7 @@ def reinitialised(module: torch.nn.Module, seed: int) -> torch.nn.Module:
 def run_studies(folders: Sequence[Path], meshes, count: int, inits: int, seed: int) -> list[Study]:
     """Per trained run below `folders`: its backbones, trained and re-initialised, on `meshes` or
     else on `count` of its own test meshes (each fixed kind of its test split)."""
+    from sn.errors import UserError
     from sn.predict import load_run
     from sn.report import find_runs
     from sn.train import CHECKPOINT, build_data
@@ -132,7 +133,11 @@ def run_studies(folders: Sequence[Path], meshes, count: int, inits: int, seed: i
         if not (run.folder / CHECKPOINT).is_file():
             print(f"skipped {run.folder}: no {CHECKPOINT}", file=sys.stderr)
             continue
-        cfg, task, _, _ = load_run(run.folder)
+        try:
+            cfg, task, _, _ = load_run(run.folder)
+        except UserError as err:  # one stale or damaged run: the others are still measured
+            print(f"skipped {run.folder}: {err}", file=sys.stderr)
+            continue
         study = Study(meshes if meshes else test_meshes(build_data(cfg, task), count, run.folder.name))
         names = {id(module): name for name, module in task.named_modules()}
         model = str(cfg.model.name)

@@ -174,6 +174,8 @@ class RunCheckpoints(ModelCheckpoint):
             save_top_k=0,
             every_n_train_steps=every_n_train_steps,
             save_on_exception=True,
+            # A run folder moved and resumed in place keeps writing last.ckpt, never last-v1.ckpt.
+            enable_version_counter=False,
         )
 
     def on_train_end(self, trainer, pl_module) -> None:

@@ -3,7 +3,8 @@
 #   python -m sn.run --multirun --config-dir sweeps --config-name temporal_seeds
 #   python -m sn.report outputs/temporal/multirun/<time>
 # The medium data, width and depth, trained for 1,500 steps instead of 3,000. The paper
-# schedule scales with the steps: constant to step 818, then halved every 136 steps (1/64 by the end).
+# schedule scales with the steps: constant to step 818, then halved every 136 steps, six times by
+# the end as the steps round (the 3,000-step preset: five).
 # Seeds are the outer loop, so a sweep cut short still holds whole seeds of all four models.
 defaults:
   - config

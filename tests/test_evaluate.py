@@ -82,6 +82,20 @@ def test_batch_statistics_change_the_test_and_leave_the_running_statistics_as_tr
     assert recorded["test"] == json.loads(path.read_text())["test"]
 
 
+def test_the_report_leaves_out_an_evaluation_of_another_checkpoint_step_and_lists_it(run, tmp_path):
+    import shutil
+
+    from sn.report import report
+
+    copy = shutil.copytree(run, tmp_path / "sweep" / run.name, ignore=shutil.ignore_patterns(EVALUATIONS))
+    [combination] = parse_overrides([])
+    stale = evaluate_run(copy, combination)
+    stale.write_text(json.dumps({**json.loads(stale.read_text()), "steps": 3}))
+    text = report([copy.parent])
+    assert f"{AS_TRAINED} of {run.name} (step 3; the run finished at step 4)" in text
+    assert "| Model | clean |" not in text  # no evaluation left to compare
+
+
 def test_a_data_override_evaluates_other_test_data_and_is_recorded(run, capsys):
     own = (run / "results.json").read_bytes()
     main([str(run), "data.test_sequences=4,6"])

@@ -201,7 +201,8 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--plan", type=Path, help="a sweep file (sweeps/*_robustness.yaml): its evaluations, one override line each"
     )
-    args = parser.parse_args(argv)
+    # Intermixed: flags may come after overrides and before them (`<run> --batch-statistics data.x=1`).
+    args = parser.parse_intermixed_args(argv)
     overrides = list(args.overrides)
     if args.sweep is not None and args.run is not None and "=" in str(args.run):
         overrides.insert(0, str(args.run))  # with --sweep, the first positional is an override

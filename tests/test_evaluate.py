@@ -80,6 +80,9 @@ def test_batch_statistics_change_the_test_and_leave_the_running_statistics_as_tr
         "batch_statistics": True,
     }
     assert recorded["test"] == json.loads(path.read_text())["test"]
+    # The flag may come between the run and its overrides.
+    main([str(copy), "--batch-statistics", "data.test_sequences=4"])
+    assert (copy / EVALUATIONS / "data.test_sequences=4,batch-statistics" / "results.json").is_file()
 
 
 def test_the_report_leaves_out_an_evaluation_of_another_checkpoint_step_and_lists_it(run, tmp_path):

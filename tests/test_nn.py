@@ -137,8 +137,13 @@ def test_csr_product_ignores_the_contents_of_its_output(patches):
     L = block_operator([mesh_operators(V, F, ("laplacian",))["laplacian"]]).matrix
     x = torch.randn(len(V), 5)
     poisoned = torch.full((len(V), 5), float("nan"))
-    torch.testing.assert_close(csr_product(L, x, out=poisoned), L.to_dense() @ x)
-    torch.testing.assert_close(csr_product(L, x), L.to_dense() @ x)
+    clean = csr_product(L, x)
+    assert torch.equal(csr_product(L, x, out=poisoned), clean)
+    # Against float64, within float32 rounding of the row's terms: the Laplacian's large entries
+    # cancel, so an error relative to the result itself depends on the kernel's summation order.
+    dense, x64 = L.to_dense().double(), x.double()
+    error = (clean.double() - dense @ x64).abs()
+    assert (error <= 1e-5 * (dense.abs() @ x64.abs())).all()
 
 
 @pytest.mark.parametrize("split", [[7], [3, 4], [2, 2, 3]])
@@ -309,9 +314,12 @@ def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
         )
         from_x = normed[:, :width] @ linear.weight[:, :width].T  # C·D x
         from_y = normed[:, width:] @ linear.weight[:, width:].T  # E·y
+        # Float32 rounding bound per entry: the sum of its terms' sizes (D's entries are large, so
+        # an entry near 0 is a cancellation whose last digits depend on the kernel's order).
+        rounding = 1e-5 * (normed.abs() @ linear.weight.abs().T + linear.bias.abs() + faces.abs() + 1)
     expected = from_x + from_y + linear.bias + (faces if face_update == "residual" else 0)
-    torch.testing.assert_close(new_faces.values, expected, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(new_faces.activated, torch.nn.functional.elu(expected), rtol=1e-5, atol=1e-5)
+    assert ((new_faces.values - expected).abs() <= rounding).all()
+    assert ((new_faces.activated - torch.nn.functional.elu(expected)).abs() <= rounding).all()
     for dropped in (from_x, from_y):
         assert (new_faces.values - (expected - dropped)).abs().max() > 0.1
 

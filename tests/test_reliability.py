@@ -14,8 +14,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_a_diverging_run_is_an_error_naming_the_step_and_writes_no_results(tmp_path, cache_dir):
+    # Adam moves every weight by about lr a step: 1e20 overflows float32 within the smoke run on any
+    # kernel (at 1e6 BatchNorm kept the loss finite, near 1e34, on an AVX2 CPU).
     cfg = load_config(
-        ["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}", "optimizer.lr=1e6"]
+        ["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}", "optimizer.lr=1e20"]
     )
     with pytest.raises(FloatingPointError, match=r"(loss became|test metric is not finite).*(at step|after) \d+"):
         train(cfg, tmp_path)

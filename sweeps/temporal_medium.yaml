@@ -1,6 +1,7 @@
 # Table 1's finding on a CPU: the four models, three training seeds each, on one fixed dataset.
 #   python -m sn.run --multirun --config-dir sweeps --config-name temporal_medium
-# Runs land in outputs/temporal/multirun/<time>/model=<name>,seed=<s>/.
+# Runs land in outputs/temporal/multirun/<time>/seed=<s>,model=<name>/. Seeds are the outer loop,
+# so a sweep cut short still holds whole seeds of all four models.
 defaults:
   - temporal_models
   - override experiment: medium
@@ -9,5 +10,5 @@ defaults:
 hydra:
   sweeper:
     params:
-      model: dirac,laplace,pointcloud,mlp
       seed: 0,1,2
+      model: dirac,laplace,pointcloud,mlp

@@ -281,7 +281,7 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
 
 
 @pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
-def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):
+def test_medium_sweep_varies_model_and_training_seed_on_one_dataset_seeds_outermost(tmp_path):
     cmd = [
         sys.executable,
         "-m",
@@ -295,7 +295,8 @@ def test_medium_sweep_varies_model_and_training_seed_on_one_dataset(tmp_path):
     ]
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "model: dirac,laplace,pointcloud,mlp" in done.stdout and "seed: 0,1,2" in done.stdout
+    params = done.stdout.split("params:", 1)[1].split("\n")[1:3]
+    assert [line.strip() for line in params] == ["seed: 0,1,2", "model: dirac,laplace,pointcloud,mlp"]
     assert "experiment: medium" in done.stdout
     medium = load_config(["experiment=medium", "seed=1"])
     assert (medium.trainer.max_steps, medium.model.width, medium.model.depth) == (3000, 64, 15)

@@ -3,7 +3,7 @@
 # Runs land in outputs/temporal/multirun/<time>/seed=<s>,model=<name>/. Seeds are the outer loop,
 # so a sweep cut short still holds whole seeds of all four models.
 defaults:
-  - temporal_models
+  - config
   - override experiment: medium
   - _self_
 

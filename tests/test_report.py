@@ -33,7 +33,7 @@ def _results(task, model, mean, **extra):
         "model": model,
         "params": 1000 + len(model),
         "receptive_field": None if model == "pointcloud" else 8,
-        "test": {"mean": mean, "terms": extra},
+        "test": {"mean": mean, "median": mean / 2, "terms": extra},
     }
 
 
@@ -69,7 +69,9 @@ def test_a_sweep_of_four_models_and_two_seeds_becomes_table_1(tmp_path, capsys):
         mean, std = statistics.fmean(means[model]), statistics.stdev(means[model])
         cells = row.strip("| ").split(" | ")
         assert cells[1] == ("-" if model == "pointcloud" else "8") and cells[2] == f"{1000 + len(model):,}"
-        assert cells[3] == f"{mean:.2f} ({std:.2f})" and cells[4] == "2"
+        medians = [m / 2 for m in means[model]]
+        assert cells[3] == f"{mean:.2f} ({std:.2f})"
+        assert cells[4] == f"{statistics.fmean(medians):.2f} ({statistics.stdev(medians):.2f})" and cells[5] == "2"
     assert "failed: FloatingPointError: training loss became nan at step 3" in rows[4]
     assert "unfinished" in rows[5]
 
@@ -128,10 +130,10 @@ def test_adjacent_rows_are_tested_on_their_seeds_and_one_seed_rows_are_not(tmp_p
     close = _welch_by_hand(metrics["mlp"], metrics["pointcloud"])
     far = _welch_by_hand(metrics["pointcloud"], metrics["laplace"])
     assert close > 0.05 and far < 0.05
-    assert len(rows["MLP"]) == 5, "the first row has nothing above it"
-    assert rows["PointCloud"][4:] == ["3", f"{close:.3f}, not separated"]
-    assert rows["Laplace"][4:] == ["3", f"{far:.3f}"]
-    assert rows["Dirac"][4:] == ["1", "-"]
+    assert len(rows["MLP"]) == 6, "the first row has nothing above it"
+    assert rows["PointCloud"][5:] == ["3", f"{close:.3f}, not separated"]
+    assert rows["Laplace"][5:] == ["3", f"{far:.3f}"]
+    assert rows["Dirac"][5:] == ["1", "-"]
     assert "Rows with one seed are not tested against their neighbours" in table
 
     three = tmp_path / "three"

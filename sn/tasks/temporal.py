@@ -102,6 +102,8 @@ class TemporalPredictor(Task):
         ),
         PARAMETERS,
         Column("Smooth L1 (mean per sequence (std))", lambda r: r["test"]["mean"]),
+        # Table 1's mean can rest on one test sequence that a model blows up; the median cannot.
+        Column("Median per sequence", lambda r: r["test"]["median"]),
     )
     no_learning = {
         "zero": ("Zero motion", "no motion after the last conditioning frame"),
@@ -231,8 +233,12 @@ class TemporalPredictor(Task):
     def no_learning_results(cls, datamodule) -> dict[str, dict]:
         stats = test_statistics(datamodule)
         return {
-            name: {"params": 0, "receptive_field": None, "test": {"mean": float(np.mean([s[name] for s in stats]))}}
-            for name in cls.no_learning
+            name: {
+                "params": 0,
+                "receptive_field": None,
+                "test": {"mean": float(np.mean(losses)), "median": float(np.median(losses))},
+            }
+            for name, losses in ((name, [s[name] for s in stats]) for name in cls.no_learning)
         }
 
     @classmethod

@@ -18,7 +18,7 @@ from sn.geometry.mesh import mean_edge_length, write_mesh
 from sn.geometry.rigid import rigid_fits
 from sn.nn import model_label
 from sn.render import ERROR_COLOURS, prediction_columns, prediction_strip
-from sn.tasks.base import PARAMETERS, Column, Task, TaskData
+from sn.tasks.base import PARAMETERS, Column, Task, TaskData, sample_statistics
 
 # Fig. 6 shows these predicted frames (1-based).
 PICTURED_FRAMES = (1, 10, 20, 30, 40)
@@ -233,12 +233,13 @@ class TemporalPredictor(Task):
     def no_learning_results(cls, datamodule) -> dict[str, dict]:
         stats = test_statistics(datamodule)
         return {
+            # The statistics of a trained run's test (sample_statistics), so that both rows' medians agree.
             name: {
                 "params": 0,
                 "receptive_field": None,
-                "test": {"mean": float(np.mean(losses)), "median": float(np.median(losses))},
+                "test": sample_statistics(torch.tensor([s[name] for s in stats])),
             }
-            for name, losses in ((name, [s[name] for s in stats]) for name in cls.no_learning)
+            for name in cls.no_learning
         }
 
     @classmethod

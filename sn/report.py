@@ -121,9 +121,11 @@ def _cell(values: list, column: Column) -> str:
 
 # Whether a run had stopped improving: lines fitted to its losses over the last fifth of its steps.
 # The validation sets are small (40 temporal sequences, validated 4-6 times a run), so the training
-# loss, logged every few steps, carries the test of the slope (scipy's linregress, two-sided).
+# loss, logged every few steps, carries the test of the slope (scipy's linregress, two-sided). One
+# validation sample that blows up can move the validation mean against the rest, so the median's
+# change is shown beside it.
 LAST_FIFTH = 0.8
-TRENDS = {"validation": "val/loss", "training": "train/loss"}
+TRENDS = {"validation": "val/loss", "validation median": "val/median", "training": "train/loss"}
 
 
 @dataclass
@@ -190,8 +192,9 @@ def trend_table(runs: ReportRuns) -> str | None:
     lines = [
         "Still improving? Each loss's fitted line over the last fifth of the run's steps:",
         "",
-        "| Run | Steps | Validation loss there (at step) | Validation change | Training loss change | Training slope |",
-        "|---|---|---|---|---|---|",
+        "| Run | Steps | Validation loss there (at step) | Validation change | Validation median change "
+        "| Training loss change | Training slope |",
+        "|---|---|---|---|---|---|---|",
     ]
     shown = 0
     for run in sorted((r for r in runs.runs if r.results), key=lambda r: (paper_rank(r.model), str(r.folder))):
@@ -200,18 +203,22 @@ def trend_table(runs: ReportRuns) -> str | None:
             continue
         steps = run.results.get("steps") or 1 + max(step for points in losses.values() for step, _ in points)
         validation = last_fifth_trend(losses.get("validation", []), steps, with_point_before=True)
+        median = last_fifth_trend(losses.get("validation median", []), steps, with_point_before=True)
         training = last_fifth_trend(losses.get("training", []), steps, with_point_before=False)
         values = " / ".join(f"{v:.4g} ({s + 1})" for s, v in validation.points) or "-"
         lines.append(
             f"| {model_label(run.model)} ({run.folder.name}) | {steps} | {values} | "
-            f"{_percent(validation.change)} | {_percent(training.change)} | {_verdict(training)} |"
+            f"{_percent(validation.change)} | {_percent(median.change)} | {_percent(training.change)} | "
+            f"{_verdict(training)} |"
         )
         shown += 1
     if not shown:
         return None
     lines.append(
-        f"\nValidation loss at each validation from the last one before {LAST_FIFTH:.0%} of the run's steps; a "
-        "change is the fitted line's across the last fifth, over the mean magnitude of its points; the training "
+        f"\nValidation loss (the mean per sample) at each validation from the last one before {LAST_FIFTH:.0%} of "
+        'the run\'s steps; the validation median is the median per sample at the same validations ("-" for runs '
+        "that did not log it); a change is the fitted line's across the last fifth, over the mean magnitude of its "
+        "points; the training "
         f"slope is tested against zero (linregress, two-sided, p < {SEPARATED_AT}). A ranking of runs that are "
         "still falling is provisional."
     )

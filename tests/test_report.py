@@ -171,6 +171,8 @@ def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_pat
         _run(folder, [f"model={model}"], {**_results("temporal", model, 50.0), "steps": 1000})
         _log(folder, "train/loss", [(s, offset + slope * s + rng.normal(0, 0.5)) for s in train_steps])
         _log(folder, "val/loss", [(s, offset + slope * s) for s in (249, 499, 749, 999)])
+        if model != "pointcloud":  # a run from before the median was logged
+            _log(folder, "val/median", [(s, offset / 2 - slope * s) for s in (249, 499, 749, 999)])
     # A resumed run logs its last validation again (the later value counts), and an earlier
     # attempt that went past the run's steps left a point that does not count.
     _log(tmp_path / "model=dirac", "val/loss", [(999, 40.0), (1499, 1e6)])
@@ -183,6 +185,11 @@ def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_pat
     assert dirac[2] == "62.55 (750) / 40 (1000)"
     assert dirac[3] == f"{(40.0 - 62.55) / ((62.55 + 40.0) / 2):+.1%}"
     assert rows["MLP (model=mlp)"][3] == "+0.0%"
+    # The median's change, from the same validations: it can rise while the mean falls.
+    dirac_median = (50.0 + 0.05 * 749, 50.0 + 0.05 * 999)
+    assert dirac[4] == f"{(dirac_median[1] - dirac_median[0]) / np.mean(dirac_median):+.1%}"
+    assert rows["MLP (model=mlp)"][4] == "+0.0%"
+    assert rows["PointCloud (model=pointcloud)"][4] == "-"
     # Training: only the points of the last fifth (steps 800 to 1000), their slope tested.
     late = train_steps + 1 >= 800
     for model, (_, _, verdict) in runs.items():
@@ -190,6 +197,6 @@ def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_pat
         steps, values = zip(*report.logged_losses(tmp_path / f"model={model}")["training"])
         steps, values = np.array(steps)[late], np.array(values)[late]
         slope, _ = np.polyfit(steps, values, 1)
-        assert row[4] == f"{slope * (steps[-1] - steps[0]) / np.abs(values).mean():+.1%}"
-        assert row[5] == f"{verdict} (p = {linregress(steps, values).pvalue:.2g})"
+        assert row[5] == f"{slope * (steps[-1] - steps[0]) / np.abs(values).mean():+.1%}"
+        assert row[6] == f"{verdict} (p = {linregress(steps, values).pvalue:.2g})"
     assert "A ranking of runs that are still falling is provisional" in table

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import pytest
 from conftest import first_table_rows, tensorboard_meshes
 import torch
@@ -17,9 +18,9 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from sn.data.collate import pack_meshes
 from sn.data.operators import mesh_operators
 from sn.geometry.patches import PatchParams
-from sn.tasks.temporal import TemporalPredictor
+from sn.tasks.temporal import TemporalPredictor, per_frame_errors
 from sn.errors import ConfigError
-from sn.train import build_data, build_loggers, build_task, load_config, train
+from sn.train import build_data, build_loggers, build_task, load_checkpoint, load_config, train
 
 ROOT = Path(__file__).resolve().parents[1]
 REQUIRED = {
@@ -42,6 +43,26 @@ def _scalars(run_dir: Path, tag: str) -> list:
     events = EventAccumulator(str(run_dir / "tensorboard"))
     events.Reload()
     return events.Scalars(tag)
+
+
+def test_validation_logs_the_mean_and_median_per_sequence_over_every_batch(tmp_path, cache_dir):
+    overrides = ["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}"]
+    cfg = load_config([*overrides, "trainer.limit_val_batches=1.0"])
+    train(cfg, tmp_path)
+    # The one validation is at the last step, so the saved network is the one it validated.
+    task = build_task(cfg)
+    task.load_state_dict(load_checkpoint(tmp_path / "checkpoints" / "last.ckpt")["state_dict"])
+    datamodule = build_data(cfg, task)
+    datamodule.prepare_data()
+    datamodule.setup()
+    per_sequence = per_frame_errors(task, datamodule.datasets["val"]).sum(1)
+    assert len(per_sequence) > cfg.data.batch_size, "validation must span more than one batch"
+    [mean], [median] = _scalars(tmp_path, "val/loss"), _scalars(tmp_path, "val/median")
+    assert median.step == mean.step
+    assert mean.value == pytest.approx(per_sequence.mean(), rel=1e-5)
+    lower_middle = np.sort(per_sequence)[(len(per_sequence) - 1) // 2]
+    assert median.value == pytest.approx(lower_middle, rel=1e-5)
+    assert median.value != pytest.approx(mean.value, rel=1e-3)
 
 
 def test_smoke_run_writes_results(tmp_path, cache_dir):

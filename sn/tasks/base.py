@@ -245,8 +245,17 @@ class Task(L.LightningModule):
         self.log("train/loss", loss, prog_bar=True, batch_size=len(batch))
         return loss
 
+    def validation_values(self, batch) -> torch.Tensor:
+        """The per-sample values that validation reports: the test metric by default."""
+        return self.evaluate(batch)[0]
+
+    def on_validation_epoch_start(self) -> None:
+        self._validation_values = []
+
     def validation_step(self, batch, batch_idx: int) -> None:
-        self.log("val/loss", self.evaluate(batch)[0].mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
+        values = self.validation_values(batch)
+        self._validation_values.append(values.detach().reshape(-1))
+        self.log("val/loss", values.mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """Pictures of the model at this validation, {tag: RGB (H, W, 3) uint8}: none by default."""
@@ -279,6 +288,11 @@ class Task(L.LightningModule):
                 f"validation loss became {value.item()} at step {self.global_step}; "
                 "lower optimizer.lr or check the data"
             )
+        if self._validation_values:
+            # The validation sets are small (40 temporal sequences), and one sample that blows up
+            # can move their mean more than training does: the median shows the typical sample.
+            values = self.gather_samples(torch.cat(self._validation_values))
+            self.log("val/median", values.double().median().item())
         self.log_images(self.validation_images)
         self.log_meshes(self.validation_meshes)
 

@@ -301,9 +301,9 @@ class SiameseCorrespondence(Task):
         as_tensor = lambda values: torch.tensor(values, dtype=torch.float32, device=self.device)  # noqa: E731
         return as_tensor(metric), {k: as_tensor(v) for k, v in terms.items()}, as_tensor(curves)
 
-    def validation_step(self, batch, batch_idx: int) -> None:
+    def validation_values(self, batch: CorrespondenceBatch) -> torch.Tensor:
         # Validation pairs are training shapes, which have no stored geodesics: it reports the loss.
-        self.log("val/loss", self.loss(batch).mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
+        return self.loss(batch)
 
     def on_test_epoch_start(self) -> None:
         super().on_test_epoch_start()

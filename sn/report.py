@@ -187,8 +187,9 @@ def _verdict(trend: Trend) -> str:
 
 
 def trend_table(runs: ReportRuns) -> str | None:
-    """Per finished run: its validation loss over the last fifth of training and both losses'
-    fitted change there, with the test of the training loss's slope; None when no run logged one."""
+    """Per finished run: its validation loss over the last fifth of training and the fitted change
+    there of the validation loss, the validation median and the training loss, with the test of the
+    training loss's slope; None when no run logged one."""
     lines = [
         "Still improving? Each loss's fitted line over the last fifth of the run's steps:",
         "",
@@ -216,11 +217,10 @@ def trend_table(runs: ReportRuns) -> str | None:
         return None
     lines.append(
         f"\nValidation loss (the mean per sample) at each validation from the last one before {LAST_FIFTH:.0%} of "
-        'the run\'s steps; the validation median is the median per sample at the same validations ("-" for runs '
-        "that did not log it); a change is the fitted line's across the last fifth, over the mean magnitude of its "
-        "points; the training "
-        f"slope is tested against zero (linregress, two-sided, p < {SEPARATED_AT}). A ranking of runs that are "
-        "still falling is provisional."
+        'the run\'s steps; the validation median is the median per sample at the same validations ("-" where '
+        "fewer than two were logged there); a change is the fitted line's across the last fifth, over the mean "
+        "magnitude of its points; the training slope is tested against zero (linregress, two-sided, p < "
+        f"{SEPARATED_AT}). A ranking of runs that are still falling is provisional."
     )
     return "\n".join(lines)
 

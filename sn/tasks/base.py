@@ -292,7 +292,8 @@ class Task(L.LightningModule):
             # The validation sets are small (40 temporal sequences), and one sample that blows up
             # can move their mean more than training does: the median shows the typical sample.
             values = self.gather_samples(torch.cat(self._validation_values))
-            self.log("val/median", values.double().median().item())
+            # Every rank holds the gathered values: sync_dist averages equal numbers (and keeps DDP quiet).
+            self.log("val/median", values.double().median().item(), sync_dist=True)
         self.log_images(self.validation_images)
         self.log_meshes(self.validation_meshes)
 

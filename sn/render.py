@@ -133,8 +133,13 @@ def prediction_columns(
         fig.text(0.01, 0.01 + panels * (1 - (r + 0.5) / rows), label, rotation=90, fontsize=9, va="center")
     if title:
         fig.suptitle(title, fontsize=10, y=1 - 0.12 / fig.get_figheight())
-    fig.subplots_adjust(left=0.03, right=0.9, bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0, hspace=0.02)
-    _colour_bar(fig, norm, [0.92, 0.1, 0.015, 0.3], "vertex error")
+    # The colour bar keeps its inches at the right whatever the column count (with three columns
+    # a fixed fraction of the width cut its label off).
+    width = fig.get_figwidth()
+    fig.subplots_adjust(
+        left=0.03, right=1 - 0.95 / width, bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0, hspace=0.02
+    )
+    _colour_bar(fig, norm, [1 - 0.8 / width, 0.1, 0.16 / width, 0.3], "vertex error")
     return figure_pixels(canvas)
 
 

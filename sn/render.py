@@ -59,8 +59,19 @@ def _error_faces(predicted: np.ndarray, truth: np.ndarray, faces: np.ndarray, no
     return ERROR_COLOURS(norm(np.linalg.norm(predicted - truth, axis=1)[faces].mean(1)))
 
 
-def _colour_bar(fig: Figure, norm: Normalize, rect: Sequence[float], label: str) -> None:
-    bar = fig.add_axes(rect)
+# Inches kept at a figure's right edge for its colour bar, ticks and label: a fixed fraction of
+# the width cut the label off in figures of few columns.
+COLOUR_BAR_INCHES = 0.95
+
+
+def panels_right(fig: Figure) -> float:
+    """The right edge of a figure's panels (subplots_adjust's `right`), left of its colour bar."""
+    return 1 - COLOUR_BAR_INCHES / fig.get_figwidth()
+
+
+def _colour_bar(fig: Figure, norm: Normalize, bottom: float, height: float, label: str) -> None:
+    width = fig.get_figwidth()
+    bar = fig.add_axes([1 - 0.8 / width, bottom, 0.16 / width, height])
     fig.colorbar(ScalarMappable(norm, ERROR_COLOURS), cax=bar).set_label(label, fontsize=8)
     bar.tick_params(labelsize=7)
 
@@ -99,8 +110,8 @@ def prediction_strip(
     fig.text(0.005, 0.27, "prediction", rotation=90, fontsize=9, va="center")
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.subplots_adjust(left=0.02, right=0.9, bottom=0.02, top=0.88, wspace=0.0, hspace=0.05)
-    _colour_bar(fig, norm, [0.92, 0.08, 0.015, 0.35], "vertex error (m)")
+    fig.subplots_adjust(left=0.02, right=panels_right(fig), bottom=0.02, top=0.88, wspace=0.0, hspace=0.05)
+    _colour_bar(fig, norm, 0.08, 0.35, "vertex error (m)")
     return figure_pixels(canvas)
 
 
@@ -133,13 +144,10 @@ def prediction_columns(
         fig.text(0.01, 0.01 + panels * (1 - (r + 0.5) / rows), label, rotation=90, fontsize=9, va="center")
     if title:
         fig.suptitle(title, fontsize=10, y=1 - 0.12 / fig.get_figheight())
-    # The colour bar keeps its inches at the right whatever the column count (with three columns
-    # a fixed fraction of the width cut its label off).
-    width = fig.get_figwidth()
     fig.subplots_adjust(
-        left=0.03, right=1 - 0.95 / width, bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0, hspace=0.02
+        left=0.03, right=panels_right(fig), bottom=0.01, top=1 - top / fig.get_figheight(), wspace=0.0, hspace=0.02
     )
-    _colour_bar(fig, norm, [1 - 0.8 / width, 0.1, 0.16 / width, 0.3], "vertex error")
+    _colour_bar(fig, norm, 0.1, 0.3, "vertex error")
     return figure_pixels(canvas)
 
 
@@ -245,8 +253,8 @@ def correspondence_panels(
         ax.set_title(label, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.subplots_adjust(left=0.0, right=0.93, bottom=0.02, top=0.86, wspace=0.0)
-    _colour_bar(fig, Normalize(0.0, GEODESIC_ERROR_SATURATION), [0.945, 0.15, 0.012, 0.6], "geodesic error / diameter")
+    fig.subplots_adjust(left=0.0, right=panels_right(fig), bottom=0.02, top=0.86, wspace=0.0)
+    _colour_bar(fig, Normalize(0.0, GEODESIC_ERROR_SATURATION), 0.15, 0.6, "geodesic error / diameter")
     return figure_pixels(canvas)
 
 

@@ -29,15 +29,25 @@ def test_exact_prediction_is_green_and_a_wrong_one_red(patches):
     assert red > 1500 and green == 0
 
 
-def test_the_model_columns_keep_their_colour_bar_label_inside_the_picture(patches):
-    from sn.render import prediction_columns
+def _label_inside(image, what: str) -> None:
+    ink = (image.astype(int).sum(2) < 600).any(0)  # columns of pixels with anything dark in them
+    # The bar's label is the rightmost text; a margin of white follows it.
+    assert ink[int(0.85 * len(ink)) :].any(), f"the colour bar is drawn ({what})"
+    assert not ink[-4:].any(), f"the colour bar's label runs off the right edge ({what})"
+
+
+def test_every_colour_bar_label_stays_inside_its_picture_at_any_width(patches):
+    from sn.render import correspondence_panels, prediction_columns
 
     V, F = patches[2]
     truth = np.stack([V - [0, 0, 0.01 * k] for k in range(2)])
     for models in (2, 4):  # the report draws the models it has: three or five columns
         columns = [("Ground Truth", truth)] + [(f"model {k}", truth + 0.01 * k) for k in range(models)]
         image = prediction_columns(columns, truth, F, ["frame +1", "frame +10"], error_scale=0.04)
-        ink = (image.astype(int).sum(2) < 600).any(0)  # columns of pixels with anything dark in them
-        # The bar's label is the rightmost text; a margin of white follows it.
-        assert ink[int(0.85 * len(ink)) :].any(), "the colour bar is drawn"
-        assert not ink[-4:].any(), f"the colour bar's label runs off the right edge with {models + 1} columns"
+        _label_inside(image, f"{models + 1} columns")
+    # A run that predicts fewer than 20 frames pictures two of them.
+    strip = prediction_strip(truth, truth + 0.01, F, ["frame +1", "frame +10"], error_scale=0.05)
+    _label_inside(strip, "a strip of two frames")
+    labels = np.arange(len(V))
+    panels = correspondence_panels((V, F), (V, F), labels, labels, np.zeros(len(V)))
+    _label_inside(panels, "correspondence panels")

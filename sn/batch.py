@@ -75,13 +75,16 @@ class MeshBatch(TensorFields):
     """Several meshes packed into one graph.
 
     Mesh k owns a contiguous range of vertices and of faces; the counts are kept
-    as Python tuples so pooling needs no device sync; `faces` index the packed vertices.
+    as Python tuples so pooling needs no device sync, and once more as a tensor that moves with
+    the batch (`vertex_count_tensor`), so that broadcasting needs no host-to-device copy, which
+    on CUDA waits for the stream, in every block; `faces` index the packed vertices.
     Operators are block-diagonal over meshes; those a model does not need are None.
     """
 
     vertex_counts: tuple[int, ...]
     face_counts: tuple[int, ...]
     faces: torch.Tensor
+    vertex_count_tensor: torch.Tensor  # vertex_counts, int64, on the batch's device
     laplacian: SparseOperator | None = None
     dirac: SparseOperator | None = None
     dirac_adj: SparseOperator | None = None
@@ -100,8 +103,9 @@ class MeshBatch(TensorFields):
 
     def vertex_mesh(self) -> torch.Tensor:
         """The mesh of each packed vertex, (num_vertices,), computed when asked for."""
-        counts = torch.tensor(self.vertex_counts, device=self.faces.device)
-        return torch.repeat_interleave(torch.arange(self.num_meshes, device=self.faces.device), counts)
+        return torch.repeat_interleave(
+            torch.arange(self.num_meshes, device=self.faces.device), self.vertex_count_tensor
+        )
 
     # Per-mesh reductions split the contiguous ranges: faster than index_add_, whose backward
     # contends on few rows (docs/performance.md, design measurements).
@@ -126,5 +130,4 @@ class MeshBatch(TensorFields):
 
     def broadcast(self, per_mesh: torch.Tensor) -> torch.Tensor:
         """Repeat per-mesh rows (num_meshes, C) onto their vertices (num_vertices, C)."""
-        counts = torch.tensor(self.vertex_counts, device=per_mesh.device)
-        return torch.repeat_interleave(per_mesh, counts, dim=0, output_size=self.num_vertices)
+        return torch.repeat_interleave(per_mesh, self.vertex_count_tensor, dim=0, output_size=self.num_vertices)

@@ -1,15 +1,18 @@
 """The task base class, on a task with two backbones (as the VAE's encoder and decoder)."""
 
+import os
 import subprocess
 import sys
+import traceback
 
 import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from sn.data.collate import pack_meshes
-from sn.nn import count_parameters
+from sn.nn import MODELS, count_parameters
 from sn.tasks.base import Task, sample_statistics
 from sn.errors import ConfigError
 from sn.train import load_config
@@ -116,3 +119,31 @@ def test_a_task_given_a_data_module_without_what_it_reads_names_the_missing_part
         HeightFieldVAE.check_data(temporal)
     with pytest.raises(ConfigError, match=r"holdout, shape_set, split_shapes, store, test_rotation"):
         SiameseCorrespondence.check_data(temporal)
+
+
+class _TensorsFromPythonData(TorchDispatchMode):
+    """Records where a tensor is made from Python data (torch.tensor, Tensor.new_tensor)."""
+
+    def __init__(self):
+        super().__init__()
+        self.made = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func in (torch.ops.aten.lift_fresh.default, torch.ops.aten.lift_fresh_copy.default):
+            ours = [f for f in traceback.extract_stack() if f"{os.sep}sn{os.sep}" in f.filename]
+            self.made.append(f"{ours[-1].filename}:{ours[-1].lineno}" if ours else "outside sn")
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("model", list(MODELS))
+@pytest.mark.parametrize("task", ("temporal", "correspondence", "vae", "classification"))
+def test_a_training_step_makes_no_tensor_from_python_data(task, model, patches):
+    # On CUDA each such tensor is a blocking host-to-device copy, which waits for the stream: the
+    # per-mesh counts that broadcasting and the per-mesh BatchNorm need travel with the batch.
+    from test_precision import _net_and_batch
+
+    net, batch, _ = _net_and_batch(task, model, patches, meshes=4)
+    made = _TensorsFromPythonData()
+    with made:
+        net.loss(batch).mean().backward()
+    assert not made.made, made.made

@@ -64,5 +64,6 @@ def pack_meshes(
         vertex_counts=tuple(int(n) for n in vertex_counts),
         face_counts=tuple(int(n) for n in face_counts),
         faces=torch.from_numpy(packed_faces.astype(np.int64)),
+        vertex_count_tensor=torch.from_numpy(vertex_counts),
         **ops,
     )

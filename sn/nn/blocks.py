@@ -155,7 +155,7 @@ class NormLinear(nn.Module):
         # In float32 under mixed precision too: a few rows, and BatchNorm's statistics.
         norm, values = self.norm, widened(part.values)
         if norm.training:
-            counts = values.new_tensor(part.meshes.vertex_counts).unsqueeze(1)
+            counts = part.meshes.vertex_count_tensor.to(values.dtype).unsqueeze(1)
             rows = counts.sum()
             mean = (counts * values).sum(0) / rows
             var = (counts * (values - mean).square()).sum(0) / rows

@@ -126,7 +126,12 @@ def bench_step(
         optimizer.step()
 
     shapes = _linear_shapes(net, step)
-    rss_step = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before the bound's own tensors
+    # The step's peak memory, read before the bound's own tensors exist.
+    peak = (
+        {"peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20}
+        if device.type == "cuda"
+        else {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_mb": rss_before}
+    )
 
     def layers(dtype):
         return [
@@ -196,11 +201,6 @@ def bench_step(
             by_precision.update({f"step_s_{p}": s, f"gemm_bound_s_{p}": b, f"ratio_{p}": s / b})
             if p != first:
                 by_precision[f"step_{p}_over_{first}"] = s / step_s
-    peak = (
-        {"peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20}
-        if device.type == "cuda"
-        else {"peak_rss_mb": rss_step, "rss_before_mb": rss_before}
-    )
     return {
         "task": task,
         "model": model,

@@ -61,7 +61,7 @@ def test_a_training_step_on_cuda_matches_the_cpu(task, model, monkeypatch):
     monkeypatch.setattr(torch, "randn_like", lambda x: cpu_normal(x, device="cpu").to(x.device))
     torch.manual_seed(0)
     net = build_task(load_config([f"task={task}", f"model={model}", "model.depth=2", "model.width=16"]))
-    patches = type(net).bench_meshes(3, 200)
+    patches = type(net).bench_meshes(4, 200)  # even: correspondence pairs its meshes
     meshes = pack_meshes(
         [F for _, F in patches],
         [len(V) for V, _ in patches],

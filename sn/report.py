@@ -142,7 +142,8 @@ class Trend:
 
 def logged_losses(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     """The (step, value) points of each of TRENDS logged to the run's TensorBoard folder, in step
-    order; a step logged twice (a resumed run) keeps its last value."""
+    order; a step logged twice (a resumed run) keeps the value written last, by wall time: the
+    event files' names do not sort in writing order (their counter suffix sorts as text)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     folder = run_dir / "tensorboard"
@@ -154,7 +155,9 @@ def logged_losses(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     found = {}
     for name, tag in TRENDS.items():
         if tag in tags:
-            by_step = {event.step: event.value for event in events.Scalars(tag)}
+            by_step = {}
+            for event in sorted(events.Scalars(tag), key=lambda e: e.wall_time):
+                by_step[event.step] = event.value
             found[name] = sorted(by_step.items())
     return found
 
@@ -403,6 +406,8 @@ def robustness_table(runs: ReportRuns) -> str | None:
             label = " ".join(overrides) if overrides else path.parent.name
             if evaluation.get("batch_statistics") and overrides:
                 label += " --batch-statistics"
+            if evaluation.get("recomputed_statistics") and overrides:
+                label += f" --recomputed-statistics {evaluation['recomputed_statistics']}"
             labels[path.parent.name] = label
             for predictor, entry in (results.get("no_learning") or {}).items():
                 baselines.setdefault(predictor, {})[path.parent.name] = entry["test"]["mean"]

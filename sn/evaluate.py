@@ -25,6 +25,14 @@ task's predictors that need no learning on the same perturbed test set.
 running ones learnt in training (named `batch-statistics` among the evaluations): where it helps
 much, the test error comes from the running statistics, e.g. a vertex whose operator entries lie
 far outside the training batches', not from the weights.
+
+    python -m sn.evaluate <run> --recomputed-statistics 100
+
+`--recomputed-statistics N` recomputes the running statistics with the final weights, as the plain
+average over the first N training batches, then tests in evaluation mode (named
+`recomputed-statistics-N`): where it helps much, the running statistics lagged behind weights that
+were still moving at the end of training (the training curve is still falling), and the test
+measured that lag. The checkpoint is not changed.
 """
 
 from __future__ import annotations
@@ -40,13 +48,14 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from sn.errors import ConfigError, UserError
-from sn.predict import evaluate, fresh_folder, load_run
+from sn.predict import evaluate, fresh_folder, load_run, recompute_running_statistics
 from sn.geometry.perturb import Perturbation
 from sn.report import AS_TRAINED, EVALUATIONS, find_runs
 from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, instantiate, safe_path_part
 
 PERTURB = "perturb"  # the config group of perturbations (conf/perturb/)
 BATCH_STATISTICS = "batch-statistics"  # the name part of an evaluation with --batch-statistics
+RECOMPUTED_STATISTICS = "recomputed-statistics-{}"  # ... with --recomputed-statistics N
 
 
 def parse_overrides(overrides: Sequence[str]) -> list[list[tuple[str, object, str]]]:
@@ -130,12 +139,23 @@ def evaluation_config(cfg, overrides: Sequence[tuple[str, object, str]]):
 
 
 def evaluate_run(
-    run: Path, overrides: Sequence[tuple[str, object, str]], force: bool = False, batch_statistics: bool = False
+    run: Path,
+    overrides: Sequence[tuple[str, object, str]],
+    force: bool = False,
+    batch_statistics: bool = False,
+    recomputed_statistics: int | None = None,
 ) -> Path:
     """One evaluation of `run` (see the module's docstring): the path of its results.json."""
+    if batch_statistics and recomputed_statistics is not None:
+        raise ConfigError(
+            "--batch-statistics and --recomputed-statistics exclude each other: the first normalises by "
+            "each test batch, the second by statistics recomputed on training batches; give one"
+        )
     cfg, task, checkpoint, steps = load_run(run)
     cfg = evaluation_config(cfg, overrides)
     texts = [text for _, _, text in overrides] + ([BATCH_STATISTICS] if batch_statistics else [])
+    if recomputed_statistics is not None:
+        texts.append(RECOMPUTED_STATISTICS.format(recomputed_statistics))
     name = safe_path_part(",".join(texts)) if texts else AS_TRAINED
     perturbing = perturbation(overrides)
     out = fresh_folder(run / EVALUATIONS / name, force, "an evaluation", elsewhere="")
@@ -147,6 +167,11 @@ def evaluate_run(
     record = {"run": str(run), "name": name, "overrides": [text for _, _, text in overrides]}
     if batch_statistics:
         record["batch_statistics"] = True
+    if recomputed_statistics is not None:
+        # From the run's own training data: the overrides and perturbations change the test data only.
+        record["recomputed_statistics"] = recompute_running_statistics(
+            task, datamodule.train_dataloader(), recomputed_statistics, int(cfg.seed)
+        )
     if perturbing is not None:
         record["perturbation"] = perturbing.record()
     return evaluate(
@@ -199,6 +224,12 @@ def main(argv=None) -> None:
         help="normalise each test batch by its own BatchNorm statistics, not the running ones (a diagnosis)",
     )
     parser.add_argument(
+        "--recomputed-statistics",
+        type=int,
+        metavar="N",
+        help="recompute BatchNorm's running statistics with the final weights over N training batches (a diagnosis)",
+    )
+    parser.add_argument(
         "--plan", type=Path, help="a sweep file (sweeps/*_robustness.yaml): its evaluations, one override line each"
     )
     # Intermixed: flags may come after overrides and before them (`<run> --batch-statistics data.x=1`).
@@ -212,7 +243,7 @@ def main(argv=None) -> None:
         combinations = [combination for line in lines for combination in parse_overrides(line)]
         for run in run_folders(args.run, args.sweep):
             for combination in combinations:
-                print(evaluate_run(run, combination, args.force, args.batch_statistics))
+                print(evaluate_run(run, combination, args.force, args.batch_statistics, args.recomputed_statistics))
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)

@@ -15,6 +15,7 @@ written is printed.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -82,6 +83,41 @@ class BatchStatistics(L.Callback):
     def on_test_end(self, trainer, pl_module) -> None:
         for module, momentum in self.momenta.items():
             module.momentum = momentum
+
+
+def recompute_running_statistics(task, loader, batches: int, seed: int) -> int:
+    """Replace every BatchNorm's running statistics by the plain average of its statistics over the
+    first `batches` batches of `loader` (the training batches), computed with the task's final
+    weights: a training-mode forward without gradients at momentum None, as Lightning's training
+    step would run it. The weights stay as they are; returns the number of batches used.
+
+    Why: the running statistics are an exponential average over the last training steps (momentum
+    0.1, about the last 20), taken while the weights still moved. A network still descending can
+    leave them far from what its final weights produce, and its test then measures that lag, not
+    the weights (docs/performance.md: a VAE quick run whose test negative ELBO was 5e19)."""
+    if batches < 1:
+        raise ConfigError(f"--recomputed-statistics {batches}: give a number of training batches >= 1")
+    norms = [m for m in task.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    momenta = {m: m.momentum for m in norms}
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None
+    device = next(task.parameters()).device
+    task.train()
+    torch.manual_seed(seed)  # what a task samples in training (the VAE's posterior draw)
+    used = 0
+    try:
+        with torch.no_grad():
+            for batch in itertools.islice(loader, batches):
+                task.loss(batch.to(device))
+                used += 1
+    finally:
+        for m, momentum in momenta.items():
+            m.momentum = momentum
+        task.eval()
+    if used == 0:
+        raise ConfigError("--recomputed-statistics: the run's training loader gave no batch")
+    return used
 
 
 def evaluate(

@@ -194,3 +194,73 @@ def test_every_sweep_file_of_evaluations_parses_into_data_overrides_and_perturba
             for combination in parse_overrides(line):
                 perturbing = perturbation(combination)
                 assert perturbing is not None or all(key.startswith("data.") for key, _, _ in combination)
+
+
+def test_recomputed_statistics_are_the_plain_average_of_the_final_weights_batch_statistics(run, monkeypatch):
+    import itertools
+
+    import torch
+
+    import sn.nn.blocks
+    from sn.predict import load_run, recompute_running_statistics
+    from sn.train import build_data
+
+    cfg, task, _, _ = load_run(run)
+    datamodule = build_data(cfg, task)
+    datamodule.prepare_data()
+    datamodule.setup()
+    norms = [m for m in task.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for norm in norms:  # stale statistics far from anything the weights produce: none may survive
+        norm.running_mean.fill_(1e3)
+        norm.running_var.fill_(1e-6)
+    seen = {}  # norm -> per batch, (channel range, rows) of each fused call
+    folded = sn.nn.blocks.folded_norm_linear
+
+    def recording(parts, spans, norm, *args, **kwargs):
+        seen.setdefault(norm, []).append([(span, x.detach().clone()) for span, x in zip(spans, parts)])
+        return folded(parts, spans, norm, *args, **kwargs)
+
+    monkeypatch.setattr(sn.nn.blocks, "folded_norm_linear", recording)
+    torch.manual_seed(5)
+    batches = [batch for batch in itertools.islice(datamodule.train_dataloader(), 3)]
+    assert len(batches) == 3
+    assert recompute_running_statistics(task, batches, 3, seed=0) == 3
+    assert not task.training and all(norm.momentum == 0.1 for norm in norms)
+    assert seen and all(len(calls) == 3 for calls in seen.values())
+    for norm, calls in seen.items():
+        for index, ((start, stop), _) in enumerate(calls[0]):
+            rows = [call[index][1].double() for call in calls]
+            mean = torch.stack([x.mean(0) for x in rows]).mean(0)
+            var = torch.stack([x.var(0) for x in rows]).mean(0)  # unbiased, as BatchNorm keeps it
+            assert torch.allclose(norm.running_mean[start:stop].double(), mean, rtol=1e-4, atol=1e-5)
+            assert torch.allclose(norm.running_var[start:stop].double(), var, rtol=1e-4, atol=1e-5)
+
+
+def test_recomputed_statistics_evaluate_into_their_own_folder_and_leave_the_checkpoint(run, tmp_path):
+    import shutil
+
+    import torch
+
+    from sn.errors import ConfigError
+
+    copy = shutil.copytree(run, tmp_path / "copy", ignore=shutil.ignore_patterns(EVALUATIONS))
+    checkpoint = copy / "checkpoints" / "last.ckpt"
+    before = checkpoint.read_bytes()
+    [combination] = parse_overrides([])
+    recorded = json.loads(evaluate_run(copy, combination, recomputed_statistics=2).read_text())
+    assert recorded["evaluation"] == {
+        "run": str(copy),
+        "name": "recomputed-statistics-2",
+        "overrides": [],
+        "recomputed_statistics": 2,
+    }
+    assert checkpoint.read_bytes() == before
+    own = json.loads((copy / "results.json").read_text())["test"]
+    assert recorded["test"]["mean"] != pytest.approx(own["mean"], rel=1e-3)
+    assert torch.isfinite(torch.tensor(recorded["test"]["mean"]))
+    with pytest.raises(ConfigError, match="exclude each other"):
+        evaluate_run(copy, combination, batch_statistics=True, recomputed_statistics=2)
+    with pytest.raises(ConfigError, match="--recomputed-statistics 0"):
+        evaluate_run(copy, combination, recomputed_statistics=0)
+    main([str(copy), "--recomputed-statistics", "2", "data.test_sequences=4"])
+    assert (copy / EVALUATIONS / "data.test_sequences=4,recomputed-statistics-2" / "results.json").is_file()

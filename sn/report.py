@@ -348,10 +348,7 @@ def task_table(runs: ReportRuns) -> str:
     above = None
     ordered = sorted(groups.values(), key=_row_order)
     for group in ordered:
-        label = model_label(group[0].model)
-        extra = [o for o in group[0].group if o not in shared and not o.startswith("model=")]
-        if extra:
-            label += f" ({', '.join(extra)})"
+        label = configuration_label(group[0].model, group[0].group, shared)
         cells = [_cell([c.value(r.results) for r in group], c) for c in columns]
         metric = [r.results["test"]["mean"] for r in group]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {len(group)} | {_versus_row_above(above, metric)} |")
@@ -374,6 +371,20 @@ def task_table(runs: ReportRuns) -> str:
                 "could make."
             )
     return "\n".join(lines)
+
+
+def configuration_label(model: str, group: tuple[str, ...], shared: set[str]) -> str:
+    """The model's name, with the overrides that set its configuration apart from the others'."""
+    extra = [o for o in group if o not in shared and not o.startswith("model=")]
+    return model_label(model) + (f" ({', '.join(extra)})" if extra else "")
+
+
+def versus_clean(value: float, clean: float) -> str:
+    """An evaluation against the clean test: their ratio where both are positive, else their
+    difference (a negative ELBO may lie either side of zero, where a ratio reads backwards)."""
+    if value > 0 and clean > 0:
+        return f"× {value / clean:.3g}"
+    return f"{value - clean:+.4g}"
 
 
 def robustness_table(runs: ReportRuns) -> str | None:
@@ -424,8 +435,9 @@ def robustness_table(runs: ReportRuns) -> str | None:
         return not_compared.lstrip() or None
     names = sorted({name for by_name in found.values() for name in by_name}, key=lambda n: (n != AS_TRAINED, n))
     groups = {run.group: run for run in runs.runs if run.results}
+    shared = set.intersection(*(set(g) for g in groups))
     lines = [
-        f"Test {metric} on other test data (sn.evaluate), mean over seeds, (× the clean test of the same seeds):",
+        f"Test {metric} on other test data (sn.evaluate), mean over seeds, (against the clean test of the same seeds):",
         "",
         "| Model | clean | " + " | ".join(labels[name] for name in names) + " |",
         "|---" * (len(names) + 2) + "|",
@@ -438,7 +450,7 @@ def robustness_table(runs: ReportRuns) -> str | None:
         cells = [f"{clean:.4g}" if clean is not None else "-"]
         for name in names:
             value = baselines[predictor].get(name)
-            ratio = f" (× {value / clean:.3g})" if value is not None and clean else ""
+            ratio = f" ({versus_clean(value, clean)})" if value is not None and clean is not None else ""
             cells.append("-" if value is None else f"{value:.4g}{ratio}")
         lines.append(f"| {runs.task.no_learning[predictor][0]}, no learning | " + " | ".join(cells) + " |")
     for group in sorted(groups, key=lambda g: (paper_rank(groups[g].model), g)):
@@ -451,12 +463,12 @@ def robustness_table(runs: ReportRuns) -> str | None:
                 continue
             mean_clean = statistics.fmean(c for c, _ in pairs)
             mean = statistics.fmean(e for _, e in pairs)
-            ratio = f"× {mean / mean_clean:.3g}" if mean_clean else "-"
-            cells.append(f"{mean:.4g} ({ratio}, {len(pairs)})")
-        lines.append(f"| {model_label(groups[group].model)} | " + " | ".join(cells) + " |")
+            cells.append(f"{mean:.4g} ({versus_clean(mean, mean_clean)}, {len(pairs)})")
+        lines.append(f"| {configuration_label(groups[group].model, group, shared)} | " + " | ".join(cells) + " |")
     lines.append(
-        "\nIn brackets: the ratio to the clean test, and the number of seeds. The no-learning rows are "
-        "computed on each evaluation's own test data." + not_compared
+        "\nIn brackets: the ratio to the clean test (× r), or the difference from it (±d) where either is not "
+        "positive, and the number of seeds. The no-learning rows are computed on each evaluation's own test "
+        "data." + not_compared
     )
     return "\n".join(lines)
 

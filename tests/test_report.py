@@ -200,3 +200,28 @@ def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_pat
         assert row[5] == f"{slope * (steps[-1] - steps[0]) / np.abs(values).mean():+.1%}"
         assert row[6] == f"{verdict} (p = {linregress(steps, values).pvalue:.2g})"
     assert "A ranking of runs that are still falling is provisional" in table
+
+
+def _evaluation(run_folder, name, mean, steps, overrides=(), **record):
+    folder = run_folder / report.EVALUATIONS / name
+    folder.mkdir(parents=True)
+    evaluation = {"run": str(run_folder), "name": name, "overrides": list(overrides), **record}
+    (folder / "results.json").write_text(json.dumps({"steps": steps, "test": {"mean": mean}, "evaluation": evaluation}))
+
+
+def test_the_robustness_table_names_each_configuration_and_compares_a_negative_metric_by_difference(tmp_path):
+    for overrides, clean, evaluated in (
+        (["model=dirac"], 2.0, 3.0),
+        (["model=dirac", "trainer.precision=bf16-mixed"], -650.0, -690.0),
+    ):
+        folder = tmp_path / ",".join(overrides)
+        _run(folder, overrides, {**_results("temporal", "dirac", clean), "steps": 10})
+        _evaluation(folder, "recomputed-statistics-100", evaluated, 10, recomputed_statistics=100)
+    table = report.report([tmp_path])
+    lines = table[table.index("on other test data") :].splitlines()
+    rows = {line.split(" | ")[0][2:]: line for line in lines if line.startswith("| Dirac")}
+    # Two configurations of one model: the robustness rows say which is which, as the model table does.
+    assert set(rows) == {"Dirac", "Dirac (trainer.precision=bf16-mixed)"}
+    assert rows["Dirac"].endswith("| 3 (× 1.5, 1) |")
+    # -690 against -650 is 40 lower: a ratio (1.06) would read as 6 % higher.
+    assert rows["Dirac (trainer.precision=bf16-mixed)"].endswith("| -690 (-40, 1) |")

@@ -48,7 +48,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from sn.errors import ConfigError, UserError
-from sn.predict import evaluate, fresh_folder, load_run, recompute_running_statistics
+from sn.predict import check_statistics_batches, evaluate, fresh_folder, load_run, recompute_running_statistics
 from sn.geometry.perturb import Perturbation
 from sn.report import AS_TRAINED, EVALUATIONS, find_runs
 from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, instantiate, safe_path_part
@@ -151,8 +151,10 @@ def evaluate_run(
             "--batch-statistics and --recomputed-statistics exclude each other: the first normalises by "
             "each test batch, the second by statistics recomputed on training batches; give one"
         )
-    cfg, task, checkpoint, steps = load_run(run)
-    cfg = evaluation_config(cfg, overrides)
+    if recomputed_statistics is not None:
+        check_statistics_batches(recomputed_statistics)
+    trained_cfg, task, checkpoint, steps = load_run(run)
+    cfg = evaluation_config(trained_cfg, overrides)
     texts = [text for _, _, text in overrides] + ([BATCH_STATISTICS] if batch_statistics else [])
     if recomputed_statistics is not None:
         texts.append(RECOMPUTED_STATISTICS.format(recomputed_statistics))
@@ -168,9 +170,13 @@ def evaluate_run(
     if batch_statistics:
         record["batch_statistics"] = True
     if recomputed_statistics is not None:
-        # From the run's own training data: the overrides and perturbations change the test data only.
+        # From the run's own training batches, as it trained: data overrides (the batch size, say)
+        # and perturbations apply to the test only.
+        training = datamodule if not overrides else build_data(trained_cfg, task)
+        training.prepare_data()
+        training.setup()
         record["recomputed_statistics"] = recompute_running_statistics(
-            task, datamodule.train_dataloader(), recomputed_statistics, int(cfg.seed)
+            task, training.train_dataloader(), recomputed_statistics, int(cfg.seed)
         )
     if perturbing is not None:
         record["perturbation"] = perturbing.record()

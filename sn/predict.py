@@ -85,18 +85,23 @@ class BatchStatistics(L.Callback):
             module.momentum = momentum
 
 
+def check_statistics_batches(batches: int) -> None:
+    if batches < 1:
+        raise ConfigError(f"--recomputed-statistics {batches}: give a number of training batches >= 1")
+
+
 def recompute_running_statistics(task, loader, batches: int, seed: int) -> int:
     """Replace every BatchNorm's running statistics by the plain average of its statistics over the
-    first `batches` batches of `loader` (the training batches), computed with the task's final
-    weights: a training-mode forward without gradients at momentum None, as Lightning's training
-    step would run it. The weights stay as they are; returns the number of batches used.
+    first `batches` batches of `loader` (the training batches, in as many passes as that takes),
+    computed with the task's final weights: a training-mode forward without gradients at momentum
+    None, as Lightning's training step would run it. The weights stay as they are; returns the
+    number of batches used.
 
     Why: the running statistics are an exponential average over the last training steps (momentum
     0.1, about the last 20), taken while the weights still moved. A network still descending can
     leave them far from what its final weights produce, and its test then measures that lag, not
     the weights (docs/performance.md: a VAE quick run whose test negative ELBO was 5e19)."""
-    if batches < 1:
-        raise ConfigError(f"--recomputed-statistics {batches}: give a number of training batches >= 1")
+    check_statistics_batches(batches)
     norms = [m for m in task.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     momenta = {m: m.momentum for m in norms}
     for m in norms:
@@ -108,9 +113,13 @@ def recompute_running_statistics(task, loader, batches: int, seed: int) -> int:
     used = 0
     try:
         with torch.no_grad():
-            for batch in itertools.islice(loader, batches):
-                task.loss(batch.to(device))
-                used += 1
+            while used < batches:  # more passes than one where N exceeds the loader, each reshuffled
+                before = used
+                for batch in itertools.islice(loader, batches - used):
+                    task.loss(batch.to(device))
+                    used += 1
+                if used == before:
+                    break
     finally:
         for m, momentum in momenta.items():
             m.momentum = momentum

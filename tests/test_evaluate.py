@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 from conftest import smoke_run
 
 from sn.evaluate import evaluate_run, main, parse_overrides, perturbation
@@ -221,12 +222,20 @@ def test_recomputed_statistics_are_the_plain_average_of_the_final_weights_batch_
         return folded(parts, spans, norm, *args, **kwargs)
 
     monkeypatch.setattr(sn.nn.blocks, "folded_norm_linear", recording)
+    head_inputs = {}  # the norms called as modules (the heads' BatchNorm1d), not through the fused product
+    for norm in norms:
+        norm.register_forward_pre_hook(lambda m, args: head_inputs.setdefault(m, []).append(args[0].clone()))
     torch.manual_seed(5)
-    batches = [batch for batch in itertools.islice(datamodule.train_dataloader(), 3)]
-    assert len(batches) == 3
-    assert recompute_running_statistics(task, batches, 3, seed=0) == 3
+    batches = [batch for batch in itertools.islice(datamodule.train_dataloader(), 2)]
+    assert len(batches) == 2
+    # Five batches from a loader of two: three passes, the last cut short.
+    assert recompute_running_statistics(task, batches, 5, seed=0) == 5
     assert not task.training and all(norm.momentum == 0.1 for norm in norms)
-    assert seen and all(len(calls) == 3 for calls in seen.values())
+    assert seen and all(len(calls) == 5 for calls in seen.values())
+    assert head_inputs and all(len(inputs) == 5 for inputs in head_inputs.values())
+    for head, inputs in head_inputs.items():
+        rows = [x.double() for x in inputs]
+        assert torch.allclose(head.running_mean.double(), torch.stack([x.mean(0) for x in rows]).mean(0), atol=1e-5)
     for norm, calls in seen.items():
         for index, ((start, stop), _) in enumerate(calls[0]):
             rows = [call[index][1].double() for call in calls]
@@ -236,7 +245,7 @@ def test_recomputed_statistics_are_the_plain_average_of_the_final_weights_batch_
             assert torch.allclose(norm.running_var[start:stop].double(), var, rtol=1e-4, atol=1e-5)
 
 
-def test_recomputed_statistics_evaluate_into_their_own_folder_and_leave_the_checkpoint(run, tmp_path):
+def test_recomputed_statistics_evaluate_into_their_own_folder_and_leave_the_checkpoint(run, tmp_path, monkeypatch):
     import shutil
 
     import torch
@@ -262,5 +271,18 @@ def test_recomputed_statistics_evaluate_into_their_own_folder_and_leave_the_chec
         evaluate_run(copy, combination, batch_statistics=True, recomputed_statistics=2)
     with pytest.raises(ConfigError, match="--recomputed-statistics 0"):
         evaluate_run(copy, combination, recomputed_statistics=0)
-    main([str(copy), "--recomputed-statistics", "2", "data.test_sequences=4"])
-    assert (copy / EVALUATIONS / "data.test_sequences=4,recomputed-statistics-2" / "results.json").is_file()
+    # A data override changes the test only: the statistics come from the run's own training batches.
+    import sn.evaluate
+
+    loaders = []
+    recompute = sn.evaluate.recompute_running_statistics
+
+    def recording(task, loader, *args):
+        loaders.append(loader.batch_size)
+        return recompute(task, loader, *args)
+
+    monkeypatch.setattr(sn.evaluate, "recompute_running_statistics", recording)
+    trained_batch = yaml.safe_load((copy / ".hydra" / "config.yaml").read_text())["data"]["batch_size"]
+    main([str(copy), "--recomputed-statistics", "2", "data.batch_size=1"])
+    assert loaders == [trained_batch] and trained_batch != 1
+    assert (copy / EVALUATIONS / "data.batch_size=1,recomputed-statistics-2" / "results.json").is_file()

@@ -30,10 +30,9 @@ far outside the training batches', not from the weights.
 
 `--recomputed-statistics N` recomputes the running statistics with the final weights, as the plain
 average over the first N batches of the run's own training data (data overrides change the test
-only), then tests in evaluation mode (named
-`recomputed-statistics-N`): where it helps much, the running statistics lagged behind weights that
-were still moving at the end of training (the training curve is still falling), and the test
-measured that lag. The checkpoint is not changed.
+only), then tests in evaluation mode (named `recomputed-statistics-N`): where it helps much, the
+running statistics lagged behind weights that were still moving at the end of training (the
+training curve is still falling), and the test measured that lag. The checkpoint is not changed.
 """
 
 from __future__ import annotations

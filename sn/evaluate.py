@@ -48,7 +48,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from sn.errors import ConfigError, UserError
-from sn.predict import check_statistics_batches, evaluate, fresh_folder, load_run, recompute_running_statistics
+from sn.predict import check_statistics_batches, evaluate, fresh_folder, load_run
+from sn.tasks.statistics import recompute_running_statistics
 from sn.geometry.perturb import Perturbation
 from sn.report import AS_TRAINED, EVALUATIONS, find_runs
 from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, instantiate, safe_path_part
@@ -176,7 +177,7 @@ def evaluate_run(
         training.prepare_data()
         training.setup()
         record["recomputed_statistics"] = recompute_running_statistics(
-            task, training.train_dataloader(), recomputed_statistics, int(cfg.seed)
+            task, training.statistics_loader(int(cfg.seed)), recomputed_statistics, int(cfg.seed)
         )
     if perturbing is not None:
         record["perturbation"] = perturbing.record()

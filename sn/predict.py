@@ -15,18 +15,17 @@ written is printed.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import sys
 from pathlib import Path
 
 import lightning as L
 import numpy as np
-import torch
 from omegaconf import OmegaConf
 
 from sn.errors import ConfigError, UserError
 from sn.geometry.mesh import MeshError, load_mesh
+from sn.tasks.statistics import batch_norms
 from sn.train import CHECKPOINT, build_data, build_task, load_checkpoint, safe_path_part, test_results, write_results
 
 
@@ -74,11 +73,10 @@ class BatchStatistics(L.Callback):
     def on_test_start(self, trainer, pl_module) -> None:
         # After Lightning's eval(), which the test loop calls first.
         self.momenta = {}
-        for module in pl_module.modules():
-            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
-                self.momenta[module] = module.momentum
-                module.train()
-                module.momentum = 0.0
+        for module in batch_norms(pl_module):
+            self.momenta[module] = module.momentum
+            module.train()
+            module.momentum = 0.0
 
     def on_test_end(self, trainer, pl_module) -> None:
         for module, momentum in self.momenta.items():
@@ -88,45 +86,6 @@ class BatchStatistics(L.Callback):
 def check_statistics_batches(batches: int) -> None:
     if batches < 1:
         raise ConfigError(f"--recomputed-statistics {batches}: give a number of training batches >= 1")
-
-
-def recompute_running_statistics(task, loader, batches: int, seed: int) -> int:
-    """Replace every BatchNorm's running statistics by the plain average of its statistics over the
-    first `batches` batches of `loader` (the training batches, in as many passes as that takes),
-    computed with the task's final weights: a training-mode forward without gradients at momentum
-    None, as Lightning's training step would run it. The weights stay as they are; returns the
-    number of batches used.
-
-    Why: the running statistics are an exponential average over the last training steps (momentum
-    0.1, about the last 20), taken while the weights still moved. A network still descending can
-    leave them far from what its final weights produce, and its test then measures that lag, not
-    the weights (docs/performance.md: a VAE quick run whose test negative ELBO was 5e19)."""
-    check_statistics_batches(batches)
-    norms = [m for m in task.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    momenta = {m: m.momentum for m in norms}
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None
-    device = next(task.parameters()).device
-    task.train()
-    torch.manual_seed(seed)  # what a task samples in training (the VAE's posterior draw)
-    used = 0
-    try:
-        with torch.no_grad():
-            while used < batches:  # more passes than one where N exceeds the loader, each reshuffled
-                before = used
-                for batch in itertools.islice(loader, batches - used):
-                    task.loss(batch.to(device))
-                    used += 1
-                if used == before:
-                    break
-    finally:
-        for m, momentum in momenta.items():
-            m.momentum = momentum
-        task.eval()
-    if used == 0:
-        raise ConfigError("--recomputed-statistics: the run's training loader gave no batch")
-    return used
 
 
 def evaluate(

@@ -189,6 +189,19 @@ def _verdict(trend: Trend) -> str:
     return f"{'still falling' if trend.slope < 0 else 'rising'} (p = {trend.p:.2g})"
 
 
+# What "stopped improving" means (issue 33): no training trend at p < SEPARATED_AT and a validation
+# median that changes by less than this fraction across the last fifth.
+STOPPED_MEDIAN_CHANGE = 0.05
+
+
+def stopped_improving(training: Trend, median: Trend) -> bool | None:
+    """Whether a run had stopped improving by that criterion; None where its losses cannot tell
+    (fewer than three training points or two validation medians in the last fifth)."""
+    if training.p is None or median.change is None:
+        return None
+    return training.p >= SEPARATED_AT and abs(median.change) < STOPPED_MEDIAN_CHANGE
+
+
 def trend_table(runs: ReportRuns) -> str | None:
     """Per finished run: its validation loss over the last fifth of training and the fitted change
     there of the validation loss, the validation median and the training loss, with the test of the
@@ -197,8 +210,8 @@ def trend_table(runs: ReportRuns) -> str | None:
         "Still improving? Each loss's fitted line over the last fifth of the run's steps:",
         "",
         "| Run | Steps | Validation loss there (at step) | Validation change | Validation median change "
-        "| Training loss change | Training slope |",
-        "|---|---|---|---|---|---|---|",
+        "| Training loss change | Training slope | Stopped? |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     shown = 0
     for run in sorted((r for r in runs.runs if r.results), key=lambda r: (paper_rank(r.model), str(r.folder))):
@@ -213,7 +226,7 @@ def trend_table(runs: ReportRuns) -> str | None:
         lines.append(
             f"| {model_label(run.model)} ({run.folder.name}) | {steps} | {values} | "
             f"{_percent(validation.change)} | {_percent(median.change)} | {_percent(training.change)} | "
-            f"{_verdict(training)} |"
+            f"{_verdict(training)} | {_yes_no(stopped_improving(training, median))} |"
         )
         shown += 1
     if not shown:
@@ -223,9 +236,15 @@ def trend_table(runs: ReportRuns) -> str | None:
         'the run\'s steps; the validation median is the median per sample at the same validations ("-" where '
         "fewer than two were logged there); a change is the fitted line's across the last fifth, over the mean "
         "magnitude of its points; the training slope is tested against zero (linregress, two-sided, p < "
-        f"{SEPARATED_AT}). A ranking of runs that are still falling is provisional."
+        f"{SEPARATED_AT}). A run has stopped improving when its training slope shows no trend and its validation "
+        f'median changes by less than {STOPPED_MEDIAN_CHANGE:.0%} ("-": too few points to tell). A ranking of runs '
+        "that are still falling is provisional."
     )
     return "\n".join(lines)
+
+
+def _yes_no(answer: bool | None) -> str:
+    return "-" if answer is None else "yes" if answer else "no"
 
 
 def _percent(change: float | None) -> str:

@@ -55,6 +55,7 @@ from sn.geometry.mesh import MeshError, check_face_areas, face_areas, load_mesh,
 from sn.geometry.subjects import flipped_faces
 from sn.nn import MODELS, SurfaceNetwork, model_label, paper_rank
 from sn.render import figure_pixels
+from sn.tasks.statistics import batch_norms
 
 MEASURES = {"metric": "‖∇τ∇τ* − 1‖", "gradient": "‖∇τ − 1‖"}
 FAMILY_COLOURS = {"bending": "tab:blue", "stretching": "tab:orange"}
@@ -266,8 +267,7 @@ def calibrate(module: torch.nn.Module, V: np.ndarray, F: np.ndarray, operators: 
     channels = module.input.in_features
     signals = [fixed_signal(V, channels, "noise", seed + k) for k in range(CALIBRATION_SIGNALS)]
     meshes = _packed(F, len(V), operators, CALIBRATION_SIGNALS)
-    norms = [m for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    for norm in norms:
+    for norm in batch_norms(module):
         norm.reset_running_stats()
         norm.momentum = None  # a cumulative average: after one pass, that pass's statistics
     module.train()

@@ -22,6 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 from sn.data.module import MeshDataModule
 from sn.errors import ConfigError, UserError
 from sn.tasks.base import Task
+from sn.tasks.statistics import PreciseBatchNorm
 
 CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this package
 
@@ -181,8 +182,10 @@ class RunCheckpoints(ModelCheckpoint):
     def on_train_end(self, trainer, pl_module) -> None:
         # Lightning saves `last` at the end only when it has never saved one, so a run of 700
         # steps with a checkpoint every 500 kept its step-500 weights: save the final step too.
-        if trainer.global_step != self._last_global_step_saved:
-            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+        # Always, even when a periodic save fell on the last step: PreciseBatchNorm recomputes
+        # the statistics at the end of training (its on_train_end runs first), and the
+        # checkpoint must hold the network that the test measures.
+        self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
 
     def on_exception(self, trainer, pl_module, exception) -> None:
         if isinstance(exception, SIGTERMException):
@@ -327,6 +330,12 @@ def check_resumable(checkpoint: str | Path, task: Task) -> None:
         )
 
 
+def batchnorm_record(callbacks) -> dict:
+    """What results.json says of the BatchNorm statistics that the test used."""
+    precise = [c for c in callbacks if isinstance(c, PreciseBatchNorm)]
+    return precise[0].record() if precise else {"test": "running", "final_batches": 0, "validation_batches": 0}
+
+
 def test_results(trainer: L.Trainer, task: Task, datamodule: MeshDataModule, **fields) -> dict:
     """Test the task and return results.json's entries, with `fields` (e.g. the step count)."""
     logged = trainer.test(task, datamodule=datamodule, verbose=False)[0]
@@ -410,6 +419,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         steps=trainer.global_step,
         wall_s=round(time.perf_counter() - started, 2),
         output_dir=str(output_dir),
+        batchnorm=batchnorm_record(callbacks),
     )
     if trainer.is_global_zero:
         write_results(results, output_dir)

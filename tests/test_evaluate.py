@@ -203,7 +203,8 @@ def test_recomputed_statistics_are_the_plain_average_of_the_final_weights_batch_
     import torch
 
     import sn.nn.blocks
-    from sn.predict import load_run, recompute_running_statistics
+    from sn.predict import load_run
+    from sn.tasks.statistics import recompute_running_statistics
     from sn.train import build_data
 
     cfg, task, _, _ = load_run(run)

@@ -165,6 +165,7 @@ def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_pat
         "dirac": (-0.05, 100.0, "still falling"),
         "mlp": (0.0, 100.0, "no trend"),
         "pointcloud": (0.02, -18.0, "rising"),
+        "laplace": (0.0, 100.0, "no trend"),  # whose median still falls by more than 5 %
     }
     for model, (slope, offset, _) in runs.items():
         folder = tmp_path / f"model={model}"
@@ -172,7 +173,8 @@ def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_pat
         _log(folder, "train/loss", [(s, offset + slope * s + rng.normal(0, 0.5)) for s in train_steps])
         _log(folder, "val/loss", [(s, offset + slope * s) for s in (249, 499, 749, 999)])
         if model != "pointcloud":  # a run from before the median was logged
-            _log(folder, "val/median", [(s, offset / 2 - slope * s) for s in (249, 499, 749, 999)])
+            median_slope = -0.05 if model == "laplace" else -slope
+            _log(folder, "val/median", [(s, offset / 2 + median_slope * s) for s in (249, 499, 749, 999)])
     # A resumed run logs its last validation again (the later value counts), and an earlier
     # attempt that went past the run's steps left a point that does not count.
     _log(tmp_path / "model=dirac", "val/loss", [(999, 40.0), (1499, 1e6)])
@@ -199,6 +201,8 @@ def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_pat
         slope, _ = np.polyfit(steps, values, 1)
         assert row[5] == f"{slope * (steps[-1] - steps[0]) / np.abs(values).mean():+.1%}"
         assert row[6] == f"{verdict} (p = {linregress(steps, values).pvalue:.2g})"
+    # Stopped: no training trend and a median that moves by less than 5 % (the criterion).
+    assert [rows[f"{report.model_label(m)} (model={m})"][7] for m in runs] == ["no", "yes", "-", "no"]
     assert "A ranking of runs that are still falling is provisional" in table
 
 

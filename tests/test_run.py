@@ -47,7 +47,8 @@ def _scalars(run_dir: Path, tag: str) -> list:
 
 def test_validation_logs_the_mean_and_median_per_sequence_over_every_batch(tmp_path, cache_dir):
     overrides = ["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}"]
-    cfg = load_config([*overrides, "trainer.limit_val_batches=1.0"])
+    # As many batches for the validation's statistics as for the final ones: the same batches.
+    cfg = load_config([*overrides, "trainer.limit_val_batches=1.0", "callbacks.precise_batchnorm.validation_batches=3"])
     train(cfg, tmp_path)
     # The one validation is at the last step, so the saved network is the one it validated.
     task = build_task(cfg)

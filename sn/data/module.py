@@ -11,7 +11,7 @@ import lightning as L
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 
 from sn.data.cache import user_cache_dir
 from sn.data.generation import sample_seeds
@@ -139,6 +139,20 @@ class MeshDataModule(L.LightningDataModule):
             sampler=sampler,
             pin_memory=torch.cuda.is_available(),
             persistent_workers=self.num_workers > 0,
+        )
+
+    def statistics_loader(self, seed: int, world_size: int = 1, rank: int = 0) -> DataLoader:
+        """Shuffled training batches for recomputing BatchNorm's statistics (sn.tasks.statistics):
+        drawn with their own generator from `seed` (the run's random stream is not touched), this
+        rank's share of them under DDP, read in this process (starting loader workers at each
+        validation would cost more than the reads)."""
+        dataset = self.datasets["train"]
+        if world_size > 1:
+            sampler = DistributedSampler(dataset, num_replicas=world_size, rank=rank, shuffle=True, seed=seed)
+        else:
+            sampler = RandomSampler(dataset, generator=torch.Generator().manual_seed(seed))
+        return DataLoader(
+            dataset, batch_size=self.batch_size, sampler=sampler, drop_last=True, num_workers=0, collate_fn=self.collate
         )
 
     def train_dataloader(self) -> DataLoader:

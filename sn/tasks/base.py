@@ -14,11 +14,13 @@ import numpy as np
 import torch
 from hydra.utils import instantiate
 from torch import nn
+from torch.optim.lr_scheduler import ReduceLROnPlateau
 
 from sn.batch import MeshBatch
 from sn.errors import ConfigError
 from sn.geometry.patches import benchmark_patches
 from sn.nn import count_parameters
+from sn.tasks.schedules import PLATEAU_MONITOR
 
 
 def sample_statistics(values: torch.Tensor) -> dict[str, float]:
@@ -293,7 +295,9 @@ class Task(L.LightningModule):
             # can move their mean more than training does: the median shows the typical sample.
             values = self.gather_samples(torch.cat(self._validation_values))
             # Every rank holds the gathered values: sync_dist averages equal numbers (and keeps DDP quiet).
-            self.log("val/median", values.double().median().item(), sync_dist=True)
+            median = values.double().median().item()
+            self.log("val/median", median, sync_dist=True)
+            self.step_plateau_schedule(median)
         self.log_images(self.validation_images)
         self.log_meshes(self.validation_meshes)
 
@@ -376,4 +380,26 @@ class Task(L.LightningModule):
             keys = ", ".join(f"optimizer.{k}={v}" for k, v in self.hparams.optimizer.items() if not k.startswith("_"))
             raise ConfigError(f"the optimizer refuses its settings ({err}): check {keys}") from None
         schedule = instantiate(self.hparams.schedule)(optimizer)
+        if isinstance(schedule, ReduceLROnPlateau):
+            # Lightning steps a plateau schedule every `frequency` batches of an epoch, which need not
+            # line up with the validations (every val_check_interval steps across epochs): the task
+            # steps it after each validation instead, and Lightning keeps it in the checkpoints.
+            never = 2**62
+            return {
+                "optimizer": optimizer,
+                "lr_scheduler": {
+                    "scheduler": schedule,
+                    "interval": "step",
+                    "frequency": never,
+                    "monitor": PLATEAU_MONITOR,
+                },
+            }
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
+
+    def step_plateau_schedule(self, median: float) -> None:
+        """After a validation: a plateau schedule takes its median, and the rate it leaves is logged as
+        `schedule/lr` (callback metrics), where conf/schedule/plateau.yaml's floor stops training."""
+        schedule = self.lr_schedulers() if self._trainer is not None else None
+        if isinstance(schedule, ReduceLROnPlateau):
+            schedule.step(median)
+            self.log("schedule/lr", float(schedule.optimizer.param_groups[0]["lr"]), sync_dist=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from functools import partial
 
 from torch.optim import Optimizer
-from torch.optim.lr_scheduler import LambdaLR
+from torch.optim.lr_scheduler import LambdaLR, ReduceLROnPlateau
 
 from sn.errors import ConfigError
 
@@ -51,3 +51,30 @@ def step_halving(
 
 def constant(optimizer: Optimizer) -> LambdaLR:
     return LambdaLR(optimizer, lambda step: 1.0)
+
+
+# What a plateau schedule watches: the validation median per sample, which one sample that blows
+# up cannot carry as it can the mean (docs/temporal-diagnosis.md).
+PLATEAU_MONITOR = "val/median"
+
+
+def plateau(
+    optimizer: Optimizer, factor: float = 0.5, patience: int = 2, threshold: float = 0.01, min_lr: float = 0.0
+) -> ReduceLROnPlateau:
+    """Torch's ReduceLROnPlateau on PLATEAU_MONITOR: the rate times `factor` after `patience`
+    validations in a row that did not lower the best median by a fraction `threshold`. The task
+    steps it at each validation (Task.on_validation_epoch_end)."""
+    if not 0 < factor < 1 or patience < 0 or threshold < 0 or min_lr < 0:
+        raise ConfigError(
+            "schedule=plateau needs 0 < schedule.factor < 1, schedule.patience >= 0, schedule.threshold >= 0 "
+            f"and schedule.min_lr >= 0; got {factor}, {patience}, {threshold}, {min_lr}"
+        )
+    return ReduceLROnPlateau(
+        optimizer,
+        mode="min",
+        factor=factor,
+        patience=patience,
+        threshold=threshold,
+        threshold_mode="rel",
+        min_lr=min_lr,
+    )

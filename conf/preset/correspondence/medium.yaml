@@ -1,14 +1,16 @@
 # @package _global_
-# Longer than quick, with more subjects and poses, for a four-model comparison in about an hour on 2 cores.
+# The quick data (so one cache serves both: three families in MPI-FAUST's 10 subjects x 10 poses,
+# conf/preset/correspondence/quick.yaml) for 4,000 steps.
 model:
   width: 64
 data:
-  subjects: 6
+  shapes: [man, homer, armadillo]
+  subjects: 10
   test_subjects: 2
-  poses: 4
-  test_poses: 1
+  poses: 10
   vertices: 1000
   source_edge_length: 0.015
+  val_fraction: 0.005
   batch_size: 2
   num_workers: 0
 trainer:

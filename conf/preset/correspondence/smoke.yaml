@@ -18,3 +18,7 @@ trainer:
   limit_val_batches: 1
   log_every_n_steps: 1
   enable_model_summary: false
+callbacks:
+  precise_batchnorm:      # few batches: the tests' runs stay quick
+    final_batches: 3
+    validation_batches: 2

@@ -1,0 +1,72 @@
+"""schedule=plateau: the rate halves when the validation median stops improving, and training
+stops at a rate floor or when the median has not improved for a while (Lightning's EarlyStopping),
+with trainer.max_steps a cap; sn.report's "Stopped?" reads the result."""
+
+import json
+
+import pytest
+from conftest import smoke_run
+
+from sn import report
+
+TINY = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=4"]
+PLATEAU = TINY + ["schedule=plateau", "trainer.max_steps=100", "trainer.val_check_interval=2"]
+
+
+def _scalars(run, tag) -> list[tuple[int, float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tensorboard"), size_guidance={"scalars": 0})
+    events.Reload()
+    return [(event.step, event.value) for event in events.Scalars(tag)]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, cache_dir):
+    root = tmp_path_factory.mktemp("plateau")
+    # No validation lowers the best median by half: the rate halves at every validation after the first.
+    floor = smoke_run(
+        root / "floor", PLATEAU + ["optimizer.lr=1e-4", "schedule.patience=0", "schedule.threshold=0.5"], cache_dir
+    )
+    # A rate of 0: the median never improves on its first value, and the floor is not there to stop first.
+    flat = smoke_run(root / "flat", PLATEAU + ["optimizer.lr=0", "~callbacks.stop_at_lr_floor"], cache_dir)
+    # The default schedule at a rate that still descends when its 30 steps are up.
+    falling = smoke_run(
+        root / "falling",
+        TINY + ["optimizer.lr=1e-2", "trainer.max_steps=30", "trainer.val_check_interval=5"],
+        cache_dir,
+    )
+    return floor, flat, falling
+
+
+def test_the_rate_halves_after_each_validation_without_improvement_and_training_stops_below_the_floor(runs):
+    floor, _, _ = runs
+    rates = [rate for _, rate in _scalars(floor, "schedule/lr")]  # logged in float32
+    assert rates == pytest.approx(
+        [1e-4, 5e-5, 2.5e-5, 1.25e-5, 6.25e-6], rel=1e-6
+    )  # below 1e-5 after the fifth validation
+    assert json.loads((floor / "results.json").read_text())["steps"] == 10
+    # The optimiser trained at each rate from the step after the validation that set it (Lightning's
+    # monitor logs at step k the rate of the (k + 1)-th step; validations follow steps 2, 4, 6 and 8).
+    adam = [rate for _, rate in _scalars(floor, "lr-Adam")]
+    assert adam == pytest.approx([1e-4] * 4 + [5e-5] * 2 + [2.5e-5] * 2 + [1.25e-5] * 2, rel=1e-6)
+
+
+def test_training_stops_when_the_median_has_not_improved_for_the_patience(runs):
+    _, flat, _ = runs
+    medians = [value for _, value in _scalars(flat, "val/median")]
+    assert len(medians) == 7 and len(set(medians)) == 1  # the first, then six without improvement
+    assert json.loads((flat / "results.json").read_text())["steps"] == 14
+
+
+def test_the_report_says_a_flat_run_stopped_and_a_descending_one_did_not(runs):
+    _, flat, falling = runs
+    table = report.report([flat.parent])
+    rows = {
+        line.split(" | ")[0][2:]: line.strip("| ").split(" | ")
+        for line in table.splitlines()
+        if line.startswith("| MLP (")
+    }
+    flat_row, falling_row = rows["MLP (flat)"], rows["MLP (falling)"]
+    assert flat_row[4] == "+0.0%" and flat_row[6].startswith("no trend") and flat_row[7] == "yes"
+    assert float(falling_row[4].rstrip("%")) < -5 and falling_row[7] == "no"

@@ -1,0 +1,171 @@
+"""Precise BatchNorm (sn.tasks.statistics): the test and the validations read BatchNorm statistics
+recomputed with the network's weights, not the running average of training."""
+
+import json
+import socket
+
+import lightning as L
+import pytest
+import torch
+from conftest import smoke_run
+
+from sn.errors import ConfigError
+from sn.evaluate import evaluate_run
+from sn.report import logged_losses
+from sn.tasks.statistics import PreciseBatchNorm, batch_norms, recompute_running_statistics
+from sn.train import load_checkpoint
+
+
+class StaleStatistics(L.Callback):
+    """Moves every BatchNorm's running statistics far from what the weights produce after the last
+    training step (before the end of training and before the validation at that step), as a
+    network still descending leaves them."""
+
+    def __init__(self, at_step: int):
+        self.at_step = at_step
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if trainer.global_step == self.at_step:
+            for norm in batch_norms(pl_module):
+                norm.running_mean.add_(3 * norm.running_var.sqrt() + 1)
+                norm.running_var.mul_(9)
+
+
+SMOKE = ["task=temporal", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
+STALE = ["+callbacks.stale._target_=test_statistics.StaleStatistics", "+callbacks.stale.at_step=4"]
+
+
+def _numbers(test: dict) -> dict[str, float]:
+    return {k: v for k, v in test.items() if k in ("mean", "std", "median", "p90")}
+
+
+def _weights(run) -> dict[str, torch.Tensor]:
+    state = load_checkpoint(run / "checkpoints" / "last.ckpt")["state_dict"]
+    return {k: v for k, v in state.items() if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))}
+
+
+def _statistics(run) -> list[torch.Tensor]:
+    state = load_checkpoint(run / "checkpoints" / "last.ckpt")["state_dict"]
+    return [v for k, v in state.items() if k.endswith(("running_mean", "running_var"))]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, cache_dir):
+    """Smoke runs of 4 steps, validated at step 4, whose last periodic checkpoint is that of the
+    final step: one plain, two with stale statistics at step 4, precise or not."""
+    root = tmp_path_factory.mktemp("statistics")
+    every = ["checkpoint_every_n_steps=4"]
+    plain = smoke_run(root / "plain", SMOKE + every, cache_dir)
+    stale = smoke_run(root / "stale", SMOKE + every + STALE, cache_dir)
+    running = smoke_run(
+        root / "running",
+        SMOKE
+        + every
+        + STALE
+        + ["callbacks.precise_batchnorm.final_batches=0", "callbacks.precise_batchnorm.validation_batches=0"],
+        cache_dir,
+    )
+    return plain, stale, running
+
+
+def test_a_run_with_stale_running_statistics_tests_its_recomputed_ones_and_its_checkpoint_holds_them(runs):
+    plain, stale, running = runs
+    results = json.loads((stale / "results.json").read_text())
+    assert results["batchnorm"] == {"test": "recomputed", "final_batches": 3, "validation_batches": 2}
+    assert torch.isfinite(torch.tensor(results["test"]["mean"]))
+    # The same weights with the statistics made stale test the same: the recomputed statistics replaced them.
+    assert _weights(stale).keys() == _weights(plain).keys()
+    assert all(torch.equal(a, b) for a, b in zip(_weights(stale).values(), _weights(plain).values()))
+    plain_test = json.loads((plain / "results.json").read_text())["test"]
+    assert _numbers(results["test"]) == pytest.approx(_numbers(plain_test), rel=1e-5)
+    # The checkpoint holds the tested statistics (the periodic save at step 4 came before them):
+    # evaluating it as trained, and recomputing over the same batches, reproduce the run's test.
+    as_trained = json.loads(evaluate_run(stale, []).read_text())["test"]
+    recomputed = json.loads(evaluate_run(stale, [], recomputed_statistics=3).read_text())["test"]
+    assert _numbers(as_trained) == pytest.approx(_numbers(results["test"]), rel=1e-5)
+    assert _numbers(recomputed) == pytest.approx(_numbers(results["test"]), rel=1e-5)
+    # Without precise BatchNorm the stale statistics are what the test measures.
+    kept = json.loads((running / "results.json").read_text())
+    assert kept["batchnorm"] == {"test": "running", "final_batches": 0, "validation_batches": 0}
+    assert abs(kept["test"]["mean"] / results["test"]["mean"] - 1) > 0.1
+
+
+def test_each_validation_reads_recomputed_statistics_and_leaves_training_as_it_was(runs, tmp_path, cache_dir):
+    plain, stale, running = runs
+    # The stale statistics came before the validation at step 4, which read the recomputed ones.
+    [(step, value)] = logged_losses(stale)["validation"]
+    [(_, same)] = logged_losses(plain)["validation"]
+    [(_, lagging)] = logged_losses(running)["validation"]
+    assert step == 3 and value == pytest.approx(same, rel=1e-5)
+    assert abs(lagging / value - 1) > 0.1
+    # After the validation the running statistics of training came back (the stale ones here):
+    # a run that keeps its running statistics at the end checkpoints exactly them.
+    kept = smoke_run(
+        tmp_path / "validated",
+        SMOKE + STALE + ["checkpoint_every_n_steps=4", "callbacks.precise_batchnorm.final_batches=0"],
+        cache_dir,
+    )
+    assert all(torch.equal(a, b) for a, b in zip(_statistics(kept), _statistics(running), strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(_weights(kept).values(), _weights(running).values(), strict=True))
+
+
+@pytest.mark.parametrize("key", ["final_batches", "validation_batches"])
+def test_a_negative_number_of_batches_is_refused_naming_the_key(key):
+    with pytest.raises(ConfigError, match=f"callbacks.precise_batchnorm.{key}=-1"):
+        PreciseBatchNorm(**{key: -1})
+
+
+BATCHES = 4
+
+
+def _net_and_batches(patches):
+    from test_precision import _net_and_batch
+
+    net, _, packed = _net_and_batch("temporal", "dirac", patches, meshes=4)
+    torch.manual_seed(7)
+    return net, [net.random_batch(packed) for _ in range(BATCHES)]
+
+
+def _rank(rank: int, world: int, port: int, patches, out: str) -> None:
+    torch.distributed.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    try:
+        net, batches = _net_and_batches(patches)
+        share = batches[rank::world]
+        used = recompute_running_statistics(net, share, len(share), seed=0)
+        assert used == len(share)
+        if rank == 0:
+            torch.save([(m.running_mean, m.running_var) for m in batch_norms(net)], out)
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_the_ranks_average_is_the_single_process_average_over_the_same_batches(patches, tmp_path):
+    net, batches = _net_and_batches(patches)
+    recompute_running_statistics(net, batches, BATCHES, seed=0)
+    single = [(m.running_mean.clone(), m.running_var.clone()) for m in batch_norms(net)]
+    with socket.socket() as free:
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    out = tmp_path / "ranks.pt"
+    torch.multiprocessing.spawn(_rank, args=(2, port, patches, str(out)), nprocs=2)
+    ranks = torch.load(out)
+    assert len(ranks) == len(single) > 2
+    for (mean, var), (mean_ddp, var_ddp) in zip(single, ranks):
+        assert torch.allclose(mean, mean_ddp, rtol=1e-5, atol=1e-6)
+        assert torch.allclose(var, var_ddp, rtol=1e-5, atol=1e-6)
+    # One rank's batches alone are not the average over all of them.
+    alone = _net_and_batches(patches)[0]
+    recompute_running_statistics(alone, batches[:2], 2, seed=0)
+    assert not all(torch.allclose(m.running_var, v, rtol=1e-5) for m, (_, v) in zip(batch_norms(alone), single))
+
+
+def test_validations_between_training_steps_leave_a_sampling_task_trained_as_without_them(tmp_path, cache_dir):
+    # The VAE samples its posterior in training: recomputing the statistics must not move the
+    # run's random stream, nor leave its statistics behind, or the steps after a validation differ.
+    every_two = ["task=vae", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
+    every_two += ["trainer.val_check_interval=2", "callbacks.precise_batchnorm.final_batches=0"]
+    validated = smoke_run(tmp_path / "validated", every_two, cache_dir)
+    plain = smoke_run(tmp_path / "plain", every_two + ["callbacks.precise_batchnorm.validation_batches=0"], cache_dir)
+    assert all(torch.equal(a, b) for a, b in zip(_weights(validated).values(), _weights(plain).values(), strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(_statistics(validated), _statistics(plain), strict=True))
+    assert logged_losses(validated)["validation"] != logged_losses(plain)["validation"]

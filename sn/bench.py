@@ -1,4 +1,4 @@
-"""Benchmarks: `python -m sn.bench {step,operators,data} [--json]`.
+"""Benchmarks: `python -m sn.bench {step,operators,data,statistics} [--json]`.
 
 Every figure that is compared is measured side by side in the same process, with
 the measurements interleaved, because absolute times on shared machines drift.
@@ -7,6 +7,7 @@ the measurements interleaved, because absolute times on shared machines drift.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import resource
 import statistics
@@ -307,6 +308,63 @@ def bench_data(
     }
 
 
+def bench_statistics(task: str, model: str, experiment: str, steps: int, overrides: Sequence[str] = ()) -> dict:
+    """What precise BatchNorm (sn.tasks.statistics) costs at `experiment`'s data and the run's
+    config: a training step, the validation pass, and recomputing the statistics over the
+    config's validation and final batch counts, each timed in this process, side by side."""
+    from sn.tasks.statistics import recompute_running_statistics
+
+    cfg = load_config([f"task={task}", f"model={model}", f"experiment={experiment}", *overrides])
+    net = build_task(cfg)
+    dm = build_data(cfg, net)
+    dm.prepare_data()
+    dm.setup()
+    optimizer = net.configure_optimizers()["optimizer"]
+    batches = list(itertools.islice(dm.statistics_loader(cfg.seed), steps + 1))
+    net.train()
+    step_times = []
+    for i, batch_data in enumerate(batches):
+        start = time.perf_counter()
+        loss = net.loss(batch_data).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if i:  # the first step warms up
+            step_times.append(time.perf_counter() - start)
+    step = sum(step_times) / len(step_times)
+    net.eval()
+    start = time.perf_counter()
+    with torch.no_grad():
+        for batch_data in dm.val_dataloader():
+            net.validation_values(batch_data)
+    validation = time.perf_counter() - start
+    precise = cfg.callbacks.precise_batchnorm
+    timed = {}
+    for name in ("validation_batches", "final_batches"):
+        count = int(precise[name])
+        start = time.perf_counter()
+        if count:
+            recompute_running_statistics(net, dm.statistics_loader(cfg.seed), count, cfg.seed)
+        timed[name] = (count, time.perf_counter() - start)
+    interval = int(cfg.trainer.val_check_interval)
+    (val_count, val_recompute), (final_count, final_recompute) = timed.values()
+    return {
+        "task": task,
+        "model": model,
+        "experiment": experiment,
+        "step_s": step,
+        "validation_s": validation,
+        "validation_batches": val_count,
+        "recompute_validation_s": val_recompute,
+        "recompute_over_validation": val_recompute / validation,
+        "val_check_interval": interval,
+        "recompute_over_training_between_validations": val_recompute / (interval * step),
+        "final_batches": final_count,
+        "recompute_final_s": final_recompute,
+        "recompute_final_in_steps": final_recompute / step,
+    }
+
+
 def _print(result: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(result))
@@ -352,7 +410,13 @@ def main(argv=None) -> None:
     data.add_argument("--steps", type=int, default=6)
     data.add_argument("--workers", type=int, default=None, help="default: the preset's data.num_workers")
     data.add_argument("overrides", nargs="*", help="config overrides, as for python -m sn.run")
-    for p in (step, ops, data):
+    stats = sub.add_parser("statistics", help="what precise BatchNorm costs: per validation and at the end")
+    stats.add_argument("--task", default="temporal", help="a task config of conf/task")
+    stats.add_argument("--model", default="dirac", choices=list(MODELS))
+    stats.add_argument("--experiment", default="quick", help="the preset whose data and config to use")
+    stats.add_argument("--steps", type=int, default=10, help="training steps timed")
+    stats.add_argument("overrides", nargs="*", help="config overrides, as for python -m sn.run")
+    for p in (step, ops, data, stats):
         p.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if getattr(args, "threads", None):
@@ -372,6 +436,8 @@ def main(argv=None) -> None:
         )
     elif args.command == "operators":
         result = bench_operators(args.vertices, args.repeats)
+    elif args.command == "statistics":
+        result = bench_statistics(args.task, args.model, args.experiment, args.steps, args.overrides)
     else:
         result = bench_data(
             args.task, args.model, args.experiment, args.batch, args.steps, args.workers, args.overrides

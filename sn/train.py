@@ -89,6 +89,9 @@ def resume_subdir(resume: str | None) -> str:
 
 # What a resume in place may change; any other difference from the run's own config is refused.
 RESUME_MAY_CHANGE = ("trainer.max_steps", "threads", "resume")
+# ... and keys below these: precise BatchNorm changes what validations and the test read, never the
+# training itself (runs from before it have no such keys, and take the default on resuming).
+RESUME_MAY_CHANGE_BELOW = ("callbacks.precise_batchnorm.",)
 
 
 def _flat(node, prefix: str = "") -> dict:
@@ -107,12 +110,17 @@ def check_same_config(run: Path, cfg: DictConfig) -> None:
     # trainer.max_steps) compare as the same interpolation.
     was = _flat(OmegaConf.to_container(OmegaConf.load(saved), resolve=False))
     now = _flat(OmegaConf.to_container(cfg, resolve=False))
-    differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k) and k not in RESUME_MAY_CHANGE)
+    differ = sorted(
+        k
+        for k in set(was) | set(now)
+        if was.get(k) != now.get(k) and k not in RESUME_MAY_CHANGE and not k.startswith(RESUME_MAY_CHANGE_BELOW)
+    )
     if differ:
         shown = ", ".join(f"{k} ({was.get(k)!r} -> {now.get(k)!r})" for k in differ[:8])
         raise ConfigError(
             f"resume={run} continues that run in place, with its own config; this one differs in "
-            f"{shown}{' ...' if len(differ) > 8 else ''}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} may "
+            f"{shown}{' ...' if len(differ) > 8 else ''}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} and "
+            f"{RESUME_MAY_CHANGE_BELOW[0]}* may "
             f"change; to train on with other settings, start a new run folder from its checkpoint: "
             f"resume={run / CHECKPOINT}"
         )
@@ -330,10 +338,12 @@ def check_resumable(checkpoint: str | Path, task: Task) -> None:
         )
 
 
-def batchnorm_record(callbacks) -> dict:
-    """What results.json says of the BatchNorm statistics that the test used."""
+def batchnorm_record(callbacks, ranks: int) -> dict:
+    """What results.json says of the BatchNorm statistics that the test used (under DDP each of
+    the `ranks` drew the batch counts)."""
     precise = [c for c in callbacks if isinstance(c, PreciseBatchNorm)]
-    return precise[0].record() if precise else {"test": "running", "final_batches": 0, "validation_batches": 0}
+    record = precise[0].record() if precise else {"test": "running", "final_batches": 0, "validation_batches": 0}
+    return {**record, "ranks": ranks}
 
 
 def test_results(trainer: L.Trainer, task: Task, datamodule: MeshDataModule, **fields) -> dict:
@@ -419,7 +429,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         steps=trainer.global_step,
         wall_s=round(time.perf_counter() - started, 2),
         output_dir=str(output_dir),
-        batchnorm=batchnorm_record(callbacks),
+        batchnorm=batchnorm_record(callbacks, trainer.world_size),
     )
     if trainer.is_global_zero:
         write_results(results, output_dir)

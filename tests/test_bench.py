@@ -111,3 +111,16 @@ def test_step_benchmark_times_each_precision_side_by_side_and_names_the_cpu():
 def test_step_benchmark_refuses_a_precision_it_cannot_time():
     with pytest.raises(ValueError, match="--precision 16-mixed: choose from 32-true, bf16-mixed"):
         bench.bench_step("temporal", "mlp", 2, 120, 1, 8, "cpu", 1, 0, precisions=("16-mixed",))
+
+
+def test_statistics_benchmark_times_the_recomputations_of_the_config_beside_a_step(cache_dir, capsys):
+    overrides = ["model.depth=2", "model.width=8", f"data.cache_dir={cache_dir}"]
+    bench.main(["statistics", "--experiment", "smoke", "--steps", "2", "--model", "laplace", *overrides, "--json"])
+    result = json.loads(capsys.readouterr().out)
+    # The smoke preset's counts (conf/preset/temporal/smoke.yaml) and its validation interval.
+    assert (result["validation_batches"], result["final_batches"], result["val_check_interval"]) == (2, 3, 4)
+    assert min(result["step_s"], result["validation_s"], result["recompute_validation_s"]) > 0
+    assert result["recompute_over_validation"] == pytest.approx(
+        result["recompute_validation_s"] / result["validation_s"]
+    )
+    assert result["recompute_final_in_steps"] == pytest.approx(result["recompute_final_s"] / result["step_s"])

@@ -46,7 +46,7 @@ def _weights(run) -> dict[str, torch.Tensor]:
 
 def _statistics(run) -> list[torch.Tensor]:
     state = load_checkpoint(run / "checkpoints" / "last.ckpt")["state_dict"]
-    return [v for k, v in state.items() if k.endswith(("running_mean", "running_var"))]
+    return [v for k, v in state.items() if k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +71,7 @@ def runs(tmp_path_factory, cache_dir):
 def test_a_run_with_stale_running_statistics_tests_its_recomputed_ones_and_its_checkpoint_holds_them(runs):
     plain, stale, running = runs
     results = json.loads((stale / "results.json").read_text())
-    assert results["batchnorm"] == {"test": "recomputed", "final_batches": 3, "validation_batches": 2}
+    assert results["batchnorm"] == {"test": "recomputed", "final_batches": 3, "validation_batches": 2, "ranks": 1}
     assert torch.isfinite(torch.tensor(results["test"]["mean"]))
     # The same weights with the statistics made stale test the same: the recomputed statistics replaced them.
     assert _weights(stale).keys() == _weights(plain).keys()
@@ -86,7 +86,7 @@ def test_a_run_with_stale_running_statistics_tests_its_recomputed_ones_and_its_c
     assert _numbers(recomputed) == pytest.approx(_numbers(results["test"]), rel=1e-5)
     # Without precise BatchNorm the stale statistics are what the test measures.
     kept = json.loads((running / "results.json").read_text())
-    assert kept["batchnorm"] == {"test": "running", "final_batches": 0, "validation_batches": 0}
+    assert kept["batchnorm"] == {"test": "running", "final_batches": 0, "validation_batches": 0, "ranks": 1}
     assert abs(kept["test"]["mean"] / results["test"]["mean"] - 1) > 0.1
 
 
@@ -115,7 +115,8 @@ def test_a_negative_number_of_batches_is_refused_naming_the_key(key):
         PreciseBatchNorm(**{key: -1})
 
 
-BATCHES = 4
+# Three: the ranks hold two and one, so their averages must be weighted by their batch counts.
+BATCHES = 3
 
 
 def _net_and_batches(patches):
@@ -169,3 +170,27 @@ def test_validations_between_training_steps_leave_a_sampling_task_trained_as_wit
     assert all(torch.equal(a, b) for a, b in zip(_weights(validated).values(), _weights(plain).values(), strict=True))
     assert all(torch.equal(a, b) for a, b in zip(_statistics(validated), _statistics(plain), strict=True))
     assert logged_losses(validated)["validation"] != logged_losses(plain)["validation"]
+
+
+def test_a_run_from_before_precise_batchnorm_resumes_in_place_with_it(tmp_path):
+    from omegaconf import OmegaConf
+
+    from sn.train import check_same_config, load_config
+
+    cfg = load_config(SMOKE)
+    older = OmegaConf.to_container(cfg, resolve=False)
+    del older["callbacks"]["precise_batchnorm"]
+    (tmp_path / ".hydra").mkdir()
+    (tmp_path / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(older))
+    check_same_config(tmp_path, cfg)  # precise BatchNorm never changes the training itself
+    check_same_config(tmp_path, load_config(SMOKE + ["callbacks.precise_batchnorm.final_batches=7"]))
+    with pytest.raises(ConfigError, match=r"model.width \(8 -> 9\)"):
+        check_same_config(tmp_path, load_config(SMOKE[:-1] + ["model.width=9"]))
+
+
+def test_a_sampling_tasks_test_is_reproduced_by_evaluating_its_checkpoint(tmp_path, cache_dir):
+    # The VAE's negative ELBO draws one posterior sample per mesh: the test seeds its draws.
+    run = smoke_run(tmp_path / "vae", ["task=vae", "model=mlp", "experiment=smoke", "model.depth=1"], cache_dir)
+    own = json.loads((run / "results.json").read_text())["test"]
+    again = json.loads(evaluate_run(run, []).read_text())["test"]
+    assert _numbers(again) == pytest.approx(_numbers(own), rel=1e-6)

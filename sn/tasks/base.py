@@ -323,8 +323,13 @@ class Task(L.LightningModule):
                 global_step=self.global_step,
             )
 
+    # The test's own random draws (the VAE's posterior sample) start from this seed, so that
+    # `sn.evaluate <run>` reproduces the run's test and evaluations of one run compare.
+    TEST_SEED = 0
+
     def on_test_epoch_start(self) -> None:
         self._test_values = []
+        torch.manual_seed(self.TEST_SEED)
 
     def test_step(self, batch, batch_idx: int) -> None:
         self.record_test(*self.evaluate(batch))

@@ -156,6 +156,14 @@ class PreciseBatchNorm(L.Callback):
         self._recompute(trainer, pl_module, self.validation_batches)
 
     def on_validation_end(self, trainer, pl_module) -> None:
+        self._restore(pl_module)
+
+    def on_exception(self, trainer, pl_module, exception) -> None:
+        # A SIGTERM between validation batches: the checkpoint saved on it (RunCheckpoints, ordered
+        # after this) must hold the running statistics of training, not the validation's.
+        self._restore(pl_module)
+
+    def _restore(self, pl_module) -> None:
         if self._saved is not None:
             restore_statistics(pl_module, self._saved)
             self._saved = None

@@ -330,6 +330,33 @@ def test_medium_sweep_varies_model_and_training_seed_on_one_dataset_seeds_outerm
 
 
 @pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
+def test_correspondence_seeds_sweep_runs_the_faust_layout_with_seeds_outermost(tmp_path):
+    cmd = [
+        sys.executable,
+        "-m",
+        "sn.run",
+        "--config-dir",
+        str(ROOT / "sweeps"),
+        "--config-name",
+        "correspondence_seeds",
+    ]
+    done = subprocess.run(cmd + ["--cfg", "all"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    params = done.stdout.split("params:", 1)[1].split("\n")[1:3]
+    assert [line.strip() for line in params] == ["seed: 0,1,2", "model: dirac,laplace,pointcloud,mlp"]
+    assert "experiment: quick" in done.stdout and "task: correspondence" in done.stdout
+    # MPI-FAUST's layout in every family: 10 subjects in 10 poses, the last 2 subjects test.
+    quick = load_config(["task=correspondence", "experiment=quick"])
+    assert (quick.data.subjects, quick.data.poses, quick.data.test_subjects, quick.data.holdout) == (
+        10,
+        10,
+        2,
+        "subjects",
+    )
+    assert len(quick.data.shapes) == 3
+
+
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_seeds_sweep_is_the_medium_sweep_at_1500_steps_with_seeds_outermost(tmp_path):
     cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(ROOT / "sweeps"), "--config-name", "temporal_seeds"]
     done = subprocess.run(cmd + ["--cfg", "all"], cwd=tmp_path, capture_output=True, text=True, timeout=120)

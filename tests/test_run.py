@@ -302,24 +302,21 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     assert picture.shape[:2] == (1020, 1090) and picture[..., :3].std() > 0.02
 
 
-@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
-def test_medium_sweep_varies_model_and_training_seed_on_one_dataset_seeds_outermost(tmp_path):
-    cmd = [
-        sys.executable,
-        "-m",
-        "sn.run",
-        "--config-dir",
-        str(ROOT / "sweeps"),
-        "--config-name",
-        "temporal_medium",
-        "--cfg",
-        "all",
-    ]
-    done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+def _sweep_composition(name: str, folder) -> str:
+    """The whole config that Hydra composes for sweeps/<name>.yaml (`--cfg all`), after checking that
+    it sweeps the three seeds as the outer loop over the four models."""
+    cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(ROOT / "sweeps"), "--config-name", name, "--cfg", "all"]
+    done = subprocess.run(cmd, cwd=folder, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     params = done.stdout.split("params:", 1)[1].split("\n")[1:3]
     assert [line.strip() for line in params] == ["seed: 0,1,2", "model: dirac,laplace,pointcloud,mlp"]
-    assert "experiment: medium" in done.stdout
+    return done.stdout
+
+
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
+def test_medium_sweep_varies_model_and_training_seed_on_one_dataset_seeds_outermost(tmp_path):
+    composed = _sweep_composition("temporal_medium", tmp_path)
+    assert "experiment: medium" in composed
     medium = load_config(["experiment=medium", "seed=1"])
     assert (medium.trainer.max_steps, medium.model.width, medium.model.depth) == (3000, 64, 15)
     assert medium.data.seed == 0 and medium.seed == 1, "seeds vary training, not the test set"
@@ -331,20 +328,8 @@ def test_medium_sweep_varies_model_and_training_seed_on_one_dataset_seeds_outerm
 
 @pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_correspondence_seeds_sweep_runs_the_faust_layout_with_seeds_outermost(tmp_path):
-    cmd = [
-        sys.executable,
-        "-m",
-        "sn.run",
-        "--config-dir",
-        str(ROOT / "sweeps"),
-        "--config-name",
-        "correspondence_seeds",
-    ]
-    done = subprocess.run(cmd + ["--cfg", "all"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-3000:]
-    params = done.stdout.split("params:", 1)[1].split("\n")[1:3]
-    assert [line.strip() for line in params] == ["seed: 0,1,2", "model: dirac,laplace,pointcloud,mlp"]
-    assert "experiment: quick" in done.stdout and "task: correspondence" in done.stdout
+    composed = _sweep_composition("correspondence_seeds", tmp_path)
+    assert "experiment: quick" in composed and "task: correspondence" in composed
     # MPI-FAUST's layout in every family: 10 subjects in 10 poses, the last 2 subjects test.
     quick = load_config(["task=correspondence", "experiment=quick"])
     assert (quick.data.subjects, quick.data.poses, quick.data.test_subjects, quick.data.holdout) == (
@@ -358,15 +343,11 @@ def test_correspondence_seeds_sweep_runs_the_faust_layout_with_seeds_outermost(t
 
 @pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
 def test_seeds_sweep_is_the_medium_sweep_at_1500_steps_with_seeds_outermost(tmp_path):
-    cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(ROOT / "sweeps"), "--config-name", "temporal_seeds"]
-    done = subprocess.run(cmd + ["--cfg", "all"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-3000:]
-    params = done.stdout.split("params:", 1)[1].split("\n")[1:3]
-    assert [line.strip() for line in params] == ["seed: 0,1,2", "model: dirac,laplace,pointcloud,mlp"]
-    assert "experiment: medium" in done.stdout
-    assert "max_steps: 1500" in done.stdout and "val_check_interval: 250" in done.stdout
+    composed = _sweep_composition("temporal_seeds", tmp_path)
+    assert "experiment: medium" in composed
+    assert "max_steps: 1500" in composed and "val_check_interval: 250" in composed
     medium = load_config(["experiment=medium"])
-    assert "width: 64" in done.stdout and medium.model.width == 64
+    assert "width: 64" in composed and medium.model.width == 64
 
 
 @pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min

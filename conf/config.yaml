@@ -23,6 +23,10 @@ checkpoint_every_n_steps: 500
 threads: null
 
 hydra:
+  callbacks:
+    # A sweep in which a run failed on a user error exits 1 at its end, naming the runs.
+    sweep_failures:
+      _target_: sn.run.SweepFailures
   # A resume in place writes its config into .hydra/resume-<n>/, never over the run's own.
   output_subdir: ${resume_subdir:${resume}}
   run:

@@ -26,8 +26,9 @@ from sn.geometry import dirac, laplacian
 from sn.geometry.mesh import grid_mesh
 from sn.nn import MODELS, count_parameters
 from sn.nn.blocks import NormLinear
+from sn.errors import ConfigError, UserError
 from sn.tasks.base import Task
-from sn.train import build_data, build_task, load_config
+from sn.train import PRECISIONS, build_data, build_task, load_config
 
 
 def _sync(device: torch.device) -> None:
@@ -61,9 +62,6 @@ def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
 def task_class(task: str) -> type[Task]:
     """The Task class of the task config `task` (conf/task/<task>.yaml)."""
     return get_class(load_config([f"task={task}"]).task._target_)
-
-
-PRECISIONS = ("32-true", "bf16-mixed")  # Lightning's names of what sn.bench step can time
 
 
 def cpu_name_and_bf16_flags() -> dict:
@@ -378,6 +376,21 @@ def _print(result: dict, as_json: bool) -> None:
         print(f"{key:<{width}}  {value}")
 
 
+# The least of each count flag that measures something (None: the flag is not set). A choice for
+# --vertices: a grid or patch of fewer than 16 vertices has almost no interior, so its timing
+# measures the call's overhead and not the operator.
+LEAST = {"batch": 1, "vertices": 16, "depth": 1, "width": 1, "repeats": 1, "warmup": 0, "steps": 1}
+LEAST |= {"workers": 0, "threads": 1}
+
+
+def check_counts(args) -> None:
+    """ConfigError naming the flag, for a count below what measures anything (LEAST)."""
+    for name, least in LEAST.items():
+        value = getattr(args, name, None)
+        if value is not None and value < least:
+            raise ConfigError(f"--{name} {value}: give {least} or more")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m sn.bench", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -419,29 +432,34 @@ def main(argv=None) -> None:
     for p in (step, ops, data, stats):
         p.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
-    if getattr(args, "threads", None):
-        torch.set_num_threads(args.threads)
-    if args.command == "step":
-        result = bench_step(
-            args.task,
-            args.model,
-            args.batch,
-            args.vertices,
-            args.depth,
-            args.width,
-            args.device,
-            args.repeats,
-            args.warmup,
-            args.precision,
-        )
-    elif args.command == "operators":
-        result = bench_operators(args.vertices, args.repeats)
-    elif args.command == "statistics":
-        result = bench_statistics(args.task, args.model, args.experiment, args.steps, args.overrides)
-    else:
-        result = bench_data(
-            args.task, args.model, args.experiment, args.batch, args.steps, args.workers, args.overrides
-        )
+    try:
+        check_counts(args)
+        if getattr(args, "threads", None):
+            torch.set_num_threads(args.threads)
+        if args.command == "step":
+            result = bench_step(
+                args.task,
+                args.model,
+                args.batch,
+                args.vertices,
+                args.depth,
+                args.width,
+                args.device,
+                args.repeats,
+                args.warmup,
+                args.precision,
+            )
+        elif args.command == "operators":
+            result = bench_operators(args.vertices, args.repeats)
+        elif args.command == "statistics":
+            result = bench_statistics(args.task, args.model, args.experiment, args.steps, args.overrides)
+        else:
+            result = bench_data(
+                args.task, args.model, args.experiment, args.batch, args.steps, args.workers, args.overrides
+            )
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
     _print(result, args.json)
 
 

@@ -16,6 +16,7 @@ import sys
 
 from hydra.utils import get_class
 
+from sn.errors import UserError
 from sn.train import instantiate, load_config
 
 
@@ -39,7 +40,11 @@ def main(argv=None) -> None:
     parser.add_argument("--figure", help="write the task's picture of its data (a PNG), where it draws one")
     parser.add_argument("overrides", nargs="*", help="config overrides, as for python -m sn.run")
     args = parser.parse_args(argv)
-    task, report = diagnosis(args.overrides, args.checkpoint, args.figure)
+    try:
+        task, report = diagnosis(args.overrides, args.checkpoint, args.figure)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
     print(json.dumps(report, default=float) if args.json else task.diagnosis_text(report))
 
 

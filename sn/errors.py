@@ -9,3 +9,7 @@ class UserError(Exception):
 
 class ConfigError(UserError, ValueError):
     """A config value that cannot be used."""
+
+
+class DivergedError(UserError, FloatingPointError):
+    """Training whose loss or metric became non-finite: the message names the step and the fix."""

@@ -48,11 +48,12 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from sn.errors import ConfigError, UserError
-from sn.predict import check_statistics_batches, evaluate, fresh_folder, load_run
+from sn.predict import check_statistics_batches, evaluate, evaluation_trainer, load_run
+from sn.runs import claimed, run_config
 from sn.tasks.statistics import recompute_running_statistics
 from sn.geometry.perturb import Perturbation
 from sn.report import AS_TRAINED, EVALUATIONS, find_runs
-from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, instantiate, safe_path_part
+from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, instantiate, safe_path_part, short_name
 
 PERTURB = "perturb"  # the config group of perturbations (conf/perturb/)
 BATCH_STATISTICS = "batch-statistics"  # the name part of an evaluation with --batch-statistics
@@ -124,6 +125,30 @@ def perturbations() -> list[str]:
     return sorted(p.name.removesuffix(".yaml") for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
+def check_test_overrides(cfg, overrides: Sequence[tuple[str, object, str]]) -> None:
+    """ConfigError for a data override that would not change the test (the data module's declared
+    TRAINING_ONLY_KEYS), or that would change what the checkpoint's outputs mean (CHECKPOINT_KEYS)."""
+    from hydra.utils import get_class
+
+    module = get_class(cfg.data._target_)  # one of sn's own: sn.runs.run_config checked it
+    for key, value, text in overrides:
+        if not key.startswith("data."):
+            continue
+        top = key.split(".")[1]
+        if top in module.TRAINING_ONLY_KEYS:
+            raise ConfigError(
+                f"{text}: data.{top} changes what training sees, never the test, so this evaluation would "
+                "measure the run's own test again under another name; change keys of the test data"
+            )
+        trained = OmegaConf.to_container(cfg.data, resolve=True).get(top)
+        if top in module.CHECKPOINT_KEYS and _text(value) != _text(trained):
+            raise ConfigError(
+                f"{text}: the checkpoint's outputs stand for data.{top}={_text(trained)}, in that order, so "
+                f"another data.{top} would score them against other meanings; keep data.{top} and change "
+                "other keys of the test data"
+            )
+
+
 def evaluation_config(cfg, overrides: Sequence[tuple[str, object, str]]):
     """The run's config with data keys replaced; ConfigError naming a key the data group lacks."""
     cfg = cfg.copy()
@@ -155,51 +180,60 @@ def evaluate_run(
     if recomputed_statistics is not None:
         check_statistics_batches(recomputed_statistics)
     trained_cfg, task, checkpoint, steps = load_run(run)
+    check_test_overrides(trained_cfg, overrides)
     cfg = evaluation_config(trained_cfg, overrides)
     texts = [text for _, _, text in overrides] + ([BATCH_STATISTICS] if batch_statistics else [])
     if recomputed_statistics is not None:
         texts.append(RECOMPUTED_STATISTICS.format(recomputed_statistics))
-    name = safe_path_part(",".join(texts)) if texts else AS_TRAINED
+    name = short_name(safe_path_part(",".join(texts))) if texts else AS_TRAINED  # the overrides are recorded
     perturbing = perturbation(overrides)
-    out = fresh_folder(run / EVALUATIONS / name, force, "an evaluation", elsewhere="")
-    datamodule = build_data(cfg, task)
-    if perturbing is not None:
-        datamodule.perturb_test(perturbing)
-    datamodule.prepare_data()
-    datamodule.setup()
-    record = {"run": str(run), "name": name, "overrides": [text for _, _, text in overrides]}
-    if batch_statistics:
-        record["batch_statistics"] = True
-    if recomputed_statistics is not None:
-        # From the run's own training batches, as it trained: data overrides (the batch size, say)
-        # and perturbations apply to the test only.
-        training = datamodule if not overrides else build_data(trained_cfg, task)
-        training.prepare_data()
-        training.setup()
-        record["recomputed_statistics"] = recompute_running_statistics(
-            task, training.statistics_loader(int(cfg.seed)), recomputed_statistics, int(cfg.seed)
+    # Claimed now, so that of two evaluations of the same name at once, the second is refused.
+    with claimed(run, Path(EVALUATIONS) / name, force, "an evaluation") as out:
+        datamodule = build_data(cfg, task)
+        if perturbing is not None:
+            datamodule.perturb_test(perturbing)
+        datamodule.prepare_data()
+        datamodule.setup()
+        trainer = evaluation_trainer(cfg, batch_statistics)
+        record = {"run": str(run), "name": name, "overrides": [text for _, _, text in overrides]}
+        if batch_statistics:
+            record["batch_statistics"] = True
+        if recomputed_statistics is not None:
+            # From the run's own training batches, as it trained: data overrides (the batch size, say)
+            # and perturbations apply to the test only.
+            training = datamodule if not overrides else build_data(trained_cfg, task)
+            training.prepare_data()
+            training.setup()
+            record["recomputed_statistics"] = recompute_running_statistics(
+                task,
+                training.statistics_loader(int(cfg.seed)),
+                recomputed_statistics,
+                int(cfg.seed),
+                trainer.precision_plugin.forward_context,  # at the run's own precision, as it trained
+            )
+        if perturbing is not None:
+            record["perturbation"] = perturbing.record()
+        return evaluate(
+            trainer,
+            task,
+            datamodule,
+            checkpoint,
+            steps,
+            out,
+            evaluation=record,
+            no_learning=task.no_learning_results(datamodule),
         )
-    if perturbing is not None:
-        record["perturbation"] = perturbing.record()
-    return evaluate(
-        cfg,
-        task,
-        datamodule,
-        checkpoint,
-        steps,
-        out,
-        batch_statistics,
-        evaluation=record,
-        no_learning=task.no_learning_results(datamodule),
-    )
 
 
 def plan_lines(path: Path, extra: Sequence[str]) -> list[list[str]]:
     """The evaluations of a sweep file (`evaluations:`, a list of override lines), each with `extra`."""
+    import yaml
+
     try:
         plan = OmegaConf.load(path)
-    except (OSError, ValueError) as err:
-        raise ConfigError(f"--plan {path}: cannot read it ({err})") from None
+    except (OSError, ValueError, yaml.YAMLError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError(f"--plan {path}: cannot read it as YAML ({first})") from None
     entries = plan.get("evaluations") if isinstance(plan, DictConfig) else None
     if not entries or not all(isinstance(e, str) for e in entries):
         raise ConfigError(f"--plan {path}: give `evaluations:`, a list of override lines such as 'perturb=noise'")
@@ -248,12 +282,40 @@ def main(argv=None) -> None:
     try:
         lines = [overrides] if args.plan is None else plan_lines(args.plan, overrides)
         combinations = [combination for line in lines for combination in parse_overrides(line)]
-        for run in run_folders(args.run, args.sweep):
-            for combination in combinations:
-                print(evaluate_run(run, combination, args.force, args.batch_statistics, args.recomputed_statistics))
+        runs = run_folders(args.run, args.sweep)
+        for combination in combinations:  # every perturbation of the plan, before anything runs
+            perturbation(combination)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
+    # A refused run (its config, or one of its evaluations) is named, and the others go on.
+    refused = []
+    for run in [run for run in runs if _plan_fits(run, combinations, refused)]:
+        for combination in combinations:
+            try:
+                print(evaluate_run(run, combination, args.force, args.batch_statistics, args.recomputed_statistics))
+            except UserError as err:
+                refused.append((run, err))
+    for run, err in refused:
+        print(f"error: {run}: {err}" if args.sweep is not None else f"error: {err}", file=sys.stderr)
+    if refused:
+        if args.sweep is not None:
+            print(f"error: {len({r for r, _ in refused})} of the {len(runs)} runs refused (above)", file=sys.stderr)
+        sys.exit(1)
+
+
+def _plan_fits(run: Path, combinations, refused: list) -> bool:
+    """Whether every evaluation of the plan can be made of `run` (its config read, every override a
+    key of its test data), checked before any runs; else the reason is added to `refused`."""
+    try:
+        cfg = run_config(run)
+        for combination in combinations:
+            check_test_overrides(cfg, combination)
+            evaluation_config(cfg, combination)
+    except UserError as err:
+        refused.append((run, err))
+        return False
+    return True
 
 
 if __name__ == "__main__":

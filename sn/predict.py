@@ -15,31 +15,41 @@ written is printed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
 
 import lightning as L
 import numpy as np
-from omegaconf import OmegaConf
 
 from sn.errors import ConfigError, UserError
 from sn.geometry.mesh import MeshError, load_mesh
+from sn.runs import RUN_CONFIG, claimed, run_config
 from sn.tasks.statistics import batch_norms
-from sn.train import CHECKPOINT, build_data, build_task, load_checkpoint, safe_path_part, test_results, write_results
+from sn.train import (
+    CHECKPOINT,
+    build_data,
+    build_task,
+    check_precision,
+    load_checkpoint,
+    safe_path_part,
+    short_name,
+    test_results,
+    write_results,
+)
 
 
 def load_run(run: Path):
-    """(config, task with the checkpoint's weights, checkpoint path, its step) of a run folder."""
-    config, checkpoint = run / ".hydra" / "config.yaml", run / CHECKPOINT
-    if not config.is_file():
-        raise ConfigError(f"{run} is not a run folder: it has no .hydra/config.yaml")
+    """(config, task with the checkpoint's weights, checkpoint path, its step) of a run folder, whose
+    config is read as untrusted input (sn.runs.run_config)."""
+    config, checkpoint = run / RUN_CONFIG, run / CHECKPOINT
+    cfg = run_config(run)
     if not checkpoint.is_file():
         raise ConfigError(
             f"{run} has no {CHECKPOINT}: the run saved no checkpoint (resume it, or train longer "
             "than checkpoint_every_n_steps)"
         )
-    cfg = OmegaConf.load(config)
     task = build_task(cfg)
     state = load_checkpoint(checkpoint)
     try:
@@ -88,33 +98,32 @@ def check_statistics_batches(batches: int) -> None:
         raise ConfigError(f"--recomputed-statistics {batches}: give a number of training batches >= 1")
 
 
-def evaluate(
-    cfg, task, datamodule, checkpoint: Path, steps, out: Path, batch_statistics: bool = False, **fields
-) -> Path:
-    """The test set again: the results.json fields of a run, with `fields`, into `out`/results.json;
-    with `batch_statistics`, BatchNorm uses each test batch's statistics (BatchStatistics)."""
-    trainer = L.Trainer(
+def evaluation_trainer(cfg, batch_statistics: bool = False) -> L.Trainer:
+    """A trainer that tests as the run did: on its accelerator, at its own precision (so that an
+    evaluation without overrides reproduces the run's test); with `batch_statistics`, BatchNorm
+    uses each test batch's statistics (BatchStatistics)."""
+    check_precision(cfg.trainer.precision)
+    return L.Trainer(
         callbacks=[BatchStatistics()] if batch_statistics else [],
         logger=False,
         enable_checkpointing=False,
         enable_model_summary=False,
         enable_progress_bar=False,  # stdout carries the paths written
         accelerator=cfg.trainer.accelerator,
+        precision=cfg.trainer.precision,
         devices=1,
     )
+
+
+def evaluate(trainer: L.Trainer, task, datamodule, checkpoint: Path, steps, out: Path, **fields) -> Path:
+    """The test set again: the results.json fields of a run (its precision among them), with
+    `fields`, into `out`/results.json."""
     return write_results(
         test_results(trainer, task, datamodule, steps=steps, checkpoint=str(checkpoint), **fields), out
     )
 
 
-def fresh_folder(
-    folder: Path, force: bool, what: str = "predictions", elsewhere: str = ", or --out for another folder"
-) -> Path:
-    """`folder`, refused when it already holds files (an earlier call's `what`) unless `force`."""
-    if folder.is_dir() and any(folder.iterdir()) and not force:
-        raise ConfigError(f"{folder} already holds {what}; pass --force to overwrite them{elsewhere}")
-    return folder
-
+PREDICTIONS = "predictions"  # sn.predict's folder in a run folder, unless --out names another
 
 # A user's mesh may lie this far outside the training samples' range of each input measure
 # before sn.predict refuses it; the factor is a choice, wide enough for another mesh of the same kind.
@@ -159,7 +168,20 @@ def predict(
     """The predictions of a run (see the module's docstring): each call writes into a folder named
     by its inputs (test_sample_<k>, mesh_<stems>, test), and never over an earlier one unless `force`."""
     cfg, task, checkpoint, steps = load_run(run)
-    out = out or run / "predictions"
+    # Below the run folder unless the user chose --out; either way only through real folders.
+    top, below = (out, Path()) if out is not None else (run, Path(PREDICTIONS))
+    with contextlib.ExitStack() as claims:
+
+        def fresh(name: str) -> Path:
+            return claims.enter_context(
+                claimed(top, below / name, force, "predictions", elsewhere=", or give --out another folder")
+            )
+
+        return _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh)
+
+
+def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -> list[Path]:
+    """predict's work, each output folder made by `fresh(name)`."""
     datamodule = build_data(cfg, task)
     written = []
     if meshes:
@@ -170,7 +192,7 @@ def predict(
             raise MeshError(f"{', '.join(map(str, meshes))}: {err}") from None
         if not force:
             check_familiar(task, sample, datamodule, ", ".join(map(str, meshes)))
-        folder = fresh_folder(out / safe_path_part("mesh_" + "+".join(path.stem for path in meshes)), force)
+        folder = fresh(short_name(safe_path_part("mesh_" + "+".join(path.stem for path in meshes))))
         written += task.export(sample, folder, datamodule)
     if test or not meshes:
         datamodule.prepare_data()
@@ -179,9 +201,9 @@ def predict(
         dataset = datamodule.datasets["test"]
         if not 0 <= sample < len(dataset):
             raise ConfigError(f"--sample {sample}: the test set has {len(dataset)} samples")
-        written += task.export(dataset[sample], fresh_folder(out / f"test_sample_{sample}", force), datamodule)
+        written += task.export(dataset[sample], fresh(f"test_sample_{sample}"), datamodule)
     if test:
-        written.append(evaluate(cfg, task, datamodule, checkpoint, steps, fresh_folder(out / "test", force)))
+        written.append(evaluate(evaluation_trainer(cfg), task, datamodule, checkpoint, steps, fresh("test")))
     return written
 
 

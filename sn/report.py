@@ -62,9 +62,14 @@ def task_class(run_dir: Path, damage: list[str]) -> type[Task] | None:
     added to `damage`."""
     from hydra.utils import get_class
 
+    from sn.runs import project_targets
+
     config = run_dir / ".hydra" / "config.yaml"
     try:
         target = (yaml.safe_load(config.read_text()) or {}).get("task", {}).get("_target_")
+        if target not in project_targets():  # checked as text: importing a module runs it
+            damage.append(f"{config}: task._target_ {target!r} is not one of sn's own tasks")
+            return None
         task = get_class(target)
     except (OSError, yaml.YAMLError, AttributeError, ImportError, ValueError) as err:
         damage.append(f"{config}: names no task class ({type(err).__name__}: {err})")
@@ -307,13 +312,18 @@ class ReportRuns:
         from hydra.utils import get_class
         from omegaconf import OmegaConf
 
+        from sn.runs import RunFolderError, run_config
         from sn.train import instantiate
 
-        configs = [OmegaConf.load(run.folder / ".hydra" / "config.yaml") for run in self.runs if run.results]
+        try:
+            configs = [run_config(run.folder) for run in self.runs if run.results]
+        except RunFolderError as err:
+            return {}, str(err)
         data = [OmegaConf.to_container(c.data, resolve=True) for c in configs if "data" in c]
         if not data or len(data) < len(configs):
             return {}, "some runs' .hydra/config.yaml holds no data group"
-        ignored = getattr(get_class(data[0]["_target_"]), "TRAINING_ONLY_KEYS", ())
+        module = get_class(data[0]["_target_"])
+        ignored = (*module.TRAINING_ONLY_KEYS, *module.LOADING_KEYS)
         test_data = [{k: v for k, v in d.items() if k not in ignored} for d in data]
         differ = sorted({k for d in test_data for k in set(d) | set(test_data[0]) if d.get(k) != test_data[0].get(k)})
         if differ:

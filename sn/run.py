@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
@@ -11,11 +10,13 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig
 
 from sn.errors import UserError
+from sn.runs import write_json
 from sn.train import CONFIG_MODULE, register_resolvers, train
 
 log = logging.getLogger("sn")
@@ -37,6 +38,24 @@ def log_to_run_file() -> None:
             lightning.addHandler(handler)
 
 
+class SweepFailures(Callback):
+    """Hydra callback (conf/config.yaml): a sweep in which any run failed on a user error exits 1
+    at its end, with one line naming those runs; each run's failed.json holds its message."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
+        sweep = Path(config.hydra.sweep.dir)
+        failed = sorted(path.parent for path in sweep.glob("*/failed.json"))
+        if failed:
+            runs = sorted(path.parent.parent for path in sweep.glob("*/.hydra/overrides.yaml"))
+            names = ", ".join(folder.name for folder in failed)
+            print(
+                f"error: {len(failed)} of the sweep's {len(runs)} runs failed ({names}); each run's "
+                f"failed.json in {sweep} says why",
+                file=sys.stderr,
+            )
+            sys.exit(1)
+
+
 @hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_MODULE}", config_name="config")
 def main(cfg: DictConfig) -> float:
     output_dir = HydraConfig.get().runtime.output_dir
@@ -53,7 +72,7 @@ def main(cfg: DictConfig) -> float:
         failure = {"error": type(err).__name__, "message": str(err)}
         subdir = HydraConfig.get().output_subdir or ""
         folder = Path(output_dir) / subdir if subdir.startswith(".hydra/resume-") else Path(output_dir)
-        (folder / "failed.json").write_text(json.dumps(failure, indent=2) + "\n")
+        write_json(failure, folder / "failed.json")
         # Into run.log only: the console gets the message below, or the traceback.
         record = log.makeRecord(
             log.name,
@@ -66,12 +85,13 @@ def main(cfg: DictConfig) -> float:
         )
         for handler in run_log_handlers():
             handler.handle(record)
-        # In a sweep the launcher records the failure and runs the other jobs; alone, a user
-        # error's message names the key or file and the fix, and a traceback would bury it.
-        multirun = HydraConfig.get().mode == RunMode.MULTIRUN
-        if multirun or not isinstance(err, UserError) or os.environ.get("HYDRA_FULL_ERROR") == "1":
+        # A user error's message names the key or file and the fix, and a traceback would bury
+        # it. In a sweep the other jobs still run, and SweepFailures fails the sweep at its end.
+        if not isinstance(err, UserError) or os.environ.get("HYDRA_FULL_ERROR") == "1":
             raise
         print(f"error: {err}", file=sys.stderr)
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            return float("nan")
         sys.exit(1)
     test = results["test"]
     log.info(

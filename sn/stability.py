@@ -404,7 +404,31 @@ def figure(group: str, points: list[dict], rows: list[dict]) -> np.ndarray:
     return figure_pixels(fig.canvas)
 
 
+# The fewest vertices a benchmark shape is remeshed to: a choice, below which a remeshed source
+# no longer has the shape's limbs, so its deformations measure little.
+MIN_VERTICES = 100
+
+
+def check_flags(args) -> None:
+    """ConfigError naming the flag for a count that would measure nothing, or a file as --out."""
+    for flag, value, least in (
+        ("--meshes", args.meshes, 1),
+        ("--inits", args.inits, 1),
+        ("--draws", args.draws, 1),
+        ("--depth", args.depth, 1),
+        ("--width", args.width, 1),
+        ("--vertices", args.vertices, MIN_VERTICES),
+    ):
+        if value < least:
+            raise ConfigError(f"{flag} {value}: give {least} or more")
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads {args.threads}: give a positive number of CPU threads, or leave it out")
+    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ConfigError(f"--out {args.out} is a file; give a folder to write the tables and pictures into")
+
+
 def stability(args) -> tuple[Path, str]:
+    check_flags(args)
     out = Path(args.out or f"outputs/stability/{time.strftime('%Y-%m-%d_%H-%M-%S')}")
     if out.exists() and any(out.iterdir()) and not args.force:
         raise ConfigError(f"--out {out} already holds files; give another folder or --force")
@@ -467,9 +491,10 @@ def main(argv=None) -> None:
     parser.add_argument("--out", help="output folder (default: outputs/stability/<time>)")
     parser.add_argument("--force", action="store_true", help="write into a folder that already holds files")
     args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
     try:
+        check_flags(args)
+        if args.threads is not None:
+            torch.set_num_threads(args.threads)
         out, text = stability(args)
     except UserError as err:
         raise SystemExit(f"error: {err}") from None

@@ -3,7 +3,6 @@ Hydra config, fit, test, and write results.json into the run directory."""
 
 from __future__ import annotations
 
-import json
 import secrets
 import time
 from collections.abc import Sequence
@@ -21,10 +20,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from sn.data.module import MeshDataModule
 from sn.errors import ConfigError, UserError
+from sn.runs import CONFIG_MODULE, links_in, write_json
 from sn.tasks.base import Task
 from sn.tasks.statistics import PreciseBatchNorm
-
-CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this package
 
 CHECKPOINT = Path("checkpoints") / "last.ckpt"
 
@@ -58,13 +56,21 @@ def safe_path_part(value) -> str:
 
 def resumed_run_dir(resume: str | None) -> Path | None:
     """The run folder that `resume` names (a run folder holding checkpoints/last.ckpt), or None
-    for a checkpoint file or no resume; a folder without a checkpoint is an error."""
+    for a checkpoint file or no resume; a folder without a checkpoint is an error, and so is one
+    holding a symbolic link: training writes into the folder, and must not write through a link."""
     if resume is None or not Path(resume).is_dir():
         return None
     if not (Path(resume) / CHECKPOINT).is_file():
         raise ConfigError(
             f"resume={resume}: the folder holds no {CHECKPOINT}; give a run folder that has "
             "saved a checkpoint, or a checkpoint file"
+        )
+    links = links_in(Path(resume))
+    if links:
+        raise ConfigError(
+            f"resume={resume}: {links[0]}{f' (and {len(links) - 1} more)' if len(links) > 1 else ''} is a "
+            "symbolic link, and a resume in place writes into the run folder; remove the links, or start "
+            f"a new run folder from its checkpoint: resume={Path(resume) / CHECKPOINT}"
         )
     return Path(resume).resolve()
 
@@ -85,6 +91,21 @@ def resume_subdir(resume: str | None) -> str:
     if run is None:
         return ".hydra"
     return f".hydra/resume-{len(list((run / '.hydra').glob('resume-*'))) + 1}"
+
+
+# The precisions that sn trains and tests in (Lightning's names): the float32 reference, and bf16
+# autocast with the operators' float32 islands. Lightning's others fail here: 64-true after training
+# starts, bf16-true in a sparse kernel that torch lacks, 16-mixed untested.
+PRECISIONS = ("32-true", "bf16-mixed")
+
+
+def check_precision(precision) -> None:
+    """ConfigError before anything runs, for a trainer.precision that sn does not run in."""
+    if str(precision) not in PRECISIONS:
+        raise ConfigError(
+            f"trainer.precision={precision}: sn trains in {' or '.join(PRECISIONS)} (float32, or bfloat16 "
+            "autocast where the CPU or GPU has bfloat16 units; see the README's Mixed precision)"
+        )
 
 
 # What a resume in place may change; any other difference from the run's own config is refused.
@@ -150,7 +171,6 @@ def sweep_run_name(job_overrides, sweeper_params, sweep_dir=None, argv=None) -> 
     The sweep's overrides are read from `<sweep_dir>/multirun.yaml`, which Hydra writes before
     launching (a launcher such as submitit resolves this name in the job's own process, whose
     command line is not the sweep's), else from `argv` (default: this process's)."""
-    import hashlib
     import re
     import sys
 
@@ -163,10 +183,17 @@ def sweep_run_name(job_overrides, sweeper_params, sweep_dir=None, argv=None) -> 
     varying = set(sweeper_params or ())
     varying |= {key(a) for a in argv if "=" in a and _is_sweep(a.split("=", 1)[1])}
     name = ",".join(o for o in job_overrides if key(o) in varying) or "run"
-    name = re.sub(r"[^A-Za-z0-9=.,_+-]", "_", name)
-    if len(name) > MAX_RUN_NAME:
-        name = f"{name[: MAX_RUN_NAME - 9]}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
-    return name
+    return short_name(re.sub(r"[^A-Za-z0-9=.,_+-]", "_", name))
+
+
+def short_name(name: str) -> str:
+    """`name` as a folder name of at most MAX_RUN_NAME characters (file systems allow 255): a
+    longer one is cut and ended by a hash of the whole, so that different names stay different."""
+    import hashlib
+
+    if len(name) <= MAX_RUN_NAME:
+        return name
+    return f"{name[: MAX_RUN_NAME - 9]}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
 
 
 class RunCheckpoints(ModelCheckpoint):
@@ -224,9 +251,16 @@ def register_resolvers() -> None:
 def load_config(overrides: Sequence[str] = ()) -> DictConfig:
     """The composed config for command-line style overrides, as `python -m sn.run` sees it
     (without the hydra node)."""
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
     register_resolvers()
     with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
-        return compose("config", overrides=list(overrides))
+        try:
+            return compose("config", overrides=list(overrides))
+        except (HydraException, OmegaConfBaseException) as err:
+            # Hydra's own message names the override and the fix; its traceback would bury it.
+            raise ConfigError(" ".join(str(err).split())) from None
 
 
 _SIMPLE_TYPES = (bool, int, float, str)
@@ -321,8 +355,9 @@ def build_data(cfg: DictConfig, task: Task) -> MeshDataModule:
     return datamodule
 
 
-def check_resumable(checkpoint: str | Path, task: Task) -> None:
-    """ConfigError unless the checkpoint exists and was trained with this model config."""
+def check_resumable(checkpoint: str | Path, task: Task, max_steps: int) -> None:
+    """ConfigError unless the checkpoint exists, was trained with this model config, and stopped
+    before `max_steps` (else the resume would train nothing and only test again)."""
     if not Path(checkpoint).is_file():
         raise ConfigError(f"resume={checkpoint}: no such checkpoint file")
     # Memory-mapped: only the hyperparameters are read here; Lightning loads the weights itself.
@@ -336,6 +371,47 @@ def check_resumable(checkpoint: str | Path, task: Task) -> None:
             f"resume={checkpoint} was trained with model {describe(was)}, but the config asks for "
             f"model {describe(now)}; resume with the checkpoint's model settings"
         )
+    check_fits(checkpoint, saved.get("state_dict", {}), task)
+    step = saved.get("global_step")
+    if isinstance(step, int) and max_steps <= step:
+        raise ConfigError(
+            f"resume={checkpoint} is at step {step}, so trainer.max_steps={max_steps} trains no further; "
+            f"give trainer.max_steps above {step} to train on (sn.evaluate tests a checkpoint again)"
+        )
+
+
+def check_fits(checkpoint, weights: dict, task: Task) -> None:
+    """ConfigError unless `weights` has the names and shapes of `task`'s own (a checkpoint of
+    another task, or of other task settings, fails Lightning's loading deep in a traceback)."""
+    own = {name: tuple(value.shape) for name, value in task.state_dict().items()}
+    theirs = {name: tuple(getattr(value, "shape", ())) for name, value in weights.items()}
+    differ = sorted(set(own) ^ set(theirs)) + sorted(n for n in set(own) & set(theirs) if own[n] != theirs[n])
+    if differ:
+        shown = ", ".join(
+            f"{n} ({theirs.get(n, 'absent')} in the checkpoint, {own.get(n, 'absent')} here)" for n in differ[:3]
+        )
+        raise ConfigError(
+            f"resume={checkpoint} holds the network of another task or task settings than "
+            f"task={task.name} asks for: {shown}{' ...' if len(differ) > 3 else ''}; resume with the task "
+            "and settings it was trained with"
+        )
+
+
+class WallClock(L.Callback):
+    """The run's wall time over all its segments: saved in every checkpoint, so that a resume (in
+    place or into a new folder) continues the clock where the checkpoint left it."""
+
+    def __init__(self, started: float):
+        self.started, self.before = started, 0.0
+
+    def elapsed(self) -> float:
+        return self.before + time.perf_counter() - self.started
+
+    def state_dict(self) -> dict:
+        return {"wall_s": self.elapsed()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.before = float(state_dict.get("wall_s", 0.0))
 
 
 def batchnorm_record(callbacks, ranks: int) -> dict:
@@ -377,11 +453,9 @@ def build_loggers(cfg: DictConfig, output_dir: Path) -> list:
 
 
 def write_results(results: dict, folder: Path) -> Path:
-    """`folder`/results.json, strict JSON (a NaN is an error, not a token)."""
+    """`folder`/results.json, strict JSON (a NaN is an error, not a token), replaced by a rename."""
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "results.json"
-    path.write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
-    return path
+    return write_json(results, folder / "results.json")
 
 
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:
@@ -401,6 +475,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
                 f"threads={cfg.threads}: give a positive number of CPU threads, or null for torch's default"
             )
         torch.set_num_threads(cfg.threads)
+    check_precision(cfg.trainer.precision)
     if cfg.checkpoint_every_n_steps < 1:
         raise ConfigError(f"checkpoint_every_n_steps must be positive, got {cfg.checkpoint_every_n_steps}")
     started = time.perf_counter()
@@ -410,7 +485,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     if resumed:
         check_same_config(resumed, cfg)
     if checkpoint is not None:
-        check_resumable(checkpoint, task)
+        check_resumable(checkpoint, task, cfg.trainer.max_steps)
     datamodule = build_data(cfg, task)
     # One TensorBoard run per output directory; its path names the task, model
     # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.
@@ -418,8 +493,13 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     logger = loggers[0]
     checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
     callbacks = [instantiate(node, f"callbacks.{name}") for name, node in (cfg.get("callbacks") or {}).items()]
+    clock = WallClock(started)
     trainer = instantiate(
-        cfg.trainer, "trainer", logger=loggers, default_root_dir=str(output_dir), callbacks=[*callbacks, checkpoints]
+        cfg.trainer,
+        "trainer",
+        logger=loggers,
+        default_root_dir=str(output_dir),
+        callbacks=[*callbacks, clock, checkpoints],
     )
     trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint, weights_only=True)
     results = test_results(
@@ -427,7 +507,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         task,
         datamodule,
         steps=trainer.global_step,
-        wall_s=round(time.perf_counter() - started, 2),
+        wall_s=round(clock.elapsed(), 2),  # every segment's, where this run resumed
         output_dir=str(output_dir),
         batchnorm=batchnorm_record(callbacks, trainer.world_size),
     )

@@ -124,3 +124,19 @@ def test_statistics_benchmark_times_the_recomputations_of_the_config_beside_a_st
         result["recompute_validation_s"] / result["validation_s"]
     )
     assert result["recompute_final_in_steps"] == pytest.approx(result["recompute_final_s"] / result["step_s"])
+
+
+@pytest.mark.parametrize(
+    "arguments, named",
+    [
+        (["step", "--task", "bogus"], "task"),
+        (["step", "--repeats", "0"], "--repeats 0: give 1 or more"),
+        (["operators", "--vertices", "-5"], "--vertices -5: give 16 or more"),
+        (["data", "--workers", "-1"], "--workers -1: give 0 or more"),
+    ],
+)
+def test_a_user_error_is_one_line_naming_the_flag(arguments, named, capsys):
+    with pytest.raises(SystemExit) as exit:
+        bench.main(arguments)
+    err = capsys.readouterr().err
+    assert exit.value.code == 1 and err.startswith("error: ") and named in err and err.count("\n") == 1, err

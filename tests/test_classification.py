@@ -128,3 +128,13 @@ def test_a_smoke_run_through_report_diagnose_and_predict(tmp_path, cache_dir):
     trimesh.creation.icosphere(subdivisions=6).export(tmp_path / "fine.off")
     with pytest.raises(ConfigError, match="fine.off: mean edge length .*pass --force"):
         predict.predict(run, meshes=[tmp_path / "fine.off"])
+
+    # Another class order would score the outputs against other classes: sn.evaluate refuses it.
+    from sn.evaluate import evaluate_run, parse_overrides
+
+    with pytest.raises(
+        ConfigError,
+        match=r"data.shapes=\[camel,man,homer\]: the checkpoint's outputs stand for data.shapes=\[man,homer,camel\]",
+    ):
+        evaluate_run(run, parse_overrides(["data.shapes=[camel,man,homer]"])[0])
+    assert not (run / "evaluations").exists()

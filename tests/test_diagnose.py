@@ -61,3 +61,19 @@ def test_report_on_the_smoke_data_with_a_checkpoint(tmp_path, cache_dir, capsys)
     assert model["model"] == "mlp" and model["mean"] == pytest.approx(results["test"]["mean"], rel=1e-4)
     diagnose.main([*overrides, "--checkpoint", checkpoint])
     assert "rigid_bound" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "arguments, named",
+    [
+        (["task=classification", "experiment=smoke", "data.holdout=bogus"], "data.holdout='bogus': choose 'subjects'"),
+        (["experiment=smoke", "data.nokey=1"], "data.nokey"),
+        (["task=classification", "experiment=smoke", "--checkpoint", "X"], "takes no --checkpoint or --figure"),
+    ],
+    ids=["bad-value", "no-such-key", "classification-checkpoint"],
+)
+def test_a_user_error_is_one_line_naming_the_key_or_flag(arguments, named, capsys):
+    with pytest.raises(SystemExit) as exit:
+        diagnose.main(arguments)
+    err = capsys.readouterr().err
+    assert exit.value.code == 1 and err.startswith("error: ") and named in err and err.count("\n") == 1, err

@@ -56,12 +56,12 @@ def test_a_checkpoint_older_than_its_finished_run_is_refused_naming_both_steps(r
 def test_batch_statistics_change_the_test_and_leave_the_running_statistics_as_trained(run, tmp_path):
     import torch
 
-    from sn.predict import evaluate, load_run
+    from sn.predict import evaluate, evaluation_trainer, load_run
     from sn.train import build_data
 
     cfg, task, checkpoint, steps = load_run(run)
     datamodule = build_data(cfg, task)
-    path = evaluate(cfg, task, datamodule, checkpoint, steps, tmp_path, batch_statistics=True)
+    path = evaluate(evaluation_trainer(cfg, batch_statistics=True), task, datamodule, checkpoint, steps, tmp_path)
     trained = torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
     running = {k: v for k, v in task.state_dict().items() if k.endswith(("running_mean", "running_var"))}
     assert running and all(torch.equal(v, trained[k]) for k, v in running.items())
@@ -129,6 +129,8 @@ def test_a_data_override_evaluates_other_test_data_and_is_recorded(run, capsys):
         ("task.condition_frames=3", "task.condition_frames=3: sn.evaluate changes the test data only"),
         ("+data.extra=1", "+data.extra=1: sn.evaluate replaces keys"),
         ("data.no_such_key=1", "data.no_such_key=1: the run's data config has no key data.no_such_key"),
+        ("data.val_fraction=0.2", "data.val_fraction=0.2: data.val_fraction changes what training sees, never"),
+        ("data.train_sequences=9", "data.train_sequences=9: data.train_sequences changes what training sees"),
     ],
 )
 def test_overrides_outside_the_data_are_refused_naming_them(run, override, named, capsys):
@@ -287,3 +289,40 @@ def test_recomputed_statistics_evaluate_into_their_own_folder_and_leave_the_chec
     main([str(copy), "--recomputed-statistics", "2", "data.batch_size=1"])
     assert loaders == [trained_batch] and trained_batch != 1
     assert (copy / EVALUATIONS / "data.batch_size=1,recomputed-statistics-2" / "results.json").is_file()
+
+
+def test_a_plan_is_checked_whole_before_any_evaluation_runs(run, tmp_path, capsys):
+    plan = tmp_path / "plan.yaml"
+    plan.write_text("evaluations: ['data.test_sequences=2', 'data.no_such_key=1']\n")
+    with pytest.raises(SystemExit) as exit:
+        main([str(run), "--plan", str(plan)])
+    err = capsys.readouterr().err
+    assert exit.value.code == 1 and err.startswith("error: data.no_such_key=1: the run's data config has no key")
+    assert not (run / EVALUATIONS / "data.test_sequences=2").exists(), "the good entry did not run first"
+    plan.write_text("evaluations: [perturb=noise, perturb=blur]\n")
+    with pytest.raises(SystemExit):
+        main([str(run), "--plan", str(plan)])
+    assert "perturb=blur: no such perturbation" in capsys.readouterr().err
+    assert not (run / EVALUATIONS / "perturb=noise").exists()
+    plan.write_text("evaluations: [perturb=noise\n  - : :\n")
+    with pytest.raises(SystemExit):
+        main([str(run), "--plan", str(plan)])
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --plan {plan}: cannot read it as YAML") and err.count("\n") == 1
+
+
+def test_a_sweep_names_each_refused_run_and_evaluates_the_others(run, tmp_path, capsys):
+    import shutil
+
+    sweep = tmp_path / "sweep"
+    for name in ("good", "damaged"):
+        shutil.copytree(run, sweep / name, ignore=shutil.ignore_patterns(EVALUATIONS))
+    (sweep / "damaged" / ".hydra" / "config.yaml").write_text("")
+    with pytest.raises(SystemExit) as exit:
+        main(["--sweep", str(sweep), "data.test_sequences=3"])
+    out, err = capsys.readouterr()
+    assert exit.value.code == 1
+    assert out.split() == [str(sweep / "good" / EVALUATIONS / "data.test_sequences=3" / "results.json")]
+    lines = err.splitlines()
+    assert lines[0].startswith(f"error: {sweep / 'damaged'}: {sweep / 'damaged' / '.hydra' / 'config.yaml'} is empty")
+    assert lines[1] == "error: 1 of the 2 runs refused (above)"

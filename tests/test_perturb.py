@@ -77,6 +77,8 @@ def test_bad_perturbation_parameters_are_refused_naming_the_key():
         perturbation(parse_overrides(["perturb=noise", "perturb.vertices=3"])[0])
     with pytest.raises(ConfigError, match="perturb=blur: no such perturbation; choose one of decimate, noise"):
         perturbation(parse_overrides(["perturb=blur"])[0])
+    with pytest.raises(ConfigError, match="perturb.seed=-1: give a seed of 0 or more"):
+        perturbation(parse_overrides(["perturb=noise", "perturb.seed=-1"])[0])
 
 
 @pytest.fixture(scope="module")

@@ -127,6 +127,11 @@ def test_a_bf16_mixed_smoke_run_writes_finite_results(tmp_path, cache_dir):
     run = smoke_run(tmp_path / "bf16", overrides, cache_dir)
     results = json.loads((run / "results.json").read_text())
     assert math.isfinite(results["test"]["mean"]) and results["precision"] == "bf16-mixed"
+    # sn.evaluate tests at the run's own precision, so the as-trained evaluation is the run's test.
+    from sn.evaluate import evaluate_run
+
+    evaluated = json.loads(evaluate_run(run, []).read_text())
+    assert evaluated["precision"] == "bf16-mixed" and evaluated["test"] == results["test"]
 
 
 @pytest.mark.slow

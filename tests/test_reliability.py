@@ -19,7 +19,9 @@ def test_a_diverging_run_is_an_error_naming_the_step_and_writes_no_results(tmp_p
     cfg = load_config(
         ["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}", "optimizer.lr=1e20"]
     )
-    with pytest.raises(FloatingPointError, match=r"(loss became|test metric is not finite).*(at step|after) \d+"):
+    from sn.errors import DivergedError  # a user error: sn.run prints its message alone
+
+    with pytest.raises(DivergedError, match=r"(loss became|test metric is not finite).*(at step|after) \d+"):
         train(cfg, tmp_path)
     assert not (tmp_path / "results.json").exists()
 

@@ -192,3 +192,28 @@ def test_a_trained_run_is_measured_on_its_own_test_meshes_with_its_weights_untou
     for name, value in trained.state_dict().items():
         assert torch.equal(value, saved[f"backbone.{name}"]), name
     assert not torch.equal(random.input.weight, trained.input.weight)
+
+
+@pytest.mark.parametrize(
+    "flags, named",
+    [
+        (["--draws", "0"], "--draws 0: give 1 or more"),
+        (["--inits", "0"], "--inits 0: give 1 or more"),
+        (["--meshes", "0"], "--meshes 0: give 1 or more"),
+        (["--depth", "0"], "--depth 0: give 1 or more"),
+        (["--vertices", "3"], "--vertices 3: give 100 or more"),
+        (["--threads", "0"], "--threads 0: give a positive number of CPU threads"),
+        (["--threads", "-1"], "--threads -1: give a positive number of CPU threads"),
+    ],
+)
+def test_a_count_that_would_measure_nothing_is_refused_naming_its_flag(tmp_path, flags, named):
+    with pytest.raises(SystemExit) as exit:
+        main([*flags, "--out", str(tmp_path / "out")])
+    assert str(exit.value).startswith(f"error: {named}") and not (tmp_path / "out").exists()
+
+
+def test_an_out_that_is_a_file_is_refused_naming_it(tmp_path):
+    (tmp_path / "taken").write_text("mine\n")
+    with pytest.raises(SystemExit, match="--out .*taken is a file; give a folder"):
+        main(["--out", str(tmp_path / "taken")])
+    assert (tmp_path / "taken").read_text() == "mine\n"

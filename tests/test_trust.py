@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from sn import predict
-from sn.errors import ConfigError
+from sn.errors import ConfigError, UserError
 from sn.train import CHECKPOINT, CheckpointError, build_data, load_config, safe_path_part, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -287,6 +287,8 @@ USER_ERRORS = [
     (["data.train_sequences=-5"], "data.train_sequences=-5"),
     (["resume={tmp}"], "resume={tmp}: the folder holds no checkpoints/last.ckpt"),
     (["data.source_folder={tmp}/huge", "data.train_sources=[huge]", "data.test_sources=[huge2]"], "huge.off"),
+    (["optimizer.lr=1e30"], "became"),
+    (["trainer.precision=bf16-true"], "trainer.precision=bf16-true: sn trains in 32-true or bf16-mixed"),
 ]
 
 
@@ -357,3 +359,306 @@ def _one_step_run(task: str, tmp_path, cache_dir) -> Path:
     (run / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     train(cfg, run)
     return run
+
+
+# A run folder's other files, crafted: its config, its links, two commands at once.
+
+
+@pytest.fixture(scope="module")
+def shared_run(tmp_path_factory, cache_dir):
+    """A temporal smoke run, as someone else's shared run folder would hold it."""
+    from conftest import smoke_run
+
+    overrides = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8"]
+    return smoke_run(tmp_path_factory.mktemp("shared") / "run", overrides, cache_dir)
+
+
+def _copy(run: Path, to: Path) -> Path:
+    import shutil
+
+    shutil.copytree(run, to, ignore=shutil.ignore_patterns("evaluations", "predictions"))
+    return to
+
+
+def _crafted(run: Path, to: Path, edit) -> Path:
+    """A copy of `run` whose .hydra/config.yaml is changed by `edit(config dict)`."""
+    import yaml
+
+    copy = _copy(run, to)
+    config = copy / ".hydra" / "config.yaml"
+    node = yaml.safe_load(config.read_text())
+    edit(node)
+    config.write_text(yaml.safe_dump(node))
+    return copy
+
+
+def _checksum(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _sn(module: str, *args, cwd=ROOT):
+    return subprocess.run(
+        [sys.executable, "-m", f"sn.{module}", *map(str, args)], cwd=cwd, capture_output=True, text=True
+    )
+
+
+def test_a_crafted_target_in_a_run_config_is_refused_before_it_is_built(shared_run, tmp_path):
+    from sn.evaluate import evaluate_run
+    from sn.report import report
+    from sn.runs import RunFolderError
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me\n")
+    kept = _checksum(victim)
+    writes_npy = _crafted(
+        shared_run,
+        tmp_path / "npy",
+        lambda c: c.update(data={"_target_": "numpy.save", "file": str(tmp_path / "marker.npy"), "arr": [1, 2, 3]}),
+    )
+    with pytest.raises(RunFolderError, match=r"data\._target_ is 'numpy.save', which is not one of sn's own"):
+        predict.predict(writes_npy)
+    empties = _crafted(
+        shared_run,
+        tmp_path / "open",
+        lambda c: c.update(data={"_target_": "builtins.open", "file": str(victim), "mode": "w"}),
+    )
+    with pytest.raises(RunFolderError, match=r"builtins\.open"):
+        evaluate_run(empties, [])
+    # Deeper down, and as an interpolation: every _target_ is compared as text.
+    nested = _crafted(
+        shared_run,
+        tmp_path / "nested",
+        lambda c: c["model"].update(extra={"_target_": "io.FileIO", "file": str(victim), "mode": "w"}),
+    )
+    with pytest.raises(RunFolderError, match=r"model\.extra\._target_ is 'io.FileIO'"):
+        predict.load_run(nested)
+    interpolated = _crafted(shared_run, tmp_path / "interp", lambda c: c["data"].update(_target_="${oc.env:TARGET}"))
+    with pytest.raises(RunFolderError, match=r"data\._target_ is '\$\{oc.env:TARGET\}'"):
+        predict.load_run(interpolated)
+    # sn.report builds the no-learning rows from a run's data config: refused there too, with the reason.
+    report([_crafted(shared_run, tmp_path / "report" / "run", lambda c: c["data"].update(_target_="io.FileIO"))])
+    assert _checksum(victim) == kept and not list(tmp_path.rglob("marker*"))
+    out = _sn("predict", writes_npy, "--sample", "0")
+    assert out.returncode == 1 and out.stderr.startswith("error: ") and "Traceback" not in out.stderr, out.stderr
+    assert not list(tmp_path.rglob("marker*"))
+
+
+def test_sn_report_never_imports_a_task_module_that_a_run_config_names(shared_run, tmp_path, monkeypatch):
+    from sn.report import report
+
+    modules = tmp_path / "modules"
+    modules.mkdir()
+    marker = tmp_path / "imported"
+    (modules / "planted_task.py").write_text(f"open({str(marker)!r}, 'w').write('ran')\nclass Task: pass\n")
+    monkeypatch.syspath_prepend(str(modules))
+    run = _crafted(shared_run, tmp_path / "sweep" / "run", lambda c: c["task"].update(_target_="planted_task.Task"))
+    text = report([run.parent])
+    assert "is not one of sn's own tasks" in text and not marker.exists()
+
+
+def test_a_users_own_callback_in_a_run_config_does_not_stop_its_evaluation(shared_run, tmp_path):
+    from sn.evaluate import evaluate_run
+
+    own = _crafted(
+        shared_run,
+        tmp_path / "own",
+        lambda c: c.setdefault("callbacks", {}).update(mine={"_target_": "mypackage.Mine"}),
+    )
+    path = evaluate_run(own, [])
+    assert (
+        __import__("json").loads(path.read_text())["test"]
+        == __import__("json").loads((own / "results.json").read_text())["test"]
+    )
+
+
+@pytest.mark.parametrize(
+    "content, named",
+    [
+        (b"\xff\xfe\x00garbage: [", "cannot be read as YAML"),
+        (b"", "is empty"),
+        (b"- a\n- list\n", "holds a list, not a config"),
+        (b"seed: 0\n", "has no task group"),
+    ],
+    ids=["garbage", "empty", "list", "no-task"],
+)
+def test_a_damaged_run_config_is_one_message_naming_the_file(shared_run, tmp_path, content, named):
+    copy = _copy(shared_run, tmp_path / "damaged")
+    (copy / ".hydra" / "config.yaml").write_bytes(content)
+    from sn.runs import RunFolderError
+
+    with pytest.raises(RunFolderError, match=f"{copy / '.hydra' / 'config.yaml'} {named}"):
+        predict.load_run(copy)
+
+
+def test_links_in_a_run_folder_never_redirect_a_write(shared_run, tmp_path, cache_dir):
+    import os
+
+    from sn.evaluate import evaluate_run
+    from sn.runs import RunFolderError
+
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    victim = tmp_path / "victim.json"
+    victim.write_text('{"keep": true}\n')
+    kept = _checksum(victim)
+
+    linked = _copy(shared_run, tmp_path / "linked")
+    os.symlink(elsewhere, linked / "evaluations")
+    os.symlink(elsewhere, linked / "predictions")
+    with pytest.raises(RunFolderError, match=f"{linked / 'evaluations'} is a symbolic link"):
+        evaluate_run(linked, [])
+    with pytest.raises(RunFolderError, match=f"{linked / 'predictions'} is a symbolic link"):
+        predict.predict(linked)
+    # A link planted inside an earlier prediction: --force removes the link, never writes through it.
+    planted = _copy(shared_run, tmp_path / "planted")
+    for path in predict.predict(planted):
+        path.unlink()
+        os.symlink(victim, path)
+    written = predict.predict(planted, force=True)
+    assert written and not any(p.is_symlink() for p in written)
+    assert not list(elsewhere.iterdir()) and _checksum(victim) == kept
+
+    # resume= in place writes results.json, run.log and checkpoints into the folder: refused.
+    resumed = _copy(shared_run, tmp_path / "resumed")
+    (resumed / "results.json").unlink()
+    os.symlink(victim, resumed / "results.json")
+    cfg = load_config(
+        [
+            "task=temporal",
+            "model=mlp",
+            "experiment=smoke",
+            "model.depth=1",
+            "model.width=8",
+            f"data.cache_dir={cache_dir}",
+            f"resume={resumed}",
+            "trainer.max_steps=6",
+        ]
+    )
+    with pytest.raises(ConfigError, match=f"{resumed / 'results.json'} is a symbolic link"):
+        train(cfg, tmp_path / "new")
+    assert _checksum(victim) == kept
+
+
+def test_two_evaluations_of_the_same_name_at_once_refuse_one(shared_run, tmp_path):
+    from sn.evaluate import evaluate_run
+    from sn.runs import RunFolderError, claim_folder
+
+    run = _copy(shared_run, tmp_path / "run")
+    # What the first command holds while it evaluates: its folder, claimed before any work.
+    claim_folder(run, Path("evaluations") / "as-trained", False, "an evaluation")
+    with pytest.raises(RunFolderError, match="already holds an evaluation"):
+        evaluate_run(run, [])
+    # Two processes at once: one writes, the other is refused, whichever order they reach the folder in.
+    other = _copy(shared_run, tmp_path / "other")
+    started = [
+        subprocess.Popen(
+            [sys.executable, "-m", "sn.evaluate", str(other)],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(2)
+    ]
+    done = [(p.wait(timeout=300), p.stderr.read()) for p in started]
+    assert sorted(code for code, _ in done) == [0, 1], done
+    refused = next(err for code, err in done if code == 1)
+    assert "already holds an evaluation" in refused or "made by another command" in refused
+    assert (other / "evaluations" / "as-trained" / "results.json").is_file()
+
+
+def test_a_failed_evaluation_leaves_no_folder_behind(shared_run, tmp_path):
+    from sn.evaluate import evaluate_run, parse_overrides
+
+    run = _copy(shared_run, tmp_path / "run")
+    [combination] = parse_overrides(["data.test_sources=[no_such_mesh]"])
+    with pytest.raises(UserError, match="mesh 'no_such_mesh' is not among"):
+        evaluate_run(run, combination)
+    assert not list((run / "evaluations").iterdir())
+
+
+def test_a_resume_must_train_on_and_its_wall_time_covers_every_segment(shared_run, tmp_path, cache_dir):
+    import json
+
+    run = _copy(shared_run, tmp_path / "run")
+    first = json.loads((run / "results.json").read_text())
+    smoke = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8"]
+    resume = [*smoke, f"data.cache_dir={cache_dir}", f"resume={run}"]
+    results = (run / "results.json").read_bytes()
+    for steps in (first["steps"] - 1, first["steps"]):
+        with pytest.raises(ConfigError, match=f"is at step {first['steps']}, so trainer.max_steps={steps} trains no"):
+            train(load_config([*resume, f"trainer.max_steps={steps}"]), run)
+    assert (run / "results.json").read_bytes() == results
+    import time
+
+    before = torch.load(run / CHECKPOINT, weights_only=True)["callbacks"]["WallClock"]["wall_s"]
+    assert 0 < before <= first["wall_s"]
+    started = time.perf_counter()
+    longer = train(load_config([*resume, f"trainer.max_steps={first['steps'] + 2}"]), run)
+    second = time.perf_counter() - started
+    assert longer["steps"] == first["steps"] + 2
+    # The first segment's clock (up to its last checkpoint) goes on: more than this segment alone took.
+    assert second < longer["wall_s"] <= before + second
+
+
+@pytest.mark.parametrize("precision", ["bogus", "64-true", "bf16-true", "16-mixed"])
+def test_a_precision_that_sn_does_not_run_in_is_refused_before_anything_runs(precision, tmp_path, cache_dir):
+    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", f"trainer.precision={precision}"])
+    with pytest.raises(ConfigError, match=f"trainer.precision={precision}: sn trains in 32-true or bf16-mixed"):
+        train(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("task", ["temporal", "correspondence", "vae", "classification"])
+def test_a_negative_data_seed_is_refused_naming_the_key(task, tmp_path):
+    cfg = load_config([f"task={task}", "model=mlp", "experiment=smoke", "data.seed=-1"])
+    with pytest.raises(ConfigError, match="data.seed=-1: give a seed of 0 or more"):
+        train(cfg, tmp_path / "run")
+
+
+def test_a_checkpoint_of_another_task_is_refused_by_resume_naming_a_weight(shared_run, tmp_path):
+    cfg = load_config(
+        [
+            "task=correspondence",
+            "model=mlp",
+            "experiment=smoke",
+            "model.depth=1",
+            "model.width=8",
+            f"resume={shared_run / CHECKPOINT}",
+            "trainer.max_steps=6",
+        ]
+    )
+    with pytest.raises(
+        ConfigError, match=r"holds the network of another task or task settings than task=correspondence"
+    ):
+        train(cfg, tmp_path / "run")
+
+
+def test_a_sweep_whose_runs_fail_on_user_errors_runs_each_and_ends_with_one_line(tmp_path):
+    done = _sn_run(tmp_path, "--multirun", "task=temporal", "experiment=smoke", "model=dirac", "model.width=6,7")
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-3000:]
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 3 and all("must be a multiple of 4" in line for line in errors[:2])
+    assert errors[2].startswith("error: 2 of the sweep's 2 runs failed (model.width=6, model.width=7)")
+    [sweep] = (tmp_path / "outputs" / "temporal" / "multirun").iterdir()
+    assert json_error(sweep / "model.width=6" / "failed.json") == json_error(sweep / "model.width=7" / "failed.json")
+
+
+def test_prediction_folders_of_long_mesh_names_are_shortened_by_a_hash(shared_run, tmp_path):
+    from sn.geometry.mesh import write_mesh
+    from sn.train import MAX_RUN_NAME
+
+    run = _copy(shared_run, tmp_path / "run")
+    cfg, task = predict.load_run(run)[:2]
+    datamodule = build_data(cfg, task)
+    datamodule.prepare_data()
+    datamodule.setup()
+    patch = datamodule.datasets["test"][0]
+    meshes = [write_mesh(tmp_path / f"{letter * 240}.ply", patch["last_frame"], patch["faces"]) for letter in "ab"]
+    written = predict.predict(run, meshes=meshes)
+    [folder] = {path.parent for path in written}
+    assert folder.parent == run / "predictions" and len(folder.name) == MAX_RUN_NAME
+    other = predict.predict(run, meshes=meshes[::-1])
+    assert {path.parent for path in other} != {folder}, "another name, another folder"

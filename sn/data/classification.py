@@ -86,15 +86,8 @@ class ClassificationDataModule(MeshDataModule):
 
     perturbs_test = True
     collate = staticmethod(collate_shapes)
-    TRAINING_ONLY_KEYS = (
-        "augment",
-        "val_fraction",
-        "batch_size",
-        "num_workers",
-        "generation_workers",
-        "cache_dir",
-        "verify_cache",
-    )
+    TRAINING_ONLY_KEYS = ("augment", "val_fraction")
+    CHECKPOINT_KEYS = ("shapes",)  # the classes, in the order of the classifier's outputs
 
     def __init__(
         self,

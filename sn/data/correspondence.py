@@ -193,16 +193,7 @@ class CorrespondenceDataModule(MeshDataModule):
 
     collate = staticmethod(collate_pairs)
     perturbs_test = True
-    # Keys that change training or loading but not the test pairs or their frames.
-    TRAINING_ONLY_KEYS = (
-        "augment",
-        "val_fraction",
-        "batch_size",
-        "num_workers",
-        "generation_workers",
-        "cache_dir",
-        "verify_cache",
-    )
+    TRAINING_ONLY_KEYS = ("augment", "val_fraction")
 
     def __init__(
         self,

@@ -205,6 +205,8 @@ class MeshMNISTDataModule(MeshDataModule):
 
     collate = staticmethod(collate_height_fields)
 
+    TRAINING_ONLY_KEYS = ("val_fraction", "train_images", "train_triangulations", "resample")
+
     def __init__(
         self,
         images: str = FASHION_MNIST,

@@ -40,6 +40,14 @@ class MeshDataModule(L.LightningDataModule):
 
     collate: Callable[[list], object]
     generation_workers: int | None = None
+    # Keys that change how the data loads, never what a split holds.
+    LOADING_KEYS: tuple[str, ...] = ("batch_size", "num_workers", "generation_workers", "cache_dir", "verify_cache")
+    # Keys that change what training sees and never the test: sn.evaluate refuses them (an evaluation
+    # so named would measure the same test), and sn.report compares runs across them on one test set.
+    TRAINING_ONLY_KEYS: tuple[str, ...] = ("val_fraction",)
+    # Keys that the checkpoint's outputs are defined by (a classifier's class list): sn.evaluate
+    # refuses a change, which would score the outputs against other meanings.
+    CHECKPOINT_KEYS: tuple[str, ...] = ()
 
     def __init__(
         self,
@@ -55,6 +63,8 @@ class MeshDataModule(L.LightningDataModule):
             raise ConfigError(f"data.batch_size must be positive, got {batch_size}")
         if not 0 <= val_fraction < 1:
             raise ConfigError(f"data.val_fraction must be in [0, 1), got {val_fraction}")
+        if seed < 0:
+            raise ConfigError(f"data.seed={seed}: give a seed of 0 or more (numpy's generators take no other)")
         self.batch_size, self.num_workers, self.val_fraction = batch_size, num_workers, val_fraction
         self.cache_dir = (user_cache_dir() if cache_dir is None else Path(cache_dir)).expanduser().resolve()
         self.seed, self.verify_cache = seed, verify_cache

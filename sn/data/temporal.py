@@ -137,6 +137,8 @@ class TemporalDataModule(MeshDataModule):
     collate = staticmethod(collate_temporal)
     perturbs_test = True
 
+    TRAINING_ONLY_KEYS = ("val_fraction", "train_sources", "train_sequences")
+
     def __init__(
         self,
         train_sources: Sequence[str],

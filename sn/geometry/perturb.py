@@ -80,6 +80,8 @@ class Perturbation:
     changes_connectivity = False  # True: new vertices, whose geodesics the clean shape's cannot give
 
     def __init__(self, seed: int = 0):
+        if int(seed) < 0:
+            raise ConfigError(f"perturb.seed={seed}: give a seed of 0 or more (numpy's generators take no other)")
         self.seed = int(seed)
 
     def plan(self, V: np.ndarray, F: np.ndarray, rng: np.random.Generator, up_axis: str) -> Resampling:

@@ -17,7 +17,7 @@ from torch import nn
 from torch.optim.lr_scheduler import ReduceLROnPlateau
 
 from sn.batch import MeshBatch
-from sn.errors import ConfigError
+from sn.errors import ConfigError, DivergedError
 from sn.geometry.patches import benchmark_patches
 from sn.nn import count_parameters
 from sn.tasks.schedules import PLATEAU_MONITOR
@@ -241,7 +241,7 @@ class Task(L.LightningModule):
     def training_step(self, batch, batch_idx: int) -> torch.Tensor:
         loss = self.loss(batch).mean()
         if not torch.isfinite(loss):
-            raise FloatingPointError(
+            raise DivergedError(
                 f"training loss became {loss.item()} at step {self.global_step}; lower optimizer.lr or check the data"
             )
         self.log("train/loss", loss, prog_bar=True, batch_size=len(batch))
@@ -286,7 +286,7 @@ class Task(L.LightningModule):
             return
         value = self.trainer.callback_metrics.get("val/loss")
         if value is not None and not torch.isfinite(value):
-            raise FloatingPointError(
+            raise DivergedError(
                 f"validation loss became {value.item()} at step {self.global_step}; "
                 "lower optimizer.lr or check the data"
             )
@@ -356,7 +356,7 @@ class Task(L.LightningModule):
             values = self.gather_samples(torch.cat([step[name] for step in self._test_values])).reshape(-1)
             if not torch.isfinite(values).all():
                 bad = int((~torch.isfinite(values)).sum())
-                raise FloatingPointError(
+                raise DivergedError(
                     f"the test {name or 'metric'} is not finite for {bad} of {len(values)} "
                     f"samples after {self.global_step} steps; lower optimizer.lr or check "
                     "the data"

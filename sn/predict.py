@@ -185,7 +185,7 @@ def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -
     datamodule = build_data(cfg, task)
     written = []
     if meshes:
-        loaded = [load_mesh(path) for path in meshes]
+        loaded = [_flag_mesh(path) for path in meshes]
         try:
             sample = task.sample_from_meshes(loaded, task.required_operators)
         except MeshError as err:
@@ -205,6 +205,13 @@ def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -
     if test:
         written.append(evaluate(evaluation_trainer(cfg), task, datamodule, checkpoint, steps, fresh("test")))
     return written
+
+
+def _flag_mesh(path: Path):
+    try:
+        return load_mesh(path)
+    except MeshError as err:
+        raise MeshError(f"--mesh {path}: {err}") from None
 
 
 def main(argv=None) -> None:

@@ -173,8 +173,11 @@ def test_meshes(datamodule, count: int, name: str) -> list[tuple[str, np.ndarray
 def mesh_files(paths: Sequence[str]) -> list[tuple[str, np.ndarray, np.ndarray]]:
     meshes = []
     for path in paths:
-        V, F = load_mesh(path)
-        validate_mesh(V, F, name=path)
+        try:
+            V, F = load_mesh(path)
+            validate_mesh(V, F, name=path)
+        except MeshError as err:
+            raise MeshError(f"--mesh {path}: {err}") from None
         meshes.append((Path(path).name, V, F))
     return meshes
 

@@ -34,13 +34,21 @@ class CheckpointError(UserError, RuntimeError):
 def load_checkpoint(path: str | Path, mmap: bool = False) -> dict:
     """A checkpoint's contents, read with torch's weights-only unpickler: tensors and plain
     values only, so that a crafted file cannot run code. Our checkpoints hold nothing else."""
+    import pickle
+
     try:
         return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+    except pickle.UnpicklingError:
+        # torch's own message suggests weights_only=False, the unsafe path: not repeated here.
+        raise CheckpointError(
+            f"{path} cannot be read as a checkpoint of this project: it holds objects that sn never "
+            "writes (its checkpoints hold tensors and plain values only), so it was not made by sn or "
+            "was changed since; it is not loaded"
+        ) from None
     except Exception as err:  # noqa: BLE001 - torch raises several kinds for a bad file; each is the same error here
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(
-            f"{path} cannot be read as a checkpoint of this project (it is damaged, or holds "
-            f"objects other than weights and plain values, which are not loaded): {first}"
+            f"{path} cannot be read as a checkpoint of this project (it is damaged or truncated): {first}"
         ) from None
 
 

@@ -39,6 +39,8 @@ def test_labels_are_the_families_and_test_subjects_are_never_trained_on(smoke):
     assert sample["label"] == store.family(int(test.shapes[0])) and "dirac" in sample["operators"]
     with pytest.raises(ConfigError, match="data.test_subjects=2 of data.subjects=2"):
         build_data(load_config([*SMOKE, "data.test_subjects=2"]), task)
+    with pytest.raises(ConfigError, match="data.subjects=1: give 2 or more"):
+        build_data(load_config([*SMOKE, "data.subjects=1"]), task)
 
 
 def test_pooling_runs_over_each_meshs_real_vertices_only(smoke):

@@ -148,10 +148,22 @@ def test_unsound_draws_are_drawn_again_and_a_run_of_them_is_an_error(man):
 
 
 def test_split_settings_that_leave_no_pairs_name_the_keys(tmp_path):
-    with pytest.raises(ConfigError, match="data.test_subjects=3 with data.subjects=3"):
+    with pytest.raises(ConfigError, match=r"data.test_subjects=3 with data.subjects=3 .* between 1 and 2 subjects"):
         _module(tmp_path, test_subjects=3)
-    with pytest.raises(ConfigError, match="data.test_subjects=1 with data.subjects=2"):
+    # The key that is wrong is named: no test_subjects would do with these.
+    with pytest.raises(
+        ConfigError, match=r"data.subjects=2 with 1 shape each \(data.poses\).* give data.subjects>=4, or data.poses>=2"
+    ):
         _module(tmp_path, subjects=2, test_subjects=1, poses=1)
+    with pytest.raises(
+        ConfigError, match=r"data.subjects=1 with 2 shapes each \(data.poses\).* give data.subjects>=2$"
+    ):
+        _module(tmp_path, subjects=1, test_subjects=1)
+    # With one pose each, a split needs two subjects: the range given is one that works.
+    with pytest.raises(
+        ConfigError, match=r"data.test_subjects=1 with data.subjects=10 .* hold out between 2 and 8 subjects"
+    ):
+        _module(tmp_path, subjects=10, test_subjects=1, poses=1)
     with pytest.raises(ConfigError, match="data.holdout='pose'"):
         _module(tmp_path, holdout="pose")
     with pytest.raises(ConfigError, match="data.test_rotation='so2'"):

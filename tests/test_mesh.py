@@ -82,6 +82,17 @@ def test_load_mesh_missing_file_names_it(tmp_path):
         load_mesh(tmp_path / "nowhere.obj")
 
 
+@pytest.mark.parametrize("suffix", [".obj", ".off", ".ply"])
+def test_a_mesh_file_without_faces_is_named_as_such(tmp_path, suffix):
+    path = tmp_path / f"points{suffix}"
+    if suffix == ".ply":
+        trimesh.PointCloud(np.random.default_rng(0).random((5, 3))).export(path)
+    else:
+        path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n" if suffix == ".obj" else "OFF\n3 0 0\n0 0 0\n1 0 0\n0 1 0\n")
+    with pytest.raises(MeshError, match=f"mesh file {path} has no faces .*not point clouds"):
+        load_mesh(path)
+
+
 def test_load_mesh_unsupported_suffix_names_file(tmp_path):
     path = tmp_path / "points.xyz"
     path.write_text("0 0 0\n")

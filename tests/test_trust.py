@@ -60,8 +60,10 @@ def crafted_run(tmp_path_factory, cache_dir):
 
 def test_a_crafted_checkpoint_is_refused_by_predict_resume_and_report(crafted_run, tmp_path, cache_dir):
     folder, marker = crafted_run
-    with pytest.raises(CheckpointError, match=f"{folder / CHECKPOINT} cannot be read as a checkpoint"):
+    with pytest.raises(CheckpointError, match=f"{folder / CHECKPOINT} cannot be read as a checkpoint") as refused:
         predict.predict(folder)
+    # It says what the file is, and never points at torch's unsafe loader.
+    assert "holds objects that sn never writes" in str(refused.value) and "weights_only" not in str(refused.value)
     cfg = load_config(
         [
             "task=temporal",

@@ -122,10 +122,16 @@ class ClassificationDataModule(MeshDataModule):
                 "(held-out poses of every subject)"
             )
         held, of, key = (test_subjects, subjects, "subjects") if holdout == "subjects" else (test_poses, poses, "poses")
-        if subjects < 1 or poses < 1 or not 1 <= held < of:
+        for name, value in (("subjects", subjects), ("poses", poses)):
+            if value < 1 or name == key and value < 2:
+                raise ConfigError(
+                    f"data.{name}={value}: give {2 if name == key else 1} or more (data.holdout={holdout} holds "
+                    f"out some {key} of every family and trains on the others)"
+                )
+        if not 1 <= held < of:
             raise ConfigError(
-                f"data.test_{key}={held} of data.{key}={of}: hold out at least one and train on at "
-                f"least one (data.subjects={subjects}, data.poses={poses} must be positive)"
+                f"data.test_{key}={held} of data.{key}={of}: hold out between 1 and {of - 1} {key}, so "
+                "that some of every family are trained on"
             )
         if vertices < 100:
             raise ConfigError(f"data.vertices={vertices}: remesh to at least 100 vertices")

@@ -164,15 +164,25 @@ def _check_rotation(key: str, value: str) -> None:
         raise ConfigError(f"{key}={value!r}: choose one of {', '.join(ROTATIONS)}")
 
 
-def _check_split(what: str, count: int, test: int, other: int) -> None:
+def _check_split(what: str, count: int, test: int, other: int, other_key: str | None) -> None:
     """Each split needs two shapes of a family for a pair: `test` of `count` `what` per family
-    are test, each holding `other` shapes."""
-    if not (1 <= test < count and test * other >= 2 and (count - test) * other >= 2):
+    are test, each holding `other` shapes (the config key `other_key`, None where it is fixed).
+    The message names the key that is actually wrong: with one shape each, the split needs two
+    `what` on each side."""
+    need = -(-2 // max(other, 1))  # `what` per side that hold two shapes
+    if need <= test <= count - need:
+        return
+    shapes = f"{other} shape{'s' if other != 1 else ''} each"
+    if count < 2 * need:
+        fixes = f"data.{what}>={2 * need}" + (f", or {other_key}>=2" if other_key and other == 1 else "")
         raise ConfigError(
-            f"data.test_{what}={test} with data.{what}={count} (and {other} shapes each): test and "
-            f"training pairs are within one family, so each split needs at least two of its shapes; "
-            f"hold out between 1 and {count - 1} {what}"
+            f"data.{what}={count} with {shapes} ({other_key or 'fixed'}): test and training pairs are within "
+            f"one family, so each split needs two shapes and no split of {count} {what} has them; give {fixes}"
         )
+    raise ConfigError(
+        f"data.test_{what}={test} with data.{what}={count} ({shapes}): test and training pairs are within one "
+        f"family, so each split needs two shapes; hold out between {need} and {count - need} {what}"
+    )
 
 
 class CorrespondenceDataModule(MeshDataModule):
@@ -238,9 +248,9 @@ class CorrespondenceDataModule(MeshDataModule):
             if not shapes:
                 raise ConfigError("data.shapes must name at least one mesh")
             if holdout == "subjects":
-                _check_split("subjects", subjects, test_subjects, poses)
+                _check_split("subjects", subjects, test_subjects, poses, "data.poses")
             if holdout == "poses":
-                _check_split("poses", poses, test_poses, subjects)
+                _check_split("poses", poses, test_poses, subjects, "data.subjects")
             if holdout == "shapes" and (not test_shapes or not set(test_shapes) < set(shapes)):
                 raise ConfigError(
                     f"data.holdout=shapes needs data.test_shapes, a proper subset of data.shapes "
@@ -260,7 +270,7 @@ class CorrespondenceDataModule(MeshDataModule):
                     f"data.holdout=shapes with {FAUST_KEY}: MPI-FAUST is one shape family; hold out subjects or poses"
                 )
             if holdout == "poses":
-                _check_split("poses", FAUST_POSES, test_poses, FAUST_SHAPES // FAUST_POSES)
+                _check_split("poses", FAUST_POSES, test_poses, FAUST_SHAPES // FAUST_POSES, None)
         if vertices < 100:
             raise ConfigError(f"data.vertices={vertices}: remesh to at least 100 vertices")
         if label_tolerance <= 0:

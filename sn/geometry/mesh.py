@@ -28,7 +28,7 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
     path = Path(path)
     if not path.is_file():
-        raise MeshError(f"mesh file {path} does not exist; check the path in your config")
+        raise MeshError(f"mesh file {path} does not exist")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise MeshError(f"mesh file {path} has unsupported suffix; use one of {MESH_SUFFIXES}")
     try:
@@ -44,6 +44,11 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         log.warning(
             f"{path}: a triangle soup (every face has corners of its own, {welded} vertices); welded "
             f"coincident corners into {len(mesh.vertices)} vertices, so vertex order is not the file's"
+        )
+    if len(mesh.faces) == 0:
+        raise MeshError(
+            f"mesh file {path} has no faces ({len(mesh.vertices)} vertices): sn reads triangle meshes, "
+            "not point clouds; export the mesh with its faces"
         )
     declared = declared_face_count(path)
     if declared is not None and len(mesh.faces) > declared:

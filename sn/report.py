@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 from collections.abc import Sequence
@@ -80,6 +81,31 @@ def task_class(run_dir: Path, damage: list[str]) -> type[Task] | None:
     return task
 
 
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is no number (sn writes strict JSON)")
+
+
+def results_problem(results) -> str | None:
+    """What makes a parsed results.json unlike the ones sn writes (sn.train.test_results), or None:
+    the fields that every table reads, of their types, and the test's numbers finite."""
+    if not isinstance(results, dict):
+        return f"holds a JSON {type(results).__name__}, not the object sn writes"
+    missing = [key for key in ("model", "params", "test") if key not in results]
+    if missing:
+        return f"has no {', '.join(missing)}"
+    test = results["test"]
+    if not isinstance(results["model"], str) or not isinstance(test, dict) or "mean" not in test:
+        return "its model is not a name, or its test has no mean"
+    terms = test.get("terms") or {}
+    if not isinstance(terms, dict):
+        return "its test terms are not an object"
+    numbers = [test[key] for key in ("mean", "median", "std") if key in test]
+    numbers += [term.get("mean") if isinstance(term, dict) else term for term in terms.values()]
+    if not all(isinstance(n, (int, float)) and not isinstance(n, bool) and math.isfinite(n) for n in numbers):
+        return "its test numbers (mean, median, std, terms) are not all finite"
+    return None
+
+
 def find_runs(folders: Sequence[Path]) -> list[Run]:
     """Every run folder at or below `folders`, in path order."""
     runs = []
@@ -90,15 +116,21 @@ def find_runs(folders: Sequence[Path]) -> list[Run]:
             run_dir = overrides.parent.parent
             damage = []
 
-            def read(name: str) -> dict | None:
+            def read(name: str, problem) -> dict | None:
                 path = run_dir / name
                 try:
-                    return json.loads(path.read_text()) if path.is_file() else None
-                except (json.JSONDecodeError, UnicodeDecodeError) as err:
-                    damage.append(f"{path}: not JSON ({err})")
+                    found = json.loads(path.read_text(), parse_constant=_refuse_constant) if path.is_file() else None
+                except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as err:
+                    damage.append(f"{path}: not strict JSON ({err})")
                     return None
+                wrong = None if found is None else problem(found)
+                if wrong:
+                    damage.append(f"{path}: {wrong}")
+                    return None
+                return found
 
-            results, failure = read("results.json"), read("failed.json")
+            results = read("results.json", results_problem)
+            failure = read("failed.json", lambda found: None if isinstance(found, dict) else "not a JSON object")
             task = task_class(run_dir, damage)
             runs.append(
                 Run(

@@ -229,3 +229,25 @@ def test_the_robustness_table_names_each_configuration_and_compares_a_negative_m
     assert rows["Dirac"].endswith("| 3 (× 1.5, 1) |")
     # -690 against -650 is 40 lower: a ratio (1.06) would read as 6 % higher.
     assert rows["Dirac (trainer.precision=bf16-mixed)"].endswith("| -690 (-40, 1) |")
+
+
+@pytest.mark.parametrize(
+    "written, named",
+    [
+        ('{"model": "dirac", "params": 1, "test": {"mean": NaN, "median": 1}}', "NaN is no number"),
+        ("[1, 2, 3]", "holds a JSON list, not the object sn writes"),
+        ('{"params": 1, "test": {"mean": 1.0}}', "has no model"),
+        ('{"model": "dirac", "params": 1, "test": {"mean": "low"}}', "are not all finite"),
+        ('{"model": ["dirac"], "params": 1, "test": {"mean": 1.0}}', "its model is not a name"),
+    ],
+    ids=["nan", "list", "no-model", "text-mean", "model-list"],
+)
+def test_a_results_file_unlike_sns_is_listed_as_damaged_and_the_others_still_tabled(tmp_path, written, named):
+    for seed in (0, 1):
+        _run(tmp_path / f"seed={seed}", ["model=dirac", f"seed={seed}"], _results("temporal", "dirac", 10.0 + seed))
+    _run(tmp_path / "seed=2", ["model=dirac", "seed=2"])
+    (tmp_path / "seed=2" / "results.json").write_text(written)
+    text = report.report([tmp_path])
+    rows = [line for line in text.splitlines() if line.startswith("| Dirac")]
+    assert rows[0].startswith("| Dirac | ") and rows[0].split(" | ")[5] == "2", rows
+    assert "damaged" in rows[1] and named in rows[1] and str(tmp_path / "seed=2" / "results.json") in rows[1]

@@ -664,3 +664,18 @@ def test_prediction_folders_of_long_mesh_names_are_shortened_by_a_hash(shared_ru
     assert folder.parent == run / "predictions" and len(folder.name) == MAX_RUN_NAME
     other = predict.predict(run, meshes=meshes[::-1])
     assert {path.parent for path in other} != {folder}, "another name, another folder"
+
+
+def test_a_cache_dir_that_is_a_file_is_refused_naming_the_key(tmp_path):
+    (tmp_path / "cache").write_text("mine\n")
+    cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={tmp_path / 'cache'}"])
+    with pytest.raises(ConfigError, match=f"data.cache_dir={tmp_path / 'cache'} is a file; give a folder"):
+        train(cfg, tmp_path / "run")
+    assert (tmp_path / "cache").read_text() == "mine\n"
+
+
+def test_predict_out_that_is_a_file_is_refused_naming_it(shared_run, tmp_path):
+    (tmp_path / "taken").write_text("mine\n")
+    with pytest.raises(ConfigError, match=f"{tmp_path / 'taken'} is a file, not a folder"):
+        predict.predict(shared_run, out=tmp_path / "taken")
+    assert (tmp_path / "taken").read_text() == "mine\n"

@@ -67,6 +67,10 @@ class MeshDataModule(L.LightningDataModule):
             raise ConfigError(f"data.seed={seed}: give a seed of 0 or more (numpy's generators take no other)")
         self.batch_size, self.num_workers, self.val_fraction = batch_size, num_workers, val_fraction
         self.cache_dir = (user_cache_dir() if cache_dir is None else Path(cache_dir)).expanduser().resolve()
+        if self.cache_dir.exists() and not self.cache_dir.is_dir():
+            raise ConfigError(
+                f"data.cache_dir={cache_dir} is a file; give a folder for the data cache, or null for the default"
+            )
         self.seed, self.verify_cache = seed, verify_cache
         self.operators: tuple[str, ...] = ()
         self.datasets: dict[str, Dataset] = {}

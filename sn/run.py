@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 from sn.errors import UserError
 from sn.runs import write_json
-from sn.train import CONFIG_MODULE, register_resolvers, train
+from sn.train import CONFIG_MODULE, TerminatedBeforeTraining, register_resolvers, train
 
 log = logging.getLogger("sn")
 # Before @hydra.main composes the config (also in a submitit job, which imports this module).
@@ -56,6 +56,18 @@ class SweepFailures(Callback):
             sys.exit(1)
 
 
+def record_failure(output_dir: str, error: str, message: str, exc_info) -> None:
+    """failed.json and a line in run.log: a failed run says so in its folder, for whoever reads the
+    sweep later; a failed resume in place in its own .hydra/resume-<n>/, so that the run's state
+    stays what its checkpoint says. Into run.log only: the console gets the message, or the traceback."""
+    subdir = HydraConfig.get().output_subdir or ""
+    folder = Path(output_dir) / subdir if subdir.startswith(".hydra/resume-") else Path(output_dir)
+    write_json({"error": error, "message": message}, folder / "failed.json")
+    record = log.makeRecord(log.name, logging.ERROR, __file__, 0, f"{error}: {message}", None, exc_info)
+    for handler in run_log_handlers():
+        handler.handle(record)
+
+
 @hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_MODULE}", config_name="config")
 def main(cfg: DictConfig) -> float:
     output_dir = HydraConfig.get().runtime.output_dir
@@ -63,28 +75,20 @@ def main(cfg: DictConfig) -> float:
     log.info(f"run folder {output_dir}; its resolved config is .hydra/config.yaml there")
     try:
         results = train(cfg, output_dir)
+    except TerminatedBeforeTraining as err:
+        # Before training: no checkpoint, and Lightning's SIGTERM message has not run.
+        message = (
+            f"{err} before training, while the run was prepared and its data generated: the data finished "
+            "are cached; run the same command again to go on"
+        )
+        record_failure(output_dir, "TerminatedBeforeTraining", message, None)
+        print(f"error: {message}", file=sys.stderr)
+        sys.exit(128 + signal.SIGTERM)
     except SIGTERMException:
         # The checkpoint is saved (sn.train.RunCheckpoints); exit as a terminated process does.
         sys.exit(128 + signal.SIGTERM)
     except Exception as err:
-        # A failed run says so in its folder, for whoever reads the sweep later; a failed resume in
-        # place in its own .hydra/resume-<n>/, so that the run's state stays what its checkpoint says.
-        failure = {"error": type(err).__name__, "message": str(err)}
-        subdir = HydraConfig.get().output_subdir or ""
-        folder = Path(output_dir) / subdir if subdir.startswith(".hydra/resume-") else Path(output_dir)
-        write_json(failure, folder / "failed.json")
-        # Into run.log only: the console gets the message below, or the traceback.
-        record = log.makeRecord(
-            log.name,
-            logging.ERROR,
-            __file__,
-            0,
-            f"{failure['error']}: {err}",
-            None,
-            None if isinstance(err, UserError) else sys.exc_info(),
-        )
-        for handler in run_log_handlers():
-            handler.handle(record)
+        record_failure(output_dir, type(err).__name__, str(err), None if isinstance(err, UserError) else sys.exc_info())
         # A user error's message names the key or file and the fix, and a traceback would bury
         # it. In a sweep the other jobs still run, and SweepFailures fails the sweep at its end.
         if not isinstance(err, UserError) or os.environ.get("HYDRA_FULL_ERROR") == "1":

@@ -3,7 +3,11 @@ Hydra config, fit, test, and write results.json into the run directory."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import secrets
+import signal
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -405,6 +409,30 @@ def check_fits(checkpoint, weights: dict, task: Task) -> None:
         )
 
 
+class TerminatedBeforeTraining(SIGTERMException):
+    """SIGTERM before training (whose own SIGTERM saves a checkpoint), while the run was prepared and
+    its data generated: what was generated is cached, what was not is lost."""
+
+
+@contextlib.contextmanager
+def sigterm_raises(exception: type[BaseException]):
+    """SIGTERM raises `exception` in the main thread while the block runs. Lightning handles SIGTERM
+    only from the start of training, and before that the default action ends the process without a
+    word, a failed.json or a line in run.log."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def raise_it(signum, frame):
+        raise exception(f"SIGTERM (signal {signum})")
+
+    previous = signal.signal(signal.SIGTERM, raise_it)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 class WallClock(L.Callback):
     """The run's wall time over all its segments: saved in every checkpoint, so that a resume (in
     place or into a new folder) continues the clock where the checkpoint left it."""
@@ -469,46 +497,51 @@ def write_results(results: dict, folder: Path) -> Path:
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     """Fit, test and write results.json into `output_dir`; with `resume` naming a run folder,
     continue that run in place (its checkpoint, its TensorBoard run, its results.json)."""
-    resumed = resumed_run_dir(cfg.resume)
-    output_dir = resumed or Path(output_dir)
-    checkpoint = str(resumed / CHECKPOINT) if resumed else cfg.resume
-    if not isinstance(cfg.trainer.max_steps, int) or cfg.trainer.max_steps < 1:
-        raise ConfigError(
-            f"trainer.max_steps={cfg.trainer.max_steps}: a run trains at least one step (the "
-            "experiment's preset sets it)"
-        )
-    if cfg.threads is not None:
-        if cfg.threads < 1:
+    # Lightning handles SIGTERM from the start of training (a checkpoint, then exit); before that,
+    # through the data generation, a SIGTERM is this exception.
+    with sigterm_raises(TerminatedBeforeTraining):
+        resumed = resumed_run_dir(cfg.resume)
+        output_dir = resumed or Path(output_dir)
+        checkpoint = str(resumed / CHECKPOINT) if resumed else cfg.resume
+        if not isinstance(cfg.trainer.max_steps, int) or cfg.trainer.max_steps < 1:
             raise ConfigError(
-                f"threads={cfg.threads}: give a positive number of CPU threads, or null for torch's default"
+                f"trainer.max_steps={cfg.trainer.max_steps}: a run trains at least one step (the "
+                "experiment's preset sets it)"
             )
-        torch.set_num_threads(cfg.threads)
-    check_precision(cfg.trainer.precision)
-    if cfg.checkpoint_every_n_steps < 1:
-        raise ConfigError(f"checkpoint_every_n_steps must be positive, got {cfg.checkpoint_every_n_steps}")
-    started = time.perf_counter()
-    L.seed_everything(cfg.seed, workers=True)
-    # The task is built before any data work so a bad model config fails at once.
-    task = build_task(cfg)
-    if resumed:
-        check_same_config(resumed, cfg)
-    if checkpoint is not None:
-        check_resumable(checkpoint, task, cfg.trainer.max_steps)
-    datamodule = build_data(cfg, task)
-    # One TensorBoard run per output directory; its path names the task, model
-    # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.
-    loggers = build_loggers(cfg, output_dir)
-    logger = loggers[0]
-    checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
-    callbacks = [instantiate(node, f"callbacks.{name}") for name, node in (cfg.get("callbacks") or {}).items()]
-    clock = WallClock(started)
-    trainer = instantiate(
-        cfg.trainer,
-        "trainer",
-        logger=loggers,
-        default_root_dir=str(output_dir),
-        callbacks=[*callbacks, clock, checkpoints],
-    )
+        if cfg.threads is not None:
+            if cfg.threads < 1:
+                raise ConfigError(
+                    f"threads={cfg.threads}: give a positive number of CPU threads, or null for torch's default"
+                )
+            torch.set_num_threads(cfg.threads)
+        check_precision(cfg.trainer.precision)
+        if cfg.checkpoint_every_n_steps < 1:
+            raise ConfigError(f"checkpoint_every_n_steps must be positive, got {cfg.checkpoint_every_n_steps}")
+        started = time.perf_counter()
+        L.seed_everything(cfg.seed, workers=True)
+        # The task is built before any data work so a bad model config fails at once.
+        task = build_task(cfg)
+        if resumed:
+            check_same_config(resumed, cfg)
+        if checkpoint is not None:
+            check_resumable(checkpoint, task, cfg.trainer.max_steps)
+        datamodule = build_data(cfg, task)
+        if int(os.environ.get("LOCAL_RANK", 0)) == 0:  # as Lightning prepares data: once per machine
+            datamodule.prepare_data()
+        # One TensorBoard run per output directory; its path names the task, model
+        # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.
+        loggers = build_loggers(cfg, output_dir)
+        logger = loggers[0]
+        checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
+        callbacks = [instantiate(node, f"callbacks.{name}") for name, node in (cfg.get("callbacks") or {}).items()]
+        clock = WallClock(started)
+        trainer = instantiate(
+            cfg.trainer,
+            "trainer",
+            logger=loggers,
+            default_root_dir=str(output_dir),
+            callbacks=[*callbacks, clock, checkpoints],
+        )
     trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint, weights_only=True)
     results = test_results(
         trainer,

@@ -230,7 +230,8 @@ def test_generation_workers_end_when_their_parent_is_killed(tmp_path):
     time.sleep(2)
     os.kill(parent.pid, signal.SIGKILL)
     parent.wait()
-    deadline = time.time() + 15
+    # The workers die with it (PR_SET_PDEATHSIG), and the resource tracker once its pipe closes.
+    deadline = time.time() + 3
     while (
         any(
             Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]
@@ -245,6 +246,34 @@ def test_generation_workers_end_when_their_parent_is_killed(tmp_path):
         if Path(f"/proc/{pid}").exists() and Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     ]
     assert not alive, f"orphaned workers {alive}"
+
+
+@pytest.mark.slow  # an sn.run process generating data from an empty cache
+def test_a_sigterm_during_data_generation_is_recorded_as_during_training(tmp_path):
+    import signal
+    import time
+
+    err = tmp_path / "stderr.txt"
+    with open(err, "w") as stderr:
+        run = subprocess.Popen(
+            [sys.executable, "-m", "sn.run", "task=temporal", "model=mlp", "experiment=smoke"]
+            + [f"data.cache_dir={tmp_path / 'cache'}", "trainer.enable_progress_bar=false"],
+            cwd=tmp_path,
+            stdout=subprocess.DEVNULL,
+            stderr=stderr,
+        )
+        deadline = time.time() + 120
+        while "Seed set" not in err.read_text() and time.time() < deadline:
+            time.sleep(0.2)
+        time.sleep(2)  # into the data generation (sources, then patches: tens of seconds from empty)
+        assert run.poll() is None, err.read_text()[-2000:]
+        run.send_signal(signal.SIGTERM)
+        assert run.wait(timeout=60) == 128 + signal.SIGTERM
+    lines = [line for line in err.read_text().splitlines() if line.strip()]
+    assert "Traceback" not in err.read_text() and lines[-1].startswith("error: SIGTERM (signal 15) before training")
+    [folder] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
+    assert json_error(folder / "failed.json") == "TerminatedBeforeTraining"
+    assert "ERROR] - TerminatedBeforeTraining: SIGTERM" in (folder / "run.log").read_text()
 
 
 def test_obj_files_with_odd_bytes_and_triangle_soups_load(tmp_path):

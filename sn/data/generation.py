@@ -39,9 +39,27 @@ def shared():
     return _SHARED
 
 
+def _die_with_parent(parent: int) -> None:
+    """Ask Linux to kill this worker the moment its parent dies (prctl PR_SET_PDEATHSIG), so that a
+    kill -9 of the run leaves no worker computing for nobody; elsewhere the poll thread does it."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):  # not Linux: _exit_with_parent alone
+        pass
+    if os.getppid() != parent:  # died before the request
+        os._exit(1)
+
+
+PR_SET_PDEATHSIG = 1  # <sys/prctl.h>
+
+
 def _start_worker(parent: int, value) -> None:
     global _SHARED
     _SHARED = value
+    _die_with_parent(parent)
     threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
 
 
@@ -62,8 +80,13 @@ class GenerationPool:
     def __enter__(self) -> "GenerationPool":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self._pool.shutdown(cancel_futures=True)
+    def __exit__(self, kind, *exc) -> None:
+        if kind is not None:
+            # An error (a SIGTERM, say): the workers' samples are lost anyway, and Python's exit
+            # would wait for the running ones. `_processes` is the executor's own record of them.
+            for process in list((self._pool._processes or {}).values()):
+                process.kill()
+        self._pool.shutdown(wait=kind is None, cancel_futures=True)
 
     def map(self, function: Callable, tasks: Sequence, desc: str, unit: str = "sample") -> list:
         """[function(t) for t in tasks], in order, with a progress bar (and a line in the log)."""

@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 DEBIAN_PACKAGES := libcgal-demo dataset-fashion-mnist
 TORCH := torch==2.13.0
 
-.PHONY: install debian demo lint test sweep sweep-medium sweep-seeds clean-cache
+.PHONY: install debian demo lint test test-all sweep sweep-medium sweep-seeds clean-cache
 
 install: debian $(STAMP)
 
@@ -37,6 +37,10 @@ lint: install
 
 test: install
 	$(PY) -m pytest -q
+
+# Every test, slow ones included (pyproject.toml's addopts excludes them from `make test`).
+test-all: install
+	$(PY) -m pytest -q -m "slow or not slow"
 
 sweep: install
 	$(PY) -m sn.run --multirun --config-dir sweeps --config-name temporal_models experiment=quick

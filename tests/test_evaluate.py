@@ -299,11 +299,11 @@ def test_a_plan_is_checked_whole_before_any_evaluation_runs(run, tmp_path, capsy
     err = capsys.readouterr().err
     assert exit.value.code == 1 and err.startswith("error: data.no_such_key=1: the run's data config has no key")
     assert not (run / EVALUATIONS / "data.test_sequences=2").exists(), "the good entry did not run first"
-    plan.write_text("evaluations: [perturb=noise, perturb=blur]\n")
+    plan.write_text("evaluations: ['perturb=noise perturb.sigma=0.3', perturb=blur]\n")
     with pytest.raises(SystemExit):
         main([str(run), "--plan", str(plan)])
     assert "perturb=blur: no such perturbation" in capsys.readouterr().err
-    assert not (run / EVALUATIONS / "perturb=noise").exists()
+    assert not (run / EVALUATIONS / "perturb=noise,perturb.sigma=0.3").exists()
     plan.write_text("evaluations: [perturb=noise\n  - : :\n")
     with pytest.raises(SystemExit):
         main([str(run), "--plan", str(plan)])

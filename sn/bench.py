@@ -27,6 +27,7 @@ from sn.geometry.mesh import grid_mesh
 from sn.nn import MODELS, count_parameters
 from sn.nn.blocks import NormLinear
 from sn.errors import ConfigError, UserError
+from sn.hardware import cpu_name_and_bf16_flags
 from sn.tasks.base import Task
 from sn.train import PRECISIONS, build_data, build_task, load_config
 
@@ -62,22 +63,6 @@ def _linear_shapes(model: torch.nn.Module, run) -> list[tuple[int, int, int]]:
 def task_class(task: str) -> type[Task]:
     """The Task class of the task config `task` (conf/task/<task>.yaml)."""
     return get_class(load_config([f"task={task}"]).task._target_)
-
-
-def cpu_name_and_bf16_flags() -> dict:
-    """The CPU's model name and its bfloat16 flags (/proc/cpuinfo): AMX and AVX-512 BF16 multiply
-    bf16 matrices in hardware; without either, bf16 GEMMs are emulated in float32 units."""
-    name, flags = "unknown", set()
-    try:
-        for line in open("/proc/cpuinfo"):
-            key, _, value = line.partition(":")
-            if key.strip() == "model name":
-                name = value.strip()
-            elif key.strip() == "flags":
-                flags = set(value.split())
-    except OSError:
-        pass
-    return {"cpu": name, "cpu_bf16_flags": sorted(flags & {"amx_bf16", "avx512_bf16"})}
 
 
 def bench_step(

@@ -4,11 +4,14 @@ Hydra config, fit, test, and write results.json into the run directory."""
 from __future__ import annotations
 
 import contextlib
+import functools
+import logging
 import os
 import secrets
 import signal
 import threading
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -24,11 +27,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from sn.data.module import MeshDataModule
 from sn.errors import ConfigError, UserError
+from sn.hardware import cpu_name_and_bf16_flags, slow_bf16_warning
 from sn.runs import CONFIG_MODULE, links_in, write_json
 from sn.tasks.base import Task
 from sn.tasks.statistics import PreciseBatchNorm
 
 CHECKPOINT = Path("checkpoints") / "last.ckpt"
+log = logging.getLogger(__name__)
 
 
 class CheckpointError(UserError, RuntimeError):
@@ -433,6 +438,31 @@ def sigterm_raises(exception: type[BaseException]):
         signal.signal(signal.SIGTERM, previous)
 
 
+def _not_the_litlogger_tip(record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith("💡 Tip: For seamless cloud logging")
+
+
+@functools.cache  # once per process
+def quiet_lightning() -> None:
+    """Silence two messages of Lightning's that every run printed and that ask nothing of a user, each
+    by its message and source: its pytree helper's FutureWarning about torch's LeafSpec, and its
+    advertisement for litlogger."""
+    warnings.filterwarnings(
+        "ignore",
+        message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+        category=FutureWarning,
+        module=r"lightning\.pytorch\.utilities\._pytree",
+    )
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_not_the_litlogger_tip)
+
+
+@functools.cache  # once per process: a sweep's runs share it
+def warn_of_slow_bf16(precision: str, device_type: str) -> None:
+    message = slow_bf16_warning(precision, device_type, cpu_name_and_bf16_flags())
+    if message:
+        log.warning(message)
+
+
 class WallClock(L.Callback):
     """The run's wall time over all its segments: saved in every checkpoint, so that a resume (in
     place or into a new folder) continues the clock where the checkpoint left it."""
@@ -497,6 +527,7 @@ def write_results(results: dict, folder: Path) -> Path:
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     """Fit, test and write results.json into `output_dir`; with `resume` naming a run folder,
     continue that run in place (its checkpoint, its TensorBoard run, its results.json)."""
+    quiet_lightning()
     # Lightning handles SIGTERM from the start of training (a checkpoint, then exit); before that,
     # through the data generation, a SIGTERM is this exception.
     with sigterm_raises(TerminatedBeforeTraining):
@@ -542,6 +573,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
             default_root_dir=str(output_dir),
             callbacks=[*callbacks, clock, checkpoints],
         )
+    warn_of_slow_bf16(cfg.trainer.precision, trainer.strategy.root_device.type)
     trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint, weights_only=True)
     results = test_results(
         trainer,

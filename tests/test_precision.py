@@ -121,10 +121,29 @@ def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches
     assert len(counter.casts) == 3 + 4 * products + 2 * sum(fused_parts), counter.casts
 
 
-def test_a_bf16_mixed_smoke_run_writes_finite_results(tmp_path, cache_dir):
+def test_bf16_mixed_on_a_cpu_without_bf16_units_is_warned_of_naming_the_flags_and_the_fix():
+    from sn.hardware import slow_bf16_warning
+
+    without = {"cpu": "AMD EPYC", "cpu_bf16_flags": []}
+    message = slow_bf16_warning("bf16-mixed", "cpu", without)
+    assert "without amx_bf16 or avx512_bf16 (AMD EPYC)" in message and "10 to 13.5 times" in message
+    assert message.endswith("trainer.precision=32-true is the fast choice here")
+    assert slow_bf16_warning("bf16-mixed", "cpu", {"cpu": "Xeon", "cpu_bf16_flags": ["amx_bf16"]}) is None
+    assert slow_bf16_warning("bf16-mixed", "cuda", without) is None
+    assert slow_bf16_warning("32-true", "cpu", without) is None
+
+
+def test_a_bf16_mixed_smoke_run_writes_finite_results(tmp_path, cache_dir, caplog):
+    from sn.hardware import cpu_name_and_bf16_flags
+    from sn.train import warn_of_slow_bf16
+
+    warn_of_slow_bf16.cache_clear()
     overrides = ["task=temporal", "model=dirac", "experiment=smoke", "model.depth=2", "model.width=8"]
     overrides.append("trainer.precision=bf16-mixed")
-    run = smoke_run(tmp_path / "bf16", overrides, cache_dir)
+    with caplog.at_level("WARNING", logger="sn.train"):
+        run = smoke_run(tmp_path / "bf16", overrides, cache_dir)
+    warned = [r for r in caplog.records if "trainer.precision=bf16-mixed on a CPU without" in r.getMessage()]
+    assert len(warned) == (0 if cpu_name_and_bf16_flags()["cpu_bf16_flags"] else 1)
     results = json.loads((run / "results.json").read_text())
     assert math.isfinite(results["test"]["mean"]) and results["precision"] == "bf16-mixed"
     # sn.evaluate tests at the run's own precision, so the as-trained evaluation is the run's test.

@@ -22,6 +22,15 @@ def quiet_sparse_csr_warnings() -> Iterator[None]:
         yield
 
 
+def quiet_sparse_csr_transport_warnings() -> None:
+    """The same two warnings where torch raises them in this process when it rebuilds the CSR
+    tensors that DataLoader workers send (torch.multiprocessing.reductions), outside any code of
+    ours that a context could wrap: filtered by message and that module only (warnings drops a
+    duplicate filter, so calling this again adds none)."""
+    for message in ("Sparse CSR tensor support is in beta", "Sparse invariant checks are implicitly disabled"):
+        warnings.filterwarnings("ignore", message=message, module=r"torch\.multiprocessing\.reductions")
+
+
 @dataclass
 class SparseOperator:
     """A sparse CSR matrix kept with its transpose, so both the forward product and

@@ -391,3 +391,22 @@ def test_training_reduces_the_loss(tmp_path, cache_dir, model):
     events = EventAccumulator(str(tmp_path / "tensorboard"))
     events.Reload()
     assert "lr-Adam" in events.Tags()["scalars"]
+
+
+def test_a_run_with_loader_workers_prints_none_of_the_known_third_party_noise(tmp_path, cache_dir):
+    # The three messages that every run printed: torch's CSR warnings from rebuilding the workers'
+    # batches, Lightning's LeafSpec FutureWarning, and its litlogger tip.
+    done = subprocess.run(
+        [sys.executable, "-m", "sn.run", "task=temporal", "model=laplace", "experiment=smoke"]
+        + ["model.depth=1", "model.width=8", "data.num_workers=2", f"data.cache_dir={cache_dir}"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    console = done.stdout + done.stderr
+    for noise in ("Sparse CSR tensor support is in beta", "Sparse invariant checks", "LeafSpec", "litlogger"):
+        assert noise not in console, noise
+    [run] = (tmp_path / "outputs" / "temporal" / "laplace").iterdir()
+    assert "litlogger" not in (run / "run.log").read_text()

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 
+from sn.batch import quiet_sparse_csr_transport_warnings
 from sn.data.cache import user_cache_dir
 from sn.data.generation import sample_seeds
 from sn.data.operators import FixedMeshes, check_operator_names, fixed_mesh_operators, operator_store_path
@@ -143,6 +144,8 @@ class MeshDataModule(L.LightningDataModule):
         return {}
 
     def _loader(self, split: str, shuffle: bool, sampler=None) -> DataLoader:
+        if self.num_workers > 0:
+            quiet_sparse_csr_transport_warnings()
         return DataLoader(
             self.datasets[split],
             batch_size=self.batch_size,

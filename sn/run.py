@@ -68,6 +68,26 @@ def record_failure(output_dir: str, error: str, message: str, exc_info) -> None:
         handler.handle(record)
 
 
+def closing_lines(results: dict, output_dir: str) -> list[str]:
+    """What a finished run tells its user: the test metric's mean and median, the same for the
+    predictors that need no learning on the same test, and the commands to go on with."""
+    test, task = results["test"], results["task"]
+    lines = [
+        f"{task} / {results['model']}: test {test['metric']}: mean {test['mean']:.4g}, median "
+        f"{test['median']:.4g} (std {test['std']:.4g}, over {test['count']} samples); in {output_dir}/results.json"
+    ]
+    for entry in results.get("no_learning", {}).values():
+        shown = entry["test"]
+        median = f", median {shown['median']:.4g}" if "median" in shown else ""
+        lines.append(f"  no learning, {entry['label']}, on the same test: mean {shown['mean']:.4g}{median}")
+    lines += [
+        "  next: tensorboard --logdir outputs   (the curves and pictures of every run)",
+        f"        python -m sn.run --multirun --config-dir sweeps --config-name {task}_models experiment=quick   (the four models)",
+        f"        python -m sn.report outputs/{task}/multirun/<time>   (their table, with these rows)",
+    ]
+    return lines
+
+
 @hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_MODULE}", config_name="config")
 def main(cfg: DictConfig) -> float:
     output_dir = HydraConfig.get().runtime.output_dir
@@ -97,12 +117,9 @@ def main(cfg: DictConfig) -> float:
         if HydraConfig.get().mode == RunMode.MULTIRUN:
             return float("nan")
         sys.exit(1)
-    test = results["test"]
-    log.info(
-        f"{results['task']} / {results['model']}: test {test['metric']} = {test['mean']:.4g} "
-        f"(std {test['std']:.4g}) over {test['count']} samples; results in {output_dir}/results.json"
-    )
-    return test["mean"]
+    for line in closing_lines(results, output_dir):
+        log.info(line)
+    return results["test"]["mean"]
 
 
 if __name__ == "__main__":

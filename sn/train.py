@@ -4,6 +4,7 @@ Hydra config, fit, test, and write results.json into the run directory."""
 from __future__ import annotations
 
 import contextlib
+import json
 import functools
 import logging
 import os
@@ -502,6 +503,36 @@ def test_results(trainer: L.Trainer, task: Task, datamodule: MeshDataModule, **f
     }
 
 
+NO_LEARNING_FORMAT = 1  # of the cached no-learning results; bump when a predictor changes
+
+
+def no_learning(cfg: DictConfig, task: Task, datamodule: MeshDataModule) -> dict:
+    """The task's predictors that need no learning (Task.no_learning_results) on this run's test
+    set (set up), each entry with its label: cached in the data cache under the task and the test
+    data's config (the data keys but TRAINING_ONLY_KEYS and LOADING_KEYS), so that the runs of one
+    test set compute them once."""
+    from sn.data.cache import content_key
+
+    if not task.no_learning:
+        return {}
+    module = type(datamodule)
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    test_data = {k: v for k, v in data.items() if k not in (*module.TRAINING_ONLY_KEYS, *module.LOADING_KEYS)}
+    key = content_key(NO_LEARNING_FORMAT, cfg.task._target_, test_data)
+    path = datamodule.cache_dir / "no-learning" / f"{task.name}-{key[:24]}.json"
+    try:
+        cached = json.loads(path.read_text())
+        if cached.get("key") == key and set(cached.get("results", {})) == set(task.no_learning):
+            return cached["results"]
+    except (OSError, ValueError, AttributeError):  # none yet, or damaged: computed again
+        pass
+    found = task.no_learning_results(datamodule)
+    results = {name: {"label": task.no_learning[name][0], **entry} for name, entry in found.items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json({"key": key, "results": results}, path)
+    return results
+
+
 def build_loggers(cfg: DictConfig, output_dir: Path) -> list:
     """The loggers of cfg.logger, each writing into the run folder, TensorBoard's first: the tasks'
     pictures go to the first logger (Lightning's `self.logger`)."""
@@ -585,6 +616,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         batchnorm=batchnorm_record(callbacks, trainer.world_size),
     )
     if trainer.is_global_zero:
+        results["no_learning"] = no_learning(cfg, task, datamodule)
         write_results(results, output_dir)
         # TensorBoard's HPARAMS tab: the runs by what a comparison varies, against the test metric.
         logger.log_hyperparams(

@@ -410,3 +410,40 @@ def test_a_run_with_loader_workers_prints_none_of_the_known_third_party_noise(tm
         assert noise not in console, noise
     [run] = (tmp_path / "outputs" / "temporal" / "laplace").iterdir()
     assert "litlogger" not in (run / "run.log").read_text()
+    # It ends with the metric's mean and median, the no-learning rows on the same test, and what next.
+    results = json.loads((run / "results.json").read_text())
+    zero = results["no_learning"]["zero"]
+    assert zero["label"] == "Zero motion" and zero["params"] == 0
+    last = [line.split("] - ", 1)[-1] for line in done.stdout.strip().splitlines()[-6:]]
+    assert last[0].startswith(f"temporal / laplace: test {results['test']['metric']}: mean ")
+    assert f"median {results['test']['median']:.4g}" in last[0]
+    mean, median = zero["test"]["mean"], zero["test"]["median"]
+    assert last[1] == f"  no learning, Zero motion, on the same test: mean {mean:.4g}, median {median:.4g}"
+    assert last[2].startswith("  no learning, Constant velocity, on the same test: mean ")
+    assert last[3].startswith("  next: tensorboard --logdir outputs")
+    assert "--config-name temporal_models experiment=quick" in last[4] and "python -m sn.report" in last[5]
+
+
+def test_the_no_learning_rows_are_computed_once_per_test_set(cache_dir, monkeypatch):
+    from sn.tasks.temporal import TemporalPredictor
+    from sn.train import build_data, build_task, load_config, no_learning
+
+    def prepared(*overrides):
+        cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}", *overrides])
+        task = build_task(cfg)
+        datamodule = build_data(cfg, task)
+        datamodule.prepare_data()
+        datamodule.setup()
+        return cfg, task, datamodule
+
+    first = no_learning(*prepared())
+    assert set(first) == {"zero", "constant_velocity"}
+
+    def computed_again(cls, datamodule):
+        raise AssertionError("computed again")
+
+    monkeypatch.setattr(TemporalPredictor, "no_learning_results", classmethod(computed_again))
+    # Keys that change training only share the test set, and so the cached rows.
+    assert no_learning(*prepared("data.val_fraction=0.25", "data.num_workers=0")) == first
+    with pytest.raises(AssertionError, match="computed again"):
+        no_learning(*prepared("data.test_sequences=5"))

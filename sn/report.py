@@ -60,23 +60,20 @@ class Run:
 
 def task_class(run_dir: Path, damage: list[str]) -> type[Task] | None:
     """The Task class that the run's own config names (task._target_), or None, with the reason
-    added to `damage`."""
+    added to `damage`: a config that sn.runs.run_config refuses (damaged, or naming a class that
+    is not sn's own, checked before anything is imported) makes the run damaged."""
     from hydra.utils import get_class
 
-    from sn.runs import project_targets
+    from sn.runs import RunFolderError, run_config
 
-    config = run_dir / ".hydra" / "config.yaml"
     try:
-        target = (yaml.safe_load(config.read_text()) or {}).get("task", {}).get("_target_")
-        if target not in project_targets():  # checked as text: importing a module runs it
-            damage.append(f"{config}: task._target_ {target!r} is not one of sn's own tasks")
-            return None
-        task = get_class(target)
-    except (OSError, yaml.YAMLError, AttributeError, ImportError, ValueError) as err:
-        damage.append(f"{config}: names no task class ({type(err).__name__}: {err})")
+        target = run_config(run_dir).task._target_
+    except RunFolderError as err:
+        damage.append(str(err))
         return None
+    task = get_class(target)  # one of sn's own: run_config checked it
     if not (isinstance(task, type) and issubclass(task, Task)):
-        damage.append(f"{config}: task._target_ {target} is not a Task")
+        damage.append(f"{run_dir / '.hydra' / 'config.yaml'}: task._target_ {target} is not a Task")
         return None
     return task
 

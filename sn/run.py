@@ -82,7 +82,8 @@ def closing_lines(results: dict, output_dir: str) -> list[str]:
         lines.append(f"  no learning, {entry['label']}, on the same test: mean {shown['mean']:.4g}{median}")
     lines += [
         "  next: tensorboard --logdir outputs   (the curves and pictures of every run)",
-        f"        python -m sn.run --multirun --config-dir sweeps --config-name {task}_models experiment=quick   (the four models)",
+        f"        python -m sn.run --multirun --config-dir sweeps --config-name {task}_models experiment=quick"
+        "   (the four models)",
         f"        python -m sn.report outputs/{task}/multirun/<time>   (their table, with these rows)",
     ]
     return lines

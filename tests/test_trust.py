@@ -469,7 +469,8 @@ def test_a_crafted_target_in_a_run_config_is_refused_before_it_is_built(shared_r
     with pytest.raises(RunFolderError, match=r"data\._target_ is '\$\{oc.env:TARGET\}'"):
         predict.load_run(interpolated)
     # sn.report builds the no-learning rows from a run's data config: refused there too, with the reason.
-    report([_crafted(shared_run, tmp_path / "report" / "run", lambda c: c["data"].update(_target_="io.FileIO"))])
+    text = report([_crafted(shared_run, tmp_path / "report" / "run", lambda c: c["data"].update(_target_="io.FileIO"))])
+    assert "runs of no known task" in text and "data._target_ is 'io.FileIO', which is not one of sn's own" in text
     assert _checksum(victim) == kept and not list(tmp_path.rglob("marker*"))
     out = _sn("predict", writes_npy, "--sample", "0")
     assert out.returncode == 1 and out.stderr.startswith("error: ") and "Traceback" not in out.stderr, out.stderr
@@ -486,7 +487,8 @@ def test_sn_report_never_imports_a_task_module_that_a_run_config_names(shared_ru
     monkeypatch.syspath_prepend(str(modules))
     run = _crafted(shared_run, tmp_path / "sweep" / "run", lambda c: c["task"].update(_target_="planted_task.Task"))
     text = report([run.parent])
-    assert "is not one of sn's own tasks" in text and not marker.exists()
+    assert "task._target_ is 'planted_task.Task', which is not one of sn's own classes" in text
+    assert "runs of no known task" in text and not marker.exists()
 
 
 def test_a_users_own_callback_in_a_run_config_does_not_stop_its_evaluation(shared_run, tmp_path):

@@ -69,17 +69,16 @@ def record_failure(output_dir: str, error: str, message: str, exc_info) -> None:
 
 
 def closing_lines(results: dict, output_dir: str) -> list[str]:
-    """What a finished run tells its user: the test metric's mean and median, the same for the
-    predictors that need no learning on the same test, and the commands to go on with."""
+    """What a finished run tells its user: the test metric's mean and median (and its terms, e.g.
+    accuracy), the same for the predictors that need no learning on the same test, and the
+    commands to go on with."""
     test, task = results["test"], results["task"]
     lines = [
-        f"{task} / {results['model']}: test {test['metric']}: mean {test['mean']:.4g}, median "
-        f"{test['median']:.4g} (std {test['std']:.4g}, over {test['count']} samples); in {output_dir}/results.json"
+        f"{task} / {results['model']}: test {test['metric']}: {_summary(test)} (std {_number(test['std'])}, over "
+        f"{test['count']} samples); in {output_dir}/results.json"
     ]
     for entry in results.get("no_learning", {}).values():
-        shown = entry["test"]
-        median = f", median {shown['median']:.4g}" if "median" in shown else ""
-        lines.append(f"  no learning, {entry['label']}, on the same test: mean {shown['mean']:.4g}{median}")
+        lines.append(f"  no learning, {entry['label']}, on the same test: {_summary(entry['test'])}")
     lines += [
         "  next: tensorboard --logdir outputs   (the curves and pictures of every run)",
         f"        python -m sn.run --multirun --config-dir sweeps --config-name {task}_models experiment=quick"
@@ -87,6 +86,17 @@ def closing_lines(results: dict, output_dir: str) -> list[str]:
         f"        python -m sn.report outputs/{task}/multirun/<time>   (their table, with these rows)",
     ]
     return lines
+
+
+def _number(value) -> str:
+    return f"{value:.4g}" if isinstance(value, (int, float)) else str(value)  # "-": a row without it
+
+
+def _summary(test: dict) -> str:
+    """`mean M, median D; <term> T, ...` of a results.json test entry, with what it has."""
+    text = f"mean {_number(test['mean'])}" + (f", median {_number(test['median'])}" if "median" in test else "")
+    terms = [f"{name} {_number(term['mean'])}" for name, term in (test.get("terms") or {}).items()]
+    return text + (f"; {', '.join(terms)}" if terms else "")
 
 
 @hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_MODULE}", config_name="config")

@@ -447,3 +447,56 @@ def test_the_no_learning_rows_are_computed_once_per_test_set(cache_dir, monkeypa
     assert no_learning(*prepared("data.val_fraction=0.25", "data.num_workers=0")) == first
     with pytest.raises(AssertionError, match="computed again"):
         no_learning(*prepared("data.test_sequences=5"))
+
+
+def test_the_closing_lines_show_what_each_row_has():
+    from sn.run import closing_lines
+
+    # A classifier's: the nearest-descriptor row has an accuracy and no cross-entropy ("-").
+    results = {
+        "task": "classification",
+        "model": "dirac",
+        "test": {
+            "metric": "cross-entropy",
+            "mean": 0.51234,
+            "median": 0.25,
+            "std": 0.7,
+            "count": 36,
+            "terms": {"correct": {"mean": 0.8611, "median": 1.0}},
+        },
+        "no_learning": {
+            "chance": {"label": "Chance", "test": {"mean": 1.0986, "terms": {"correct": {"mean": 1 / 3}}}},
+            "nearest_descriptor": {
+                "label": "Nearest D1 descriptor",
+                "test": {"mean": "-", "terms": {"correct": {"mean": 0.5}}},
+            },
+        },
+    }
+    lines = closing_lines(results, "outputs/run")
+    assert lines[0] == (
+        "classification / dirac: test cross-entropy: mean 0.5123, median 0.25; correct 0.8611 (std 0.7, over 36 "
+        "samples); in outputs/run/results.json"
+    )
+    assert lines[1] == "  no learning, Chance, on the same test: mean 1.099; correct 0.3333"
+    assert lines[2] == "  no learning, Nearest D1 descriptor, on the same test: mean -; correct 0.5"
+    assert "--config-name classification_models experiment=quick" in lines[4]
+
+
+@pytest.mark.slow  # three sn.run processes on smoke data
+@pytest.mark.parametrize("task", ["correspondence", "vae", "classification"])
+def test_every_other_tasks_run_ends_with_its_closing_lines(task, tmp_path, cache_dir):
+    done = subprocess.run(
+        [sys.executable, "-m", "sn.run", f"task={task}", "model=mlp", "experiment=smoke"]
+        + ["model.depth=1", "model.width=8", f"data.cache_dir={cache_dir}"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr[-3000:]
+    [run] = (tmp_path / "outputs" / task / "mlp").iterdir()
+    results = json.loads((run / "results.json").read_text())
+    closing = [line.split("] - ", 1)[-1] for line in done.stdout.splitlines() if "] - " in line]
+    start = next(i for i, line in enumerate(closing) if line.startswith(f"{task} / mlp: test "))
+    rows = [line for line in closing[start + 1 :] if line.startswith("  no learning, ")]
+    assert len(rows) == len(results["no_learning"]) and closing[-3].startswith("  next: tensorboard")

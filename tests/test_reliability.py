@@ -359,7 +359,7 @@ def test_run_log_holds_the_config_the_data_generation_the_results_and_errors(tmp
         ".hydra/config.yaml",
         "simulating train sequences: 40 seqs",
         "`Trainer.fit` stopped",
-        "test smooth L1, mean per sequence =",
+        "test smooth L1, mean per sequence: mean ",
     ):
         assert expected in log, (expected, log)
     failed = _run("task=temporal", "model=dirac", "model.width=30", "experiment=smoke", cwd=tmp_path)

@@ -352,8 +352,7 @@ class ReportRuns:
         if not data or len(data) < len(configs):
             return {}, "some runs' .hydra/config.yaml holds no data group"
         module = get_class(data[0]["_target_"])
-        ignored = (*module.TRAINING_ONLY_KEYS, *module.LOADING_KEYS)
-        test_data = [{k: v for k, v in d.items() if k not in ignored} for d in data]
+        test_data = [module.test_data_config(d) for d in data]
         differ = sorted({k for d in test_data for k in set(d) | set(test_data[0]) if d.get(k) != test_data[0].get(k)})
         if differ:
             return {}, f"the runs' test data differ in data.{', data.'.join(differ)}"

@@ -23,7 +23,7 @@ from pathlib import Path
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from sn.data.cache import MANIFEST
+from sn.data.cache import MANIFEST, umask
 from sn.errors import ConfigError
 
 CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this package
@@ -199,9 +199,7 @@ def write_json(values: dict, path: Path) -> Path:
     try:
         with os.fdopen(descriptor, "w") as fh:
             fh.write(text)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # as a plain open() would have made it
+        os.chmod(tmp, 0o666 & ~umask())  # as a plain open() would have made it
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

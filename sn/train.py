@@ -515,9 +515,7 @@ def no_learning(cfg: DictConfig, task: Task, datamodule: MeshDataModule) -> dict
 
     if not task.no_learning:
         return {}
-    module = type(datamodule)
-    data = OmegaConf.to_container(cfg.data, resolve=True)
-    test_data = {k: v for k, v in data.items() if k not in (*module.TRAINING_ONLY_KEYS, *module.LOADING_KEYS)}
+    test_data = datamodule.test_data_config(OmegaConf.to_container(cfg.data, resolve=True))
     key = content_key(NO_LEARNING_FORMAT, cfg.task._target_, test_data)
     path = datamodule.cache_dir / "no-learning" / f"{task.name}-{key[:24]}.json"
     try:

@@ -13,6 +13,8 @@ from sn.errors import ConfigError, UserError
 from sn.train import CHECKPOINT, CheckpointError, build_data, load_config, safe_path_part, train
 
 ROOT = Path(__file__).resolve().parents[1]
+# The smallest temporal run of this file's tests (its data in the shared smoke cache).
+SMOKE_MLP = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8"]
 
 
 class _WritesMarker:
@@ -34,11 +36,7 @@ def crafted_run(tmp_path_factory, cache_dir):
     folder = tmp_path_factory.mktemp("crafted")
     cfg = load_config(
         [
-            "task=temporal",
-            "model=mlp",
-            "experiment=smoke",
-            "model.depth=1",
-            "model.width=8",
+            *SMOKE_MLP,
             f"data.cache_dir={cache_dir}",
         ]
     )
@@ -66,11 +64,7 @@ def test_a_crafted_checkpoint_is_refused_by_predict_resume_and_report(crafted_ru
     assert "holds objects that sn never writes" in str(refused.value) and "weights_only" not in str(refused.value)
     cfg = load_config(
         [
-            "task=temporal",
-            "model=mlp",
-            "experiment=smoke",
-            "model.depth=1",
-            "model.width=8",
+            *SMOKE_MLP,
             f"data.cache_dir={cache_dir}",
             f"resume={folder / CHECKPOINT}",
         ]
@@ -110,14 +104,7 @@ def _sn_run(cwd, *overrides):
 
 @pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
 def test_a_resume_in_place_keeps_the_runs_config_and_history(tmp_path, cache_dir):
-    smoke = [
-        "task=temporal",
-        "model=mlp",
-        "experiment=smoke",
-        "model.depth=1",
-        "model.width=8",
-        f"data.cache_dir={cache_dir}",
-    ]
+    smoke = [*SMOKE_MLP, f"data.cache_dir={cache_dir}"]
     first = _sn_run(tmp_path, *smoke)
     assert first.returncode == 0, first.stderr[-2000:]
     [run] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
@@ -400,7 +387,7 @@ def shared_run(tmp_path_factory, cache_dir):
     """A temporal smoke run, as someone else's shared run folder would hold it."""
     from conftest import smoke_run
 
-    overrides = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8"]
+    overrides = SMOKE_MLP
     return smoke_run(tmp_path_factory.mktemp("shared") / "run", overrides, cache_dir)
 
 
@@ -559,11 +546,7 @@ def test_links_in_a_run_folder_never_redirect_a_write(shared_run, tmp_path, cach
     os.symlink(victim, resumed / "results.json")
     cfg = load_config(
         [
-            "task=temporal",
-            "model=mlp",
-            "experiment=smoke",
-            "model.depth=1",
-            "model.width=8",
+            *SMOKE_MLP,
             f"data.cache_dir={cache_dir}",
             f"resume={resumed}",
             "trainer.max_steps=6",
@@ -617,8 +600,7 @@ def test_a_resume_must_train_on_and_its_wall_time_covers_every_segment(shared_ru
 
     run = _copy(shared_run, tmp_path / "run")
     first = json.loads((run / "results.json").read_text())
-    smoke = ["task=temporal", "model=mlp", "experiment=smoke", "model.depth=1", "model.width=8"]
-    resume = [*smoke, f"data.cache_dir={cache_dir}", f"resume={run}"]
+    resume = [*SMOKE_MLP, f"data.cache_dir={cache_dir}", f"resume={run}"]
     results = (run / "results.json").read_bytes()
     for steps in (first["steps"] - 1, first["steps"]):
         with pytest.raises(ConfigError, match=f"is at step {first['steps']}, so trainer.max_steps={steps} trains no"):

@@ -35,7 +35,8 @@ def user_cache_dir() -> Path:
     return Path(root).expanduser() / "sn"
 
 
-def _umask() -> int:
+def umask() -> int:
+    """This process's file-creation mask (read by setting and restoring it)."""
     mask = os.umask(0)
     os.umask(mask)
     return mask
@@ -87,7 +88,7 @@ def write_store(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     # mkdtemp makes the folder private (0700); a published store follows the umask, so that a
     # cache shared between users can be read.
-    os.chmod(tmp, 0o777 & ~_umask())
+    os.chmod(tmp, 0o777 & ~umask())
     try:
         entries = {}
         for name, array in arrays.items():
@@ -156,7 +157,7 @@ def _rewrite_manifest(path: Path, meta: dict) -> None:
             json.dump(meta, fh, indent=1, sort_keys=True, default=str)
             fh.flush()
             os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~umask())
         os.replace(tmp, path / MANIFEST)
     except OSError:
         if tmp is not None:

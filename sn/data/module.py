@@ -50,6 +50,12 @@ class MeshDataModule(L.LightningDataModule):
     # refuses a change, which would score the outputs against other meanings.
     CHECKPOINT_KEYS: tuple[str, ...] = ()
 
+    @classmethod
+    def test_data_config(cls, data: dict) -> dict:
+        """The keys of a (resolved) data config that define the test set: all but TRAINING_ONLY_KEYS
+        and LOADING_KEYS, so that runs equal in these test on one set."""
+        return {k: v for k, v in data.items() if k not in (*cls.TRAINING_ONLY_KEYS, *cls.LOADING_KEYS)}
+
     def __init__(
         self,
         batch_size: int,

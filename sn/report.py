@@ -22,6 +22,7 @@ from matplotlib.image import imsave
 
 from sn.nn import model_label, paper_rank
 from sn.tasks.base import Column, Task
+from sn.tasks.curves import TRAINING_LOSS, VALIDATION_MEAN, VALIDATION_MEDIAN
 from sn.train import CHECKPOINT
 
 # sn.evaluate writes a run's evaluations on other test data to <run>/EVALUATIONS/<name>/results.json;
@@ -159,7 +160,13 @@ def _cell(values: list, column: Column) -> str:
 # validation sample that blows up can move the validation mean against the rest, so the median's
 # change is shown beside it.
 LAST_FIFTH = 0.8
-TRENDS = {"validation": "val/loss", "validation median": "val/median", "training": "train/loss"}
+# Each curve's tag, then the tag that runs trained before issue 36 logged it under (in their
+# tensorboard/ subfolder), so that sn.report still reads them.
+TRENDS = {
+    "validation": (VALIDATION_MEAN, "val/loss"),
+    "validation median": (VALIDATION_MEDIAN, "val/median"),
+    "training": (TRAINING_LOSS, "train/loss"),
+}
 
 
 @dataclass
@@ -175,20 +182,20 @@ class Trend:
 
 
 def logged_losses(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
-    """The (step, value) points of each of TRENDS logged to the run's TensorBoard folder, in step
+    """The (step, value) points of each of TRENDS logged to the run's TensorBoard events, in step
     order; a step logged twice (a resumed run) keeps the value written last, by wall time: the
     event files' names do not sort in writing order (their counter suffix sorts as text)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    folder = run_dir / "tensorboard"
-    if not folder.is_dir():
-        return {}
+    earlier = run_dir / "tensorboard"
+    folder = earlier if earlier.is_dir() and not any(run_dir.glob("events.out.tfevents.*")) else run_dir
     events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
     events.Reload()
     tags = set(events.Tags()["scalars"])
     found = {}
-    for name, tag in TRENDS.items():
-        if tag in tags:
+    for name, names in TRENDS.items():
+        tag = next((tag for tag in names if tag in tags), None)
+        if tag is not None:
             by_step = {}
             for event in sorted(events.Scalars(tag), key=lambda e: e.wall_time):
                 by_step[event.step] = event.value

@@ -459,7 +459,7 @@ def stability(args) -> tuple[Path, str]:
     from torch.utils.tensorboard import SummaryWriter
 
     groups = sorted(dict.fromkeys(p["group"] for p in points), key=lambda g: (paper_rank(_model_of(points, g)), g))
-    with SummaryWriter(str(out / "tensorboard")) as writer:
+    with SummaryWriter(str(out)) as writer:  # in the folder itself: TensorBoard names the run by it
         for group in groups:
             image = figure(group, points, rows)
             imsave(out / f"stability-{_file_part(group)}.png", image)

@@ -13,7 +13,7 @@ import signal
 import threading
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import lightning as L
@@ -31,6 +31,7 @@ from sn.errors import ConfigError, UserError
 from sn.hardware import cpu_name_and_bf16_flags, slow_bf16_warning
 from sn.runs import CONFIG_MODULE, links_in, write_json
 from sn.tasks.base import Task
+from sn.tasks.curves import TEST_MEAN
 from sn.tasks.statistics import PreciseBatchNorm
 
 CHECKPOINT = Path("checkpoints") / "last.ckpt"
@@ -531,6 +532,19 @@ def no_learning(cfg: DictConfig, task: Task, datamodule: MeshDataModule) -> dict
     return results
 
 
+class RunTensorBoardLogger(TensorBoardLogger):
+    """Lightning's TensorBoardLogger writing into the run folder itself, so that a TensorBoard run's
+    name is the run's folder (its path names the task, model and sweep overrides: one curve per
+    model), and without the `epoch` scalar that Lightning adds to every logged step: it sorted first
+    in TensorBoard, above the losses, and a run's epochs mean little across tasks."""
+
+    def __init__(self, save_dir: str, **kwargs) -> None:
+        super().__init__(save_dir, name="", version="", **kwargs)
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        super().log_metrics({k: v for k, v in metrics.items() if k != "epoch"}, step)
+
+
 def build_loggers(cfg: DictConfig, output_dir: Path) -> list:
     """The loggers of cfg.logger, each writing into the run folder, TensorBoard's first: the tasks'
     pictures go to the first logger (Lightning's `self.logger`)."""
@@ -588,8 +602,6 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         datamodule = build_data(cfg, task)
         if int(os.environ.get("LOCAL_RANK", 0)) == 0:  # as Lightning prepares data: once per machine
             datamodule.prepare_data()
-        # One TensorBoard run per output directory; its path names the task, model
-        # and sweep overrides, so `tensorboard --logdir outputs` labels curves by model.
         loggers = build_loggers(cfg, output_dir)
         logger = loggers[0]
         checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
@@ -616,7 +628,8 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     if trainer.is_global_zero:
         results["no_learning"] = no_learning(cfg, task, datamodule)
         write_results(results, output_dir)
-        # TensorBoard's HPARAMS tab: the runs by what a comparison varies, against the test metric.
+        # TensorBoard's HPARAMS tab: the runs by what a comparison varies, against the test metric,
+        # which is also the `loss` section's test point, at the step the run tested.
         logger.log_hyperparams(
             {
                 "task": results["task"],
@@ -626,7 +639,8 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
                 "seed": cfg.seed,
                 "params": results["params"],
             },
-            {"hp/test_metric": results["test"]["mean"]},
+            {TEST_MEAN: results["test"]["mean"]},
+            step=trainer.global_step,
         )
         logger.finalize("success")
     return results

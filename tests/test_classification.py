@@ -101,7 +101,7 @@ def test_a_smoke_run_through_report_diagnose_and_predict(tmp_path, cache_dir):
     results = json.loads((run / "results.json").read_text())
     assert results["task"] == "classification" and results["test"]["count"] == 6
     assert 0 <= results["test"]["terms"]["correct"]["mean"] <= 1
-    [(tag, mesh)] = tensorboard_meshes(run / "tensorboard").items()
+    [(tag, mesh)] = tensorboard_meshes(run).items()
     assert tag == "test_shape_0" and mesh["VERTEX"].shape == mesh["COLOR"].shape and mesh["FACE"].shape[2] == 3
 
     text = report([tmp_path])

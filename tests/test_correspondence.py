@@ -283,12 +283,12 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
     assert data["flipped_faces"] == 0
     assert data["test_pair_distortion"]["within_subjects"]["pairs"] == 4
     tags = set()
-    for events_file in (tmp_path / "tensorboard").glob("events*"):
+    for events_file in tmp_path.glob("events*"):
         events = EventAccumulator(str(events_file), size_guidance={"images": 0})
         events.Reload()
         tags |= set(events.Tags()["images"])
     assert tags == {"test_pair_0", "test_pairs_curve", "test_curve"}
-    [(tag, mesh)] = tensorboard_meshes(tmp_path / "tensorboard").items()
+    [(tag, mesh)] = tensorboard_meshes(tmp_path).items()
     assert tag == "test_pair_0_source" and mesh["VERTEX"].shape == mesh["COLOR"].shape and mesh["COLOR"].std() > 0
     # sn.report puts the matchers that need no learning, on the same test pairs, above the model.
     from omegaconf import OmegaConf

@@ -46,7 +46,7 @@ def test_a_checkpoint_older_than_its_finished_run_is_refused_naming_both_steps(r
 
     assert load_run(run)[3] == json.loads((run / "results.json").read_text())["steps"] == 4
     stale = tmp_path / "stale"
-    shutil.copytree(run, stale, ignore=shutil.ignore_patterns(EVALUATIONS, "tensorboard"))
+    shutil.copytree(run, stale, ignore=shutil.ignore_patterns(EVALUATIONS, "events.out.tfevents.*"))
     results = json.loads((stale / "results.json").read_text())
     (stale / "results.json").write_text(json.dumps({**results, "steps": 7}))
     with pytest.raises(ConfigError, match="holds step 4, but the run finished at step 7"):

@@ -328,13 +328,13 @@ def test_vae_smoke_run_on_fashion_mnist_writes_its_terms_and_pictures(tmp_path, 
     assert test["metric"] == "negative ELBO per mesh (nats)" and test["count"] == cfg.data.test_images
     assert set(test["terms"]) == {"nll", "kl", "posterior_mean_error"}
     assert test["mean"] == pytest.approx(test["terms"]["nll"]["mean"] + test["terms"]["kl"]["mean"], rel=1e-6)
-    events = EventAccumulator(str(tmp_path / "tensorboard"), size_guidance={"images": 0})
+    events = EventAccumulator(str(tmp_path), size_guidance={"images": 0})
     events.Reload()
     assert sorted(events.Tags()["images"]) == ["one_latent_many_triangulations", "prior_samples", "reconstructions"]
     for tag in events.Tags()["images"]:
         [picture] = events.Images(tag)
         assert picture.step == cfg.trainer.max_steps and picture.width > 300
-    [(tag, mesh)] = tensorboard_meshes(tmp_path / "tensorboard").items()
+    [(tag, mesh)] = tensorboard_meshes(tmp_path).items()
     assert tag == "test_mesh_0_reconstruction" and mesh["VERTEX"].shape == mesh["COLOR"].shape
     assert mesh["FACE"].max() < mesh["VERTEX"].shape[1]
 

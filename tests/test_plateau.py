@@ -16,7 +16,7 @@ PLATEAU = TINY + ["schedule=plateau", "trainer.max_steps=100", "trainer.val_chec
 def _scalars(run, tag) -> list[tuple[int, float]]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    events = EventAccumulator(str(run / "tensorboard"), size_guidance={"scalars": 0})
+    events = EventAccumulator(str(run), size_guidance={"scalars": 0})
     events.Reload()
     return [(event.step, event.value) for event in events.Scalars(tag)]
 
@@ -54,7 +54,7 @@ def test_the_rate_halves_after_each_validation_without_improvement_and_training_
 
 def test_training_stops_when_the_median_has_not_improved_for_the_patience(runs):
     _, flat, _ = runs
-    medians = [value for _, value in _scalars(flat, "val/median")]
+    medians = [value for _, value in _scalars(flat, "loss/validation_median")]
     assert len(medians) == 7 and len(set(medians)) == 1  # the first, then six without improvement
     assert json.loads((flat / "results.json").read_text())["steps"] == 14
 

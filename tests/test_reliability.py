@@ -53,12 +53,12 @@ def test_two_runs_started_together_get_their_own_folders(tmp_path, cache_dir):
         assert results["output_dir"] == str(folder)
 
 
-def _logged_steps(run_dir: Path, tag: str = "train/loss") -> list[list[int]]:
+def _logged_steps(run_dir: Path, tag: str = "loss/train") -> list[list[int]]:
     """The steps of `tag` in each TensorBoard event file of the run, oldest file first."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     steps = []
-    for events_file in sorted((run_dir / "tensorboard").glob("events*"), key=lambda p: p.stat().st_mtime):
+    for events_file in sorted(run_dir.glob("events*"), key=lambda p: p.stat().st_mtime):
         events = EventAccumulator(str(events_file))
         events.Reload()
         if tag in events.Tags()["scalars"]:

@@ -150,7 +150,7 @@ def test_adjacent_rows_are_tested_on_their_seeds_and_one_seed_rows_are_not(tmp_p
 def _log(folder, tag, points):
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(str(folder / "tensorboard"))
+    writer = SummaryWriter(str(folder))
     for step, value in points:
         writer.add_scalar(tag, value, step)
     writer.close()
@@ -170,14 +170,19 @@ def test_each_run_says_whether_its_losses_still_fall_over_the_last_fifth(tmp_pat
     for model, (slope, offset, _) in runs.items():
         folder = tmp_path / f"model={model}"
         _run(folder, [f"model={model}"], {**_results("temporal", model, 50.0), "steps": 1000})
-        _log(folder, "train/loss", [(s, offset + slope * s + rng.normal(0, 0.5)) for s in train_steps])
-        _log(folder, "val/loss", [(s, offset + slope * s) for s in (249, 499, 749, 999)])
-        if model != "pointcloud":  # a run from before the median was logged
-            median_slope = -0.05 if model == "laplace" else -slope
-            _log(folder, "val/median", [(s, offset / 2 + median_slope * s) for s in (249, 499, 749, 999)])
+        training = [(s, offset + slope * s + rng.normal(0, 0.5)) for s in train_steps]
+        validation = [(s, offset + slope * s) for s in (249, 499, 749, 999)]
+        if model == "pointcloud":  # a run from before issue 36: its tags and tensorboard/ subfolder
+            _log(folder / "tensorboard", "train/loss", training)
+            _log(folder / "tensorboard", "val/loss", validation)
+            continue  # and from before the median was logged
+        _log(folder, "loss/train", training)
+        _log(folder, "loss/validation", validation)
+        median_slope = -0.05 if model == "laplace" else -slope
+        _log(folder, "loss/validation_median", [(s, offset / 2 + median_slope * s) for s in (249, 499, 749, 999)])
     # A resumed run logs its last validation again (the later value counts), and an earlier
     # attempt that went past the run's steps left a point that does not count.
-    _log(tmp_path / "model=dirac", "val/loss", [(999, 40.0), (1499, 1e6)])
+    _log(tmp_path / "model=dirac", "loss/validation", [(999, 40.0), (1499, 1e6)])
 
     table = report.report([tmp_path])
     rows = {line.split(" | ")[0][2:]: line.strip("| ").split(" | ") for line in table.splitlines() if "(model=" in line}

@@ -40,7 +40,7 @@ REQUIRED = {
 
 
 def _scalars(run_dir: Path, tag: str) -> list:
-    events = EventAccumulator(str(run_dir / "tensorboard"))
+    events = EventAccumulator(str(run_dir))
     events.Reload()
     return events.Scalars(tag)
 
@@ -58,7 +58,7 @@ def test_validation_logs_the_mean_and_median_per_sequence_over_every_batch(tmp_p
     datamodule.setup()
     per_sequence = per_frame_errors(task, datamodule.datasets["val"]).sum(1)
     assert len(per_sequence) > cfg.data.batch_size, "validation must span more than one batch"
-    [mean], [median] = _scalars(tmp_path, "val/loss"), _scalars(tmp_path, "val/median")
+    [mean], [median] = _scalars(tmp_path, "loss/validation"), _scalars(tmp_path, "loss/validation_median")
     assert median.step == mean.step
     assert mean.value == pytest.approx(per_sequence.mean(), rel=1e-5)
     lower_middle = np.sort(per_sequence)[(len(per_sequence) - 1) // 2]
@@ -82,25 +82,38 @@ def test_smoke_run_writes_results(tmp_path, cache_dir):
     assert test["count"] == cfg.data.test_sequences
     assert math.isfinite(test["mean"]) and test["mean"] > 0 and math.isfinite(test["std"])
     assert 0 < test["median"] <= test["p90"]
-    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    # The events lie in the run folder itself, so TensorBoard names the run by the folder.
+    assert list(tmp_path.glob("events.out.tfevents.*")) and not (tmp_path / "tensorboard").exists()
     assert _scalars(tmp_path, "test/mean")[0].value == pytest.approx(test["mean"], rel=1e-6)
-    # Pictures of the first and last test sequence at the validation (none at the sanity check).
-    events = EventAccumulator(str(tmp_path / "tensorboard"), size_guidance={"images": 0})
+    events = EventAccumulator(str(tmp_path), size_guidance={"images": 0})
     events.Reload()
+    # TensorBoard sorts its sections by name: the first holds the losses and the test metric, and
+    # Lightning's epoch scalar is not logged.
+    scalars = events.Tags()["scalars"]
+    sections = sorted({tag.split("/")[0] for tag in [*scalars, *events.Tags()["images"]]})
+    assert sections[0] == "loss" and "epoch" not in scalars
+    assert sorted(tag for tag in scalars if tag.startswith("loss/")) == [
+        "loss/test",
+        "loss/train",
+        "loss/validation",
+        "loss/validation_median",
+    ]
+    [tested] = _scalars(tmp_path, "loss/test")
+    assert (tested.step, tested.value) == (cfg.trainer.max_steps, pytest.approx(test["mean"], rel=1e-6))
+    # Pictures of the first and last test sequence at the validation (none at the sanity check).
     assert sorted(events.Tags()["images"]) == ["test_sequence_0", "test_sequence_7"]
     pictures = events.Images("test_sequence_7")
     assert [p.step for p in pictures] == [cfg.trainer.max_steps] and pictures[0].width > pictures[0].height > 200
     # One interactive mesh: the last predicted frame of test sequence 0, coloured by its error.
-    [(tag, mesh)] = tensorboard_meshes(tmp_path / "tensorboard").items()
+    [(tag, mesh)] = tensorboard_meshes(tmp_path).items()
     assert tag == "test_sequence_0_last_frame" and mesh["VERTEX"].shape[1] > 50
     assert mesh["COLOR"].shape == mesh["VERTEX"].shape and mesh["FACE"].shape[2] == 3 and mesh["COLOR"].std() > 0
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
     # The HPARAMS tab: model, depth, width and seed against the real test metric.
     assert _hparams(tmp_path) == (
         {"task": "temporal", "model": "dirac", "depth": 15.0, "width": 128.0, "seed": 0.0, "params": 1_018_872.0},
-        ["hp/test_metric"],
+        ["loss/test"],
     )
-    assert [e.value for e in _scalars(tmp_path, "hp/test_metric")] == [pytest.approx(test["mean"], rel=1e-6)]
 
 
 def _hparams(run_dir: Path) -> tuple[dict, list[str]]:
@@ -109,7 +122,7 @@ def _hparams(run_dir: Path) -> tuple[dict, list[str]]:
     from tensorboard.plugins.hparams import plugin_data_pb2
 
     hparams, metrics = {}, []
-    for events_file in (run_dir / "tensorboard").glob("events*"):
+    for events_file in run_dir.glob("events*"):
         for event in EventFileLoader(str(events_file)).Load():
             for value in event.summary.value:
                 if value.metadata.plugin_data.plugin_name != "hparams":
@@ -147,8 +160,8 @@ def test_callbacks_and_loggers_are_added_by_config_alone(tmp_path, cache_dir):
     )
     train(cfg, tmp_path / "run")
     assert steps.read_text() == str(cfg.trainer.max_steps)
-    assert "train/loss" in (tmp_path / "run" / "csv" / "metrics.csv").read_text().splitlines()[0]
-    assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+    assert "loss/train" in (tmp_path / "run" / "csv" / "metrics.csv").read_text().splitlines()[0]
+    assert list((tmp_path / "run").glob("events.out.tfevents.*"))
     assert cfg.callbacks.learning_rate._target_ == "lightning.pytorch.callbacks.LearningRateMonitor"
     csv_only = load_config(["experiment=smoke", "logger=tensorboard_csv"])
     with open_dict(csv_only):
@@ -200,9 +213,9 @@ def test_resume_continues_from_checkpoint(tmp_path, cache_dir):
     assert results["steps"] == 6
     # Only two steps ran after resuming, logged right after the first run's last: the step
     # count came back from the checkpoint (a fresh run would log the first run's first steps).
-    first = [e.step for e in _scalars(tmp_path / "a", "train/loss")]
+    first = [e.step for e in _scalars(tmp_path / "a", "loss/train")]
     assert len(first) == 4
-    resumed = [e.step for e in _scalars(tmp_path / "b", "train/loss")]
+    resumed = [e.step for e in _scalars(tmp_path / "b", "loss/train")]
     assert len(resumed) == 2 and first[-1] < resumed[0] < resumed[1], (first, resumed)
     # Adam's per-parameter step counts came back too (a fresh optimiser would be at 2).
     state = torch.load(tmp_path / "b" / "checkpoints" / "last.ckpt", weights_only=True)["optimizer_states"][0]
@@ -272,7 +285,7 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     for run in runs:
         results = json.loads((sweep_dir / run / "results.json").read_text())
         assert results["model"] == run.rsplit("=", 1)[1]
-        assert list((sweep_dir / run / "tensorboard").glob("events.out.tfevents.*"))
+        assert list((sweep_dir / run).glob("events.out.tfevents.*"))
         rows[results["model"]] = results
     # sn.report makes Table 1 of the sweep, one row per model in the paper's order.
     from sn.report import report
@@ -385,10 +398,10 @@ def test_training_reduces_the_loss(tmp_path, cache_dir, model):
         ]
     )
     train(cfg, tmp_path)
-    losses = [e.value for e in _scalars(tmp_path, "train/loss")]
+    losses = [e.value for e in _scalars(tmp_path, "loss/train")]
     assert len(losses) == 40
     assert sum(losses[-5:]) < 0.5 * sum(losses[:5])
-    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events = EventAccumulator(str(tmp_path))
     events.Reload()
     assert "lr-Adam" in events.Tags()["scalars"]
 

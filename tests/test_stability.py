@@ -164,7 +164,7 @@ def test_the_tool_writes_its_table_json_pictures_and_tensorboard(tmp_path, sheet
         "stability-mlp-random.png",
         "stability-pointcloud-random.png",
     ]
-    images = tensorboard_images(out / "tensorboard")
+    images = tensorboard_images(out)
     assert set(images) == {f"stability/{g}" for g in groups} and min(min(size) for size in images.values()) > 300
     with pytest.raises(SystemExit, match="already holds files"):
         main(["--mesh", str(mesh), "--depth", "2", "--width", "8", "--inits", "1", "--out", str(out)])

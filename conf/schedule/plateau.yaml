@@ -14,7 +14,7 @@ schedule:
 callbacks:
   stop_on_plateau:
     _target_: lightning.pytorch.callbacks.EarlyStopping
-    monitor: val/median
+    monitor: loss/validation_median
     mode: min
     patience: 6
     check_on_train_epoch_end: false

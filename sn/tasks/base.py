@@ -20,6 +20,7 @@ from sn.batch import MeshBatch
 from sn.errors import ConfigError, DivergedError
 from sn.geometry.patches import benchmark_patches
 from sn.nn import count_parameters
+from sn.tasks.curves import TRAINING_LOSS, VALIDATION_MEAN, VALIDATION_MEDIAN
 from sn.tasks.schedules import PLATEAU_MONITOR
 
 
@@ -244,7 +245,7 @@ class Task(L.LightningModule):
             raise DivergedError(
                 f"training loss became {loss.item()} at step {self.global_step}; lower optimizer.lr or check the data"
             )
-        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch))
+        self.log(TRAINING_LOSS, loss, prog_bar=True, batch_size=len(batch))
         return loss
 
     def validation_values(self, batch) -> torch.Tensor:
@@ -257,7 +258,7 @@ class Task(L.LightningModule):
     def validation_step(self, batch, batch_idx: int) -> None:
         values = self.validation_values(batch)
         self._validation_values.append(values.detach().reshape(-1))
-        self.log("val/loss", values.mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
+        self.log(VALIDATION_MEAN, values.mean(), prog_bar=True, batch_size=len(batch), sync_dist=True)
 
     def validation_images(self) -> dict[str, np.ndarray]:
         """Pictures of the model at this validation, {tag: RGB (H, W, 3) uint8}: none by default."""
@@ -284,7 +285,7 @@ class Task(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         if self.trainer.sanity_checking:
             return
-        value = self.trainer.callback_metrics.get("val/loss")
+        value = self.trainer.callback_metrics.get(VALIDATION_MEAN)
         if value is not None and not torch.isfinite(value):
             raise DivergedError(
                 f"validation loss became {value.item()} at step {self.global_step}; "
@@ -296,7 +297,7 @@ class Task(L.LightningModule):
             values = self.gather_samples(torch.cat(self._validation_values))
             # Every rank holds the gathered values: sync_dist averages equal numbers (and keeps DDP quiet).
             median = values.double().median().item()
-            self.log("val/median", median, sync_dist=True)
+            self.log(VALIDATION_MEDIAN, median, sync_dist=True)
             self.step_plateau_schedule(median)
         self.log_images(self.validation_images)
         self.log_meshes(self.validation_meshes)

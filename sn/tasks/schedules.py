@@ -8,6 +8,7 @@ from torch.optim import Optimizer
 from torch.optim.lr_scheduler import LambdaLR, ReduceLROnPlateau
 
 from sn.errors import ConfigError
+from sn.tasks.curves import VALIDATION_MEDIAN
 
 
 def _halving_factor(step: int, constant_steps: int, every: int, factor: float) -> float:
@@ -53,9 +54,8 @@ def constant(optimizer: Optimizer) -> LambdaLR:
     return LambdaLR(optimizer, lambda step: 1.0)
 
 
-# What a plateau schedule watches: the validation median per sample, which one sample that blows
-# up cannot carry as it can the mean (docs/temporal-diagnosis.md).
-PLATEAU_MONITOR = "val/median"
+# What a plateau schedule watches: the validation median per sample.
+PLATEAU_MONITOR = VALIDATION_MEDIAN
 
 
 def plateau(

@@ -120,7 +120,7 @@ class PreciseBatchNorm(L.Callback):
       batches; the checkpoint and the test hold them. 0: the running statistics of training (the
       paper's protocol).
     - `validation_batches` > 0: before each validation the same over that many batches, so that
-      val/loss and val/median read the weights of that step; the running statistics of training
+      the validation curves (sn.tasks.curves) read the weights of that step; the running statistics of training
       are put back after it, so training goes on exactly as without it. 0: validate with the
       running statistics.
 

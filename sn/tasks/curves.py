@@ -1,6 +1,7 @@
 """The names under which every task logs its curves. TensorBoard sorts its sections by name, so
-the ones a user opens it for share the first section, `loss`: the training loss, and the task's
-test metric (results.json's `metric`) on the validation and the test sets."""
+the ones a user opens it for share the first section, `loss`: the training loss, what validation
+reports (Task.validation_values: the test metric, or a loss where validation cannot compute it),
+and the test metric (results.json's `metric`) on the test set."""
 
 TRAINING_LOSS = "loss/train"
 VALIDATION_MEAN = "loss/validation"

@@ -363,6 +363,12 @@ class ReportRuns:
         differ = sorted({k for d in test_data for k in set(d) | set(test_data[0]) if d.get(k) != test_data[0].get(k)})
         if differ:
             return {}, f"the runs' test data differ in data.{', data.'.join(differ)}"
+        recorded = [run.results.get("no_learning") for run in self.runs if run.results]
+        names = set(self.task.no_learning)
+        complete = lambda r: isinstance(r, dict) and set(r) == names and all(isinstance(e, dict) for e in r.values())  # noqa: E731
+        if all(complete(r) for r in recorded):
+            # Each run recorded them on this one test set (sn.train.no_learning): no data to set up.
+            return {name: {k: v for k, v in entry.items() if k != "label"} for name, entry in recorded[0].items()}, ""
         datamodule = instantiate(OmegaConf.create(data[0]))
         datamodule.prepare_data()
         datamodule.setup()

@@ -256,3 +256,26 @@ def test_a_results_file_unlike_sns_is_listed_as_damaged_and_the_others_still_tab
     rows = [line for line in text.splitlines() if line.startswith("| Dirac")]
     assert rows[0].startswith("| Dirac | ") and rows[0].split(" | ")[5] == "2", rows
     assert "damaged" in rows[1] and named in rows[1] and str(tmp_path / "seed=2" / "results.json") in rows[1]
+
+
+def test_the_no_learning_rows_come_from_what_the_runs_recorded_without_setting_up_their_data(tmp_path, monkeypatch):
+    from sn.tasks.temporal import TemporalPredictor
+
+    def refuse(datamodule):
+        raise AssertionError("the no-learning rows were computed again")
+
+    monkeypatch.setattr(TemporalPredictor, "no_learning_results", classmethod(lambda cls, dm: refuse(dm)))
+    recorded = {
+        name: {"label": label, "params": 0, "receptive_field": None, "test": {"mean": mean, "median": mean / 2}}
+        for name, label, mean in (("zero", "Zero motion", 1306.45), ("constant_velocity", "Constant velocity", 1033.59))
+    }
+    data = {"_target_": "sn.data.temporal.TemporalDataModule", "test_sequences": 8, "cache_dir": str(tmp_path / "none")}
+    for model in ("mlp", "dirac"):
+        folder = tmp_path / f"model={model}"
+        _run(folder, [f"model={model}"], {**_results("temporal", model, 50.0), "no_learning": recorded})
+        config = yaml.safe_load((folder / ".hydra" / "config.yaml").read_text())
+        (folder / ".hydra" / "config.yaml").write_text(yaml.safe_dump({**config, "data": data}))
+    table = report.report([tmp_path])
+    assert "| Zero motion, no learning | - | 0 | 1306.45 |" in table
+    assert "| Constant velocity, no learning | - | 0 | 1033.59 |" in table
+    assert not (tmp_path / "none").exists()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
 import torch
 
@@ -76,6 +76,8 @@ class TensorFields:
 def _move(value, method, *args, **kwargs):
     if isinstance(value, (torch.Tensor, SparseOperator, TensorFields)):
         return getattr(value, method)(*args, **kwargs)
+    if isinstance(value, dict):
+        return {key: _move(item, method, *args, **kwargs) for key, item in value.items()}
     return value
 
 
@@ -87,16 +89,24 @@ class MeshBatch(TensorFields):
     as Python tuples so pooling needs no device sync, and once more as a tensor that moves with
     the batch (`vertex_count_tensor`), so that broadcasting needs no host-to-device copy, which
     on CUDA waits for the stream, in every block; `faces` index the packed vertices.
-    Operators are block-diagonal over meshes; those a model does not need are None.
+    `operators` holds, by name, the block-diagonal operators that the model's blocks ask for
+    (their `fields`), and only those.
     """
 
     vertex_counts: tuple[int, ...]
     face_counts: tuple[int, ...]
     faces: torch.Tensor
     vertex_count_tensor: torch.Tensor  # vertex_counts, int64, on the batch's device
-    laplacian: SparseOperator | None = None
-    dirac: SparseOperator | None = None
-    dirac_adj: SparseOperator | None = None
+    operators: dict[str, SparseOperator] = field(default_factory=dict)
+
+    def operator(self, name: str) -> SparseOperator:
+        """The packed operator `name`, or a KeyError that says which ones the batch carries."""
+        if name not in self.operators:
+            raise KeyError(
+                f"this batch carries no {name!r} operator, only {sorted(self.operators)}: the data module "
+                "computes the operators that the task's backbones name in their `fields`"
+            )
+        return self.operators[name]
 
     @property
     def num_meshes(self) -> int:

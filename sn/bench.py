@@ -21,8 +21,7 @@ import torch
 from hydra.utils import get_class
 
 from sn.data.collate import pack_meshes
-from sn.data.operators import mesh_operators
-from sn.geometry import dirac, laplacian
+from sn.data.operators import FAMILIES, mesh_operators
 from sn.geometry.mesh import grid_mesh
 from sn.nn import MODELS, count_parameters
 from sn.nn.blocks import NormLinear
@@ -219,22 +218,18 @@ def bumpy_grid(vertices: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def bench_operators(vertices: int, repeats: int) -> dict:
+    """The median time of each operator family's computation (sn.data.operators.FAMILIES, named by
+    its first operator) on a bumpy grid, the families interleaved."""
     V, F = bumpy_grid(vertices)
-    lap, dir_ = [], []
-    laplacian(V, F), dirac(V, F)  # warm-up
+    times = {family.names[0]: [] for family in FAMILIES}
+    for family in FAMILIES:  # warm-up
+        family.compute(V, F)
     for _ in range(repeats):
-        start = time.perf_counter()
-        laplacian(V, F)
-        lap.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        dirac(V, F)
-        dir_.append(time.perf_counter() - start)
-    return {
-        "vertices": len(V),
-        "faces": len(F),
-        "laplacian_s": statistics.median(lap),
-        "dirac_s": statistics.median(dir_),
-    }
+        for family in FAMILIES:
+            start = time.perf_counter()
+            family.compute(V, F)
+            times[family.names[0]].append(time.perf_counter() - start)
+    return {"vertices": len(V), "faces": len(F), **{f"{name}_s": statistics.median(t) for name, t in times.items()}}
 
 
 def bench_data(
@@ -397,7 +392,7 @@ def main(argv=None) -> None:
         choices=PRECISIONS,
         help="one or more, timed side by side (e.g. --precision 32-true bf16-mixed); the first is the reference",
     )
-    ops = sub.add_parser("operators", help="time laplacian() and dirac() on a mesh of about N vertices")
+    ops = sub.add_parser("operators", help="time each operator family's computation on a mesh of about N vertices")
     ops.add_argument("--vertices", type=int, default=6890)
     ops.add_argument("--repeats", type=int, default=5)
     data = sub.add_parser("data", help="the training loop's wait for the task's data loader")

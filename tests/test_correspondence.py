@@ -148,12 +148,8 @@ def _pairs_batch(patches, operators, labelled=0.7, seed=0):
 
 def _double(batch):
     meshes = batch.meshes
-    operators = {
-        name: getattr(meshes, name).to(torch.float64)
-        for name in ("laplacian", "dirac", "dirac_adj")
-        if getattr(meshes, name) is not None
-    }
-    return replace(batch, positions=batch.positions.double(), meshes=replace(meshes, **operators))
+    operators = {name: operator.to(torch.float64) for name, operator in meshes.operators.items()}
+    return replace(batch, positions=batch.positions.double(), meshes=replace(meshes, operators=operators))
 
 
 @pytest.mark.parametrize("model", ["pointcloud", "dirac"])

@@ -40,9 +40,9 @@ def test_packed_operators_and_their_gradients_on_cuda_match_the_cpu(patches):
     x_faces = torch.randn(meshes.num_faces, 4 * 8, requires_grad=True)
     x_quaternions = torch.randn(meshes.num_vertices, 4 * 8, requires_grad=True)
     cases = [
-        (lambda m, x: apply_operator(m.laplacian, x), x_vertices),
-        (lambda m, x: apply_quaternion_operator(m.dirac, x), x_quaternions),
-        (lambda m, x: apply_quaternion_operator(m.dirac_adj, x), x_faces),
+        (lambda m, x: apply_operator(m.operator("laplacian"), x), x_vertices),
+        (lambda m, x: apply_quaternion_operator(m.operator("dirac"), x), x_quaternions),
+        (lambda m, x: apply_quaternion_operator(m.operator("dirac_adj"), x), x_faces),
     ]
     for apply, x in cases:
         cpu = apply(meshes, x)

@@ -225,8 +225,9 @@ def test_data_module_pairs_images_with_triangulations(idx_folder, tmp_path, monk
     sample = test[0]
     expected = mesh_operators(sample["positions"].astype(np.float64), sample["faces"], ["dirac"])["dirac"]
     flat = mesh_operators(sample["flat_positions"].astype(np.float64), sample["faces"], ["dirac"])["dirac"]
-    np.testing.assert_allclose(batch.surface.dirac.dense()[: 4 * m, : 4 * n].numpy(), expected.toarray(), atol=1e-5)
-    np.testing.assert_allclose(batch.flat.dirac.dense()[: 4 * m, : 4 * n].numpy(), flat.toarray(), atol=1e-5)
+    surface, flat_dirac = batch.surface.operator("dirac").dense(), batch.flat.operator("dirac").dense()
+    np.testing.assert_allclose(surface[: 4 * m, : 4 * n].numpy(), expected.toarray(), atol=1e-5)
+    np.testing.assert_allclose(flat_dirac[: 4 * m, : 4 * n].numpy(), flat.toarray(), atol=1e-5)
     assert np.abs(expected - flat).max() > 1e-2
     # Fixed meshes read their operators from a store: every test mesh and every flat triangulation.
     computed = []

@@ -7,7 +7,7 @@ from sn.data.collate import block_operator, pack_meshes
 from sn.data.operators import mesh_operators
 from sn.geometry import dirac
 from sn.nn import MODELS, SurfaceNetwork, count_parameters
-from sn.nn.blocks import NormLinear
+from sn.nn.blocks import NormLinear, SurfaceBlock
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
 
 
@@ -186,7 +186,7 @@ def test_norm_linear_equals_batchnorm_then_linear_on_the_concatenation(split):
 
 def test_norm_linear_on_per_mesh_rows_equals_the_broadcast_reference(patches):
     """PerMesh parts (average pooling) against BatchNorm + linear on the broadcast rows."""
-    from sn.nn.blocks import PerMesh
+    from sn.nn.operators import PerMesh
 
     torch.manual_seed(1)
     meshes = _batch(patches, ())
@@ -223,7 +223,7 @@ def test_norm_linear_on_per_mesh_rows_equals_the_broadcast_reference(patches):
 def test_backbone_on_per_mesh_input_parts_equals_the_broadcast_concatenation(patches):
     """The VAE decoder's input: per-vertex coordinates beside a per-mesh latent, projected on the
     per-mesh rows, against the backbone on the broadcast and concatenated input."""
-    from sn.nn.blocks import PerMesh
+    from sn.nn.operators import PerMesh
 
     torch.manual_seed(2)
     meshes = _batch(patches, ("laplacian",))
@@ -289,12 +289,13 @@ def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
     """Eq. 3: the new face features are C·D x + E·y, computed here from the block's weights and
     the dense Dirac operator (in eval mode, with running statistics of its own), replacing the
     incoming y; the residual variant adds them to y. Dropping either term fails."""
-    from sn.nn.blocks import OPERATORS, FaceStream, SurfaceBlock
+    from sn.nn.blocks import SurfaceBlock
+    from sn.nn.operators import FaceStream
 
     torch.manual_seed(0)
     meshes = _batch(patches[:2], ("dirac", "dirac_adj"))
     width = 8
-    block = SurfaceBlock(width, OPERATORS["dirac"], face_update).eval()
+    block = SurfaceBlock(width, "dirac", face_update).eval()
     norm, linear = block.half1.norm, block.half1.linear
     with torch.no_grad():
         norm.running_mean.uniform_(-0.5, 0.5), norm.running_var.uniform_(0.5, 2.0)
@@ -303,7 +304,7 @@ def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
     with torch.no_grad():
         _, new_faces = block(x, FaceStream.of(faces), meshes)
         # The quaternion operator acts on the (4 rows a vertex, width / 4) view of the features.
-        Dx = (meshes.dirac.dense() @ torch.nn.functional.elu(x).reshape(-1, width // 4)).reshape(-1, width)
+        Dx = (meshes.operator("dirac").dense() @ torch.nn.functional.elu(x).reshape(-1, width // 4)).reshape(-1, width)
         normed = torch.nn.functional.batch_norm(
             torch.cat([Dx, torch.nn.functional.elu(faces)], 1),
             norm.running_mean,
@@ -328,3 +329,41 @@ def test_face_update_is_checked_and_defaults_to_eq_3():
     assert {b.face_update for b in SurfaceNetwork("dirac", 6, 120, depth=3, width=8).blocks} == {"replace"}
     with pytest.raises(ValueError, match="model.face_update='sum'"):
         SurfaceNetwork("dirac", 6, 120, depth=3, width=8, face_update="sum")
+
+
+def test_each_block_owns_its_operator_module_and_what_it_learns():
+    from sn.nn.operators import OPERATORS, Operator
+
+    class Scaled(Operator):
+        """x -> [x, s·x] with a learned s per channel: an operator with parameters of its own."""
+
+        name = "test_scaled"
+
+        def __init__(self, width):
+            super().__init__(width)
+            self.scale = torch.nn.Parameter(torch.ones(width))
+
+        def mix(self, x, meshes):
+            return [x, x * self.scale]
+
+    try:
+        first, second = SurfaceBlock(8, "test_scaled"), SurfaceBlock(8, "test_scaled")
+        assert first.operator is not second.operator and isinstance(first.operator, Scaled)
+        # Registered as the block's own: saved in its state, trained with it, moved with it.
+        assert "operator.scale" in first.state_dict()
+        assert any(p is first.operator.scale for p in first.parameters())
+        assert first.half1.linear.in_features == 2 * 8
+        with pytest.raises(TypeError, match="two operators are named 'test_scaled'"):
+            type("Again", (Operator,), {"name": "test_scaled"})
+    finally:
+        del OPERATORS["test_scaled"]
+    with pytest.raises(ValueError, match="unknown operator 'test_scaled'"):
+        SurfaceBlock(8, "test_scaled")
+
+
+def test_the_four_models_operators_hold_no_parameters_and_their_state_keeps_its_names():
+    # Checkpoints of runs trained before operators were modules load unchanged.
+    for name in MODELS:
+        net = SurfaceNetwork(name, 6, 120, depth=3, width=8)
+        assert not [key for key in net.state_dict() if ".operator." in key]
+        assert all(not list(block.operator.parameters()) for block in net.blocks)

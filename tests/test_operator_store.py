@@ -2,7 +2,6 @@
 at every draw; draws that make a new mesh compute their own."""
 
 import json
-from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -34,15 +33,18 @@ def _same(a, b) -> bool:
 
 
 def test_the_registry_fills_every_batch_field_that_a_block_reads(patches):
-    needed = {name for op in OPERATORS.values() for name in op.needs}
-    carried = {f.name for f in fields(MeshBatch) if "SparseOperator" in str(f.type)}
-    assert needed == carried == set(OPERATOR_NAMES)
+    needed = {name for op in OPERATORS.values() for name in op.fields}
+    assert needed == set(OPERATOR_NAMES)
     batch = pack_meshes(
         [F for _, F in patches],
         [len(V) for V, _ in patches],
         [mesh_operators(V, F, OPERATOR_NAMES) for V, F in patches],
     )
-    assert isinstance(batch, MeshBatch) and all(getattr(batch, name) is not None for name in OPERATOR_NAMES)
+    assert isinstance(batch, MeshBatch) and set(batch.operators) == set(OPERATOR_NAMES)
+    n = sum(len(V) for V, _ in patches)
+    assert batch.operator("laplacian").shape == (n, n)
+    with pytest.raises(KeyError, match="carries no 'laplacian' operator, only \\[\\]"):
+        pack_meshes([F for _, F in patches], [len(V) for V, _ in patches]).operator("laplacian")
     with pytest.raises(ValueError, match="unknown operators"):
         mesh_operators(*patches[0], ["laplace"])
 

@@ -113,7 +113,7 @@ def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches
     counter = _RowCasts({n, f, 4 * n, 4 * f})
     with counter:
         _step(net, batch, bf16=True)
-    products = sum(2 for block in net.backbone.blocks if block.operator.needs)
+    products = sum(2 for block in net.backbone.blocks if block.operator.fields)
     # The input to bfloat16, the output to float32 and its gradient back; each sparse product's
     # features to float32 and back, forward and backward; each fused BatchNorm-GEMM's rows to
     # float32 and back, to be centred. The stream is bfloat16 everywhere else.

@@ -77,11 +77,11 @@ def test_batches_pack_inputs_targets_and_operators(prepared):
     assert meshes.num_meshes == 2
     n = meshes.num_vertices
     assert batch.inputs.shape == (n, 6) and batch.targets.shape == (n, 120)
-    assert meshes.laplacian.shape == (n, n)
-    assert meshes.dirac.shape == (4 * meshes.num_faces, 4 * n)
-    assert meshes.dirac_adj.shape == (4 * n, 4 * meshes.num_faces)
+    assert meshes.operator("laplacian").shape == (n, n)
+    assert meshes.operator("dirac").shape == (4 * meshes.num_faces, 4 * n)
+    assert meshes.operator("dirac_adj").shape == (4 * n, 4 * meshes.num_faces)
     # 32-bit indices: with 64-bit ones torch's CPU product copies them and the values every call.
-    for op in (meshes.laplacian, meshes.dirac, meshes.dirac_adj):
+    for op in (meshes.operator("laplacian"), meshes.operator("dirac"), meshes.operator("dirac_adj")):
         for m in (op.matrix, op.transpose):
             assert m.crow_indices().dtype == m.col_indices().dtype == torch.int32
     # Targets are offsets of frames 2..41 from frame 1; inputs are frames 0 and 1.
@@ -96,8 +96,8 @@ def test_batches_pack_inputs_targets_and_operators(prepared):
     D, _ = dirac(frames[:, 1].astype(np.float64), one["faces"])
     np.testing.assert_allclose(one["operators"]["dirac"].toarray(), D.toarray(), rtol=1e-5, atol=1e-3)
     # The packed laplacian is block-diagonal: no entry couples two meshes.
-    rows = torch.repeat_interleave(torch.arange(n), torch.diff(meshes.laplacian.matrix.crow_indices()))
-    cols = meshes.laplacian.matrix.col_indices()
+    rows = torch.repeat_interleave(torch.arange(n), torch.diff(meshes.operator("laplacian").matrix.crow_indices()))
+    cols = meshes.operator("laplacian").matrix.col_indices()
     assert torch.equal(meshes.vertex_mesh()[rows], meshes.vertex_mesh()[cols])
 
 

@@ -65,5 +65,5 @@ def pack_meshes(
         face_counts=tuple(int(n) for n in face_counts),
         faces=torch.from_numpy(packed_faces.astype(np.int64)),
         vertex_count_tensor=torch.from_numpy(vertex_counts),
-        **ops,
+        operators=ops,
     )

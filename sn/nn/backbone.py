@@ -9,7 +9,8 @@ from torch import nn
 
 from sn.batch import MeshBatch
 from sn.errors import ConfigError
-from sn.nn.blocks import OPERATORS, FaceStream, PerMesh, SurfaceBlock
+from sn.nn.blocks import SurfaceBlock
+from sn.nn.operators import OPERATORS, FaceStream, PerMesh
 from sn.nn.fused import elu, widened
 
 
@@ -62,18 +63,13 @@ class SurfaceNetwork(nn.Module):
             raise ConfigError(f"model.depth and model.width must be positive, got depth={depth}, width={width}")
         pattern = MODELS[name].pattern
         operators = [OPERATORS[pattern[i % len(pattern)]] for i in range(depth)]
-        if any(op.carries_faces for op in operators) and width % 4:
-            raise ConfigError(
-                f"model.width={width}: the Dirac model splits features into quaternions, "
-                "so the width must be a multiple of 4 (the paper uses 128)"
-            )
         self.name = name
         self.width = width
         self.input = nn.Linear(in_channels, width)
-        self.blocks = nn.ModuleList(SurfaceBlock(width, op, face_update) for op in operators)
+        self.blocks = nn.ModuleList(SurfaceBlock(width, op.name, face_update) for op in operators)
         self.head_norm = nn.BatchNorm1d(width)
         self.head = nn.Linear(width, out_channels)
-        self.required_operators = tuple(sorted({name for op in operators for name in op.needs}))
+        self.required_operators = tuple(sorted({field for op in operators for field in op.fields}))
         self.carries_faces = any(op.carries_faces for op in operators)
 
     @property
@@ -83,10 +79,12 @@ class SurfaceNetwork(nn.Module):
     @property
     def receptive_field(self) -> int | None:
         """Table 1's receptive field: rings reached by the local operators, 1 for the
-        per-vertex MLP, None ('-') for PointCloud whose context is global pooling only."""
-        if self.name == "pointcloud":
+        per-vertex MLP, None ('-') for a model whose context is global pooling only (PointCloud)."""
+        operators = [block.operator for block in self.blocks]
+        rings = sum(op.rings for op in operators)
+        if not rings and any(op.pools_globally for op in operators):
             return None
-        return max(1, sum(block.operator.rings for block in self.blocks))
+        return max(1, rings)
 
     def forward(self, inputs: torch.Tensor | list[torch.Tensor | PerMesh], meshes: MeshBatch) -> torch.Tensor:
         """Per-vertex outputs for per-vertex `inputs` (N, in), or for a list of parts read as their

@@ -1,8 +1,9 @@
 """One ResNet-v2 block family (Fig. 5 of the paper), parameterised by operator.
 
 A block has two pre-activation halves, each ELU -> [stream, operator(stream)] ->
-BatchNorm -> 1x1 linear, and a residual connection. The operator decides what the
-two halves concatenate and which stream (vertices or faces) each half writes:
+BatchNorm -> 1x1 linear, and a residual connection. The operator (sn.nn.operators, one
+module per block) decides what the two halves concatenate and which stream (vertices or
+faces) each half writes:
 
     identity (MLP)  x -> x                  (no concatenation)
     laplace         x -> [x, Δx]            (Eq. 1)
@@ -12,98 +13,13 @@ two halves concatenate and which stream (vertices or faces) each half writes:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import NamedTuple
-
 import torch
 from torch import nn
 
 from sn.batch import MeshBatch
 from sn.errors import ConfigError
 from sn.nn.fused import elu, folded_norm_linear, widened
-from sn.nn.sparse import apply_operator, apply_quaternion_operator
-
-
-@dataclass
-class PerMesh:
-    """An input part that is constant on each mesh: row k of `values` stands for
-    every vertex of mesh k. NormLinear normalises and projects the few per-mesh
-    rows, with statistics weighted by vertex counts, and broadcasts the result:
-    the same numbers as on the broadcast rows, without their GEMM (the step time saved:
-    docs/performance.md, design measurements)."""
-
-    values: torch.Tensor
-    meshes: MeshBatch
-
-    @property
-    def shape(self) -> torch.Size:
-        return self.values.shape
-
-
-class FaceStream(NamedTuple):
-    """Face features between Dirac blocks, with their ELU: the block that writes them computes
-    it for its own second half, and the next Dirac block's first half reuses it."""
-
-    values: torch.Tensor
-    activated: torch.Tensor
-
-    @classmethod
-    def of(cls, values: torch.Tensor) -> "FaceStream":
-        return cls(values, elu(values))
-
-
-class Operator:
-    """How a block's two halves mix information over the mesh. `first`/`second`
-    return the parts of each half's input, which the block treats as concatenated."""
-
-    name: str
-    widen: int = 2  # channel multiplier of each half's input
-    rings: int = 0  # mesh rings one block reaches
-    needs: tuple[str, ...] = ()
-    carries_faces: bool = False
-
-    def first(self, a: torch.Tensor, faces: FaceStream | None, meshes: MeshBatch) -> list[torch.Tensor]:
-        return self.mix(a, meshes)
-
-    def second(self, b: torch.Tensor, a: torch.Tensor, meshes: MeshBatch) -> list[torch.Tensor]:
-        return self.mix(b, meshes)
-
-    def mix(self, x: torch.Tensor, meshes: MeshBatch) -> list[torch.Tensor]:
-        raise NotImplementedError
-
-
-class Identity(Operator):
-    name, widen = "identity", 1
-
-    def mix(self, x, meshes):
-        return [x]
-
-
-class Laplace(Operator):
-    name, rings, needs = "laplace", 2, ("laplacian",)
-
-    def mix(self, x, meshes):
-        return [x, apply_operator(meshes.laplacian, x)]
-
-
-class Average(Operator):
-    name = "average"
-
-    def mix(self, x, meshes):
-        return [x, PerMesh(meshes.vertex_mean(x), meshes)]
-
-
-class Dirac(Operator):
-    """First half writes faces, y' = C·D x + E·y (Eq. 3); the second writes vertices,
-    x' = A·D* y' + B·x (Eq. 4). One block is vertex -> face -> vertex: one ring."""
-
-    name, rings, needs, carries_faces = "dirac", 1, ("dirac", "dirac_adj"), True
-
-    def first(self, a, faces, meshes):
-        return [apply_quaternion_operator(meshes.dirac, a), faces.activated]
-
-    def second(self, b, a, meshes):
-        return [apply_quaternion_operator(meshes.dirac_adj, b), a]
+from sn.nn.operators import OPERATORS, FaceStream, PerMesh
 
 
 class NormLinear(nn.Module):
@@ -168,9 +84,6 @@ class NormLinear(nn.Module):
         return (values - mean) * torch.rsqrt(var + norm.eps) * norm.weight[channels] + norm.bias[channels]
 
 
-OPERATORS = {op.name: op for op in (Identity(), Laplace(), Average(), Dirac())}
-
-
 FACE_UPDATES = ("replace", "residual")
 
 
@@ -183,14 +96,17 @@ class SurfaceBlock(nn.Module):
     faces instead.
     """
 
-    def __init__(self, width: int, operator: Operator, face_update: str = "replace"):
+    def __init__(self, width: int, operator: str, face_update: str = "replace"):
         super().__init__()
         if face_update not in FACE_UPDATES:
             raise ConfigError(f"model.face_update={face_update!r}: choose one of {FACE_UPDATES}")
-        self.operator = operator
+        if operator not in OPERATORS:
+            raise ConfigError(f"unknown operator {operator!r}; sn.nn.operators has {sorted(OPERATORS)}")
+        OPERATORS[operator].check_width(width)
+        self.operator = OPERATORS[operator](width)
         self.face_update = face_update
-        self.half1 = NormLinear(operator.widen * width, width)
-        self.half2 = NormLinear(operator.widen * width, width)
+        self.half1 = NormLinear(self.operator.widen * width, width)
+        self.half2 = NormLinear(self.operator.widen * width, width)
 
     def forward(self, x: torch.Tensor, faces: FaceStream | None, meshes: MeshBatch):
         a = elu(x)

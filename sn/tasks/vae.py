@@ -17,7 +17,7 @@ from sn.data.operators import mesh_operators
 from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
 from sn.geometry.heightfield import TriangulationParams
 from sn.geometry.mesh import MeshError, write_mesh
-from sn.nn.blocks import PerMesh
+from sn.nn.operators import PerMesh
 from sn.render import ERROR_COLOURS, height_field_grid
 from sn.nn import model_label
 from sn.nn.fused import widened_linear

@@ -1,0 +1,96 @@
+"""What every operator is: an `nn.Module` that mixes a block's features over the mesh, and the
+streams it mixes. A subclass with a `name` registers itself in OPERATORS."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, NamedTuple
+
+import torch
+from torch import nn
+
+from sn.batch import MeshBatch
+from sn.nn.fused import elu
+
+
+@dataclass
+class PerMesh:
+    """An input part that is constant on each mesh: row k of `values` stands for
+    every vertex of mesh k. NormLinear normalises and projects the few per-mesh
+    rows, with statistics weighted by vertex counts, and broadcasts the result:
+    the same numbers as on the broadcast rows, without their GEMM (the step time saved:
+    docs/performance.md, design measurements)."""
+
+    values: torch.Tensor
+    meshes: MeshBatch
+
+    @property
+    def shape(self) -> torch.Size:
+        return self.values.shape
+
+
+class FaceStream(NamedTuple):
+    """Face features between face-carrying blocks, with their ELU: the block that writes them
+    computes it for its own second half, and the next such block's first half reuses it."""
+
+    values: torch.Tensor
+    activated: torch.Tensor
+
+    @classmethod
+    def of(cls, values: torch.Tensor) -> "FaceStream":
+        return cls(values, elu(values))
+
+
+class Operator(nn.Module):
+    """How a block's two halves mix information over the mesh: `first` and `second` return the
+    parts of each half's input, which the block treats as concatenated (by default both halves
+    `mix` their own input). Each block builds its own instance for its width, so parameters that
+    an operator learns are that block's.
+
+    A subclass states everything else about itself as class attributes:
+      name           its key in OPERATORS, which a model's `pattern` names;
+      fields         the packed operators it reads from the batch (MeshBatch.operators), which the
+                     data computes by those names (sn.data.operators.FAMILIES);
+      widen          each half's input channels, as a multiple of the width;
+      rings          mesh rings one block reaches (Table 1's receptive field sums them);
+      pools_globally it reads every vertex of the mesh (a model with no ring-reaching operator
+                     but such a one has no receptive field to speak of: Table 1's '-');
+      carries_faces  its blocks read and write a face stream (FaceStream).
+    """
+
+    name: ClassVar[str]
+    fields: ClassVar[tuple[str, ...]] = ()
+    widen: ClassVar[int] = 2
+    rings: ClassVar[int] = 0
+    pools_globally: ClassVar[bool] = False
+    carries_faces: ClassVar[bool] = False
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        if "name" in cls.__dict__:
+            if cls.name in OPERATORS:
+                raise TypeError(f"two operators are named {cls.name!r}: {OPERATORS[cls.name]} and {cls}")
+            OPERATORS[cls.name] = cls
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.width = width
+
+    @classmethod
+    def check_width(cls, width: int) -> None:
+        """A ConfigError when this operator cannot work at `width` (none by default)."""
+
+    def first(self, a: torch.Tensor, faces: FaceStream | None, meshes: MeshBatch) -> list[torch.Tensor | PerMesh]:
+        return self.mix(a, meshes)
+
+    def second(self, b: torch.Tensor, a: torch.Tensor, meshes: MeshBatch) -> list[torch.Tensor | PerMesh]:
+        return self.mix(b, meshes)
+
+    def mix(self, x: torch.Tensor, meshes: MeshBatch) -> list[torch.Tensor | PerMesh]:
+        raise NotImplementedError(f"{type(self).__name__} defines neither mix nor first and second")
+
+    def extra_repr(self) -> str:
+        return self.name
+
+
+OPERATORS: dict[str, type[Operator]] = {}

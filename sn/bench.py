@@ -23,12 +23,12 @@ from hydra.utils import get_class
 from sn.data.collate import pack_meshes
 from sn.data.operators import FAMILIES, mesh_operators
 from sn.geometry.mesh import grid_mesh
-from sn.nn import MODELS, count_parameters
+from sn.nn import count_parameters
 from sn.nn.blocks import NormLinear
 from sn.errors import ConfigError, UserError
 from sn.hardware import cpu_name_and_bf16_flags
 from sn.tasks.base import Task
-from sn.train import PRECISIONS, build_data, build_task, load_config
+from sn.train import PRECISIONS, build_data, build_task, load_config, model_names
 
 
 def _sync(device: torch.device) -> None:
@@ -376,7 +376,7 @@ def main(argv=None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     step = sub.add_parser("step", help="training-step time against the Linear layers' GEMM time")
     step.add_argument("--task", default="temporal", help="a task config of conf/task")
-    step.add_argument("--model", default="dirac", choices=list(MODELS))
+    step.add_argument("--model", default="dirac", choices=model_names())
     step.add_argument("--batch", type=int, default=None, help="meshes (default: the task's Task.bench_batch)")
     step.add_argument("--vertices", type=int, default=None, help="per mesh (default: the task's Task.bench_batch)")
     step.add_argument("--depth", type=int, default=None, help="blocks per backbone (default: the paper's)")
@@ -397,7 +397,7 @@ def main(argv=None) -> None:
     ops.add_argument("--repeats", type=int, default=5)
     data = sub.add_parser("data", help="the training loop's wait for the task's data loader")
     data.add_argument("--task", default="temporal", help="a task config of conf/task")
-    data.add_argument("--model", default="dirac", choices=list(MODELS))
+    data.add_argument("--model", default="dirac", choices=model_names())
     data.add_argument("--experiment", default="smoke", help="the preset whose data to load (generated if missing)")
     data.add_argument("--batch", type=int, default=None, help="default: the preset's data.batch_size")
     data.add_argument("--steps", type=int, default=6)
@@ -405,7 +405,7 @@ def main(argv=None) -> None:
     data.add_argument("overrides", nargs="*", help="config overrides, as for python -m sn.run")
     stats = sub.add_parser("statistics", help="what precise BatchNorm costs: per validation and at the end")
     stats.add_argument("--task", default="temporal", help="a task config of conf/task")
-    stats.add_argument("--model", default="dirac", choices=list(MODELS))
+    stats.add_argument("--model", default="dirac", choices=model_names())
     stats.add_argument("--experiment", default="quick", help="the preset whose data and config to use")
     stats.add_argument("--steps", type=int, default=10, help="training steps timed")
     stats.add_argument("overrides", nargs="*", help="config overrides, as for python -m sn.run")

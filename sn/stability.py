@@ -53,7 +53,7 @@ from sn.geometry.correspondence import benchmark_shapes
 from sn.geometry.deformation import DEFORMATIONS, deformation_measures, rigidly_aligned
 from sn.geometry.mesh import MeshError, check_face_areas, face_areas, load_mesh, triangle_quality, validate_mesh
 from sn.geometry.subjects import flipped_faces
-from sn.nn import MODELS, SurfaceNetwork, model_label, paper_rank
+from sn.nn import model_label, paper_rank
 from sn.render import figure_pixels
 from sn.tasks.statistics import batch_norms
 
@@ -101,12 +101,16 @@ def rms(a: np.ndarray) -> float:
 
 
 def random_networks(depth: int, width: int, inits: int, seed: int) -> list[Network]:
-    """Every backbone of MODELS at `inits` random initialisations (3 coordinates in, 16 out)."""
+    """Every model's backbone (sn.train.model_names) at `inits` random initialisations (3
+    coordinates in, 16 out)."""
+    from sn.train import backbone_constructor, model_names
+
     networks = []
-    for model in MODELS:
+    for model in model_names():
+        build = backbone_constructor(model)
         for init in range(inits):
             torch.manual_seed(seed + init)
-            module = SurfaceNetwork(model, 3, 16, depth=depth, width=width).eval()
+            module = build(in_channels=3, out_channels=16, depth=depth, width=width).eval()
             networks.append(Network(model, "random", f"{model_label(model)}, random", module))
     return networks
 

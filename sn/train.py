@@ -282,6 +282,23 @@ def load_config(overrides: Sequence[str] = ()) -> DictConfig:
             raise ConfigError(" ".join(str(err).split())) from None
 
 
+def model_names() -> list[str]:
+    """What `model=<name>` can pick: the files of conf/model, the paper's four first, in its order."""
+    import importlib.resources
+
+    from sn.nn import paper_rank
+
+    folder = importlib.resources.files(CONFIG_MODULE).joinpath("model")
+    names = [entry.name.removesuffix(".yaml") for entry in folder.iterdir() if entry.name.endswith(".yaml")]
+    return sorted(names, key=lambda name: (paper_rank(name), name))
+
+
+def backbone_constructor(model: str):
+    """conf/model/<model>.yaml's backbone constructor: called with in_channels and out_channels,
+    and any of the model's keys to override."""
+    return instantiate(load_config([f"model={model}"]).model, "model")
+
+
 _SIMPLE_TYPES = (bool, int, float, str)
 
 

@@ -6,9 +6,9 @@ import torch
 
 from sn.data.collate import pack_meshes
 from sn.data.operators import OPERATOR_NAMES, mesh_operators
-from sn.nn import MODELS
+
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
-from sn.train import build_task, load_config
+from sn.train import build_task, load_config, model_names
 
 pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")]
 
@@ -53,7 +53,7 @@ def test_packed_operators_and_their_gradients_on_cuda_match_the_cpu(patches):
         assert gpu.is_cuda and _close(gpu, cpu) < 1e-5 and _close(grad_gpu, grad_cpu) < 1e-5
 
 
-@pytest.mark.parametrize("model", list(MODELS))
+@pytest.mark.parametrize("model", model_names())
 @pytest.mark.parametrize("task", TASKS)
 def test_a_training_step_on_cuda_matches_the_cpu(task, model, monkeypatch):
     # The VAE's reparameterisation noise is drawn on the CPU on both sides, so that the two match.
@@ -82,7 +82,7 @@ def test_a_training_step_on_cuda_matches_the_cpu(task, model, monkeypatch):
             assert _close(g_gpu, g_cpu) < 1e-3
 
 
-@pytest.mark.parametrize("model", list(MODELS))
+@pytest.mark.parametrize("model", model_names())
 @pytest.mark.parametrize("task", TASKS)
 def test_a_bf16_mixed_step_on_cuda_gives_the_float32_loss_and_gradient(task, model, monkeypatch, patches):
     """tests/test_precision.py's step test, on CUDA: bf16 autocast against float32 on the GPU."""

@@ -367,3 +367,14 @@ def test_the_four_models_operators_hold_no_parameters_and_their_state_keeps_its_
         net = SurfaceNetwork(name, 6, 120, depth=3, width=8)
         assert not [key for key in net.state_dict() if ".operator." in key]
         assert all(not list(block.operator.parameters()) for block in net.blocks)
+
+
+def test_a_model_of_its_own_is_a_pattern_of_operators():
+    net = SurfaceNetwork("mine", 6, 120, depth=5, width=8, pattern=["laplace", "laplace", "average"])
+    assert [b.operator.name for b in net.blocks] == ["laplace", "laplace", "average", "laplace", "laplace"]
+    assert net.receptive_field == 8 and net.required_operators == ("laplacian",)
+    assert SurfaceNetwork("mine", 6, 120, depth=3, width=8, pattern=["average"]).receptive_field is None
+    with pytest.raises(ValueError, match=r"model.pattern=\['gcn'\]: name operators of \['average'"):
+        SurfaceNetwork("mine", 6, 120, pattern=["gcn"])
+    with pytest.raises(ValueError, match="or give model.pattern"):
+        SurfaceNetwork("mine", 6, 120)

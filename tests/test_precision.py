@@ -13,8 +13,8 @@ import sn.nn.blocks
 import sn.nn.sparse
 from sn.data.collate import pack_meshes
 from sn.data.operators import mesh_operators
-from sn.nn import MODELS
-from sn.train import build_task, load_config
+
+from sn.train import build_task, load_config, model_names
 
 TASKS = ("temporal", "correspondence", "vae", "classification")
 # One step of a fresh network at width 32, depth 4, on 8 real patches: bfloat16's 8-bit mantissa
@@ -47,7 +47,7 @@ def _step(net, batch, bf16: bool) -> tuple[float, torch.Tensor]:
 
 
 @pytest.mark.parametrize("task", TASKS)
-@pytest.mark.parametrize("model", list(MODELS))
+@pytest.mark.parametrize("model", model_names())
 def test_a_bf16_mixed_step_gives_the_float32_loss_and_gradient(task, model, patches):
     net, batch, _ = _net_and_batch(task, model, patches)
     loss32, grad32 = _step(net, batch, bf16=False)
@@ -98,7 +98,7 @@ class _RowCasts(TorchDispatchMode):
         return out
 
 
-@pytest.mark.parametrize("model", list(MODELS))
+@pytest.mark.parametrize("model", model_names())
 def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches, monkeypatch):
     net, batch, packed = _net_and_batch("temporal", model, patches, meshes=4)
     n, f = packed.num_vertices, packed.num_faces

@@ -11,6 +11,7 @@ import torch
 from sn.geometry.deformation import axis_stretch, bend, bulge, deformation_measures, rigidly_aligned
 from sn.geometry.mesh import grid_mesh, write_mesh
 from sn.nn import SurfaceNetwork
+from sn.train import backbone_constructor, model_names
 from sn.stability import Network, Study, _operators, _packed, calibrate, fits, fixed_signal, main, measure
 from conftest import smoke_run, tensorboard_images
 
@@ -52,9 +53,10 @@ def test_an_axis_stretch_scales_along_orthogonal_axes_and_keeps_the_centroid(she
 
 def backbones(depth: int = 4, width: int = 16) -> list[Network]:
     networks = []
-    for model in ("mlp", "pointcloud", "laplace", "dirac"):
+    for model in model_names():
         torch.manual_seed(1)
-        networks.append(Network(model, "random", model, SurfaceNetwork(model, 3, 8, depth=depth, width=width).eval()))
+        module = backbone_constructor(model)(in_channels=3, out_channels=8, depth=depth, width=width)
+        networks.append(Network(model, "random", model, module.eval()))
     return networks
 
 

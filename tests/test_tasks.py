@@ -12,10 +12,10 @@ from omegaconf import OmegaConf
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from sn.data.collate import pack_meshes
-from sn.nn import MODELS, count_parameters
+from sn.nn import count_parameters
 from sn.tasks.base import Task, sample_statistics
 from sn.errors import ConfigError
-from sn.train import load_config
+from sn.train import load_config, model_names
 
 
 class EncoderDecoder(Task):
@@ -135,7 +135,7 @@ class _TensorsFromPythonData(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-@pytest.mark.parametrize("model", list(MODELS))
+@pytest.mark.parametrize("model", model_names())
 @pytest.mark.parametrize("task", ("temporal", "correspondence", "vae", "classification"))
 def test_a_training_step_makes_no_tensor_from_python_data(task, model, patches):
     # On CUDA each such tensor is a blocking host-to-device copy, which waits for the stream: the

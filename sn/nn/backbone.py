@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -19,9 +20,10 @@ class ModelKind(NamedTuple):
     pattern: tuple[str, ...]  # the operator of each block, repeated over the depth
 
 
-# The models, in the paper's order (Table 1's rows). Laplace and Dirac blocks alternate with
+# The paper's models, in its order (Table 1's rows). Laplace and Dirac blocks alternate with
 # average pooling blocks, starting and ending with the local operator (Sec. 6.2); with 15 blocks
-# that is 8 local blocks, giving Table 1's receptive fields 16 and 8.
+# that is 8 local blocks, giving Table 1's receptive fields 16 and 8. Another model is a
+# conf/model/<name>.yaml that gives its own `pattern` of operators (sn.nn.operators).
 MODELS = {
     "mlp": ModelKind("MLP", ("identity",)),
     "pointcloud": ModelKind("PointCloud", ("average",)),
@@ -55,13 +57,20 @@ class SurfaceNetwork(nn.Module):
         depth: int = 15,
         width: int = 128,
         face_update: str = "replace",
+        pattern: Sequence[str] | None = None,
     ):
         super().__init__()
-        if name not in MODELS:
-            raise ConfigError(f"unknown model {name!r}; choose one of {list(MODELS)}")
+        if pattern is None and name not in MODELS:
+            raise ConfigError(
+                f"unknown model {name!r}; choose one of {list(MODELS)}, or give model.pattern, its "
+                f"operators (of {sorted(OPERATORS)}) repeated over the depth"
+            )
         if depth < 1 or width < 1:
             raise ConfigError(f"model.depth and model.width must be positive, got depth={depth}, width={width}")
-        pattern = MODELS[name].pattern
+        pattern = MODELS[name].pattern if pattern is None else tuple(pattern)
+        unknown = sorted(set(pattern) - set(OPERATORS))
+        if not pattern or unknown:
+            raise ConfigError(f"model.pattern={list(pattern)}: name operators of {sorted(OPERATORS)}")
         operators = [OPERATORS[pattern[i % len(pattern)]] for i in range(depth)]
         self.name = name
         self.width = width

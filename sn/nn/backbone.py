@@ -1,4 +1,4 @@
-"""The four backbones of Sec. 6, all built from `SurfaceBlock`."""
+"""The backbones of Sec. 6, all built from `SurfaceBlock`: the paper's four, and any pattern of operators."""
 
 from __future__ import annotations
 

@@ -513,3 +513,13 @@ def test_every_other_tasks_run_ends_with_its_closing_lines(task, tmp_path, cache
     start = next(i for i, line in enumerate(closing) if line.startswith(f"{task} / mlp: test "))
     rows = [line for line in closing[start + 1 :] if line.startswith("  no learning, ")]
     assert len(rows) == len(results["no_learning"]) and closing[-3].startswith("  next: tensorboard")
+
+
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
+def test_plateau_sweep_is_the_medium_sweep_trained_until_it_stops_with_seeds_outermost(tmp_path):
+    composed = _sweep_composition("temporal_plateau", tmp_path)
+    assert "experiment: medium" in composed and "schedule: plateau" in composed
+    cfg = load_config(["experiment=medium", "schedule=plateau", "optimizer.lr=3e-3"])
+    assert cfg.schedule._target_ == "sn.tasks.schedules.plateau" and cfg.callbacks.stop_on_plateau.patience == 6
+    for key in ("lr: 0.003", "max_steps: 7000", "val_check_interval: 125"):
+        assert key in composed

@@ -1,0 +1,22 @@
+# The four models trained until they stop improving, three training seeds each, on the medium
+# data and width: docs/temporal-diagnosis.md's cheapest stopping setting (Laplace stopped at step
+# 6,250 of its 7,000-step cap there). About 35-40 min a run on 2 cores, so seeds are the outer
+# loop and the sweep runs seed by seed over sessions: add seed=1 (or 2) to run one seed's four.
+#   python -m sn.run --multirun --config-dir sweeps --config-name temporal_plateau
+defaults:
+  - config
+  - override experiment: medium
+  - override schedule: plateau
+  - _self_
+
+optimizer:
+  lr: 3.0e-3
+trainer:
+  max_steps: 7000
+  val_check_interval: 125
+
+hydra:
+  sweeper:
+    params:
+      seed: 0,1,2
+      model: dirac,laplace,pointcloud,mlp

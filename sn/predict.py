@@ -33,6 +33,7 @@ from sn.train import (
     build_task,
     check_precision,
     load_checkpoint,
+    quiet_lightning,
     safe_path_part,
     short_name,
     test_results,
@@ -103,6 +104,7 @@ def evaluation_trainer(cfg, batch_statistics: bool = False) -> L.Trainer:
     evaluation without overrides reproduces the run's test); with `batch_statistics`, BatchNorm
     uses each test batch's statistics (BatchStatistics)."""
     check_precision(cfg.trainer.precision)
+    quiet_lightning()
     return L.Trainer(
         callbacks=[BatchStatistics()] if batch_statistics else [],
         logger=False,

@@ -326,3 +326,17 @@ def test_a_sweep_names_each_refused_run_and_evaluates_the_others(run, tmp_path, 
     lines = err.splitlines()
     assert lines[0].startswith(f"error: {sweep / 'damaged'}: {sweep / 'damaged' / '.hydra' / 'config.yaml'} is empty")
     assert lines[1] == "error: 1 of the 2 runs refused (above)"
+
+
+@pytest.mark.slow  # a Python process of its own: 15-30 s on 2 cores
+def test_an_evaluation_prints_its_results_path_and_none_of_lightnings_noise(run, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    copy = shutil.copytree(run, tmp_path / "copy", ignore=shutil.ignore_patterns(EVALUATIONS))
+    done = subprocess.run([sys.executable, "-m", "sn.evaluate", str(copy)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().endswith("results.json")
+    for noise in ("LeafSpec", "litlogger", "Sparse CSR tensor support is in beta"):
+        assert noise not in done.stderr

@@ -31,6 +31,18 @@ EVALUATIONS = "evaluations"
 AS_TRAINED = "as-trained"
 
 
+# Overrides that change how a run is shown, logged or scheduled on the machine, never what it
+# computes: runs that differ only in them are one configuration.
+OUTSIDE_THE_CONFIGURATION = (
+    "trainer.enable_progress_bar=",
+    "trainer.enable_model_summary=",
+    "trainer.log_every_n_steps=",
+    "threads=",
+    "checkpoint_every_n_steps=",
+    "hydra.",
+)
+
+
 @dataclass
 class Run:
     folder: Path
@@ -48,8 +60,9 @@ class Run:
 
     @property
     def group(self) -> tuple[str, ...]:
-        """The overrides that name this run's configuration, all but the training seed."""
-        return tuple(sorted(o for o in self.overrides if not o.startswith("seed=")))
+        """The overrides that name this run's configuration: all but the training seed and those that
+        change only how the run is shown or run (OUTSIDE_THE_CONFIGURATION)."""
+        return tuple(sorted(o for o in self.overrides if not o.startswith(("seed=", *OUTSIDE_THE_CONFIGURATION))))
 
     @property
     def model(self) -> str:

@@ -279,3 +279,14 @@ def test_the_no_learning_rows_come_from_what_the_runs_recorded_without_setting_u
     assert "| Zero motion, no learning | - | 0 | 1306.45 |" in table
     assert "| Constant velocity, no learning | - | 0 | 1033.59 |" in table
     assert not (tmp_path / "none").exists()
+
+
+def test_runs_that_differ_only_in_how_they_were_shown_or_run_pool_into_one_row(tmp_path):
+    shown = ["trainer.enable_progress_bar=False", "threads=1", "hydra.run.dir=elsewhere"]
+    for seed, extra in enumerate(shown):
+        overrides = [f"seed={seed}", "model=dirac", extra]
+        _run(tmp_path / f"seed={seed}", overrides, _results("temporal", "dirac", 20.0 + seed))
+    _run(tmp_path / "lr", ["seed=0", "model=dirac", "optimizer.lr=0.003"], _results("temporal", "dirac", 9.0))
+    rows = [line for line in report.report([tmp_path]).splitlines() if line.startswith("| Dirac")]
+    assert [row.split(" | ")[0] for row in rows] == ["| Dirac", "| Dirac (optimizer.lr=0.003)"]
+    assert rows[0].split(" | ")[5] == "3"  # three seeds, one configuration

@@ -92,7 +92,8 @@ class GenerationPool:
         """[function(t) for t in tasks], in order, with a progress bar (and a line in the log)."""
         chunk = max(1, min(16, len(tasks) // (4 * self.workers)))
         started = time.perf_counter()
-        log.info(f"{desc}: {len(tasks)} {unit}s in {self.workers} processes")
+        plural = unit + ("es" if unit.endswith(("s", "sh", "ch", "x")) else "s")  # meshes, not meshs
+        log.info(f"{desc}: {len(tasks)} {plural} in {self.workers} processes")
         results = list(tqdm(self._pool.map(function, tasks, chunksize=chunk), total=len(tasks), desc=desc, unit=unit))
         log.info(f"{desc}: done in {time.perf_counter() - started:.1f} s")
         return results

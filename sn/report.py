@@ -23,6 +23,15 @@ from matplotlib.image import imsave
 from sn.nn import model_label, paper_rank
 from sn.tasks.base import Column, Task
 from sn.tasks.curves import TRAINING_LOSS, VALIDATION_MEAN, VALIDATION_MEDIAN
+from sn.tasks.stopping import (
+    LAST_FIFTH,
+    SIGNIFICANCE,
+    STOPPED_MEDIAN_CHANGE,
+    Trend,
+    last_fifth_trend,
+    run_trends,
+    stopped_improving,
+)
 from sn.train import CHECKPOINT
 
 # sn.evaluate writes a run's evaluations on other test data to <run>/EVALUATIONS/<name>/results.json;
@@ -167,12 +176,7 @@ def _cell(values: list, column: Column) -> str:
     return f"{mean:.{column.digits}f} ({statistics.stdev(values):.{column.digits}f})"
 
 
-# Whether a run had stopped improving: lines fitted to its losses over the last fifth of its steps.
-# The validation sets are small (40 temporal sequences, validated 4-6 times a run), so the training
-# loss, logged every few steps, carries the test of the slope (scipy's linregress, two-sided). One
-# validation sample that blows up can move the validation mean against the rest, so the median's
-# change is shown beside it.
-LAST_FIFTH = 0.8
+# Whether a run had stopped improving, by sn.tasks.stopping's criterion, read from its logged curves.
 # Each curve's tag, then the tag that runs trained before issue 36 logged it under (in their
 # tensorboard/ subfolder), so that sn.report still reads them.
 TRENDS = {
@@ -180,18 +184,6 @@ TRENDS = {
     "validation median": (VALIDATION_MEDIAN, "val/median"),
     "training": (TRAINING_LOSS, "train/loss"),
 }
-
-
-@dataclass
-class Trend:
-    """One loss over the last fifth of a run: its points, the fitted line's slope, its change across
-    that stretch relative to the points' mean magnitude (the VAE's loss can be near zero or below),
-    and the two-sided p-value of the slope (None for two points)."""
-
-    points: list[tuple[int, float]]
-    slope: float | None = None
-    change: float | None = None
-    p: float | None = None
 
 
 def logged_losses(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
@@ -216,44 +208,12 @@ def logged_losses(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     return found
 
 
-def last_fifth_trend(points: list[tuple[int, float]], steps: int, with_point_before: bool) -> Trend:
-    """The least-squares line through the points of a run of `steps` steps that lie in its last
-    fifth (and, for sparse points, the one before, so that the line spans the whole last fifth).
-    Lightning logs step s - 1 for the s-th step; points at or past `steps` (an attempt resumed with
-    fewer steps) are dropped."""
-    from scipy.stats import linregress
-
-    points = [(step, value) for step, value in points if step < steps]
-    first = next((i for i, (step, _) in enumerate(points) if step + 1 >= LAST_FIFTH * steps), len(points))
-    chosen = points[max(first - 1, 0) if with_point_before else first :]
-    if len(chosen) < 2:
-        return Trend(chosen)
-    at, values = zip(*chosen)
-    line = linregress(at, values)
-    scale = statistics.fmean(abs(v) for v in values)
-    change = line.slope * (at[-1] - at[0]) / scale if scale else None
-    return Trend(chosen, float(line.slope), change, float(line.pvalue) if len(chosen) > 2 else None)
-
-
 def _verdict(trend: Trend) -> str:
     if trend.p is None:
         return "-"
-    if trend.p >= SEPARATED_AT:
+    if trend.p >= SIGNIFICANCE:
         return f"no trend (p = {trend.p:.2g})"
     return f"{'still falling' if trend.slope < 0 else 'rising'} (p = {trend.p:.2g})"
-
-
-# What "stopped improving" means (issue 33): no training trend at p < SEPARATED_AT and a validation
-# median that changes by less than this fraction across the last fifth.
-STOPPED_MEDIAN_CHANGE = 0.05
-
-
-def stopped_improving(training: Trend, median: Trend) -> bool | None:
-    """Whether a run had stopped improving by that criterion; None where its losses cannot tell
-    (fewer than three training points or two validation medians in the last fifth)."""
-    if training.p is None or median.change is None:
-        return None
-    return training.p >= SEPARATED_AT and abs(median.change) < STOPPED_MEDIAN_CHANGE
 
 
 def trend_table(runs: ReportRuns) -> str | None:
@@ -274,8 +234,7 @@ def trend_table(runs: ReportRuns) -> str | None:
             continue
         steps = run.results.get("steps") or 1 + max(step for points in losses.values() for step, _ in points)
         validation = last_fifth_trend(losses.get("validation", []), steps, with_point_before=True)
-        median = last_fifth_trend(losses.get("validation median", []), steps, with_point_before=True)
-        training = last_fifth_trend(losses.get("training", []), steps, with_point_before=False)
+        training, median = run_trends(losses.get("training", []), losses.get("validation median", []), steps)
         values = " / ".join(f"{v:.4g} ({s + 1})" for s, v in validation.points) or "-"
         lines.append(
             f"| {model_label(run.model)} ({run.folder.name}) | {steps} | {values} | "
@@ -290,7 +249,7 @@ def trend_table(runs: ReportRuns) -> str | None:
         'the run\'s steps; the validation median is the median per sample at the same validations ("-" where '
         "fewer than two were logged there); a change is the fitted line's across the last fifth, over the mean "
         "magnitude of its points; the training slope is tested against zero (linregress, two-sided, p < "
-        f"{SEPARATED_AT}). A run has stopped improving when its training slope shows no trend and its validation "
+        f"{SIGNIFICANCE}). A run has stopped improving when its training slope shows no trend and its validation "
         f'median changes by less than {STOPPED_MEDIAN_CHANGE:.0%} ("-": too few points to tell). A ranking of runs '
         "that are still falling is provisional."
     )
@@ -306,7 +265,7 @@ def _percent(change: float | None) -> str:
 
 
 # Two rows whose seeds' means Welch's t-test does not tell apart at this level are marked.
-SEPARATED_AT = 0.05
+SEPARATED_AT = SIGNIFICANCE
 
 
 def welch_p(a: Sequence[float], b: Sequence[float]) -> float | None:

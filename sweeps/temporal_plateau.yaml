@@ -1,8 +1,8 @@
 # The four models trained until they stop improving, three training seeds each, on the medium
-# data and width: docs/temporal-diagnosis.md's cheapest stopping setting (seed 0: Laplace stopped
-# at step 6,250 of the 7,000-step cap, Dirac at 4,500 in 21.8 min; read sn.report's "Still
-# improving?" for each run). Up to about 40 min a run on 2 cores, so seeds are the outer loop and
-# the sweep runs seed by seed over sessions: add seed=1 (or 2) to run one seed's four.
+# data and width: docs/temporal-diagnosis.md's cheapest stopping setting. Each run stops at the
+# first validation after which sn.report's "Still improving?" calls it stopped (conf/schedule/
+# plateau.yaml), or at the 7,000-step cap, up to about 40 min on 2 cores. So seeds are the outer
+# loop, and the sweep runs seed by seed over sessions: add seed=1 (or 2) to run one seed's four.
 #   python -m sn.run --multirun --config-dir sweeps --config-name temporal_plateau
 defaults:
   - config

@@ -520,6 +520,7 @@ def test_plateau_sweep_is_the_medium_sweep_trained_until_it_stops_with_seeds_out
     composed = _sweep_composition("temporal_plateau", tmp_path)
     assert "experiment: medium" in composed and "schedule: plateau" in composed
     cfg = load_config(["experiment=medium", "schedule=plateau", "optimizer.lr=3e-3"])
-    assert cfg.schedule._target_ == "sn.tasks.schedules.plateau" and cfg.callbacks.stop_on_plateau.patience == 6
+    assert cfg.schedule._target_ == "sn.tasks.schedules.plateau"
+    assert cfg.callbacks.stop_when_stopped_improving._target_ == "sn.tasks.stopping.StopWhenStoppedImproving"
     for key in ("lr: 0.003", "max_steps: 7000", "val_check_interval: 125"):
         assert key in composed

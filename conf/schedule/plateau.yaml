@@ -1,9 +1,12 @@
 # @package _global_
 # Trained until it stops improving (sn.tasks.schedules.plateau): the rate halves after `patience`
-# validations without a 1 % lower validation median, and training stops when the median has not
-# improved for stop_on_plateau.patience validations or the rate falls below stop_at_lr_floor's
-# threshold; trainer.max_steps stays a cap. Validations come every trainer.val_check_interval steps,
-# so the patiences count those. Lightning's own EarlyStopping does both stops.
+# validations without a 1 % lower validation median. Training stops at the first validation after
+# which the run has stopped improving by sn.report's own criterion (sn.tasks.stopping: no training
+# trend and a validation median within 5 % over the last fifth), or when the rate falls below
+# stop_at_lr_floor's threshold (Lightning's EarlyStopping); trainer.max_steps stays a cap.
+# Validations come every trainer.val_check_interval steps, so the patience counts those.
+# Why not EarlyStopping on the median: with a patience of 6 it stopped Dirac and MLP runs whose
+# median still fell by 7.9 % and 25.7 % over their last fifth (docs/temporal-diagnosis.md).
 schedule:
   _target_: sn.tasks.schedules.plateau
   _partial_: true
@@ -12,12 +15,9 @@ schedule:
   threshold: 0.01
   min_lr: 0.0
 callbacks:
-  stop_on_plateau:
-    _target_: lightning.pytorch.callbacks.EarlyStopping
-    monitor: loss/validation_median
-    mode: min
-    patience: 6
-    check_on_train_epoch_end: false
+  stop_when_stopped_improving:
+    _target_: sn.tasks.stopping.StopWhenStoppedImproving
+    min_medians: 5
   stop_at_lr_floor:
     _target_: lightning.pytorch.callbacks.EarlyStopping
     monitor: schedule/lr

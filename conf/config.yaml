@@ -19,7 +19,7 @@ resume: null
 checkpoint_every_n_steps: 500
 # torch's CPU threads for this run (null: torch's default, one per core). Running k jobs on one
 # machine, give each cores / k: more threads than cores make every job many times slower
-# (docs/performance.md).
+# (docs/results/performance.md).
 threads: null
 
 hydra:

@@ -127,7 +127,7 @@ class MeshBatch(TensorFields):
         )
 
     # Per-mesh reductions split the contiguous ranges: faster than index_add_, whose backward
-    # contends on few rows (docs/performance.md, design measurements).
+    # contends on few rows (docs/results/performance.md, design measurements).
     def vertex_mean(self, x: torch.Tensor) -> torch.Tensor:
         """Per-mesh mean of vertex features, (num_meshes, C), over real vertices only; at least in
         float32 (bfloat16 features under mixed precision are summed in float32 and stay so: BatchNorm

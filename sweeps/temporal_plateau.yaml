@@ -1,5 +1,5 @@
 # The four models trained until they stop improving, three training seeds each, on the medium
-# data and width: docs/temporal-diagnosis.md's cheapest stopping setting. Each run stops at the
+# data and width: docs/results/temporal-diagnosis.md's cheapest stopping setting. Each run stops at the
 # first validation after which sn.report's "Still improving?" calls it stopped (conf/schedule/
 # plateau.yaml), or at the 7,000-step cap, up to about 40 min on 2 cores. So seeds are the outer
 # loop, and the sweep runs seed by seed over sessions: add seed=1 (or 2) to run one seed's four.

@@ -1,5 +1,5 @@
 # Table 1's four models with three training seeds each, at half temporal_medium's steps: on the
-# 2-core CPU of docs/temporal-diagnosis.md a seed of the four took 54 min (the twelve runs about
+# 2-core CPU of docs/results/temporal-diagnosis.md a seed of the four took 54 min (the twelve runs about
 # 2.7 h, against an estimated 3.6 h for temporal_medium's):
 #   python -m sn.run --multirun --config-dir sweeps --config-name temporal_seeds
 #   python -m sn.report outputs/temporal/multirun/<time>

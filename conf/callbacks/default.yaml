@@ -9,7 +9,7 @@ learning_rate:
 # weights as the plain average over this many training batches, at the end of training (before
 # the final checkpoint and the test) and before each validation (put back after it). 0 keeps the
 # running statistics of training, the paper's protocol: final_batches=0 validation_batches=0.
-# The defaults are measured in docs/precise-batchnorm.md.
+# The defaults are measured in docs/results/precise-batchnorm.md.
 precise_batchnorm:
   _target_: sn.tasks.statistics.PreciseBatchNorm
   final_batches: 100

@@ -20,7 +20,7 @@ subject:                   # sn.geometry.subjects.SubjectParams: how a subject d
 pose:                      # sn.geometry.correspondence.PoseParams
   handles: 6               # extremities by farthest-point sampling; the first stays fixed
   handle_fraction: 0.03    # of the vertices, nearest to each extremity, moved rigidly
-  max_angle: 60.0          # degrees of each handle's rotation about the centroid (docs/correspondence.md)
+  max_angle: 60.0          # degrees of each handle's rotation about the centroid (docs/results/correspondence.md)
   iterations: 30           # ARAP local-global steps
 # Rigid motions (none, vertical: about up_axis, so3). augment turns each training shape anew at every
 # draw; test_rotation turns each test shape once, seeded by data.seed. The paper's: none and none.

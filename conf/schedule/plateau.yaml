@@ -6,7 +6,7 @@
 # stop_at_lr_floor's threshold (Lightning's EarlyStopping); trainer.max_steps stays a cap.
 # Validations come every trainer.val_check_interval steps, so the patience counts those.
 # Why not EarlyStopping on the median: with a patience of 6 it stopped Dirac and MLP runs whose
-# median still fell by 7.9 % and 25.7 % over their last fifth (docs/temporal-diagnosis.md).
+# median still fell by 7.9 % and 25.7 % over their last fifth (docs/results/temporal-diagnosis.md).
 schedule:
   _target_: sn.tasks.schedules.plateau
   _partial_: true

@@ -75,7 +75,7 @@ def file_checksums(path: Path, kinds: tuple[str, ...] = ("crc32",)) -> dict[str,
 
 # Stores record CRC-32s: they catch corruption (every burst of up to 32 bits, other damage but for
 # a 2⁻³² chance) at about the speed of reading the file, where sha256 took 4 times as long on a CPU
-# without SHA instructions (docs/performance.md). Stores written before record sha256: that is
+# without SHA instructions (docs/results/performance.md). Stores written before record sha256: that is
 # verified instead, and their manifest then gains the CRC-32s, so the next read is fast.
 CHECKSUM = "crc32"
 

@@ -15,7 +15,7 @@ def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
     matrix = sp.csr_matrix(matrix)
     matrix.sort_indices()
     # 32-bit indices where they fit: with 64-bit ones, torch's CPU product (MKL's, 32-bit) copies
-    # the indices and values on every call (docs/performance.md, design measurements).
+    # the indices and values on every call (docs/results/performance.md, design measurements).
     index = np.int32 if matrix.nnz < 2**31 and max(matrix.shape) < 2**31 else np.int64
     # scipy already guarantees a valid CSR layout, so torch's checks are skipped.
     with quiet_sparse_csr_warnings():
@@ -30,7 +30,7 @@ def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
 
 def block_diagonal(blocks: Sequence[sp.spmatrix]) -> sp.csr_matrix:
     """The block-diagonal CSR matrix of `blocks`, their CSR arrays laid back to back with their
-    offsets (scipy's block_diag goes through COO, several times slower: docs/performance.md)."""
+    offsets (scipy's block_diag goes through COO, several times slower: docs/results/performance.md)."""
     blocks = [b if sp.isspmatrix_csr(b) else sp.csr_matrix(b) for b in blocks]
     rows = np.cumsum([0] + [b.shape[0] for b in blocks])
     columns = np.cumsum([0] + [b.shape[1] for b in blocks])

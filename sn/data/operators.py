@@ -55,7 +55,7 @@ def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[s
 # Bump when an operator's definition or the stored layout changes (part of every store's key).
 OPERATOR_STORE_VERSION = 1
 # Meshes of fewer vertices in all than this are computed in this process: spawning a pool costs
-# seconds, about what computing 200,000 vertices' operators costs (docs/performance.md).
+# seconds, about what computing 200,000 vertices' operators costs (docs/results/performance.md).
 POOL_FROM_VERTICES = 200_000
 
 

@@ -58,7 +58,7 @@ class ShapeParams:
 
 
 # A subject or pose with a flipped or self-intersecting face is drawn again, up to this many times
-# (how often it happens: docs/correspondence.md).
+# (how often it happens: docs/results/correspondence.md).
 SOUND_DRAWS = 100
 
 

@@ -98,7 +98,7 @@ def target_edge_length(V: np.ndarray, F: np.ndarray, vertices: int) -> float:
 # A remeshing with a face of lower quality (triangle_quality) is done again at a shorter edge, up to
 # REMESH_ATTEMPTS times, each REMESH_EDGE_STEP of the last. Thin parts (an elk's legs) left an
 # occasional sliver, whose cotangent weights lay far beyond every other shape's and made an
-# eval-mode Laplace or Dirac model's output explode (docs/classification.md).
+# eval-mode Laplace or Dirac model's output explode (docs/results/classification.md).
 REMESH_MIN_QUALITY = 0.1  # as the temporal patches' PatchParams.min_quality
 REMESH_ATTEMPTS = 6
 REMESH_EDGE_STEP = 0.95
@@ -174,7 +174,7 @@ def nearest_labels(points: np.ndarray, V: np.ndarray, tolerance: float) -> tuple
 
 # The heat method's time step as a multiple of the mean edge length squared (its default is 1).
 # Smaller is more accurate at short range on the even meshes this task remeshes; against exact
-# geodesics see docs/correspondence.md. Exact geodesics (MMP) for every vertex would cost hours
+# geodesics see docs/results/correspondence.md. Exact geodesics (MMP) for every vertex would cost hours
 # per FAUST-sized shape.
 HEAT_TIME_COEFFICIENT = 0.25
 

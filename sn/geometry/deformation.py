@@ -102,7 +102,7 @@ def bulge(V: np.ndarray, amount: float, seed: int, bumps: int = 3, radius: float
 # Each family's kinds: (kind, deform(V, F, magnitude, seed), the magnitudes sn.stability applies).
 # The magnitudes stay where the theorem's first-order bound speaks: on the benchmark shapes, bends of
 # 60-75 degrees moved random Laplace networks' outputs by up to 29 ‖x‖, against 0.016 ‖x‖ up to 45
-# degrees (docs/stability.md). A bulge of 0.4 grows the surface at its centres by about 40 %.
+# degrees (docs/results/stability.md). A bulge of 0.4 grows the surface at its centres by about 40 %.
 DEFORMATIONS = {
     "bending": (("bend", lambda V, F, m, s: bend(V, F, m, s), (5.0, 10.0, 15.0, 22.5, 30.0, 45.0)),),
     "stretching": (

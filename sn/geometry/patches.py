@@ -24,7 +24,7 @@ class PatchParams:
     """Smaller rings (thin limbs, coarse sources) are redrawn."""
     min_quality: float = 0.1
     """Patches with a sliver (triangle_quality below this) are redrawn: a sliver's operator
-    entries lie beyond the training range (docs/performance.md, design measurements)."""
+    entries lie beyond the training range (docs/results/performance.md, design measurements)."""
 
 
 def _vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:

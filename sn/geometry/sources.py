@@ -90,7 +90,7 @@ def prepare_source(
     Since |D| grows as 1/h and |Δ| as 1/h², uneven sources gave held-out patches whose operators
     lay beyond the training range, where BatchNorm's running statistics amplified them block
     after block. One edge length keeps every source's operators in one range; 0.01 gives about
-    FAUST's vertex count (docs/performance.md, design measurements).
+    FAUST's vertex count (docs/results/performance.md, design measurements).
     """
     if edge_length is not None and not 0 < edge_length < 0.5:
         raise ValueError(

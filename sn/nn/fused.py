@@ -75,7 +75,7 @@ class _FoldedNormLinear(torch.autograd.Function):
             if training:
                 # ATen's fused statistics kernel (CPU and CUDA): the batch mean and biased variance,
                 # with the running statistics updated in place (unbiased variance, as BatchNorm
-                # does); on CPU far faster than torch.var_mean over dim 0 (docs/performance.md).
+                # does); on CPU far faster than torch.var_mean over dim 0 (docs/results/performance.md).
                 mean, var = torch.batch_norm_update_stats(
                     x, running_mean[start:stop], running_var[start:stop], momentum
                 )
@@ -160,7 +160,7 @@ class _FoldedNormLinear(torch.autograd.Function):
 class _ELU(torch.autograd.Function):
     """ELU(x) = max(exp(min(x, 0)) − 1, x), since exp(x) − 1 ≥ x everywhere. This CPU build's
     expm1, which F.elu uses, is not vectorised, so this form is faster at the block's sizes
-    (docs/performance.md), within float32 rounding near 0⁻. The backward is ATen's, from the output."""
+    (docs/results/performance.md), within float32 rounding near 0⁻. The backward is ATen's, from the output."""
 
     @staticmethod
     def forward(ctx, x):

@@ -12,7 +12,7 @@ def csr_product(matrix: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None 
     uninitialised tensor), whatever it holds. On CPU, `matrix @ x` zero-fills a result and then
     copies the product into it; writing into an empty tensor with beta = 0 (which ignores its
     contents) skips both passes, which cost more than the product itself at the Dirac operator's
-    size (docs/performance.md)."""
+    size (docs/results/performance.md)."""
     if x.device.type != "cpu":
         return matrix @ x
     out = x.new_empty(matrix.shape[0], x.shape[1]) if out is None else out

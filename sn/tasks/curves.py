@@ -6,7 +6,7 @@ and the test metric (results.json's `metric`) on the test set."""
 TRAINING_LOSS = "loss/train"
 VALIDATION_MEAN = "loss/validation"
 # The median per sample, which one sample that blows up cannot carry as it can the mean
-# (docs/temporal-diagnosis.md): what plateau schedules and sn.report's "Still improving?" read.
+# (docs/results/temporal-diagnosis.md): what plateau schedules and sn.report's "Still improving?" read.
 VALIDATION_MEDIAN = "loss/validation_median"
 # The test mean, also the metric of TensorBoard's HPARAMS tab.
 TEST_MEAN = "loss/test"

@@ -5,7 +5,7 @@ forward without gradients would produce them.
 Why: the running statistics are an exponential average over the last training steps (momentum
 0.1, about the last 20), taken while the weights still moved. A network still descending can
 leave them far from what its final weights produce, and an evaluation-mode test then measures
-that lag, not the weights (docs/precise-batchnorm.md: a VAE quick run whose test negative ELBO
+that lag, not the weights (docs/results/precise-batchnorm.md: a VAE quick run whose test negative ELBO
 read 5e19 with running statistics and -691 with recomputed ones).
 
 `PreciseBatchNorm` (conf/callbacks/default.yaml) does it at the end of training, before the final

@@ -10,7 +10,7 @@ the report calls stopped.
 Why the validation set does not carry the test of the slope: it is small (40 temporal
 sequences, validated every few hundred steps), while the training loss is logged every few
 steps. Why the median and not the mean: one validation sample that blows up can move the mean
-against the rest (docs/temporal-diagnosis.md)."""
+against the rest (docs/results/temporal-diagnosis.md)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 # @package _global_
-# Table 1's order at CPU scale (docs/temporal-diagnosis.md). The quick data (so one cache
+# Table 1's order at CPU scale (docs/results/temporal-diagnosis.md). The quick data (so one cache
 # serves both), width and depth, and 3,000 steps instead of 700: the models separate only
 # after they learn the landing, which takes thousands of steps (at width 32 Dirac reached
 # only 83.9 by then). The schedule keeps its shape (halving from step 1,636).

@@ -19,7 +19,7 @@ class PerMesh:
     every vertex of mesh k. NormLinear normalises and projects the few per-mesh
     rows, with statistics weighted by vertex counts, and broadcasts the result:
     the same numbers as on the broadcast rows, without their GEMM (the step time saved:
-    docs/performance.md, design measurements)."""
+    docs/results/performance.md, design measurements)."""
 
     values: torch.Tensor
     meshes: MeshBatch

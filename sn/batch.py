@@ -89,18 +89,19 @@ class MeshBatch(TensorFields):
     as Python tuples so pooling needs no device sync, and once more as a tensor that moves with
     the batch (`vertex_count_tensor`), so that broadcasting needs no host-to-device copy, which
     on CUDA waits for the stream, in every block; `faces` index the packed vertices.
-    `operators` holds, by name, the block-diagonal operators that the model's blocks ask for
-    (their `fields`), and only those.
+    `operators` holds, by name, what the model's blocks ask for (their `fields`), and only that:
+    block-diagonal sparse operators, and dense per-face or per-vertex geometry (sn.data.operators)
+    with the packed faces' or vertices' rows.
     """
 
     vertex_counts: tuple[int, ...]
     face_counts: tuple[int, ...]
     faces: torch.Tensor
     vertex_count_tensor: torch.Tensor  # vertex_counts, int64, on the batch's device
-    operators: dict[str, SparseOperator] = field(default_factory=dict)
+    operators: dict[str, SparseOperator | torch.Tensor] = field(default_factory=dict)
 
-    def operator(self, name: str) -> SparseOperator:
-        """The packed operator `name`, or a KeyError that says which ones the batch carries."""
+    def operator(self, name: str) -> SparseOperator | torch.Tensor:
+        """The packed operator or geometry `name`, or a KeyError that says which ones the batch carries."""
         if name not in self.operators:
             raise KeyError(
                 f"this batch carries no {name!r} operator, only {sorted(self.operators)}: the data module "

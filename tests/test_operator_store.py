@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 import sn.data.operators
 import sn.data.shapes
@@ -103,9 +104,33 @@ def test_block_diagonal_packing_equals_scipys(patches):
 
     from sn.data.collate import block_diagonal
 
-    for name in OPERATOR_NAMES:
+    sparse = [name for name in OPERATOR_NAMES if sp.issparse(mesh_operators(*patches[0], [name])[name])]
+    assert {"laplacian", "dirac", "dirac_adj", "corner_incidence"} <= set(sparse)
+    for name in sparse:
         blocks = [mesh_operators(V, F, [name])[name] for V, F in patches]
         assert _same(block_diagonal(blocks), sp.block_diag(blocks, format="csr"))
+
+
+def test_per_face_and_per_vertex_geometry_is_packed_in_the_packed_rows_order(patches):
+    names = ["corner_edges", "face_normals", "face_areas", "vertex_areas"]
+    per_mesh = [mesh_operators(V, F, names) for V, F in patches]
+    batch = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], per_mesh)
+    for name in names:
+        packed = batch.operator(name)
+        assert packed.dtype == torch.float32
+        start = 0
+        for k, (V, F) in enumerate(patches):
+            rows = len(V) if name == "vertex_areas" else len(F)
+            assert np.array_equal(packed[start : start + rows].numpy(), per_mesh[k][name])
+            start += rows
+        assert start == len(packed)
+    # The packed faces index the packed vertices, and each face's normal is that of its packed corners.
+    V = torch.from_numpy(np.concatenate([V for V, _ in patches]))
+    corners = V[batch.faces]
+    normals = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    torch.testing.assert_close(
+        batch.operator("face_normals"), torch.nn.functional.normalize(normals, dim=1).float(), atol=1e-5, rtol=0
+    )
 
 
 def _shapes_operators(sample):

@@ -7,7 +7,7 @@ import scipy.sparse as sp
 import trimesh
 
 from quaternions import hamilton
-from sn.geometry import MeshError, dirac, face_areas, laplacian, load_cgal_mesh, vertex_areas
+from sn.geometry import MeshError, corner_geometry, dirac, face_areas, laplacian, load_cgal_mesh, vertex_areas
 from sn.geometry.mesh import grid_mesh
 
 
@@ -106,6 +106,25 @@ def test_vertex_areas_match_libigl_barycentric_mass(any_mesh):
     mass = igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_BARYCENTRIC).diagonal()
     np.testing.assert_allclose(vertex_areas(V, F), mass, rtol=1e-12, atol=0)
     assert vertex_areas(V, F).sum() == pytest.approx(face_areas(V, F).sum(), rel=1e-12)
+
+
+def test_corner_geometry_matches_independent_references(any_mesh):
+    V, F = any_mesh
+    edges, normals, areas, masses, incidence = corner_geometry(V, F)
+    assert edges.shape == (len(F), 9) and normals.shape == (len(F), 3) and areas.shape == (len(F), 1)
+    np.testing.assert_allclose(normals, trimesh.Trimesh(V, F, process=False).face_normals, atol=1e-10)
+    np.testing.assert_allclose(areas[:, 0], igl.doublearea(V, F) / 2, rtol=1e-12)
+    mass = igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_BARYCENTRIC).diagonal()
+    np.testing.assert_allclose(masses[:, 0], mass, rtol=1e-12)
+    # Each corner's opposite edge gives D's entry there: D_fj = −e_j / (2 A_f).
+    reference = reference_dirac(V, F)
+    for f in (0, len(F) // 2, len(F) - 1):
+        for j, vertex in enumerate(F[f]):
+            np.testing.assert_allclose(
+                -edges[f, 3 * j : 3 * j + 3] / (2 * areas[f]), reference[f, vertex][1:], rtol=1e-12
+            )
+    expected = sp.csr_matrix((np.ones(3 * len(F)), (F.ravel(), np.arange(3 * len(F)))), shape=(len(V), 3 * len(F)))
+    assert (incidence != expected).nnz == 0
 
 
 # --- Laplacian --------------------------------------------------------------------------------

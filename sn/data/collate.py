@@ -49,17 +49,26 @@ def block_operator(blocks: Sequence[sp.spmatrix]) -> SparseOperator:
     return SparseOperator(csr_tensor(packed), csr_tensor(packed.T.tocsr()))
 
 
+def _packed(parts: Sequence[sp.spmatrix | np.ndarray]) -> SparseOperator | torch.Tensor:
+    if isinstance(parts[0], np.ndarray):
+        return torch.from_numpy(np.concatenate(parts).astype(np.float32, copy=False))
+    return block_operator(parts)
+
+
 def pack_meshes(
-    faces: Sequence[np.ndarray], vertex_counts: Sequence[int], operators: Sequence[dict[str, sp.spmatrix]] = ()
+    faces: Sequence[np.ndarray],
+    vertex_counts: Sequence[int],
+    operators: Sequence[dict[str, sp.spmatrix | np.ndarray]] = (),
 ) -> MeshBatch:
-    """Concatenate meshes: faces are offset into the packed vertex range and every
-    operator becomes block-diagonal in the meshes' order."""
+    """Concatenate meshes: faces are offset into the packed vertex range, every sparse operator
+    becomes block-diagonal in the meshes' order, and every dense per-face or per-vertex array is
+    concatenated in that order (the packed faces' or vertices' rows)."""
     vertex_counts = np.asarray(vertex_counts, dtype=np.int64)
     face_counts = np.array([len(f) for f in faces], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(vertex_counts)[:-1]])
     packed_faces = np.concatenate([f + o for f, o in zip(faces, offsets)])
     names = operators[0].keys() if len(operators) else ()
-    ops = {name: block_operator([per_mesh[name] for per_mesh in operators]) for name in names}
+    ops = {name: _packed([per_mesh[name] for per_mesh in operators]) for name in names}
     return MeshBatch(
         vertex_counts=tuple(int(n) for n in vertex_counts),
         face_counts=tuple(int(n) for n in face_counts),

@@ -1,6 +1,10 @@
-"""The mesh operators a backbone can ask for, in one registry: each one's name, which is also the
-MeshBatch field that carries it, and how it is computed; and stores of the operators of fixed
+"""The per-mesh quantities a backbone's operators can ask for, in one registry: each one's name,
+which is also its key in MeshBatch.operators, and how it is computed; and stores of them for fixed
 meshes, computed once per mesh and read back at every draw.
+
+Two kinds: sparse matrices (packed block-diagonally) and dense arrays with one row per face or per
+vertex (packed by concatenation, in the packed faces' or vertices' order). An operator that reads
+only these needs no edit here.
 
 Kept free of torch so the spawned processes that compute operators start quickly."""
 
@@ -16,22 +20,29 @@ import scipy.sparse as sp
 from sn.data.cache import CacheError, content_key, read_store, write_store
 from sn.data.generation import GenerationPool
 from sn.data.ragged import Ragged
-from sn.geometry import dirac, laplacian
+from sn.geometry import corner_geometry, dirac, laplacian
+
+# A quantity of one mesh: a sparse matrix, or a dense (faces or vertices, k) array.
+MeshQuantity = sp.spmatrix | np.ndarray
 
 
 @dataclass(frozen=True)
 class OperatorFamily:
-    """Operators computed together: `compute(V, F)` returns one matrix per name, in order."""
+    """Quantities computed together: `compute(V, F)` returns one per name, in order."""
 
     names: tuple[str, ...]
-    compute: Callable[[np.ndarray, np.ndarray], tuple[sp.spmatrix, ...]]
+    compute: Callable[[np.ndarray, np.ndarray], tuple[MeshQuantity, ...]]
 
 
 def _laplacian(V: np.ndarray, F: np.ndarray) -> tuple[sp.spmatrix]:
     return (laplacian(V, F),)
 
 
-FAMILIES = (OperatorFamily(("laplacian",), _laplacian), OperatorFamily(("dirac", "dirac_adj"), dirac))
+FAMILIES = (
+    OperatorFamily(("laplacian",), _laplacian),
+    OperatorFamily(("dirac", "dirac_adj"), dirac),
+    OperatorFamily(("corner_edges", "face_normals", "face_areas", "vertex_areas", "corner_incidence"), corner_geometry),
+)
 OPERATOR_NAMES = tuple(name for family in FAMILIES for name in family.names)
 
 
@@ -42,14 +53,14 @@ def check_operator_names(names: Sequence[str]) -> None:
         raise ValueError(f"unknown operators {sorted(unknown)}; known: {OPERATOR_NAMES}")
 
 
-def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[str, sp.csr_matrix]:
-    """The named operators of one mesh, computed in float64 and stored float32."""
+def mesh_operators(V: np.ndarray, F: np.ndarray, names: Sequence[str]) -> dict[str, MeshQuantity]:
+    """The named quantities of one mesh, computed in float64 and stored float32: sparse ones as CSR."""
     check_operator_names(names)
     ops = {}
     for family in FAMILIES:
         if set(family.names) & set(names):
             ops.update(zip(family.names, (m.astype(np.float32) for m in family.compute(V, F))))
-    return {name: sp.csr_matrix(ops[name]) for name in names}
+    return {name: ops[name] if isinstance(ops[name], np.ndarray) else sp.csr_matrix(ops[name]) for name in names}
 
 
 # Bump when an operator's definition or the stored layout changes (part of every store's key).
@@ -90,12 +101,13 @@ class FixedMeshes:
 
 
 class StoredOperators:
-    """The operators of a list of fixed meshes as a store keeps them: per operator, the CSR arrays of
-    every mesh back to back. Item k is mesh k's {name: csr_matrix}."""
+    """The quantities of a list of fixed meshes as a store keeps them: per sparse one, the CSR arrays
+    of every mesh back to back; per dense one, every mesh's rows back to back. Item k is mesh k's
+    {name: csr_matrix or array}."""
 
     def __init__(self, arrays: dict[str, np.ndarray], names: Sequence[str]):
         self.names = tuple(names)
-        self._parts = {
+        self._sparse = {
             name: (
                 Ragged.of(arrays, f"{name}_data", f"{name}_entry_offsets"),
                 Ragged.of(arrays, f"{name}_indices", f"{name}_entry_offsets"),
@@ -103,21 +115,36 @@ class StoredOperators:
                 arrays[f"{name}_shape"],
             )
             for name in self.names
+            if f"{name}_shape" in arrays
+        }
+        self._dense = {
+            name: Ragged.of(arrays, f"{name}_rows", f"{name}_row_offsets")
+            for name in self.names
+            if name not in self._sparse
         }
 
     def __len__(self) -> int:
-        return len(self._parts[self.names[0]][3])
+        first = self.names[0]
+        return len(self._sparse[first][3]) if first in self._sparse else len(self._dense[first])
 
-    def __getitem__(self, k: int) -> dict[str, sp.csr_matrix]:
+    def __getitem__(self, k: int) -> dict[str, MeshQuantity]:
         ops = {}
-        for name, (data, indices, indptr, shapes) in self._parts.items():
+        for name in self.names:
+            if name in self._dense:
+                ops[name] = self._dense[name][k]
+                continue
+            data, indices, indptr, shapes = self._sparse[name]
             ops[name] = sp.csr_matrix((data[k], indices[k], indptr[k]), shape=tuple(int(s) for s in shapes[k]))
         return ops
 
     @staticmethod
-    def arrays(per_mesh: Sequence[dict[str, sp.csr_matrix]], names: Sequence[str]) -> dict[str, np.ndarray]:
+    def arrays(per_mesh: Sequence[dict[str, MeshQuantity]], names: Sequence[str]) -> dict[str, np.ndarray]:
         arrays = {}
         for name in names:
+            if isinstance(per_mesh[0][name], np.ndarray):
+                rows = Ragged.pack([ops[name] for ops in per_mesh], np.float32)
+                arrays.update(rows.store_arrays(f"{name}_rows", f"{name}_row_offsets"))
+                continue
             matrices = [ops[name] for ops in per_mesh]
             arrays.update(
                 Ragged.pack([m.data for m in matrices], np.float32).store_arrays(

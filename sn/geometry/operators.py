@@ -119,3 +119,27 @@ def dirac(V: np.ndarray, F: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     adjoint_values = (values.reshape(-1, 4, 3, 3) * (areas[:, None] / masses[F])[:, None, :, None]).reshape(-1, 36)
     D_adj = sp.csc_matrix((adjoint_values.ravel(), columns.ravel(), row_starts), shape=shape[::-1]).tocsr()
     return D, D_adj
+
+
+def corner_geometry(
+    V: np.ndarray, F: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, sp.csr_matrix]:
+    """What an operator learned from local geometry reads, per face corner and per vertex (float64):
+
+    corner_edges      (m, 9): for corner j of each face, its ccw opposite edge (from j+1 to j+2),
+                      3 components per corner, so that D_fj = −corner_edges_fj / (2 face_areas_f);
+    face_normals      (m, 3): unit normals, oriented by the faces' ccw order;
+    face_areas        (m, 1);
+    vertex_areas      (n, 1): barycentric masses, the M_V of D_adj = M_V⁻¹ Dᵀ M_F;
+    corner_incidence  (n, 3m) CSR: 1 where vertex i is corner j of face f (column 3f + j), so
+                      that it sums per-corner rows onto vertices, and its transpose gathers.
+    """
+    edges, areas, masses = _checked_geometry(V, F)
+    normals = cross_rows(edges[:, 0], edges[:, 1]) / (2 * areas)[:, None]
+    corners = 3 * len(F)
+    index_dtype = _index_dtype(corners)
+    incidence = sp.csr_matrix(
+        (np.ones(corners), (F.ravel().astype(index_dtype), np.arange(corners, dtype=index_dtype))),
+        shape=(len(V), corners),
+    )
+    return edges.reshape(len(F), 9), normals, areas[:, None], masses[:, None], incidence

@@ -1,0 +1,116 @@
+"""A learned operator, as the paper's conclusion (Sec. 7) proposes: Dirac's wiring, with each face
+corner's coefficient computed from that corner's geometry by a small network of the block's own
+(the message-passing form of Gilmer et al. 2017, one message per face corner)."""
+
+import torch
+from torch import nn
+
+from sn.batch import SparseOperator
+from sn.errors import ConfigError
+from sn.nn.fused import elu
+from sn.nn.operators.base import Operator
+from sn.nn.sparse import apply_operator
+
+# Left multiplication by a quaternion q = (a, b, c, d) as a 4x4 block: entry (r, s) is
+# SIGN[r, s] * q[COMPONENT[r, s]] (as sn.geometry.operators lays out D).
+COMPONENT = torch.tensor([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+SIGN = torch.tensor([[1, -1, -1, -1], [1, 1, -1, 1], [1, 1, 1, -1], [1, -1, 1, 1]], dtype=torch.float32)
+
+
+def left_multiplication(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) quaternions -> (..., 4, 4) real matrices of q ⊗ ·."""
+    return q[..., COMPONENT.to(q.device)] * SIGN.to(q.device, q.dtype)
+
+
+class CornerCoefficients(nn.Module):
+    """One quaternion per face corner from the corner's geometry: Linear -> ELU -> Linear."""
+
+    def __init__(self, features: int, hidden: int):
+        super().__init__()
+        self.hidden = nn.Linear(features, hidden)
+        self.out = nn.Linear(hidden, 4)
+
+    def forward(self, geometry: torch.Tensor) -> torch.Tensor:
+        return self.out(elu(self.hidden(geometry)))
+
+
+class Learned(Operator):
+    """vertex -> face -> vertex, as Dirac's block (first half writes faces, second half vertices),
+    with learned quaternion coefficients q_fj and p_fj for corner j of face f:
+
+        faces:    y_f = A_f^(-1/2) Σ_j q_fj ⊗ x_{v(f,j)}
+        vertices: x_v = Σ_{(f,j): v(f,j) = v} (A_f^(1/2) / m_v) p_fj ⊗ y_f
+
+    where A_f is the face's area and m_v the vertex's barycentric mass. The coefficients come from
+    CornerCoefficients fed with the corner's three edges scaled to the face (ê = e / A_f^(1/2); its
+    opposite edge first, then the next two ccw) and the face's unit normal, in world coordinates.
+
+    What it can represent: q = −ê_j / 2 and p = ê_j / 2 (pure imaginary) give exactly D and its
+    adjoint D_adj = M_V⁻¹ Dᵀ M_F (sn.geometry.dirac), so a block of it can be a Dirac block; the two
+    stages compose to D_adj D, whose real part is the cotangent Laplacian Δ (tests/test_learned.py).
+    The mass weights are our choice: they make the second stage the first's adjoint in the meshes'
+    inner products whenever p is q's conjugate, as D_adj is D's; the network learns the rest.
+
+    Invariances: translation (it reads edges, not positions), and scale as a first-order operator
+    (ê and the normal are scale-free, so the output scales as A^(-1/2), as D's does). Not rotation:
+    the edges and normals are in world coordinates, as D's entries are; a rotation-invariant variant
+    would read lengths and angles only, and could then not represent D."""
+
+    name, rings, carries_faces = "learned", 1, True
+    fields = ("corner_edges", "face_normals", "face_areas", "vertex_areas", "corner_incidence")
+    # Hidden units of each corner network: few, as D's coefficient is a linear map of one edge.
+    hidden = 16
+
+    def __init__(self, width: int):
+        super().__init__(width)
+        self.to_faces = CornerCoefficients(12, self.hidden)
+        self.to_vertices = CornerCoefficients(12, self.hidden)
+
+    @classmethod
+    def check_width(cls, width: int) -> None:
+        if width % 4:
+            raise ConfigError(
+                f"model.width={width}: the learned operator acts on quaternion features, "
+                "so the width must be a multiple of 4"
+            )
+
+    def first(self, a, faces, meshes):
+        return [self.vertices_to_faces(a, meshes), faces.activated]
+
+    def second(self, b, a, meshes):
+        return [self.faces_to_vertices(b, meshes), a]
+
+    @staticmethod
+    def corner_geometry(meshes) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per corner, its 12 input features (m, 3, 12), and each face's A_f^(1/2) (m, 1)."""
+        root_area = meshes.operator("face_areas").sqrt()
+        edges = meshes.operator("corner_edges").view(-1, 3, 3) / root_area[:, :, None]
+        following = torch.stack([edges, edges.roll(-1, dims=1), edges.roll(-2, dims=1)], dim=2).flatten(2)
+        normals = meshes.operator("face_normals")[:, None, :].expand(-1, 3, -1)
+        return torch.cat([following, normals], dim=2), root_area
+
+    @staticmethod
+    def coefficients(network: CornerCoefficients, geometry: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """Each corner's coefficient as a left-multiplication matrix (m, 3, 4, 4), in `dtype`; the
+        geometry is read in the network's own dtype (float64 in the gradient checks)."""
+        return left_multiplication(network(geometry.to(network.out.weight.dtype))).to(dtype)
+
+    def vertices_to_faces(self, x: torch.Tensor, meshes) -> torch.Tensor:
+        geometry, root_area = self.corner_geometry(meshes)
+        incidence = meshes.operator("corner_incidence")
+        quaternions = x.shape[1] // 4
+        # Each corner's vertex features (3m, C), gathered by the incidence's transpose.
+        corners = apply_operator(SparseOperator(incidence.transpose, incidence.matrix), x)
+        corners = corners.view(-1, 3, 4, quaternions).to(x.dtype)
+        q = self.coefficients(self.to_faces, geometry, x.dtype)
+        y = torch.einsum("mjab,mjbk->mak", q, corners) / root_area[:, :, None].to(x.dtype)
+        return y.reshape(-1, x.shape[1])
+
+    def faces_to_vertices(self, y: torch.Tensor, meshes) -> torch.Tensor:
+        geometry, root_area = self.corner_geometry(meshes)
+        quaternions = y.shape[1] // 4
+        p = self.coefficients(self.to_vertices, geometry, y.dtype)
+        messages = torch.einsum("mjab,mbk->mjak", p, y.view(-1, 4, quaternions))
+        messages = messages * root_area[:, :, None, None].to(y.dtype)
+        summed = apply_operator(meshes.operator("corner_incidence"), messages.reshape(-1, y.shape[1]))
+        return summed / meshes.operator("vertex_areas").to(summed.dtype)

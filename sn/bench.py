@@ -28,6 +28,7 @@ from sn.nn.blocks import NormLinear
 from sn.errors import ConfigError, UserError
 from sn.hardware import cpu_name_and_bf16_flags
 from sn.tasks.base import Task
+from sn.tasks.capabilities import Benchmarked, require
 from sn.train import PRECISIONS, build_data, build_task, load_config, model_names
 
 
@@ -77,9 +78,9 @@ def bench_step(
     precisions: Sequence[str] = ("32-true",),
 ) -> dict:
     """One training step of `task` with `model` (forward, backward, optimiser) on `batch` real
-    meshes of about `vertices` vertices (Task.bench_meshes; None: Task.bench_batch), built as
+    meshes of about `vertices` vertices (Benchmarked.bench_meshes; None: Benchmarked.bench_batch), built as
     `python -m sn.run` builds them, against its Linear layers' GEMMs and the task's own GEMM work
-    (Task.gemm_work) alone; with the process's peak memory.
+    (Benchmarked.gemm_work) alone; with the process's peak memory.
     `depth` None keeps the task's own depth (its config's). Each of `precisions` gets its own step
     time and GEMM bound, all interleaved; under "bf16-mixed" the step runs in torch.autocast as
     Lightning's bf16-mixed does, and its bound has the Linear layers' GEMMs in bfloat16 and the task's
@@ -91,6 +92,7 @@ def bench_step(
     torch.manual_seed(0)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     kind = task_class(task)
+    require(kind, Benchmarked)
     batch, vertices = batch or kind.bench_batch[0], vertices or kind.bench_batch[1]
     patches = kind.bench_meshes(batch, vertices)
     overrides = [f"task={task}", f"model={model}", f"model.width={width}"]
@@ -377,8 +379,8 @@ def main(argv=None) -> None:
     step = sub.add_parser("step", help="training-step time against the Linear layers' GEMM time")
     step.add_argument("--task", default="temporal", help="a task config of conf/task")
     step.add_argument("--model", default="dirac", choices=model_names())
-    step.add_argument("--batch", type=int, default=None, help="meshes (default: the task's Task.bench_batch)")
-    step.add_argument("--vertices", type=int, default=None, help="per mesh (default: the task's Task.bench_batch)")
+    step.add_argument("--batch", type=int, default=None, help="meshes (default: the task's bench_batch)")
+    step.add_argument("--vertices", type=int, default=None, help="per mesh (default: the task's bench_batch)")
     step.add_argument("--depth", type=int, default=None, help="blocks per backbone (default: the paper's)")
     step.add_argument("--width", type=int, default=128)
     step.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

@@ -4,8 +4,8 @@
     python -m sn.diagnose experiment=quick --checkpoint outputs/temporal/mlp/<time>/checkpoints/last.ckpt
     python -m sn.diagnose task=correspondence experiment=quick --figure family.png
 
-It runs the configured task's own diagnosis (`Task.diagnose`) on the configured data, generated
-first if missing; each task's docstring of `diagnose` says what it measures.
+It runs the configured task's own diagnosis (`Diagnoses.diagnose`, sn.tasks.capabilities) on the
+configured data, generated first if missing; each task's docstring of `diagnose` says what it measures.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import sys
 from hydra.utils import get_class
 
 from sn.errors import UserError
+from sn.tasks.capabilities import Diagnoses, require
 from sn.train import instantiate, load_config
 
 
@@ -28,6 +29,7 @@ def diagnosis(overrides: list[str], checkpoints: list[str], figure: str | None =
     """The configured task's class and its diagnosis of the configured data."""
     cfg = load_config(overrides)
     task = get_class(cfg.task._target_)
+    require(task, Diagnoses)
     return task, task.diagnose(instantiate(cfg.data, "data"), checkpoints, figure)
 
 

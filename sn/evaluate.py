@@ -50,6 +50,7 @@ from omegaconf import DictConfig, OmegaConf
 from sn.errors import ConfigError, UserError
 from sn.predict import check_statistics_batches, evaluate, evaluation_trainer, load_run
 from sn.runs import claimed, run_config
+from sn.tasks.capabilities import no_learning_of
 from sn.tasks.statistics import recompute_running_statistics
 from sn.geometry.perturb import Perturbation
 from sn.report import AS_TRAINED, EVALUATIONS, find_runs
@@ -221,7 +222,7 @@ def evaluate_run(
             steps,
             out,
             evaluation=record,
-            no_learning=task.no_learning_results(datamodule),
+            no_learning=task.no_learning_results(datamodule) if no_learning_of(task) else {},
         )
 
 

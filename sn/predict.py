@@ -7,7 +7,7 @@ Loads the run's config (`.hydra/config.yaml`) and checkpoint (`checkpoints/last.
     (`--out` defaults to `<run>/predictions/`);
   - with `--test`, evaluates the checkpoint on the test set again, without training, and
     writes the same fields as the run's results.json into `<out>/test/results.json`.
-A mesh unlike the training samples (Task.input_measures, e.g. the temporal patches' scale) is
+A mesh unlike the training samples (Exports.input_measures, e.g. the temporal patches' scale) is
 refused without `--force`. An earlier call's folder is never overwritten without `--force`. Every path
 written is printed.
 """
@@ -26,6 +26,7 @@ import numpy as np
 from sn.errors import ConfigError, UserError
 from sn.geometry.mesh import MeshError, load_mesh
 from sn.runs import RUN_CONFIG, claimed, run_config
+from sn.tasks.capabilities import Exports, require
 from sn.tasks.statistics import batch_norms
 from sn.train import (
     CHECKPOINT,
@@ -135,7 +136,7 @@ MEASURED_TRAINING_SAMPLES = 200
 
 
 def check_familiar(task, sample: dict, datamodule, names: str) -> None:
-    """Refuse a user's sample whose input measures (Task.input_measures) lie outside the range
+    """Refuse a user's sample whose input measures (Exports.input_measures) lie outside the range
     of the training samples' by more than FAMILIAR_FACTOR."""
     measures = task.input_measures(sample)
     if not measures:
@@ -184,6 +185,7 @@ def predict(
 
 def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -> list[Path]:
     """predict's work, each output folder made by `fresh(name)`."""
+    require(task, Exports)
     datamodule = build_data(cfg, task)
     written = []
     if meshes:

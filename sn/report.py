@@ -21,7 +21,8 @@ import yaml
 from matplotlib.image import imsave
 
 from sn.nn import model_label, paper_rank
-from sn.tasks.base import Column, Task
+from sn.tasks.base import Task
+from sn.tasks.capabilities import Column, Reported, no_learning_of, report_columns_of
 from sn.tasks.curves import TRAINING_LOSS, VALIDATION_MEAN, VALIDATION_MEDIAN
 from sn.tasks.stopping import (
     LAST_FIFTH,
@@ -292,7 +293,7 @@ def _row_order(group_runs: list[Run]) -> tuple:
 
 
 class ReportRuns:
-    """The runs of one task, as its `report_figure` sees them (sn.tasks.base.FinishedRuns);
+    """The runs of one task, as its `report_figure` sees them (sn.tasks.capabilities.FinishedRuns);
     what is damaged on the way (checkpoints that cannot be loaded) is added to `damaged`."""
 
     def __init__(self, task: type[Task], runs: list[Run]):
@@ -313,7 +314,7 @@ class ReportRuns:
         equal but for the keys that change training only), computed once; none, and why, when
         the runs' test data differ."""
         if self._no_learning is None:
-            self._no_learning = self._compute_no_learning() if self.task.no_learning else ({}, "")
+            self._no_learning = self._compute_no_learning() if no_learning_of(self.task) else ({}, "")
         return self._no_learning
 
     def _compute_no_learning(self) -> tuple[dict[str, dict], str]:
@@ -336,7 +337,7 @@ class ReportRuns:
         if differ:
             return {}, f"the runs' test data differ in data.{', data.'.join(differ)}"
         recorded = [run.results.get("no_learning") for run in self.runs if run.results]
-        names = set(self.task.no_learning)
+        names = set(no_learning_of(self.task))
         complete = lambda r: isinstance(r, dict) and set(r) == names and all(isinstance(e, dict) for e in r.values())  # noqa: E731
         if all(complete(r) for r in recorded):
             # Each run recorded them on this one test set (sn.train.no_learning): no data to set up.
@@ -373,7 +374,7 @@ def task_table(runs: ReportRuns) -> str:
     """The Markdown table of one task's runs: first what needs no learning (when the runs share
     one test set), then one row per configuration (seeds pooled), in the paper's model order,
     then the failed, unfinished and damaged runs."""
-    columns = runs.task.report_columns
+    columns = report_columns_of(runs.task)
     groups: dict[tuple, list[Run]] = {}
     for run in runs.runs:
         if run.results:
@@ -385,7 +386,7 @@ def task_table(runs: ReportRuns) -> str:
     ]
     baselines, omitted = runs.no_learning_and_why()
     for name, results in baselines.items():
-        label = f"{runs.task.no_learning[name][0]}, no learning"
+        label = f"{no_learning_of(runs.task)[name][0]}, no learning"
         lines.append(f"| {label} | " + " | ".join(_cell([c.value(results)], c) for c in columns) + " | - | |")
     above = None
     ordered = sorted(groups.values(), key=_row_order)
@@ -485,7 +486,7 @@ def robustness_table(runs: ReportRuns) -> str | None:
         "|---" * (len(names) + 2) + "|",
     ]
     clean_baselines = runs.no_learning()
-    for predictor in runs.task.no_learning:
+    for predictor in no_learning_of(runs.task):
         if predictor not in baselines:
             continue
         clean = clean_baselines.get(predictor, {}).get("test", {}).get("mean")
@@ -494,7 +495,7 @@ def robustness_table(runs: ReportRuns) -> str | None:
             value = baselines[predictor].get(name)
             ratio = f" ({versus_clean(value, clean)})" if value is not None and clean is not None else ""
             cells.append("-" if value is None else f"{value:.4g}{ratio}")
-        lines.append(f"| {runs.task.no_learning[predictor][0]}, no learning | " + " | ".join(cells) + " |")
+        lines.append(f"| {no_learning_of(runs.task)[predictor][0]}, no learning | " + " | ".join(cells) + " |")
     for group in sorted(groups, key=lambda g: (paper_rank(groups[g].model), g)):
         clean = [r.results["test"]["mean"] for r in runs.runs if r.results and r.group == group]
         cells = [f"{statistics.fmean(clean):.4g} ({len(clean)})"]
@@ -544,7 +545,7 @@ def report(folders: Sequence[Path]) -> str:
         trends = trend_table(task_runs)
         if trends:
             parts.append(trends + "\n")
-        image = task.report_figure(task_runs)
+        image = task.report_figure(task_runs) if issubclass(task, Reported) else None
         parts += [f"Not drawn, damaged: {reason}\n" for reason in task_runs.damaged]
         if image is not None:
             figure = out / f"{task.name}_models.png"

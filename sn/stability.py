@@ -146,7 +146,7 @@ def run_studies(folders: Sequence[Path], meshes, count: int, inits: int, seed: i
         study = Study(meshes if meshes else test_meshes(build_data(cfg, task), count, run.folder.name))
         names = {id(module): name for name, module in task.named_modules()}
         model = str(cfg.model.name)
-        for backbone in task._backbones:
+        for backbone in task.backbones:
             where = f"{model_label(model)} {names[id(backbone)]} ({run.folder.name})"
             study.networks.append(Network(model, "trained", f"{where}, trained", backbone.eval()))
             for init in range(inits):

@@ -31,6 +31,7 @@ from sn.errors import ConfigError, UserError
 from sn.hardware import cpu_name_and_bf16_flags, slow_bf16_warning
 from sn.runs import CONFIG_MODULE, links_in, write_json
 from sn.tasks.base import Task
+from sn.tasks.capabilities import no_learning_of
 from sn.tasks.curves import TEST_MEAN
 from sn.tasks.statistics import PreciseBatchNorm
 
@@ -282,15 +283,24 @@ def load_config(overrides: Sequence[str] = ()) -> DictConfig:
             raise ConfigError(" ".join(str(err).split())) from None
 
 
-def model_names() -> list[str]:
-    """What `model=<name>` can pick: the files of conf/model, the paper's four first, in its order."""
+def _config_group(group: str) -> list[str]:
+    """The option names of one config group: its files' names."""
     import importlib.resources
 
+    folder = importlib.resources.files(CONFIG_MODULE).joinpath(group)
+    return sorted(entry.name.removesuffix(".yaml") for entry in folder.iterdir() if entry.name.endswith(".yaml"))
+
+
+def model_names() -> list[str]:
+    """What `model=<name>` can pick: the files of conf/model, the paper's four first, in its order."""
     from sn.nn import paper_rank
 
-    folder = importlib.resources.files(CONFIG_MODULE).joinpath("model")
-    names = [entry.name.removesuffix(".yaml") for entry in folder.iterdir() if entry.name.endswith(".yaml")]
-    return sorted(names, key=lambda name: (paper_rank(name), name))
+    return sorted(_config_group("model"), key=lambda name: (paper_rank(name), name))
+
+
+def task_names() -> list[str]:
+    """What `task=<name>` can pick: the files of conf/task."""
+    return _config_group("task")
 
 
 def backbone_constructor(model: str):
@@ -525,13 +535,13 @@ NO_LEARNING_FORMAT = 1  # of the cached no-learning results; bump when a predict
 
 
 def no_learning(cfg: DictConfig, task: Task, datamodule: MeshDataModule) -> dict:
-    """The task's predictors that need no learning (Task.no_learning_results) on this run's test
+    """The task's predictors that need no learning (NoLearning.no_learning_results) on this run's test
     set (set up), each entry with its label: cached in the data cache under the task and the test
     data's config (the data keys but TRAINING_ONLY_KEYS and LOADING_KEYS), so that the runs of one
     test set compute them once."""
     from sn.data.cache import content_key
 
-    if not task.no_learning:
+    if not no_learning_of(task):
         return {}
     test_data = datamodule.test_data_config(OmegaConf.to_container(cfg.data, resolve=True))
     key = content_key(NO_LEARNING_FORMAT, cfg.task._target_, test_data)

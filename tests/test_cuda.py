@@ -8,11 +8,11 @@ from sn.data.collate import pack_meshes
 from sn.data.operators import OPERATOR_NAMES, mesh_operators
 
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
-from sn.train import build_task, load_config, model_names
+from sn.train import build_task, load_config, model_names, task_names
 
 pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")]
 
-TASKS = ("temporal", "correspondence", "vae", "classification")
+TASKS = task_names()
 
 
 @pytest.fixture(autouse=True)

@@ -14,9 +14,9 @@ import sn.nn.sparse
 from sn.data.collate import pack_meshes
 from sn.data.operators import mesh_operators
 
-from sn.train import build_task, load_config, model_names
+from sn.train import build_task, load_config, model_names, task_names
 
-TASKS = ("temporal", "correspondence", "vae", "classification")
+TASKS = task_names()
 # One step of a fresh network at width 32, depth 4, on 8 real patches: bfloat16's 8-bit mantissa
 # moves the loss by well under 1 %.
 LOSS_TOLERANCE = 1e-2

@@ -15,7 +15,7 @@ from sn.data.collate import pack_meshes
 from sn.nn import count_parameters
 from sn.tasks.base import Task, sample_statistics
 from sn.errors import ConfigError
-from sn.train import load_config, model_names
+from sn.train import load_config, model_names, task_names
 
 
 class EncoderDecoder(Task):
@@ -136,7 +136,7 @@ class _TensorsFromPythonData(TorchDispatchMode):
 
 
 @pytest.mark.parametrize("model", model_names())
-@pytest.mark.parametrize("task", ("temporal", "correspondence", "vae", "classification"))
+@pytest.mark.parametrize("task", task_names())
 def test_a_training_step_makes_no_tensor_from_python_data(task, model, patches):
     # On CUDA each such tensor is a blocking host-to-device copy, which waits for the stream: the
     # per-mesh counts that broadcasting and the per-mesh BatchNorm need travel with the batch.

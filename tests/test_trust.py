@@ -10,7 +10,7 @@ import torch
 
 from sn import predict
 from sn.errors import ConfigError, UserError
-from sn.train import CHECKPOINT, CheckpointError, build_data, load_config, safe_path_part, train
+from sn.train import CHECKPOINT, CheckpointError, build_data, load_config, safe_path_part, task_names, train
 
 ROOT = Path(__file__).resolve().parents[1]
 # The smallest temporal run of this file's tests (its data in the shared smoke cache).
@@ -626,7 +626,7 @@ def test_a_precision_that_sn_does_not_run_in_is_refused_before_anything_runs(pre
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("task", ["temporal", "correspondence", "vae", "classification"])
+@pytest.mark.parametrize("task", task_names())
 def test_a_negative_data_seed_is_refused_naming_the_key(task, tmp_path):
     cfg = load_config([f"task={task}", "model=mlp", "experiment=smoke", "data.seed=-1"])
     with pytest.raises(ConfigError, match="data.seed=-1: give a seed of 0 or more"):

@@ -4,9 +4,8 @@ and schedule from their config groups."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
-from pathlib import Path
+import abc
+from collections.abc import Mapping
 from typing import ClassVar, Protocol
 
 import lightning as L
@@ -16,9 +15,7 @@ from hydra.utils import instantiate
 from torch import nn
 from torch.optim.lr_scheduler import ReduceLROnPlateau
 
-from sn.batch import MeshBatch
 from sn.errors import ConfigError, DivergedError
-from sn.geometry.patches import benchmark_patches
 from sn.nn import count_parameters
 from sn.tasks.curves import TRAINING_LOSS, VALIDATION_MEAN, VALIDATION_MEDIAN
 from sn.tasks.schedules import PLATEAU_MONITOR
@@ -43,37 +40,6 @@ def spread_indices(count: int, length: int) -> np.ndarray:
     return np.unique(np.linspace(0, length - 1, count).round().astype(int))
 
 
-@dataclass(frozen=True)
-class Column:
-    """A column of a task's table in `sn.report`: a value of each run's results.json."""
-
-    title: str
-    value: Callable[[dict], float | int | str | None]
-    digits: int = 2
-    spread: bool = True  # mean (std) over seeds; False: the first seed's value
-
-
-def term(name: str) -> Callable[[dict], float]:
-    """The test mean of one of results.json's terms."""
-    return lambda results: results["test"]["terms"][name]["mean"]
-
-
-PARAMETERS = Column("Number of parameters", lambda r: f"{r['params']:,}", spread=False)
-
-
-class FinishedRuns(Protocol):
-    """What `sn.report` gives a task's `report_figure`: the finished runs of one task."""
-
-    def results(self) -> dict[str, list[dict]]:
-        """{model: the results.json of each of its finished runs}, in the paper's model order."""
-
-    def no_learning(self) -> dict[str, dict]:
-        """{name in Task.no_learning: results.json-shaped entry}, when the runs share their test data."""
-
-    def models(self) -> Iterator[tuple[str, "Task", object]]:
-        """(model, task with its first seed's checkpoint, its data module set up), in the paper's order."""
-
-
 class TaskData(Protocol):
     """What a task reads of its data module beyond the loaders; a task whose data module must
     offer more names a subclass as its `data_interface` (Task.check_data checks it)."""
@@ -92,11 +58,13 @@ def interface_names(interface: type) -> list[str]:
     return sorted(names)
 
 
-class Task(L.LightningModule):
-    """A subclass sets `name` and `metric`, builds its backbones with `build_backbone` in its
-    own `__init__`, and defines `loss` (per sample) and `random_batch`. What the shell shows
-    of it (`sn.report`'s table and figure, `sn.diagnose`, `sn.bench`) it declares in the class
-    attributes and classmethods below, so that the shell names no task.
+class Task(L.LightningModule, abc.ABC):
+    """The core of every task: what training and testing need. A subclass sets `name` and
+    `metric`, builds its backbones with `build_backbone` in its own `__init__`, and defines `loss`
+    (per sample); it may override `evaluate` (terms beside the metric), `validation_values`,
+    `required_inputs`, and the pictures of `validation_images` and `validation_meshes`. What else
+    the shell shows of it (sn.predict, sn.report, sn.diagnose, sn.bench, no-learning rows) it
+    offers by inheriting the capabilities of sn.tasks.capabilities, so that the shell names no task.
 
     `model`, `optimizer` and `schedule` are the plain config dicts of their groups (each with
     `_target_` and `_partial_`): kept as hyperparameters, so that
@@ -105,11 +73,6 @@ class Task(L.LightningModule):
 
     name: str
     metric: str
-    report_columns: ClassVar[tuple[Column, ...]] = (PARAMETERS,)
-    # Predictors that need no learning, shown above the models: {name: (table label, what it does)}.
-    no_learning: ClassVar[Mapping[str, tuple[str, str]]] = {}
-    # sn.bench step's default batch: meshes, and vertices per mesh.
-    bench_batch: ClassVar[tuple[int, int]] = (32, 500)
     # What the task reads of its data module (self.data).
     data_interface: ClassVar[type] = TaskData
 
@@ -144,6 +107,11 @@ class Task(L.LightningModule):
         return backbone
 
     @property
+    def backbones(self) -> tuple[nn.Module, ...]:
+        """Every backbone that build_backbone made, in the order made."""
+        return tuple(self._backbones)
+
+    @property
     def required_operators(self) -> tuple[str, ...]:
         """The mesh operators that the task's backbones use, for the data module to compute."""
         return tuple(sorted({name for backbone in self._backbones for name in backbone.required_operators}))
@@ -169,75 +137,15 @@ class Task(L.LightningModule):
             "backbones": {names[id(b)]: count_parameters(b) for b in self._backbones},
         }
 
+    @abc.abstractmethod
     def loss(self, batch) -> torch.Tensor:
         """The training loss of each sample of the batch, (len(batch),)."""
-        raise NotImplementedError
 
     def evaluate(self, batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The reported metric of each sample, (len(batch),), by default the loss, and further
         per-sample values {name: (len(batch),)} reported beside it (e.g. the terms of a sum,
         from the same forward pass), by default none."""
         return self.loss(batch), {}
-
-    def sample_from_meshes(self, meshes: list[tuple[np.ndarray, np.ndarray]], operators) -> dict:
-        """A sample built from a user's meshes [(V, F)], as `export` takes it."""
-        raise ConfigError(f"the {self.name} task takes no mesh files")
-
-    def input_measures(self, sample: dict) -> dict[str, float]:
-        """Quantities of a sample that the model only knows within the range it was trained on
-        ({name: value}; `sn.predict` compares a user's mesh with the training samples'): none by default."""
-        return {}
-
-    def export(self, sample: dict, folder: Path, datamodule) -> list[Path]:
-        """Run the model on one sample and write its predictions as mesh files into `folder`
-        (`datamodule`, set up, for what the sample refers to)."""
-        raise NotImplementedError
-
-    @classmethod
-    def no_learning_results(cls, datamodule) -> dict[str, dict]:
-        """Each of `no_learning` on the data module's test set (after setup), as a
-        results.json-shaped entry {"params": 0, "test": {"mean": ..., "terms": ...}}."""
-        return {}
-
-    @classmethod
-    def report_figure(cls, runs: FinishedRuns) -> np.ndarray | None:
-        """`sn.report`'s picture of the models side by side (RGB), or None."""
-        return None
-
-    @classmethod
-    def diagnose(cls, datamodule, checkpoints: list[str], figure: str | None) -> dict:
-        """`sn.diagnose`: what the configured data module's test data give away without learning
-        (and, where the task measures it, where the `checkpoints`' error lies), optionally drawn
-        into `figure`."""
-        raise ConfigError(f"sn.diagnose has no diagnosis of the {cls.name} task")
-
-    @classmethod
-    def diagnosis_text(cls, report: dict) -> str:
-        """`diagnose`'s report as text."""
-        return "\n".join(
-            f"{key:<24} {value:.4g}" if isinstance(value, float) else f"{key:<24} {value}"
-            for key, value in report.items()
-        )
-
-    @classmethod
-    def bench_meshes(cls, count: int, vertices: int) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Real meshes of about `vertices` vertices for `sn.bench step`, as the task trains on:
-        15-ring patches of CGAL meshes by default."""
-        return benchmark_patches(count, vertices)
-
-    @property
-    def gemm_rows(self) -> int:
-        """The row block in which the products of `gemm_work` are computed."""
-        return 1024
-
-    def gemm_work(self, batch) -> list[tuple[int, int, int]]:
-        """(m, k, n) of the products that a training step computes beyond its Linear layers, for
-        the benchmark's GEMM bound (forward and backward of each): none by default."""
-        return []
-
-    def random_batch(self, meshes: MeshBatch):
-        """A batch of this task's type on `meshes` with random inputs and targets (benchmarks)."""
-        raise NotImplementedError
 
     def training_step(self, batch, batch_idx: int) -> torch.Tensor:
         loss = self.loss(batch).mean()

@@ -26,7 +26,8 @@ from sn.geometry.mesh import mean_edge_length, normalise, write_mesh
 from sn.nn import model_label
 from sn.nn.fused import widened_linear
 from sn.render import ERROR_COLOURS
-from sn.tasks.base import PARAMETERS, Column, Task, TaskData, term
+from sn.tasks.base import Task, TaskData
+from sn.tasks.capabilities import Benchmarked, Column, Diagnoses, Exports, NoLearning, PARAMETERS, Reported, term
 
 # Bins of the no-learning descriptor: the histogram of vertex distances to the centroid, over
 # their mean (a shape's D1 distribution, Osada et al. 2002, made scale-free).
@@ -97,7 +98,7 @@ class LabelledShapeData(TaskData, Protocol):
     class_names: list  # the label of class k is class_names[k]
 
 
-class ShapeClassifier(Task):
+class ShapeClassifier(Task, Exports, NoLearning, Reported, Diagnoses, Benchmarked):
     """Per vertex, a backbone over the positions (the paper's input); its features averaged over
     each mesh's real vertices; a linear map to one logit per class."""
 

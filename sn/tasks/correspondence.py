@@ -31,7 +31,8 @@ from sn.render import (
 )
 from sn.errors import ConfigError
 from sn.nn import model_label
-from sn.tasks.base import PARAMETERS, Column, Task, TaskData, term
+from sn.tasks.base import Task, TaskData
+from sn.tasks.capabilities import Benchmarked, Column, Diagnoses, Exports, NoLearning, PARAMETERS, Reported, term
 
 # The curve of correct correspondences against geodesic error / diameter (Kim et al. 2011).
 CURVE_THRESHOLDS = np.linspace(0.0, 0.25, 101)
@@ -139,7 +140,7 @@ class ShapePairData(TaskData, Protocol):
     def shape_set(self) -> object: ...
 
 
-class SiameseCorrespondence(Task):
+class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benchmarked):
     """Embeddings of `features` channels per vertex from its `inputs` (vertex positions, the
     paper's; a heat kernel signature of `hks` parameters; or both); per pair, the cross-entropy of
     s_ij against the labelled matches, averaged over the labelled source vertices. Tested by the

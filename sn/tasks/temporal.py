@@ -18,7 +18,8 @@ from sn.geometry.mesh import mean_edge_length, write_mesh
 from sn.geometry.rigid import rigid_fits
 from sn.nn import model_label
 from sn.render import ERROR_COLOURS, prediction_columns, prediction_strip
-from sn.tasks.base import PARAMETERS, Column, Task, TaskData, sample_statistics
+from sn.tasks.base import Task, TaskData, sample_statistics
+from sn.tasks.capabilities import Benchmarked, Column, Diagnoses, Exports, NoLearning, PARAMETERS, Reported
 
 # Fig. 6 shows these predicted frames (1-based).
 PICTURED_FRAMES = (1, 10, 20, 30, 40)
@@ -86,7 +87,7 @@ class FallData(TaskData, Protocol):
     predict: int  # frames out
 
 
-class TemporalPredictor(Task):
+class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmarked):
     """Condition on the first frames' coordinates, predict the next frames as offsets
     from the last conditioning frame, trained with the smooth-L1 loss (mean over
     sequences of the per-sequence sum, the quantity Table 1 reports)."""

@@ -21,7 +21,8 @@ from sn.nn.operators import PerMesh
 from sn.render import ERROR_COLOURS, height_field_grid
 from sn.nn import model_label
 from sn.nn.fused import widened_linear
-from sn.tasks.base import PARAMETERS, Column, Task, TaskData, spread_indices, term
+from sn.tasks.base import Task, TaskData, spread_indices
+from sn.tasks.capabilities import Benchmarked, Column, Exports, PARAMETERS, Reported, term
 from sn.errors import ConfigError
 
 
@@ -31,7 +32,7 @@ class HeightFieldData(TaskData, Protocol):
     height: float  # z = height · grey value: the pictures' and decodings' scale
 
 
-class HeightFieldVAE(Task):
+class HeightFieldVAE(Task, Exports, Reported, Benchmarked):
     """q(h | M): encoder backbone over the 3D mesh (its coordinates in), mean over each mesh's
     vertices, a linear map to the posterior's mean and log-variance. p(M | h, M̃): decoder
     backbone over the flat mesh M̃ (its x, y and the latent on every vertex in), predicting

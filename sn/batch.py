@@ -4,7 +4,7 @@ block-diagonal, no padding. Torch only; `sn.nn` and `sn.data` both build on it."
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 
@@ -108,6 +108,15 @@ class MeshBatch(TensorFields):
                 "computes the operators that the task's backbones name in their `fields`"
             )
         return self.operators[name]
+
+    def derived(self, key, compute: Callable[[], object]):
+        """compute(), once per batch under `key`: what an operator derives from the batch's fields
+        alike in every block (scaled geometry, in the stream's dtype), computed at its first block
+        and read by the others. A moved batch (`to`) is a new batch, which computes it anew."""
+        cache = self.__dict__.setdefault("_derived", {})
+        if key not in cache:
+            cache[key] = compute()
+        return cache[key]
 
     @property
     def num_meshes(self) -> int:

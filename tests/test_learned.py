@@ -56,7 +56,7 @@ def _as_dirac(operator: Learned) -> Learned:
 @pytest.fixture(scope="module")
 def meshes():
     meshes = _meshes()
-    geometry, _ = Learned.corner_geometry(_batch(meshes))
+    geometry, _, _ = Learned.corner_geometry(_batch(meshes), torch.float32)
     assert geometry[..., :3].abs().max() < OFFSET  # the construction above holds on these meshes
     return meshes
 
@@ -85,7 +85,9 @@ def test_the_two_stages_with_dirac_coefficients_compose_to_the_laplacian_on_real
     expected = np.concatenate(
         [laplacian(V, F) @ part for (V, F), part in zip(meshes, torch.split(real, [len(V) for V, _ in meshes]))]
     )
-    np.testing.assert_allclose(composed[:, :2].detach().numpy(), expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
+    np.testing.assert_allclose(
+        composed[:, :2].detach().numpy(), expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max()
+    )
 
 
 def test_a_learned_block_with_dirac_coefficients_is_a_dirac_block(meshes):

@@ -9,10 +9,13 @@ import torch
 from conftest import smoke_run
 from torch.utils._python_dispatch import TorchDispatchMode
 
+import sn.batch
 import sn.nn.blocks
+import sn.nn.fused
 import sn.nn.sparse
 from sn.data.collate import pack_meshes
 from sn.data.operators import mesh_operators
+from sn.nn import MODELS
 
 from sn.train import build_task, load_config, model_names, task_names
 
@@ -85,16 +88,36 @@ def test_the_sparse_products_compute_in_float32_under_autocast(monkeypatch, patc
 
 
 class _RowCasts(TorchDispatchMode):
-    """The dtype casts of tensors with a row per vertex or face (or per quaternion component)."""
+    """The dtype casts of tensors with a row per vertex, face or face corner (or per quaternion
+    component), each marked by whether it was made inside a float32 island: the sparse products,
+    the fused BatchNorm-GEMMs, and the geometry an operator derives once per batch (MeshBatch.derived)."""
 
-    def __init__(self, rows: set[int]):
+    def __init__(self, rows: set[int], monkeypatch):
         super().__init__()
-        self.rows, self.casts = rows, []
+        self.rows, self.casts, self.depth = rows, [], 0
+        for owner, name in (
+            (sn.nn.sparse._SparseProduct, "forward"),
+            (sn.nn.sparse._SparseProduct, "backward"),
+            (sn.nn.fused._FoldedNormLinear, "forward"),
+            (sn.nn.fused._FoldedNormLinear, "backward"),
+        ):
+            monkeypatch.setattr(owner, name, staticmethod(self._island(getattr(owner, name))))
+        monkeypatch.setattr(sn.batch.MeshBatch, "derived", self._island(sn.batch.MeshBatch.derived))
+
+    def _island(self, function):
+        def inside(*args, **kwargs):
+            self.depth += 1
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self.depth -= 1
+
+        return inside
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         out = func(*args, **(kwargs or {}))
         if func is torch.ops.aten._to_copy.default and args[0].dim() and args[0].shape[0] in self.rows:
-            self.casts.append((tuple(args[0].shape), args[0].dtype, out.dtype))
+            self.casts.append((tuple(args[0].shape), args[0].dtype, out.dtype, self.depth > 0))
         return out
 
 
@@ -110,15 +133,19 @@ def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches
         return folded(parts, *args, **kwargs)
 
     monkeypatch.setattr(sn.nn.blocks, "folded_norm_linear", counting)
-    counter = _RowCasts({n, f, 4 * n, 4 * f})
+    counter = _RowCasts({n, f, 3 * f, 4 * n, 4 * f}, monkeypatch)
     with counter:
         _step(net, batch, bf16=True)
-    products = sum(2 for block in net.backbone.blocks if block.operator.fields)
-    # The input to bfloat16, the output to float32 and its gradient back; each sparse product's
-    # features to float32 and back, forward and backward; each fused BatchNorm-GEMM's rows to
-    # float32 and back, to be centred. The stream is bfloat16 everywhere else.
     assert fused_parts
-    assert len(counter.casts) == 3 + 4 * products + 2 * sum(fused_parts), counter.casts
+    # Outside the islands: the input to bfloat16, the output to float32 and its gradient back.
+    # The stream is bfloat16 everywhere else.
+    outside = [cast for cast in counter.casts if not cast[3]]
+    assert len(outside) == 3, outside
+    if model in MODELS:
+        # The paper's operators, exactly: each sparse product's features to float32 and back,
+        # forward and backward; each fused BatchNorm-GEMM's rows to float32 and back, to be centred.
+        products = sum(2 for block in net.backbone.blocks if block.operator.fields)
+        assert len(counter.casts) == 3 + 4 * products + 2 * sum(fused_parts), counter.casts
 
 
 def test_bf16_mixed_on_a_cpu_without_bf16_units_is_warned_of_naming_the_flags_and_the_fix():

@@ -81,36 +81,34 @@ class Learned(Operator):
         return [self.faces_to_vertices(b, meshes), a]
 
     @staticmethod
-    def corner_geometry(meshes) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per corner, its 12 input features (m, 3, 12), and each face's A_f^(1/2) (m, 1)."""
-        root_area = meshes.operator("face_areas").sqrt()
-        edges = meshes.operator("corner_edges").view(-1, 3, 3) / root_area[:, :, None]
-        following = torch.stack([edges, edges.roll(-1, dims=1), edges.roll(-2, dims=1)], dim=2).flatten(2)
-        normals = meshes.operator("face_normals")[:, None, :].expand(-1, 3, -1)
-        return torch.cat([following, normals], dim=2), root_area
+    def corner_geometry(meshes, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per corner its 12 input features (m, 3, 12), per face A_f^(1/2) (m, 1), and per vertex
+        1 / m_v (n, 1), in `dtype` (the stream's): computed once per batch (MeshBatch.derived)."""
 
-    @staticmethod
-    def coefficients(network: CornerCoefficients, geometry: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-        """Each corner's coefficient as a left-multiplication matrix (m, 3, 4, 4), in `dtype`; the
-        geometry is read in the network's own dtype (float64 in the gradient checks)."""
-        return left_multiplication(network(geometry.to(network.out.weight.dtype))).to(dtype)
+        def compute():
+            root_area = meshes.operator("face_areas").sqrt()
+            edges = meshes.operator("corner_edges").view(-1, 3, 3) / root_area[:, :, None]
+            following = torch.stack([edges, edges.roll(-1, dims=1), edges.roll(-2, dims=1)], dim=2).flatten(2)
+            normals = meshes.operator("face_normals")[:, None, :].expand(-1, 3, -1)
+            features = torch.cat([following, normals], dim=2)
+            inverse_mass = meshes.operator("vertex_areas").reciprocal()
+            return features.to(dtype), root_area.to(dtype), inverse_mass.to(dtype)
+
+        return meshes.derived(("learned", dtype), compute)
 
     def vertices_to_faces(self, x: torch.Tensor, meshes) -> torch.Tensor:
-        geometry, root_area = self.corner_geometry(meshes)
+        features, root_area, _ = self.corner_geometry(meshes, x.dtype)
         incidence = meshes.operator("corner_incidence")
-        quaternions = x.shape[1] // 4
         # Each corner's vertex features (3m, C), gathered by the incidence's transpose.
         corners = apply_operator(SparseOperator(incidence.transpose, incidence.matrix), x)
-        corners = corners.view(-1, 3, 4, quaternions).to(x.dtype)
-        q = self.coefficients(self.to_faces, geometry, x.dtype)
-        y = torch.einsum("mjab,mjbk->mak", q, corners) / root_area[:, :, None].to(x.dtype)
-        return y.reshape(-1, x.shape[1])
+        q = left_multiplication(self.to_faces(features))  # (m, 3, 4, 4)
+        y = torch.einsum("mjab,mjbk->mak", q, corners.view(-1, 3, 4, x.shape[1] // 4))
+        return (y / root_area[:, :, None]).reshape(-1, x.shape[1])
 
     def faces_to_vertices(self, y: torch.Tensor, meshes) -> torch.Tensor:
-        geometry, root_area = self.corner_geometry(meshes)
-        quaternions = y.shape[1] // 4
-        p = self.coefficients(self.to_vertices, geometry, y.dtype)
-        messages = torch.einsum("mjab,mbk->mjak", p, y.view(-1, 4, quaternions))
-        messages = messages * root_area[:, :, None, None].to(y.dtype)
+        features, root_area, inverse_mass = self.corner_geometry(meshes, y.dtype)
+        p = left_multiplication(self.to_vertices(features))  # (m, 3, 4, 4)
+        messages = torch.einsum("mjab,mbk->mjak", p, y.view(-1, 4, y.shape[1] // 4))
+        messages = messages * root_area[:, :, None, None]
         summed = apply_operator(meshes.operator("corner_incidence"), messages.reshape(-1, y.shape[1]))
-        return summed / meshes.operator("vertex_areas").to(summed.dtype)
+        return summed * inverse_mass

@@ -1,12 +1,13 @@
-# A backbone constructor: the task calls it with in_channels and out_channels. Every block's
-# operator is learned from local geometry (sn/nn/operators/learned.py): Dirac's wiring, with each
+# A backbone constructor: the task calls it with in_channels and out_channels. The Dirac model
+# with its operator learned from local geometry (sn/nn/operators/learned.py): Dirac's wiring, each
 # face corner's quaternion coefficient computed by a small network of the block's own, from the
 # corner's edges and the face's normal. The paper's conclusion (Sec. 7) asks whether Dirac is
-# recovered; depth and width are Dirac's, for a like-for-like comparison.
+# recovered; pattern, depth and width are the Dirac model's (sn.nn.MODELS: its blocks alternate
+# with average pooling), so that the two differ only in the operator.
 _target_: sn.nn.SurfaceNetwork
 _partial_: true
 name: learned
-pattern: [learned]
+pattern: [learned, average]
 depth: 15
 width: 128
 # As Dirac's (conf/model/dirac.yaml): each block's face features replace the incoming ones.

@@ -129,3 +129,25 @@ def test_each_block_trains_its_own_coefficient_networks(meshes):
     assert len(networks) == 3 * 2 * 4  # 3 blocks, 2 networks, 2 layers' weight and bias
     assert len({p.data_ptr() for p in networks}) == len(networks)
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in networks)
+
+
+def test_the_probe_finds_dirac_in_a_learned_operator_with_dirac_coefficients_and_not_in_a_random_one(meshes):
+    from sn.probe import COMPARISONS, block_features, explained
+
+    torch.manual_seed(0)
+    batches = [_batch(meshes), _batch(meshes[::-1])]
+    inputs = [torch.randn(b.num_vertices, 8) for b in batches]
+
+    def scores(operator):
+        fit, scored = (block_features(operator, a, b) for a, b in zip(inputs, batches))
+        return {
+            f"{t} ~ {s}": explained((fit[s].numpy(), fit[t].numpy()), (scored[s].numpy(), scored[t].numpy()))
+            for t, s in COMPARISONS
+        }
+
+    dirac = scores(_as_dirac(Learned(8)))
+    assert dirac["faces ~ D a"] == pytest.approx(1.0, abs=1e-6)
+    assert dirac["vertices ~ D_adj D a"] == pytest.approx(1.0, abs=1e-6)
+    assert dirac["vertices ~ [a, Δa]"] < 0.99  # D_adj D is not Δ on quaternion features
+    random = scores(Learned(8))
+    assert random["faces ~ D a"] < 0.9 and random["vertices ~ D_adj D a"] < 0.9

@@ -260,10 +260,12 @@ def test_sweep_runs_are_named_by_what_varies_short_and_safe():
 
 
 @pytest.mark.slow  # 20-120 s on 2 cores (sn.run processes or generation): keeps the default suite under 10 min
-def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sample_once(tmp_path, cache_dir):
+# MLP, the cheapest, and the learned operator, whose blocks own parameters inside their operators.
+@pytest.mark.parametrize("model", ["mlp", "learned"])
+def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sample_once(model, tmp_path, cache_dir):
     done = _run(
         "task=temporal",
-        "model=mlp",
+        f"model={model}",
         "experiment=smoke",
         "model.depth=1",
         "model.width=8",
@@ -276,7 +278,7 @@ def test_ddp_on_cpu_trains_in_two_processes_into_one_run_and_counts_each_test_sa
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert "Initializing distributed: GLOBAL_RANK: 1, MEMBER: 2/2" in done.stderr + done.stdout
-    [run_dir] = (tmp_path / "outputs" / "temporal" / "mlp").iterdir()
+    [run_dir] = (tmp_path / "outputs" / "temporal" / model).iterdir()
     results = json.loads((run_dir / "results.json").read_text())
     assert results["test"]["count"] == 7 and results["steps"] == 4
 

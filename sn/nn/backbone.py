@@ -33,7 +33,7 @@ MODELS = {
 
 
 def model_label(name: str) -> str:
-    """A model's label in tables and figures (a name outside MODEL_LABELS as it is)."""
+    """A model's label in tables and figures (a name outside MODELS as it is)."""
     return MODELS[name].label if name in MODELS else name
 
 

@@ -1,0 +1,195 @@
+"""What a learned operator learned: `python -m sn.probe <run folder> [--batches N] [--json]`.
+
+The paper's conclusion asks whether a learned operator recovers Dirac. For each block of the
+run's network whose operator is learned (sn.nn.operators.learned), on the run's test meshes, this
+measures how much of the operator's output a linear map of the fixed operators' features
+explains, after training (the run's checkpoint) and at the run's own initialisation (its seed):
+
+  faces      the first stage, L1 a (vertices -> faces), against D a: Dirac's first half;
+  vertices   the two stages composed, L2 L1 a (vertices -> vertices), against [a, Δa] (what a
+             Laplace block mixes) and against D_adj D a (Dirac's two halves composed);
+
+where a is the block's input after its ELU, as the block reads it. The linear map (with an
+intercept) is fitted by least squares on the first half of the test batches and scored on the
+other half: R² = 1 − SSE / SST, pooled over channels, so 1 means the fixed operator's features
+determine the learned output, and 0 means they explain none of it beyond its mean. Both networks
+are probed with BatchNorm statistics recomputed over the run's training batches (the trained
+checkpoint's are already so), so that the block inputs are those the network computes.
+
+Reading the run folder is as sn.predict reads one: untrusted input (sn.runs)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+
+from sn.errors import ConfigError, UserError
+from sn.nn.blocks import SurfaceBlock
+from sn.nn.fused import elu
+from sn.nn.operators.learned import Learned
+from sn.nn.sparse import apply_operator, apply_quaternion_operator
+from sn.predict import load_run
+from sn.tasks.statistics import recompute_running_statistics
+from sn.train import build_data, build_task, quiet_lightning
+
+# The fixed operators the probe compares with, beside what the learned operator reads.
+REFERENCES = ("laplacian", "dirac", "dirac_adj")
+# Training batches over which the initial network's BatchNorm statistics are recomputed.
+STATISTICS_BATCHES = 20
+
+
+def block_features(operator: Learned, a: torch.Tensor, meshes) -> dict[str, torch.Tensor]:
+    """For one block's input `a` (after its ELU): the learned stages' outputs and the fixed
+    operators' features that they are compared with, in float64 on the CPU."""
+    faces = operator.vertices_to_faces(a, meshes)
+    dirac = apply_quaternion_operator(meshes.operator("dirac"), a)
+    features = {
+        "faces": faces,
+        "D a": dirac,
+        "vertices": operator.faces_to_vertices(faces, meshes),
+        "[a, Δa]": torch.cat([a, apply_operator(meshes.operator("laplacian"), a)], dim=1),
+        "D_adj D a": apply_quaternion_operator(meshes.operator("dirac_adj"), dirac),
+    }
+    return {name: value.detach().double().cpu() for name, value in features.items()}
+
+
+# (what is explained, what explains it)
+COMPARISONS = (("faces", "D a"), ("vertices", "[a, Δa]"), ("vertices", "D_adj D a"))
+
+
+def explained(fit: tuple[np.ndarray, np.ndarray], scored: tuple[np.ndarray, np.ndarray]) -> float:
+    """R² on `scored` (X, Y) of the least-squares linear map (with intercept) from X to Y fitted on `fit`."""
+    (X, Y), (X_test, Y_test) = fit, scored
+    ones = lambda rows: np.ones((len(rows), 1))  # noqa: E731
+    weights, *_ = np.linalg.lstsq(np.hstack([X, ones(X)]), Y, rcond=None)
+    residual = Y_test - np.hstack([X_test, ones(X_test)]) @ weights
+    total = Y_test - Y_test.mean(axis=0)
+    return float(1.0 - np.square(residual).sum() / np.square(total).sum())
+
+
+class _Recorder:
+    """Forward pre-hooks on every learned block of a task's backbones, collecting block_features
+    per test batch."""
+
+    def __init__(self, task):
+        self.blocks = [
+            (b, k, block)
+            for b, backbone in enumerate(task.backbones)
+            for k, block in enumerate(backbone.blocks)
+            if isinstance(block, SurfaceBlock) and isinstance(block.operator, Learned)
+        ]
+        if not self.blocks:
+            raise ConfigError("the run's network has no learned block: sn.probe probes model=learned and its kin")
+        self.batches: dict[tuple[int, int], list[dict[str, torch.Tensor]]] = {}
+        self.handles = [block.register_forward_pre_hook(self._hook(b, k)) for b, k, block in self.blocks]
+
+    def _hook(self, backbone: int, index: int):
+        def record(block, args):
+            x, _, meshes = args
+            with torch.no_grad():
+                features = block_features(block.operator, elu(x), meshes)
+            self.batches.setdefault((backbone, index), []).append(features)
+
+        return record
+
+    def remove(self) -> None:
+        for handle in self.handles:
+            handle.remove()
+
+
+def probe_task(task, datamodule, cfg, batches: int) -> list[dict]:
+    """Each learned block's R² of COMPARISONS for `task` on the first `batches` test batches."""
+    recorder = _Recorder(task)
+    trainer = L.Trainer(
+        logger=False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        enable_progress_bar=False,
+        accelerator=cfg.trainer.accelerator,
+        precision=cfg.trainer.precision,
+        devices=1,
+        limit_test_batches=batches,
+    )
+    try:
+        trainer.test(task, datamodule=datamodule, verbose=False)
+    finally:
+        recorder.remove()
+    rows = []
+    for (backbone, index), per_batch in sorted(recorder.batches.items()):
+        half = len(per_batch) // 2
+        stacked = lambda part, name: np.concatenate([b[name].numpy() for b in part])  # noqa: E731
+        row = {"backbone": backbone, "block": index}
+        for target, source in COMPARISONS:
+            row[f"{target} ~ {source}"] = explained(
+                (stacked(per_batch[:half], source), stacked(per_batch[:half], target)),
+                (stacked(per_batch[half:], source), stacked(per_batch[half:], target)),
+            )
+        rows.append(row)
+    return rows
+
+
+def probe(run: Path, batches: int = 4) -> dict:
+    """{"trained": rows, "initial": rows} of probe_task for the run's checkpoint and its initialisation."""
+    if batches < 2:
+        raise ConfigError(f"--batches {batches}: the probe fits on half the test batches and scores on the rest")
+    quiet_lightning()
+    cfg, trained, _, steps = load_run(run)
+    L.seed_everything(int(cfg.seed), verbose=False)
+    initial = build_task(cfg)  # the run's own initial weights, as sn.train builds them from its seed
+    datamodule = build_data(cfg, trained)
+    datamodule.request_operators(tuple(sorted(set(trained.required_operators) | set(REFERENCES))))
+    datamodule.prepare_data()
+    datamodule.setup()
+    if len(datamodule.test_dataloader()) < batches:
+        raise ConfigError(f"--batches {batches}: the run's test set has {len(datamodule.test_dataloader())} batches")
+    recompute_running_statistics(
+        initial, datamodule.statistics_loader(int(cfg.seed)), STATISTICS_BATCHES, int(cfg.seed)
+    )
+    return {
+        "run": str(run),
+        "steps": steps,
+        "batches": batches,
+        "trained": probe_task(trained.eval(), datamodule, cfg, batches),
+        "initial": probe_task(initial.eval(), datamodule, cfg, batches),
+    }
+
+
+def probe_table(report: dict) -> str:
+    lines = [
+        f"R² of each learned block's output explained by a linear map of a fixed operator's features "
+        f"({report['run']}, step {report['steps']}; fitted on {report['batches'] // 2} test batches, "
+        f"scored on {report['batches'] - report['batches'] // 2}), at initialisation -> trained:",
+        "",
+        "| Backbone | Block | " + " | ".join(f"{t} ~ {s}" for t, s in COMPARISONS) + " |",
+        "|---|---|" + "---|" * len(COMPARISONS),
+    ]
+    for initial, trained in zip(report["initial"], report["trained"]):
+        cells = [f"{initial[f'{t} ~ {s}']:.3f} -> {trained[f'{t} ~ {s}']:.3f}" for t, s in COMPARISONS]
+        lines.append(f"| {trained['backbone']} | {trained['block']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m sn.probe", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("run", type=Path, help="a finished run folder of a model with learned blocks")
+    parser.add_argument("--batches", type=int, default=4, help="test batches: half to fit, half to score")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    try:
+        report = probe(args.run, args.batches)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
+    print(json.dumps(report) if args.json else probe_table(report))
+
+
+if __name__ == "__main__":
+    main()

@@ -2,6 +2,8 @@
 and, composed, the cotangent Laplacian, checked against sn.geometry's operators; a block of it
 with D's coefficients is a Dirac block; and it has the invariances its docstring claims."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -151,3 +153,21 @@ def test_the_probe_finds_dirac_in_a_learned_operator_with_dirac_coefficients_and
     assert dirac["vertices ~ [a, Δa]"] < 0.99  # D_adj D is not Δ on quaternion features
     random = scores(Learned(8))
     assert random["faces ~ D a"] < 0.9 and random["vertices ~ D_adj D a"] < 0.9
+
+
+@pytest.mark.slow  # 20-60 s on 2 cores: a smoke run, then the probe's two passes over its test set
+def test_the_probe_reads_a_run_folder_and_prints_each_learned_blocks_scores(tmp_path, cache_dir, capsys):
+    from conftest import smoke_run
+
+    from sn import probe
+
+    overrides = ["task=temporal", "model=learned", "experiment=smoke", "model.depth=3", "model.width=8"]
+    run = smoke_run(tmp_path / "run", overrides + ["data.test_sequences=8", "data.batch_size=2"], cache_dir)
+    capsys.readouterr()  # the training's progress bars
+    probe.main([str(run), "--batches", "4", "--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert [row["block"] for row in report["trained"]] == [0, 2] == [row["block"] for row in report["initial"]]
+    for row in report["trained"] + report["initial"]:
+        assert all(np.isfinite(row[f"{t} ~ {s}"]) and row[f"{t} ~ {s}"] <= 1 for t, s in probe.COMPARISONS)
+    probe.main([str(run), "--batches", "4"])
+    assert capsys.readouterr().out.count("\n| 0 | ") == 2

@@ -58,7 +58,7 @@ def _as_dirac(operator: Learned) -> Learned:
 @pytest.fixture(scope="module")
 def meshes():
     meshes = _meshes()
-    geometry, _, _ = Learned.corner_geometry(_batch(meshes), torch.float32)
+    geometry, *_ = Learned.corner_geometry(_batch(meshes), torch.float32)
     assert geometry[..., :3].abs().max() < OFFSET  # the construction above holds on these meshes
     return meshes
 

@@ -65,6 +65,72 @@ def task_class(task: str) -> type[Task]:
     return get_class(load_config([f"task={task}"]).task._target_)
 
 
+class _StepBench:
+    """One model's training step on a batch of `patches`, built as `python -m sn.run` builds it,
+    and the GEMM bound of that step: its Linear layers' GEMMs and the task's own products alone."""
+
+    def __init__(self, task: str, model: str, patches, width: int, depth: int | None, device, precisions):
+        overrides = [f"task={task}", f"model={model}", f"model.width={width}"]
+        self.net = net = build_task(load_config(overrides + ([f"model.depth={depth}"] if depth else []))).to(device)
+        ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
+        self.meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
+        self.data = net.random_batch(self.meshes).to(device)
+        self.optimizer = net.configure_optimizers()["optimizer"]
+        self.device = device
+        self.shapes = _linear_shapes(net, self.step)
+        # The step's peak memory, read before the bound's own tensors exist.
+        self.peak = (
+            {"peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20}
+            if device.type == "cuda"
+            else {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+        )
+        self.weights = {p: self._layers(torch.bfloat16 if p == "bf16-mixed" else torch.float32) for p in precisions}
+        # The task's own GEMM work beyond its layers (the correspondence loss's N1 x d x N2 products):
+        # the forward product and the two of its backward, in row blocks written into buffers made
+        # once, so that the bound holds GEMM time only, not the first touch of an N1 x N2 result.
+        self.block_rows = net.gemm_rows
+        self.products = [
+            (
+                torch.randn(m, k, device=device),
+                torch.randn(k, n, device=device),
+                torch.empty(m, k, device=device),
+                torch.empty(k, n, device=device),
+                torch.empty(min(m, self.block_rows), n, device=device),
+            )
+            for m, k, n in net.gemm_work(self.data)
+        ]
+
+    def _layers(self, dtype):
+        return [
+            (
+                torch.randn(n, i, device=self.device, dtype=dtype, requires_grad=True),
+                torch.nn.Linear(i, o, device=self.device, dtype=dtype),
+                torch.randn(n, o, device=self.device, dtype=dtype),
+            )
+            for n, i, o in self.shapes
+        ]
+
+    def step(self, precision: str = "32-true"):
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=precision == "bf16-mixed"):
+            loss = self.net.loss(self.data).mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+
+    def linears_only(self, precision: str = "32-true"):
+        for x, linear, grad in self.weights[precision]:
+            linear(x).backward(grad)
+        rows = self.block_rows
+        for a, b, grad_a, grad_b, block in self.products:
+            grad_b.zero_()
+            for start in range(0, len(a), rows):
+                part = slice(start, start + rows)
+                out = block[: len(a[part])]
+                torch.mm(a[part], b, out=out)
+                torch.mm(out, b.t(), out=grad_a[part])
+                grad_b.addmm_(a[part].t(), out)
+
+
 def bench_step(
     task: str,
     model: str,
@@ -76,15 +142,18 @@ def bench_step(
     repeats: int,
     warmup: int,
     precisions: Sequence[str] = ("32-true",),
+    against: str | None = None,
 ) -> dict:
     """One training step of `task` with `model` (forward, backward, optimiser) on `batch` real
-    meshes of about `vertices` vertices (Benchmarked.bench_meshes; None: Benchmarked.bench_batch), built as
-    `python -m sn.run` builds them, against its Linear layers' GEMMs and the task's own GEMM work
-    (Benchmarked.gemm_work) alone; with the process's peak memory.
+    meshes of about `vertices` vertices (Benchmarked.bench_meshes; None: Benchmarked.bench_batch),
+    built as `python -m sn.run` builds them, against its Linear layers' GEMMs and the task's own
+    GEMM work (Benchmarked.gemm_work) alone; with the process's peak memory.
     `depth` None keeps the task's own depth (its config's). Each of `precisions` gets its own step
     time and GEMM bound, all interleaved; under "bf16-mixed" the step runs in torch.autocast as
     Lightning's bf16-mixed does, and its bound has the Linear layers' GEMMs in bfloat16 and the task's
-    own products in float32, where the step keeps them (sn.nn.similarity)."""
+    own products in float32, where the step keeps them (sn.nn.similarity). With `against`, a second
+    model's step on the same meshes is timed interleaved with the first (at the first precision), and
+    the result adds its times and the ratio of the two steps."""
     unknown = set(precisions) - set(PRECISIONS)
     if unknown or not precisions:
         raise ValueError(f"--precision {' '.join(precisions)}: choose from {', '.join(PRECISIONS)}")
@@ -95,66 +164,11 @@ def bench_step(
     require(kind, Benchmarked)
     batch, vertices = batch or kind.bench_batch[0], vertices or kind.bench_batch[1]
     patches = kind.bench_meshes(batch, vertices)
-    overrides = [f"task={task}", f"model={model}", f"model.width={width}"]
-    net = build_task(load_config(overrides + ([f"model.depth={depth}"] if depth else []))).to(device)
+    bench = _StepBench(task, model, patches, width, depth, device, precisions)
+    net, meshes = bench.net, bench.meshes
     depth = net.summary()["depth"]
-    ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
-    meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
-    data = net.random_batch(meshes).to(device)
-    optimizer = net.configure_optimizers()["optimizer"]
-
-    def step(precision: str = "32-true"):
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16-mixed"):
-            loss = net.loss(data).mean()
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-
-    shapes = _linear_shapes(net, step)
-    # The step's peak memory, read before the bound's own tensors exist.
-    peak = (
-        {"peak_cuda_mb": torch.cuda.max_memory_allocated(device) / 2**20}
-        if device.type == "cuda"
-        else {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_mb": rss_before}
-    )
-
-    def layers(dtype):
-        return [
-            (
-                torch.randn(n, i, device=device, dtype=dtype, requires_grad=True),
-                torch.nn.Linear(i, o, device=device, dtype=dtype),
-                torch.randn(n, o, device=device, dtype=dtype),
-            )
-            for n, i, o in shapes
-        ]
-
-    weights = {p: layers(torch.bfloat16 if p == "bf16-mixed" else torch.float32) for p in precisions}
-    # The task's own GEMM work beyond its layers (the correspondence loss's N1 x d x N2 products):
-    # the forward product and the two of its backward, in row blocks written into buffers made
-    # once, so that the bound holds GEMM time only, not the first touch of an N1 x N2 result.
-    block_rows = net.gemm_rows
-    products = [
-        (
-            torch.randn(m, k, device=device),
-            torch.randn(k, n, device=device),
-            torch.empty(m, k, device=device),
-            torch.empty(k, n, device=device),
-            torch.empty(min(m, block_rows), n, device=device),
-        )
-        for m, k, n in net.gemm_work(data)
-    ]
-
-    def linears_only(precision: str = "32-true"):
-        for x, linear, grad in weights[precision]:
-            linear(x).backward(grad)
-        for a, b, grad_a, grad_b, block in products:
-            grad_b.zero_()
-            for start in range(0, len(a), block_rows):
-                rows = slice(start, start + block_rows)
-                out = block[: len(a[rows])]
-                torch.mm(a[rows], b, out=out)
-                torch.mm(out, b.t(), out=grad_a[rows])
-                grad_b.addmm_(a[rows].t(), out)
+    other = _StepBench(task, against, patches, width, depth, device, precisions[:1]) if against else None
+    timings = [(bench, p) for p in precisions] + ([(other, precisions[0])] if other else [])
 
     def timed(fn, precision) -> float:
         # Each timed call follows an untimed call of the same function, as a training step follows
@@ -167,25 +181,37 @@ def bench_step(
         return time.perf_counter() - start
 
     for _ in range(warmup):
-        for precision in precisions:
-            step(precision)
-            linears_only(precision)
-    step_times = {p: [] for p in precisions}
-    bound_times = {p: [] for p in precisions}
+        for timing, precision in timings:
+            timing.step(precision)
+            timing.linears_only(precision)
+    step_times = {key: [] for key in range(len(timings))}
+    bound_times = {key: [] for key in range(len(timings))}
     for _ in range(repeats):  # interleaved, so drift hits all alike
-        for precision in precisions:
-            step_times[precision].append(timed(step, precision))
-            bound_times[precision].append(timed(linears_only, precision))
-    times = {p: (statistics.median(step_times[p]), statistics.median(bound_times[p])) for p in precisions}
+        for key, (timing, precision) in enumerate(timings):
+            step_times[key].append(timed(timing.step, precision))
+            bound_times[key].append(timed(timing.linears_only, precision))
+    medians = {key: (statistics.median(step_times[key]), statistics.median(bound_times[key])) for key in step_times}
     first = precisions[0]
-    step_s, bound_s = times[first]
+    step_s, bound_s = medians[0]
     by_precision = {}
     if len(precisions) > 1:
         by_precision = {"precisions": list(precisions)}
-        for p, (s, b) in times.items():
+        for key, p in enumerate(precisions):
+            s, b = medians[key]
             by_precision.update({f"step_s_{p}": s, f"gemm_bound_s_{p}": b, f"ratio_{p}": s / b})
             if p != first:
                 by_precision[f"step_{p}_over_{first}"] = s / step_s
+    compared = {}
+    if other:
+        other_step, other_bound = medians[len(timings) - 1]
+        compared = {
+            "against": against,
+            "against_params": count_parameters(other.net),
+            "against_step_s": other_step,
+            "against_gemm_bound_s": other_bound,
+            "against_ratio": other_step / other_bound,
+            "step_over_against": step_s / other_step,
+        }
     return {
         "task": task,
         "model": model,
@@ -203,11 +229,13 @@ def bench_step(
         "step_s": step_s,
         "gemm_bound_s": bound_s,
         "ratio": step_s / bound_s,
-        "step_s_all": step_times[first],
+        "step_s_all": step_times[0],
         **by_precision,
-        "linear_calls": len(shapes),
-        "task_products": len(products),
-        **peak,
+        **compared,
+        "linear_calls": len(bench.shapes),
+        "task_products": len(bench.products),
+        **bench.peak,
+        "rss_before_mb": rss_before,
     }
 
 
@@ -379,6 +407,7 @@ def main(argv=None) -> None:
     step = sub.add_parser("step", help="training-step time against the Linear layers' GEMM time")
     step.add_argument("--task", default="temporal", help="a task config of conf/task")
     step.add_argument("--model", default="dirac", choices=model_names())
+    step.add_argument("--against", choices=model_names(), help="a second model, timed interleaved with the first")
     step.add_argument("--batch", type=int, default=None, help="meshes (default: the task's bench_batch)")
     step.add_argument("--vertices", type=int, default=None, help="per mesh (default: the task's bench_batch)")
     step.add_argument("--depth", type=int, default=None, help="blocks per backbone (default: the paper's)")
@@ -430,6 +459,7 @@ def main(argv=None) -> None:
                 args.repeats,
                 args.warmup,
                 args.precision,
+                args.against,
             )
         elif args.command == "operators":
             result = bench_operators(args.vertices, args.repeats)

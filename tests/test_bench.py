@@ -42,7 +42,11 @@ def test_operator_benchmark_on_a_grid(capsys):
     bench.main(["operators", "--vertices", "400", "--repeats", "2", "--json"])
     result = json.loads(capsys.readouterr().out)
     assert result["vertices"] == 400 and result["faces"] == 2 * 19 * 19
-    assert set(result) == {"vertices", "faces", "laplacian_s", "dirac_s"}
+    from sn.data.operators import FAMILIES
+
+    families = {f"{family.names[0]}_s" for family in FAMILIES}  # each family of the registry, timed
+    assert {"laplacian_s", "dirac_s", "corner_edges_s"} <= families
+    assert set(result) == {"vertices", "faces"} | families
 
 
 @pytest.mark.parametrize(
@@ -140,3 +144,26 @@ def test_a_user_error_is_one_line_naming_the_flag(arguments, named, capsys):
         bench.main(arguments)
     err = capsys.readouterr().err
     assert exit.value.code == 1 and err.startswith("error: ") and named in err and err.count("\n") == 1, err
+
+
+@pytest.mark.slow  # 20-30 s on 2 cores: two models' steps, interleaved
+def test_step_benchmark_times_a_second_model_on_the_same_meshes_interleaved():
+    result = bench.bench_step(
+        "temporal",
+        "learned",
+        batch=2,
+        vertices=120,
+        depth=3,
+        width=8,
+        device="cpu",
+        repeats=2,
+        warmup=1,
+        against="dirac",
+    )
+    alone = bench.bench_step(
+        "temporal", "dirac", batch=2, vertices=120, depth=3, width=8, device="cpu", repeats=1, warmup=0
+    )
+    assert result["against"] == "dirac" and result["against_params"] == alone["params"] != result["params"]
+    assert result["step_over_against"] == result["step_s"] / result["against_step_s"]
+    assert result["against_ratio"] == result["against_step_s"] / result["against_gemm_bound_s"]
+    assert result["operators"] == ["corner_edges", "corner_incidence", "face_areas", "face_normals", "vertex_areas"]

@@ -104,8 +104,8 @@ class MeshBatch(TensorFields):
         """The packed operator or geometry `name`, or a KeyError that says which ones the batch carries."""
         if name not in self.operators:
             raise KeyError(
-                f"this batch carries no {name!r} operator, only {sorted(self.operators)}: the data module "
-                "computes the operators that the task's backbones name in their `fields`"
+                f"this batch carries no {name!r} field, only {sorted(self.operators)}: the data module "
+                "computes what the task's backbones name in their operators' `fields`"
             )
         return self.operators[name]
 

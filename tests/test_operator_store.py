@@ -44,7 +44,7 @@ def test_the_registry_fills_every_batch_field_that_a_block_reads(patches):
     assert isinstance(batch, MeshBatch) and set(batch.operators) == set(OPERATOR_NAMES)
     n = sum(len(V) for V, _ in patches)
     assert batch.operator("laplacian").shape == (n, n)
-    with pytest.raises(KeyError, match="carries no 'laplacian' operator, only \\[\\]"):
+    with pytest.raises(KeyError, match="carries no 'laplacian' field, only \\[\\]"):
         pack_meshes([F for _, F in patches], [len(V) for V, _ in patches]).operator("laplacian")
     with pytest.raises(ValueError, match="unknown operators"):
         mesh_operators(*patches[0], ["laplace"])

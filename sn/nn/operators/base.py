@@ -49,8 +49,9 @@ class Operator(nn.Module):
 
     A subclass states everything else about itself as class attributes:
       name           its key in OPERATORS, which a model's `pattern` names;
-      fields         the packed operators it reads from the batch (MeshBatch.operators), which the
-                     data computes by those names (sn.data.operators.FAMILIES);
+      fields         what it reads from the batch (MeshBatch.operators): packed sparse operators
+                     and per-face or per-vertex geometry, which the data computes once per mesh by
+                     those names (sn.data.operators.FAMILIES);
       widen          each half's input channels, as a multiple of the width;
       rings          mesh rings one block reaches (Table 1's receptive field sums them);
       pools_globally it reads every vertex of the mesh (a model with no ring-reaching operator

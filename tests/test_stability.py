@@ -10,7 +10,7 @@ import torch
 
 from sn.geometry.deformation import axis_stretch, bend, bulge, deformation_measures, rigidly_aligned
 from sn.geometry.mesh import grid_mesh, write_mesh
-from sn.nn import SurfaceNetwork
+from sn.nn import SurfaceNetwork, model_label
 from sn.train import backbone_constructor, model_names
 from sn.stability import Network, Study, _operators, _packed, calibrate, fits, fixed_signal, main, measure
 from conftest import smoke_run, tensorboard_images
@@ -154,18 +154,15 @@ def test_the_tool_writes_its_table_json_pictures_and_tensorboard(tmp_path, sheet
     main(["--mesh", str(mesh), "--depth", "2", "--width", "8", "--inits", "1", "--out", str(out), "--threads", "1"])
     saved = json.loads((out / "stability.json").read_text())
     groups = {p["group"] for p in saved["points"]}
-    assert groups == {"MLP, random", "PointCloud, random", "Laplace, random", "Dirac, random"}
+    assert groups == {f"{model_label(model)}, random" for model in model_names()}
+    assert {"MLP, random", "PointCloud, random", "Laplace, random", "Dirac, random"} <= groups
     kinds = {(p["family"], p["kind"]) for p in saved["points"]}
     assert kinds == {("bending", "bend"), ("stretching", "axis stretch"), ("stretching", "bulge")}
     assert {r["group"] for r in saved["fits"]} == groups
     text = (out / "table.md").read_text()
     assert "| Dirac, random | bending |" in text and "Bending β over stretching β" in text
-    assert sorted(p.name for p in out.glob("*.png")) == [
-        "stability-dirac-random.png",
-        "stability-laplace-random.png",
-        "stability-mlp-random.png",
-        "stability-pointcloud-random.png",
-    ]
+    pictures = sorted(f"stability-{model}-random.png" for model in model_names())
+    assert sorted(p.name for p in out.glob("*.png")) == pictures
     images = tensorboard_images(out)
     assert set(images) == {f"stability/{g}" for g in groups} and min(min(size) for size in images.values()) > 300
     with pytest.raises(SystemExit, match="already holds files"):

@@ -87,9 +87,10 @@ class StopWhenStoppedImproving(L.Callback):
 
     `min_medians`: the criterion is not asked before the last fifth holds this many validation
     medians (counting the one before it), so that an early run's short stretch of a few noisy
-    medians cannot pass for a plateau. At one validation every 125 steps, 5 medians first fit at
-    step 2,500. The decision is rank 0's, broadcast, as rank 0's curves are the ones logged; the
-    curves so far are kept in checkpoints, so that a resumed run decides on the whole run."""
+    medians cannot pass for a plateau. At one validation every 125 steps, the last fifth first
+    holds 5 medians at step 1,875. The decision is rank 0's, broadcast, as rank 0's curves are the
+    ones logged; the curves so far are kept in checkpoints, so that a resumed run decides on the
+    whole run."""
 
     def __init__(self, min_medians: int = 5) -> None:
         if min_medians < 2:

@@ -6,8 +6,9 @@ measures how much of the operator's output a linear map of the fixed operators' 
 explains, after training (the run's checkpoint) and at the run's own initialisation (its seed):
 
   faces      the first stage, L1 a (vertices -> faces), against D a: Dirac's first half;
-  vertices   the two stages composed, L2 L1 a (vertices -> vertices), against [a, Δa] (what a
-             Laplace block mixes) and against D_adj D a (Dirac's two halves composed);
+  vertices   the two stages composed, L2 L1 a (vertices -> vertices), against a alone (the
+             control: what needs no operator), against [a, Δa] (what a Laplace block mixes)
+             and against D_adj D a (Dirac's two halves composed);
 
 where a is the block's input after its ELU, as the block reads it. The linear map (with an
 intercept) is fitted by least squares on the first half of the test batches and scored on the
@@ -53,6 +54,7 @@ def block_features(operator: Learned, a: torch.Tensor, meshes) -> dict[str, torc
         "faces": faces,
         "D a": dirac,
         "vertices": operator.faces_to_vertices(faces, meshes),
+        "a": a,
         "[a, Δa]": torch.cat([a, apply_operator(meshes.operator("laplacian"), a)], dim=1),
         "D_adj D a": apply_quaternion_operator(meshes.operator("dirac_adj"), dirac),
     }
@@ -60,7 +62,7 @@ def block_features(operator: Learned, a: torch.Tensor, meshes) -> dict[str, torc
 
 
 # (what is explained, what explains it)
-COMPARISONS = (("faces", "D a"), ("vertices", "[a, Δa]"), ("vertices", "D_adj D a"))
+COMPARISONS = (("faces", "D a"), ("vertices", "a"), ("vertices", "[a, Δa]"), ("vertices", "D_adj D a"))
 
 
 def explained(fit: tuple[np.ndarray, np.ndarray], scored: tuple[np.ndarray, np.ndarray]) -> float:

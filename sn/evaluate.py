@@ -54,7 +54,7 @@ from sn.tasks.capabilities import no_learning_of
 from sn.tasks.statistics import recompute_running_statistics
 from sn.geometry.perturb import Perturbation
 from sn.report import AS_TRAINED, EVALUATIONS, find_runs
-from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, instantiate, safe_path_part, short_name
+from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, config_group, instantiate, safe_path_part, short_name
 
 PERTURB = "perturb"  # the config group of perturbations (conf/perturb/)
 BATCH_STATISTICS = "batch-statistics"  # the name part of an evaluation with --batch-statistics
@@ -122,8 +122,7 @@ def perturbation(overrides: Sequence[tuple[str, object, str]]) -> Perturbation |
 
 def perturbations() -> list[str]:
     """The perturbations of conf/perturb/, by name."""
-    folder = importlib.resources.files(CONFIG_MODULE) / PERTURB
-    return sorted(p.name.removesuffix(".yaml") for p in folder.iterdir() if p.name.endswith(".yaml"))
+    return config_group(PERTURB)
 
 
 def check_test_overrides(cfg, overrides: Sequence[tuple[str, object, str]]) -> None:

@@ -283,8 +283,8 @@ def load_config(overrides: Sequence[str] = ()) -> DictConfig:
             raise ConfigError(" ".join(str(err).split())) from None
 
 
-def _config_group(group: str) -> list[str]:
-    """The option names of one config group: its files' names."""
+def config_group(group: str) -> list[str]:
+    """The option names of one config group (conf/<group>/): its files' names, sorted."""
     import importlib.resources
 
     folder = importlib.resources.files(CONFIG_MODULE).joinpath(group)
@@ -295,12 +295,12 @@ def model_names() -> list[str]:
     """What `model=<name>` can pick: the files of conf/model, the paper's four first, in its order."""
     from sn.nn import paper_rank
 
-    return sorted(_config_group("model"), key=lambda name: (paper_rank(name), name))
+    return sorted(config_group("model"), key=lambda name: (paper_rank(name), name))
 
 
 def task_names() -> list[str]:
     """What `task=<name>` can pick: the files of conf/task."""
-    return _config_group("task")
+    return config_group("task")
 
 
 def backbone_constructor(model: str):

@@ -100,10 +100,10 @@ def check_statistics_batches(batches: int) -> None:
         raise ConfigError(f"--recomputed-statistics {batches}: give a number of training batches >= 1")
 
 
-def evaluation_trainer(cfg, batch_statistics: bool = False) -> L.Trainer:
+def evaluation_trainer(cfg, batch_statistics: bool = False, test_batches: int | None = None) -> L.Trainer:
     """A trainer that tests as the run did: on its accelerator, at its own precision (so that an
     evaluation without overrides reproduces the run's test); with `batch_statistics`, BatchNorm
-    uses each test batch's statistics (BatchStatistics)."""
+    uses each test batch's statistics (BatchStatistics); with `test_batches`, only the first so many."""
     check_precision(cfg.trainer.precision)
     quiet_lightning()
     return L.Trainer(
@@ -115,6 +115,7 @@ def evaluation_trainer(cfg, batch_statistics: bool = False) -> L.Trainer:
         accelerator=cfg.trainer.accelerator,
         precision=cfg.trainer.precision,
         devices=1,
+        limit_test_batches=1.0 if test_batches is None else test_batches,
     )
 
 

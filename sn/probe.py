@@ -35,7 +35,7 @@ from sn.nn.blocks import SurfaceBlock
 from sn.nn.fused import elu
 from sn.nn.operators.learned import Learned
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
-from sn.predict import load_run
+from sn.predict import evaluation_trainer, load_run
 from sn.tasks.statistics import recompute_running_statistics
 from sn.train import build_data, build_task, quiet_lightning
 
@@ -108,16 +108,7 @@ class _Recorder:
 def probe_task(task, datamodule, cfg, batches: int) -> list[dict]:
     """Each learned block's R² of COMPARISONS for `task` on the first `batches` test batches."""
     recorder = _Recorder(task)
-    trainer = L.Trainer(
-        logger=False,
-        enable_checkpointing=False,
-        enable_model_summary=False,
-        enable_progress_bar=False,
-        accelerator=cfg.trainer.accelerator,
-        precision=cfg.trainer.precision,
-        devices=1,
-        limit_test_batches=batches,
-    )
+    trainer = evaluation_trainer(cfg, test_batches=batches)
     try:
         trainer.test(task, datamodule=datamodule, verbose=False)
     finally:
@@ -125,13 +116,13 @@ def probe_task(task, datamodule, cfg, batches: int) -> list[dict]:
     rows = []
     for (backbone, index), per_batch in sorted(recorder.batches.items()):
         half = len(per_batch) // 2
-        stacked = lambda part, name: np.concatenate([b[name].numpy() for b in part])  # noqa: E731
+        fit, scored = (
+            {name: np.concatenate([b[name].numpy() for b in part]) for name in part[0]}
+            for part in (per_batch[:half], per_batch[half:])
+        )
         row = {"backbone": backbone, "block": index}
         for target, source in COMPARISONS:
-            row[f"{target} ~ {source}"] = explained(
-                (stacked(per_batch[:half], source), stacked(per_batch[:half], target)),
-                (stacked(per_batch[half:], source), stacked(per_batch[half:], target)),
-            )
+            row[f"{target} ~ {source}"] = explained((fit[source], fit[target]), (scored[source], scored[target]))
         rows.append(row)
     return rows
 

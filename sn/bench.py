@@ -184,13 +184,14 @@ def bench_step(
         for timing, precision in timings:
             timing.step(precision)
             timing.linears_only(precision)
-    step_times = {key: [] for key in range(len(timings))}
-    bound_times = {key: [] for key in range(len(timings))}
+    # One list of step times and one of bound times per timing, in the order of `timings`.
+    step_times = [[] for _ in timings]
+    bound_times = [[] for _ in timings]
     for _ in range(repeats):  # interleaved, so drift hits all alike
         for key, (timing, precision) in enumerate(timings):
             step_times[key].append(timed(timing.step, precision))
             bound_times[key].append(timed(timing.linears_only, precision))
-    medians = {key: (statistics.median(step_times[key]), statistics.median(bound_times[key])) for key in step_times}
+    medians = [(statistics.median(s), statistics.median(b)) for s, b in zip(step_times, bound_times)]
     first = precisions[0]
     step_s, bound_s = medians[0]
     by_precision = {}
@@ -203,7 +204,7 @@ def bench_step(
                 by_precision[f"step_{p}_over_{first}"] = s / step_s
     compared = {}
     if other:
-        other_step, other_bound = medians[len(timings) - 1]
+        other_step, other_bound = medians[-1]
         compared = {
             "against": against,
             "against_params": count_parameters(other.net),

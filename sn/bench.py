@@ -111,8 +111,11 @@ class _StepBench:
         ]
 
     def step(self, precision: str = "32-true"):
+        # A new batch object each step, as in training: what operators derive once per batch
+        # (MeshBatch.derived) is computed again, not read from the previous step's cache.
+        data = self.data.to(self.device)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=precision == "bf16-mixed"):
-            loss = self.net.loss(self.data).mean()
+            loss = self.net.loss(data).mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

@@ -17,7 +17,7 @@ from sn.nn import SurfaceNetwork
 from sn.nn.blocks import SurfaceBlock
 from sn.nn.operators import FaceStream
 from sn.nn.operators.learned import CornerCoefficients, Learned
-from sn.nn.sparse import CornerBlockLayout, apply_quaternion_operator, corner_block_product
+from sn.nn.sparse import apply_quaternion_operator
 
 NAMES = sorted(set(Learned.fields) | {"dirac", "dirac_adj", "laplacian"})
 # ELU is the identity above 0: hidden units offset by this much pass the edge through unchanged.
@@ -61,32 +61,6 @@ def meshes():
     geometry, *_ = Learned.corner_geometry(_batch(meshes), torch.float32)
     assert geometry[..., :3].abs().max() < OFFSET  # the construction above holds on these meshes
     return meshes
-
-
-def _dense_blocks(coefficients, corner_vertex, vertices, to_faces):
-    """The block matrix of per-corner blocks, entry by entry: the reference for the block CSR."""
-    faces = len(corner_vertex) // 3
-    shape = (4 * faces, 4 * vertices) if to_faces else (4 * vertices, 4 * faces)
-    dense = torch.zeros(shape, dtype=coefficients.dtype)
-    for corner, vertex in enumerate(corner_vertex.tolist()):
-        f = corner // 3
-        rows, columns = (f, vertex) if to_faces else (vertex, f)
-        dense[4 * rows : 4 * rows + 4, 4 * columns : 4 * columns + 4] += coefficients[corner]
-    return dense
-
-
-@pytest.mark.parametrize("to_faces", [True, False])
-def test_the_corner_block_product_is_the_block_matrix_product_and_passes_gradcheck(meshes, to_faces):
-    batch = _batch(meshes[1:])  # the 9 x 9 patch: a gradcheck's Jacobian is one column per input
-    layout = CornerBlockLayout.of(batch.operator("corner_incidence"))
-    faces, vertices = len(layout.corner_vertex) // 3, layout.vertices
-    generator = torch.Generator().manual_seed(0)
-    coefficients = torch.randn(3 * faces, 4, 4, generator=generator, dtype=torch.float64, requires_grad=True)
-    x = torch.randn(vertices if to_faces else faces, 8, generator=generator, dtype=torch.float64, requires_grad=True)
-    dense = _dense_blocks(coefficients.detach(), layout.corner_vertex, vertices, to_faces)
-    expected = (dense @ x.detach().reshape(-1, 2)).reshape(-1, 8)
-    assert torch.allclose(corner_block_product(x, coefficients, layout, to_faces), expected, atol=1e-12)
-    assert torch.autograd.gradcheck(lambda a, k: corner_block_product(a, k, layout, to_faces), (x, coefficients))
 
 
 def test_dirac_and_its_adjoint_are_learned_operators(meshes):

@@ -5,10 +5,11 @@ corner's coefficient computed from that corner's geometry by a small network of 
 import torch
 from torch import nn
 
+from sn.batch import SparseOperator, quiet_sparse_csr_warnings
 from sn.errors import ConfigError
 from sn.nn.fused import elu
 from sn.nn.operators.base import Operator
-from sn.nn.sparse import CornerBlockLayout, corner_block_product
+from sn.nn.sparse import apply_operator
 
 # Left multiplication by a quaternion q = (a, b, c, d) as a 4x4 block: entry (r, s) is
 # SIGN[r, s] * q[COMPONENT[r, s]] (as sn.geometry.operators lays out D); as a linear map of q,
@@ -83,12 +84,10 @@ class Learned(Operator):
         return [self.faces_to_vertices(b, meshes), a]
 
     @staticmethod
-    def corner_geometry(meshes, dtype: torch.dtype):
-        """Per corner its 12 input features (m, 3, 12); per face A_f^(1/2) (m, 1, 1); per corner
-        the second stage's weight A_f^(1/2) / m_v (m, 3, 1, 1), all in `dtype` (the stream's); and
-        the two stages' block-CSR layout (CornerBlockLayout): computed once per batch
-        (MeshBatch.derived)."""
-        layout = meshes.derived("corner blocks", lambda: CornerBlockLayout.of(meshes.operator("corner_incidence")))
+    def corner_geometry(meshes, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, SparseOperator]:
+        """Per corner its 12 input features (m, 3, 12) and per face A_f^(1/2) (m, 1, 1), in `dtype`
+        (the stream's), and the incidence weighted by 1 / m_v (vertices x corners, float32, as the
+        sparse products take it): computed once per batch (MeshBatch.derived)."""
 
         def compute():
             root_area = meshes.operator("face_areas").sqrt()
@@ -96,19 +95,37 @@ class Learned(Operator):
             following = torch.stack([edges, edges.roll(-1, dims=1), edges.roll(-2, dims=1)], dim=2).flatten(2)
             normals = meshes.operator("face_normals")[:, None, :].expand(-1, 3, -1)
             features = torch.cat([following, normals], dim=2)
-            inverse_mass = meshes.operator("vertex_areas")[layout.corner_vertex, 0].view(-1, 3) ** -1
-            to_vertices = (root_area * inverse_mass)[:, :, None, None]
-            return features.to(dtype), root_area[:, :, None].to(dtype), to_vertices.to(dtype)
+            incidence, inverse_mass = meshes.operator("corner_incidence"), meshes.operator("vertex_areas")[:, 0] ** -1
+            by_vertex, by_corner = incidence.matrix, incidence.transpose
+            rows = inverse_mass.repeat_interleave(by_vertex.crow_indices().diff(), output_size=by_corner.shape[0])
+            with quiet_sparse_csr_warnings():  # the incidence's own layout, with other values
+                weighted = SparseOperator(
+                    torch.sparse_csr_tensor(
+                        by_vertex.crow_indices(), by_vertex.col_indices(), rows, by_vertex.shape, check_invariants=False
+                    ),
+                    torch.sparse_csr_tensor(
+                        by_corner.crow_indices(),
+                        by_corner.col_indices(),
+                        inverse_mass[by_corner.col_indices().long()],
+                        by_corner.shape,
+                        check_invariants=False,
+                    ),
+                )
+            return features.to(dtype), root_area[:, :, None].to(dtype), weighted
 
-        features, root_area, to_vertices = meshes.derived(("learned", dtype), compute)
-        return features, root_area, to_vertices, layout
+        return meshes.derived(("learned", dtype), compute)
 
     def vertices_to_faces(self, x: torch.Tensor, meshes) -> torch.Tensor:
-        features, root_area, _, layout = self.corner_geometry(meshes, x.dtype)
+        features, root_area, _ = self.corner_geometry(meshes, x.dtype)
+        incidence = meshes.operator("corner_incidence")
+        # Each corner's vertex features (3m, C), gathered by the incidence's transpose.
+        corners = apply_operator(SparseOperator(incidence.transpose, incidence.matrix), x)
         q = left_multiplication(self.to_faces(features) / root_area)  # (m, 3, 4, 4), A_f^(-1/2) folded in
-        return corner_block_product(x, q.view(-1, 4, 4), layout, to_faces=True)
+        y = torch.einsum("mjab,mjbk->mak", q, corners.view(-1, 3, 4, x.shape[1] // 4))
+        return y.reshape(-1, x.shape[1])
 
     def faces_to_vertices(self, y: torch.Tensor, meshes) -> torch.Tensor:
-        features, _, to_vertices, layout = self.corner_geometry(meshes, y.dtype)
-        p = left_multiplication(self.to_vertices(features)) * to_vertices  # A_f^(1/2) / m_v folded in
-        return corner_block_product(y, p.view(-1, 4, 4), layout, to_faces=False)
+        features, root_area, weighted_incidence = self.corner_geometry(meshes, y.dtype)
+        p = left_multiplication(self.to_vertices(features) * root_area)  # (m, 3, 4, 4), A_f^(1/2) folded in
+        messages = torch.einsum("mjab,mbk->mjak", p, y.view(-1, 4, y.shape[1] // 4))
+        return apply_operator(weighted_incidence, messages.reshape(-1, y.shape[1]))

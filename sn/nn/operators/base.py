@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from sn.batch import MeshBatch
+from sn.errors import ConfigError
 from sn.nn.fused import elu
 
 
@@ -92,6 +93,19 @@ class Operator(nn.Module):
 
     def extra_repr(self) -> str:
         return self.name
+
+
+class QuaternionOperator(Operator):
+    """An operator on quaternion features (channel a·q + k is component a of quaternion k, as
+    sn.nn.sparse.apply_quaternion_operator reads them), so its width is a multiple of 4."""
+
+    @classmethod
+    def check_width(cls, width: int) -> None:
+        if width % 4:
+            raise ConfigError(
+                f"model.width={width}: the {cls.name} operator acts on quaternion features, "
+                "so the width must be a multiple of 4 (the paper uses 128)"
+            )
 
 
 OPERATORS: dict[str, type[Operator]] = {}

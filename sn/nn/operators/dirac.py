@@ -1,24 +1,15 @@
 """The Dirac network's operator (Eqs. 3-4)."""
 
-from sn.errors import ConfigError
-from sn.nn.operators.base import Operator
+from sn.nn.operators.base import QuaternionOperator
 from sn.nn.sparse import apply_quaternion_operator
 
 
-class Dirac(Operator):
+class Dirac(QuaternionOperator):
     """The first half writes faces, y' = C·D x + E·y (Eq. 3); the second writes vertices,
     x' = A·D* y' + B·x (Eq. 4), with D the quaternion Dirac operator (sn.geometry.dirac) and D*
     its adjoint. One block is vertex -> face -> vertex: one ring."""
 
     name, rings, fields, carries_faces = "dirac", 1, ("dirac", "dirac_adj"), True
-
-    @classmethod
-    def check_width(cls, width: int) -> None:
-        if width % 4:
-            raise ConfigError(
-                f"model.width={width}: the Dirac model splits features into quaternions, "
-                "so the width must be a multiple of 4 (the paper uses 128)"
-            )
 
     def first(self, a, faces, meshes):
         return [apply_quaternion_operator(meshes.operator("dirac"), a), faces.activated]

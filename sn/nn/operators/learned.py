@@ -6,9 +6,8 @@ import torch
 from torch import nn
 
 from sn.batch import SparseOperator, quiet_sparse_csr_warnings
-from sn.errors import ConfigError
 from sn.nn.fused import elu
-from sn.nn.operators.base import Operator
+from sn.nn.operators.base import QuaternionOperator
 from sn.nn.sparse import apply_operator
 
 # Left multiplication by a quaternion q = (a, b, c, d) as a 4x4 block: entry (r, s) is
@@ -37,7 +36,7 @@ class CornerCoefficients(nn.Module):
         return self.out(elu(self.hidden(geometry)))
 
 
-class Learned(Operator):
+class Learned(QuaternionOperator):
     """vertex -> face -> vertex, as Dirac's block (first half writes faces, second half vertices),
     with learned quaternion coefficients q_fj and p_fj for corner j of face f:
 
@@ -68,14 +67,6 @@ class Learned(Operator):
         super().__init__(width)
         self.to_faces = CornerCoefficients(12, self.hidden)
         self.to_vertices = CornerCoefficients(12, self.hidden)
-
-    @classmethod
-    def check_width(cls, width: int) -> None:
-        if width % 4:
-            raise ConfigError(
-                f"model.width={width}: the learned operator acts on quaternion features, "
-                "so the width must be a multiple of 4"
-            )
 
     def first(self, a, faces, meshes):
         return [self.vertices_to_faces(a, meshes), faces.activated]

@@ -3,43 +3,78 @@ pools runs trained in different sessions (a sweep run seed by seed, whose output
 outlive their session).
 
 For each run folder below SWEEP (one with .hydra/overrides.yaml) it copies what sn.report reads:
-results.json or failed.json, .hydra/config.yaml and overrides.yaml, and the TensorBoard scalars
-(the curves behind "Still improving?"), rewritten into one events file without the images and
-checkpoints that make a run folder megabytes. `python -m sn.report DEST` then reads them as it
-reads the run folders. The run folders are untrusted input (sn.runs): no symbolic link in one is
-followed, and the archive is written only inside DEST, into folders it makes.
+results.json or failed.json, .hydra/config.yaml and overrides.yaml, each evaluation's
+results.json (the robustness table), and the TensorBoard scalars (the curves behind "Still
+improving?"), rewritten into one events file without the images and checkpoints that make a run
+folder megabytes. `python -m sn.report DEST` then reads them as it reads the run folders, but
+draws no figure (that needs checkpoints). The run folders are untrusted input (sn.runs): no
+symbolic link in one is followed, and the archive is written only inside DEST, into folders it
+makes.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import shutil
+import stat
 from pathlib import Path
 
-from sn.runs import RUN_CONFIG, RunFolderError
+from sn.report import EVALUATIONS
+from sn.runs import RUN_CONFIG, RunFolderError, claimed
 
 RECORDS = ("results.json", "failed.json", str(RUN_CONFIG), ".hydra/overrides.yaml")
 
 
-def _plain_file(path: Path, top: Path) -> bool:
-    """Whether `path` is a regular file reached from `top` through no symbolic link (an error if
-    one is on the way)."""
+def _no_link_on_the_way(path: Path, top: Path) -> None:
     here = top
     for part in path.relative_to(top).parts:
         here = here / part
         if here.is_symlink():
             raise RunFolderError(f"{here}: a symbolic link in a run folder; sn.archive follows none")
-    return path.is_file()
 
 
-def _events_folder(run: Path) -> Path | None:
+def _plain_file(path: Path, top: Path) -> bool:
+    """Whether `path` exists, as a regular file reached from `top` through no symbolic link: an
+    error if a link is on the way or the file is not regular (a FIFO or device would hang a read)."""
+    _no_link_on_the_way(path, top)
+    if not path.exists():
+        return False
+    if not stat.S_ISREG(os.lstat(path).st_mode):
+        raise RunFolderError(f"{path}: not a regular file; sn.archive reads only regular files from a run folder")
+    return True
+
+
+def _plain_folder(path: Path, top: Path) -> bool:
+    """Whether `path` is a folder reached from `top` through no symbolic link (an error if one is)."""
+    _no_link_on_the_way(path, top)
+    return path.is_dir()
+
+
+def _records(run: Path, top: Path) -> list[str]:
+    """The run's records that exist, relative to it: RECORDS and each evaluation's results.json
+    (sn.report's robustness table), every one checked by _plain_file."""
+    names = [name for name in RECORDS if _plain_file(run / name, top)]
+    evaluations = run / EVALUATIONS
+    if _plain_folder(evaluations, top):
+        for folder in sorted(evaluations.iterdir()):
+            if _plain_folder(folder, top) and _plain_file(folder / "results.json", top):
+                names.append(str((folder / "results.json").relative_to(run)))
+    return names
+
+
+def _events_folder(run: Path, top: Path) -> Path | None:
     """Where the run's TensorBoard events are (runs trained before issue 36 wrote them to
-    tensorboard/, as sn.report.logged_losses reads them), or None."""
+    tensorboard/, as sn.report.logged_losses reads them), or None. TensorBoard reads every file
+    with 'tfevents' in its name there, so each of those is checked."""
     for folder in (run, run / "tensorboard"):
-        files = sorted(folder.glob("events.out.tfevents.*"))
+        if not _plain_folder(folder, top):
+            continue
+        files = sorted(path for path in folder.iterdir() if "tfevents" in path.name)
         if files:
             for path in files:
-                _plain_file(path, run)
+                _plain_file(path, top)
             return folder
     return None
 
@@ -64,34 +99,36 @@ def _copy_scalars(events_folder: Path, target: Path) -> int:
     return points
 
 
-def archive(sweep: Path, dest: Path) -> list[tuple[Path, int]]:
+def archive(sweep: Path, dest: Path, force: bool = False) -> list[tuple[Path, int]]:
     """Copy the records of every run below `sweep` into the same relative folder below `dest`;
-    (run folder, scalar points kept) for each."""
+    (run folder, scalar points kept) for each. Each run's folder in `dest` is made by this call
+    (an earlier one refused unless `force`), through real folders only, and every folder made is
+    removed again if anything fails, so that a failure leaves no part-archive."""
     sweep, kept = sweep.resolve(), []
     runs = sorted(path.parent.parent for path in sweep.rglob(".hydra/overrides.yaml"))
     if not runs:
         raise RunFolderError(f"{sweep}: no run folders (with .hydra/overrides.yaml) below it")
-    targets = [dest / run.relative_to(sweep) for run in runs]
-    # Everything checked before anything is written, so that a refusal leaves no part-archive.
-    for target in targets:
-        if target.exists():
-            raise RunFolderError(f"{target} exists: archive into a new folder, or remove it first")
-    plans = [([name for name in RECORDS if _plain_file(run / name, sweep)], _events_folder(run)) for run in runs]
-    for run, target, (records, events) in zip(runs, targets, plans):
-        (target / ".hydra").mkdir(parents=True)
-        for name in records:
-            shutil.copyfile(run / name, target / name, follow_symlinks=False)
-        kept.append((run, 0 if events is None else _copy_scalars(events, target)))
+    plans = [(run, _records(run, sweep), _events_folder(run, sweep)) for run in runs]  # all checked first
+    with contextlib.ExitStack() as made:
+        targets = [
+            made.enter_context(claimed(dest, run.relative_to(sweep), force, "an archived run")) for run, _, _ in plans
+        ]
+        for (run, records, events), target in zip(plans, targets):
+            for name in records:
+                (target / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(run / name, target / name, follow_symlinks=False)
+            kept.append((run, 0 if events is None else _copy_scalars(events, target)))
     return kept
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m sn.archive", description=__doc__.split("\n\n")[0])
     parser.add_argument("sweep", type=Path, help="a sweep folder (or one run folder)")
-    parser.add_argument("dest", type=Path, help="a new folder for the records, e.g. docs/results/runs/<sweep>")
+    parser.add_argument("dest", type=Path, help="a folder for the records, e.g. docs/results/runs/<sweep>")
+    parser.add_argument("--force", action="store_true", help="replace runs archived there before")
     args = parser.parse_args(argv)
     try:
-        kept = archive(args.sweep, args.dest)
+        kept = archive(args.sweep, args.dest, args.force)
     except RunFolderError as err:
         raise SystemExit(f"error: {err}") from None
     for run, points in kept:

@@ -41,13 +41,30 @@ def test_an_archived_sweep_reports_as_the_sweep_does_without_checkpoints_or_imag
     sweep = tmp_path / "sweep"
     for model, mean in (("dirac", 30.0), ("laplace", 40.0)):
         _run(sweep / f"seed=0,model={model}", model, mean)
+    evaluation = sweep / "seed=0,model=dirac" / "evaluations" / "perturb=noise"
+    evaluation.mkdir(parents=True)
+    (evaluation / "results.json").write_text(json.dumps({"test": {"mean": 35.0}, "steps": 1000}))
+    failed = sweep / "seed=0,model=mlp"
+    (failed / ".hydra").mkdir(parents=True)
+    (failed / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["model=mlp", "seed=0"]))
+    (failed / ".hydra" / "config.yaml").write_text(
+        (sweep / "seed=0,model=dirac" / ".hydra" / "config.yaml").read_text()
+    )
+    (failed / "failed.json").write_text(json.dumps({"error": "ConfigError", "message": "a user error"}))
     kept = tmp_path / "kept"
     archive.main([str(sweep), str(kept)])
-    assert "archived 2 runs" in capsys.readouterr().out
+    assert "archived 3 runs" in capsys.readouterr().out
 
     source, copy = sweep / "seed=0,model=dirac", kept / "seed=0,model=dirac"
     assert not (copy / "checkpoints").exists()
-    assert (copy / "results.json").read_text() == (source / "results.json").read_text()
+    for name in (
+        "results.json",
+        ".hydra/config.yaml",
+        ".hydra/overrides.yaml",
+        "evaluations/perturb=noise/results.json",
+    ):
+        assert (copy / name).read_text() == (source / name).read_text()
+    assert (kept / "seed=0,model=mlp" / "failed.json").read_text() == (failed / "failed.json").read_text()
     events = {}
     for folder in (source, copy):
         accumulator = EventAccumulator(str(folder), size_guidance={"scalars": 0, "images": 0})
@@ -59,22 +76,58 @@ def test_an_archived_sweep_reports_as_the_sweep_does_without_checkpoints_or_imag
         )
     assert events[source][0] == ["test_sequence_0"] and events[copy][0] == []
     assert events[copy][1] == events[source][1] and len(events[copy][1]["loss/train"]) == 100
-    assert report.report([kept]) == report.report([sweep]).replace(str(sweep), str(kept))
+    table = report.report([sweep])
+    assert "a user error" in table and "perturb=noise" in table
+    assert report.report([kept]) == table.replace(str(sweep), str(kept))
 
 
-def test_a_symbolic_link_in_a_run_folder_is_refused_and_an_archived_run_kept(tmp_path):
+def test_a_run_from_before_issue_36_keeps_the_curves_of_its_tensorboard_folder(tmp_path):
     sweep = tmp_path / "sweep"
     _run(sweep / "model=dirac", "dirac", 30.0)
+    run = sweep / "model=dirac"
+    (run / "tensorboard").mkdir()
+    for path in run.glob("events.out.tfevents.*"):
+        path.rename(run / "tensorboard" / path.name)
     archive.archive(sweep, tmp_path / "kept")
-    _run(tmp_path / "later" / "model=laplace", "laplace", 40.0)  # a later session's seed, beside it
-    archive.archive(tmp_path / "later", tmp_path / "kept")
-    assert sorted(path.name for path in (tmp_path / "kept").iterdir()) == ["model=dirac", "model=laplace"]
-    with pytest.raises(RunFolderError, match="exists"):
-        archive.archive(sweep, tmp_path / "kept")
+    assert report.logged_losses(tmp_path / "kept" / "model=dirac") == report.logged_losses(run)
+    assert len(report.logged_losses(run)["training"]) == 100
 
+
+def test_later_seeds_go_beside_earlier_ones_and_a_refusal_leaves_no_part_archive(tmp_path):
+    _run(tmp_path / "first" / "seed=0,model=dirac", "dirac", 30.0)
+    archive.archive(tmp_path / "first", tmp_path / "kept")
+    later = tmp_path / "later"  # a later session's seed, whose run folders are named apart
+    for model in ("dirac", "laplace"):
+        _run(later / f"seed=1,model={model}", model, 50.0)
+    archive.archive(later, tmp_path / "kept")
+    assert sorted(path.name for path in (tmp_path / "kept").iterdir()) == [
+        "seed=0,model=dirac",
+        "seed=1,model=dirac",
+        "seed=1,model=laplace",
+    ]
+    with pytest.raises(RunFolderError, match="already holds an archived run"):
+        archive.archive(later, tmp_path / "kept")
+    # Only the second run's folder is taken: the first, made before the refusal, is removed again.
+    (tmp_path / "partly" / "seed=1,model=laplace").mkdir(parents=True)
+    with pytest.raises(RunFolderError, match="already holds an archived run"):
+        archive.archive(later, tmp_path / "partly")
+    assert [path.name for path in (tmp_path / "partly").iterdir()] == ["seed=1,model=laplace"]
+    archive.archive(later, tmp_path / "partly", force=True)
+    assert (tmp_path / "partly" / "seed=1,model=dirac" / "results.json").is_file()
+
+
+def test_a_symbolic_link_in_a_run_folder_is_refused_before_anything_is_written(tmp_path):
+    sweep = tmp_path / "sweep"
+    _run(sweep / "model=dirac", "dirac", 30.0)
     outside = tmp_path / "private.json"
     outside.write_text("{}")
-    (sweep / "model=dirac" / "results.json").unlink()
-    (sweep / "model=dirac" / "results.json").symlink_to(outside)
+    run = sweep / "model=dirac"
+    (run / "results.json").unlink()
+    (run / "results.json").symlink_to(outside)
     with pytest.raises(RunFolderError, match="symbolic link"):
         archive.archive(sweep, tmp_path / "elsewhere")
+    (run / "results.json").unlink()
+    (run / "x.tfevents.other").symlink_to(outside)  # TensorBoard reads any file named *tfevents*
+    with pytest.raises(RunFolderError, match="symbolic link"):
+        archive.archive(sweep, tmp_path / "elsewhere")
+    assert not (tmp_path / "elsewhere").exists()

@@ -103,8 +103,8 @@ class QuaternionOperator(Operator):
     def check_width(cls, width: int) -> None:
         if width % 4:
             raise ConfigError(
-                f"model.width={width}: the {cls.name} operator acts on quaternion features, "
-                "so the width must be a multiple of 4 (the paper uses 128)"
+                f"model.width={width}: the {cls.__name__} model splits features into quaternions, "
+                "so the width must be a multiple of 4 (the paper's Dirac model uses 128)"
             )
 
 

@@ -112,3 +112,32 @@ def test_the_report_says_a_flat_run_stopped_and_a_descending_one_did_not(runs):
     flat_row, falling_row = rows["MLP (flat)"], rows["MLP (falling)"]
     assert flat_row[4] == "+0.0%" and flat_row[6].startswith("no trend") and flat_row[7] == "yes"
     assert float(falling_row[4].rstrip("%")) < -5 and falling_row[7] == "no"
+
+
+def test_no_stop_is_signalled_before_min_steps_so_none_is_acted_on_later():
+    from types import SimpleNamespace
+
+    from sn.tasks.stopping import VALIDATION_MEDIAN
+
+    def stops(callback) -> list[int]:
+        trainer = SimpleNamespace(
+            sanity_checking=False,
+            state=SimpleNamespace(fn="fit"),
+            log_every_n_steps=10,
+            should_stop=False,
+            strategy=SimpleNamespace(broadcast=lambda value, src=0: value),
+            callback_metrics={},
+        )
+        signalled = []
+        for validation in range(100, 801, 100):  # a flat run: the criterion holds from early on
+            callback.training += [
+                (step - 1, 2.0 + 0.01 * (step // 10 % 2)) for step in range(validation - 90, validation + 1, 10)
+            ]
+            trainer.global_step, trainer.should_stop = validation, False
+            trainer.callback_metrics[VALIDATION_MEDIAN] = torch.tensor(1.0 + 0.001 * (validation // 100 % 2))
+            callback.on_validation_end(trainer, None)
+            signalled += [validation] * trainer.should_stop
+        return signalled
+
+    assert stops(StopWhenStoppedImproving(min_medians=3))[0] < 600
+    assert stops(StopWhenStoppedImproving(min_medians=3, min_steps=600))[0] == 600

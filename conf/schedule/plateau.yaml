@@ -18,6 +18,7 @@ callbacks:
   stop_when_stopped_improving:
     _target_: sn.tasks.stopping.StopWhenStoppedImproving
     min_medians: 5
+    min_steps: 0             # a floor under this stop; not trainer.min_steps (sn.tasks.stopping)
   stop_at_lr_floor:
     _target_: lightning.pytorch.callbacks.EarlyStopping
     monitor: schedule/lr

@@ -90,14 +90,21 @@ class StopWhenStoppedImproving(L.Callback):
     medians cannot pass for a plateau. At one validation every 125 steps, the last fifth first
     holds 5 medians at step 1,875. The decision is rank 0's, broadcast, as rank 0's curves are the
     ones logged; the curves so far are kept in checkpoints, so that a resumed run decides on the
-    whole run."""
+    whole run.
 
-    def __init__(self, min_medians: int = 5) -> None:
+    `min_steps`: nor is it asked before this step. Lightning's own trainer.min_steps is no floor
+    for this stop: a stop signalled before it is kept and acted on at min_steps, even when the run
+    has started to improve again since (measured: docs/results/temporal-diagnosis.md, Laplace
+    seed 2, which stopped at 4,000 on the signal of step 2,250 with its median still falling)."""
+
+    def __init__(self, min_medians: int = 5, min_steps: int = 0) -> None:
         if min_medians < 2:
             raise ConfigError(
                 f"callbacks.stop_when_stopped_improving.min_medians={min_medians}: the median's line needs at least 2"
             )
-        self.min_medians = min_medians
+        if min_steps < 0:
+            raise ConfigError(f"callbacks.stop_when_stopped_improving.min_steps={min_steps}: give a step count >= 0")
+        self.min_medians, self.min_steps = min_medians, min_steps
         self.training: list[tuple[int, float]] = []
         self.medians: list[tuple[int, float]] = []
 
@@ -118,7 +125,11 @@ class StopWhenStoppedImproving(L.Callback):
         self.medians.append((trainer.global_step - 1, float(value)))
         steps = trainer.global_step
         training, median = run_trends(self.training, self.medians, steps)
-        stop = len(median.points) >= self.min_medians and stopped_improving(training, median) is True
+        stop = (
+            steps >= self.min_steps
+            and len(median.points) >= self.min_medians
+            and stopped_improving(training, median) is True
+        )
         stop = trainer.strategy.broadcast(stop, src=0)
         if stop:
             trainer.should_stop = True

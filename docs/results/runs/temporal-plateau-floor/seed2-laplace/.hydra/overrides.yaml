@@ -1,0 +1,3 @@
+- model=laplace
+- seed=2
+- +trainer.min_steps=4000

@@ -21,7 +21,7 @@ import shutil
 import stat
 from pathlib import Path
 
-from sn.report import EVALUATIONS
+from sn.report import EVALUATIONS, events_folder
 from sn.runs import RUN_CONFIG, RunFolderError, claimed
 
 RECORDS = ("results.json", "failed.json", str(RUN_CONFIG), ".hydra/overrides.yaml")
@@ -65,18 +65,15 @@ def _records(run: Path, top: Path) -> list[str]:
 
 
 def _events_folder(run: Path, top: Path) -> Path | None:
-    """Where the run's TensorBoard events are (runs trained before issue 36 wrote them to
-    tensorboard/, as sn.report.logged_losses reads them), or None. TensorBoard reads every file
-    with 'tfevents' in its name there, so each of those is checked."""
-    for folder in (run, run / "tensorboard"):
-        if not _plain_folder(folder, top):
-            continue
-        files = sorted(path for path in folder.iterdir() if "tfevents" in path.name)
-        if files:
-            for path in files:
-                _plain_file(path, top)
-            return folder
-    return None
+    """sn.report's events folder of the run, or None where it holds no events. TensorBoard reads
+    every file with 'tfevents' in its name there, so each of those is checked by _plain_file."""
+    folder = events_folder(run)
+    if not _plain_folder(folder, top):
+        return None
+    files = [path for path in folder.iterdir() if "tfevents" in path.name]
+    for path in files:
+        _plain_file(path, top)
+    return folder if files else None
 
 
 def _copy_scalars(events_folder: Path, target: Path) -> int:

@@ -187,15 +187,20 @@ TRENDS = {
 }
 
 
+def events_folder(run_dir: Path) -> Path:
+    """The folder of the run's TensorBoard events: the run folder, or the tensorboard/ subfolder
+    that runs trained before issue 36 wrote them to."""
+    earlier = run_dir / "tensorboard"
+    return earlier if earlier.is_dir() and not any(run_dir.glob("events.out.tfevents.*")) else run_dir
+
+
 def logged_losses(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     """The (step, value) points of each of TRENDS logged to the run's TensorBoard events, in step
     order; a step logged twice (a resumed run) keeps the value written last, by wall time: the
     event files' names do not sort in writing order (their counter suffix sorts as text)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    earlier = run_dir / "tensorboard"
-    folder = earlier if earlier.is_dir() and not any(run_dir.glob("events.out.tfevents.*")) else run_dir
-    events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
+    events = EventAccumulator(str(events_folder(run_dir)), size_guidance={"scalars": 0})
     events.Reload()
     tags = set(events.Tags()["scalars"])
     found = {}

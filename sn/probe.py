@@ -1,4 +1,4 @@
-"""What a learned operator learned: `python -m sn.probe <run folder> [--batches N] [--json]`.
+"""What a learned operator learned: `python -m sn.probe <run folder> [...] [--batches N] [--json]`.
 
 The paper's conclusion asks whether a learned operator recovers Dirac. For each block of the
 run's network whose operator is learned (sn.nn.operators.learned), on the run's test meshes, this
@@ -17,12 +17,15 @@ determine the learned output, and 0 means they explain none of it beyond its mea
 are probed with BatchNorm statistics recomputed over the run's training batches (the trained
 checkpoint's are already so), so that the block inputs are those the network computes.
 
+Given several runs (seeds of one configuration), each cell is the mean (std) over the runs.
+
 Reading the run folder is as sn.predict reads one: untrusted input (sn.runs)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -153,18 +156,43 @@ def probe(run: Path, batches: int = 4) -> dict:
     }
 
 
-def probe_table(report: dict) -> str:
+def _blocks(report: dict) -> list[tuple[int, int]]:
+    return [(row["backbone"], row["block"]) for row in report["trained"]]
+
+
+def _spread(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.3f}"
+    return f"{statistics.fmean(values):.3f} ({statistics.stdev(values):.3f})"
+
+
+def probe_table(reports: list[dict]) -> str:
+    """Each learned block's R² at initialisation -> trained; over several runs, mean (std) of each."""
+    blocks = _blocks(reports[0])
+    for report in reports[1:]:
+        if _blocks(report) != blocks:
+            raise ConfigError(
+                f"{report['run']} has learned blocks {_blocks(report)}, {reports[0]['run']} {blocks}: "
+                "probe several runs only of one model (seeds of one configuration)"
+            )
+    runs = ", ".join(f"{report['run']} (step {report['steps']})" for report in reports)
+    over = f" Mean (std) over {len(reports)} runs." if len(reports) > 1 else ""
     lines = [
         f"R² of each learned block's output explained by a linear map of a fixed operator's features "
-        f"({report['run']}, step {report['steps']}; fitted on {report['batches'] // 2} test batches, "
-        f"scored on {report['batches'] - report['batches'] // 2}), at initialisation -> trained:",
+        f"({runs}; fitted on {reports[0]['batches'] // 2} test batches, scored on "
+        f"{reports[0]['batches'] - reports[0]['batches'] // 2}), at initialisation -> trained.{over}",
         "",
         "| Backbone | Block | " + " | ".join(f"{t} ~ {s}" for t, s in COMPARISONS) + " |",
         "|---|---|" + "---|" * len(COMPARISONS),
     ]
-    for initial, trained in zip(report["initial"], report["trained"]):
-        cells = [f"{initial[f'{t} ~ {s}']:.3f} -> {trained[f'{t} ~ {s}']:.3f}" for t, s in COMPARISONS]
-        lines.append(f"| {trained['backbone']} | {trained['block']} | " + " | ".join(cells) + " |")
+    for position, (backbone, block) in enumerate(blocks):
+        cells = [
+            " -> ".join(
+                _spread([report[when][position][f"{t} ~ {s}"] for report in reports]) for when in ("initial", "trained")
+            )
+            for t, s in COMPARISONS
+        ]
+        lines.append(f"| {backbone} | {block} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -172,16 +200,19 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m sn.probe", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("run", type=Path, help="a finished run folder of a model with learned blocks")
+    parser.add_argument(
+        "runs", type=Path, nargs="+", help="finished run folders of a model with learned blocks (several: its seeds)"
+    )
     parser.add_argument("--batches", type=int, default=4, help="test batches: half to fit, half to score")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--json", action="store_true", help='print one JSON object: {"runs": [each run\'s report]}')
     args = parser.parse_args(argv)
     try:
-        report = probe(args.run, args.batches)
+        reports = [probe(run, args.batches) for run in args.runs]
+        table = probe_table(reports)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
-    print(json.dumps(report) if args.json else probe_table(report))
+    print(json.dumps({"runs": reports}) if args.json else table)
 
 
 if __name__ == "__main__":

@@ -165,9 +165,39 @@ def test_the_probe_reads_a_run_folder_and_prints_each_learned_blocks_scores(tmp_
     run = smoke_run(tmp_path / "run", overrides + ["data.test_sequences=8", "data.batch_size=2"], cache_dir)
     capsys.readouterr()  # the training's progress bars
     probe.main([str(run), "--batches", "4", "--json"])
-    report = json.loads(capsys.readouterr().out)
+    (report,) = json.loads(capsys.readouterr().out)["runs"]
     assert [row["block"] for row in report["trained"]] == [0, 2] == [row["block"] for row in report["initial"]]
     for row in report["trained"] + report["initial"]:
         assert all(np.isfinite(row[f"{t} ~ {s}"]) and row[f"{t} ~ {s}"] <= 1 for t, s in probe.COMPARISONS)
     probe.main([str(run), "--batches", "4"])
     assert capsys.readouterr().out.count("\n| 0 | ") == 2
+    probe.main([str(run), str(run), "--batches", "4"])  # the same run twice: a spread of zero
+    table = capsys.readouterr().out
+    assert table.count("\n| 0 | ") == 2 and table.count("(0.000)") == 2 * 2 * len(probe.COMPARISONS)
+
+
+def _probe_report(run: str, blocks: list[int], scores: list[float]) -> dict:
+    from sn.probe import COMPARISONS
+
+    def rows(offset: float):
+        return [
+            {"backbone": 0, "block": block, **{f"{t} ~ {s}": score + offset for t, s in COMPARISONS}}
+            for block, score in zip(blocks, scores)
+        ]
+
+    return {"run": run, "steps": 100, "batches": 4, "initial": rows(-0.5), "trained": rows(0.0)}
+
+
+def test_the_probe_table_over_seeds_gives_each_cells_mean_and_sample_std_and_refuses_other_models():
+    from sn.errors import ConfigError
+    from sn.probe import COMPARISONS, probe_table
+
+    seeds = [_probe_report(f"seed={k}", [0, 2], [0.1 * k, 0.9]) for k in range(3)]
+    table = probe_table(seeds)
+    # block 0: trained 0.0, 0.1, 0.2 -> mean 0.1, sample std 0.1; initial 0.5 lower, same spread
+    assert "| 0 | 0 | " + " | ".join(["-0.400 (0.100) -> 0.100 (0.100)"] * len(COMPARISONS)) + " |" in table
+    assert "| 0 | 2 | " + " | ".join(["0.400 (0.000) -> 0.900 (0.000)"] * len(COMPARISONS)) + " |" in table
+    assert "Mean (std) over 3 runs" in table
+    assert "| 0 | 0 | " + " | ".join(["-0.500 -> 0.000"] * len(COMPARISONS)) + " |" in probe_table(seeds[:1])
+    with pytest.raises(ConfigError, match="seeds of one configuration"):
+        probe_table([seeds[0], _probe_report("other", [0, 2, 4], [0.1, 0.2, 0.3])])

@@ -97,7 +97,8 @@ def _copy_scalars(events_folder: Path, target: Path) -> int:
 
 
 def archive(sweep: Path, dest: Path, force: bool = False) -> list[tuple[Path, int]]:
-    """Copy the records of every run below `sweep` into the same relative folder below `dest`;
+    """Copy the records of every run below `sweep` into the same relative folder below `dest` (a run
+    folder given as `sweep` into dest/<its name>);
     (run folder, scalar points kept) for each. Each run's folder in `dest` is made by this call
     (an earlier one refused unless `force`), through real folders only, and every folder made is
     removed again if anything fails, so that a failure leaves no part-archive."""
@@ -106,9 +107,11 @@ def archive(sweep: Path, dest: Path, force: bool = False) -> list[tuple[Path, in
     if not runs:
         raise RunFolderError(f"{sweep}: no run folders (with .hydra/overrides.yaml) below it")
     plans = [(run, _records(run, sweep), _events_folder(run, sweep)) for run in runs]  # all checked first
+    # A run folder given alone goes into dest under its own name, beside the runs archived before.
+    named = sweep.parent if runs == [sweep] else sweep
     with contextlib.ExitStack() as made:
         targets = [
-            made.enter_context(claimed(dest, run.relative_to(sweep), force, "an archived run")) for run, _, _ in plans
+            made.enter_context(claimed(dest, run.relative_to(named), force, "an archived run")) for run, _, _ in plans
         ]
         for (run, records, events), target in zip(plans, targets):
             for name in records:

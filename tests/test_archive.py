@@ -116,6 +116,17 @@ def test_later_seeds_go_beside_earlier_ones_and_a_refusal_leaves_no_part_archive
     assert (tmp_path / "partly" / "seed=1,model=dirac" / "results.json").is_file()
 
 
+def test_run_folders_archived_one_at_a_time_go_beside_each_other_under_their_names(tmp_path, capsys):
+    for model, mean in (("dirac", 30.0), ("laplace", 50.0)):
+        _run(tmp_path / "sweep" / f"seed=0,model={model}", model, mean)
+        archive.archive(tmp_path / "sweep" / f"seed=0,model={model}", tmp_path / "kept")
+    assert sorted(path.name for path in (tmp_path / "kept").iterdir()) == ["seed=0,model=dirac", "seed=0,model=laplace"]
+    table = report.report([tmp_path / "sweep"])
+    assert report.report([tmp_path / "kept"]) == table.replace(str(tmp_path / "sweep"), str(tmp_path / "kept"))
+    with pytest.raises(RunFolderError, match="already holds an archived run"):
+        archive.archive(tmp_path / "sweep" / "seed=0,model=dirac", tmp_path / "kept")
+
+
 def test_a_symbolic_link_in_a_run_folder_is_refused_before_anything_is_written(tmp_path):
     sweep = tmp_path / "sweep"
     _run(sweep / "model=dirac", "dirac", 30.0)

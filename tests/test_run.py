@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from conftest import first_table_rows, tensorboard_meshes
 import torch
+import yaml
 from omegaconf import open_dict
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -522,5 +523,8 @@ def test_plateau_sweep_is_the_medium_sweep_trained_until_it_stops_with_seeds_out
     cfg = load_config(["experiment=medium", "schedule=plateau", "optimizer.lr=3e-3"])
     assert cfg.schedule._target_ == "sn.tasks.schedules.plateau"
     assert cfg.callbacks.stop_when_stopped_improving._target_ == "sn.tasks.stopping.StopWhenStoppedImproving"
-    for key in ("lr: 0.003", "max_steps: 7000", "val_check_interval: 125"):
-        assert key in composed
+    sweep = yaml.safe_load(composed)
+    assert sweep["optimizer"]["lr"] == 0.003 and sweep["trainer"]["val_check_interval"] == 125
+    # The cap keeps Dirac under 40 min; the stop's own floor, not trainer.min_steps (sn.tasks.stopping)
+    assert sweep["trainer"]["max_steps"] == 6500 and "min_steps" not in sweep["trainer"]
+    assert sweep["callbacks"]["stop_when_stopped_improving"]["min_steps"] == 4000

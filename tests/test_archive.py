@@ -116,7 +116,7 @@ def test_later_seeds_go_beside_earlier_ones_and_a_refusal_leaves_no_part_archive
     assert (tmp_path / "partly" / "seed=1,model=dirac" / "results.json").is_file()
 
 
-def test_run_folders_archived_one_at_a_time_go_beside_each_other_under_their_names(tmp_path, capsys):
+def test_run_folders_archived_one_at_a_time_go_beside_each_other_under_their_names(tmp_path):
     for model, mean in (("dirac", 30.0), ("laplace", 50.0)):
         _run(tmp_path / "sweep" / f"seed=0,model={model}", model, mean)
         archive.archive(tmp_path / "sweep" / f"seed=0,model={model}", tmp_path / "kept")

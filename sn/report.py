@@ -386,22 +386,38 @@ def task_table(runs: ReportRuns) -> str:
             groups.setdefault(run.group, []).append(run)
     shared = set.intersection(*(set(g) for g in groups)) if groups else set()
     lines = [
-        "| Model | " + " | ".join(c.title for c in columns) + " | Seeds | Welch p vs row above |",
-        "|---" * (len(columns) + 3) + "|",
+        "| Model | "
+        + " | ".join(c.title for c in columns)
+        + " | Seeds | Welch p vs row above | Welch p of the median vs row above |",
+        "|---" * (len(columns) + 4) + "|",
     ]
     baselines, omitted = runs.no_learning_and_why()
     for name, results in baselines.items():
         label = f"{no_learning_of(runs.task)[name][0]}, no learning"
-        lines.append(f"| {label} | " + " | ".join(_cell([c.value(results)], c) for c in columns) + " | - | |")
-    above = None
+        lines.append(f"| {label} | " + " | ".join(_cell([c.value(results)], c) for c in columns) + " | - | | |")
+    above = median_above = None
     ordered = sorted(groups.values(), key=_row_order)
     for group in ordered:
         label = configuration_label(group[0].model, group[0].group, shared)
         cells = [_cell([c.value(r.results) for r in group], c) for c in columns]
         metric = [r.results["test"]["mean"] for r in group]
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {len(group)} | {_versus_row_above(above, metric)} |")
-        above = metric
-    lines += [_unfinished_row(run, len(columns) + 1) for run in runs.runs if not run.results]
+        # The median per sample, tested too: a mean carried by a few blow-up samples (Laplace's on
+        # temporal) can hide a difference in the typical error, or make one up.
+        medians = [r.results["test"].get("median") for r in group]
+        medians = None if None in medians else medians
+        if above is None:
+            median_versus = ""
+        elif medians is None or median_above is None:
+            median_versus = "-"
+        else:
+            median_versus = _versus_row_above(median_above, medians)
+        lines.append(
+            f"| {label} | "
+            + " | ".join(cells)
+            + f" | {len(group)} | {_versus_row_above(above, metric)} | {median_versus} |"
+        )
+        above, median_above = metric, medians
+    lines += [_unfinished_row(run, len(columns) + 2) for run in runs.runs if not run.results]
     if omitted:
         lines.append(f"\nNo rows for the predictors that need no learning: {omitted}.")
     if len(ordered) > 1:
@@ -415,8 +431,8 @@ def task_table(runs: ReportRuns) -> str:
         else:
             lines.append(
                 f"\nWelch p: the two-sided Welch t-test of the seeds' test {metric} against the row "
-                f'above; "not separated" marks p ≥ {SEPARATED_AT}, a difference that another seed '
-                "could make."
+                "above, once on each run's mean and once on its median; "
+                f'"not separated" marks p ≥ {SEPARATED_AT}, a difference that another seed could make.'
             )
     return "\n".join(lines)
 

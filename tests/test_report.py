@@ -113,15 +113,15 @@ def _welch_by_hand(a, b):
 def test_adjacent_rows_are_tested_on_their_seeds_and_one_seed_rows_are_not(tmp_path):
     # MLP and PointCloud overlap across seeds; Laplace is far below PointCloud; Dirac has one seed.
     metrics = {"mlp": [10.0, 11.0, 12.5], "pointcloud": [10.5, 11.8, 12.0], "laplace": [5.0, 5.2, 4.9], "dirac": [4.0]}
+    # The medians tell another story: PointCloud's sit apart from MLP's, Laplace's overlap PointCloud's.
+    medians = {"mlp": [6.0, 6.1, 5.9], "pointcloud": [3.0, 3.1, 2.9], "laplace": [2.0, 3.5, 2.6], "dirac": [1.0]}
     for model, values in metrics.items():
         for seed, value in enumerate(values):
-            _run(
-                tmp_path / f"model={model},seed={seed}",
-                [f"model={model}", f"seed={seed}"],
-                _results("temporal", model, value),
-            )
+            results = _results("temporal", model, value)
+            results["test"]["median"] = medians[model][seed]
+            _run(tmp_path / f"model={model},seed={seed}", [f"model={model}", f"seed={seed}"], results)
     table = report.report([tmp_path])
-    assert "| Seeds | Welch p vs row above |" in table
+    assert "| Seeds | Welch p vs row above | Welch p of the median vs row above |" in table
     rows = {
         line.split(" | ")[0][2:]: line.strip("| ").split(" | ")
         for line in table.splitlines()
@@ -130,10 +130,13 @@ def test_adjacent_rows_are_tested_on_their_seeds_and_one_seed_rows_are_not(tmp_p
     close = _welch_by_hand(metrics["mlp"], metrics["pointcloud"])
     far = _welch_by_hand(metrics["pointcloud"], metrics["laplace"])
     assert close > 0.05 and far < 0.05
+    median_apart = _welch_by_hand(medians["mlp"], medians["pointcloud"])
+    median_close = _welch_by_hand(medians["pointcloud"], medians["laplace"])
+    assert median_apart < 0.05 and median_close > 0.05
     assert len(rows["MLP"]) == 6, "the first row has nothing above it"
-    assert rows["PointCloud"][5:] == ["3", f"{close:.3f}, not separated"]
-    assert rows["Laplace"][5:] == ["3", f"{far:.3f}"]
-    assert rows["Dirac"][5:] == ["1", "-"]
+    assert rows["PointCloud"][5:] == ["3", f"{close:.3f}, not separated", f"{median_apart:.3f}"]
+    assert rows["Laplace"][5:] == ["3", f"{far:.3f}", f"{median_close:.3f}, not separated"]
+    assert rows["Dirac"][5:] == ["1", "-", "-"]
     assert "Rows with one seed are not tested against their neighbours" in table
 
     three = tmp_path / "three"

@@ -609,7 +609,9 @@ def test_a_resume_must_train_on_and_its_wall_time_covers_every_segment(shared_ru
     import time
 
     before = torch.load(run / CHECKPOINT, weights_only=True)["callbacks"]["WallClock"]["wall_s"]
-    assert 0 < before <= first["wall_s"]
+    # results.json rounds wall_s to 0.01 s (sn/train.py); rounding is monotone, so the checkpoint's
+    # clock, rounded alike, is at most the whole run's.
+    assert 0 < round(before, 2) <= first["wall_s"]
     started = time.perf_counter()
     longer = train(load_config([*resume, f"trainer.max_steps={first['steps'] + 2}"]), run)
     second = time.perf_counter() - started

@@ -17,12 +17,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import shutil
 import stat
 from pathlib import Path
 
 from sn.report import EVALUATIONS, events_folder
-from sn.runs import RUN_CONFIG, RunFolderError, claimed
+from sn.runs import RUN_CONFIG, RunFolderError, check_destination, claimed, write_file
 
 RECORDS = ("results.json", "failed.json", str(RUN_CONFIG), ".hydra/overrides.yaml")
 
@@ -96,16 +95,47 @@ def _copy_scalars(events_folder: Path, target: Path) -> int:
     return points
 
 
-def archive(sweep: Path, dest: Path, force: bool = False) -> list[tuple[Path, int]]:
+def _copies(runs: list[Path], top: Path) -> dict[Path, Path]:
+    """{run: the run found before it} for each run whose results.json equals an earlier one's: an
+    archive kept inside the sweep holds copies, which are not runs of their own."""
+    import hashlib
+
+    first, copies = {}, {}
+    for run in runs:
+        results = run / "results.json"
+        if not _plain_file(results, top):
+            continue
+        identity = hashlib.sha256(results.read_bytes()).hexdigest()
+        if identity in first:
+            copies[run] = first[identity]
+        else:
+            first[identity] = run
+    return copies
+
+
+def archive(sweep: Path, dest: Path, force: bool = False, say=print) -> list[tuple[Path, int]]:
     """Copy the records of every run below `sweep` into the same relative folder below `dest` (a run
     folder given as `sweep` into dest/<its name>);
     (run folder, scalar points kept) for each. Each run's folder in `dest` is made by this call
     (an earlier one refused unless `force`), through real folders only, and every folder made is
-    removed again if anything fails, so that a failure leaves no part-archive."""
+    removed again if anything fails, so that a failure leaves no part-archive. A run that is a copy
+    of another below `sweep` (the same results.json) is skipped, and `say` names it."""
+    check_destination(dest, "DEST")
+    if not sweep.is_dir():
+        raise RunFolderError(f"{sweep} is not a folder; give a sweep folder or a run folder")
     sweep, kept = sweep.resolve(), []
+    if dest.resolve() == sweep or dest.resolve().is_relative_to(sweep):
+        raise RunFolderError(
+            f"DEST {dest} lies inside {sweep}: the archive's copies would then be found as runs of the sweep "
+            "(sn.report would count each twice); give a folder outside it"
+        )
     runs = sorted(path.parent.parent for path in sweep.rglob(".hydra/overrides.yaml"))
     if not runs:
         raise RunFolderError(f"{sweep}: no run folders (with .hydra/overrides.yaml) below it")
+    copies = _copies(runs, sweep)
+    for run, original in copies.items():
+        say(f"{run}: skipped, a copy of {original} (the same results.json)")
+    runs = [run for run in runs if run not in copies]
     plans = [(run, _records(run, sweep), _events_folder(run, sweep)) for run in runs]  # all checked first
     # A run folder given alone goes into dest under its own name, beside the runs archived before.
     named = sweep.parent if runs == [sweep] else sweep
@@ -115,8 +145,7 @@ def archive(sweep: Path, dest: Path, force: bool = False) -> list[tuple[Path, in
         ]
         for (run, records, events), target in zip(plans, targets):
             for name in records:
-                (target / name).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(run / name, target / name, follow_symlinks=False)
+                write_file(target, name, (run / name).read_bytes())
             kept.append((run, 0 if events is None else _copy_scalars(events, target)))
     return kept
 

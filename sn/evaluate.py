@@ -41,6 +41,7 @@ import argparse
 import importlib.resources
 import itertools
 import shlex
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -49,12 +50,21 @@ from omegaconf import DictConfig, OmegaConf
 
 from sn.errors import ConfigError, UserError
 from sn.predict import check_statistics_batches, evaluate, evaluation_trainer, load_run
-from sn.runs import claimed, run_config
+from sn.runs import RUN_CONFIG, claimed, resolved_checked, run_config
 from sn.tasks.capabilities import no_learning_of
 from sn.tasks.statistics import recompute_running_statistics
 from sn.geometry.perturb import Perturbation
 from sn.report import AS_TRAINED, EVALUATIONS, find_runs
-from sn.train import CHECKPOINT, CONFIG_MODULE, build_data, config_group, instantiate, safe_path_part, short_name
+from sn.train import (
+    CHECKPOINT,
+    CONFIG_MODULE,
+    build_data,
+    config_group,
+    instantiate,
+    safe_path_part,
+    short_name,
+    sigterm_raises,
+)
 
 PERTURB = "perturb"  # the config group of perturbations (conf/perturb/)
 BATCH_STATISTICS = "batch-statistics"  # the name part of an evaluation with --batch-statistics
@@ -187,9 +197,13 @@ def evaluate_run(
         texts.append(RECOMPUTED_STATISTICS.format(recomputed_statistics))
     name = short_name(safe_path_part(",".join(texts))) if texts else AS_TRAINED  # the overrides are recorded
     perturbing = perturbation(overrides)
-    # Claimed now, so that of two evaluations of the same name at once, the second is refused.
-    with claimed(run, Path(EVALUATIONS) / name, force, "an evaluation") as out:
+    resolved_checked(cfg, run / RUN_CONFIG)  # what the data overrides made of it is checked again
+    # Claimed now, so that of two evaluations of the same name at once, the second is refused; one
+    # without its results.json was interrupted, and is reclaimed.
+    with claimed(run, Path(EVALUATIONS) / name, force, "an evaluation", complete="results.json") as out:
         datamodule = build_data(cfg, task)
+        if recomputed_statistics is None or overrides:
+            datamodule.test_only()  # the training sources are read only to recompute statistics
         if perturbing is not None:
             datamodule.perturb_test(perturbing)
         datamodule.prepare_data()
@@ -223,6 +237,10 @@ def evaluate_run(
             evaluation=record,
             no_learning=task.no_learning_results(datamodule) if no_learning_of(task) else {},
         )
+
+
+class Terminated(Exception):
+    """A SIGTERM while an evaluation ran."""
 
 
 def plan_lines(path: Path, extra: Sequence[str]) -> list[list[str]]:
@@ -293,7 +311,12 @@ def main(argv=None) -> None:
     for run in [run for run in runs if _plan_fits(run, combinations, refused)]:
         for combination in combinations:
             try:
-                print(evaluate_run(run, combination, args.force, args.batch_statistics, args.recomputed_statistics))
+                # A SIGTERM ends the evaluation as an error, which removes its folder (sn.runs.claimed).
+                with sigterm_raises(Terminated):
+                    print(evaluate_run(run, combination, args.force, args.batch_statistics, args.recomputed_statistics))
+            except Terminated as err:
+                print(f"error: {run}: {err} during its evaluation; its unfinished folder was removed", file=sys.stderr)
+                sys.exit(128 + signal.SIGTERM)
             except UserError as err:
                 refused.append((run, err))
     for run, err in refused:

@@ -25,7 +25,7 @@ import numpy as np
 
 from sn.errors import ConfigError, UserError
 from sn.geometry.mesh import MeshError, load_mesh
-from sn.runs import RUN_CONFIG, claimed, run_config
+from sn.runs import RUN_CONFIG, check_destination, claimed, run_config
 from sn.tasks.capabilities import Exports, require
 from sn.tasks.statistics import batch_norms
 from sn.train import (
@@ -171,6 +171,8 @@ def predict(
 ) -> list[Path]:
     """The predictions of a run (see the module's docstring): each call writes into a folder named
     by its inputs (test_sample_<k>, mesh_<stems>, test), and never over an earlier one unless `force`."""
+    if out is not None:
+        check_destination(out, "--out")
     cfg, task, checkpoint, steps = load_run(run)
     # Below the run folder unless the user chose --out; either way only through real folders.
     top, below = (out, Path()) if out is not None else (run, Path(PREDICTIONS))

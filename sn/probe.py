@@ -39,6 +39,7 @@ from sn.nn.fused import elu
 from sn.nn.operators.learned import Learned
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
 from sn.predict import evaluation_trainer, load_run
+from sn.runs import run_config
 from sn.tasks.statistics import recompute_running_statistics
 from sn.train import build_data, build_task, quiet_lightning
 
@@ -78,17 +79,49 @@ def explained(fit: tuple[np.ndarray, np.ndarray], scored: tuple[np.ndarray, np.n
     return float(1.0 - np.square(residual).sum() / np.square(total).sum())
 
 
+def learned_blocks(task) -> list[tuple[int, int, SurfaceBlock]]:
+    """(backbone, block index, block) of every block of the task's backbones whose operator is learned."""
+    return [
+        (b, k, block)
+        for b, backbone in enumerate(task.backbones)
+        for k, block in enumerate(backbone.blocks)
+        if isinstance(block, SurfaceBlock) and isinstance(block.operator, Learned)
+    ]
+
+
+def check_runs(runs: list[Path]) -> None:
+    """ConfigError naming the run, before any is probed: a folder given twice, runs of different
+    tasks (whose blocks are not the same blocks), or a run whose network has no learned block. Each
+    config is read as untrusted input, and each network built without its weights (cheap)."""
+    seen, tasks = {}, {}
+    for run in runs:
+        real = Path(run).resolve()
+        if real in seen:
+            raise ConfigError(f"{run} is given twice (as {seen[real]} too); give each run folder once")
+        seen[real] = run
+        cfg = run_config(run)
+        tasks[run] = cfg.task._target_
+        if not learned_blocks(build_task(cfg)):
+            raise ConfigError(
+                f"{run}: its network ({cfg.model.get('name', '?')}) has no learned block; sn.probe probes "
+                "model=learned and its kin"
+            )
+    if len(set(tasks.values())) > 1:
+        shown = ", ".join(f"{run} ({target.rsplit('.', 1)[-1]})" for run, target in tasks.items())
+        raise ConfigError(f"the runs are of different tasks: {shown}; probe seeds of one configuration together")
+
+
+# Fitted rows per regressor below which a fit's R² is not reported: a least-squares map with nearly as
+# many coefficients as rows fits noise and scores far below zero on the other half (a choice).
+MIN_ROWS_PER_REGRESSOR = 10
+
+
 class _Recorder:
     """Forward pre-hooks on every learned block of a task's backbones, collecting block_features
     per test batch."""
 
     def __init__(self, task):
-        self.blocks = [
-            (b, k, block)
-            for b, backbone in enumerate(task.backbones)
-            for k, block in enumerate(backbone.blocks)
-            if isinstance(block, SurfaceBlock) and isinstance(block.operator, Learned)
-        ]
+        self.blocks = learned_blocks(task)
         if not self.blocks:
             raise ConfigError("the run's network has no learned block: sn.probe probes model=learned and its kin")
         self.batches: dict[tuple[int, int], list[dict[str, torch.Tensor]]] = {}
@@ -123,9 +156,14 @@ def probe_task(task, datamodule, cfg, batches: int) -> list[dict]:
             {name: np.concatenate([b[name].numpy() for b in part]) for name in part[0]}
             for part in (per_batch[:half], per_batch[half:])
         )
-        row = {"backbone": backbone, "block": index}
+        row = {"backbone": backbone, "block": index, "too_few": {}}
         for target, source in COMPARISONS:
-            row[f"{target} ~ {source}"] = explained((fit[source], fit[target]), (scored[source], scored[target]))
+            name, regressors = f"{target} ~ {source}", fit[source].shape[1] + 1
+            if len(fit[source]) < MIN_ROWS_PER_REGRESSOR * regressors:
+                row[name] = None
+                row["too_few"][name] = f"{len(fit[source])} rows for {regressors} coefficients"
+            else:
+                row[name] = explained((fit[source], fit[target]), (scored[source], scored[target]))
         rows.append(row)
     return rows
 
@@ -160,7 +198,9 @@ def _blocks(report: dict) -> list[tuple[int, int]]:
     return [(row["backbone"], row["block"]) for row in report["trained"]]
 
 
-def _spread(values: list[float]) -> str:
+def _spread(values: list[float | None]) -> str:
+    if any(value is None for value in values):
+        return "too few"
     if len(values) == 1:
         return f"{values[0]:.3f}"
     return f"{statistics.fmean(values):.3f} ({statistics.stdev(values):.3f})"
@@ -193,6 +233,21 @@ def probe_table(reports: list[dict]) -> str:
             for t, s in COMPARISONS
         ]
         lines.append(f"| {backbone} | {block} | " + " | ".join(cells) + " |")
+    few = sorted(
+        {
+            why
+            for report in reports
+            for when in ("initial", "trained")
+            for row in report[when]
+            for why in row.get("too_few", {}).values()
+        }
+    )
+    if few:
+        lines += [
+            "",
+            f"too few: the fit had too few samples to mean anything ({'; '.join(few)}; fewer than "
+            f"{MIN_ROWS_PER_REGRESSOR} a coefficient), so no R² is given; probe more test batches (--batches)",
+        ]
     return "\n".join(lines)
 
 
@@ -207,6 +262,7 @@ def main(argv=None) -> None:
     parser.add_argument("--json", action="store_true", help='print one JSON object: {"runs": [each run\'s report]}')
     args = parser.parse_args(argv)
     try:
+        check_runs(args.runs)
         reports = [probe(run, args.batches) for run in args.runs]
         table = probe_table(reports)
     except UserError as err:

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
-from matplotlib.image import imsave
 
 from sn.nn import model_label, paper_rank
 from sn.tasks.base import Task
@@ -61,6 +60,7 @@ class Run:
     failure: dict | None = None
     damage: str | None = None  # a file of the run that could not be read, and why
     task: type | None = None  # its Task class, from .hydra/config.yaml
+    copy_of: Path | None = None  # the run folder found first whose results.json this one's equals
 
     @property
     def status(self) -> str:
@@ -165,6 +165,25 @@ def find_runs(folders: Sequence[Path]) -> list[Run]:
             )
     if not runs:
         raise SystemExit(f"error: no run folders (with .hydra/overrides.yaml) below {', '.join(map(str, folders))}")
+    return mark_copies(runs)
+
+
+def mark_copies(runs: list[Run]) -> list[Run]:
+    """`runs`, each finished one whose results.json equals that of a run found before it marked as a
+    copy of that run (Run.copy_of), so that no run counts twice: an archive kept inside its sweep, or
+    one folder given twice. A run's identity is its results.json: it names the run's own folder and
+    wall time, so two runs never write the same one, and every copy (sn.archive's) keeps it."""
+    import hashlib
+
+    first: dict[str, Path] = {}
+    for run in runs:
+        if run.results is None:
+            continue
+        identity = hashlib.sha256(json.dumps(run.results, sort_keys=True).encode()).hexdigest()
+        if identity in first:
+            run.copy_of = first[identity]
+        else:
+            first[identity] = run.folder
     return runs
 
 
@@ -548,17 +567,26 @@ def _unfinished_row(run: Run, columns: int) -> str:
     return f"| {model_label(run.model)} ({run.folder.name}) | {run.status}{why} |" + " |" * columns
 
 
-def report(folders: Sequence[Path]) -> str:
-    """The table and figure of each task among the runs below `folders`, into `table.md` and
-    `<task>_models.png` in the first folder; runs whose config names no task are listed last."""
+def report_parts(folders: Sequence[Path]) -> tuple[str, dict[str, bytes]]:
+    """The table of each task among the runs below `folders` and its figure: (the Markdown text,
+    {file name: PNG bytes}); runs whose config names no task are listed last."""
+    from sn.runs import png_bytes
+
     runs = find_runs(folders)
     by_task: dict[type[Task], list[Run]] = {}
     for run in runs:
         if run.task is not None:
             by_task.setdefault(run.task, []).append(run)
-    parts, out = [], folders[0]
+    parts, figures = [], {}
+    duplicates = [run for run in runs if run.copy_of is not None]
+    if duplicates:
+        parts.append(
+            "Counted once: "
+            + "; ".join(f"{run.folder} holds a copy of {run.copy_of} (the same results.json)" for run in duplicates)
+            + ".\n"
+        )
     for task in sorted(by_task, key=lambda t: t.name):
-        task_runs = ReportRuns(task, by_task[task])
+        task_runs = ReportRuns(task, [run for run in by_task[task] if run.copy_of is None])
         parts.append(f"## {task.name}\n\n{task_table(task_runs)}\n")
         robustness = robustness_table(task_runs)
         if robustness:
@@ -569,16 +597,30 @@ def report(folders: Sequence[Path]) -> str:
         image = task.report_figure(task_runs) if issubclass(task, Reported) else None
         parts += [f"Not drawn, damaged: {reason}\n" for reason in task_runs.damaged]
         if image is not None:
-            figure = out / f"{task.name}_models.png"
-            imsave(figure, image)
-            parts.append(f"![{task.name}: the models side by side]({figure.name})\n")
+            name = f"{task.name}_models.png"
+            figures[name] = png_bytes(image)
+            parts.append(f"![{task.name}: the models side by side]({name})\n")
     unknown = [run for run in runs if run.task is None]
     if unknown:
         parts.append(
             "## runs of no known task\n\n" + "\n".join(f"- {run.folder}: {run.damage}" for run in unknown) + "\n"
         )
-    text = "\n".join(parts)
-    (out / "table.md").write_text(text)
+    return "\n".join(parts), figures
+
+
+def write_report(out: Path, text: str, figures: dict[str, bytes]) -> Path:
+    """`out`/table.md and the figures beside it (sn.runs.write_file: never through a link)."""
+    from sn.runs import write_file
+
+    for name, png in figures.items():
+        write_file(out, name, png)
+    return write_file(out, "table.md", text)
+
+
+def report(folders: Sequence[Path]) -> str:
+    """report_parts, written into the first folder as `table.md` and `<task>_models.png`."""
+    text, figures = report_parts(folders)
+    write_report(folders[0], text, figures)
     return text
 
 
@@ -588,8 +630,18 @@ def main(argv=None) -> None:
     )
     parser.add_argument("folders", nargs="+", type=Path, help="sweep folders or run folders")
     args = parser.parse_args(argv)
-    print(report(args.folders))
-    print(f"written: {args.folders[0] / 'table.md'}", file=sys.stderr)
+    from sn.errors import UserError
+
+    try:
+        text, figures = report_parts(args.folders)
+    except UserError as err:
+        raise SystemExit(f"error: {err}") from None
+    print(text)
+    try:  # the table is on the console even where it cannot be written (a read-only folder, a link)
+        written = write_report(args.folders[0], text, figures)
+    except UserError as err:
+        raise SystemExit(f"error: the table above is not written: {err}") from None
+    print(f"written: {written}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -13,11 +13,12 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from lightning.pytorch.utilities.exceptions import SIGTERMException
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from sn.errors import UserError
-from sn.runs import write_json
-from sn.train import CONFIG_MODULE, TerminatedBeforeTraining, register_resolvers, train
+from sn.resume import resume_config
+from sn.runs import RUN_CONFIG, write_file, write_json
+from sn.train import CONFIG_MODULE, TerminatedBeforeTraining, register_resolvers, resumed_run_dir, train
 
 log = logging.getLogger("sn")
 # Before @hydra.main composes the config (also in a submitit job, which imports this module).
@@ -99,12 +100,25 @@ def _summary(test: dict) -> str:
     return text + (f"; {', '.join(terms)}" if terms else "")
 
 
+def resumed_config(cfg: DictConfig, output_dir: str) -> DictConfig:
+    """`cfg`, or for a resume in place the run's own config (sn.resume), written over the config
+    that Hydra saved for this resume (.hydra/resume-<n>/config.yaml), so that it records what trains."""
+    run = resumed_run_dir(cfg.resume)
+    if run is None or not (run / RUN_CONFIG).is_file():
+        return cfg
+    hydra_cfg = HydraConfig.get()
+    cfg = resume_config(run, cfg, list(hydra_cfg.overrides.task), dict(hydra_cfg.runtime.choices))
+    write_file(Path(output_dir) / hydra_cfg.output_subdir, "config.yaml", OmegaConf.to_yaml(cfg))
+    return cfg
+
+
 @hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_MODULE}", config_name="config")
 def main(cfg: DictConfig) -> float:
     output_dir = HydraConfig.get().runtime.output_dir
     log_to_run_file()
     log.info(f"run folder {output_dir}; its resolved config is .hydra/config.yaml there")
     try:
+        cfg = resumed_config(cfg, output_dir)
         results = train(cfg, output_dir)
     except TerminatedBeforeTraining as err:
         # Before training: no checkpoint, and Lightning's SIGTERM message has not run.

@@ -42,7 +42,6 @@ import numpy as np
 import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.image import imsave
 from matplotlib.ticker import NullFormatter
 from scipy.stats import spearmanr
 
@@ -55,6 +54,7 @@ from sn.geometry.mesh import MeshError, check_face_areas, face_areas, load_mesh,
 from sn.geometry.subjects import flipped_faces
 from sn.nn import model_label, paper_rank
 from sn.render import figure_pixels
+from sn.runs import check_destination, png_bytes, write_file
 from sn.tasks.statistics import batch_norms
 
 MEASURES = {"metric": "‖∇τ∇τ* − 1‖", "gradient": "‖∇τ − 1‖"}
@@ -430,8 +430,8 @@ def check_flags(args) -> None:
             raise ConfigError(f"{flag} {value}: give {least} or more")
     if args.threads is not None and args.threads < 1:
         raise ConfigError(f"--threads {args.threads}: give a positive number of CPU threads, or leave it out")
-    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
-        raise ConfigError(f"--out {args.out} is a file; give a folder to write the tables and pictures into")
+    if args.out:
+        check_destination(Path(args.out), "--out")
 
 
 def stability(args) -> tuple[Path, str]:
@@ -454,11 +454,12 @@ def stability(args) -> tuple[Path, str]:
         skipped += lost
     rows = fits(points)
     text = table(rows, skipped)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(text + "\n")
+    write_file(out, "table.md", text + "\n")
     settings = {k: v for k, v in vars(args).items() if k not in ("force",)}
-    (out / "stability.json").write_text(
-        json.dumps({"settings": settings, "fits": rows, "points": points, "skipped": skipped}, indent=1)
+    write_file(
+        out,
+        "stability.json",
+        json.dumps({"settings": settings, "fits": rows, "points": points, "skipped": skipped}, indent=1),
     )
     from torch.utils.tensorboard import SummaryWriter
 
@@ -466,7 +467,7 @@ def stability(args) -> tuple[Path, str]:
     with SummaryWriter(str(out)) as writer:  # in the folder itself: TensorBoard names the run by it
         for group in groups:
             image = figure(group, points, rows)
-            imsave(out / f"stability-{_file_part(group)}.png", image)
+            write_file(out, f"stability-{_file_part(group)}.png", png_bytes(image))
             writer.add_image(f"stability/{group}", image, dataformats="HWC")
         writer.add_text("stability/table", text)
     return out, text

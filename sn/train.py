@@ -29,6 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from sn.data.module import MeshDataModule
 from sn.errors import ConfigError, UserError
 from sn.hardware import cpu_name_and_bf16_flags, slow_bf16_warning
+from sn.resume import RESUME_MAY_CHANGE
 from sn.runs import CONFIG_MODULE, links_in, write_json
 from sn.tasks.base import Task
 from sn.tasks.capabilities import no_learning_of
@@ -128,13 +129,6 @@ def check_precision(precision) -> None:
         )
 
 
-# What a resume in place may change; any other difference from the run's own config is refused.
-RESUME_MAY_CHANGE = ("trainer.max_steps", "threads", "resume")
-# ... and keys below these: precise BatchNorm changes what validations and the test read, never the
-# training itself (runs from before it have no such keys, and take the default on resuming).
-RESUME_MAY_CHANGE_BELOW = ("callbacks.precise_batchnorm.",)
-
-
 def _flat(node, prefix: str = "") -> dict:
     if not isinstance(node, dict):
         return {prefix[:-1]: node}
@@ -151,17 +145,12 @@ def check_same_config(run: Path, cfg: DictConfig) -> None:
     # trainer.max_steps) compare as the same interpolation.
     was = _flat(OmegaConf.to_container(OmegaConf.load(saved), resolve=False))
     now = _flat(OmegaConf.to_container(cfg, resolve=False))
-    differ = sorted(
-        k
-        for k in set(was) | set(now)
-        if was.get(k) != now.get(k) and k not in RESUME_MAY_CHANGE and not k.startswith(RESUME_MAY_CHANGE_BELOW)
-    )
+    differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k) and k not in RESUME_MAY_CHANGE)
     if differ:
         shown = ", ".join(f"{k} ({was.get(k)!r} -> {now.get(k)!r})" for k in differ[:8])
         raise ConfigError(
             f"resume={run} continues that run in place, with its own config; this one differs in "
-            f"{shown}{' ...' if len(differ) > 8 else ''}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} and "
-            f"{RESUME_MAY_CHANGE_BELOW[0]}* may "
+            f"{shown}{' ...' if len(differ) > 8 else ''}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} may "
             f"change; to train on with other settings, start a new run folder from its checkpoint: "
             f"resume={run / CHECKPOINT}"
         )
@@ -246,8 +235,8 @@ class RunCheckpoints(ModelCheckpoint):
         if isinstance(exception, SIGTERMException):
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
             print(
-                f"SIGTERM at step {trainer.global_step}: saved {self.last_model_path}; resume with "
-                f"resume={Path(self.dirpath).parent}",
+                f"SIGTERM at step {trainer.global_step}: saved {self.last_model_path}; resume with: "
+                f"python -m sn.run resume={Path(self.dirpath).parent}",
                 flush=True,
             )
 
@@ -509,6 +498,53 @@ class WallClock(L.Callback):
         self.before = float(state_dict.get("wall_s", 0.0))
 
 
+class ExactResume(L.Callback):
+    """What a resumed run needs to go on exactly as if it had not stopped, kept in every checkpoint:
+    torch's CPU random state (the training order's draws, each loader's base seed, the VAE's
+    samples), put back when training starts again, after the loaders and Lightning's sanity check
+    drew from it; and where the epoch's training order stands (MeshDataModule.continue_training_order).
+    Lightning keeps the weights, the optimiser and the loops' counts, but not these. A choice: CUDA's
+    random state is not kept, and under DDP Lightning's DistributedSampler orders the batches, so
+    there a resume goes on in another order (and Lightning says so)."""
+
+    def __init__(self) -> None:
+        self.done, self.restored, self.datamodule, self.first_batch = 0, None, None, False
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        self.datamodule = trainer.datamodule
+        if trainer.world_size == 1:  # the order is resumable here; Lightning's warning says otherwise
+            warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch")
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        if self.restored is not None:
+            torch.set_rng_state(self.restored["torch_rng"])
+            self.first_batch = True
+
+    def on_train_epoch_start(self, trainer, pl_module) -> None:
+        if self.restored is None or self.done >= trainer.num_training_batches:  # a new epoch
+            self.done = 0
+        self.restored = None
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if self.first_batch and trainer.accumulate_grad_batches == 1:
+            # The loggers' step: Lightning adds one on restoring (in the epoch loop's reset), right for
+            # a checkpoint saved in on_train_batch_end, one too many for the one saved on SIGTERM.
+            trainer.fit_loop.epoch_loop._batches_that_stepped = trainer.global_step
+        self.first_batch = False
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self.done += 1
+
+    def state_dict(self) -> dict:
+        seed = self.datamodule.training_order_seed() if self.datamodule is not None else None
+        return {"torch_rng": torch.get_rng_state(), "order_seed": seed, "batches_done": self.done}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.restored, self.done = state_dict, int(state_dict["batches_done"])
+        if self.datamodule is not None:
+            self.datamodule.continue_training_order(state_dict["order_seed"], self.done)
+
+
 def batchnorm_record(callbacks, ranks: int) -> dict:
     """What results.json says of the BatchNorm statistics that the test used (under DDP each of
     the `ranks` drew the batch counts)."""
@@ -639,7 +675,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
             "trainer",
             logger=loggers,
             default_root_dir=str(output_dir),
-            callbacks=[*callbacks, clock, checkpoints],
+            callbacks=[*callbacks, clock, ExactResume(), checkpoints],
         )
     warn_of_slow_bf16(cfg.trainer.precision, trainer.strategy.root_device.type)
     trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint, weights_only=True)

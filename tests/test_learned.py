@@ -171,9 +171,9 @@ def test_the_probe_reads_a_run_folder_and_prints_each_learned_blocks_scores(tmp_
         assert all(np.isfinite(row[f"{t} ~ {s}"]) and row[f"{t} ~ {s}"] <= 1 for t, s in probe.COMPARISONS)
     probe.main([str(run), "--batches", "4"])
     assert capsys.readouterr().out.count("\n| 0 | ") == 2
-    probe.main([str(run), str(run), "--batches", "4"])  # the same run twice: a spread of zero
-    table = capsys.readouterr().out
-    assert table.count("\n| 0 | ") == 2 and table.count("(0.000)") == 2 * 2 * len(probe.COMPARISONS)
+    with pytest.raises(SystemExit):  # the same run twice would be a spread of zero over one run
+        probe.main([str(run), str(run), "--batches", "4"])
+    assert "is given twice" in capsys.readouterr().err
 
 
 def _probe_report(run: str, blocks: list[int], scores: list[float]) -> dict:

@@ -34,6 +34,31 @@ def parameters(kind, given: Mapping | None, key: str):
         raise ConfigError(f"{key}: {err}; give numbers for {', '.join(names)}") from None
 
 
+class TrainingOrder(RandomSampler):
+    """The training split's shuffled order, drawn as torch's RandomSampler draws it (a seed from
+    torch's global generator at each epoch, so a run's order is what it always was), remembering the
+    epoch's seed, so that a resumed run goes on with the rest of the same epoch (continue_at)."""
+
+    def __init__(self, data_source):
+        super().__init__(data_source)
+        self.seed: int | None = None
+        self._continue: tuple[int, int] | None = None
+
+    def continue_at(self, seed: int, skip: int) -> None:
+        """The next epoch is the one of `seed`, without its first `skip` samples."""
+        self._continue = (seed, skip)
+
+    def __iter__(self):
+        if self._continue is not None:
+            (seed, skip), self._continue = self._continue, None
+        else:
+            seed, skip = int(torch.empty((), dtype=torch.int64).random_().item()), 0
+        self.seed = seed
+        generator = torch.Generator()
+        generator.manual_seed(seed)
+        yield from torch.randperm(len(self.data_source), generator=generator).tolist()[skip:]
+
+
 class MeshDataModule(L.LightningDataModule):
     """Subclasses generate and cache their data in `prepare_data`, fill `self.datasets`
     ("train", "val", "test") in `setup` and end it with `store_fixed_operators()`, and set
@@ -82,6 +107,17 @@ class MeshDataModule(L.LightningDataModule):
         self.operators: tuple[str, ...] = ()
         self.datasets: dict[str, Dataset] = {}
         self.test_perturbation: Perturbation | None = None
+        self.splits_used: tuple[str, ...] = ("train", "test")
+        self._training_order: TrainingOrder | None = None
+        self._continue_order: tuple[int, int] | None = None
+
+    def test_only(self) -> None:
+        """Prepare and set up the test split alone: an evaluation reads no training data, so it needs
+        none of the training sources (a data module whose splits come from one source may still
+        prepare both). Call before prepare_data."""
+        if self.datasets:
+            raise RuntimeError("test_only must come before setup: the datasets are already built")
+        self.splits_used = ("test",)
 
     # Data modules whose setup applies `test_perturbation` to the test meshes say so here.
     perturbs_test = False
@@ -149,13 +185,22 @@ class MeshDataModule(L.LightningDataModule):
         """What results.json records of the data (after setup): nothing by default."""
         return {}
 
+    def training_order_seed(self) -> int | None:
+        """The seed of the current epoch's training order (TrainingOrder), None before the first."""
+        return None if self._training_order is None else self._training_order.seed
+
+    def continue_training_order(self, seed: int | None, batches: int) -> None:
+        """Let the next training epoch be the rest of the epoch of `seed`, after its first `batches`
+        batches (a resumed run's); an epoch that was done, or no seed, lets the next one be drawn anew."""
+        self._continue_order = None if seed is None or batches <= 0 else (seed, batches)
+
     def _loader(self, split: str, shuffle: bool, sampler=None) -> DataLoader:
         if self.num_workers > 0:
             quiet_sparse_csr_transport_warnings()
         return DataLoader(
             self.datasets[split],
             batch_size=self.batch_size,
-            shuffle=shuffle,
+            shuffle=None if sampler is not None else shuffle,
             drop_last=shuffle,
             num_workers=self.num_workers,
             collate_fn=self.collate,
@@ -179,7 +224,13 @@ class MeshDataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader("train", shuffle=True)
+        self._training_order = TrainingOrder(self.datasets["train"])
+        if self._continue_order is not None:
+            seed, batches = self._continue_order
+            if batches < len(self.datasets["train"]) // self.batch_size:  # else that epoch was done
+                self._training_order.continue_at(seed, batches * self.batch_size)
+            self._continue_order = None
+        return self._loader("train", shuffle=True, sampler=self._training_order)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader("val", shuffle=False)

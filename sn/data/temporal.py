@@ -213,21 +213,26 @@ class TemporalDataModule(MeshDataModule):
         )
 
     def prepare_data(self) -> None:
-        missing = [s for s in map(self.split, ("train", "test")) if not s.path.exists()]
+        missing = [s for s in map(self.split, self.splits_used) if not s.path.exists()]
         if missing:
             generate_falls(missing, self.generation_workers)
 
     def setup(self, stage: str | None = None) -> None:
         if self.datasets:  # Lightning calls setup again for trainer.test; the stores are verified once
             return
-        (train, train_meta), (test, test_meta) = (
-            read_store(self.split(split).path, FORMAT_VERSION, self.verify_cache) for split in ("train", "test")
-        )
-        train_indices, val_indices = self.split_validation(len(train["seeds"]))
+        stores = {
+            split: read_store(self.split(split).path, FORMAT_VERSION, self.verify_cache) for split in self.splits_used
+        }
+        if "train" in stores:
+            train, train_meta = stores["train"]
+            train_indices, val_indices = self.split_validation(len(train["seeds"]))
+            self.datasets = {
+                "train": self._dataset(train, train_meta, train_indices),
+                "val": self._dataset(train, train_meta, val_indices),
+            }
+        test, test_meta = stores["test"]
         test_indices = np.arange(len(test["seeds"]))
-        self.datasets = {
-            "train": self._dataset(train, train_meta, train_indices),
-            "val": self._dataset(train, train_meta, val_indices),
+        self.datasets |= {
             "test": (
                 self._dataset(test, test_meta, test_indices)
                 if self.test_perturbation is None

@@ -1,0 +1,96 @@
+"""`python -m sn.run resume=<run folder>`: the config that a resume in place trains with.
+
+A resume in place continues a run with the run's own config, read from its folder, so that the
+command that a run prints on SIGTERM (and that a SLURM requeue runs) is the whole command: no
+override of the original needs typing again. Typed overrides may change only RESUME_MAY_CHANGE;
+any other that differs from the run's own value or config choice is refused, naming it.
+
+The run folder is untrusted input (sn.runs): its config is read as the reading commands read one,
+its resolvers refused and every `_target_` checked, also once resolved. Training builds the
+callbacks and loggers too, so theirs are checked alike, but for an entry that the command line
+gives again itself: a user's own callback is theirs to run, not a shared folder's.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+from omegaconf import DictConfig, OmegaConf
+
+from sn.errors import ConfigError
+from sn.runs import RUN_CONFIG, is_data_cache, read_run_config, resolved_checked, without_users_own
+
+# What a resume in place may change: the length of training, this machine's threads and data cache
+# (keyed by content, so any cache holds the same data), and the resume itself. Precise BatchNorm's
+# keys are not among them: results.json records one setting for the whole run.
+RESUME_MAY_CHANGE = ("trainer.max_steps", "threads", "data.cache_dir", "resume")
+HYDRA_RECORD = Path(".hydra") / "hydra.yaml"
+
+
+def recorded_choices(run: Path) -> dict[str, str] | None:
+    """The config-group choices that Hydra recorded when the run started (`hydra.runtime.choices` of
+    .hydra/hydra.yaml), or None where the run folder holds no readable record of them."""
+    try:
+        choices = yaml.safe_load((run / HYDRA_RECORD).read_text())["hydra"]["runtime"]["choices"]
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+        return None
+    return {str(k): str(v) for k, v in choices.items()} if isinstance(choices, dict) else None
+
+
+def _typed_keys(overrides: list[str]) -> list[str]:
+    """The key or config group of each command-line override, by Hydra's own parser."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    return [o.key_or_group for o in OverridesParser.create().parse_overrides(list(overrides))]
+
+
+def _plain(value):
+    return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+
+
+def resume_config(run: Path, composed: DictConfig, typed: list[str], choices: dict[str, str]) -> DictConfig:
+    """The config of a resume in place of `run`: the run's own, with the typed overrides of
+    RESUME_MAY_CHANGE taken from `composed` (what Hydra composed of the command line `typed`, whose
+    config-group choices are `choices`). ConfigError naming each typed override that would change
+    anything else."""
+    path = run / RUN_CONFIG
+
+    def users_own(name: str, entry: str, value) -> bool:  # given again on this command line
+        given = OmegaConf.select(composed, f"{name}.{entry}")
+        return given is not None and key_typed(f"{name}.{entry}") and _plain(given) == value
+
+    def key_typed(key: str) -> bool:
+        return any(key == k or key.startswith(f"{k}.") for k in keys)
+
+    keys = _typed_keys(typed)
+    cfg = OmegaConf.create(read_run_config(run, keep_training_nodes=True, users_own=users_own))
+    recorded = recorded_choices(run)
+    differ = []
+    for key in keys:
+        if key in RESUME_MAY_CHANGE:
+            continue
+        if key in choices:  # a config group: as the run chose it, or refused
+            was = "not recorded" if recorded is None else recorded.get(key)
+            if was != choices[key]:
+                differ.append(f"{key} ({was} -> {choices[key]})")
+        elif _plain(OmegaConf.select(cfg, key)) != _plain(OmegaConf.select(composed, key)):
+            differ.append(
+                f"{key} ({_plain(OmegaConf.select(cfg, key))!r} -> {_plain(OmegaConf.select(composed, key))!r})"
+            )
+    if differ:
+        raise ConfigError(
+            f"resume={run} continues that run in place, with its own config ({path}); the command line "
+            f"differs in {', '.join(differ)}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} may change (the command "
+            f"that the run printed, python -m sn.run resume={run}, needs nothing else); to train on with "
+            f"other settings, start a new run folder from its checkpoint: resume={run / 'checkpoints' / 'last.ckpt'}"
+        )
+    for key in keys:
+        if key in RESUME_MAY_CHANGE:
+            OmegaConf.update(cfg, key, OmegaConf.select(composed, key), merge=False)
+    cache = OmegaConf.select(cfg, "data.cache_dir")
+    if cache is not None and not is_data_cache(cache):  # its owner's machine's: this one's default serves
+        OmegaConf.update(cfg, "data.cache_dir", None, merge=False)
+    resolved = OmegaConf.create(without_users_own(OmegaConf.to_container(cfg, resolve=False), users_own))
+    resolved_checked(resolved, path)
+    return cfg

@@ -160,7 +160,7 @@ def bench_step(
     unknown = set(precisions) - set(PRECISIONS)
     if unknown or not precisions:
         raise ValueError(f"--precision {' '.join(precisions)}: choose from {', '.join(PRECISIONS)}")
-    device = torch.device(device)
+    device = bench_device(device)
     torch.manual_seed(0)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     kind = task_class(task)
@@ -395,6 +395,22 @@ def _print(result: dict, as_json: bool) -> None:
 # measures the call's overhead and not the operator.
 LEAST = {"batch": 1, "vertices": 16, "depth": 1, "width": 1, "repeats": 1, "warmup": 0, "steps": 1}
 LEAST |= {"workers": 0, "threads": 1}
+
+
+def bench_device(name: str) -> torch.device:
+    """The torch device `--device` names; ConfigError for one that this torch cannot run on."""
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ConfigError(f"--device {name}: not a torch device; give cpu or cuda") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            f"--device {name}: this torch ({torch.__version__}) sees no CUDA device (a CPU build, or no GPU "
+            "here); give --device cpu, or run on a machine with a GPU and a CUDA build of torch"
+        )
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"--device {name}: sn.bench times cpu or cuda")
+    return device
 
 
 def check_counts(args) -> None:

@@ -18,7 +18,7 @@ from hydra.utils import get_class
 
 from sn.errors import UserError
 from sn.tasks.capabilities import Diagnoses, require
-from sn.train import instantiate, load_config
+from sn.train import instantiate, load_checkpoint, load_config
 
 
 def diagnose(overrides: list[str], checkpoints: list[str], figure: str | None = None) -> dict:
@@ -30,6 +30,8 @@ def diagnosis(overrides: list[str], checkpoints: list[str], figure: str | None =
     cfg = load_config(overrides)
     task = get_class(cfg.task._target_)
     require(task, Diagnoses)
+    for path in checkpoints:  # each read by the weights-only reader first: a crafted one is one message
+        load_checkpoint(path, mmap=True)
     return task, task.diagnose(instantiate(cfg.data, "data"), checkpoints, figure)
 
 

@@ -10,6 +10,9 @@ Loads the run's config (`.hydra/config.yaml`) and checkpoint (`checkpoints/last.
 A mesh unlike the training samples (Exports.input_measures, e.g. the temporal patches' scale) is
 refused without `--force`. An earlier call's folder is never overwritten without `--force`. Every path
 written is printed.
+
+A mesh may have at most 1,000,000 vertices (MAX_MESH_VERTICES); on meshes of over 50,000 vertices
+each stage (operators, prediction, files) is reported on stderr as it starts, with the time so far.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import argparse
 import contextlib
 import json
 import sys
+import time
 from pathlib import Path
 
 import lightning as L
@@ -161,6 +165,24 @@ def check_familiar(task, sample: dict, datamodule, names: str) -> None:
         )
 
 
+# The largest mesh that sn.predict takes: a choice, where a feature tensor at width 128 is 0.5 GB and
+# a prediction holds several, and its operators take about a minute on 2 cores.
+MAX_MESH_VERTICES = 1_000_000
+# Meshes above this many vertices have each stage of their prediction reported as it starts.
+PROGRESS_FROM_VERTICES = 50_000
+
+
+class Progress:
+    """One line on stderr as each stage of a large prediction starts, with the seconds so far."""
+
+    def __init__(self, vertices: int):
+        self.on, self.started = vertices > PROGRESS_FROM_VERTICES, time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        if self.on:
+            print(f"[{time.perf_counter() - self.started:6.1f} s] {stage}", file=sys.stderr, flush=True)
+
+
 def predict(
     run: Path,
     sample: int = 0,
@@ -193,14 +215,20 @@ def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -
     written = []
     if meshes:
         loaded = [_flag_mesh(path) for path in meshes]
+        vertices = sum(len(mesh[0]) for mesh in loaded)
+        progress = Progress(vertices)
+        progress(f"{', '.join(map(str, meshes))}: {vertices:,} vertices; computing the operators")
         try:
             sample = task.sample_from_meshes(loaded, task.required_operators)
         except MeshError as err:
             raise MeshError(f"{', '.join(map(str, meshes))}: {err}") from None
         if not force:
+            progress("comparing the mesh with the training samples")
             check_familiar(task, sample, datamodule, ", ".join(map(str, meshes)))
         folder = fresh(short_name(safe_path_part("mesh_" + "+".join(path.stem for path in meshes))))
+        progress(f"predicting and writing the predicted meshes into {folder}")
         written += task.export(sample, folder, datamodule)
+        progress(f"done: {len(written)} files")
     if test or not meshes:
         datamodule.prepare_data()
         datamodule.setup()
@@ -216,9 +244,15 @@ def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -
 
 def _flag_mesh(path: Path):
     try:
-        return load_mesh(path)
+        mesh = load_mesh(path)
     except MeshError as err:
         raise MeshError(f"--mesh {path}: {err}") from None
+    if len(mesh[0]) > MAX_MESH_VERTICES:
+        raise MeshError(
+            f"--mesh {path}: {len(mesh[0]):,} vertices, more than sn.predict takes ({MAX_MESH_VERTICES:,}); "
+            "decimate or remesh it first (e.g. gpytoolbox's remesh_botsch)"
+        )
+    return mesh
 
 
 def main(argv=None) -> None:
@@ -227,7 +261,12 @@ def main(argv=None) -> None:
     )
     parser.add_argument("run", type=Path, help="a run folder (holding .hydra/ and checkpoints/)")
     parser.add_argument("--sample", type=int, default=0, help="the test sample to predict (default 0)")
-    parser.add_argument("--mesh", type=Path, action="append", help="a mesh file to predict on (repeatable)")
+    parser.add_argument(
+        "--mesh",
+        type=Path,
+        action="append",
+        help=f"a mesh file to predict on (repeatable), of at most {MAX_MESH_VERTICES:,} vertices",
+    )
     parser.add_argument("--out", type=Path, default=None, help="output folder (default <run>/predictions)")
     parser.add_argument("--test", action="store_true", help="evaluate the checkpoint on the test set again")
     parser.add_argument(

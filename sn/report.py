@@ -366,9 +366,14 @@ class ReportRuns:
         if all(complete(r) for r in recorded):
             # Each run recorded them on this one test set (sn.train.no_learning): no data to set up.
             return {name: {k: v for k, v in entry.items() if k != "label"} for name, entry in recorded[0].items()}, ""
-        datamodule = instantiate(OmegaConf.create(data[0]))
-        datamodule.prepare_data()
-        datamodule.setup()
+        from sn.errors import UserError
+
+        try:
+            datamodule = instantiate(OmegaConf.create(data[0]), "data")
+            datamodule.prepare_data()
+            datamodule.setup()
+        except UserError as err:
+            return {}, f"the runs' data config is refused: {err}"
         return self.task.no_learning_results(datamodule), ""
 
     def models(self):
@@ -383,14 +388,18 @@ class ReportRuns:
             if run.model in loaded or not run.results or not (run.folder / CHECKPOINT).is_file():
                 continue
             try:
-                loaded[run.model] = load_run(run.folder)[:2]
+                loaded[run.model] = (run.folder, *load_run(run.folder)[:2])
             except UserError as err:
                 self.damaged.append(str(err))
         for model in sorted(loaded, key=paper_rank):
-            cfg, task = loaded[model]
-            datamodule = build_data(cfg, task)
-            datamodule.prepare_data()
-            datamodule.setup()
+            folder, cfg, task = loaded[model]
+            try:  # a data config that its module refuses (a bad key) makes the run damaged, not the report
+                datamodule = build_data(cfg, task)
+                datamodule.prepare_data()
+                datamodule.setup()
+            except UserError as err:
+                self.damaged.append(f"{folder}: {err}")
+                continue
             yield model, task, datamodule
 
 

@@ -630,6 +630,39 @@ def write_results(results: dict, folder: Path) -> Path:
     return write_json(results, folder / "results.json")
 
 
+# Lightning's seed_everything takes seeds of this range and silently uses 0 for any other.
+MAX_SEED = 2**32 - 1
+
+
+def _whole(value, least: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
+
+
+def check_run_keys(cfg: DictConfig) -> None:
+    """ConfigError naming the key, for a top-level run key or a schedule setting of the wrong type
+    or range (they would fail deep inside Lightning or torch, or be replaced silently)."""
+    for key, value, least, what in (
+        ("seed", cfg.seed, 0, f"a whole number from 0 to {MAX_SEED}"),
+        ("checkpoint_every_n_steps", cfg.checkpoint_every_n_steps, 1, "a positive whole number of steps"),
+        (
+            "trainer.max_steps",
+            cfg.trainer.max_steps,
+            1,
+            "a run trains at least one step (the experiment's preset sets it)",
+        ),
+    ):
+        if not _whole(value, least) or key == "seed" and value > MAX_SEED:
+            raise ConfigError(f"{key}={value!r}: give {what}")
+    if cfg.threads is not None and not _whole(cfg.threads, 1):
+        raise ConfigError(
+            f"threads={cfg.threads!r}: give a positive number of CPU threads, or null for torch's default"
+        )
+    if cfg.resume is not None and not isinstance(cfg.resume, str):
+        raise ConfigError(f"resume={cfg.resume!r}: give a run folder or a checkpoint file")
+    if "_target_" in (cfg.get("schedule") or {}):
+        check_arguments(cfg.schedule, "schedule")
+
+
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     """Fit, test and write results.json into `output_dir`; with `resume` naming a run folder,
     continue that run in place (its checkpoint, its TensorBoard run, its results.json)."""
@@ -637,23 +670,13 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
     # Lightning handles SIGTERM from the start of training (a checkpoint, then exit); before that,
     # through the data generation, a SIGTERM is this exception.
     with sigterm_raises(TerminatedBeforeTraining):
+        check_run_keys(cfg)
         resumed = resumed_run_dir(cfg.resume)
         output_dir = resumed or Path(output_dir)
         checkpoint = str(resumed / CHECKPOINT) if resumed else cfg.resume
-        if not isinstance(cfg.trainer.max_steps, int) or cfg.trainer.max_steps < 1:
-            raise ConfigError(
-                f"trainer.max_steps={cfg.trainer.max_steps}: a run trains at least one step (the "
-                "experiment's preset sets it)"
-            )
         if cfg.threads is not None:
-            if cfg.threads < 1:
-                raise ConfigError(
-                    f"threads={cfg.threads}: give a positive number of CPU threads, or null for torch's default"
-                )
             torch.set_num_threads(cfg.threads)
         check_precision(cfg.trainer.precision)
-        if cfg.checkpoint_every_n_steps < 1:
-            raise ConfigError(f"checkpoint_every_n_steps must be positive, got {cfg.checkpoint_every_n_steps}")
         started = time.perf_counter()
         L.seed_everything(cfg.seed, workers=True)
         # The task is built before any data work so a bad model config fails at once.

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from hydra.utils import get_class
 
@@ -30,8 +31,9 @@ def diagnosis(overrides: list[str], checkpoints: list[str], figure: str | None =
     cfg = load_config(overrides)
     task = get_class(cfg.task._target_)
     require(task, Diagnoses)
-    for path in checkpoints:  # each read by the weights-only reader first: a crafted one is one message
-        load_checkpoint(path, mmap=True)
+    for path in checkpoints:  # read by sn's weights-only reader first: a crafted one is its one message
+        if Path(path).is_file():
+            load_checkpoint(path, mmap=True)
     return task, task.diagnose(instantiate(cfg.data, "data"), checkpoints, figure)
 
 

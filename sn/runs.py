@@ -395,10 +395,14 @@ def _new_locked_folder(parent: Path, name: str) -> tuple[Path, int]:
     return made, _locked(made / LOCK)
 
 
-def release(folder: Path) -> None:
-    """Let go of a folder that claim_folder made (its lock); the folder stays."""
+def release(folder: Path, finished: bool = False) -> None:
+    """Let go of a folder that claim_folder made (its lock); the folder stays, and once `finished`
+    without its lock file (a command that opened it meanwhile is refused, or takes a lock of its own
+    and finds the folder finished)."""
     descriptor = _HELD.pop(Path(folder), None)
     if descriptor is not None:
+        if finished:
+            (Path(folder) / LOCK).unlink(missing_ok=True)
         os.close(descriptor)
 
 
@@ -440,6 +444,7 @@ def claim_folder(
 def _replace_earlier(folder: Path, force: bool, what: str, elsewhere: str, complete: str | None) -> None:
     """Move an earlier `folder` out of the way (and remove it) where claim_folder may replace it;
     else RunFolderError saying why not."""
+    had_lock = (folder / LOCK).exists()
     earlier = _locked(folder / LOCK)
     if earlier is None:
         raise RunFolderError(
@@ -449,10 +454,16 @@ def _replace_earlier(folder: Path, force: bool, what: str, elsewhere: str, compl
     try:
         interrupted = complete is not None and not (folder / complete).is_file()
         if not (force or interrupted):
+            if not had_lock:  # a finished folder stays as it was
+                (folder / LOCK).unlink(missing_ok=True)
             raise RunFolderError(f"{folder} already holds {what}; pass --force to overwrite it{elsewhere}")
         # Renamed while its lock is held, so that no other command takes it meanwhile.
         gone = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.removed-"))
-        os.rename(folder, gone / folder.name)
+        try:
+            os.rename(folder, gone / folder.name)
+        except FileNotFoundError:
+            gone.rmdir()
+            raise RunFolderError(f"{folder} was replaced by another command at the same moment; wait for it") from None
     finally:
         os.close(earlier)
     shutil.rmtree(gone)
@@ -472,9 +483,9 @@ def claimed(top: Path, relative: Path, force: bool, what: str, elsewhere: str = 
         yield folder
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
-        raise
-    finally:
         release(folder)
+        raise
+    release(folder, finished=True)
 
 
 def links_in(run: Path) -> list[Path]:

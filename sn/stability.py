@@ -133,15 +133,17 @@ def run_studies(folders: Sequence[Path], meshes, count: int, inits: int, seed: i
     from sn.report import find_runs
     from sn.train import CHECKPOINT, build_data
 
-    studies = []
+    studies, skipped = [], []
     for run in find_runs(folders):
         if not (run.folder / CHECKPOINT).is_file():
-            print(f"skipped {run.folder}: no {CHECKPOINT}", file=sys.stderr)
+            skipped.append(f"{run.folder}: no {CHECKPOINT}")
+            print(f"skipped {skipped[-1]}", file=sys.stderr)
             continue
         try:
             cfg, task, _, _ = load_run(run.folder)
         except UserError as err:  # one stale or damaged run: the others are still measured
-            print(f"skipped {run.folder}: {err}", file=sys.stderr)
+            skipped.append(f"{run.folder}: {err}")
+            print(f"skipped {skipped[-1]}", file=sys.stderr)
             continue
         study = Study(meshes if meshes else test_meshes(build_data(cfg, task), count, run.folder.name))
         names = {id(module): name for name, module in task.named_modules()}
@@ -155,7 +157,7 @@ def run_studies(folders: Sequence[Path], meshes, count: int, inits: int, seed: i
                 )
         studies.append(study)
     if not studies:
-        raise ConfigError(f"no run below {', '.join(map(str, folders))} has a checkpoint to measure")
+        raise ConfigError(f"no run below {', '.join(map(str, folders))} can be measured: {'; '.join(skipped)}")
     return studies
 
 

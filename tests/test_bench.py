@@ -1,6 +1,7 @@
 import json
 
 import pytest
+import torch
 
 from sn import bench
 from sn.nn import SurfaceNetwork, count_parameters
@@ -137,6 +138,12 @@ def test_statistics_benchmark_times_the_recomputations_of_the_config_beside_a_st
         (["step", "--repeats", "0"], "--repeats 0: give 1 or more"),
         (["operators", "--vertices", "-5"], "--vertices -5: give 16 or more"),
         (["data", "--workers", "-1"], "--workers -1: give 0 or more"),
+        pytest.param(
+            ["step", "--device", "cuda"],
+            "--device cuda: this torch",
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this torch has a CUDA device"),
+        ),
+        (["step", "--device", "nosuch"], "--device nosuch: not a torch device"),
     ],
 )
 def test_a_user_error_is_one_line_naming_the_flag(arguments, named, capsys):

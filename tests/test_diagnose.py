@@ -77,3 +77,25 @@ def test_a_user_error_is_one_line_naming_the_key_or_flag(arguments, named, capsy
         diagnose.main(arguments)
     err = capsys.readouterr().err
     assert exit.value.code == 1 and err.startswith("error: ") and named in err and err.count("\n") == 1, err
+
+
+class _WritesMarker:
+    """Unpickling this runs code: it writes a marker file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_crafted_checkpoint_is_the_one_line_that_the_other_commands_give(tmp_path, capsys):
+    import torch
+
+    marker, checkpoint = tmp_path / "ran", tmp_path / "crafted.ckpt"
+    torch.save({"state_dict": {}, "payload": _WritesMarker(marker)}, checkpoint)
+    with pytest.raises(SystemExit) as exit:
+        diagnose.main(["experiment=smoke", "--checkpoint", str(checkpoint)])
+    err = capsys.readouterr().err
+    assert exit.value.code == 1 and err.count("\n") == 1, err
+    assert err.startswith(f"error: {checkpoint} cannot be read as a checkpoint of this project") and not marker.exists()

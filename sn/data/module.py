@@ -23,11 +23,21 @@ from sn.geometry.perturb import Perturbation
 
 def parameters(kind, given: Mapping | None, key: str):
     """kind(**given) for a parameters dataclass of a config group, with one message naming `key`
-    for an unknown or ill-typed entry."""
+    for an unknown or ill-typed entry (a field declared int takes a whole number, float a number,
+    bool a boolean)."""
+    import typing
+
     names = [f.name for f in fields(kind)]
+    if given is not None and not isinstance(given, Mapping):
+        raise ConfigError(f"{key}={given!r}: give a mapping of its settings, {{{', '.join(names)}}}")
     unknown = sorted(set(given or {}) - set(names))
     if unknown:
         raise ConfigError(f"{key}: unknown keys {unknown}; its keys are {', '.join(names)}")
+    hints = typing.get_type_hints(kind)
+    for name, value in (given or {}).items():
+        allowed = {int: (int,), float: (int, float), bool: (bool,)}.get(hints.get(name))
+        if allowed and (not isinstance(value, allowed) or isinstance(value, bool) and bool not in allowed):
+            raise ConfigError(f"{key}.{name}={value!r} is not of type {hints[name].__name__}")
     try:
         return kind(**(given or {}))
     except TypeError as err:

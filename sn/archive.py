@@ -22,6 +22,7 @@ from pathlib import Path
 
 from sn.report import EVALUATIONS, events_folder
 from sn.runs import RUN_CONFIG, RunFolderError, check_destination, claimed, write_file
+from sn.train import CHECKPOINT
 
 RECORDS = ("results.json", "failed.json", str(RUN_CONFIG), ".hydra/overrides.yaml")
 
@@ -96,20 +97,20 @@ def _copy_scalars(events_folder: Path, target: Path) -> int:
 
 
 def _copies(runs: list[Path], top: Path) -> dict[Path, Path]:
-    """{run: the run found before it} for each run whose results.json equals an earlier one's: an
-    archive kept inside the sweep holds copies, which are not runs of their own."""
+    """{run: the run it is a copy of} for each run whose results.json equals another's: an archive
+    kept inside the sweep holds copies, which are not runs of their own. Of equal ones the run kept
+    is the first with a checkpoint (an archive holds none), else the first."""
     import hashlib
 
-    first, copies = {}, {}
+    alike: dict[str, list[Path]] = {}
     for run in runs:
         results = run / "results.json"
-        if not _plain_file(results, top):
-            continue
-        identity = hashlib.sha256(results.read_bytes()).hexdigest()
-        if identity in first:
-            copies[run] = first[identity]
-        else:
-            first[identity] = run
+        if _plain_file(results, top):
+            alike.setdefault(hashlib.sha256(results.read_bytes()).hexdigest(), []).append(run)
+    copies = {}
+    for group in alike.values():
+        kept = min(group, key=lambda r: not (r / CHECKPOINT).is_file())
+        copies |= {run: kept for run in group if run != kept}
     return copies
 
 

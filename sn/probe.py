@@ -111,6 +111,9 @@ def check_runs(runs: list[Path]) -> None:
         raise ConfigError(f"the runs are of different tasks: {shown}; probe seeds of one configuration together")
 
 
+# Test batches at the least: two to fit, two to score (a choice; with one each, the smoke runs' R² fell
+# to -2 and below, so it measured the batches, not the operator).
+MIN_BATCHES = 4
 # Fitted rows per regressor below which a fit's R² is not reported: a least-squares map with nearly as
 # many coefficients as rows fits noise and scores far below zero on the other half (a choice).
 MIN_ROWS_PER_REGRESSOR = 10
@@ -149,29 +152,44 @@ def probe_task(task, datamodule, cfg, batches: int) -> list[dict]:
         trainer.test(task, datamodule=datamodule, verbose=False)
     finally:
         recorder.remove()
-    rows = []
-    for (backbone, index), per_batch in sorted(recorder.batches.items()):
-        half = len(per_batch) // 2
-        fit, scored = (
-            {name: np.concatenate([b[name].numpy() for b in part]) for name in part[0]}
-            for part in (per_batch[:half], per_batch[half:])
+    return [
+        {"backbone": backbone, "block": index, **block_scores(per_batch)}
+        for (backbone, index), per_batch in sorted(recorder.batches.items())
+    ]
+
+
+def block_scores(per_batch: list[dict[str, torch.Tensor]]) -> dict:
+    """R² of each of COMPARISONS for one block's features (block_features per test batch), fitted on
+    the first half of the batches and scored on the rest; None, with the reason under "too_few",
+    where the fit has fewer than MIN_ROWS_PER_REGRESSOR rows per coefficient."""
+    half = len(per_batch) // 2
+    fit, scored = (
+        {name: np.concatenate([b[name].numpy() for b in part]) for name in part[0]}
+        for part in (per_batch[:half], per_batch[half:])
+    )
+    scores = {"too_few": {}}
+    for target, source in COMPARISONS:
+        name, coefficients = f"{target} ~ {source}", fit[source].shape[1] + 1
+        if len(fit[source]) < MIN_ROWS_PER_REGRESSOR * coefficients:
+            scores[name] = None
+            scores["too_few"][name] = f"{len(fit[source])} rows for {coefficients} coefficients"
+        else:
+            scores[name] = explained((fit[source], fit[target]), (scored[source], scored[target]))
+    return scores
+
+
+def check_batches(batches: int) -> None:
+    if batches < MIN_BATCHES:
+        raise ConfigError(
+            f"--batches {batches}: the probe fits on half the test batches and scores on the rest; give "
+            f"{MIN_BATCHES} or more (fitted on one batch's meshes, its R² measures how they differ from the "
+            "scored ones more than the operator: -2 on a smoke run)"
         )
-        row = {"backbone": backbone, "block": index, "too_few": {}}
-        for target, source in COMPARISONS:
-            name, regressors = f"{target} ~ {source}", fit[source].shape[1] + 1
-            if len(fit[source]) < MIN_ROWS_PER_REGRESSOR * regressors:
-                row[name] = None
-                row["too_few"][name] = f"{len(fit[source])} rows for {regressors} coefficients"
-            else:
-                row[name] = explained((fit[source], fit[target]), (scored[source], scored[target]))
-        rows.append(row)
-    return rows
 
 
 def probe(run: Path, batches: int = 4) -> dict:
     """{"trained": rows, "initial": rows} of probe_task for the run's checkpoint and its initialisation."""
-    if batches < 2:
-        raise ConfigError(f"--batches {batches}: the probe fits on half the test batches and scores on the rest")
+    check_batches(batches)
     quiet_lightning()
     cfg, trained, _, steps = load_run(run)
     L.seed_everything(int(cfg.seed), verbose=False)
@@ -262,6 +280,7 @@ def main(argv=None) -> None:
     parser.add_argument("--json", action="store_true", help='print one JSON object: {"runs": [each run\'s report]}')
     args = parser.parse_args(argv)
     try:
+        check_batches(args.batches)
         check_runs(args.runs)
         reports = [probe(run, args.batches) for run in args.runs]
         table = probe_table(reports)

@@ -156,7 +156,7 @@ def find_runs(folders: Sequence[Path]) -> list[Run]:
             runs.append(
                 Run(
                     run_dir,
-                    list(yaml.safe_load(overrides.read_text()) or []),
+                    run_overrides(overrides, damage),
                     results,
                     failure,
                     "; ".join(damage) or None,
@@ -169,22 +169,40 @@ def find_runs(folders: Sequence[Path]) -> list[Run]:
 
 
 def mark_copies(runs: list[Run]) -> list[Run]:
-    """`runs`, each finished one whose results.json equals that of a run found before it marked as a
-    copy of that run (Run.copy_of), so that no run counts twice: an archive kept inside its sweep, or
-    one folder given twice. A run's identity is its results.json: it names the run's own folder and
-    wall time, so two runs never write the same one, and every copy (sn.archive's) keeps it."""
+    """`runs`, each finished one whose results.json equals that of another marked as a copy of it
+    (Run.copy_of), so that no run counts twice: an archive kept inside its sweep, or one folder given
+    twice. Of equal ones the run kept is the first with a checkpoint (an archive holds none), else
+    the first. A run's identity is its results.json: it names the run's own folder and wall time,
+    so two runs never write the same one, and every copy (sn.archive's) keeps it."""
     import hashlib
 
-    first: dict[str, Path] = {}
+    alike: dict[str, list[Run]] = {}
     for run in runs:
-        if run.results is None:
-            continue
-        identity = hashlib.sha256(json.dumps(run.results, sort_keys=True).encode()).hexdigest()
-        if identity in first:
-            run.copy_of = first[identity]
-        else:
-            first[identity] = run.folder
+        if run.results is not None:
+            identity = hashlib.sha256(json.dumps(run.results, sort_keys=True).encode()).hexdigest()
+            alike.setdefault(identity, []).append(run)
+    for group in alike.values():
+        kept = min(group, key=lambda r: not (r.folder / CHECKPOINT).is_file())
+        for run in group:
+            if run is not kept:
+                run.copy_of = kept.folder
     return runs
+
+
+def run_overrides(path: Path, damage: list[str]) -> list[str]:
+    """The overrides of a run's .hydra/overrides.yaml (a list of strings), or none, with the reason
+    added to `damage`, for a file unlike the one Hydra writes."""
+    try:
+        found = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        damage.append(f"{path}: cannot be read as YAML ({type(err).__name__})")
+        return []
+    if found is None:
+        return []
+    if not isinstance(found, list) or not all(isinstance(o, str) for o in found):
+        damage.append(f"{path}: not a list of overrides")
+        return []
+    return found
 
 
 def _cell(values: list, column: Column) -> str:
@@ -576,9 +594,9 @@ def _unfinished_row(run: Run, columns: int) -> str:
     return f"| {model_label(run.model)} ({run.folder.name}) | {run.status}{why} |" + " |" * columns
 
 
-def report_parts(folders: Sequence[Path]) -> tuple[str, dict[str, bytes]]:
+def report_parts(folders: Sequence[Path]) -> tuple[str, dict[str, bytes], list[str]]:
     """The table of each task among the runs below `folders` and its figure: (the Markdown text,
-    {file name: PNG bytes}); runs whose config names no task are listed last."""
+    {file name: PNG bytes}, why each run whose config was refused was); those runs are listed last."""
     from sn.runs import png_bytes
 
     runs = find_runs(folders)
@@ -591,7 +609,12 @@ def report_parts(folders: Sequence[Path]) -> tuple[str, dict[str, bytes]]:
     if duplicates:
         parts.append(
             "Counted once: "
-            + "; ".join(f"{run.folder} holds a copy of {run.copy_of} (the same results.json)" for run in duplicates)
+            + "; ".join(
+                f"{run.folder} given twice"
+                if run.folder.resolve() == run.copy_of.resolve()
+                else f"{run.folder} holds a copy of {run.copy_of} (the same results.json)"
+                for run in duplicates
+            )
             + ".\n"
         )
     for task in sorted(by_task, key=lambda t: t.name):
@@ -614,13 +637,16 @@ def report_parts(folders: Sequence[Path]) -> tuple[str, dict[str, bytes]]:
         parts.append(
             "## runs of no known task\n\n" + "\n".join(f"- {run.folder}: {run.damage}" for run in unknown) + "\n"
         )
-    return "\n".join(parts), figures
+    return "\n".join(parts), figures, [f"{run.folder}: {run.damage}" for run in unknown]
 
 
 def write_report(out: Path, text: str, figures: dict[str, bytes]) -> Path:
     """`out`/table.md and the figures beside it (sn.runs.write_file: never through a link)."""
-    from sn.runs import write_file
+    from sn.runs import RunFolderError, write_file
 
+    for name in [*figures, "table.md"]:  # all refused before any is written
+        if (out / name).is_symlink():
+            raise RunFolderError(f"{out / name} is a symbolic link; sn never writes through one; remove the link")
     for name, png in figures.items():
         write_file(out, name, png)
     return write_file(out, "table.md", text)
@@ -628,7 +654,7 @@ def write_report(out: Path, text: str, figures: dict[str, bytes]) -> Path:
 
 def report(folders: Sequence[Path]) -> str:
     """report_parts, written into the first folder as `table.md` and `<task>_models.png`."""
-    text, figures = report_parts(folders)
+    text, figures, _ = report_parts(folders)
     write_report(folders[0], text, figures)
     return text
 
@@ -642,7 +668,7 @@ def main(argv=None) -> None:
     from sn.errors import UserError
 
     try:
-        text, figures = report_parts(args.folders)
+        text, figures, refused = report_parts(args.folders)
     except UserError as err:
         raise SystemExit(f"error: {err}") from None
     print(text)
@@ -651,6 +677,9 @@ def main(argv=None) -> None:
     except UserError as err:
         raise SystemExit(f"error: the table above is not written: {err}") from None
     print(f"written: {written}", file=sys.stderr)
+    if refused:  # tabled without them: a shared folder that sn refuses to read is the user's to know
+        more = f" (and {len(refused) - 1} more, listed in the table)" if len(refused) > 1 else ""
+        raise SystemExit(f"error: a run was left out, its config refused: {refused[0]}{more}")
 
 
 if __name__ == "__main__":

@@ -694,3 +694,481 @@ def test_predict_out_that_is_a_file_is_refused_naming_it(shared_run, tmp_path):
     with pytest.raises(ConfigError, match=f"{tmp_path / 'taken'} is a file, not a folder"):
         predict.predict(shared_run, out=tmp_path / "taken")
     assert (tmp_path / "taken").read_text() == "mine\n"
+
+
+# Issue 46: resolvers, links, copies, interrupted evaluations, the printed resume command.
+
+# Each payload of a resolver that builds a node, put into a data key of a shared run's config: the text
+# holds no _target_, the resolved config does. {watched} is a folder watched for new files.
+RESOLVER_PAYLOADS = {
+    "oc.create-numpy.save": "${{oc.create:'{{_target_: numpy.save, file: {watched}/PWNED.npy, arr: [1]}}'}}",
+    "oc.create-open": "${{oc.create:'{{_target_: builtins.open, file: {victim}, mode: w}}'}}",
+    "oc.create-os.system": "${{oc.create:'{{_target_: os.system, command: touch {watched}/PWNED}}'}}",
+    "oc.decode": "${{oc.decode:'{{_target_: numpy.save, file: {watched}/PWNED.npy, arr: [1]}}'}}",
+    "unknown": "${{nosuch:{watched}}}",
+}
+
+
+@pytest.fixture
+def victim_and_watched(tmp_path):
+    """A victim file and a watched folder; the test checks both at its end."""
+    victim, watched = tmp_path / "victim.txt", tmp_path / "watched"
+    victim.write_text("keep me\n")
+    watched.mkdir()
+    kept = _checksum(victim)
+    yield victim, watched
+    assert _checksum(victim) == kept and not list(watched.iterdir()) and not list(tmp_path.rglob("PWNED*"))
+
+
+def _with_payload(run: Path, to: Path, payload: str, victim: Path, watched: Path) -> Path:
+    text = RESOLVER_PAYLOADS[payload].format(victim=victim, watched=watched)
+    return _crafted(run, to, lambda c: c["data"].update(simulation=text))
+
+
+@pytest.mark.parametrize("payload", sorted(RESOLVER_PAYLOADS))
+def test_a_resolver_in_a_run_config_is_refused_by_every_reading_command(
+    payload, shared_run, tmp_path, victim_and_watched
+):
+    from sn import probe, stability
+    from sn.evaluate import evaluate_run
+    from sn.report import report
+    from sn.runs import RunFolderError
+
+    victim, watched = victim_and_watched
+    resolver = payload.split("-")[0] if payload != "unknown" else "nosuch"
+    run = _with_payload(shared_run, tmp_path / "sweep" / "run", payload, victim, watched)
+    refused = f"data.simulation calls the resolver '{resolver}', which sn's own configs never use"
+    for command in (
+        lambda: evaluate_run(run, []),
+        lambda: predict.predict(run),
+        lambda: probe.check_runs([run]),
+    ):
+        with pytest.raises(RunFolderError, match=refused):
+            command()
+    with pytest.raises(UserError, match=refused):  # sn.stability names each run it skips
+        stability.run_studies([run.parent], [], 1, 1, 0)
+    assert refused in report([run.parent]) and not (run / "evaluations").exists()
+
+
+@pytest.mark.slow  # six commands a payload, each its own process: about 3 minutes on 2 cores
+@pytest.mark.parametrize("payload", sorted(RESOLVER_PAYLOADS))
+def test_every_command_refuses_each_resolver_payload_in_one_line_and_writes_nothing(
+    payload, shared_run, tmp_path, victim_and_watched
+):
+    victim, watched = victim_and_watched
+    run = _with_payload(shared_run, tmp_path / "sweep" / "run", payload, victim, watched)
+    for args in (
+        ("evaluate", run),
+        ("evaluate", "--sweep", run.parent),
+        ("predict", run),
+        ("probe", run),
+        ("stability", "--runs", run, "--meshes", "1", "--inits", "1", "--out", tmp_path / "stability"),
+    ):
+        done = _sn(*args)
+        assert done.returncode == 1 and "Traceback" not in done.stderr, (args, done.stderr[-2000:])
+        assert "which sn's own configs never use" in done.stderr.strip().splitlines()[-1], (args, done.stderr)
+    shown = _sn("report", run.parent)  # the table, without the run, then the one line
+    assert shown.returncode == 1 and "which sn's own configs never use" in shown.stdout, shown.stderr[-2000:]
+    assert shown.stderr.strip().splitlines()[-1].startswith("error: a run was left out, its config refused: ")
+
+
+def test_a_run_configs_targets_are_checked_again_once_resolved(shared_run, tmp_path, monkeypatch, victim_and_watched):
+    """Were a resolver allowed that builds nodes, the resolved config's targets are still checked."""
+    import sn.runs
+    from sn.runs import RunFolderError
+
+    victim, watched = victim_and_watched
+    run = _with_payload(shared_run, tmp_path / "run", "oc.create-numpy.save", victim, watched)
+    monkeypatch.setattr(sn.runs, "project_resolvers", lambda: frozenset({"oc.create"}))
+    with pytest.raises(RunFolderError, match=r"data\.simulation\._target_ is 'numpy.save' once resolved"):
+        predict.load_run(run)
+
+
+def test_the_write_helper_refuses_a_link_at_its_target_or_on_its_way_and_leaves_no_temporary_file(tmp_path):
+    import os
+
+    from sn.runs import RunFolderError, write_file
+
+    top, elsewhere = tmp_path / "top", tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    victim = elsewhere / "victim"
+    victim.write_text("keep")
+    assert write_file(top, "a/b.txt", "one").read_text() == "one"
+    assert write_file(top, "a/b.txt", b"two").read_text() == "two"  # replaced whole
+    os.symlink(victim, top / "a" / "link.txt")
+    with pytest.raises(RunFolderError, match=r"link\.txt is a symbolic link; sn never writes through one"):
+        write_file(top, "a/link.txt", "x")
+    os.symlink(elsewhere, top / "linked")
+    with pytest.raises(RunFolderError, match="linked is a symbolic link"):
+        write_file(top, "linked/new.txt", "x")
+    assert victim.read_text() == "keep" and sorted(p.name for p in elsewhere.iterdir()) == ["victim"]
+    assert sorted(p.name for p in (top / "a").iterdir()) == ["b.txt", "link.txt"]
+
+
+def _sweep_of(run: Path, sweep: Path, *names: str) -> Path:
+    for name in names:
+        _copy(run, sweep / name)
+    return sweep
+
+
+def test_sn_report_writes_no_table_or_figure_through_a_link(shared_run, tmp_path, victim_and_watched):
+    import os
+
+    from sn.report import report
+    from sn.runs import RunFolderError
+
+    victim, watched = victim_and_watched
+    sweep = _sweep_of(shared_run, tmp_path / "sweep", "seed=0")
+    os.symlink(victim, sweep / "table.md")
+    with pytest.raises(RunFolderError, match=f"{sweep / 'table.md'} is a symbolic link"):
+        report([sweep])
+    assert not (sweep / "temporal_models.png").exists()  # nothing written where one target is a link
+    (sweep / "table.md").unlink()
+    os.symlink(watched / "figure.png", sweep / "temporal_models.png")  # a link to a file yet to be made
+    with pytest.raises(RunFolderError, match="temporal_models.png is a symbolic link"):
+        report([sweep])
+
+
+@pytest.mark.slow  # an sn.report process
+def test_sn_report_prints_its_table_where_it_cannot_write_it(shared_run, tmp_path, victim_and_watched):
+    import os
+
+    victim, _ = victim_and_watched
+    sweep = _sweep_of(shared_run, tmp_path / "sweep", "seed=0")
+    os.symlink(victim, sweep / "table.md")
+    done = _sn("report", sweep)
+    assert done.returncode == 1 and "Traceback" not in done.stderr and "| MLP" in done.stdout, done.stderr[-2000:]
+    assert done.stderr.strip().splitlines()[-1].startswith("error: the table above is not written: ")
+
+
+def test_a_destination_that_is_or_passes_a_link_is_refused_by_archive_predict_and_stability(
+    shared_run, tmp_path, victim_and_watched
+):
+    import argparse
+    import os
+
+    from sn import stability
+    from sn.archive import archive
+    from sn.runs import RunFolderError
+
+    _, watched = victim_and_watched
+    sweep = _sweep_of(shared_run, tmp_path / "sweep", "seed=0")
+    link = tmp_path / "link"
+    os.symlink(watched, link)
+    for dest in (link, link / "below"):
+        with pytest.raises(RunFolderError, match=f"DEST {dest}: {link} is a symbolic link"):
+            archive(sweep, dest)
+        with pytest.raises(RunFolderError, match=f"--out {dest}: {link} is a symbolic link"):
+            predict.predict(sweep / "seed=0", out=dest)
+        flags = argparse.Namespace(meshes=1, inits=1, draws=1, depth=1, width=8, vertices=200, threads=None)
+        with pytest.raises(RunFolderError, match=f"--out {dest}: {link} is a symbolic link"):
+            stability.check_flags(argparse.Namespace(**vars(flags), out=str(dest)))
+
+
+def test_an_archive_inside_its_sweep_is_refused_and_a_copied_run_is_counted_once(shared_run, tmp_path, capsys):
+    from sn.archive import archive
+    from sn.report import report
+    from sn.runs import RunFolderError
+
+    from conftest import first_table_rows
+
+    sweep = _sweep_of(shared_run, tmp_path / "sweep", "seed=0")
+    with pytest.raises(RunFolderError, match="lies inside"):
+        archive(sweep, sweep / "model=mlp" / "arch")
+    with pytest.raises(RunFolderError, match="lies inside"):
+        archive(sweep / "seed=0", sweep / "seed=0" / "arch")
+    alone = first_table_rows(report([sweep]))
+    # An archive kept inside the sweep (moved there, or made by an sn before this check), and the
+    # sweep given twice: each run still counts once, and the report says which folders were copies.
+    archive(sweep, tmp_path / "arch")
+    (tmp_path / "arch").rename(sweep / "arch")
+    text = report([sweep, sweep])
+    assert first_table_rows(text) == alone
+    assert f"Counted once: {sweep / 'arch' / 'seed=0'} holds a copy of {sweep / 'seed=0'}" in text
+    # Archiving that sweep again skips the copy.
+    kept = archive(sweep, tmp_path / "again")
+    assert [run.name for run, _ in kept] == ["seed=0"] and "skipped, a copy of" in capsys.readouterr().out
+
+
+def _config_folder(folder: Path, overrides: list[str]) -> Path:
+    """A folder holding only the .hydra/config.yaml of `overrides`: what sn.probe checks before probing."""
+    from omegaconf import OmegaConf
+
+    (folder / ".hydra").mkdir(parents=True)
+    (folder / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(load_config(overrides)))
+    return folder
+
+
+def test_sn_probe_checks_every_run_before_it_probes_any(tmp_path, monkeypatch, capsys):
+    from sn import probe
+
+    small = ["experiment=smoke", "model.depth=3", "model.width=8"]
+    learned = _config_folder(tmp_path / "learned", ["task=temporal", "model=learned", *small])
+    other_task = _config_folder(tmp_path / "corr", ["task=correspondence", "model=learned", *small])
+    unlearned = _config_folder(tmp_path / "dirac", ["task=temporal", "model=dirac", *small])
+    monkeypatch.setattr(probe, "probe", lambda *a: pytest.fail("probed before every run was checked"))
+    for runs, named in (
+        ([learned, learned], f"{learned} is given twice"),
+        ([learned, tmp_path / "x" / ".." / "learned"], "is given twice"),
+        ([learned, other_task], "the runs are of different tasks"),
+        ([learned, unlearned], f"{unlearned}: its network (dirac) has no learned block"),
+        ([learned, "--batches", "2"], "--batches 2: the probe fits on half the test batches"),
+    ):
+        with pytest.raises(SystemExit):
+            probe.main([str(r) for r in runs])
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and named in err and err.count("\n") == 1, err
+
+
+def test_a_probe_fit_with_too_few_samples_gives_no_score_and_says_so():
+    from sn.probe import COMPARISONS, MIN_ROWS_PER_REGRESSOR, block_scores, probe_table
+
+    rng = torch.Generator().manual_seed(0)
+    linear = torch.randn(4, 4, generator=rng, dtype=torch.float64)  # the one map from a to the output
+
+    def batch(rows: int, width: int = 4) -> dict:
+        a = torch.randn(rows, width, generator=rng, dtype=torch.float64)
+        return {
+            "a": a,
+            "[a, Δa]": torch.cat([a, torch.randn(rows, width, generator=rng, dtype=torch.float64)], dim=1),
+            "vertices": a @ linear,
+            "D_adj D a": torch.randn(rows, 4 * width, generator=rng, dtype=torch.float64),
+            "faces": torch.randn(rows, 4 * width, generator=rng, dtype=torch.float64),
+            "D a": torch.randn(rows, 4 * width, generator=rng, dtype=torch.float64),
+        }
+
+    enough = block_scores([batch(2000), batch(2000)])
+    assert enough["vertices ~ a"] == pytest.approx(1.0) and not enough["too_few"]
+    few = block_scores([batch(MIN_ROWS_PER_REGRESSOR * 5), batch(100)])  # 5 coefficients' worth
+    assert few["vertices ~ a"] is not None and few["faces ~ D a"] is None  # 17 coefficients
+    assert few["too_few"]["faces ~ D a"] == "50 rows for 17 coefficients"
+    report = {"run": "r", "steps": 1, "batches": 2}
+    report |= {when: [{"backbone": 0, "block": 0, **few}] for when in ("initial", "trained")}
+    table = probe_table([report])
+    assert "too few -> too few" in table and "the fit had too few samples to mean anything" in table
+    assert len(COMPARISONS) == 4
+
+
+def test_an_interrupted_evaluation_is_reclaimed_and_a_finished_one_kept(shared_run, tmp_path, capsys):
+    from sn.evaluate import evaluate_run
+    from sn.runs import RunFolderError
+
+    run = _copy(shared_run, tmp_path / "run")
+    (run / "evaluations" / "as-trained").mkdir(parents=True)  # what a killed evaluation leaves
+    path = evaluate_run(run, [])
+    assert path.is_file() and f"reclaimed {run / 'evaluations' / 'as-trained'}" in capsys.readouterr().err
+    with pytest.raises(RunFolderError, match="already holds an evaluation; pass --force"):
+        evaluate_run(run, [])
+    assert path.is_file()
+
+
+@pytest.mark.slow  # two sn.evaluate processes a signal, killed mid-way
+@pytest.mark.parametrize("signal_name", ["SIGTERM", "SIGKILL"])
+def test_an_evaluation_killed_mid_way_does_not_block_the_next(signal_name, shared_run, tmp_path):
+    import signal
+    import time
+
+    run = _copy(shared_run, tmp_path / "run")
+    command = [sys.executable, "-m", "sn.evaluate", str(run), "--recomputed-statistics", "3000"]
+    started = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    folder = run / "evaluations" / "recomputed-statistics-3000"
+    deadline = time.monotonic() + 120
+    while not folder.is_dir() and time.monotonic() < deadline and started.poll() is None:
+        time.sleep(0.05)
+    assert folder.is_dir() and started.poll() is None, started.communicate()
+    started.send_signal(getattr(signal, signal_name))
+    _, err = started.communicate(timeout=60)
+    assert started.returncode != 0 and "Traceback" not in err, err
+    again = _sn("evaluate", run, "--recomputed-statistics", "3000")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (folder / "results.json").is_file()
+
+
+def _hydra_made(run: Path, choices: dict) -> Path:
+    """`run` with the .hydra/hydra.yaml of its config choices, as Hydra writes it."""
+    import yaml
+
+    (run / ".hydra" / "hydra.yaml").write_text(yaml.safe_dump({"hydra": {"runtime": {"choices": choices}}}))
+    return run
+
+
+SMOKE_CHOICES = {"task": "temporal", "model": "mlp", "experiment": "smoke"}
+
+
+def test_a_resume_in_place_takes_the_runs_own_config_and_refuses_any_other_change(shared_run, tmp_path, cache_dir):
+    from sn.resume import resume_config
+    from sn.runs import RunFolderError
+
+    run = _hydra_made(_copy(shared_run, tmp_path / "run"), SMOKE_CHOICES)
+    typed = [f"resume={run}", "trainer.max_steps=9"]
+    composed = load_config(typed)  # the default task, model and experiment: not the run's
+    cfg = resume_config(run, composed, typed, {"task": "temporal", "model": "dirac", "experiment": "paper"})
+    assert cfg.model.name == "mlp" and cfg.trainer.max_steps == 9 and cfg.resume == str(run)
+    assert cfg.data == load_config([*SMOKE_MLP, f"data.cache_dir={cache_dir}"]).data
+    # The run's own choices and values typed again are no change; anything else is refused, named.
+    again = [*SMOKE_MLP, f"resume={run}"]
+    assert resume_config(run, load_config(again), again, SMOKE_CHOICES).model == cfg.model
+    for typed, choices, named in (
+        (
+            ["task=temporal", "model=dirac", "experiment=smoke"],
+            {**SMOKE_CHOICES, "model": "dirac"},
+            "model (mlp -> dirac)",
+        ),
+        ([*SMOKE_MLP, "model.width=16"], SMOKE_CHOICES, "model.width (8 -> 16)"),
+        (
+            [*SMOKE_MLP, "callbacks.precise_batchnorm.final_batches=5"],
+            SMOKE_CHOICES,
+            "callbacks.precise_batchnorm.final_batches (3 -> 5)",
+        ),
+    ):
+        typed = [*typed, f"resume={run}"]
+        with pytest.raises(ConfigError, match=r"differs in " + named.replace("(", r"\(").replace(")", r"\)")):
+            resume_config(run, load_config(typed), typed, choices)
+    # The run's own config is untrusted input there too: a resolver, or a callback of nobody's package.
+    crafted = _hydra_made(
+        _crafted(shared_run, tmp_path / "crafted", lambda c: c["data"].update(simulation="${oc.create:'{}'}")),
+        SMOKE_CHOICES,
+    )
+    with pytest.raises(RunFolderError, match="calls the resolver 'oc.create'"):
+        resume_config(crafted, composed, [f"resume={crafted}"], SMOKE_CHOICES)
+    theirs = _hydra_made(
+        _crafted(shared_run, tmp_path / "theirs", lambda c: c["callbacks"].update(x={"_target_": "os.system"})),
+        SMOKE_CHOICES,
+    )
+    with pytest.raises(RunFolderError, match=r"callbacks\.x\._target_ is 'os.system'"):
+        resume_config(theirs, composed, [f"resume={theirs}"], SMOKE_CHOICES)
+
+
+@pytest.mark.slow  # three sn.run processes of 60 smoke steps: about a minute on 2 cores
+def test_the_resume_command_printed_on_sigterm_alone_finishes_the_run_as_if_never_stopped(tmp_path, cache_dir):
+    import json
+    import shlex
+    import signal
+    import time
+
+    from sn.report import logged_losses
+
+    run_args = [*SMOKE_MLP, f"data.cache_dir={cache_dir}", "trainer.max_steps=60", "checkpoint_every_n_steps=5"]
+    whole = _sn_run(tmp_path, *run_args, "threads=1", f"hydra.run.dir={tmp_path / 'whole'}")
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    run = tmp_path / "stopped"
+    started = subprocess.Popen(
+        [sys.executable, "-m", "sn.run", *run_args, "threads=1", f"hydra.run.dir={run}"],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while not (run / CHECKPOINT).is_file() and time.monotonic() < deadline and started.poll() is None:
+        time.sleep(0.05)
+    time.sleep(1.0)  # some steps past the periodic checkpoint
+    started.send_signal(signal.SIGTERM)
+    out, err = started.communicate(timeout=120)
+    assert started.returncode == 128 + signal.SIGTERM, err[-2000:]
+    printed = next(line for line in (out + err).splitlines() if "resume with: " in line).split("resume with: ")[1]
+    assert printed == f"python -m sn.run resume={run}"
+    resumed = subprocess.run([sys.executable, *shlex.split(printed)[1:]], cwd=tmp_path, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    ends = [json.loads((folder / "results.json").read_text()) for folder in (tmp_path / "whole", run)]
+    differ = {"output_dir", "wall_s"}  # the folder, and the clock of two segments
+    assert {k: v for k, v in ends[0].items() if k not in differ} == {
+        k: v for k, v in ends[1].items() if k not in differ
+    }
+    assert logged_losses(tmp_path / "whole") == logged_losses(run)  # every step's curve, at its step
+    assert (run / ".hydra" / "resume-1" / "config.yaml").is_file()
+
+
+@pytest.mark.parametrize(
+    "overrides, named",
+    [
+        (["seed=abc"], "seed='abc': give a whole number from 0 to 4294967295"),
+        (["seed=-1"], "seed=-1: give a whole number"),
+        (["seed=4294967296"], "seed=4294967296: give a whole number"),  # Lightning would use 0 instead
+        (["checkpoint_every_n_steps=abc"], "checkpoint_every_n_steps='abc': give a positive whole number"),
+        (["threads=abc"], "threads='abc': give a positive number of CPU threads"),
+        (["schedule=plateau", "schedule.patience=abc"], "schedule.patience='abc' is not of type int"),
+        (["schedule=plateau", "schedule.factor=abc"], "schedule.factor='abc' is not of type float"),
+        (["+data.patch.rings=abc"], "data.patch.rings='abc' is not of type int"),
+    ],
+    ids=lambda value: value if isinstance(value, str) else "+".join(value),
+)
+def test_run_keys_and_schedule_settings_of_the_wrong_type_are_refused_naming_the_key(
+    overrides, named, tmp_path, cache_dir
+):
+    with pytest.raises(ConfigError, match=named.replace("(", r"\(")):
+        train(load_config([*SMOKE_MLP, f"data.cache_dir={cache_dir}", *overrides]), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+def test_sn_predict_reports_each_stage_of_a_large_mesh_and_refuses_one_beyond_its_limit(
+    shared_run, tmp_path, monkeypatch, capsys
+):
+    import trimesh
+
+    from sn.geometry.mesh import MeshError
+
+    run = _copy(shared_run, tmp_path / "run")
+    mesh = tmp_path / "sphere.off"
+    trimesh.creation.icosphere(subdivisions=2).export(mesh)  # 162 vertices
+    monkeypatch.setattr(predict, "PROGRESS_FROM_VERTICES", 100)
+    written = predict.predict(run, meshes=[mesh], force=True)
+    stages = [line for line in capsys.readouterr().err.splitlines() if line.startswith("[")]
+    assert "162 vertices; computing the operators" in stages[0] and stages[-1].endswith(f"done: {len(written)} files")
+    monkeypatch.setattr(predict, "MAX_MESH_VERTICES", 161)
+    with pytest.raises(MeshError, match=r"sphere.off: 162 vertices, more than sn.predict takes \(161\)"):
+        predict.predict(run, meshes=[mesh], force=True, out=tmp_path / "other")
+    help_text = _sn("predict", "--help").stdout
+    assert "at most 1,000,000 vertices" in " ".join(help_text.split())
+
+
+def test_sn_report_lists_a_run_whose_data_config_is_refused_as_damaged(shared_run, tmp_path):
+    from sn.report import report
+
+    run = _crafted(shared_run, tmp_path / "sweep" / "run", lambda c: c["data"].update(patch={"rings": "abc"}))
+    text = report([run.parent])
+    assert f"Not drawn, damaged: {run}: data.patch" in text and "| MLP" in text
+
+
+def test_an_evaluation_needs_only_the_test_sources_of_a_source_folder(shared_run, tmp_path):
+    from sn.evaluate import evaluate_run, parse_overrides
+    from sn.geometry.mesh import write_mesh
+    from sn.geometry.sources import load_cgal_meshes
+
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    for name, (V, F) in zip(("a", "b"), load_cgal_meshes(["elephant", "bunny"]).values()):
+        write_mesh(folder / f"{name}.off", V, F)
+    run = _copy(shared_run, tmp_path / "run")
+    [overrides] = parse_overrides([f"data.source_folder={folder}", "data.test_sources=[a,b]"])
+    results = __import__("json").loads(evaluate_run(run, overrides).read_text())
+    assert results["evaluation"]["overrides"] == [f"data.source_folder={folder}", "data.test_sources=[a,b]"]
+
+
+@pytest.mark.slow  # sn.evaluate, sn.predict and sn.report processes on a read-only run folder
+def test_a_read_only_run_folder_is_named_as_such_and_sn_report_still_prints_its_table(shared_run, tmp_path):
+    import os
+    import shutil
+
+    sweep = _sweep_of(shared_run, tmp_path / "sweep", "seed=0")
+    run = sweep / "seed=0"
+    if os.geteuid() == 0:  # root writes anywhere but on a read-only mount: one of its own, in a namespace
+        if not shutil.which("unshare"):
+            pytest.fail("as root this test needs util-linux's unshare for a read-only bind mount")
+        mount = f'mount --bind {sweep} {sweep} && mount -o remount,bind,ro {sweep} {sweep} && exec "$@"'
+        prefix = ["unshare", "--mount", "sh", "-c", mount, "sh"]
+    else:
+        for folder, _, _ in os.walk(sweep):
+            os.chmod(folder, 0o555)
+        prefix = []
+
+    def sn(*args):
+        command = [*prefix, sys.executable, "-m", *map(str, args)]
+        return subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+
+    for args in (("sn.evaluate", run), ("sn.predict", run), ("sn.report", sweep)):
+        done = sn(*args)
+        last = done.stderr.strip().splitlines()[-1]
+        assert done.returncode == 1 and "Traceback" not in done.stderr, (args, done.stderr[-2000:])
+        assert last.startswith("error: ") and "is read-only" in last, (args, last)
+    assert "| MLP" in done.stdout  # sn.report's table, on the console

@@ -21,11 +21,18 @@ from omegaconf import DictConfig, OmegaConf
 from sn.errors import ConfigError
 from sn.runs import RUN_CONFIG, is_data_cache, read_run_config, resolved_checked, without_users_own
 
-# What a resume in place may change: the length of training, this machine's threads and data cache
-# (keyed by content, so any cache holds the same data), and the resume itself. Precise BatchNorm's
-# keys are not among them: results.json records one setting for the whole run.
-RESUME_MAY_CHANGE = ("trainer.max_steps", "threads", "data.cache_dir", "resume")
+# What a resume in place may change (a key, or any key below it): the length of training, this
+# machine's threads and data cache (keyed by content, so any cache holds the same data), precise
+# BatchNorm's batches (they change what validation and the test read, not the weights; results.json
+# records each setting with the step it began at, PreciseBatchNorm.record), and the resume itself.
+RESUME_MAY_CHANGE = ("trainer.max_steps", "threads", "data.cache_dir", "callbacks.precise_batchnorm", "resume")
+PRECISE_BATCHNORM = "callbacks.precise_batchnorm"
 HYDRA_RECORD = Path(".hydra") / "hydra.yaml"
+
+
+def may_change(key: str) -> bool:
+    """Whether a resume in place may change `key` (RESUME_MAY_CHANGE)."""
+    return any(key == allowed or key.startswith(f"{allowed}.") for allowed in RESUME_MAY_CHANGE)
 
 
 def recorded_choices(run: Path) -> dict[str, str] | None:
@@ -68,7 +75,7 @@ def resume_config(run: Path, composed: DictConfig, typed: list[str], choices: di
     recorded = recorded_choices(run)
     differ = []
     for key in keys:
-        if key in RESUME_MAY_CHANGE:
+        if may_change(key):
             continue
         if key in choices:  # a config group: as the run chose it, or refused
             was = "not recorded" if recorded is None else recorded.get(key)
@@ -85,9 +92,18 @@ def resume_config(run: Path, composed: DictConfig, typed: list[str], choices: di
             f"that the run printed, python -m sn.run resume={run}, needs nothing else); to train on with "
             f"other settings, start a new run folder from its checkpoint: resume={run / 'checkpoints' / 'last.ckpt'}"
         )
+    if OmegaConf.select(cfg, PRECISE_BATCHNORM) is None and OmegaConf.select(composed, PRECISE_BATCHNORM) is not None:
+        keys.append(PRECISE_BATCHNORM)  # a run from before precise BatchNorm goes on with sn's own
     for key in keys:
-        if key in RESUME_MAY_CHANGE:
-            OmegaConf.update(cfg, key, OmegaConf.select(composed, key), merge=False)
+        if may_change(key):
+            given = OmegaConf.select(composed, key)
+            if given is None:  # removed on the command line (~key)
+                parent, _, last = key.rpartition(".")
+                node = OmegaConf.select(cfg, parent) if parent else cfg
+                if node is not None and last in node:
+                    del node[last]
+            else:
+                OmegaConf.update(cfg, key, given, merge=False)
     cache = OmegaConf.select(cfg, "data.cache_dir")
     if cache is not None and not is_data_cache(cache):  # its owner's machine's: this one's default serves
         OmegaConf.update(cfg, "data.cache_dir", None, merge=False)

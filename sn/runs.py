@@ -269,8 +269,6 @@ def check_destination(path: Path, flag: str) -> Path:
                 f"sends the files elsewhere than the path says); give the folder it points to, {here.resolve()}, "
                 "or another path"
             )
-    if path.exists() and not path.is_dir():
-        raise RunFolderError(f"{flag} {path} is a file, not a folder; give a folder to write into")
     return path
 
 

@@ -434,6 +434,8 @@ def check_flags(args) -> None:
         raise ConfigError(f"--threads {args.threads}: give a positive number of CPU threads, or leave it out")
     if args.out:
         check_destination(Path(args.out), "--out")
+        if Path(args.out).exists() and not Path(args.out).is_dir():
+            raise ConfigError(f"--out {args.out} is a file; give a folder to write the tables and pictures into")
 
 
 def stability(args) -> tuple[Path, str]:

@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from sn.data.module import MeshDataModule
 from sn.errors import ConfigError, UserError
 from sn.hardware import cpu_name_and_bf16_flags, slow_bf16_warning
-from sn.resume import RESUME_MAY_CHANGE
+from sn.resume import RESUME_MAY_CHANGE, may_change
 from sn.runs import CONFIG_MODULE, links_in, write_json
 from sn.tasks.base import Task
 from sn.tasks.capabilities import no_learning_of
@@ -145,7 +145,7 @@ def check_same_config(run: Path, cfg: DictConfig) -> None:
     # trainer.max_steps) compare as the same interpolation.
     was = _flat(OmegaConf.to_container(OmegaConf.load(saved), resolve=False))
     now = _flat(OmegaConf.to_container(cfg, resolve=False))
-    differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k) and k not in RESUME_MAY_CHANGE)
+    differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k) and not may_change(k))
     if differ:
         shown = ", ".join(f"{k} ({was.get(k)!r} -> {now.get(k)!r})" for k in differ[:8])
         raise ConfigError(

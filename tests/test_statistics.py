@@ -71,7 +71,13 @@ def runs(tmp_path_factory, cache_dir):
 def test_a_run_with_stale_running_statistics_tests_its_recomputed_ones_and_its_checkpoint_holds_them(runs):
     plain, stale, running = runs
     results = json.loads((stale / "results.json").read_text())
-    assert results["batchnorm"] == {"test": "recomputed", "final_batches": 3, "validation_batches": 2, "ranks": 1}
+    assert results["batchnorm"] == {
+        "test": "recomputed",
+        "final_batches": 3,
+        "validation_batches": 2,
+        "settings": [{"from_step": 0, "final_batches": 3, "validation_batches": 2, "seed": 0}],
+        "ranks": 1,
+    }
     assert torch.isfinite(torch.tensor(results["test"]["mean"]))
     # The same weights with the statistics made stale test the same: the recomputed statistics replaced them.
     assert _weights(stale).keys() == _weights(plain).keys()
@@ -86,7 +92,13 @@ def test_a_run_with_stale_running_statistics_tests_its_recomputed_ones_and_its_c
     assert _numbers(recomputed) == pytest.approx(_numbers(results["test"]), rel=1e-5)
     # Without precise BatchNorm the stale statistics are what the test measures.
     kept = json.loads((running / "results.json").read_text())
-    assert kept["batchnorm"] == {"test": "running", "final_batches": 0, "validation_batches": 0, "ranks": 1}
+    assert kept["batchnorm"] == {
+        "test": "running",
+        "final_batches": 0,
+        "validation_batches": 0,
+        "settings": [{"from_step": 0, "final_batches": 0, "validation_batches": 0, "seed": 0}],
+        "ranks": 1,
+    }
     assert abs(kept["test"]["mean"] / results["test"]["mean"] - 1) > 0.1
 
 
@@ -186,6 +198,23 @@ def test_a_run_from_before_precise_batchnorm_resumes_in_place_with_it(tmp_path):
     check_same_config(tmp_path, load_config(SMOKE + ["callbacks.precise_batchnorm.final_batches=7"]))
     with pytest.raises(ConfigError, match=r"model.width \(8 -> 9\)"):
         check_same_config(tmp_path, load_config(SMOKE[:-1] + ["model.width=9"]))
+
+
+def test_a_resume_in_place_that_changes_precise_batchnorm_records_each_setting_from_its_step(tmp_path, cache_dir):
+    from sn.train import load_config, train
+
+    run = smoke_run(tmp_path / "run", SMOKE + ["trainer.max_steps=4"], cache_dir)
+    first = json.loads((run / "results.json").read_text())["batchnorm"]["settings"]
+    assert first == [{"from_step": 0, "final_batches": 3, "validation_batches": 2, "seed": 0}]
+    changed = ["callbacks.precise_batchnorm.validation_batches=1", "callbacks.precise_batchnorm.final_batches=2"]
+    cfg = load_config(SMOKE + ["trainer.max_steps=8", f"data.cache_dir={cache_dir}", f"resume={run}", *changed])
+    train(cfg, tmp_path / "unused")
+    record = json.loads((run / "results.json").read_text())["batchnorm"]
+    assert record["final_batches"] == 2 and record["validation_batches"] == 1  # what the test used
+    assert record["settings"] == [*first, {"from_step": 4, "final_batches": 2, "validation_batches": 1, "seed": 0}]
+    # The same settings again add nothing: one entry per change.
+    train(load_config([*SMOKE, "trainer.max_steps=10", f"data.cache_dir={cache_dir}", f"resume={run}", *changed]), run)
+    assert json.loads((run / "results.json").read_text())["batchnorm"]["settings"] == record["settings"]
 
 
 def test_a_sampling_tasks_test_is_reproduced_by_evaluating_its_checkpoint(tmp_path, cache_dir):

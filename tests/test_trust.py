@@ -1015,15 +1015,20 @@ def test_a_resume_in_place_takes_the_runs_own_config_and_refuses_any_other_chang
             "model (mlp -> dirac)",
         ),
         ([*SMOKE_MLP, "model.width=16"], SMOKE_CHOICES, "model.width (8 -> 16)"),
-        (
-            [*SMOKE_MLP, "callbacks.precise_batchnorm.final_batches=5"],
-            SMOKE_CHOICES,
-            "callbacks.precise_batchnorm.final_batches (3 -> 5)",
-        ),
     ):
         typed = [*typed, f"resume={run}"]
         with pytest.raises(ConfigError, match=r"differs in " + named.replace("(", r"\(").replace(")", r"\)")):
             resume_config(run, load_config(typed), typed, choices)
+    # Precise BatchNorm's batches may change (results.json records each setting); a run from before
+    # precise BatchNorm goes on with sn's own.
+    typed = [*SMOKE_MLP, "callbacks.precise_batchnorm.final_batches=5", f"resume={run}"]
+    assert resume_config(run, load_config(typed), typed, SMOKE_CHOICES).callbacks.precise_batchnorm.final_batches == 5
+    older = _hydra_made(
+        _crafted(shared_run, tmp_path / "older", lambda c: c["callbacks"].pop("precise_batchnorm")), SMOKE_CHOICES
+    )
+    typed = [f"resume={older}"]
+    resumed = resume_config(older, load_config(typed), typed, SMOKE_CHOICES)
+    assert resumed.callbacks.precise_batchnorm == load_config([]).callbacks.precise_batchnorm
     # The run's own config is untrusted input there too: a resolver, or a callback of nobody's package.
     crafted = _hydra_made(
         _crafted(shared_run, tmp_path / "crafted", lambda c: c["data"].update(simulation="${oc.create:'{}'}")),
@@ -1137,12 +1142,14 @@ def test_an_evaluation_needs_only_the_test_sources_of_a_source_folder(shared_run
 
     folder = tmp_path / "meshes"
     folder.mkdir()
-    for name, (V, F) in zip(("a", "b"), load_cgal_meshes(["elephant", "bunny"]).values()):
+    for name, (V, F) in zip(("a", "b"), load_cgal_meshes(["elephant", "bunny00"]).values()):
         write_mesh(folder / f"{name}.off", V, F)
     run = _copy(shared_run, tmp_path / "run")
     [overrides] = parse_overrides([f"data.source_folder={folder}", "data.test_sources=[a,b]"])
     results = __import__("json").loads(evaluate_run(run, overrides).read_text())
     assert results["evaluation"]["overrides"] == [f"data.source_folder={folder}", "data.test_sources=[a,b]"]
+    own = __import__("json").loads((run / "results.json").read_text())["test"]
+    assert results["test"]["mean"] != pytest.approx(own["mean"], rel=1e-3)  # measured on a and b
 
 
 @pytest.mark.slow  # sn.evaluate, sn.predict and sn.report processes on a read-only run folder

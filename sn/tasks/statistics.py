@@ -136,13 +136,31 @@ class PreciseBatchNorm(L.Callback):
                 )
         self.final_batches, self.validation_batches, self.seed = final_batches, validation_batches, seed
         self._saved = None
+        # Each setting the run trained with, from the step it began at: a resume in place may change
+        # them (sn.resume), and the checkpoint keeps the earlier ones.
+        self.settings: list[dict] = []
+
+    def _setting(self) -> dict:
+        return {"final_batches": self.final_batches, "validation_batches": self.validation_batches, "seed": self.seed}
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        if not self.settings or {k: self.settings[-1].get(k) for k in self._setting()} != self._setting():
+            self.settings.append({"from_step": trainer.global_step, **self._setting()})
+
+    def state_dict(self) -> dict:
+        return {"settings": self.settings}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.settings = [dict(setting) for setting in state_dict.get("settings", [])]
 
     def record(self) -> dict:
-        """What results.json says of the statistics that the test used."""
+        """What results.json says of the statistics that the test used, and of each setting the
+        run's validations used (`settings`, more than one where a resume changed it)."""
         return {
             "test": "recomputed" if self.final_batches else "running",
             "final_batches": self.final_batches,
             "validation_batches": self.validation_batches,
+            "settings": self.settings or [{"from_step": 0, **self._setting()}],
         }
 
     def _recompute(self, trainer, pl_module, count: int) -> None:

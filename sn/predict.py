@@ -28,7 +28,7 @@ import lightning as L
 import numpy as np
 
 from sn.errors import ConfigError, UserError
-from sn.geometry.mesh import MeshError, load_mesh
+from sn.geometry.mesh import MeshError, declared_vertices, load_mesh
 from sn.runs import RUN_CONFIG, check_destination, claimed, run_config
 from sn.tasks.capabilities import Exports, require
 from sn.tasks.statistics import batch_norms
@@ -243,16 +243,21 @@ def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -
 
 
 def _flag_mesh(path: Path):
+    _check_size(path, declared_vertices(path))  # before parsing: a huge file is refused at once
     try:
         mesh = load_mesh(path)
     except MeshError as err:
         raise MeshError(f"--mesh {path}: {err}") from None
-    if len(mesh[0]) > MAX_MESH_VERTICES:
+    _check_size(path, len(mesh[0]))
+    return mesh
+
+
+def _check_size(path: Path, vertices: int | None) -> None:
+    if vertices is not None and vertices > MAX_MESH_VERTICES:
         raise MeshError(
-            f"--mesh {path}: {len(mesh[0]):,} vertices, more than sn.predict takes ({MAX_MESH_VERTICES:,}); "
+            f"--mesh {path}: {vertices:,} vertices, more than sn.predict takes ({MAX_MESH_VERTICES:,}); "
             "decimate or remesh it first (e.g. gpytoolbox's remesh_botsch)"
         )
-    return mesh
 
 
 def main(argv=None) -> None:

@@ -13,6 +13,8 @@ gives again itself: a user's own callback is theirs to run, not a shared folder'
 
 from __future__ import annotations
 
+import re
+import shlex
 from pathlib import Path
 
 import yaml
@@ -33,6 +35,20 @@ HYDRA_RECORD = Path(".hydra") / "hydra.yaml"
 def may_change(key: str) -> bool:
     """Whether a resume in place may change `key` (RESUME_MAY_CHANGE)."""
     return any(key == allowed or key.startswith(f"{allowed}.") for allowed in RESUME_MAY_CHANGE)
+
+
+def resume_command(run: Path) -> str:
+    """The shell command that resumes `run` (a run folder in place, or a checkpoint into a new run
+    folder), quoted for Hydra's override grammar where the path needs it (a sweep run's folder,
+    `model=dirac`, holds an `=`) and then for the shell."""
+    value = str(run)
+    if not re.fullmatch(r"[\w/.+:@-]+", value):
+        # Hydra's quoted value: backslashes are doubled only before a quote (and the closing one).
+        value = "'" + re.sub(r"(\\*)('|$)", lambda m: m[1] * 2 + ("\\'" if m[2] else ""), value) + "'"
+    override = f"resume={value}"
+    if shlex.quote(override) != override:
+        override = f'"{override}"' if not re.search(r'["$`\\!]', override) else shlex.quote(override)
+    return f"python -m sn.run {override}"
 
 
 def recorded_choices(run: Path) -> dict[str, str] | None:
@@ -89,8 +105,8 @@ def resume_config(run: Path, composed: DictConfig, typed: list[str], choices: di
         raise ConfigError(
             f"resume={run} continues that run in place, with its own config ({path}); the command line "
             f"differs in {', '.join(differ)}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} may change (the command "
-            f"that the run printed, python -m sn.run resume={run}, needs nothing else); to train on with "
-            f"other settings, start a new run folder from its checkpoint: resume={run / 'checkpoints' / 'last.ckpt'}"
+            f"that the run printed, {resume_command(run)}, needs nothing else); to train on with other "
+            f"settings, start a new run folder from its checkpoint: {resume_command(run / 'checkpoints' / 'last.ckpt')}"
         )
     if OmegaConf.select(cfg, PRECISE_BATCHNORM) is None and OmegaConf.select(composed, PRECISE_BATCHNORM) is not None:
         keys.append(PRECISE_BATCHNORM)  # a run from before precise BatchNorm goes on with sn's own

@@ -163,13 +163,23 @@ def check_resolvers(node, source: Path) -> None:
 
 def resolved_checked(cfg: DictConfig, source: Path) -> dict:
     """`cfg` resolved to plain containers, every `_target_` of the result checked (check_targets)
-    before anything is built from it: what the commands build is what was checked."""
+    before anything is built from it, and no string of it the text of an interpolation: what the
+    commands build is what was checked."""
     try:
         resolved = OmegaConf.to_container(cfg, resolve=True)
     except Exception as err:  # noqa: BLE001 - OmegaConf raises several kinds; each is a damaged file here
         raise RunFolderError(
             f"{source}: not a valid config ({type(err).__name__}: {str(err).splitlines()[0]})"
         ) from None
+    for key, value in _strings(resolved):
+        # An escaped \${...}, or two strings joined into one, resolves to the text of an
+        # interpolation, which becomes one again where Hydra builds the node: sn's configs make none.
+        if "${" in value:
+            raise RunFolderError(
+                f"{source}: {key} is {value!r} once resolved, an interpolation made by resolution "
+                "(an escaped or joined ${...}) that building the node would resolve again; sn's own "
+                "configs make none: take the run from its author, or remove the key"
+            )
     check_targets(resolved, source, resolved=True)
     return resolved
 

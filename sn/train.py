@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from sn.data.module import MeshDataModule
 from sn.errors import ConfigError, UserError
 from sn.hardware import cpu_name_and_bf16_flags, slow_bf16_warning
-from sn.resume import RESUME_MAY_CHANGE, may_change
+from sn.resume import RESUME_MAY_CHANGE, may_change, resume_command
 from sn.runs import CONFIG_MODULE, links_in, write_json
 from sn.tasks.base import Task
 from sn.tasks.capabilities import no_learning_of
@@ -92,6 +92,12 @@ def resumed_run_dir(resume: str | None) -> Path | None:
             f"resume={resume}: {links[0]}{f' (and {len(links) - 1} more)' if len(links) > 1 else ''} is a "
             "symbolic link, and a resume in place writes into the run folder; remove the links, or start "
             f"a new run folder from its checkpoint: resume={Path(resume) / CHECKPOINT}"
+        )
+    if not os.access(resume, os.W_OK):  # a shared, mounted result: say so before Hydra's run.log fails
+        raise ConfigError(
+            f"resume={resume}: the run folder is read-only, and a resume in place writes its checkpoints "
+            f"and logs there; copy the run folder somewhere writable, or start a new run folder from its "
+            f"checkpoint: resume={Path(resume) / CHECKPOINT}"
         )
     return Path(resume).resolve()
 
@@ -236,7 +242,7 @@ class RunCheckpoints(ModelCheckpoint):
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
             print(
                 f"SIGTERM at step {trainer.global_step}: saved {self.last_model_path}; resume with: "
-                f"python -m sn.run resume={Path(self.dirpath).parent}",
+                f"{resume_command(Path(self.dirpath).parent)}",
                 flush=True,
             )
 
@@ -648,17 +654,15 @@ def check_run_keys(cfg: DictConfig) -> None:
             "trainer.max_steps",
             cfg.trainer.max_steps,
             1,
-            "a run trains at least one step (the experiment's preset sets it)",
+            "a positive whole number of steps (the experiment's preset sets it)",
         ),
     ):
         if not _whole(value, least) or key == "seed" and value > MAX_SEED:
-            raise ConfigError(f"{key}={value!r}: give {what}")
+            raise ConfigError(f"{key}={value}: give {what}")  # as typed on the command line
     if cfg.threads is not None and not _whole(cfg.threads, 1):
-        raise ConfigError(
-            f"threads={cfg.threads!r}: give a positive number of CPU threads, or null for torch's default"
-        )
+        raise ConfigError(f"threads={cfg.threads}: give a positive number of CPU threads, or null for torch's default")
     if cfg.resume is not None and not isinstance(cfg.resume, str):
-        raise ConfigError(f"resume={cfg.resume!r}: give a run folder or a checkpoint file")
+        raise ConfigError(f"resume={cfg.resume}: give a run folder or a checkpoint file")
     if "_target_" in (cfg.get("schedule") or {}):
         check_arguments(cfg.schedule, "schedule")
 

@@ -208,3 +208,19 @@ def test_normalise_uses_area_weighted_centroid_not_vertex_mean():
     V_unit = normalise(V, F)
     np.testing.assert_allclose(_area_weighted_centroid(V_unit, F), 0.0, atol=1e-12)
     assert np.linalg.norm(V_unit.mean(0)) > 1e-4
+
+
+def test_the_vertex_count_a_file_declares_is_read_without_parsing_it(tmp_path):
+    import trimesh
+
+    from sn.geometry.mesh import declared_vertices
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)  # 642 vertices
+    for suffix in ("obj", "off", "ply"):
+        sphere.export(tmp_path / f"sphere.{suffix}")
+        assert declared_vertices(tmp_path / f"sphere.{suffix}") == 642, suffix
+    (tmp_path / "commented.off").write_text("# made by hand\nOFF\n# counts next\n7 3 0\n")
+    (tmp_path / "one-line.off").write_text("OFF 9 3 0\n")
+    assert declared_vertices(tmp_path / "commented.off") == 7 and declared_vertices(tmp_path / "one-line.off") == 9
+    sphere.export(tmp_path / "sphere.stl")
+    assert declared_vertices(tmp_path / "sphere.stl") is None  # STL states triangles: load_mesh counts

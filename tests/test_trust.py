@@ -1,6 +1,7 @@
 """Trust in what a run folder holds: checkpoints that cannot run code, run folders that stay
 inside outputs/."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -318,9 +319,14 @@ def test_user_errors_print_one_message_naming_the_key_or_file(tmp_path, cache_di
     done = _sn_run(
         tmp_path, "task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}", *overrides
     )
-    # Lightning's start-up lines (seed, accelerators, its tip) aside.
+    # Lightning's start-up lines (seed, accelerators, its tip) and the data generation's progress
+    # bars (where this test is the first to fill the cache) aside.
     lightning = ("Seed set to", "GPU available", "TPU available", "💡 Tip", "`Trainer(")
-    lines = [line for line in done.stderr.splitlines() if line.strip() and not line.startswith(lightning)]
+    lines = [
+        line
+        for line in done.stderr.splitlines()
+        if line.strip() and not line.startswith(lightning) and not re.search(r"\d+%\|", line)
+    ]
     assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-3000:]
     assert len(lines) == 1 and lines[0].startswith("error: ") and named.format(tmp=tmp_path) in lines[0], lines
 
@@ -772,6 +778,53 @@ def test_every_command_refuses_each_resolver_payload_in_one_line_and_writes_noth
     assert shown.stderr.strip().splitlines()[-1].startswith("error: a run was left out, its config refused: ")
 
 
+# Interpolations that only resolution makes, so no resolver is called in the text: an escaped one,
+# and one joined from two plain values. Building the node (Hydra resolves it again) would run it.
+MADE_BY_RESOLUTION = {
+    "escaped-numpy.save": lambda c, victim, watched: c["data"].update(
+        simulation=f"\\${{oc.create:'{{_target_: numpy.save, file: {watched}/PWNED.npy, arr: [1]}}'}}"
+    ),
+    "escaped-open": lambda c, victim, watched: c["data"].update(
+        simulation=f"\\${{oc.create:'{{_target_: builtins.open, file: {victim}, mode: w}}'}}"
+    ),
+    "joined": lambda c, victim, watched: c.update(
+        dollar="$",
+        rest=f"{{oc.create:'{{_target_: numpy.save, file: {watched}/PWNED.npy, arr: [1]}}'}}",
+        data={**c["data"], "simulation": "${dollar}${rest}"},
+    ),
+}
+
+
+@pytest.mark.parametrize("payload", sorted(MADE_BY_RESOLUTION))
+def test_an_interpolation_that_resolution_makes_is_refused_by_every_command(
+    payload, shared_run, tmp_path, victim_and_watched
+):
+    from sn import probe, stability
+    from sn.evaluate import evaluate_run
+    from sn.report import report
+    from sn.resume import resume_config
+    from sn.runs import RunFolderError
+
+    victim, watched = victim_and_watched
+    run = _hydra_made(
+        _crafted(shared_run, tmp_path / "sweep" / "run", lambda c: MADE_BY_RESOLUTION[payload](c, victim, watched)),
+        SMOKE_CHOICES,
+    )
+    refused = r"data\.simulation is \"?'?\$\{oc\.create:.* once resolved, an interpolation made by resolution"
+    for command in (
+        lambda: evaluate_run(run, []),
+        lambda: predict.predict(run),
+        lambda: probe.check_runs([run]),
+        lambda: resume_config(run, load_config([f"resume={run}"]), [f"resume={run}"], SMOKE_CHOICES),
+    ):
+        with pytest.raises(RunFolderError, match=refused):
+            command()
+    with pytest.raises(UserError, match=refused):
+        stability.run_studies([run.parent], [], 1, 1, 0)
+    assert "once resolved, an interpolation made by resolution" in report([run.parent])
+    assert not (run / "evaluations").exists()
+
+
 def test_a_run_configs_targets_are_checked_again_once_resolved(shared_run, tmp_path, monkeypatch, victim_and_watched):
     """Were a resolver allowed that builds nodes, the resolved config's targets are still checked."""
     import sn.runs
@@ -1044,6 +1097,22 @@ def test_a_resume_in_place_takes_the_runs_own_config_and_refuses_any_other_chang
         resume_config(theirs, composed, [f"resume={theirs}"], SMOKE_CHOICES)
 
 
+@pytest.mark.parametrize(
+    "folder", ["/runs/a", "/runs/model=dirac", "/my runs/seed=0,model=mlp", "/o'neil/$HOME/a=b", "/a\\b=c\\"]
+)
+def test_the_printed_resume_command_gives_sn_run_the_folder_whatever_its_name(folder):
+    import shlex
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from sn.resume import resume_command
+
+    words = shlex.split(resume_command(Path(folder)))
+    assert words[:3] == ["python", "-m", "sn.run"] and len(words) == 4
+    [override] = OverridesParser.create().parse_overrides(words[3:])
+    assert override.key_or_group == "resume" and override.value() == folder
+
+
 @pytest.mark.slow  # three sn.run processes of 60 smoke steps: about a minute on 2 cores
 def test_the_resume_command_printed_on_sigterm_alone_finishes_the_run_as_if_never_stopped(tmp_path, cache_dir):
     import json
@@ -1087,11 +1156,11 @@ def test_the_resume_command_printed_on_sigterm_alone_finishes_the_run_as_if_neve
 @pytest.mark.parametrize(
     "overrides, named",
     [
-        (["seed=abc"], "seed='abc': give a whole number from 0 to 4294967295"),
+        (["seed=abc"], "seed=abc: give a whole number from 0 to 4294967295"),
         (["seed=-1"], "seed=-1: give a whole number"),
         (["seed=4294967296"], "seed=4294967296: give a whole number"),  # Lightning would use 0 instead
-        (["checkpoint_every_n_steps=abc"], "checkpoint_every_n_steps='abc': give a positive whole number"),
-        (["threads=abc"], "threads='abc': give a positive number of CPU threads"),
+        (["checkpoint_every_n_steps=abc"], "checkpoint_every_n_steps=abc: give a positive whole number"),
+        (["threads=abc"], "threads=abc: give a positive number of CPU threads"),
         (["schedule=plateau", "schedule.patience=abc"], "schedule.patience='abc' is not of type int"),
         (["schedule=plateau", "schedule.factor=abc"], "schedule.factor='abc' is not of type float"),
         (["+data.patch.rings=abc"], "data.patch.rings='abc' is not of type int"),
@@ -1123,6 +1192,10 @@ def test_sn_predict_reports_each_stage_of_a_large_mesh_and_refuses_one_beyond_it
     monkeypatch.setattr(predict, "MAX_MESH_VERTICES", 161)
     with pytest.raises(MeshError, match=r"sphere.off: 162 vertices, more than sn.predict takes \(161\)"):
         predict.predict(run, meshes=[mesh], force=True, out=tmp_path / "other")
+    # A file whose header states more is refused before its data is read (here it has none).
+    (tmp_path / "huge.off").write_text("OFF\n2000000 1 0\n")
+    with pytest.raises(MeshError, match=r"huge.off: 2,000,000 vertices, more than sn.predict takes"):
+        predict.predict(run, meshes=[tmp_path / "huge.off"], force=True, out=tmp_path / "huge")
     help_text = _sn("predict", "--help").stdout
     assert "at most 1,000,000 vertices" in " ".join(help_text.split())
 
@@ -1155,7 +1228,10 @@ def test_an_evaluation_needs_only_the_test_sources_of_a_source_folder(shared_run
 @pytest.mark.slow  # sn.evaluate, sn.predict and sn.report processes on a read-only run folder
 def test_a_read_only_run_folder_is_named_as_such_and_sn_report_still_prints_its_table(shared_run, tmp_path):
     import os
+    import shlex
     import shutil
+
+    from sn.resume import resume_command
 
     sweep = _sweep_of(shared_run, tmp_path / "sweep", "seed=0")
     run = sweep / "seed=0"
@@ -1169,11 +1245,12 @@ def test_a_read_only_run_folder_is_named_as_such_and_sn_report_still_prints_its_
             os.chmod(folder, 0o555)
         prefix = []
 
-    def sn(*args):
+    def sn(*args):  # from tmp_path: a refused resume's own folder lands in its outputs/
         command = [*prefix, sys.executable, "-m", *map(str, args)]
-        return subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+        return subprocess.run(command, cwd=tmp_path, capture_output=True, text=True)
 
-    for args in (("sn.evaluate", run), ("sn.predict", run), ("sn.report", sweep)):
+    resume = shlex.split(resume_command(run))[-1]  # the folder `seed=0` needs Hydra's quotes
+    for args in (("sn.evaluate", run), ("sn.predict", run), ("sn.run", resume), ("sn.report", sweep)):
         done = sn(*args)
         last = done.stderr.strip().splitlines()[-1]
         assert done.returncode == 1 and "Traceback" not in done.stderr, (args, done.stderr[-2000:])

@@ -18,6 +18,41 @@ class MeshError(UserError, ValueError):
     """A mesh that cannot be used; the message names the mesh and the fix."""
 
 
+def declared_vertices(path: str | Path) -> int | None:
+    """The vertex count that a mesh file states before its data, read without parsing the rest: OFF's
+    and PLY's header counts, the `v` lines of an OBJ; None where the file states none (STL, or a
+    header this does not read), and load_mesh then says what is wrong."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        with open(path, "rb") as file:
+            if suffix == ".obj":
+                count, tail = 0, b"\n"  # a line break before the first line; 2 bytes: none counted twice
+                while chunk := file.read(1 << 22):
+                    joined = tail + chunk
+                    count += joined.count(b"\nv ") + joined.count(b"\nv\t")
+                    tail = joined[-2:]
+                return count
+            if suffix == ".off":
+                words: list[bytes] = []
+                for line in file:
+                    words += line.split(b"#")[0].split()
+                    if len(words) >= 2:
+                        break
+                words = words[1:] if words and words[0].upper().endswith(b"OFF") else words
+                return int(words[0]) if words else None
+            if suffix == ".ply":
+                for line in file:
+                    fields = line.split()
+                    if fields[:2] == [b"element", b"vertex"] and len(fields) == 3:
+                        return int(fields[2])
+                    if fields[:1] == [b"end_header"]:
+                        return None
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read an OBJ/PLY/OFF/STL triangle mesh as (V float64 (n,3), F int64 (m,3)).
 

@@ -89,16 +89,35 @@ def learned_blocks(task) -> list[tuple[int, int, SurfaceBlock]]:
     ]
 
 
+def _results_identity(run: Path) -> str | None:
+    """The hash of a run's results.json as sn.report.mark_copies takes it; None without a readable one."""
+    import hashlib
+    import json
+
+    try:
+        results = json.loads((Path(run) / "results.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return hashlib.sha256(json.dumps(results, sort_keys=True).encode()).hexdigest()
+
+
 def check_runs(runs: list[Path]) -> None:
     """ConfigError naming the run, before any is probed: a folder given twice, runs of different
     tasks (whose blocks are not the same blocks), or a run whose network has no learned block. Each
     config is read as untrusted input, and each network built without its weights (cheap)."""
-    seen, tasks = {}, {}
+    seen, results, tasks = {}, {}, {}
     for run in runs:
         real = Path(run).resolve()
         if real in seen:
             raise ConfigError(f"{run} is given twice (as {seen[real]} too); give each run folder once")
         seen[real] = run
+        identity = _results_identity(run)  # a run's identity, as sn.report counts runs
+        if identity is not None and identity in results:
+            raise ConfigError(
+                f"{run} holds a copy of {results[identity]} (the same results.json), which would count as "
+                "a second seed; give each run once"
+            )
+        results.setdefault(identity, run)
         cfg = run_config(run)
         tasks[run] = cfg.task._target_
         if not learned_blocks(build_task(cfg)):

@@ -953,15 +953,21 @@ def _config_folder(folder: Path, overrides: list[str]) -> Path:
 
 
 def test_sn_probe_checks_every_run_before_it_probes_any(tmp_path, monkeypatch, capsys):
+    import shutil
+
     from sn import probe
 
     small = ["experiment=smoke", "model.depth=3", "model.width=8"]
     learned = _config_folder(tmp_path / "learned", ["task=temporal", "model=learned", *small])
     other_task = _config_folder(tmp_path / "corr", ["task=correspondence", "model=learned", *small])
     unlearned = _config_folder(tmp_path / "dirac", ["task=temporal", "model=dirac", *small])
+    (learned / "results.json").write_text('{"steps": 4}')
+    copy = tmp_path / "copy"
+    shutil.copytree(learned, copy)
     monkeypatch.setattr(probe, "probe", lambda *a: pytest.fail("probed before every run was checked"))
     for runs, named in (
         ([learned, learned], f"{learned} is given twice"),
+        ([learned, copy], f"{copy} holds a copy of {learned} (the same results.json)"),
         ([learned, tmp_path / "x" / ".." / "learned"], "is given twice"),
         ([learned, other_task], "the runs are of different tasks"),
         ([learned, unlearned], f"{unlearned}: its network (dirac) has no learned block"),

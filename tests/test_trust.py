@@ -772,7 +772,11 @@ def test_every_command_refuses_each_resolver_payload_in_one_line_and_writes_noth
     ):
         done = _sn(*args)
         assert done.returncode == 1 and "Traceback" not in done.stderr, (args, done.stderr[-2000:])
-        assert "which sn's own configs never use" in done.stderr.strip().splitlines()[-1], (args, done.stderr)
+        lines = done.stderr.strip().splitlines()
+        if "--sweep" in args:  # each refused run's line, then the sweep's count of them
+            assert lines[-1] == "error: 1 of the 1 runs refused (above)", (args, done.stderr)
+            lines = lines[:-1]
+        assert "which sn's own configs never use" in lines[-1], (args, done.stderr)
     shown = _sn("report", run.parent)  # the table, without the run, then the one line
     assert shown.returncode == 1 and "which sn's own configs never use" in shown.stdout, shown.stderr[-2000:]
     assert shown.stderr.strip().splitlines()[-1].startswith("error: a run was left out, its config refused: ")

@@ -17,6 +17,14 @@ seed: 0
 resume: null
 # checkpoints/last.ckpt is written every this many steps, at the end, and on SIGTERM.
 checkpoint_every_n_steps: 500
+# What BatchNorm normalises the test and each validation by (sn.tasks.statistics): precise, the
+# running statistics recomputed with the final weights over callbacks.precise_batchnorm's training
+# batches (sn's default: the test is the trained network's, not BatchNorm's lag); running, the
+# running statistics of training (PyTorch's evaluation mode); batch, each batch normalised by its
+# own statistics, as the authors' code tests Table 1 (model.eval() is never called there), so the
+# number depends on data.batch_size and the test set's order, which results.json records.
+test_statistics: precise
+validation_statistics: precise
 # torch's CPU threads for this run (null: torch's default, one per core). Running k jobs on one
 # machine, give each cores / k: more threads than cores make every job many times slower
 # (docs/results/performance.md).

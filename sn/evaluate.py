@@ -22,9 +22,11 @@ task's predictors that need no learning on the same perturbed test set.
     python -m sn.evaluate <run> --batch-statistics
 
 `--batch-statistics` normalises each test batch by its own BatchNorm statistics instead of the
-running ones learnt in training (named `batch-statistics` among the evaluations): where it helps
-much, the test error comes from the running statistics, e.g. a vertex whose operator entries lie
-far outside the training batches', not from the weights.
+running ones learnt in training (named `batch-statistics` among the evaluations), as a run of
+`test_statistics=batch` tests and the authors' code tests Table 1 (one implementation,
+sn.tasks.statistics.batch_statistics): where it helps much, the test error comes from the running
+statistics, e.g. a vertex whose operator entries lie far outside the training batches', not from
+the weights. An evaluation without flags tests as the run did, by its own test_statistics.
 
     python -m sn.evaluate <run> --recomputed-statistics 100
 
@@ -208,10 +210,13 @@ def evaluate_run(
             datamodule.perturb_test(perturbing)
         datamodule.prepare_data()
         datamodule.setup()
-        trainer = evaluation_trainer(cfg, batch_statistics)
+        # As the run tested, unless a flag says otherwise: a run of test_statistics=batch tests by
+        # each batch's own statistics again (its checkpoint holds training's running ones).
+        by_batch = batch_statistics or (recomputed_statistics is None and cfg.get("test_statistics") == "batch")
+        trainer = evaluation_trainer(cfg, by_batch)
         record = {"run": str(run), "name": name, "overrides": [text for _, _, text in overrides]}
-        if batch_statistics:
-            record["batch_statistics"] = True
+        if by_batch:
+            record.update(batch_statistics=True, test_batch_size=datamodule.batch_size)
         if recomputed_statistics is not None:
             # From the run's own training batches, as it trained: data overrides (the batch size, say)
             # and perturbations apply to the test only.

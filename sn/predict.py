@@ -31,7 +31,7 @@ from sn.errors import ConfigError, UserError
 from sn.geometry.mesh import MeshError, declared_vertices, load_mesh
 from sn.runs import RUN_CONFIG, check_destination, claimed, run_config
 from sn.tasks.capabilities import Exports, require
-from sn.tasks.statistics import batch_norms
+from sn.tasks.statistics import BatchStatistics, batch_statistics
 from sn.train import (
     CHECKPOINT,
     build_data,
@@ -79,24 +79,6 @@ def _finished_steps(run: Path) -> int | None:
     except (OSError, ValueError, AttributeError):  # none, or damaged: sn.report lists a damaged one
         return None
     return steps if isinstance(steps, int) else None
-
-
-class BatchStatistics(L.Callback):
-    """Test with BatchNorm normalising each test batch by its own statistics instead of the running
-    ones, which stay as trained (training mode at momentum 0): it tells whether a model's test
-    error comes from BatchNorm's running statistics (an outlier vertex, say) rather than its weights."""
-
-    def on_test_start(self, trainer, pl_module) -> None:
-        # After Lightning's eval(), which the test loop calls first.
-        self.momenta = {}
-        for module in batch_norms(pl_module):
-            self.momenta[module] = module.momentum
-            module.train()
-            module.momentum = 0.0
-
-    def on_test_end(self, trainer, pl_module) -> None:
-        for module, momentum in self.momenta.items():
-            module.momentum = momentum
 
 
 def check_statistics_batches(batches: int) -> None:
@@ -213,6 +195,10 @@ def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -
     require(task, Exports)
     datamodule = build_data(cfg, task)
     written = []
+    # As the run tests: under test_statistics=batch a prediction is normalised by its own sample's
+    # statistics (a choice: the one mesh, or the one test sample, is the batch it is predicted in).
+    by_batch = cfg.get("test_statistics") == "batch"
+    as_tested = (lambda: batch_statistics(task)) if by_batch else contextlib.nullcontext
     if meshes:
         loaded = [_flag_mesh(path) for path in meshes]
         vertices = sum(len(mesh[0]) for mesh in loaded)
@@ -227,7 +213,8 @@ def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -
             check_familiar(task, sample, datamodule, ", ".join(map(str, meshes)))
         folder = fresh(short_name(safe_path_part("mesh_" + "+".join(path.stem for path in meshes))))
         progress(f"predicting and writing the predicted meshes into {folder}")
-        written += task.export(sample, folder, datamodule)
+        with as_tested():
+            written += task.export(sample, folder, datamodule)
         progress(f"done: {len(written)} files")
     if test or not meshes:
         datamodule.prepare_data()
@@ -236,9 +223,11 @@ def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -
         dataset = datamodule.datasets["test"]
         if not 0 <= sample < len(dataset):
             raise ConfigError(f"--sample {sample}: the test set has {len(dataset)} samples")
-        written += task.export(dataset[sample], fresh(f"test_sample_{sample}"), datamodule)
+        with as_tested():
+            written += task.export(dataset[sample], fresh(f"test_sample_{sample}"), datamodule)
     if test:
-        written.append(evaluate(evaluation_trainer(cfg), task, datamodule, checkpoint, steps, fresh("test")))
+        trainer = evaluation_trainer(cfg, by_batch)
+        written.append(evaluate(trainer, task, datamodule, checkpoint, steps, fresh("test")))
     return written
 
 

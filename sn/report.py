@@ -464,6 +464,7 @@ def task_table(runs: ReportRuns) -> str:
         )
         above, median_above = metric, medians
     lines += [_unfinished_row(run, len(columns) + 2) for run in runs.runs if not run.results]
+    lines.append(protocol_line(ordered, shared))
     if omitted:
         lines.append(f"\nNo rows for the predictors that need no learning: {omitted}.")
     if len(ordered) > 1:
@@ -481,6 +482,38 @@ def task_table(runs: ReportRuns) -> str:
                 f'"not separated" marks p ≥ {SEPARATED_AT}, a difference that another seed could make.'
             )
     return "\n".join(lines)
+
+
+def test_protocol_of(results: dict) -> str:
+    """What BatchNorm normalised a run's test by (sn.tasks.statistics.PROTOCOLS), in words; a run
+    from before precise BatchNorm tested with the running statistics, and one from before the
+    protocol keys wrote `recomputed` for precise."""
+    record = results.get("batchnorm") or {}
+    protocol = {"recomputed": "precise"}.get(record.get("test"), record.get("test", "running"))
+    if protocol == "precise":
+        return f"precise (the running statistics recomputed over {record.get('final_batches')} training batches)"
+    if protocol == "batch":
+        return f"batch (each test batch of {record.get('test_batch_size')} by its own statistics, the authors' test)"
+    return "running (BatchNorm's running statistics of training)"
+
+
+def protocol_line(groups: list[list[Run]], shared: set[str]) -> str:
+    """The line under a table that says what BatchNorm normalised its test by, or, where its rows
+    differ in that, says so row by row: such rows are not measured alike."""
+    protocols = {
+        configuration_label(group[0].model, group[0].group, shared): sorted(
+            {test_protocol_of(r.results) for r in group}
+        )
+        for group in groups
+    }
+    every = {p for found in protocols.values() for p in found}
+    if len(every) <= 1:
+        return f"\nBatchNorm at test: {next(iter(every), '-')}."
+    shown = "; ".join(f"{label}: {' and '.join(found)}" for label, found in protocols.items())
+    return (
+        f"\nBatchNorm at test differs between the rows, so they are not measured alike (compare rows of "
+        f"one protocol; test_statistics sets it): {shown}."
+    )
 
 
 def configuration_label(model: str, group: tuple[str, ...], shared: set[str]) -> str:

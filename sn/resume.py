@@ -21,6 +21,7 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from sn.errors import ConfigError
+from sn.tasks.statistics import STATISTICS_KEYS
 from sn.runs import RUN_CONFIG, is_data_cache, read_run_config, resolved_checked, without_users_own
 
 # What a resume in place may change (a key, or any key below it): the length of training, this
@@ -109,7 +110,11 @@ def resume_config(run: Path, composed: DictConfig, typed: list[str], choices: di
             f"settings, start a new run folder from its checkpoint: {resume_command(run / 'checkpoints' / 'last.ckpt')}"
         )
     if OmegaConf.select(cfg, PRECISE_BATCHNORM) is None and OmegaConf.select(composed, PRECISE_BATCHNORM) is not None:
-        keys.append(PRECISE_BATCHNORM)  # a run from before precise BatchNorm goes on with sn's own
+        # A run from before precise BatchNorm goes on with sn's own, and the protocol keys it reads.
+        keys.append(PRECISE_BATCHNORM)
+        for key in STATISTICS_KEYS:
+            if key not in cfg:
+                cfg[key] = composed.get(key)
     for key in keys:
         if may_change(key):
             given = OmegaConf.select(composed, key)

@@ -34,7 +34,7 @@ from sn.runs import CONFIG_MODULE, links_in, write_json
 from sn.tasks.base import Task
 from sn.tasks.capabilities import no_learning_of
 from sn.tasks.curves import TEST_MEAN
-from sn.tasks.statistics import PreciseBatchNorm
+from sn.tasks.statistics import STATISTICS_KEYS, PreciseBatchNorm, check_protocol
 
 CHECKPOINT = Path("checkpoints") / "last.ckpt"
 log = logging.getLogger(__name__)
@@ -151,7 +151,12 @@ def check_same_config(run: Path, cfg: DictConfig) -> None:
     # trainer.max_steps) compare as the same interpolation.
     was = _flat(OmegaConf.to_container(OmegaConf.load(saved), resolve=False))
     now = _flat(OmegaConf.to_container(cfg, resolve=False))
-    differ = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k) and not may_change(k))
+    # A run from before the protocol keys (STATISTICS_KEYS) takes them (sn.resume).
+    differ = sorted(
+        k
+        for k in set(was) | set(now)
+        if was.get(k) != now.get(k) and not may_change(k) and not (k in STATISTICS_KEYS and k not in was)
+    )
     if differ:
         shown = ", ".join(f"{k} ({was.get(k)!r} -> {now.get(k)!r})" for k in differ[:8])
         raise ConfigError(
@@ -551,11 +556,31 @@ class ExactResume(L.Callback):
             self.datamodule.continue_training_order(state_dict["order_seed"], self.done)
 
 
-def batchnorm_record(callbacks, ranks: int) -> dict:
-    """What results.json says of the BatchNorm statistics that the test used (under DDP each of
-    the `ranks` drew the batch counts)."""
+def statistics_callback(cfg: DictConfig, callbacks) -> PreciseBatchNorm | None:
+    """The run's PreciseBatchNorm, which carries out test_statistics and validation_statistics;
+    ConfigError where those ask for anything but the running statistics and the callback is gone."""
     precise = [c for c in callbacks if isinstance(c, PreciseBatchNorm)]
-    record = precise[0].record() if precise else {"test": "running", "final_batches": 0, "validation_batches": 0}
+    protocols = {key: check_protocol(key, cfg.get(key, "precise")) for key in STATISTICS_KEYS}
+    if not precise and set(protocols.values()) != {"running"}:
+        asked = ", ".join(f"{key}={value}" for key, value in protocols.items())
+        raise ConfigError(
+            f"{asked} is carried out by callbacks.precise_batchnorm, which this config removes; keep "
+            "it, or give test_statistics=running validation_statistics=running"
+        )
+    return precise[0] if precise else None
+
+
+def batchnorm_record(statistics: PreciseBatchNorm | None, datamodule: MeshDataModule, ranks: int) -> dict:
+    """What results.json says of the BatchNorm statistics that the test used (under DDP each of
+    the `ranks` drew the batch counts); under the batch protocol, the test batches' size and order,
+    which its number depends on."""
+    record = (
+        statistics.record()
+        if statistics
+        else {"test": "running", "validation": "running", "final_batches": 0, "validation_batches": 0}
+    )
+    if record["test"] == "batch":
+        record.update(test_batch_size=datamodule.batch_size, test_order="the test set's, unshuffled")
     return {**record, "ranks": ranks}
 
 
@@ -665,6 +690,9 @@ def check_run_keys(cfg: DictConfig) -> None:
         raise ConfigError(f"resume={cfg.resume}: give a run folder or a checkpoint file")
     if "_target_" in (cfg.get("schedule") or {}):
         check_arguments(cfg.schedule, "schedule")
+    for key in STATISTICS_KEYS:
+        if key in cfg:
+            check_protocol(key, cfg[key])
 
 
 def train(cfg: DictConfig, output_dir: str | Path) -> dict:
@@ -696,6 +724,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         logger = loggers[0]
         checkpoints = RunCheckpoints(output_dir / "checkpoints", cfg.checkpoint_every_n_steps)
         callbacks = [instantiate(node, f"callbacks.{name}") for name, node in (cfg.get("callbacks") or {}).items()]
+        statistics = statistics_callback(cfg, callbacks)
         clock = WallClock(started)
         trainer = instantiate(
             cfg.trainer,
@@ -713,7 +742,7 @@ def train(cfg: DictConfig, output_dir: str | Path) -> dict:
         steps=trainer.global_step,
         wall_s=round(clock.elapsed(), 2),  # every segment's, where this run resumed
         output_dir=str(output_dir),
-        batchnorm=batchnorm_record(callbacks, trainer.world_size),
+        batchnorm=batchnorm_record(statistics, datamodule, trainer.world_size),
     )
     if trainer.is_global_zero:
         results["no_learning"] = no_learning(cfg, task, datamodule)

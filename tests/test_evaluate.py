@@ -79,6 +79,7 @@ def test_batch_statistics_change_the_test_and_leave_the_running_statistics_as_tr
         "name": "batch-statistics",
         "overrides": [],
         "batch_statistics": True,
+        "test_batch_size": 4,  # the smoke preset's data.batch_size: the number depends on it
     }
     assert recorded["test"] == json.loads(path.read_text())["test"]
     # The flag may come between the run and its overrides.

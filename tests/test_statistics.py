@@ -11,6 +11,7 @@ from conftest import smoke_run
 
 from sn.errors import ConfigError
 from sn.evaluate import evaluate_run
+from sn.predict import predict
 from sn.report import logged_losses
 from sn.tasks.statistics import PreciseBatchNorm, batch_norms, recompute_running_statistics
 from sn.train import load_checkpoint
@@ -33,6 +34,7 @@ class StaleStatistics(L.Callback):
 
 SMOKE = ["task=temporal", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
 STALE = ["+callbacks.stale._target_=test_statistics.StaleStatistics", "+callbacks.stale.at_step=4"]
+PRECISE, RUNNING = ({"test": p, "validation": p} for p in ("precise", "running"))
 
 
 def _numbers(test: dict) -> dict[str, float]:
@@ -52,30 +54,38 @@ def _statistics(run) -> list[torch.Tensor]:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, cache_dir):
     """Smoke runs of 4 steps, validated at step 4, whose last periodic checkpoint is that of the
-    final step: one plain, two with stale statistics at step 4, precise or not."""
+    final step: one plain, three with stale statistics at step 4, precise, running and batch."""
     root = tmp_path_factory.mktemp("statistics")
     every = ["checkpoint_every_n_steps=4"]
     plain = smoke_run(root / "plain", SMOKE + every, cache_dir)
     stale = smoke_run(root / "stale", SMOKE + every + STALE, cache_dir)
     running = smoke_run(
         root / "running",
-        SMOKE
-        + every
-        + STALE
-        + ["callbacks.precise_batchnorm.final_batches=0", "callbacks.precise_batchnorm.validation_batches=0"],
+        SMOKE + every + STALE + ["test_statistics=running", "validation_statistics=running"],
         cache_dir,
     )
     return plain, stale, running
+
+
+@pytest.fixture(scope="module")
+def batch_run(runs, cache_dir):
+    """The stale run of `runs` tested and validated by each batch's own statistics."""
+    return smoke_run(
+        runs[0].parent / "batch",
+        SMOKE + ["checkpoint_every_n_steps=4"] + STALE + ["test_statistics=batch", "validation_statistics=batch"],
+        cache_dir,
+    )
 
 
 def test_a_run_with_stale_running_statistics_tests_its_recomputed_ones_and_its_checkpoint_holds_them(runs):
     plain, stale, running = runs
     results = json.loads((stale / "results.json").read_text())
     assert results["batchnorm"] == {
-        "test": "recomputed",
+        "test": "precise",
+        "validation": "precise",
         "final_batches": 3,
         "validation_batches": 2,
-        "settings": [{"from_step": 0, "final_batches": 3, "validation_batches": 2, "seed": 0}],
+        "settings": [{"from_step": 0, **PRECISE, "final_batches": 3, "validation_batches": 2, "seed": 0}],
         "ranks": 1,
     }
     assert torch.isfinite(torch.tensor(results["test"]["mean"]))
@@ -94,9 +104,10 @@ def test_a_run_with_stale_running_statistics_tests_its_recomputed_ones_and_its_c
     kept = json.loads((running / "results.json").read_text())
     assert kept["batchnorm"] == {
         "test": "running",
-        "final_batches": 0,
-        "validation_batches": 0,
-        "settings": [{"from_step": 0, "final_batches": 0, "validation_batches": 0, "seed": 0}],
+        "validation": "running",
+        "final_batches": 3,
+        "validation_batches": 2,
+        "settings": [{"from_step": 0, **RUNNING, "final_batches": 3, "validation_batches": 2, "seed": 0}],
         "ranks": 1,
     }
     assert abs(kept["test"]["mean"] / results["test"]["mean"] - 1) > 0.1
@@ -114,11 +125,96 @@ def test_each_validation_reads_recomputed_statistics_and_leaves_training_as_it_w
     # a run that keeps its running statistics at the end checkpoints exactly them.
     kept = smoke_run(
         tmp_path / "validated",
-        SMOKE + STALE + ["checkpoint_every_n_steps=4", "callbacks.precise_batchnorm.final_batches=0"],
+        SMOKE + STALE + ["checkpoint_every_n_steps=4", "test_statistics=running"],
         cache_dir,
     )
     assert all(torch.equal(a, b) for a, b in zip(_statistics(kept), _statistics(running), strict=True))
     assert all(torch.equal(a, b) for a, b in zip(_weights(kept).values(), _weights(running).values(), strict=True))
+
+
+def test_a_batch_protocol_run_tests_by_each_batchs_statistics_as_sn_evaluate_does(runs, batch_run):
+    plain, stale, running = runs
+    results = json.loads((batch_run / "results.json").read_text())
+    record = results["batchnorm"]
+    assert (record["test"], record["validation"]) == ("batch", "batch")
+    assert record["test_batch_size"] == 4 and record["test_order"] == "the test set's, unshuffled"
+    # Neither the batch validation nor the batch test touched training or the checkpoint: its weights
+    # and (stale) running statistics are those of the run that keeps its running statistics.
+    assert all(torch.equal(a, b) for a, b in zip(_weights(batch_run).values(), _weights(running).values()))
+    assert all(torch.equal(a, b) for a, b in zip(_statistics(batch_run), _statistics(running), strict=True))
+    # One implementation: sn.evaluate --batch-statistics of this run, of the run with the running
+    # statistics (the same weights), and this run's evaluation as trained all give its test.
+    for evaluated in (
+        evaluate_run(batch_run, [], batch_statistics=True),
+        evaluate_run(running, [], batch_statistics=True),
+        evaluate_run(batch_run, []),
+    ):
+        again = json.loads(evaluated.read_text())
+        assert _numbers(again["test"]) == pytest.approx(_numbers(results["test"]), rel=1e-5), evaluated
+        assert again["evaluation"]["batch_statistics"] and again["evaluation"]["test_batch_size"] == 4
+    predicted = json.loads(predict(batch_run, test=True)[-1].read_text())  # sn.predict --test, as the run tests
+    assert _numbers(predicted["test"]) == pytest.approx(_numbers(results["test"]), rel=1e-5)
+    # The protocol was applied: the stale running statistics test otherwise.
+    running_test = json.loads((running / "results.json").read_text())["test"]
+    assert abs(running_test["mean"] / results["test"]["mean"] - 1) > 0.1
+    # The validation at step 4 read batch statistics too: not the stale ones' lagging value.
+    [(_, value)] = logged_losses(batch_run)["validation"]
+    [(_, lagging)] = logged_losses(running)["validation"]
+    assert abs(lagging / value - 1) > 0.1
+
+
+def test_sn_report_says_which_statistics_each_tables_test_used(runs, batch_run, tmp_path):
+    import shutil
+
+    from sn.report import report
+
+    plain, stale, running = runs
+    alike = tmp_path / "alike"
+    for run in (plain, stale):
+        shutil.copytree(run, alike / run.name)
+    assert "BatchNorm at test: precise (the running statistics recomputed over 3 training batches)." in report([alike])
+    mixed = tmp_path / "mixed"
+    for run in (plain, running, batch_run):
+        shutil.copytree(run, mixed / run.name)
+    text = report([mixed])
+    assert "BatchNorm at test differs between the rows, so they are not measured alike" in text
+    assert "batch (each test batch of 4 by its own statistics, the authors' test)" in text
+    assert "running (BatchNorm's running statistics of training)" in text
+
+
+def test_batch_statistics_normalise_by_the_batch_and_leave_the_network_as_it_was():
+    from sn.tasks.statistics import batch_statistics
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 5), torch.nn.BatchNorm1d(5), torch.nn.Linear(5, 2))
+    net.eval()
+    net[1].running_mean.fill_(4.0)  # far from these inputs' statistics
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    x = torch.randn(16, 3)
+    with torch.no_grad(), batch_statistics(net):
+        inside = net(x)
+    hidden = net[0](x)
+    reference = (hidden - hidden.mean(0)) / torch.sqrt(hidden.var(0, unbiased=False) + net[1].eps)
+    expected = net[2](reference * net[1].weight + net[1].bias)
+    assert torch.allclose(inside, expected, atol=1e-6)
+    assert not net[1].training and net[1].momentum == 0.1
+    assert all(torch.equal(v, before[k]) for k, v in net.state_dict().items())
+
+
+@pytest.mark.parametrize(
+    "overrides, named",
+    [
+        (["test_statistics=batches"], "test_statistics=batches: give precise"),
+        (["validation_statistics=eval"], "validation_statistics=eval: give precise"),
+        (["callbacks.precise_batchnorm.final_batches=0"], "test_statistics=precise recomputes the statistics over"),
+        (["~callbacks.precise_batchnorm"], "is carried out by callbacks.precise_batchnorm, which this config removes"),
+    ],
+)
+def test_a_statistics_protocol_that_cannot_be_carried_out_is_refused_naming_the_key(overrides, named, tmp_path):
+    from sn.train import load_config, train
+
+    with pytest.raises(ConfigError, match=named):
+        train(load_config(SMOKE + overrides), tmp_path / "run")
 
 
 @pytest.mark.parametrize("key", ["final_batches", "validation_batches"])
@@ -176,12 +272,14 @@ def test_validations_between_training_steps_leave_a_sampling_task_trained_as_wit
     # The VAE samples its posterior in training: recomputing the statistics must not move the
     # run's random stream, nor leave its statistics behind, or the steps after a validation differ.
     every_two = ["task=vae", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
-    every_two += ["trainer.val_check_interval=2", "callbacks.precise_batchnorm.final_batches=0"]
-    validated = smoke_run(tmp_path / "validated", every_two, cache_dir)
-    plain = smoke_run(tmp_path / "plain", every_two + ["callbacks.precise_batchnorm.validation_batches=0"], cache_dir)
-    assert all(torch.equal(a, b) for a, b in zip(_weights(validated).values(), _weights(plain).values(), strict=True))
-    assert all(torch.equal(a, b) for a, b in zip(_statistics(validated), _statistics(plain), strict=True))
-    assert logged_losses(validated)["validation"] != logged_losses(plain)["validation"]
+    every_two += ["trainer.val_check_interval=2", "test_statistics=running"]
+    plain = smoke_run(tmp_path / "plain", every_two + ["validation_statistics=running"], cache_dir)
+    for protocol in ("precise", "batch"):  # validations of either leave training as it was
+        validated = smoke_run(tmp_path / protocol, every_two + [f"validation_statistics={protocol}"], cache_dir)
+        weights = zip(_weights(validated).values(), _weights(plain).values(), strict=True)
+        assert all(torch.equal(a, b) for a, b in weights), protocol
+        assert all(torch.equal(a, b) for a, b in zip(_statistics(validated), _statistics(plain), strict=True))
+        assert logged_losses(validated)["validation"] != logged_losses(plain)["validation"]
 
 
 def test_a_run_from_before_precise_batchnorm_resumes_in_place_with_it(tmp_path):
@@ -205,13 +303,17 @@ def test_a_resume_in_place_that_changes_precise_batchnorm_records_each_setting_f
 
     run = smoke_run(tmp_path / "run", SMOKE + ["trainer.max_steps=4"], cache_dir)
     first = json.loads((run / "results.json").read_text())["batchnorm"]["settings"]
-    assert first == [{"from_step": 0, "final_batches": 3, "validation_batches": 2, "seed": 0}]
+    protocols = {"test": "precise", "validation": "precise"}
+    assert first == [{"from_step": 0, **protocols, "final_batches": 3, "validation_batches": 2, "seed": 0}]
     changed = ["callbacks.precise_batchnorm.validation_batches=1", "callbacks.precise_batchnorm.final_batches=2"]
     cfg = load_config(SMOKE + ["trainer.max_steps=8", f"data.cache_dir={cache_dir}", f"resume={run}", *changed])
     train(cfg, tmp_path / "unused")
     record = json.loads((run / "results.json").read_text())["batchnorm"]
     assert record["final_batches"] == 2 and record["validation_batches"] == 1  # what the test used
-    assert record["settings"] == [*first, {"from_step": 4, "final_batches": 2, "validation_batches": 1, "seed": 0}]
+    assert record["settings"] == [
+        *first,
+        {"from_step": 4, **protocols, "final_batches": 2, "validation_batches": 1, "seed": 0},
+    ]
     # The same settings again add nothing: one entry per change.
     train(load_config([*SMOKE, "trainer.max_steps=10", f"data.cache_dir={cache_dir}", f"resume={run}", *changed]), run)
     assert json.loads((run / "results.json").read_text())["batchnorm"]["settings"] == record["settings"]

@@ -10,7 +10,15 @@ read 5e19 with running statistics and -691 with recomputed ones).
 
 `PreciseBatchNorm` (conf/callbacks/default.yaml) does it at the end of training, before the final
 checkpoint and the test, and around each validation; `sn.evaluate --recomputed-statistics N` does
-it to a trained run's checkpoint. Both call `recompute_running_statistics`."""
+it to a trained run's checkpoint. Both call `recompute_running_statistics`.
+
+Which statistics a test and a validation normalise by is the run's `test_statistics` and
+`validation_statistics` (PROTOCOLS): `precise` (the above, sn's default), `running` (BatchNorm's
+running statistics of training, PyTorch's evaluation mode) or `batch` (each batch by its own, as
+the authors' code tests: `model.eval()` is never called for Table 1, so every test batch of
+sequences is normalised by its own statistics). Under `batch` the number depends on the test
+loader's batch size and order: they are fixed (the test set's order, `data.batch_size`) and
+recorded. `sn.evaluate --batch-statistics` is the same `batch_statistics` as `test_statistics=batch`."""
 
 from __future__ import annotations
 
@@ -23,6 +31,22 @@ import torch
 from torch import nn
 
 from sn.errors import ConfigError
+
+
+# The statistics that BatchNorm normalises a test or validation batch by (see the module's docstring).
+PROTOCOLS = ("precise", "running", "batch")
+STATISTICS_KEYS = ("test_statistics", "validation_statistics")  # the run's keys that choose them
+
+
+def check_protocol(key: str, value) -> str:
+    """`value` if it names one of PROTOCOLS, else ConfigError naming `key`."""
+    if value not in PROTOCOLS:
+        raise ConfigError(
+            f"{key}={value}: give precise (the running statistics recomputed with the final weights), "
+            "running (BatchNorm's running statistics of training) or batch (each batch normalised by its "
+            "own statistics, the authors' test)"
+        )
+    return value
 
 
 def batch_norms(module: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
@@ -112,36 +136,111 @@ def restore_statistics(task, saved) -> None:
         m.num_batches_tracked.copy_(tracked)
 
 
-class PreciseBatchNorm(L.Callback):
-    """Precise BatchNorm in training (see the module's docstring):
+@contextlib.contextmanager
+def batch_statistics(task):
+    """Inside: every BatchNorm of `task` normalises each batch by that batch's own statistics
+    (training mode), whatever mode the task is in; afterwards its running statistics, batch counts,
+    momenta and modes are as they were, so neither the checkpoint nor training sees it."""
+    norms = batch_norms(task)
+    saved = running_statistics(task)
+    modes = [(m, m.training, m.momentum) for m in norms]
+    for m in norms:
+        m.train()
+        m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for m, training, momentum in modes:
+            m.train(training)
+            m.momentum = momentum
+        restore_statistics(task, saved)
 
-    - `final_batches` > 0: at the end of training, before the final checkpoint and the test, every
-      BatchNorm's running statistics are recomputed with the final weights over that many training
-      batches; the checkpoint and the test hold them. 0: the running statistics of training (the
-      paper's protocol).
-    - `validation_batches` > 0: before each validation the same over that many batches, so that
-      the validation curves (sn.tasks.curves) read the weights of that step; the running statistics of training
-      are put back after it, so training goes on exactly as without it. 0: validate with the
-      running statistics.
+
+class BatchStatistics(L.Callback):
+    """A test whose BatchNorm normalises each test batch by its own statistics (batch_statistics),
+    for sn.evaluate --batch-statistics and a run trained with test_statistics=batch."""
+
+    def __init__(self) -> None:
+        self._inside = None
+
+    def on_test_start(self, trainer, pl_module) -> None:
+        # After Lightning's eval(), which the test loop calls first.
+        self._inside = batch_statistics(pl_module)
+        self._inside.__enter__()
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        self._leave()
+
+    def on_exception(self, trainer, pl_module, exception) -> None:
+        self._leave()
+
+    def _leave(self) -> None:
+        if self._inside is not None:
+            self._inside.__exit__(None, None, None)
+            self._inside = None
+
+
+class PreciseBatchNorm(L.Callback):
+    """The run's test and validation protocols (see the module's docstring), and precise BatchNorm:
+
+    - test `precise`: at the end of training, before the final checkpoint and the test, every
+      BatchNorm's running statistics are recomputed with the final weights over `final_batches`
+      training batches; the checkpoint and the test hold them.
+    - validation `precise`: before each validation the same over `validation_batches`, so that
+      the validation curves (sn.tasks.curves) read the weights of that step; the running statistics
+      of training are put back after it, so training goes on exactly as without it.
 
     The batches come from the data module's `statistics_loader` (this process's share under DDP),
-    drawn with `seed`."""
+    drawn with `seed`.
 
-    def __init__(self, final_batches: int = 100, validation_batches: int = 10, seed: int = 0):
+    `test` and `validation` are the run's test_statistics and validation_statistics (PROTOCOLS): the
+    recomputations above happen where they are `precise`; `batch` normalises each test or validation
+    batch by its own statistics (batch_statistics); `running` does neither. None (a run from before
+    those keys) is `precise` where the count is above 0, else `running`, as those runs meant it."""
+
+    def __init__(
+        self,
+        final_batches: int = 100,
+        validation_batches: int = 10,
+        seed: int = 0,
+        test: str | None = None,
+        validation: str | None = None,
+    ):
         for key, value in (("final_batches", final_batches), ("validation_batches", validation_batches)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ConfigError(
                     f"callbacks.precise_batchnorm.{key}={value!r}: give a number of training batches >= 0 "
-                    "(0 keeps BatchNorm's running statistics)"
+                    "(used where the protocol is precise)"
                 )
         self.final_batches, self.validation_batches, self.seed = final_batches, validation_batches, seed
+        self.test = self._protocol("test_statistics", test, "final_batches", final_batches)
+        self.validation = self._protocol("validation_statistics", validation, "validation_batches", validation_batches)
         self._saved = None
+        self._batch_mode = None
         # Each setting the run trained with, from the step it began at: a resume in place may change
         # them (sn.resume), and the checkpoint keeps the earlier ones.
         self.settings: list[dict] = []
 
+    @staticmethod
+    def _protocol(key: str, value, count_key: str, count: int) -> str:
+        if value is None:
+            return "precise" if count else "running"
+        check_protocol(key, value)
+        if value == "precise" and count == 0:
+            raise ConfigError(
+                f"{key}=precise recomputes the statistics over callbacks.precise_batchnorm.{count_key} "
+                f"training batches, which is 0; give a count >= 1, or {key}=running"
+            )
+        return value
+
     def _setting(self) -> dict:
-        return {"final_batches": self.final_batches, "validation_batches": self.validation_batches, "seed": self.seed}
+        return {
+            "test": self.test,
+            "validation": self.validation,
+            "final_batches": self.final_batches,
+            "validation_batches": self.validation_batches,
+            "seed": self.seed,
+        }
 
     def on_train_start(self, trainer, pl_module) -> None:
         if not self.settings or {k: self.settings[-1].get(k) for k in self._setting()} != self._setting():
@@ -157,7 +256,8 @@ class PreciseBatchNorm(L.Callback):
         """What results.json says of the statistics that the test used, and of each setting the
         run's validations used (`settings`, more than one where a resume changed it)."""
         return {
-            "test": "recomputed" if self.final_batches else "running",
+            "test": self.test,
+            "validation": self.validation,
             "final_batches": self.final_batches,
             "validation_batches": self.validation_batches,
             "settings": self.settings or [{"from_step": 0, **self._setting()}],
@@ -168,10 +268,22 @@ class PreciseBatchNorm(L.Callback):
         recompute_running_statistics(pl_module, loader, count, self.seed, trainer.precision_plugin.forward_context)
 
     def on_validation_start(self, trainer, pl_module) -> None:
-        if not self.validation_batches or trainer.sanity_checking or trainer.state.fn != "fit":
+        if trainer.state.fn != "fit":
             return
-        self._saved = running_statistics(pl_module)
-        self._recompute(trainer, pl_module, self.validation_batches)
+        if self.validation == "batch":  # the sanity check too: it reads what every validation reads
+            self._batch_mode = batch_statistics(pl_module)
+            self._batch_mode.__enter__()
+        elif self.validation == "precise" and not trainer.sanity_checking:
+            self._saved = running_statistics(pl_module)
+            self._recompute(trainer, pl_module, self.validation_batches)
+
+    def on_test_start(self, trainer, pl_module) -> None:
+        if self.test == "batch":  # after Lightning's eval(), which the test loop calls first
+            self._batch_mode = batch_statistics(pl_module)
+            self._batch_mode.__enter__()
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        self._restore(pl_module)
 
     def on_validation_end(self, trainer, pl_module) -> None:
         self._restore(pl_module)
@@ -182,10 +294,13 @@ class PreciseBatchNorm(L.Callback):
         self._restore(pl_module)
 
     def _restore(self, pl_module) -> None:
+        if self._batch_mode is not None:
+            self._batch_mode.__exit__(None, None, None)
+            self._batch_mode = None
         if self._saved is not None:
             restore_statistics(pl_module, self._saved)
             self._saved = None
 
     def on_train_end(self, trainer, pl_module) -> None:
-        if self.final_batches:
+        if self.test == "precise":
             self._recompute(trainer, pl_module, self.final_batches)

@@ -90,15 +90,15 @@ def learned_blocks(task) -> list[tuple[int, int, SurfaceBlock]]:
 
 
 def _results_identity(run: Path) -> str | None:
-    """The hash of a run's results.json as sn.report.mark_copies takes it; None without a readable one."""
-    import hashlib
+    """A run's identity as sn.report counts runs (results_identity); None without a readable results.json."""
     import json
 
+    from sn.report import results_identity
+
     try:
-        results = json.loads((Path(run) / "results.json").read_text())
+        return results_identity(json.loads((Path(run) / "results.json").read_text()))
     except (OSError, ValueError):
         return None
-    return hashlib.sha256(json.dumps(results, sort_keys=True).encode()).hexdigest()
 
 
 def check_runs(runs: list[Path]) -> None:

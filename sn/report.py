@@ -168,19 +168,23 @@ def find_runs(folders: Sequence[Path]) -> list[Run]:
     return mark_copies(runs)
 
 
+def results_identity(results: dict) -> str:
+    """A run's identity (see mark_copies): the hash of its results.json's content."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps(results, sort_keys=True).encode()).hexdigest()
+
+
 def mark_copies(runs: list[Run]) -> list[Run]:
     """`runs`, each finished one whose results.json equals that of another marked as a copy of it
     (Run.copy_of), so that no run counts twice: an archive kept inside its sweep, or one folder given
     twice. Of equal ones the run kept is the first with a checkpoint (an archive holds none), else
     the first. A run's identity is its results.json: it names the run's own folder and wall time,
     so two runs never write the same one, and every copy (sn.archive's) keeps it."""
-    import hashlib
-
     alike: dict[str, list[Run]] = {}
     for run in runs:
         if run.results is not None:
-            identity = hashlib.sha256(json.dumps(run.results, sort_keys=True).encode()).hexdigest()
-            alike.setdefault(identity, []).append(run)
+            alike.setdefault(results_identity(run.results), []).append(run)
     for group in alike.values():
         kept = min(group, key=lambda r: not (r.folder / CHECKPOINT).is_file())
         for run in group:

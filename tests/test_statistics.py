@@ -34,7 +34,13 @@ class StaleStatistics(L.Callback):
 
 SMOKE = ["task=temporal", "model=laplace", "experiment=smoke", "model.depth=2", "model.width=8"]
 STALE = ["+callbacks.stale._target_=test_statistics.StaleStatistics", "+callbacks.stale.at_step=4"]
-PRECISE, RUNNING = ({"test": p, "validation": p} for p in ("precise", "running"))
+
+
+def _smoke_record(protocol: str) -> dict:
+    """results.json's batchnorm of a one-process smoke run tested and validated by `protocol`."""
+    counts = {"final_batches": 3, "validation_batches": 2}
+    setting = {"from_step": 0, "test": protocol, "validation": protocol, **counts, "seed": 0}
+    return {"test": protocol, "validation": protocol, **counts, "settings": [setting], "ranks": 1}
 
 
 def _numbers(test: dict) -> dict[str, float]:
@@ -80,14 +86,7 @@ def batch_run(runs, cache_dir):
 def test_a_run_with_stale_running_statistics_tests_its_recomputed_ones_and_its_checkpoint_holds_them(runs):
     plain, stale, running = runs
     results = json.loads((stale / "results.json").read_text())
-    assert results["batchnorm"] == {
-        "test": "precise",
-        "validation": "precise",
-        "final_batches": 3,
-        "validation_batches": 2,
-        "settings": [{"from_step": 0, **PRECISE, "final_batches": 3, "validation_batches": 2, "seed": 0}],
-        "ranks": 1,
-    }
+    assert results["batchnorm"] == _smoke_record("precise")
     assert torch.isfinite(torch.tensor(results["test"]["mean"]))
     # The same weights with the statistics made stale test the same: the recomputed statistics replaced them.
     assert _weights(stale).keys() == _weights(plain).keys()
@@ -102,14 +101,7 @@ def test_a_run_with_stale_running_statistics_tests_its_recomputed_ones_and_its_c
     assert _numbers(recomputed) == pytest.approx(_numbers(results["test"]), rel=1e-5)
     # Without precise BatchNorm the stale statistics are what the test measures.
     kept = json.loads((running / "results.json").read_text())
-    assert kept["batchnorm"] == {
-        "test": "running",
-        "validation": "running",
-        "final_batches": 3,
-        "validation_batches": 2,
-        "settings": [{"from_step": 0, **RUNNING, "final_batches": 3, "validation_batches": 2, "seed": 0}],
-        "ranks": 1,
-    }
+    assert kept["batchnorm"] == _smoke_record("running")
     assert abs(kept["test"]["mean"] / results["test"]["mean"] - 1) > 0.1
 
 

@@ -383,11 +383,29 @@ class ReportRuns:
         if differ:
             return {}, f"the runs' test data differ in data.{', data.'.join(differ)}"
         recorded = [run.results.get("no_learning") for run in self.runs if run.results]
-        names = set(no_learning_of(self.task))
-        complete = lambda r: isinstance(r, dict) and set(r) == names and all(isinstance(e, dict) for e in r.values())  # noqa: E731
-        if all(complete(r) for r in recorded):
-            # Each run recorded them on this one test set (sn.train.no_learning): no data to set up.
-            return {name: {k: v for k, v in entry.items() if k != "label"} for name, entry in recorded[0].items()}, ""
+        predictors = no_learning_of(self.task)
+
+        def usable(rows) -> bool:
+            return (
+                isinstance(rows, dict)
+                and bool(rows)
+                and set(rows) <= set(predictors)
+                and all(isinstance(entry, dict) for entry in rows.values())
+            )
+
+        if all(usable(r) for r in recorded) and len({frozenset(r) for r in recorded}) == 1:
+            # Each run recorded them on this one test set (sn.train.no_learning): no data to set up. Runs
+            # from before a predictor existed lack its row, and the table says so.
+            found = recorded[0]
+            missing = [predictors[name][0] for name in predictors if name not in found]
+            why = (
+                f"these runs predate {' and '.join(repr(m) for m in missing)}; a run trained now records them"
+                if missing
+                else ""
+            )
+            return {
+                name: {k: v for k, v in found[name].items() if k != "label"} for name in predictors if name in found
+            }, why
         from sn.errors import UserError
 
         try:

@@ -29,7 +29,7 @@ def test_statistics_of_a_rigid_fall_onto_the_ground(patches):
     t = 0.02 * np.arange(20)
     drop = np.minimum(0.5 * 9.8 * t * t, 0.3)  # lands at 0.3 m, then rests
     frames = np.stack([V - [0, 0, d] for d in drop], axis=1)  # (n, T, 3) as stored
-    stats = sequence_statistics(frames, condition=2, predict=18)
+    stats = sequence_statistics(frames, condition=2, predict=18, frame_time=0.02, gravity=9.8)
     assert stats["rigid"] == pytest.approx(0.0, abs=1e-12)
     assert stats["non_rigid_energy"] == pytest.approx(0.0, abs=1e-12)
     target = frames[:, 2:] - frames[:, 1:2]
@@ -37,6 +37,25 @@ def test_statistics_of_a_rigid_fall_onto_the_ground(patches):
     assert stats["target_energy"] == pytest.approx(np.square(target).sum())
     assert stats["contact_frame"] == int(np.argmax(drop >= 0.3)) == 13
     assert 0 < stats["constant_velocity"] < stats["zero"]
+
+
+def test_free_falls_against_the_closed_form(patches):
+    """A patch released at rest at t = 0, lowest vertex 0.3 m up, falling rigidly and resting on landing.
+    patch_fall is that motion exactly; vertex_fall lets every vertex fall on to z = 0 on its own,
+    which is max(0, z0 - g t^2 / 2) from the release; neither moves sideways."""
+    V, _ = patches[0]
+    V = V - [0, 0, V[:, 2].min() - 0.3]
+    g, h = 9.8, 0.02
+    t = h * np.arange(30)
+    drop = np.minimum(0.5 * g * t * t, 0.3)
+    frames = np.stack([V - [0, 0, d] for d in drop], axis=1)  # (n, T, 3) as stored
+    stats = sequence_statistics(frames, condition=2, predict=28, frame_time=h, gravity=g)
+    assert stats["patch_fall"] == pytest.approx(0.0, abs=1e-12)
+    each = np.repeat(V[None], 28, 0)
+    each[:, :, 2] = np.maximum(0.0, V[None, :, 2] - 0.5 * g * t[2:, None] ** 2)
+    future = frames[:, 2:].transpose(1, 0, 2)
+    assert stats["vertex_fall"] == pytest.approx(smooth_l1(each - future).sum(), rel=1e-9)
+    assert stats["vertex_fall"] > 1e-3
 
 
 def test_smooth_l1_matches_torch():

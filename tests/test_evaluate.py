@@ -162,7 +162,7 @@ def test_an_evaluation_under_a_perturbation_records_it_and_its_no_learning_resul
     for name, path in zip(("rotation", "noise"), printed):
         results = json.loads(open(path).read())
         assert results["evaluation"]["perturbation"]["name"] == name
-        assert set(results["no_learning"]) == {"zero", "constant_velocity"}
+        assert set(results["no_learning"]) == {"zero", "constant_velocity", "vertex_fall", "patch_fall"}
         assert np.isfinite(results["test"]["mean"])
     assert (run / "results.json").read_bytes() == own
     path = evaluate_run(run, parse_overrides(["perturb=rotation", "perturb.kind=vertical"])[0])

@@ -281,6 +281,8 @@ def test_the_no_learning_rows_come_from_what_the_runs_recorded_without_setting_u
     table = report.report([tmp_path])
     assert "| Zero motion, no learning | - | 0 | 1306.45 |" in table
     assert "| Constant velocity, no learning | - | 0 | 1033.59 |" in table
+    # They predate the free falls: the table says so rather than setting up the data.
+    assert "these runs predate 'Free fall, each vertex stops at the ground' and" in table
     assert not (tmp_path / "none").exists()
 
 

@@ -297,6 +297,8 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     assert [row.split(" | ")[0] for row in table] == [
         "| Zero motion, no learning",
         "| Constant velocity, no learning",
+        "| Free fall, each vertex stops at the ground, no learning",
+        "| Free fall, the patch rests when it lands, no learning",
         "| MLP",
         "| PointCloud",
         "| Laplace",
@@ -304,9 +306,9 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
     ]
     # The predictions that need no learning, on the same test sequences as sn.diagnose.
     no_learning = diagnose(["experiment=smoke", f"data.cache_dir={cache_dir}"], [])
-    for row, name in zip(table, ["zero", "constant_velocity"]):
+    for row, name in zip(table, ["zero", "constant_velocity", "vertex_fall", "patch_fall"]):
         assert row.strip("| ").split(" | ")[1:4] == ["-", "0", f"{no_learning[name]:.2f}"]
-    for row, model in zip(table[2:], ["mlp", "pointcloud", "laplace", "dirac"]):
+    for row, model in zip(table[4:], ["mlp", "pointcloud", "laplace", "dirac"]):
         cells = row.strip("| ").split(" | ")
         assert cells[2] == f"{rows[model]['params']:,}" and cells[3] == f"{rows[model]['test']['mean']:.2f}"
     # Fig. 6's side by side: the ground truth and four models, five frames each.

@@ -304,6 +304,7 @@ USER_ERRORS = [
     (["data.source_edge_length=0"], "data.source_edge_length=0"),
     (["data.train_sequences=0"], "data.train_sequences=0"),
     (["data.train_sequences=-5"], "data.train_sequences=-5"),
+    (["+data.simulation.gravity=0"], "data.simulation.gravity=0"),
     (["resume={tmp}"], "resume={tmp}: the folder holds no checkpoints/last.ckpt"),
     (["data.source_folder={tmp}/huge", "data.train_sources=[huge]", "data.test_sources=[huge2]"], "huge.off"),
     (["optimizer.lr=1e30"], "became"),

@@ -49,11 +49,40 @@ def smooth_l1(x: np.ndarray) -> np.ndarray:
     return np.where(a < 1.0, 0.5 * x * x, a - 0.5)
 
 
-def sequence_statistics(frames: np.ndarray, condition: int, predict: int) -> dict[str, float]:
+def falls_to_the_ground(
+    last: np.ndarray, previous: np.ndarray, predict: int, frame_time: float, gravity: float
+) -> dict:
+    """Two free falls from the last conditioning frame, (predict, n, 3) each: every point keeps its
+    velocity under gravity along -z (the velocity at the last frame: the last step's mean velocity
+    less half a step of gravity), and
+      - vertex_fall: each vertex stops where it reaches the ground, so it needs only its own inputs;
+      - patch_fall: the patch falls as one, with its mean velocity, until its lowest vertex reaches
+        the ground, and then rests: it needs where the patch's lowest vertex is, a global quantity."""
+    velocity = (last - previous) / frame_time
+    velocity[:, 2] -= 0.5 * gravity * frame_time
+    t = frame_time * np.arange(1, predict + 1)[:, None, None]
+    fall = np.array([0.0, 0.0, -0.5 * gravity])
+    # Each vertex's landing time, the first root of z(t) = 0 (inf for one moving up and never down).
+    z, vz = last[:, 2], velocity[:, 2]
+    landing = (vz + np.sqrt(vz * vz + 2 * gravity * np.maximum(z, 0.0))) / gravity
+    vertex_fall = last + velocity * np.minimum(t, landing[:, None]) + fall * np.minimum(t, landing[:, None]) ** 2
+    mean_velocity = velocity.mean(0)
+    lowest = np.argmin(z)
+    patch_landing = (mean_velocity[2] + np.sqrt(mean_velocity[2] ** 2 + 2 * gravity * max(z[lowest], 0.0))) / gravity
+    until = np.minimum(t, patch_landing)
+    patch_fall = last + mean_velocity * until + fall * until * until
+    return {"vertex_fall": vertex_fall, "patch_fall": patch_fall}
+
+
+def sequence_statistics(
+    frames: np.ndarray, condition: int, predict: int, frame_time: float, gravity: float
+) -> dict[str, float]:
     """The no-learning predictions, the rigid bound and the contact frame of one stored sequence
     (n, T, 3), as per-sequence smooth-L1 sums (Table 1's metric):
       - zero: no motion after the last conditioning frame;
       - constant_velocity: the last conditioning step's motion, repeated;
+      - vertex_fall and patch_fall: the free falls of falls_to_the_ground, from the simulation's
+        frame time and gravity;
       - rigid: the best rigid motion of the last frame onto each true frame (Kabsch), an oracle
         that bounds what a model that gets only the rigid motion right reaches."""
     frames = frames.astype(np.float64).transpose(1, 0, 2)  # (T, n, 3)
@@ -63,9 +92,11 @@ def sequence_statistics(frames: np.ndarray, condition: int, predict: int) -> dic
     steps = np.arange(1, predict + 1)[:, None, None]
     rigid = rigid_fits(last, future)
     touching = np.flatnonzero(frames[:, :, 2].min(1) <= CONTACT_HEIGHT)
+    falls = falls_to_the_ground(last, previous, predict, frame_time, gravity)
     return {
         "zero": smooth_l1(target).sum(),
         "constant_velocity": smooth_l1(steps * (last - previous) - target).sum(),
+        **{name: smooth_l1(fall - future).sum() for name, fall in falls.items()},
         "rigid": smooth_l1(rigid - future).sum(),
         "target_energy": np.square(target).sum(),
         "non_rigid_energy": np.square(future - rigid).sum(),
@@ -109,6 +140,16 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
     no_learning = {
         "zero": ("Zero motion", "no motion after the last conditioning frame"),
         "constant_velocity": ("Constant velocity", "the last conditioning step's motion, repeated"),
+        # Physics, no learning: what a per-vertex model could reach from its own inputs alone, and what
+        # knowing the patch's lowest vertex adds (docs/results/temporal-diagnosis.md, issue 47 §3).
+        "vertex_fall": (
+            "Free fall, each vertex stops at the ground",
+            "each vertex falls on its own and stops at the ground",
+        ),
+        "patch_fall": (
+            "Free fall, the patch rests when it lands",
+            "the patch falls as one and rests once its lowest vertex lands",
+        ),
     }
 
     def __init__(
@@ -278,6 +319,8 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
             "sequences": len(stats),
             "zero": column("zero").mean(),
             "constant_velocity": column("constant_velocity").mean(),
+            "vertex_fall": column("vertex_fall").mean(),
+            "patch_fall": column("patch_fall").mean(),
             "rigid_bound": column("rigid").mean(),
             "non_rigid_share": column("non_rigid_energy").sum() / column("target_energy").sum(),
             "non_rigid_share_median": float(np.median(column("non_rigid_energy") / column("target_energy"))),
@@ -321,9 +364,11 @@ def test_statistics(datamodule) -> list[dict[str, float]]:
     """sequence_statistics of every test sequence of the data module (prepared and set up here)."""
     datamodule.prepare_data()
     datamodule.setup()
-    dataset = datamodule.datasets["test"]
+    dataset, params = datamodule.datasets["test"], datamodule.params
     return [
-        sequence_statistics(dataset.stored_frames(i), datamodule.condition, datamodule.predict)
+        sequence_statistics(
+            dataset.stored_frames(i), datamodule.condition, datamodule.predict, params.h, params.gravity
+        )
         for i in range(len(dataset))
     ]
 

@@ -194,3 +194,100 @@ def test_swapping_two_source_files_never_reuses_the_prepared_sources(tmp_path):
 def test_overlapping_sources_are_refused(tmp_path):
     with pytest.raises(ValueError, match="disjoint"):
         _module(tmp_path, train_sources=["camel", "dino"], test_sources=["dino"])
+
+
+def _turning_sequences(patches, frames: int) -> dict[str, np.ndarray]:
+    """Stored-sequence arrays of the patches, each turning about x a little more every frame, so
+    that every frame has its own world-frame operators."""
+    from sn.data.ragged import Ragged
+    from sn.geometry.simulate import random_rotation
+
+    sequences = []
+    for k, (V, _) in enumerate(patches):
+        turn = random_rotation(np.random.default_rng(k))
+        steps = [np.linalg.matrix_power(turn, t) for t in range(frames)]
+        sequences.append(np.stack([V @ R.T + [0, 0, t] for t, R in enumerate(steps)], axis=1))
+    return {
+        **Ragged.pack(sequences, np.float32).store_arrays("frames", "vertex_offsets"),
+        **Ragged.pack([F for _, F in patches], np.int32).store_arrays("faces", "face_offsets"),
+        "seeds": np.arange(len(patches)),
+    }
+
+
+def test_a_window_from_a_later_start_reads_that_start_s_frames_and_operators(patches, tmp_path):
+    """data.window_offsets: item k is sequence indices[k] from frame starts[k]. Its inputs, targets and
+    its stored operators are those of that window, the same as the operators computed on the
+    window's last conditioning frame at the read."""
+    from sn.data.operators import OPERATOR_NAMES, fixed_mesh_operators, operator_store_path
+    from sn.data.temporal import TemporalSequences
+
+    arrays = _turning_sequences(patches, frames=12)
+    sequences, starts = np.repeat(np.arange(3), 4), np.tile(np.arange(4), 3)
+    per_read = TemporalSequences(arrays, sequences, 2, 5, OPERATOR_NAMES, None, starts, window_offsets=4)
+    stored = TemporalSequences(arrays, sequences, 2, 5, OPERATOR_NAMES, "turning", starts, window_offsets=4)
+    ((kind, meshes),) = stored.fixed_meshes().items()
+    assert meshes.count == 3 * 4
+    stored.use_stored_operators(
+        kind, fixed_mesh_operators(operator_store_path(tmp_path, meshes, OPERATOR_NAMES), meshes, OPERATOR_NAMES, kind)
+    )
+    frames = _unpacked(arrays)
+    for item in range(len(stored)):
+        sequence, start = sequences[item], starts[item]
+        sample, fresh = stored[item], per_read[item]
+        full = frames[sequence]
+        np.testing.assert_array_equal(sample["inputs"], full[:, start : start + 2].reshape(len(full), -1))
+        np.testing.assert_allclose(
+            sample["targets"], (full[:, start + 2 : start + 7] - full[:, start + 1 : start + 2]).reshape(len(full), -1)
+        )
+        for name in OPERATOR_NAMES:
+            a, b = sample["operators"][name], fresh["operators"][name]
+            a, b = (a.toarray(), b.toarray()) if hasattr(a, "toarray") else (a, b)
+            np.testing.assert_allclose(a, b, atol=1e-6, err_msg=f"{name} of window {item}")
+    # The frames turn, so the operators of a sequence's first window are not those of its second:
+    # a store read at the sequence alone would fail above.
+    second, first = (per_read[k]["operators"]["dirac_adj"].toarray() for k in (1, 0))
+    assert np.abs(second - first).max() > 1e-3
+
+
+def _unpacked(arrays):
+    from sn.data.ragged import Ragged
+
+    frames = Ragged.of(arrays, "frames", "vertex_offsets")
+    return [frames[k] for k in range(len(arrays["seeds"]))]
+
+
+def test_window_offsets_start_training_at_every_offset_and_test_window_k_at_k_mod_offsets(prepared):
+    dm = _module(prepared[1], predict_frames=10, window_offsets=8)
+    dm.prepare_data()
+    dm.setup()
+    train, val, test = (dm.datasets[s] for s in ("train", "val", "test"))
+    assert sorted(zip(train.indices, train.starts)) == [(k, o) for k in sorted(set(train.indices)) for o in range(8)]
+    for windows in (val, test):
+        np.testing.assert_array_equal(windows.starts, np.arange(len(windows)) % 8)
+    # The test window's frames are the stored sequence's from its start.
+    assert test.stored_frames(1).shape[1] == 42 - 1
+    np.testing.assert_array_equal(test[1]["inputs"][:, :3], test.frames[test.indices[1]][:, 1])
+
+
+@pytest.mark.parametrize(
+    "overrides, named",
+    [
+        ({"window_offsets": 0}, "data.window_offsets=0"),
+        ({"window_offsets": 2}, "data.window_offsets=2 starts exceed the 42 simulated frames"),
+    ],
+)
+def test_window_offsets_that_do_not_fit_are_refused_naming_the_key(prepared, overrides, named):
+    from sn.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=named):
+        dm = _module(prepared[1], **overrides)
+        dm.setup()
+
+
+def test_a_run_recorded_before_window_offsets_existed_tests_on_the_default_windows():
+    """sn.report compares runs by test_data_config: a config without the key ran with its default."""
+    recorded = {"train_sources": ["camel"], "test_sources": ["dino"], "test_sequences": 2}
+    config = TemporalDataModule.test_data_config
+    assert config(recorded) == config({**recorded, "window_offsets": 1})
+    assert config(recorded) != config({**recorded, "window_offsets": 8})
+    assert "train_sources" not in config(recorded)

@@ -12,6 +12,9 @@ source_edge_length: 0.01   # sources are remeshed evenly to this edge (unit diag
 train_sequences: 8000      # paper: 10k sequences, 80/20 by subject
 test_sequences: 2000
 val_fraction: 0.05
+window_offsets: 1          # windows start at frames 0 .. window_offsets-1: every start in training, start
+                           # k mod window_offsets for validation and test window k. The authors' code uses 8
+                           # (a random start in [0, 8) per draw); 1 starts every window at the release
 patch: {}                  # overrides of sn.geometry.patches.PatchParams (15-ring patches of ~500
                            # vertices), e.g. +data.patch.rings=12
 simulation: {}             # overrides of sn.geometry.simulate.FallParams

@@ -88,8 +88,16 @@ class MeshDataModule(L.LightningDataModule):
     @classmethod
     def test_data_config(cls, data: dict) -> dict:
         """The keys of a (resolved) data config that define the test set: all but TRAINING_ONLY_KEYS
-        and LOADING_KEYS, so that runs equal in these test on one set."""
-        return {k: v for k, v in data.items() if k not in (*cls.TRAINING_ONLY_KEYS, *cls.LOADING_KEYS)}
+        and LOADING_KEYS, so that runs equal in these test on one set. A key the config lacks takes
+        the constructor's default: a run recorded before the key existed ran with it."""
+        import inspect
+
+        defaults = {
+            name: parameter.default
+            for name, parameter in inspect.signature(cls.__init__).parameters.items()
+            if parameter.default is not inspect.Parameter.empty
+        }
+        return {k: v for k, v in {**defaults, **data}.items() if k not in (*cls.TRAINING_ONLY_KEYS, *cls.LOADING_KEYS)}
 
     def __init__(
         self,

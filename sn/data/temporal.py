@@ -38,12 +38,14 @@ class TemporalBatch(TensorFields):
 
 
 class TemporalSequences(FixedMeshes, Dataset):
-    """Windows of stored sequences: `condition` frames in, the next `predict` out.
+    """Windows of stored sequences: `condition` frames in, the next `predict` out. Item k is the
+    window of stored sequence indices[k] that starts at its frame starts[k], one of
+    0 … window_offsets - 1.
 
     Inputs are the conditioning frames' coordinates (n, 3·condition); targets are
     offsets of the predicted frames from the last conditioning frame
     (n, 3·predict); operators are those of the last conditioning frame, a fixed mesh per
-    sequence (read from a store once use_stored_operators has given one).
+    sequence and start (read from a store once use_stored_operators has given one).
     """
 
     def __init__(
@@ -54,17 +56,26 @@ class TemporalSequences(FixedMeshes, Dataset):
         predict: int,
         operators: Sequence[str] = (),
         store_key: str | None = None,
+        starts: Sequence[int] | None = None,
+        window_offsets: int = 1,
     ):
         frames_stored = arrays["frames"].shape[1]
-        if condition + predict > frames_stored:
+        if condition + predict + window_offsets - 1 > frames_stored:
             raise ConfigError(
-                f"task.condition_frames + task.predict_frames = {condition + predict} exceeds the "
-                f"{frames_stored} simulated frames; raise data.simulation.frames"
+                f"task.condition_frames + task.predict_frames = {condition + predict} frames from any of "
+                f"data.window_offsets={window_offsets} starts exceed the {frames_stored} simulated frames; "
+                "raise data.simulation.frames or lower data.window_offsets"
             )
         self.arrays = arrays
         self.frames = Ragged.of(arrays, "frames", "vertex_offsets")
         self.faces = Ragged.of(arrays, "faces", "face_offsets")
         self.indices = np.asarray(indices, dtype=np.int64)
+        self.starts = np.zeros_like(self.indices) if starts is None else np.asarray(starts, dtype=np.int64)
+        if len(self.starts) != len(self.indices) or (
+            len(self.starts) and not 0 <= self.starts.min() <= self.starts.max() < window_offsets
+        ):
+            raise ValueError(f"starts must give each window a frame in [0, {window_offsets})")
+        self.window_offsets = window_offsets
         self.condition, self.predict = condition, predict
         self.operators, self.store_key = tuple(operators), store_key
         self.stored_operators: StoredOperators | None = None
@@ -73,24 +84,26 @@ class TemporalSequences(FixedMeshes, Dataset):
         return len(self.indices)
 
     def stored_frames(self, item: int) -> np.ndarray:
-        """Every simulated frame of sequence `item`, (n, T, 3) float32."""
-        return self.frames[self.indices[item]].astype(np.float32, copy=False)
+        """The simulated frames of window `item` from its first on, (n, T - start, 3) float32."""
+        return self.frames[self.indices[item]][:, self.starts[item] :].astype(np.float32, copy=False)
 
-    def last_condition_frame(self, sequence: int) -> tuple[np.ndarray, np.ndarray]:
-        """(V float64, F int64): the mesh the operators of stored sequence `sequence` are computed on."""
-        V = self.frames[sequence][:, self.condition - 1].astype(np.float64)
+    def last_condition_frame(self, sequence: int, start: int) -> tuple[np.ndarray, np.ndarray]:
+        """(V float64, F int64): the mesh the operators of stored sequence `sequence`'s window from
+        frame `start` are computed on."""
+        V = self.frames[sequence][:, start + self.condition - 1].astype(np.float64)
         return V, self.faces[sequence].astype(np.int64)
 
     def fixed_meshes(self) -> dict[str, FixedMeshList]:
         if self.store_key is None:
             return {}
-        # Every stored sequence, not only this set's: training and validation share one store.
-        count = len(self.frames)
+        # Every stored sequence at every start, not only this set's windows: training and validation
+        # share one store. Mesh sequence · window_offsets + start.
+        count, offsets = len(self.frames), self.window_offsets
         return {
             "last conditioning frames": FixedMeshList(
-                (self.store_key, "last conditioning frame", self.condition),
-                count,
-                lambda: [self.last_condition_frame(k) for k in range(count)],
+                (self.store_key, "last conditioning frame", self.condition, "window offsets", offsets),
+                count * offsets,
+                lambda: [self.last_condition_frame(k, start) for k in range(count) for start in range(offsets)],
             )
         }
 
@@ -99,11 +112,21 @@ class TemporalSequences(FixedMeshes, Dataset):
 
     def with_operators(self, operators: Sequence[str]) -> "TemporalSequences":
         """The same sequences with other mesh operators (another model's)."""
-        return TemporalSequences(self.arrays, self.indices, self.condition, self.predict, operators, self.store_key)
+        return TemporalSequences(
+            self.arrays,
+            self.indices,
+            self.condition,
+            self.predict,
+            operators,
+            self.store_key,
+            self.starts,
+            self.window_offsets,
+        )
 
     def __getitem__(self, item: int) -> dict:
-        frames = self.stored_frames(item)  # (n, T, 3)
-        faces = self.faces[self.indices[item]].astype(np.int64)
+        frames = self.stored_frames(item)  # (n, T - start, 3)
+        sequence = self.indices[item]
+        faces = self.faces[sequence].astype(np.int64)
         last = frames[:, self.condition - 1]
         future = frames[:, self.condition : self.condition + self.predict] - last[:, None]
         return {
@@ -114,7 +137,7 @@ class TemporalSequences(FixedMeshes, Dataset):
             "operators": (
                 mesh_operators(last.astype(np.float64), faces, self.operators)
                 if self.stored_operators is None
-                else self.stored_operators[self.indices[item]]
+                else self.stored_operators[sequence * self.window_offsets + self.starts[item]]
             ),
         }
 
@@ -151,6 +174,7 @@ class TemporalDataModule(MeshDataModule):
         train_sequences: int = 8000,
         test_sequences: int = 2000,
         val_fraction: float = 0.05,
+        window_offsets: int = 1,
         patch: dict | None = None,
         simulation: dict | None = None,
         batch_size: int = 32,
@@ -172,6 +196,11 @@ class TemporalDataModule(MeshDataModule):
         for key, count in (("train_sequences", train_sequences), ("test_sequences", test_sequences)):
             if count < 1:
                 raise ConfigError(f"data.{key}={count}: generate at least one sequence")
+        if not isinstance(window_offsets, int) or isinstance(window_offsets, bool) or window_offsets < 1:
+            raise ConfigError(
+                f"data.window_offsets={window_offsets!r}: give a whole number of window starts, 1 (every window "
+                "from frame 0) or more (8 as the authors' code)"
+            )
         if source_edge_length is not None and source_edge_length <= 0:
             raise ConfigError(
                 f"data.source_edge_length={source_edge_length}: give a positive edge length (unit "
@@ -183,7 +212,13 @@ class TemporalDataModule(MeshDataModule):
         self.counts = {"train": train_sequences, "test": test_sequences}
         self.patch = parameters(PatchParams, patch, "data.patch")
         self.params = parameters(FallParams, simulation, "data.simulation")
+        if self.params.gravity <= 0:
+            raise ConfigError(
+                f"data.simulation.gravity={self.params.gravity}: the patches fall under gravity along -z onto "
+                "the ground; give a positive acceleration in m/s^2 (9.8 by default)"
+            )
         self.condition, self.predict = condition_frames, predict_frames
+        self.window_offsets = window_offsets
         self.generation_workers = generation_workers
         self._sources: dict[str, list[SourceMesh]] = {}
 
@@ -227,16 +262,24 @@ class TemporalDataModule(MeshDataModule):
             train, train_meta = stores["train"]
             train_indices, val_indices = self.split_validation(len(train["seeds"]))
             self.datasets = {
-                "train": self._dataset(train, train_meta, train_indices),
-                "val": self._dataset(train, train_meta, val_indices),
+                "train": self._dataset(train, train_meta, *self.every_window(train_indices)),
+                "val": self._dataset(train, train_meta, *self.one_window_each(val_indices)),
             }
         test, test_meta = stores["test"]
-        test_indices = np.arange(len(test["seeds"]))
+        test_indices, test_starts = self.one_window_each(np.arange(len(test["seeds"])))
         self.datasets |= {
             "test": (
-                self._dataset(test, test_meta, test_indices)
+                self._dataset(test, test_meta, test_indices, test_starts)
                 if self.test_perturbation is None
-                else TemporalSequences(self.perturbed(test), test_indices, self.condition, self.predict, self.operators)
+                else TemporalSequences(
+                    self.perturbed(test),
+                    test_indices,
+                    self.condition,
+                    self.predict,
+                    self.operators,
+                    starts=test_starts,
+                    window_offsets=self.window_offsets,
+                )
             ),
         }
         self.store_fixed_operators()
@@ -260,6 +303,20 @@ class TemporalDataModule(MeshDataModule):
             "seeds": arrays["seeds"],
         }
 
-    def _dataset(self, arrays, meta, indices) -> TemporalSequences:
+    def every_window(self, sequences: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(sequences, starts) of every window of the training sequences. The authors' code draws one
+        start in [0, 8) per sequence at each draw; taking every (sequence, start) once an epoch is our
+        choice: each step draws from the same windows, uniformly, and the order stays the data
+        module's seeded one."""
+        return np.repeat(sequences, self.window_offsets), np.tile(np.arange(self.window_offsets), len(sequences))
+
+    def one_window_each(self, sequences: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(sequences, starts): window k of a validation or test set starts at frame k mod
+        data.window_offsets, as the authors' test."""
+        return sequences, np.arange(len(sequences)) % self.window_offsets
+
+    def _dataset(self, arrays, meta, indices, starts) -> TemporalSequences:
         # The store's manifest holds its arrays' checksums: a content key without reading them.
-        return TemporalSequences(arrays, indices, self.condition, self.predict, self.operators, store_key(meta))
+        return TemporalSequences(
+            arrays, indices, self.condition, self.predict, self.operators, store_key(meta), starts, self.window_offsets
+        )

@@ -286,6 +286,44 @@ def accuracy_curves(
     return figure_pixels(canvas)
 
 
+def error_per_frame(
+    curves: dict[str, np.ndarray], contact: np.ndarray, title: str = "", dashed: set[str] = frozenset()
+) -> np.ndarray:
+    """The mean error per predicted frame (1-based), one line per entry of `curves` (dashed grey for
+    the names in `dashed`, the no-learning rows), on a log scale, over a histogram of the predicted
+    frame at which each sequence first touches the ground (`contact`, 1-based; < 1: before the
+    window, skipped)."""
+    fig = Figure(figsize=(6.4, 4.0), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    frames = np.arange(1, len(next(iter(curves.values()))) + 1)
+    bars = ax.twinx()
+    inside = contact[(contact >= 1) & (contact <= frames[-1])]
+    bars.hist(inside, bins=np.arange(0.5, frames[-1] + 1), color="0.85", zorder=0)
+    bars.set_ylabel("sequences first touching the ground", fontsize=8, color="0.45")
+    bars.tick_params(labelsize=7, colors="0.45")
+    ax.set_zorder(bars.get_zorder() + 1)
+    ax.patch.set_visible(False)
+    styles = iter([("--", "0.35"), (":", "0.35"), ("-.", "0.1"), ((0, (4, 1, 1, 1, 1, 1)), "0.55")])
+    for label, curve in curves.items():
+        if label in dashed:
+            style, grey = next(styles)
+            ax.plot(frames, curve, label=label, linewidth=1.3, linestyle=style, color=grey)
+        else:
+            ax.plot(frames, curve, label=label, linewidth=1.8)
+    ax.set_yscale("log")
+    ax.set_xlim(1, frames[-1])
+    ax.set_xlabel("predicted frame", fontsize=9)
+    ax.set_ylabel("smooth L1 per frame (mean over sequences)", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.tick_params(labelsize=8)
+    ax.legend(fontsize=7, loc="lower right", framealpha=0.9)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return figure_pixels(canvas)
+
+
 def shape_grid(
     rows: Sequence[Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]],
     row_labels: Sequence[str],

@@ -71,9 +71,14 @@ def test_report_on_the_smoke_data_with_a_checkpoint(tmp_path, cache_dir, capsys)
     overrides = ["experiment=smoke", f"data.cache_dir={cache_dir}"]
     train(load_config(["model=mlp", "model.depth=2", "model.width=16", *overrides]), tmp_path / "run")
     checkpoint = str(tmp_path / "run" / "checkpoints" / "last.ckpt")
-    report = diagnose.diagnose(overrides, [checkpoint])
+    picture = tmp_path / "frames.png"
+    report = diagnose.diagnose(overrides, [checkpoint], str(picture))
     assert report["sequences"] == 8
     assert report["rigid_bound"] < report["constant_velocity"] < report["zero"]
+    assert report["rigid_bound"] < report["patch_fall"] < report["zero"] and report["vertex_fall"] < report["zero"]
+    from matplotlib.image import imread
+
+    assert imread(picture).shape[:2] == (400, 640)
     assert 0 < report["non_rigid_share"] < 1
     model = report["models"][checkpoint]
     results = __import__("json").loads((tmp_path / "run" / "results.json").read_text())

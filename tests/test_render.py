@@ -51,3 +51,23 @@ def test_every_colour_bar_label_stays_inside_its_picture_at_any_width(patches):
     labels = np.arange(len(V))
     panels = correspondence_panels((V, F), (V, F), labels, labels, np.zeros(len(V)))
     _label_inside(panels, "correspondence panels")
+
+
+def test_the_error_per_frame_draws_each_model_as_a_coloured_line_above_its_level(patches):
+    """A model at a constant error is a horizontal blue line, higher on the picture for a larger error
+    (log scale); the no-learning rows are grey, so no blue comes from them."""
+    from sn.render import error_per_frame
+
+    contact = np.array([5, 6, 6, 7, 0, 50])  # the last two fall outside the 40 frames and are skipped
+
+    def blue_rows(level):
+        bounds = {"Zero motion, no learning": np.full(40, 100.0), "Free fall, no learning": np.full(40, 1e-4)}
+        image = error_per_frame({**bounds, "model": np.full(40, level)}, contact, dashed=set(bounds))
+        r, g, b = (image[..., k].astype(int) for k in range(3))
+        rows = np.flatnonzero(((b > r + 80) & (b > g + 30)).sum(1) > 0.4 * image.shape[1])
+        return image, rows
+
+    image, low = blue_rows(0.01)
+    _, high = blue_rows(1.0)
+    assert image.shape[2] == 3 and len(low) and len(high)
+    assert high.mean() < low.mean()  # image rows count down from the top

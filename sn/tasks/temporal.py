@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from matplotlib.image import imsave
 import torch
 from torch.nn import functional as F
 
@@ -17,7 +18,7 @@ from sn.errors import ConfigError
 from sn.geometry.mesh import mean_edge_length, write_mesh
 from sn.geometry.rigid import rigid_fits
 from sn.nn import model_label
-from sn.render import ERROR_COLOURS, prediction_columns, prediction_strip
+from sn.render import ERROR_COLOURS, error_per_frame, prediction_columns, prediction_strip
 from sn.tasks.base import Task, TaskData, sample_statistics
 from sn.tasks.capabilities import Benchmarked, Column, Diagnoses, Exports, NoLearning, PARAMETERS, Reported
 
@@ -74,31 +75,45 @@ def falls_to_the_ground(
     return {"vertex_fall": vertex_fall, "patch_fall": patch_fall}
 
 
-def sequence_statistics(
+NO_LEARNING_FRAMES = ("zero", "constant_velocity", "vertex_fall", "patch_fall")
+
+
+def no_learning_frames(
     frames: np.ndarray, condition: int, predict: int, frame_time: float, gravity: float
-) -> dict[str, float]:
-    """The no-learning predictions, the rigid bound and the contact frame of one stored sequence
-    (n, T, 3), as per-sequence smooth-L1 sums (Table 1's metric):
+) -> dict[str, np.ndarray]:
+    """Each no-learning prediction's smooth-L1 sum per predicted frame, (predict,), of one stored
+    sequence (T, n, 3) (float64):
       - zero: no motion after the last conditioning frame;
       - constant_velocity: the last conditioning step's motion, repeated;
       - vertex_fall and patch_fall: the free falls of falls_to_the_ground, from the simulation's
-        frame time and gravity;
-      - rigid: the best rigid motion of the last frame onto each true frame (Kabsch), an oracle
-        that bounds what a model that gets only the rigid motion right reaches."""
-    frames = frames.astype(np.float64).transpose(1, 0, 2)  # (T, n, 3)
+        frame time and gravity."""
     last, previous = frames[condition - 1], frames[condition - 2] if condition > 1 else frames[condition - 1]
     future = frames[condition : condition + predict]
-    target = future - last
     steps = np.arange(1, predict + 1)[:, None, None]
+    predictions = {
+        "zero": np.broadcast_to(last, future.shape),
+        "constant_velocity": last + steps * (last - previous),
+        **falls_to_the_ground(last, previous, predict, frame_time, gravity),
+    }
+    return {name: smooth_l1(predictions[name] - future).sum((1, 2)) for name in NO_LEARNING_FRAMES}
+
+
+def sequence_statistics(frames: np.ndarray, condition: int, predict: int, frame_time: float, gravity: float) -> dict:
+    """The no-learning predictions (no_learning_frames, summed over the frames, Table 1's metric),
+    the rigid bound and the contact frame of one stored sequence (n, T, 3); the rigid bound is the
+    best rigid motion of the last frame onto each true frame (Kabsch), an oracle that bounds what a
+    model that gets only the rigid motion right reaches. "frames" holds the per-frame sums."""
+    frames = frames.astype(np.float64).transpose(1, 0, 2)  # (T, n, 3)
+    last = frames[condition - 1]
+    future = frames[condition : condition + predict]
     rigid = rigid_fits(last, future)
     touching = np.flatnonzero(frames[:, :, 2].min(1) <= CONTACT_HEIGHT)
-    falls = falls_to_the_ground(last, previous, predict, frame_time, gravity)
+    per_frame = no_learning_frames(frames, condition, predict, frame_time, gravity)
     return {
-        "zero": smooth_l1(target).sum(),
-        "constant_velocity": smooth_l1(steps * (last - previous) - target).sum(),
-        **{name: smooth_l1(fall - future).sum() for name, fall in falls.items()},
+        **{name: errors.sum() for name, errors in per_frame.items()},
+        "frames": per_frame,
         "rigid": smooth_l1(rigid - future).sum(),
-        "target_energy": np.square(target).sum(),
+        "target_energy": np.square(future - last).sum(),
         "non_rigid_energy": np.square(future - rigid).sum(),
         "contact_frame": int(touching[0]) if len(touching) else -1,
     }
@@ -308,9 +323,8 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
         no-learning predictions and the rigid bound (sequence_statistics), the share of the
         target's energy (squared offsets) that no rigid motion explains, the first frame in contact
         with the ground; and, for each checkpoint, its error on the predicted frames before and
-        after first contact."""
-        if figure is not None:
-            raise ConfigError("--figure draws the correspondence data's subjects and poses: add task=correspondence")
+        after first contact. `figure` draws every one's error per predicted frame over when the
+        sequences first touch the ground (sn.render.error_per_frame)."""
         stats = test_statistics(datamodule)
         condition, predict = datamodule.condition, datamodule.predict
         column = lambda key: np.array([s[key] for s in stats], dtype=np.float64)  # noqa: E731
@@ -330,6 +344,10 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
         }
         # Predicted frame k (0-based) is stored frame condition + k.
         after = np.arange(predict)[None, :] + condition >= np.where(contact < 0, np.inf, contact)[:, None]
+        curves = {
+            f"{cls.no_learning[name][0]}, no learning": np.mean([s["frames"][name] for s in stats], axis=0)
+            for name in NO_LEARNING_FRAMES
+        }
         for path in checkpoints:
             task = cls.load_from_checkpoint(path, map_location="cpu", weights_only=True)
             window = (task.hparams.condition_frames, task.hparams.predict_frames)
@@ -339,12 +357,18 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
                     f"task.condition_frames={window[0]} task.predict_frames={window[1]} to diagnose it"
                 )
             errors = per_frame_errors(task, datamodule.datasets["test"].with_operators(task.required_operators))
+            curves[f"{model_label(task.hparams.model['name'])} ({Path(path).parent.parent.name})"] = errors.mean(0)
             report["models"][path] = {
                 "model": task.hparams.model["name"],
                 "mean": errors.sum(1).mean(),
                 "per_frame_before_contact": errors[~after].mean() if (~after).any() else None,
                 "per_frame_after_contact": errors[after].mean() if after.any() else None,
             }
+        if figure is not None:
+            dashed = {label for label in curves if label.endswith(", no learning")}
+            # Predicted frame k (1-based) is stored frame condition + k - 1.
+            title = f"{len(stats)} test sequences: error per predicted frame"
+            imsave(figure, error_per_frame(curves, contact - condition + 1, title, dashed))
         return report
 
     @classmethod

@@ -1,0 +1,3 @@
+- seed=2
+- model=pointcloud
+- +data.simulation.ym=1.0

@@ -1,0 +1,3 @@
+- seed=0
+- model=mlp
+- +data.simulation.ym=1.0

@@ -39,10 +39,19 @@ RECORDED = {
     "classification/dirac": (1_019_907, 1.0933732986450195, 1769981.1385970984),
 }
 ILL_CONDITIONED = {"classification/pointcloud", "classification/laplace", "classification/dirac"}
+# The data each task's numbers were recorded on, where its default has moved since: the falls'
+# stiffness went from 0.01 to libigl's 1 (issue 47 §3), which changes the targets, not the code.
+RECORDED_DATA = {"temporal": ["+data.simulation.ym=0.01"]}
 
 
 def first_batch_numbers(task_name: str, model: str, cache_dir) -> tuple[int, float, float]:
-    overrides = [f"task={task_name}", f"model={model}", "experiment=smoke", f"data.cache_dir={cache_dir}"]
+    overrides = [
+        f"task={task_name}",
+        f"model={model}",
+        "experiment=smoke",
+        f"data.cache_dir={cache_dir}",
+        *RECORDED_DATA.get(task_name, []),
+    ]
     cfg = load_config(overrides)
     torch.manual_seed(cfg.seed)
     task = build_task(cfg)

@@ -41,7 +41,7 @@ RECORDED = {
 ILL_CONDITIONED = {"classification/pointcloud", "classification/laplace", "classification/dirac"}
 # The data each task's numbers were recorded on, where its default has moved since: the falls'
 # stiffness went from 0.01 to libigl's 1 (issue 47 §3), which changes the targets, not the code.
-RECORDED_DATA = {"temporal": ["+data.simulation.ym=0.01"]}
+RECORDED_DATA = {"temporal": ["data.simulation.ym=0.01"]}
 
 
 def first_batch_numbers(task_name: str, model: str, cache_dir) -> tuple[int, float, float]:

@@ -17,9 +17,10 @@ window_offsets: 1          # windows start at frames 0 .. window_offsets-1: ever
                            # (a random start in [0, 8) per draw); 1 starts every window at the release
 patch: {}                  # overrides of sn.geometry.patches.PatchParams (15-ring patches of ~500
                            # vertices), e.g. +data.patch.rings=12
-simulation: {}             # overrides of sn.geometry.simulate.FallParams, e.g. +data.simulation.ym=0.01: the
-                           # stiffness is libigl's default, 1, as Sec. 6.2 names none; at 0.01 (softer, the
-                           # default until 2026-12-25) PointCloud no longer beat MLP (issue 47 §3)
+simulation:                # overrides of sn.geometry.simulate.FallParams (+data.simulation.friction=0.2)
+  ym: 1.0                  # the stiffness: libigl's own default, as Sec. 6.2 names libigl's ARAP and no value.
+                           # On softer patches (0.01, the default until 2026-12-25, FallParams' own) PointCloud
+                           # no longer beat MLP (docs/results/temporal-diagnosis.md, issue 47 §3)
 condition_frames: ${task.condition_frames}
 predict_frames: ${task.predict_frames}
 batch_size: 32

@@ -25,15 +25,14 @@ class FallParams:
     near 1 cm at the typical 2-3 m/s impact (edges are 1-3 cm long)."""
     gravity: float = 9.8
     """Gravitational acceleration along -z (m/s^2)."""
-    ym: float = 1.0
+    ym: float = 0.01
     """libigl's ARAPData.ym for steps of length `h`. libigl scales the elastic forces by ym / step^2,
     so each substep uses ym / substeps^2 and the material does not change with `substeps`.
-    Sec. 6.2 names libigl's ARAP and no stiffness, so the default is libigl's own, 1: the patch
-    bends by about 0.3 % of its diagonal on landing and otherwise moves rigidly. The stiffness
-    decides how much knowing the patch as a whole is worth: PointCloud's error was 0.72 of MLP's at 1
-    (three seeds) and 0.98 at 0.01, the default until 2026-12-25, where softer patches settle onto
-    the ground vertex by vertex (docs/results/temporal-diagnosis.md, issue 47). 0.01 bends visibly
-    (peak Kabsch residual 1-5 % of the diagonal); 0.003 lets patches sag flat."""
+    0.01 bends visibly on landing (peak Kabsch residual 1-5 % of the patch diagonal); 0.003 lets
+    patches sag flat; libigl's own default, 1, bends them by about 0.3 % and otherwise moves them
+    rigidly. The data's default is 1 (conf/data/temporal.yaml says why); 0.01 stays the default
+    here because it is what the run configs written before 2026-12-25, with an empty
+    data.simulation, were generated with."""
     max_iter: int = 2
     """Local-global ARAP iterations per time step (warm-started from the previous step)."""
     gap_range: tuple[float, float] = (0.2, 0.6)

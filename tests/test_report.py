@@ -286,6 +286,25 @@ def test_the_no_learning_rows_come_from_what_the_runs_recorded_without_setting_u
     assert not (tmp_path / "none").exists()
 
 
+def test_runs_on_the_old_and_the_new_fall_stiffness_get_no_shared_no_learning_rows(tmp_path, monkeypatch):
+    """A run config from before the stiffness default moved holds an empty data.simulation (FallParams'
+    0.01); one after it holds ym 1.0. They test on different data, so the table gives neither's
+    no-learning rows and says why, without setting up any data."""
+    from sn.tasks.temporal import TemporalPredictor
+
+    monkeypatch.setattr(
+        TemporalPredictor, "no_learning_results", classmethod(lambda cls, dm: pytest.fail("data was set up"))
+    )
+    for mean, name, simulation in ((50.0, "old", {}), (40.0, "new", {"ym": 1.0})):
+        folder = tmp_path / f"seed=0,data={name}"
+        _run(folder, ["model=mlp"], _results("temporal", "mlp", mean))
+        config = yaml.safe_load((folder / ".hydra" / "config.yaml").read_text())
+        data = {"_target_": "sn.data.temporal.TemporalDataModule", "test_sequences": 8, "simulation": simulation}
+        (folder / ".hydra" / "config.yaml").write_text(yaml.safe_dump({**config, "data": data}))
+    table = report.report([tmp_path])
+    assert "No rows for the predictors that need no learning: the runs' test data differ in data.simulation" in table
+
+
 def test_runs_that_differ_only_in_how_they_were_shown_or_run_pool_into_one_row(tmp_path):
     shown = ["trainer.enable_progress_bar=False", "threads=1", "hydra.run.dir=elsewhere"]
     for seed, extra in enumerate(shown):

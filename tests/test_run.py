@@ -320,12 +320,13 @@ def test_sweep_runs_four_models_named_by_override(tmp_path, cache_dir):
 
 def _sweep_composition(name: str, folder) -> str:
     """The whole config that Hydra composes for sweeps/<name>.yaml (`--cfg all`), after checking that
-    it sweeps the three seeds as the outer loop over the four models."""
+    it sweeps the three seeds as the outer loop over its models."""
     cmd = [sys.executable, "-m", "sn.run", "--config-dir", str(ROOT / "sweeps"), "--config-name", name, "--cfg", "all"]
     done = subprocess.run(cmd, cwd=folder, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     params = done.stdout.split("params:", 1)[1].split("\n")[1:3]
-    assert [line.strip() for line in params] == ["seed: 0,1,2", "model: dirac,laplace,pointcloud,mlp"]
+    models = "dirac,laplace,pointcloud,mlp,learned" if name == "temporal_plateau" else "dirac,laplace,pointcloud,mlp"
+    assert [line.strip() for line in params] == ["seed: 0,1,2", f"model: {models}"]
     return done.stdout
 
 
@@ -430,14 +431,16 @@ def test_a_run_with_loader_workers_prints_none_of_the_known_third_party_noise(tm
     results = json.loads((run / "results.json").read_text())
     zero = results["no_learning"]["zero"]
     assert zero["label"] == "Zero motion" and zero["params"] == 0
-    last = [line.split("] - ", 1)[-1] for line in done.stdout.strip().splitlines()[-6:]]
+    last = [line.split("] - ", 1)[-1] for line in done.stdout.strip().splitlines()[-8:]]
     assert last[0].startswith(f"temporal / laplace: test {results['test']['metric']}: mean ")
     assert f"median {results['test']['median']:.4g}" in last[0]
     mean, median = zero["test"]["mean"], zero["test"]["median"]
     assert last[1] == f"  no learning, Zero motion, on the same test: mean {mean:.4g}, median {median:.4g}"
     assert last[2].startswith("  no learning, Constant velocity, on the same test: mean ")
-    assert last[3].startswith("  next: tensorboard --logdir outputs")
-    assert "--config-name temporal_models experiment=quick" in last[4] and "python -m sn.report" in last[5]
+    assert last[3].startswith("  no learning, Free fall, each vertex stops at the ground, on the same test: mean ")
+    assert last[4].startswith("  no learning, Free fall, the patch rests when it lands, on the same test: mean ")
+    assert last[5].startswith("  next: tensorboard --logdir outputs")
+    assert "--config-name temporal_models experiment=quick" in last[6] and "python -m sn.report" in last[7]
 
 
 def test_the_no_learning_rows_are_computed_once_per_test_set(cache_dir, monkeypatch):
@@ -453,7 +456,7 @@ def test_the_no_learning_rows_are_computed_once_per_test_set(cache_dir, monkeypa
         return cfg, task, datamodule
 
     first = no_learning(*prepared())
-    assert set(first) == {"zero", "constant_velocity"}
+    assert set(first) == {"zero", "constant_velocity", "vertex_fall", "patch_fall"}
 
     def computed_again(cls, datamodule):
         raise AssertionError("computed again")

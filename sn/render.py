@@ -258,6 +258,30 @@ def correspondence_panels(
     return figure_pixels(canvas)
 
 
+def _line_chart(ax, x: np.ndarray, curves: dict[str, np.ndarray], dashed: set[str], styles, width: float) -> None:
+    """One line per entry of `curves` against `x`: the names in `dashed` take the next
+    (linestyle, grey) of `styles`, the others a colour of the cycle at `width`."""
+    for label, curve in curves.items():
+        if label in dashed:
+            style, grey = next(styles)
+            ax.plot(x, curve, label=label, linewidth=1.3, linestyle=style, color=grey)
+        else:
+            ax.plot(x, curve, label=label, linewidth=width)
+
+
+def _chart_pixels(fig: Figure, canvas: FigureCanvasAgg, ax, xlabel: str, ylabel: str, title: str) -> np.ndarray:
+    """The chart's axis labels, grid, legend and title, drawn into its pixels."""
+    ax.set_xlabel(xlabel, fontsize=9)
+    ax.set_ylabel(ylabel, fontsize=9)
+    ax.grid(alpha=0.3, which="both")  # minor lines only where there are minor ticks: a log axis
+    ax.tick_params(labelsize=8)
+    ax.legend(fontsize=7, loc="lower right", framealpha=0.9)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return figure_pixels(canvas)
+
+
 def accuracy_curves(
     thresholds: np.ndarray, curves: dict[str, np.ndarray], title: str = "", dashed: set[str] = frozenset()
 ) -> np.ndarray:
@@ -267,23 +291,10 @@ def accuracy_curves(
     fig = Figure(figsize=(4.6, 3.4), dpi=100)
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    styles = iter(["--", ":", "-."])
-    for label, curve in curves.items():
-        if label in dashed:
-            ax.plot(thresholds, curve, label=label, linewidth=1.3, linestyle=next(styles), color="0.3")
-        else:
-            ax.plot(thresholds, curve, label=label, linewidth=1.6)
+    _line_chart(ax, thresholds, curves, dashed, iter([("--", "0.3"), (":", "0.3"), ("-.", "0.3")]), 1.6)
     ax.set_xlim(0, float(thresholds[-1]))
     ax.set_ylim(0, 1)
-    ax.set_xlabel("geodesic error / diameter", fontsize=9)
-    ax.set_ylabel("correct correspondences", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.tick_params(labelsize=8)
-    ax.legend(fontsize=7, loc="lower right", framealpha=0.9)
-    if title:
-        ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    return figure_pixels(canvas)
+    return _chart_pixels(fig, canvas, ax, "geodesic error / diameter", "correct correspondences", title)
 
 
 def error_per_frame(
@@ -305,23 +316,10 @@ def error_per_frame(
     ax.set_zorder(bars.get_zorder() + 1)
     ax.patch.set_visible(False)
     styles = iter([("--", "0.35"), (":", "0.35"), ("-.", "0.1"), ((0, (4, 1, 1, 1, 1, 1)), "0.55")])
-    for label, curve in curves.items():
-        if label in dashed:
-            style, grey = next(styles)
-            ax.plot(frames, curve, label=label, linewidth=1.3, linestyle=style, color=grey)
-        else:
-            ax.plot(frames, curve, label=label, linewidth=1.8)
+    _line_chart(ax, frames, curves, dashed, styles, 1.8)
     ax.set_yscale("log")
     ax.set_xlim(1, frames[-1])
-    ax.set_xlabel("predicted frame", fontsize=9)
-    ax.set_ylabel("smooth L1 per frame (mean over sequences)", fontsize=9)
-    ax.grid(alpha=0.3, which="both")
-    ax.tick_params(labelsize=8)
-    ax.legend(fontsize=7, loc="lower right", framealpha=0.9)
-    if title:
-        ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    return figure_pixels(canvas)
+    return _chart_pixels(fig, canvas, ax, "predicted frame", "smooth L1 per frame (mean over sequences)", title)
 
 
 def shape_grid(

@@ -63,19 +63,19 @@ def falls_to_the_ground(
     velocity[:, 2] -= 0.5 * gravity * frame_time
     t = frame_time * np.arange(1, predict + 1)[:, None, None]
     fall = np.array([0.0, 0.0, -0.5 * gravity])
-    # Each vertex's landing time, the first root of z(t) = 0 (inf for one moving up and never down).
-    z, vz = last[:, 2], velocity[:, 2]
-    landing = (vz + np.sqrt(vz * vz + 2 * gravity * np.maximum(z, 0.0))) / gravity
-    vertex_fall = last + velocity * np.minimum(t, landing[:, None]) + fall * np.minimum(t, landing[:, None]) ** 2
+
+    def landing(z, vz):
+        """When a point at height z rising at vz reaches the ground: the positive root of z(t) = 0."""
+        return (vz + np.sqrt(vz * vz + 2 * gravity * np.maximum(z, 0.0))) / gravity
+
+    def flight(v, until):
+        return last + v * until + fall * until * until
+
+    z = last[:, 2]
+    vertex_fall = flight(velocity, np.minimum(t, landing(z, velocity[:, 2])[:, None]))
     mean_velocity = velocity.mean(0)
-    lowest = np.argmin(z)
-    patch_landing = (mean_velocity[2] + np.sqrt(mean_velocity[2] ** 2 + 2 * gravity * max(z[lowest], 0.0))) / gravity
-    until = np.minimum(t, patch_landing)
-    patch_fall = last + mean_velocity * until + fall * until * until
+    patch_fall = flight(mean_velocity, np.minimum(t, landing(z.min(), mean_velocity[2])))
     return {"vertex_fall": vertex_fall, "patch_fall": patch_fall}
-
-
-NO_LEARNING_FRAMES = ("zero", "constant_velocity", "vertex_fall", "patch_fall")
 
 
 def no_learning_frames(
@@ -95,7 +95,7 @@ def no_learning_frames(
         "constant_velocity": last + steps * (last - previous),
         **falls_to_the_ground(last, previous, predict, frame_time, gravity),
     }
-    return {name: smooth_l1(predictions[name] - future).sum((1, 2)) for name in NO_LEARNING_FRAMES}
+    return {name: smooth_l1(prediction - future).sum((1, 2)) for name, prediction in predictions.items()}
 
 
 def sequence_statistics(frames: np.ndarray, condition: int, predict: int, frame_time: float, gravity: float) -> dict:
@@ -345,9 +345,10 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
         # Predicted frame k (0-based) is stored frame condition + k.
         after = np.arange(predict)[None, :] + condition >= np.where(contact < 0, np.inf, contact)[:, None]
         curves = {
-            f"{cls.no_learning[name][0]}, no learning": np.mean([s["frames"][name] for s in stats], axis=0)
-            for name in NO_LEARNING_FRAMES
+            f"{label}, no learning": np.mean([s["frames"][name] for s in stats], axis=0)
+            for name, (label, _) in cls.no_learning.items()
         }
+        dashed = set(curves)
         for path in checkpoints:
             task = cls.load_from_checkpoint(path, map_location="cpu", weights_only=True)
             window = (task.hparams.condition_frames, task.hparams.predict_frames)
@@ -365,7 +366,6 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
                 "per_frame_after_contact": errors[after].mean() if after.any() else None,
             }
         if figure is not None:
-            dashed = {label for label in curves if label.endswith(", no learning")}
             # Predicted frame k (1-based) is stored frame condition + k - 1.
             title = f"{len(stats)} test sequences: error per predicted frame"
             imsave(figure, error_per_frame(curves, contact - condition + 1, title, dashed))

@@ -283,18 +283,22 @@ def _chart_pixels(fig: Figure, canvas: FigureCanvasAgg, ax, xlabel: str, ylabel:
 
 
 def accuracy_curves(
-    thresholds: np.ndarray, curves: dict[str, np.ndarray], title: str = "", dashed: set[str] = frozenset()
+    thresholds: np.ndarray,
+    curves: dict[str, np.ndarray],
+    title: str = "",
+    dashed: set[str] = frozenset(),
+    normalisation: str = "geodesic error / diameter",
 ) -> np.ndarray:
-    """The fraction of correct correspondences against the geodesic error bound (as a fraction of
-    the diameter), one line per entry of `curves` (dashed for the names in `dashed`), on fixed
-    axes so that runs compare."""
+    """The fraction of correct correspondences against the geodesic error bound (in units of the
+    target's size: `normalisation` names them), one line per entry of `curves` (dashed for the
+    names in `dashed`), on fixed axes so that runs compare."""
     fig = Figure(figsize=(4.6, 3.4), dpi=100)
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     _line_chart(ax, thresholds, curves, dashed, iter([("--", "0.3"), (":", "0.3"), ("-.", "0.3")]), 1.6)
     ax.set_xlim(0, float(thresholds[-1]))
     ax.set_ylim(0, 1)
-    return _chart_pixels(fig, canvas, ax, "geodesic error / diameter", "correct correspondences", title)
+    return _chart_pixels(fig, canvas, ax, normalisation, "correct correspondences", title)
 
 
 def error_per_frame(

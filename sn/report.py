@@ -210,6 +210,8 @@ def run_overrides(path: Path, damage: list[str]) -> list[str]:
 
 
 def _cell(values: list, column: Column) -> str:
+    if None in values:
+        return "-"
     if not column.spread or isinstance(values[0], str):
         return str(values[0])
     mean = statistics.fmean(values)

@@ -85,3 +85,24 @@ def first_table_rows(text: str) -> list[str]:
     start = next(i for i, line in enumerate(lines) if line.startswith("|"))
     end = next((i for i in range(start, len(lines)) if not lines[i].startswith("|")), len(lines))
     return lines[start + 2 : end]
+
+
+def one_shape_store(V: np.ndarray, F: np.ndarray):
+    """A StoredShapes of the one shape (V, F), with its heat geodesics as a test shape's are stored."""
+    from sn.data.ragged import Ragged
+    from sn.data.shapes import StoredShapes
+    from sn.geometry.correspondence import geodesic_distances
+
+    D = geodesic_distances(V, F)
+    arrays = {
+        **Ragged.pack([V], np.float32).store_arrays("vertices", "vertex_offsets"),
+        **Ragged.pack([F], np.int32).store_arrays("faces", "face_offsets"),
+        "family": np.zeros(1, dtype=np.int64),
+        "subject": np.zeros(1, dtype=np.int64),
+    }
+    geodesics = {
+        **Ragged.pack([D.reshape(-1).astype(np.float16)]).store_arrays("distances", "offsets"),
+        "diameters": np.array([float(D.max())]),
+        "shapes": np.array([0]),
+    }
+    return StoredShapes(arrays, geodesics)

@@ -268,8 +268,20 @@ def test_correspondence_smoke_run_writes_its_metrics_curve_and_pictures(tmp_path
     assert written == results and written["task"] == "correspondence"
     test = written["test"]
     assert test["count"] == 4 and 0 <= test["mean"] <= 1
-    assert set(test["terms"]) == {"accuracy_0", "accuracy_0.025", "accuracy_0.05", "accuracy_0.1", "auc"}
+    assert set(test["terms"]) == {
+        "accuracy_0",
+        "accuracy_0.025",
+        "accuracy_0.05",
+        "accuracy_0.1",
+        "auc",
+        "geodesic_error_sqrt_area",
+    }
+    # The generated shapes are not at unit area: the error over √area is the error over the
+    # diameter times each target's diameter / √area, which lies between 1 and 3 for these bodies.
+    assert test["mean"] < test["terms"]["geodesic_error_sqrt_area"]["mean"] < 3 * test["mean"]
     curve = np.array(test["curve"]["correct"])
+    by_area = np.array(test["curve_sqrt_area"]["correct"])
+    assert len(by_area) == 101 and (by_area <= curve + 1e-6).all()
     assert len(curve) == 101 and (np.diff(curve) >= 0).all() and curve[-1] <= 1
     assert curve[20] == pytest.approx(test["terms"]["accuracy_0.05"]["mean"], abs=1e-5)
     data = written["data"]

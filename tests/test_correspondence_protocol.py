@@ -3,6 +3,7 @@ subjects, the matchers that need no learning, rigid motions of the shapes (and D
 heat kernel signatures as inputs."""
 
 import numpy as np
+from conftest import one_shape_store
 import pytest
 
 from sn.data.correspondence import CorrespondenceDataModule
@@ -31,26 +32,14 @@ def man():
     return remesh(*prepare_source(*load_cgal_mesh("man"), edge_length=0.03), 300)
 
 
-class _OneShape:
-    """A store holding one shape's exact-enough geodesics (heat method), for pair_errors."""
-
-    def __init__(self, V, F):
-        from sn.geometry.correspondence import geodesic_distances
-
-        self.D = geodesic_distances(V, F)
-
-    def geodesic_matrix(self, k):
-        return self.D, float(self.D.max())
-
-
 def _accuracy_at_zero(store, truth, guess):
-    _, terms, _ = pair_metrics([pair_errors(store, 0, truth, guess)])
+    _, terms, _ = pair_metrics([pair_errors(store, 0, 0, truth, guess)])
     return terms["accuracy_0"][0]
 
 
 def test_nearest_position_solves_a_copy_fails_a_rotated_copy_and_alignment_recovers_it(man):
     V, F = man
-    store, truth = _OneShape(V, F), np.arange(len(V))
+    store, truth = one_shape_store(V, F), np.arange(len(V))
     assert _accuracy_at_zero(store, truth, nearest_position_map(V, V)) == 1.0
     turned = rotate_about_centroid(V, random_rotation(np.random.default_rng(3), "so3"))
     assert _accuracy_at_zero(store, truth, nearest_position_map(V, turned)) < 0.2
@@ -230,14 +219,18 @@ def test_diagnose_prints_the_matchers_that_need_no_learning(tmp_path):
         "accuracy_0.05",
         "accuracy_0.1",
         "auc",
+        "geodesic_error_sqrt_area",
         "curve",
+        "curve_sqrt_area",
     }
     assert matchers["random"]["accuracy_0.05"] < matchers["nearest_position"]["accuracy_0.05"]
     assert matchers["random"]["mean"] > matchers["nearest_position"]["mean"]
     turned = diagnose([*overrides, "data.test_rotation=so3"], [])["matchers"]
     assert turned["nearest_position"]["accuracy_0.05"] < matchers["nearest_position"]["accuracy_0.05"]
-    aligned = {k: v for k, v in matchers["aligned_nearest_position"].items() if k != "curve"}
-    assert {k: v for k, v in turned["aligned_nearest_position"].items() if k != "curve"} == pytest.approx(aligned)
+    aligned = {k: v for k, v in matchers["aligned_nearest_position"].items() if not k.startswith("curve")}
+    assert {k: v for k, v in turned["aligned_nearest_position"].items() if not k.startswith("curve")} == pytest.approx(
+        aligned
+    )
     assert "| nearest_position |" in SiameseCorrespondence.diagnosis_text(report)
     diagnose(overrides, [], figure=str(tmp_path / "family.png"))
     from matplotlib.image import imread

@@ -87,12 +87,34 @@ def test_correspondence_runs_give_their_columns_and_one_plot_of_curves(tmp_path)
         }
         _run(tmp_path / f"model={model}", [f"model={model}"], results, task="correspondence")
     text = report.report([tmp_path])
-    assert "| MLP | 1,003 | 0.500 | 0.600 | 0.0500 | 1 |" in text
-    assert "| Dirac | 1,005 | 0.800 | 0.800 | 0.0300 | 1 |" in text
+    # Runs from before the error over √area show "-" in its column, and one plot.
+    assert "| MLP | 1,003 | 0.500 | 0.600 | 0.0500 | - | 1 |" in text
+    assert "| Dirac | 1,005 | 0.800 | 0.800 | 0.0300 | - | 1 |" in text
     from matplotlib.image import imread
 
     image = imread(tmp_path / "correspondence_models.png")
     assert image.shape[:2] == (340, 460) and image[..., :3].std() > 0.05
+
+
+def test_correspondence_runs_with_the_error_over_sqrt_area_give_it_and_its_curves(tmp_path):
+    thresholds = np.linspace(0, 0.25, 101)
+    for seed, error in enumerate((0.021, 0.025)):
+        terms = {"accuracy_0.05": {"mean": 0.5}, "auc": {"mean": 0.6}, "geodesic_error_sqrt_area": {"mean": error}}
+        results = _results("correspondence", "dirac", 0.03, **terms)
+        for key, slope in (("curve", 8), ("curve_sqrt_area", 5)):
+            results["test"][key] = {
+                "thresholds": thresholds.tolist(),
+                "correct": np.minimum(1, thresholds * slope).tolist(),
+            }
+        _run(tmp_path / f"seed={seed}", [f"seed={seed}"], results, task="correspondence")
+    text = report.report([tmp_path])
+    assert "| Dirac | 1,005 | 0.500 (0.000) | 0.600 (0.000) | 0.0300 (0.0000) | 2.30 (0.28) | 2 |" in text
+    from matplotlib.image import imread
+
+    image = imread(tmp_path / "correspondence_models.png")
+    assert image.shape[:2] == (340, 920), "over the diameter and over √area, side by side"
+    left, right = image[:, :460, :3], image[:, 460:, :3]
+    assert np.abs(left - right).mean() > 0.005, "the two panels differ"
 
 
 def test_a_folder_without_runs_is_an_error(tmp_path):

@@ -117,7 +117,7 @@ def test_a_task_given_a_data_module_without_what_it_reads_names_the_missing_part
     TemporalPredictor.check_data(temporal)
     with pytest.raises(ConfigError, match=r"the vae task reads height of its data module, and TemporalDataModule"):
         HeightFieldVAE.check_data(temporal)
-    with pytest.raises(ConfigError, match=r"holdout, shape_set, split_shapes, store, test_rotation"):
+    with pytest.raises(ConfigError, match=r"holdout, remeshed, shape_set, split_shapes, store, test_rotation"):
         SiameseCorrespondence.check_data(temporal)
 
 

@@ -35,6 +35,17 @@ up_axis: y                 # MPI-FAUST's. The CGAL meshes stand along different 
 # template's connectivity and the ground truth is the identity.
 faust: null
 faust_train: 80
+# A remeshed benchmark instead (FAUST_r, SCAPE_r as GeomFmaps, DiffusionNet and their successors
+# use them): the folder holding shapes/<name>.off and correspondences/<name>.vts (line i: the
+# 1-based vertex at reference point i). Shapes are taken in sorted name order, the first
+# remeshed_train for training (FAUST_r: 80 of 100; SCAPE_r: 51 of 71), each as given (no remeshing:
+# `vertices` and `remesh` are not read), centred on its area-weighted centroid and scaled to unit
+# total area, as those projects normalise them. Only vertices at reference points are labelled:
+# the loss ignores the others, and the metric averages over every reference point, as the
+# published errors do. Test on another benchmark with
+#   python -m sn.evaluate RUN data.remeshed=SCAPE_r data.remeshed_train=51
+remeshed: null
+remeshed_train: 80
 vertices: 2000             # remeshed shapes have about this many vertices (FAUST: 6,890 unremeshed)
 remesh: true               # the paper remeshed FAUST, removing the common-connectivity bias
 # A source vertex is labelled with the target vertex nearest to its true point, when that is

@@ -16,12 +16,14 @@ from sn.data.cache import read_store
 from sn.data.collate import pack_meshes
 from sn.data.generation import sample_seeds
 from sn.data.module import MeshDataModule, parameters
+from sn.data.remeshed import ReferencedShapeStore, RemeshedBenchmark
 from sn.data.shapes import (
     FORMAT_VERSION,
     PerturbedShapes,
     ShapeParams,
     ShapeSet,
     ShapeStore,
+    StoredShapes,
     TurnedShapes,
     generated_shape_set,
 )
@@ -35,6 +37,7 @@ from sn.geometry.correspondence import (
     random_rotation,
 )
 from sn.geometry.mesh import MeshError, load_mesh
+from sn.geometry.remeshed import REMESHED_KEY
 from sn.geometry.sources import CGAL_ARCHIVE
 from sn.geometry.spectral import HKSParams
 from sn.geometry.subjects import SubjectParams, area_distortion
@@ -77,7 +80,7 @@ class ShapePairs(TurnedShapes, Dataset):
 
     def __init__(
         self,
-        store: ShapeStore,
+        store: StoredShapes | PerturbedShapes,
         pairs: np.ndarray,
         tolerance: float,
         operators=(),
@@ -159,6 +162,21 @@ def faust_registrations(folder: str | Path) -> list[np.ndarray]:
     return paths
 
 
+def _check_remeshed(faust: str | None, holdout: str, train: int) -> None:
+    if faust is not None:
+        raise ConfigError(
+            f"{FAUST_KEY} and {REMESHED_KEY} are both set: give one benchmark (MPI-FAUST's registrations "
+            "or a remeshed folder such as FAUST_r)"
+        )
+    if holdout != "subjects":
+        raise ConfigError(
+            f"data.holdout={holdout} with {REMESHED_KEY}: a remeshed benchmark is split by name order alone "
+            "(data.remeshed_train); leave data.holdout at subjects"
+        )
+    if train < 2:
+        raise ConfigError(f"data.remeshed_train={train}: training needs at least two shapes for a pair")
+
+
 def _check_rotation(key: str, value: str) -> None:
     if value not in ROTATIONS:
         raise ConfigError(f"{key}={value!r}: choose one of {', '.join(ROTATIONS)}")
@@ -217,6 +235,8 @@ class CorrespondenceDataModule(MeshDataModule):
         subject: dict | None = None,
         faust: str | None = None,
         faust_train: int = 80,
+        remeshed: str | None = None,
+        remeshed_train: int = 80,
         vertices: int = 2000,
         remesh: bool = True,
         label_tolerance: float = 0.5,
@@ -244,7 +264,9 @@ class CorrespondenceDataModule(MeshDataModule):
             )
         if subjects < 1 or poses < 1:
             raise ConfigError(f"data.subjects={subjects} and data.poses={poses} must be positive")
-        if faust is None:
+        if remeshed is not None:
+            _check_remeshed(faust, holdout, remeshed_train)
+        elif faust is None:
             if not shapes:
                 raise ConfigError("data.shapes must name at least one mesh")
             if holdout == "subjects":
@@ -296,6 +318,7 @@ class CorrespondenceDataModule(MeshDataModule):
         self.poses, self.test_poses = poses, test_poses
         self.holdout, self.test_shapes = holdout, list(test_shapes)
         self.faust, self.faust_train = faust, faust_train
+        self.remeshed, self.remeshed_train = remeshed, remeshed_train
         self.params = ShapeParams(vertices, remesh, pose_params, subject_params)
         self.label_tolerance = label_tolerance
         self.test_rotation, self.up_axis = test_rotation, up_axis
@@ -303,8 +326,8 @@ class CorrespondenceDataModule(MeshDataModule):
         self.source_edge_length = source_edge_length
         self.generation_workers = generation_workers
         self.hks_params: HKSParams | None = None
-        self._shape_set: ShapeSet | None = None
-        self.store: ShapeStore | None = None
+        self._shape_set: ShapeSet | RemeshedBenchmark | None = None
+        self.store: StoredShapes | PerturbedShapes | None = None
 
     def request_inputs(self, inputs: dict) -> None:
         """Per-vertex input features beyond positions that the task needs: {"hks": HKSParams}."""
@@ -317,11 +340,21 @@ class CorrespondenceDataModule(MeshDataModule):
             raise RuntimeError("request_inputs must come before setup: the datasets are already built")
         self.hks_params = inputs.get("hks")
 
-    def shape_set(self) -> ShapeSet:
+    def shape_set(self) -> ShapeSet | RemeshedBenchmark:
         """Every shape the configuration asks for (reading and preparing the sources once)."""
         if self._shape_set is not None:
             return self._shape_set
         directory = self.cache_dir / "correspondence"
+        if self.remeshed is not None:
+            benchmark = RemeshedBenchmark.read(self.remeshed, directory)
+            if len(benchmark.names) < self.remeshed_train + 2:
+                raise ConfigError(
+                    f"{REMESHED_KEY}={self.remeshed} holds {len(benchmark.names)} shapes, fewer than "
+                    f"data.remeshed_train={self.remeshed_train} + 2 test shapes; lower data.remeshed_train "
+                    "(FAUST_r's is 80 of 100, SCAPE_r's 51 of 71)"
+                )
+            self._shape_set = benchmark
+            return benchmark
         if self.faust is not None:
             paths = faust_registrations(self.faust)
             meshes = [load_mesh(p) for p in paths]
@@ -364,6 +397,8 @@ class CorrespondenceDataModule(MeshDataModule):
         """The shape indices of each split ("train", "test")."""
         shape_set = self.shape_set()
         index = np.arange(len(shape_set.shape_subject))
+        if self.remeshed is not None:
+            return {"train": index[: self.remeshed_train], "test": index[self.remeshed_train :]}
         if self.faust is not None:
             if self.holdout == "subjects":
                 return {"train": index[: self.faust_train], "test": index[self.faust_train :]}
@@ -384,7 +419,7 @@ class CorrespondenceDataModule(MeshDataModule):
         need_geodesics = not shape_set.geodesics_path(test).exists()
         need_hks = self.hks_params is not None and not shape_set.hks_path(self.hks_params).exists()
         if need_geodesics or need_hks:
-            store = ShapeStore(read_store(shape_set.path, FORMAT_VERSION, self.verify_cache)[0])
+            store = StoredShapes(read_store(shape_set.path, FORMAT_VERSION, self.verify_cache)[0])
             if need_geodesics:
                 shape_set.generate_geodesics(store, test, self.generation_workers)
             if need_hks:
@@ -410,7 +445,14 @@ class CorrespondenceDataModule(MeshDataModule):
         hks = None
         if self.hks_params is not None:
             hks = read_store(shape_set.hks_path(self.hks_params), FORMAT_VERSION, self.verify_cache)[0]["hks"]
-        clean = ShapeStore(arrays, geodesics, hks, key=shape_set.key)
+        if self.remeshed is not None and self.test_perturbation and self.test_perturbation.changes_connectivity:
+            raise ConfigError(
+                f"perturb={self.test_perturbation.name} with {REMESHED_KEY}: its ground truth is given vertex "
+                "to vertex by the .vts files, and the new vertices have none; perturb it by noise or rotation, "
+                f"or remesh the generated shapes (without {REMESHED_KEY})"
+            )
+        store_class = ShapeStore if self.remeshed is None else ReferencedShapeStore
+        clean = store_class(arrays, geodesics, hks, key=shape_set.key)
         self.store = clean if self.test_perturbation is None else self.perturbed(clean, splits["test"])
         family = np.asarray(arrays["family"])
         train_pairs, test_pairs = (family_pairs(family, splits[s]) for s in ("train", "test"))
@@ -473,6 +515,8 @@ class CorrespondenceDataModule(MeshDataModule):
         faces kept (none for generated shapes, whose draws with any are rejected) and the rejected
         draws per subject and pose, the test pairs' distortion within and across subjects, the
         fraction of test source vertices with a label, and the rotations."""
+        if self.remeshed is not None:
+            return self.remeshed_summary()
         arrays = self.store.arrays
         counts = self.store.vertex_counts()
         stat = lambda key: {"mean": float(np.mean(arrays[key])), "max": float(np.max(arrays[key]))}  # noqa: E731
@@ -494,6 +538,24 @@ class CorrespondenceDataModule(MeshDataModule):
                 for kind in ("subjects", "poses")
             },
             "test_pair_distortion": self.pair_distortion(self.datasets["test"].pairs),
+            "test_labelled_fraction": self.datasets["test"].labelled_fraction(),
+            "augment_rotation": self.augment_rotation,
+            "test_rotation": self.test_rotation,
+        }
+
+    def remeshed_summary(self) -> dict:
+        """What results.json records of a remeshed benchmark: shape and pair counts, the split, the
+        reference points and how many of them share a vertex with an earlier one (the loss takes
+        the first at each vertex; the metric every one), and the rotations."""
+        references = self.store.references
+        shared = [1 - len(np.unique(points)) / len(points) for points in references]
+        return {
+            "shapes": len(self.store),
+            "vertices_mean": float(self.store.vertex_counts().mean()),
+            "holdout": f"the first {self.remeshed_train} shapes in name order",
+            "pairs": {split: len(d) for split, d in self.datasets.items()},
+            "reference_points": int(references.shape[1]),
+            "reference_points_at_a_shared_vertex": float(np.mean(shared)),
             "test_labelled_fraction": self.datasets["test"].labelled_fraction(),
             "augment_rotation": self.augment_rotation,
             "test_rotation": self.test_rotation,

@@ -38,7 +38,7 @@ from sn.geometry.correspondence import (
     surface_locations,
     vertex_locations,
 )
-from sn.geometry.mesh import MeshError, mean_edge_length
+from sn.geometry.mesh import MeshError, face_areas, mean_edge_length
 from sn.geometry.perturb import Perturbation, Resampling
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.geometry.subjects import SubjectParams, area_distortion, flipped_faces, self_intersecting_faces, subject_shape
@@ -119,8 +119,52 @@ def _hks(task):
         raise MeshError(f"heat kernel signature of shape {shape}: {err}") from None
 
 
+class ShapeFiles:
+    """Where a set of stored shapes keeps what is derived from them (the test shapes' geodesics,
+    the heat kernel signatures), under its content `key` in `directory`, and how it makes them."""
+
+    directory: Path
+    key: str
+
+    def geodesics_path(self, shapes: Sequence[int]) -> Path:
+        key = content_key(self.key, list(map(int, shapes)), HEAT_TIME_COEFFICIENT, version("potpourri3d"))
+        return self.directory / f"geodesics-{key}"
+
+    def generate_geodesics(self, store: "StoredShapes", shapes: Sequence[int], workers: int | None = None) -> None:
+        """All-pairs geodesic distances (float16) of `shapes`, one after the other, in one store."""
+        with GenerationPool(workers) as pool:
+            matrices = pool.map(
+                _geodesics, [store.mesh(s) for s in shapes], desc="geodesics of test shapes", unit="shape"
+            )
+        arrays = {
+            **Ragged.pack([m.reshape(-1) for m in matrices]).store_arrays("distances", "offsets"),
+            "diameters": np.array([float(m.max()) for m in matrices]),
+            "shapes": np.array(shapes, dtype=np.int64),
+        }
+        write_store(self.geodesics_path(shapes), arrays, {"format_version": FORMAT_VERSION, "shapes": list(shapes)})
+
+    def hks_path(self, params: HKSParams) -> Path:
+        key = content_key(self.key, asdict(params), HKS_VERSION, version("scipy"))
+        return self.directory / f"hks-{key}"
+
+    def generate_hks(self, store: "StoredShapes", params: HKSParams, workers: int | None = None) -> None:
+        """The heat kernel signature of every shape (float32), in one store."""
+        with GenerationPool(workers) as pool:
+            signatures = pool.map(
+                _hks,
+                [(k, store.mesh(k), params) for k in range(len(store))],
+                desc="heat kernel signatures",
+                unit="shape",
+            )
+        write_store(
+            self.hks_path(params),
+            {"hks": np.concatenate(signatures)},
+            {"format_version": FORMAT_VERSION, "hks": asdict(params)},
+        )
+
+
 @dataclass(frozen=True)
-class ShapeSet:
+class ShapeSet(ShapeFiles):
     """Every shape of the dataset, and where it is stored: family f's source (V, F) deformed into
     subjects (drawn from `subject_seeds`, one per subject; the source itself for registrations),
     posed with `shape_seeds` (or given registrations), at `params`."""
@@ -182,10 +226,6 @@ class ShapeSet:
     def path(self) -> Path:
         return self.directory / f"shapes-{self.key}"
 
-    def geodesics_path(self, shapes: Sequence[int]) -> Path:
-        key = content_key(self.key, list(map(int, shapes)), HEAT_TIME_COEFFICIENT, version("potpourri3d"))
-        return self.directory / f"geodesics-{key}"
-
     def generate(self, workers: int | None = None) -> None:
         """Deform the subjects, then pose, remesh and locate every shape in a process pool; publish
         them atomically, with each subject's and each pose's distortion and soundness."""
@@ -215,38 +255,6 @@ class ShapeSet:
             arrays[f"subject_{key}"] = column(subject_checks, key)
         write_store(self.path, arrays, self.meta())
 
-    def generate_geodesics(self, store: "ShapeStore", shapes: Sequence[int], workers: int | None = None) -> None:
-        """All-pairs geodesic distances (float16) of `shapes`, one after the other, in one store."""
-        with GenerationPool(workers) as pool:
-            matrices = pool.map(
-                _geodesics, [store.mesh(s) for s in shapes], desc="geodesics of test shapes", unit="shape"
-            )
-        arrays = {
-            **Ragged.pack([m.reshape(-1) for m in matrices]).store_arrays("distances", "offsets"),
-            "diameters": np.array([float(m.max()) for m in matrices]),
-            "shapes": np.array(shapes, dtype=np.int64),
-        }
-        write_store(self.geodesics_path(shapes), arrays, {"format_version": FORMAT_VERSION, "shapes": list(shapes)})
-
-    def hks_path(self, params: HKSParams) -> Path:
-        key = content_key(self.key, asdict(params), HKS_VERSION, version("scipy"))
-        return self.directory / f"hks-{key}"
-
-    def generate_hks(self, store: "ShapeStore", params: HKSParams, workers: int | None = None) -> None:
-        """The heat kernel signature of every shape (float32), in one store."""
-        with GenerationPool(workers) as pool:
-            signatures = pool.map(
-                _hks,
-                [(k, store.mesh(k), params) for k in range(len(store))],
-                desc="heat kernel signatures",
-                unit="shape",
-            )
-        write_store(
-            self.hks_path(params),
-            {"hks": np.concatenate(signatures)},
-            {"format_version": FORMAT_VERSION, "hks": asdict(params)},
-        )
-
 
 def generated_shape_set(
     directory: Path, sources, subjects: int, poses: int, seed: int, params: ShapeParams
@@ -271,8 +279,10 @@ def generated_shape_set(
     )
 
 
-class ShapeStore:
-    """Read access to a published ShapeSet (memory-mapped arrays)."""
+class StoredShapes:
+    """Read access to published shapes (memory-mapped arrays): their meshes, families and subjects,
+    the test shapes' geodesics and the heat kernel signatures. Subclasses say where the ground
+    truth between two shapes comes from (`labels`, `source_points`)."""
 
     def __init__(
         self,
@@ -281,19 +291,16 @@ class ShapeStore:
         hks: np.ndarray | None = None,
         key: str | None = None,
     ):
-        self.arrays, self.key = arrays, key  # key: the ShapeSet's, naming the stored shapes
+        self.arrays, self.key = arrays, key  # key: the shape set's, naming the stored shapes
         self.vertices, self.faces = (
             Ragged.of(arrays, "vertices", "vertex_offsets"),
             Ragged.of(arrays, "faces", "face_offsets"),
         )
-        self.posed_vertices = Ragged.of(arrays, "posed", "posed_offsets")
-        self.family_faces = Ragged.of(arrays, "family_faces", "family_face_offsets")
-        self.location_face = Ragged.of(arrays, "location_face", "vertex_offsets")
-        self.location_bary = Ragged.of(arrays, "location_bary", "vertex_offsets")
         self.geodesics = None if geodesics is None else Ragged.of(geodesics, "distances", "offsets")
         self.diameters = None if geodesics is None else geodesics["diameters"]
         self._hks = None if hks is None else Ragged(hks, arrays["vertex_offsets"])
         self._geodesic_index = {} if geodesics is None else {int(s): k for k, s in enumerate(geodesics["shapes"])}
+        self._sqrt_areas: dict[int, float] = {}
 
     def __len__(self) -> int:
         return len(self.arrays["family"])
@@ -311,15 +318,52 @@ class ShapeStore:
     def subject(self, k: int) -> int:
         return int(self.arrays["subject"][k])
 
-    def posed(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Shape k's posed subject before remeshing, (V float64, F int64) in its family's connectivity."""
-        return self.posed_vertices[k].astype(np.float64), self.family_faces[self.family(k)].astype(np.int64)
-
     def hks(self, k: int) -> np.ndarray:
         """Shape k's heat kernel signature (n, times), if computed."""
         if self._hks is None:
             raise KeyError("no heat kernel signatures were computed: the task must request them")
         return self._hks[k]
+
+    def geodesic_matrix(self, k: int) -> tuple[np.ndarray, float]:
+        """Shape k's all-pairs geodesic distances (memory-mapped float16) and its diameter."""
+        if k not in self._geodesic_index:
+            raise KeyError(f"shape {k} has no stored geodesics (only test shapes do)")
+        g, n = self._geodesic_index[k], int(self.vertices.lengths()[k])
+        return self.geodesics[g].reshape(n, n), float(self.diameters[g])
+
+    def sqrt_area(self, k: int) -> float:
+        """The square root of shape k's total surface area (the remeshed benchmarks' error unit)."""
+        if k not in self._sqrt_areas:
+            self._sqrt_areas[k] = float(np.sqrt(face_areas(*self.mesh(k)).sum()))
+        return self._sqrt_areas[k]
+
+    def matches(self, source: int, target: int, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pairs (source vertex, target vertex) that the metric runs over: each labelled source
+        vertex and its label, once."""
+        labelled = np.flatnonzero(labels >= 0)
+        return labelled, labels[labelled]
+
+
+class ShapeStore(StoredShapes):
+    """A published ShapeSet: the ground truth between two shapes of a family is where their
+    vertices lie on the family's shared connectivity."""
+
+    def __init__(
+        self,
+        arrays: dict[str, np.ndarray],
+        geodesics: dict[str, np.ndarray] | None = None,
+        hks: np.ndarray | None = None,
+        key: str | None = None,
+    ):
+        super().__init__(arrays, geodesics, hks, key)
+        self.posed_vertices = Ragged.of(arrays, "posed", "posed_offsets")
+        self.family_faces = Ragged.of(arrays, "family_faces", "family_face_offsets")
+        self.location_face = Ragged.of(arrays, "location_face", "vertex_offsets")
+        self.location_bary = Ragged.of(arrays, "location_bary", "vertex_offsets")
+
+    def posed(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Shape k's posed subject before remeshing, (V float64, F int64) in its family's connectivity."""
+        return self.posed_vertices[k].astype(np.float64), self.family_faces[self.family(k)].astype(np.int64)
 
     def source_points(self, k: int, on: int) -> np.ndarray:
         """The points of shape `on`'s posed source at shape k's vertex locations."""
@@ -335,13 +379,6 @@ class ShapeStore:
             raise ValueError(f"shapes {source} and {target} are of different families: no ground truth")
         V, F = self.mesh(target) if target_mesh is None else target_mesh
         return nearest_labels(self.source_points(source, target), V, tolerance * mean_edge_length(V, F))[0]
-
-    def geodesic_matrix(self, k: int) -> tuple[np.ndarray, float]:
-        """Shape k's all-pairs geodesic distances (memory-mapped float16) and its diameter."""
-        if k not in self._geodesic_index:
-            raise KeyError(f"shape {k} has no stored geodesics (only test shapes do)")
-        g, n = self._geodesic_index[k], int(self.vertices.lengths()[k])
-        return self.geodesics[g].reshape(n, n), float(self.diameters[g])
 
 
 class PerturbedShapes:
@@ -434,6 +471,8 @@ class PerturbedShapes:
     def labels(
         self, source: int, target: int, tolerance: float, target_mesh: tuple[np.ndarray, np.ndarray] | None = None
     ) -> np.ndarray:
+        if not self.perturbation.changes_connectivity:
+            return self.base.labels(source, target, tolerance)  # the stored vertices, moved
         if self.family(source) != self.family(target):
             raise ValueError(f"shapes {source} and {target} are of different families: no ground truth")
         V, F = self.located_mesh(target)
@@ -443,6 +482,14 @@ class PerturbedShapes:
         # The clean diameter: errors stay relative to the same shape's size as on the clean test.
         distances, diameter = self.base.geodesic_matrix(k)
         return self._geodesics.get(k, distances), diameter
+
+    def sqrt_area(self, k: int) -> float:
+        return self.base.sqrt_area(k)  # the clean shape's, as the diameter
+
+    def matches(self, source: int, target: int, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if not self.perturbation.changes_connectivity:
+            return self.base.matches(source, target, labels)
+        return StoredShapes.matches(self, source, target, labels)
 
 
 def shape_sample(

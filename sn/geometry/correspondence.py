@@ -232,6 +232,13 @@ def nearest_position_map(V1: np.ndarray, V2: np.ndarray) -> np.ndarray:
     return cKDTree(V2).query(V1)[1].astype(np.int64)
 
 
+def nearest_signature_map(S1: np.ndarray, S2: np.ndarray) -> np.ndarray:
+    """The descriptor matcher that needs no learning: for each row of the heat kernel signatures S1
+    (n1, times), the row of S2 nearest in Euclidean distance between their logarithms, so that
+    every diffusion time counts relative to its own scale (the signature spans decades across them)."""
+    return cKDTree(np.log(S2)).query(np.log(S1))[1].astype(np.int64)
+
+
 def aligned_nearest_position_map(V1: np.ndarray, V2: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """nearest_position_map after the best rigid motion of V1 onto V2. The motion is fitted to the
     true matches `truth` (-1: none), an oracle: it bounds what any rigid registration followed by

@@ -34,14 +34,19 @@ class Column:
     """A column of a task's table in `sn.report`: a value of each run's results.json."""
 
     title: str
-    value: Callable[[dict], float | int | str | None]
+    value: Callable[[dict], float | int | str | None]  # None: the run did not record it
     digits: int = 2
     spread: bool = True  # mean (std) over seeds; False: the first seed's value
 
 
-def term(name: str) -> Callable[[dict], float]:
-    """The test mean of one of results.json's terms."""
-    return lambda results: results["test"]["terms"][name]["mean"]
+def term(name: str, scale: float = 1.0) -> Callable[[dict], float | None]:
+    """The test mean of one of results.json's terms, times `scale` (None for a run that predates the term)."""
+
+    def value(results: dict) -> float | None:
+        found = results["test"]["terms"].get(name)
+        return None if found is None else scale * found["mean"]
+
+    return value
 
 
 PARAMETERS = Column("Number of parameters", lambda r: f"{r['params']:,}", spread=False)

@@ -5,6 +5,7 @@ and the matchers that need no learning, measured the same way."""
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -18,7 +19,12 @@ from sn.data.correspondence import CorrespondenceBatch, collate_pairs
 from sn.data.shapes import shape_sample
 from sn.data.module import parameters
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
-from sn.geometry.correspondence import aligned_nearest_position_map, benchmark_shapes, nearest_position_map
+from sn.geometry.correspondence import (
+    aligned_nearest_position_map,
+    benchmark_shapes,
+    nearest_position_map,
+    nearest_signature_map,
+)
 from sn.geometry.mesh import write_mesh
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.render import (
@@ -40,29 +46,63 @@ REPORTED_THRESHOLDS = (0.0, 0.025, 0.05, 0.1)
 INPUTS = ("positions", "hks", "positions+hks")
 
 
+# The two ways to put a geodesic error in units of the target's size: its geodesic diameter (the
+# paper's and Kim et al.'s curves) and the square root of its total area (the remeshed FAUST/SCAPE
+# benchmarks', whose tables report the mean ×100).
+NORMALISATIONS = {"diameter": "geodesic error / diameter", "sqrt_area": "geodesic error / √area"}
+SQRT_AREA_TERM = "geodesic_error_sqrt_area"
+CURVES = ("curve", "curve_sqrt_area")  # results.json's keys of the curves in the two normalisations
+
+
 def correct_fractions(error: np.ndarray) -> np.ndarray:
-    """The curve of one pair: the fraction of its labelled source vertices (error not NaN) whose
-    error is at most each of CURVE_THRESHOLDS."""
-    return (error[~np.isnan(error), None] <= CURVE_THRESHOLDS).mean(0)
+    """The curve of one pair: the fraction of its matches whose error is at most each of CURVE_THRESHOLDS."""
+    return (error[:, None] <= CURVE_THRESHOLDS).mean(0)
 
 
-def pair_errors(store, target: int, truth: np.ndarray, guess: np.ndarray) -> np.ndarray:
-    """Each source vertex's geodesic distance on the target between its guess and its true match
-    `truth`, over the target's geodesic diameter (NaN where unlabelled, -1)."""
+@dataclass(frozen=True)
+class PairErrors:
+    """One pair's geodesic errors on the target, one per match the metric runs over (each labelled
+    source vertex, or each reference point of a remeshed benchmark), in both normalisations."""
+
+    source_vertices: np.ndarray  # (matches,)
+    diameter: np.ndarray  # (matches,) error / the target's geodesic diameter
+    sqrt_area: np.ndarray  # (matches,) error / √(the target's area)
+
+    def per_vertex(self, count: int) -> np.ndarray:
+        """The error over the diameter at each of `count` source vertices, its first match's (NaN: none)."""
+        error = np.full(count, np.nan)
+        first = np.unique(self.source_vertices, return_index=True)[1]
+        error[self.source_vertices[first]] = self.diameter[first]
+        return error
+
+
+def pair_errors(store, source: int, target: int, labels: np.ndarray, guess: np.ndarray) -> PairErrors:
+    """The geodesic distance on the target between the guess for each match's source vertex and its
+    true target vertex (`labels`: each source vertex's, -1 where none; the store names the matches)."""
     distances, diameter = store.geodesic_matrix(target)
-    error = np.full(len(truth), np.nan)
-    labelled = truth >= 0
-    error[labelled] = distances[truth[labelled], guess[labelled]].astype(np.float64) / diameter
-    return error
+    rows, truth = store.matches(source, target, labels)
+    error = distances[truth, guess[rows]].astype(np.float64)
+    return PairErrors(rows, error / diameter, error / store.sqrt_area(target))
 
 
-def pair_metrics(errors: list[np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
-    """Per pair: the mean error, the terms (fraction correct at REPORTED_THRESHOLDS, the AUC up
-    to 0.25 normalised to 1), and the curve."""
-    curves = np.stack([correct_fractions(e) for e in errors])
-    terms = {f"accuracy_{t:g}": np.array([(e[~np.isnan(e)] <= t).mean() for e in errors]) for t in REPORTED_THRESHOLDS}
-    terms["auc"] = np.trapezoid(curves, CURVE_THRESHOLDS, axis=1) / CURVE_THRESHOLDS[-1]
-    return np.array([np.nanmean(e) for e in errors]), terms, curves
+def pair_metrics(errors: list[PairErrors]) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """Per pair: the mean error over the diameter, the terms (fraction correct at REPORTED_THRESHOLDS,
+    the AUC up to 0.25 normalised to 1, the mean error over √area), and the curves (pairs, 2,
+    thresholds) in the two NORMALISATIONS."""
+    curves = np.stack([[correct_fractions(e.diameter), correct_fractions(e.sqrt_area)] for e in errors])
+    terms = {f"accuracy_{t:g}": np.array([(e.diameter <= t).mean() for e in errors]) for t in REPORTED_THRESHOLDS}
+    terms["auc"] = np.trapezoid(curves[:, 0], CURVE_THRESHOLDS, axis=1) / CURVE_THRESHOLDS[-1]
+    terms[SQRT_AREA_TERM] = np.array([e.sqrt_area.mean() for e in errors])
+    return np.array([e.diameter.mean() for e in errors]), terms, curves
+
+
+def curve_records(curves: np.ndarray) -> dict[str, dict]:
+    """results.json's curves of correct correspondences, from the mean curves (2, thresholds)."""
+    thresholds = CURVE_THRESHOLDS.round(6).tolist()
+    return {
+        "curve": {"thresholds": thresholds, "correct": curves[0].round(6).tolist()},
+        "curve_sqrt_area": {"thresholds": thresholds, "correct": curves[1].round(6).tolist()},
+    }
 
 
 # Matchers that need no learning: how much of a score the test pairs give away.
@@ -74,16 +114,22 @@ NO_LEARNING_MATCHERS = {
         "Nearest position, rigidly aligned (oracle)",
         "the nearest target vertex after the best rigid motion onto the target (an oracle: fitted to the true matches)",
     ),
+    "nearest_hks": (
+        "Nearest heat kernel signature",
+        "the target vertex of the nearest heat kernel signature (task.hks, on its logarithm): intrinsic, so "
+        "unchanged by rigid motions; measured where the task's inputs include the signature",
+    ),
 }
 
 
 def no_learning_matchers(datamodule, seed: int = 0) -> dict[str, dict[str, float]]:
     """Each of NO_LEARNING_MATCHERS on the data module's test pairs (after setup), in the
     test's frames (data.test_rotation included): {matcher: {"mean": mean error, term: mean,
-    "curve": the mean curve over CURVE_THRESHOLDS}}, means over pairs as results.json reports them."""
+    "curve", "curve_sqrt_area": the mean curves over CURVE_THRESHOLDS in the two NORMALISATIONS}},
+    means over pairs as results.json reports them."""
     dataset, store = datamodule.datasets["test"], datamodule.store
     rng = np.random.default_rng(seed)
-    errors = {name: [] for name in NO_LEARNING_MATCHERS}
+    errors = {name: [] for name in NO_LEARNING_MATCHERS if name != "nearest_hks" or dataset.with_hks}
     for source, target in dataset.pairs:
         source, target = int(source), int(target)
         V1, V2 = dataset.positions(source), dataset.positions(target)
@@ -93,15 +139,19 @@ def no_learning_matchers(datamodule, seed: int = 0) -> dict[str, dict[str, float
             "nearest_position": nearest_position_map(V1, V2),
             "aligned_nearest_position": aligned_nearest_position_map(V1, V2, truth),
         }
+        if dataset.with_hks:
+            guesses["nearest_hks"] = nearest_signature_map(store.hks(source), store.hks(target))
         for name, guess in guesses.items():
-            errors[name].append(pair_errors(store, target, truth, guess))
+            errors[name].append(pair_errors(store, source, target, truth, guess))
     found = {}
     for name, pair_error in errors.items():
         metric, terms, curves = pair_metrics(pair_error)
+        mean_curves = curves.mean(0).round(6)
         found[name] = {
             "mean": float(metric.mean()),
             **{k: float(v.mean()) for k, v in terms.items()},
-            "curve": curves.mean(0).round(6).tolist(),
+            "curve": mean_curves[0].tolist(),
+            "curve_sqrt_area": mean_curves[1].tolist(),
         }
     return found
 
@@ -128,12 +178,38 @@ def family_picture(datamodule, family: int = 0) -> np.ndarray:
     )
 
 
+# Shapes of each split that sn.diagnose --figure shows of a remeshed benchmark.
+PICTURED_BENCHMARK_SHAPES = 5
+
+
+def benchmark_picture(datamodule) -> np.ndarray:
+    """A remeshed benchmark's first shapes of each split (after setup), a row per split, each
+    coloured through its reference points by where they lie on the first training shape: one
+    colour is one reference point, grey a vertex at none, so a wrong .vts shows as a wrong hue."""
+    store, splits = datamodule.store, datamodule.split_shapes()
+    names, first = datamodule.shape_set().names, int(splits["train"][0])
+    colours = position_colours(store.mesh(first)[0])
+    rows, spans = [], []
+    for split in ("train", "test"):
+        shapes = [int(k) for k in splits[split][:PICTURED_BENCHMARK_SHAPES]]
+        rows.append([(*store.mesh(k), true_map_colours(colours, store.labels(k, first, 0.0))) for k in shapes])
+        spans.append(f"{names[shapes[0]]} to {names[shapes[-1]]}")
+    return shape_grid(
+        rows,
+        ["training", "test"],
+        [],
+        f"{Path(datamodule.remeshed).name}: training shapes {spans[0]} (top), test shapes {spans[1]} (bottom),\n"
+        "coloured through their reference points by where these lie on the first (grey: at none)",
+    )
+
+
 class ShapePairData(TaskData, Protocol):
     """What the correspondence task reads of its data module."""
 
-    store: object  # sn.data.shapes.ShapeStore: the shapes, their labels and test geodesics
+    store: object  # sn.data.shapes.StoredShapes: the shapes, their labels and test geodesics
     holdout: str
     test_rotation: str
+    remeshed: str | None  # a remeshed benchmark's folder, or None
 
     def split_shapes(self) -> dict: ...
 
@@ -154,7 +230,9 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
         PARAMETERS,
         Column("Accuracy at 0.05", term("accuracy_0.05"), 3),
         Column("AUC to 0.25", term("auc"), 3),
-        Column("Mean geodesic error", lambda r: r["test"]["mean"], 4),
+        Column("Mean geodesic error / diameter", lambda r: r["test"]["mean"], 4),
+        # The remeshed benchmarks' tables' number (×100); runs before it show "-".
+        Column("Mean geodesic error / √area ×100", term(SQRT_AREA_TERM, scale=100), 2),
     )
     no_learning = NO_LEARNING_MATCHERS
     bench_batch = (2, 5000)  # one pair of whole shapes
@@ -163,31 +241,41 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
     def no_learning_results(cls, datamodule) -> dict[str, dict]:
         found = {}
         for name, values in no_learning_matchers(datamodule).items():
-            terms = {k: {"mean": v} for k, v in values.items() if k not in ("mean", "curve")}
-            curve = {"thresholds": CURVE_THRESHOLDS.tolist(), "correct": values["curve"]}
-            found[name] = {"params": 0, "test": {"mean": values["mean"], "terms": terms, "curve": curve}}
+            terms = {k: {"mean": v} for k, v in values.items() if k not in ("mean", *CURVES)}
+            curves = {key: {"thresholds": CURVE_THRESHOLDS.tolist(), "correct": values[key]} for key in CURVES}
+            found[name] = {"params": 0, "test": {"mean": values["mean"], "terms": terms, **curves}}
         return found
 
     @classmethod
     def report_figure(cls, runs) -> np.ndarray | None:
-        """The curves of correct correspondences of every model (mean over seeds) on one plot,
-        with the position-only matchers dashed when the runs share their test data."""
-        lines, thresholds = {}, None
-        for model, results in runs.results().items():
-            curves = [np.array(r["test"]["curve"]["correct"]) for r in results if r["test"].get("curve")]
-            if curves:
-                thresholds = np.array(results[0]["test"]["curve"]["thresholds"])
-                lines[model_label(model)] = np.mean(curves, axis=0)
-        if not lines:
-            return None
-        baselines = {
-            NO_LEARNING_MATCHERS[name][0]: np.array(results["test"]["curve"]["correct"])
-            for name, results in runs.no_learning().items()
-            if name != "random"
-        }
-        return accuracy_curves(
-            thresholds, {**lines, **baselines}, "correct correspondences, test pairs", dashed=set(baselines)
-        )
+        """The curves of correct correspondences of every model (mean over seeds) on one plot per
+        normalisation that the runs recorded (side by side: over the diameter, over √area), with
+        the position-only matchers dashed when the runs share their test data."""
+        panels = []
+        for key, normalisation in zip(CURVES, NORMALISATIONS.values()):
+            lines, thresholds = {}, None
+            for model, results in runs.results().items():
+                curves = [np.array(r["test"][key]["correct"]) for r in results if r["test"].get(key)]
+                if curves:
+                    thresholds = np.array(next(r for r in results if r["test"].get(key))["test"][key]["thresholds"])
+                    lines[model_label(model)] = np.mean(curves, axis=0)
+            if not lines:
+                continue
+            baselines = {
+                NO_LEARNING_MATCHERS[name][0]: np.array(results["test"][key]["correct"])
+                for name, results in runs.no_learning().items()
+                if name != "random" and key in results["test"]
+            }
+            panels.append(
+                accuracy_curves(
+                    thresholds,
+                    {**lines, **baselines},
+                    "correct correspondences, test pairs",
+                    dashed=set(baselines),
+                    normalisation=normalisation,
+                )
+            )
+        return np.concatenate(panels, axis=1) if panels else None
 
     @classmethod
     def diagnose(cls, datamodule, checkpoints: list[str], figure: str | None) -> dict:
@@ -201,7 +289,7 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
         datamodule.prepare_data()
         datamodule.setup()
         if figure is not None:
-            imsave(figure, family_picture(datamodule))
+            imsave(figure, family_picture(datamodule) if datamodule.remeshed is None else benchmark_picture(datamodule))
         return {
             "test_pairs": len(datamodule.datasets["test"]),
             "holdout": datamodule.holdout,
@@ -252,7 +340,7 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
         channels = (3 if "positions" in inputs else 0) + (self.hks_params.times if self.hks_params else 0)
         self.backbone = self.build_backbone(channels, features)
         self._test_curves: list[torch.Tensor] = []
-        self._curve: np.ndarray | None = None
+        self._curves: np.ndarray | None = None  # the test's mean curves (2, thresholds)
 
     @property
     def required_inputs(self) -> dict:
@@ -283,14 +371,14 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
 
     def geodesic_errors(
         self, batch: CorrespondenceBatch, predicted: list[torch.Tensor], store=None
-    ) -> list[np.ndarray]:
-        """Per pair: each source vertex's geodesic distance on the target between ĵ(i) and its true
-        match, over the target's geodesic diameter (NaN where unlabelled), from the shapes' store
-        (by default the trainer's data module's)."""
+    ) -> list[PairErrors]:
+        """Per pair: the geodesic error on the target of ĵ at each of its matches (the labelled
+        source vertices, or a remeshed benchmark's reference points), from the shapes' store (by
+        default the trainer's data module's)."""
         store = self.data.store if store is None else store
         return [
-            pair_errors(store, target, batch.labels[rows].cpu().numpy(), guess.cpu().numpy())
-            for (_, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted)
+            pair_errors(store, source, target, batch.labels[rows].cpu().numpy(), guess.cpu().numpy())
+            for (source, target), (_, _, rows), guess in zip(batch.shapes, batch.pair_parts(), predicted)
         ]
 
     def evaluate(self, batch: CorrespondenceBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -319,11 +407,13 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
         super().on_test_epoch_end()
         # The mean over test pairs (of every rank) of each pair's fraction of correct correspondences.
         curves = self.gather_samples(torch.cat(self._test_curves))
-        self._curve = curve = curves.mean(0).cpu().numpy()
+        self._curves = mean = curves.mean(0).cpu().numpy()
         self.log_images(
             lambda: {
                 "test_curve": accuracy_curves(
-                    CURVE_THRESHOLDS, {self.backbone.name: curve}, f"{len(curves)} test pairs, step {self.global_step}"
+                    CURVE_THRESHOLDS,
+                    {self.backbone.name: mean[0]},
+                    f"{len(curves)} test pairs, step {self.global_step}",
                 )
             }
         )
@@ -331,7 +421,7 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
     def test_report(self, logged: Mapping[str, float]) -> dict:
         return {
             **super().test_report(logged),
-            "curve": {"thresholds": CURVE_THRESHOLDS.round(6).tolist(), "correct": self._curve.round(6).tolist()},
+            **curve_records(self._curves),
         }
 
     @property
@@ -386,7 +476,7 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
         ]
         if (truth >= 0).any():
             paths.append(write_mesh(folder / "source_true_map.ply", V1, F1, true_map_colours(colours, truth)))
-            error = self.geodesic_errors(batch, [torch.from_numpy(guess)], datamodule.store)[0]
+            error = self.geodesic_errors(batch, [torch.from_numpy(guess)], datamodule.store)[0].per_vertex(len(V1))
             paths.append(write_mesh(folder / "source_geodesic_error.ply", V1, F1, geodesic_error_colours(error, truth)))
         return paths
 
@@ -430,11 +520,11 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
                 (V[rows2], F2.cpu().numpy()),
                 guess.cpu().numpy(),
                 truth,
-                error,
+                error.per_vertex(len(truth)),
                 f"test pair {index}: shape {source} to shape {target}, step {self.global_step}, "
-                f"mean error {np.nanmean(error):.3f}",
+                f"mean error {error.diameter.mean():.3f}",
             )
-            curves[f"pair {index}"] = correct_fractions(error)
+            curves[f"pair {index}"] = correct_fractions(error.diameter)
         images["test_pairs_curve"] = accuracy_curves(
             CURVE_THRESHOLDS, curves, f"{self.backbone.name}, step {self.global_step}"
         )

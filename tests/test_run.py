@@ -325,7 +325,8 @@ def _sweep_composition(name: str, folder) -> str:
     done = subprocess.run(cmd, cwd=folder, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
     params = done.stdout.split("params:", 1)[1].split("\n")[1:3]
-    models = "dirac,laplace,pointcloud,mlp,learned" if name == "temporal_plateau" else "dirac,laplace,pointcloud,mlp"
+    five = ("temporal_plateau", "correspondence_hks")
+    models = "dirac,laplace,pointcloud,mlp,learned" if name in five else "dirac,laplace,pointcloud,mlp"
     assert [line.strip() for line in params] == ["seed: 0,1,2", f"model: {models}"]
     return done.stdout
 
@@ -356,6 +357,13 @@ def test_correspondence_seeds_sweep_runs_the_faust_layout_with_seeds_outermost(t
         "subjects",
     )
     assert len(quick.data.shapes) == 3
+
+
+@pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min
+def test_hks_sweep_trains_the_five_models_on_heat_kernel_signatures_of_the_quick_data(tmp_path):
+    composed = _sweep_composition("correspondence_hks", tmp_path)
+    assert "experiment: quick" in composed and "task: correspondence" in composed
+    assert "inputs: hks" in composed and "test_rotation: none" in composed
 
 
 @pytest.mark.slow  # 10-77 s on 2 cores (a Hydra process or data generation): keeps the default suite under 10 min

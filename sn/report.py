@@ -399,7 +399,8 @@ class ReportRuns:
             # Each run recorded them on this one test set (sn.train.no_learning): no data to set up. Runs
             # from before a predictor existed lack its row, and the table says so.
             found = recorded[0]
-            missing = [predictors[name][0] for name in predictors if name not in found]
+            conditional = self.task.conditional_no_learning
+            missing = [predictors[name][0] for name in predictors if name not in found and name not in conditional]
             why = (
                 f"these runs predate {' and '.join(repr(m) for m in missing)}; a run trained now records them"
                 if missing

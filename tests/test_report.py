@@ -308,6 +308,28 @@ def test_the_no_learning_rows_come_from_what_the_runs_recorded_without_setting_u
     assert not (tmp_path / "none").exists()
 
 
+def test_position_runs_have_not_missed_the_signature_matcher_that_only_hks_runs_measure(tmp_path, monkeypatch):
+    from sn.tasks.correspondence import SiameseCorrespondence
+
+    monkeypatch.setattr(
+        SiameseCorrespondence, "no_learning_results", classmethod(lambda cls, dm: pytest.fail("data was set up"))
+    )
+    recorded = {
+        name: {"params": 0, "test": {"mean": mean, "terms": {"accuracy_0.05": {"mean": 0.1}, "auc": {"mean": 0.2}}}}
+        for name, mean in (("random", 0.35), ("nearest_position", 0.13), ("aligned_nearest_position", 0.05))
+    }
+    data = {"_target_": "sn.data.correspondence.CorrespondenceDataModule", "cache_dir": str(tmp_path / "none")}
+    terms = {"accuracy_0.05": {"mean": 0.5}, "auc": {"mean": 0.6}}
+    folder = tmp_path / "model=dirac"
+    results = {**_results("correspondence", "dirac", 0.03, **terms), "no_learning": recorded}
+    _run(folder, ["model=dirac"], results, task="correspondence")
+    config = yaml.safe_load((folder / ".hydra" / "config.yaml").read_text())
+    (folder / ".hydra" / "config.yaml").write_text(yaml.safe_dump({**config, "data": data}))
+    table = report.report([tmp_path])
+    assert "| Nearest position, no learning | 0 | 0.100 | 0.200 | 0.1300 | - |" in table
+    assert "No rows" not in table and "predate" not in table
+
+
 def test_runs_on_the_old_and_the_new_fall_stiffness_get_no_shared_no_learning_rows(tmp_path, monkeypatch):
     """A run config from before the stiffness default moved holds an empty data.simulation (FallParams'
     0.01); one after it holds ym 1.0. They test on different data, so the table gives neither's

@@ -90,6 +90,8 @@ class NoLearning(abc.ABC):
 
     # {name: (table label, what it does)}
     no_learning: ClassVar[Mapping[str, tuple[str, str]]]
+    # Those of no_learning that only some configurations measure (a run without one has not missed it).
+    conditional_no_learning: ClassVar[frozenset[str]] = frozenset()
 
     @classmethod
     @abc.abstractmethod

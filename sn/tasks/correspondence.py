@@ -235,6 +235,7 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
         Column("Mean geodesic error / √area ×100", term(SQRT_AREA_TERM, scale=100), 2),
     )
     no_learning = NO_LEARNING_MATCHERS
+    conditional_no_learning = frozenset({"nearest_hks"})  # measured by runs with the signature as input
     bench_batch = (2, 5000)  # one pair of whole shapes
 
     @classmethod

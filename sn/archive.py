@@ -22,7 +22,7 @@ from pathlib import Path
 
 from sn.report import EVALUATIONS, events_folder
 from sn.runs import RUN_CONFIG, RunFolderError, check_destination, claimed, write_file
-from sn.train import CHECKPOINT
+from sn.checkpoints import CHECKPOINT
 
 RECORDS = ("results.json", "failed.json", str(RUN_CONFIG), ".hydra/overrides.yaml")
 

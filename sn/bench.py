@@ -29,7 +29,7 @@ from sn.errors import ConfigError, UserError
 from sn.hardware import cpu_name_and_bf16_flags
 from sn.tasks.base import Task
 from sn.tasks.capabilities import Benchmarked, require
-from sn.train import PRECISIONS, build_data, build_task, load_config, model_names
+from sn.config import PRECISIONS, build_data, build_task, load_config, model_names
 
 
 def _sync(device: torch.device) -> None:
@@ -134,6 +134,49 @@ class _StepBench:
                 grad_b.addmm_(a[part].t(), out)
 
 
+def _interleaved_medians(timings, warmup: int, repeats: int, device: torch.device):
+    """Each (bench, precision) of `timings` timed `repeats` times, interleaved so that drift hits all
+    alike, after `warmup` rounds: its step times, and the medians (step, GEMM bound) of each."""
+
+    def timed(fn, precision) -> float:
+        # Each timed call follows an untimed call of the same function, as a training step follows
+        # a step: what the other function allocated or evicted is not charged to this one.
+        fn(precision)
+        _sync(device)
+        start = time.perf_counter()
+        fn(precision)
+        _sync(device)
+        return time.perf_counter() - start
+
+    for _ in range(warmup):
+        for timing, precision in timings:
+            timing.step(precision)
+            timing.linears_only(precision)
+    # One list of step times and one of bound times per timing, in the order of `timings`.
+    step_times = [[] for _ in timings]
+    bound_times = [[] for _ in timings]
+    for _ in range(repeats):
+        for key, (timing, precision) in enumerate(timings):
+            step_times[key].append(timed(timing.step, precision))
+            bound_times[key].append(timed(timing.linears_only, precision))
+    medians = [(statistics.median(s), statistics.median(b)) for s, b in zip(step_times, bound_times)]
+    return step_times, medians
+
+
+def _by_precision(precisions: Sequence[str], medians: list[tuple[float, float]]) -> dict:
+    """Each precision's step, bound and their ratio, and its step over the first's (none for one)."""
+    if len(precisions) < 2:
+        return {}
+    first, (first_step, _) = precisions[0], medians[0]
+    found = {"precisions": list(precisions)}
+    for key, p in enumerate(precisions):
+        s, b = medians[key]
+        found.update({f"step_s_{p}": s, f"gemm_bound_s_{p}": b, f"ratio_{p}": s / b})
+        if p != first:
+            found[f"step_{p}_over_{first}"] = s / first_step
+    return found
+
+
 def bench_step(
     task: str,
     model: str,
@@ -172,39 +215,8 @@ def bench_step(
     depth = net.summary()["depth"]
     other = _StepBench(task, against, patches, width, depth, device, precisions[:1]) if against else None
     timings = [(bench, p) for p in precisions] + ([(other, precisions[0])] if other else [])
-
-    def timed(fn, precision) -> float:
-        # Each timed call follows an untimed call of the same function, as a training step follows
-        # a step: what the other function allocated or evicted is not charged to this one.
-        fn(precision)
-        _sync(device)
-        start = time.perf_counter()
-        fn(precision)
-        _sync(device)
-        return time.perf_counter() - start
-
-    for _ in range(warmup):
-        for timing, precision in timings:
-            timing.step(precision)
-            timing.linears_only(precision)
-    # One list of step times and one of bound times per timing, in the order of `timings`.
-    step_times = [[] for _ in timings]
-    bound_times = [[] for _ in timings]
-    for _ in range(repeats):  # interleaved, so drift hits all alike
-        for key, (timing, precision) in enumerate(timings):
-            step_times[key].append(timed(timing.step, precision))
-            bound_times[key].append(timed(timing.linears_only, precision))
-    medians = [(statistics.median(s), statistics.median(b)) for s, b in zip(step_times, bound_times)]
-    first = precisions[0]
+    step_times, medians = _interleaved_medians(timings, warmup, repeats, device)
     step_s, bound_s = medians[0]
-    by_precision = {}
-    if len(precisions) > 1:
-        by_precision = {"precisions": list(precisions)}
-        for key, p in enumerate(precisions):
-            s, b = medians[key]
-            by_precision.update({f"step_s_{p}": s, f"gemm_bound_s_{p}": b, f"ratio_{p}": s / b})
-            if p != first:
-                by_precision[f"step_{p}_over_{first}"] = s / step_s
     compared = {}
     if other:
         other_step, other_bound = medians[-1]
@@ -229,12 +241,12 @@ def bench_step(
         "device": str(device),
         "threads": torch.get_num_threads(),
         **(cpu_name_and_bf16_flags() if device.type == "cpu" else {"gpu": torch.cuda.get_device_name(device)}),
-        "precision": first,
+        "precision": precisions[0],
         "step_s": step_s,
         "gemm_bound_s": bound_s,
         "ratio": step_s / bound_s,
         "step_s_all": step_times[0],
-        **by_precision,
+        **_by_precision(precisions, medians),
         **compared,
         "linear_calls": len(bench.shapes),
         "task_products": len(bench.products),

@@ -19,7 +19,8 @@ from hydra.utils import get_class
 
 from sn.errors import UserError
 from sn.tasks.capabilities import Diagnoses, require
-from sn.train import instantiate, load_checkpoint, load_config
+from sn.checkpoints import load_checkpoint
+from sn.config import instantiate, load_config
 
 
 def diagnose(overrides: list[str], checkpoints: list[str], figure: str | None = None) -> dict:

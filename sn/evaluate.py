@@ -57,16 +57,11 @@ from sn.tasks.capabilities import no_learning_of
 from sn.tasks.statistics import batch_norms, recompute_running_statistics
 from sn.geometry.perturb import Perturbation
 from sn.report import AS_TRAINED, EVALUATIONS, find_runs
-from sn.train import (
-    CHECKPOINT,
-    CONFIG_MODULE,
-    build_data,
-    config_group,
-    instantiate,
-    safe_path_part,
-    short_name,
-    sigterm_raises,
-)
+from sn.checkpoints import CHECKPOINT
+from sn.config import build_data, config_group, instantiate
+from sn.names import safe_path_part, short_name
+from sn.runs import CONFIG_MODULE
+from sn.signals import sigterm_raises
 
 PERTURB = "perturb"  # the config group of perturbations (conf/perturb/)
 BATCH_STATISTICS = "batch-statistics"  # the name part of an evaluation with --batch-statistics

@@ -32,18 +32,11 @@ from sn.geometry.mesh import MeshError, declared_vertices, load_mesh
 from sn.runs import RUN_CONFIG, check_destination, claimed, run_config
 from sn.tasks.capabilities import Exports, require
 from sn.tasks.statistics import BatchStatistics, batch_statistics
-from sn.train import (
-    CHECKPOINT,
-    build_data,
-    build_task,
-    check_precision,
-    load_checkpoint,
-    quiet_lightning,
-    safe_path_part,
-    short_name,
-    test_results,
-    write_results,
-)
+from sn.checkpoints import CHECKPOINT, load_checkpoint
+from sn.config import build_data, build_task, check_precision
+from sn.names import safe_path_part, short_name
+from sn.quiet import quiet_lightning
+from sn.train import test_results, write_results
 
 
 def load_run(run: Path):

@@ -41,7 +41,8 @@ from sn.nn.sparse import apply_operator, apply_quaternion_operator
 from sn.predict import evaluation_trainer, load_run
 from sn.runs import run_config
 from sn.tasks.statistics import recompute_running_statistics
-from sn.train import build_data, build_task, quiet_lightning
+from sn.config import build_data, build_task
+from sn.quiet import quiet_lightning
 
 # The fixed operators the probe compares with, beside what the learned operator reads.
 REFERENCES = ("laplacian", "dirac", "dirac_adj")

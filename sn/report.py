@@ -32,7 +32,7 @@ from sn.tasks.stopping import (
     run_trends,
     stopped_improving,
 )
-from sn.train import CHECKPOINT
+from sn.checkpoints import CHECKPOINT
 
 # sn.evaluate writes a run's evaluations on other test data to <run>/EVALUATIONS/<name>/results.json;
 # the one with no override, the run's own test data again, is AS_TRAINED.
@@ -370,7 +370,7 @@ class ReportRuns:
         from omegaconf import OmegaConf
 
         from sn.runs import RunFolderError, run_config
-        from sn.train import instantiate
+        from sn.config import instantiate
 
         try:
             configs = [run_config(run.folder) for run in self.runs if run.results]
@@ -424,7 +424,7 @@ class ReportRuns:
         first seed): (model, task with the checkpoint's weights, its data module, set up)."""
         from sn.errors import UserError
         from sn.predict import load_run
-        from sn.train import build_data
+        from sn.config import build_data
 
         loaded: dict[str, tuple] = {}
         for run in self.runs:
@@ -567,11 +567,21 @@ def versus_clean(value: float, clean: float) -> str:
     return f"{value - clean:+.4g}"
 
 
-def robustness_table(runs: ReportRuns) -> str | None:
-    """The test metric of each configuration (seeds pooled) on its clean test and on every
-    evaluation of its runs (sn.evaluate, `<run>/evaluations/<name>/results.json`), each with its
-    ratio to the clean test of the same seeds; None when no run has an evaluation."""
-    metric = runs.task.metric
+def _evaluation_label(evaluation: dict, name: str) -> str:
+    """An evaluation's column title: its overrides as given (and its flags), else its folder name."""
+    overrides = evaluation.get("overrides")
+    label = " ".join(overrides) if overrides else name
+    if evaluation.get("batch_statistics") and overrides:
+        label += " --batch-statistics"
+    if evaluation.get("recomputed_statistics") and overrides:
+        label += f" --recomputed-statistics {evaluation['recomputed_statistics']}"
+    return label
+
+
+def _evaluations(runs: ReportRuns):
+    """Every finished run's evaluations of its own final checkpoint: per group and evaluation name
+    the (clean, evaluated) metric of each seed; each name's label; each no-learning predictor's
+    metric per evaluation; and the evaluations of another checkpoint (not compared)."""
     found: dict[tuple, dict[str, list[tuple[float, float]]]] = {}  # group -> name -> (clean, evaluated)
     labels: dict[str, str] = {}  # folder name -> the overrides as given
     baselines: dict[str, dict[str, float]] = {}  # no-learning predictor -> evaluation name -> metric
@@ -592,18 +602,20 @@ def robustness_table(runs: ReportRuns) -> str | None:
                     f"finished at step {run.results.get('steps')})"
                 )
                 continue
-            evaluation = results.get("evaluation", {})
-            overrides = evaluation.get("overrides")
-            label = " ".join(overrides) if overrides else path.parent.name
-            if evaluation.get("batch_statistics") and overrides:
-                label += " --batch-statistics"
-            if evaluation.get("recomputed_statistics") and overrides:
-                label += f" --recomputed-statistics {evaluation['recomputed_statistics']}"
-            labels[path.parent.name] = label
+            labels[path.parent.name] = _evaluation_label(results.get("evaluation", {}), path.parent.name)
             for predictor, entry in (results.get("no_learning") or {}).items():
                 baselines.setdefault(predictor, {})[path.parent.name] = entry["test"]["mean"]
             pairs = found.setdefault(run.group, {}).setdefault(path.parent.name, [])
             pairs.append((run.results["test"]["mean"], evaluated))
+    return found, labels, baselines, stale
+
+
+def robustness_table(runs: ReportRuns) -> str | None:
+    """The test metric of each configuration (seeds pooled) on its clean test and on every
+    evaluation of its runs (sn.evaluate, `<run>/evaluations/<name>/results.json`), each with its
+    ratio to the clean test of the same seeds; None when no run has an evaluation."""
+    metric = runs.task.metric
+    found, labels, baselines, stale = _evaluations(runs)
     not_compared = (
         "\nNot compared, as they tested another checkpoint than the one the run's own test used: "
         + "; ".join(stale)

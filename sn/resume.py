@@ -13,6 +13,7 @@ gives again itself: a user's own callback is theirs to run, not a shared folder'
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
 from pathlib import Path
@@ -20,9 +21,11 @@ from pathlib import Path
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
+from sn.checkpoints import CHECKPOINT
 from sn.errors import ConfigError
+from sn.nn import with_declared_pattern
+from sn.runs import RUN_CONFIG, is_data_cache, links_in, read_run_config, resolved_checked, without_users_own
 from sn.tasks.statistics import STATISTICS_KEYS
-from sn.runs import RUN_CONFIG, is_data_cache, read_run_config, resolved_checked, without_users_own
 
 # What a resume in place may change (a key, or any key below it): the length of training, this
 # machine's threads and data cache (keyed by content, so any cache holds the same data), precise
@@ -131,3 +134,83 @@ def resume_config(run: Path, composed: DictConfig, typed: list[str], choices: di
     resolved = OmegaConf.create(without_users_own(OmegaConf.to_container(cfg, resolve=False), users_own))
     resolved_checked(resolved, path)
     return cfg
+
+
+def resumed_run_dir(resume: str | None) -> Path | None:
+    """The run folder that `resume` names (a run folder holding checkpoints/last.ckpt), or None
+    for a checkpoint file or no resume; a folder without a checkpoint is an error, and so is one
+    holding a symbolic link: training writes into the folder, and must not write through a link."""
+    if resume is None or not Path(resume).is_dir():
+        return None
+    if not (Path(resume) / CHECKPOINT).is_file():
+        raise ConfigError(
+            f"resume={resume}: the folder holds no {CHECKPOINT}; give a run folder that has "
+            "saved a checkpoint, or a checkpoint file"
+        )
+    links = links_in(Path(resume))
+    if links:
+        raise ConfigError(
+            f"resume={resume}: {links[0]}{f' (and {len(links) - 1} more)' if len(links) > 1 else ''} is a "
+            "symbolic link, and a resume in place writes into the run folder; remove the links, or start "
+            f"a new run folder from its checkpoint: resume={Path(resume) / CHECKPOINT}"
+        )
+    if not os.access(resume, os.W_OK):  # a shared, mounted result: say so before Hydra's run.log fails
+        raise ConfigError(
+            f"resume={resume}: the run folder is read-only, and a resume in place writes its checkpoints "
+            f"and logs there; copy the run folder somewhere writable, or start a new run folder from its "
+            f"checkpoint: resume={Path(resume) / CHECKPOINT}"
+        )
+    return Path(resume).resolve()
+
+
+def resumable_folder(resume: str | None) -> Path | None:
+    """resumed_run_dir without its error: Hydra's resolvers must not raise (their errors surface as
+    Hydra's own), so a folder without a checkpoint is reported by train() instead."""
+    try:
+        return resumed_run_dir(resume)
+    except ConfigError:
+        return None
+
+
+def resume_subdir(resume: str | None) -> str:
+    """Where Hydra writes this run's config: `.hydra`, or for a resume in place
+    `.hydra/resume-<n>`, the next free n, so that the run's first config and every resume's stay."""
+    run = resumable_folder(resume)
+    if run is None:
+        return ".hydra"
+    return f".hydra/resume-{len(list((run / '.hydra').glob('resume-*'))) + 1}"
+
+
+def _flat(node, prefix: str = "") -> dict:
+    if not isinstance(node, dict):
+        return {prefix[:-1]: node}
+    return {k: v for key, value in node.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
+
+
+def check_same_config(run: Path, cfg: DictConfig) -> None:
+    """ConfigError unless `cfg` is the run's own config (.hydra/config.yaml, where Hydra made the
+    run) but for RESUME_MAY_CHANGE: resuming in place must not rewrite what produced the checkpoint."""
+    saved = run / ".hydra" / "config.yaml"
+    if not saved.is_file():  # a folder that train() wrote without Hydra: check_resumable checks its model
+        return
+    # Unresolved, so that values that follow an allowed key (schedule.total_steps follows
+    # trainer.max_steps) compare as the same interpolation.
+    was = OmegaConf.to_container(OmegaConf.load(saved), resolve=False)
+    if isinstance(was.get("model"), dict):  # a run from before the models were configs
+        was["model"] = with_declared_pattern(was["model"])
+    was = _flat(was)
+    now = _flat(OmegaConf.to_container(cfg, resolve=False))
+    # A run from before the protocol keys (STATISTICS_KEYS) takes them (sn.resume).
+    differ = sorted(
+        k
+        for k in set(was) | set(now)
+        if was.get(k) != now.get(k) and not may_change(k) and not (k in STATISTICS_KEYS and k not in was)
+    )
+    if differ:
+        shown = ", ".join(f"{k} ({was.get(k)!r} -> {now.get(k)!r})" for k in differ[:8])
+        raise ConfigError(
+            f"resume={run} continues that run in place, with its own config; this one differs in "
+            f"{shown}{' ...' if len(differ) > 8 else ''}. Only {', '.join(RESUME_MAY_CHANGE[:-1])} may "
+            f"change; to train on with other settings, start a new run folder from its checkpoint: "
+            f"resume={run / CHECKPOINT}"
+        )

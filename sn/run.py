@@ -18,7 +18,11 @@ from omegaconf import DictConfig, OmegaConf
 from sn.errors import UserError
 from sn.resume import resume_config
 from sn.runs import RUN_CONFIG, write_file, write_json
-from sn.train import CONFIG_MODULE, TerminatedBeforeTraining, register_resolvers, resumed_run_dir, train
+from sn.config import register_resolvers
+from sn.resume import resumed_run_dir
+from sn.runs import CONFIG_MODULE
+from sn.signals import TerminatedBeforeTraining
+from sn.train import train
 
 log = logging.getLogger("sn")
 # Before @hydra.main composes the config (also in a submitit job, which imports this module).

@@ -34,6 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sn.data.cache import MANIFEST, umask
 from sn.errors import ConfigError
+from sn.nn import with_declared_pattern
 
 CONFIG_MODULE = "sn.conf"  # the top-level conf/ folder, installed as this package
 RUN_CONFIG = Path(".hydra") / "config.yaml"
@@ -210,6 +211,8 @@ def read_run_config(run: Path, keep_training_nodes: bool = False, users_own=None
     if not keep_training_nodes:
         for name in TRAINING_ONLY_NODES:
             node.pop(name, None)
+    if isinstance(node.get("model"), dict):
+        node["model"] = with_declared_pattern(node["model"])
     check_targets(without_users_own(node, users_own), path)
     check_resolvers(node, path)
     return node

@@ -101,9 +101,9 @@ def rms(a: np.ndarray) -> float:
 
 
 def random_networks(depth: int, width: int, inits: int, seed: int) -> list[Network]:
-    """Every model's backbone (sn.train.model_names) at `inits` random initialisations (3
+    """Every model's backbone (sn.config.model_names) at `inits` random initialisations (3
     coordinates in, 16 out)."""
-    from sn.train import backbone_constructor, model_names
+    from sn.config import backbone_constructor, model_names
 
     networks = []
     for model in model_names():
@@ -131,7 +131,8 @@ def run_studies(folders: Sequence[Path], meshes, count: int, inits: int, seed: i
     from sn.errors import UserError
     from sn.predict import load_run
     from sn.report import find_runs
-    from sn.train import CHECKPOINT, build_data
+    from sn.checkpoints import CHECKPOINT
+    from sn.config import build_data
 
     studies, skipped = [], []
     for run in find_runs(folders):

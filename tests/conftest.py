@@ -68,7 +68,8 @@ def smoke_run(folder, overrides, cache_dir):
     with the .hydra files that Hydra would save; returns the folder."""
     from omegaconf import OmegaConf
 
-    from sn.train import load_config, train
+    from sn.config import load_config
+    from sn.train import train
 
     cfg = load_config(list(overrides) + [f"data.cache_dir={cache_dir}"])
     (folder / ".hydra").mkdir(parents=True)
@@ -106,3 +107,12 @@ def one_shape_store(V: np.ndarray, F: np.ndarray):
         "shapes": np.array([0]),
     }
     return StoredShapes(arrays, geodesics)
+
+
+def shipped_network(name: str, in_channels: int, out_channels: int, **settings):
+    """The shipped model `name` (conf/model/<name>.yaml: its pattern, label and face update) as a
+    SurfaceNetwork, with `settings` (depth, width, norm ...) given here."""
+    from sn.nn import SurfaceNetwork, shipped_model
+
+    shipped = {k: v for k, v in shipped_model(name).items() if k in ("pattern", "label", "face_update")}
+    return SurfaceNetwork(name, in_channels, out_channels, **{**shipped, **settings})

@@ -1,10 +1,11 @@
 import json
 
 import pytest
+from conftest import shipped_network
 import torch
 
 from sn import bench
-from sn.nn import SurfaceNetwork, count_parameters
+from sn.nn import count_parameters
 
 
 @pytest.mark.slow  # 16-18 s on 2 cores: keeps the default suite under 10 min
@@ -19,7 +20,7 @@ def test_step_benchmark_builds_the_task_as_a_run_does():
     assert result["linear_calls"] == 2 + 2 * 3
     assert result["step_s"] > 0 and result["gemm_bound_s"] > 0 and len(result["step_s_all"]) == 2
     # The temporal task's backbone: 3 x 2 frames in, 3 x 40 out.
-    assert result["params"] == count_parameters(SurfaceNetwork("dirac", 6, 120, depth=3, width=8))
+    assert result["params"] == count_parameters(shipped_network("dirac", 6, 120, depth=3, width=8))
     assert result["operators"] == ["dirac", "dirac_adj"]
 
 
@@ -30,7 +31,7 @@ def test_step_benchmark_of_the_vae_runs_encoder_and_decoder():
     )
     assert (result["task"], result["depth"]) == ("vae", 5), "the VAE's own depth: 5 blocks in each backbone"
     encoder, decoder = (
-        count_parameters(SurfaceNetwork("laplace", i, o, depth=5, width=8)) for i, o in ((3, 8), (102, 3))
+        count_parameters(shipped_network("laplace", i, o, depth=5, width=8)) for i, o in ((3, 8), (102, 3))
     )
     assert result["params"] == encoder + decoder + (8 * 200 + 200) + 1  # + posterior map and decoder σ
     # Per backbone: input + head Linear and two halves per block, less the decoder's input layer

@@ -12,7 +12,8 @@ from sn.data.classification import collate_shapes
 from sn.errors import ConfigError
 from sn.geometry.simulate import random_rotation
 from sn.tasks.classification import confusion_matrix, distance_histogram
-from sn.train import build_data, build_task, load_config, train
+from sn.config import build_data, build_task, load_config
+from sn.train import train
 
 SMOKE = ["task=classification", "experiment=smoke", "model.depth=2", "model.width=8"]
 

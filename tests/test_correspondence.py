@@ -32,7 +32,8 @@ from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
 from sn.tasks.correspondence import SiameseCorrespondence
-from sn.train import build_task, instantiate, load_config, train
+from sn.config import build_task, instantiate, load_config
+from sn.train import train
 
 # The poses these checks were written for: 25 degrees, near-isometric (the data's default is stronger).
 NEAR_ISOMETRIC = PoseParams(max_angle=25.0)

@@ -20,7 +20,7 @@ from sn.geometry.correspondence import (
     rotate_about_centroid,
 )
 from sn.tasks.correspondence import SiameseCorrespondence, pair_errors, pair_metrics
-from sn.train import build_data, build_task, load_config
+from sn.config import build_data, build_task, load_config
 
 SMOKE = ["task=correspondence", "experiment=smoke"]
 

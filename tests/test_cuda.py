@@ -8,7 +8,7 @@ from sn.data.collate import pack_meshes
 from sn.data.operators import OPERATOR_NAMES, mesh_operators
 
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
-from sn.train import build_task, load_config, model_names, task_names
+from sn.config import build_task, load_config, model_names, task_names
 
 pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")]
 

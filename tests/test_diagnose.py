@@ -7,7 +7,8 @@ from sn import diagnose
 from sn.geometry.rigid import rigid_fits
 from sn.geometry.simulate import random_rotation
 from sn.tasks.temporal import sequence_statistics, smooth_l1
-from sn.train import load_config, train
+from sn.config import load_config
+from sn.train import train
 
 
 def test_rigid_fit_recovers_a_rigid_motion_and_not_a_bend(patches):

@@ -57,7 +57,7 @@ def test_batch_statistics_change_the_test_and_leave_the_running_statistics_as_tr
     import torch
 
     from sn.predict import evaluate, evaluation_trainer, load_run
-    from sn.train import build_data
+    from sn.config import build_data
 
     cfg, task, checkpoint, steps = load_run(run)
     datamodule = build_data(cfg, task)
@@ -208,7 +208,7 @@ def test_recomputed_statistics_are_the_plain_average_of_the_final_weights_batch_
     import sn.nn.blocks
     from sn.predict import load_run
     from sn.tasks.statistics import recompute_running_statistics
-    from sn.train import build_data
+    from sn.config import build_data
 
     cfg, task, _, _ = load_run(run)
     datamodule = build_data(cfg, task)

@@ -23,7 +23,8 @@ from sn.data.idx import IdxError, load_idx_split, read_idx
 from sn.data.meshmnist import HeightFieldMeshes, TriangulationBank, collate_height_fields, generate_banks
 from sn.geometry.heightfield import TriangulationParams, bilinear, height_field, poisson_disk, random_triangulation
 from sn.geometry.mesh import MeshError, triangle_quality
-from sn.train import build_data, build_task, load_config, train
+from sn.config import build_data, build_task, load_config
+from sn.train import train
 
 
 def _write_idx(path, array, gz=False):

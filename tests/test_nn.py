@@ -1,12 +1,13 @@
 import numpy as np
 import pytest
+from conftest import shipped_network
 import torch
 from quaternions import hamilton
 
 from sn.data.collate import block_operator, pack_meshes
 from sn.data.operators import mesh_operators
 from sn.geometry import dirac
-from sn.nn import MODELS, SurfaceNetwork, count_parameters
+from sn.nn import TABLE_1, SurfaceNetwork, count_parameters
 from sn.nn.blocks import NormLinear, SurfaceBlock
 from sn.nn.sparse import apply_operator, apply_quaternion_operator
 
@@ -31,38 +32,38 @@ def test_mesh_parts_give_back_each_packed_mesh(patches):
     "name,expected", [("mlp", 519_672), ("pointcloud", 1_018_872), ("laplace", 1_018_872), ("dirac", 1_018_872)]
 )
 def test_parameter_counts_match_table_1(name, expected):
-    assert count_parameters(SurfaceNetwork(name, 6, 120, depth=15, width=128)) == expected
+    assert count_parameters(shipped_network(name, 6, 120, depth=15, width=128)) == expected
 
 
 @pytest.mark.parametrize("name,expected", [("mlp", 1), ("pointcloud", None), ("laplace", 16), ("dirac", 8)])
 def test_receptive_fields_match_table_1(name, expected):
-    assert SurfaceNetwork(name, 6, 120, depth=15, width=128).receptive_field == expected
+    assert shipped_network(name, 6, 120, depth=15, width=128).receptive_field == expected
 
 
 def test_backbone_patterns_alternate_with_average_pooling():
-    ops = lambda name: [b.operator.name for b in SurfaceNetwork(name, 6, 120, depth=5, width=8).blocks]  # noqa: E731
+    ops = lambda name: [b.operator.name for b in shipped_network(name, 6, 120, depth=5, width=8).blocks]  # noqa: E731
     assert ops("mlp") == ["identity"] * 5
     assert ops("pointcloud") == ["average"] * 5
     assert ops("laplace") == ["laplace", "average", "laplace", "average", "laplace"]
     assert ops("dirac") == ["dirac", "average", "dirac", "average", "dirac"]
-    assert list(MODELS) == ["mlp", "pointcloud", "laplace", "dirac"]
+    assert list(TABLE_1) == ["mlp", "pointcloud", "laplace", "dirac"]
 
 
 def test_dirac_width_must_be_multiple_of_four():
     with pytest.raises(ValueError, match="multiple of 4"):
-        SurfaceNetwork("dirac", 6, 120, depth=3, width=30)
-    SurfaceNetwork("laplace", 6, 120, depth=3, width=30)  # only Dirac needs quaternions
+        shipped_network("dirac", 6, 120, depth=3, width=30)
+    shipped_network("laplace", 6, 120, depth=3, width=30)  # only Dirac needs quaternions
 
 
-def test_unknown_model_is_refused():
-    with pytest.raises(ValueError, match="choose one of"):
+def test_a_model_without_a_pattern_is_refused():
+    with pytest.raises(ValueError, match="model 'gcn' has no model.pattern"):
         SurfaceNetwork("gcn", 6, 120)
 
 
 @pytest.mark.parametrize("name", ["mlp", "pointcloud", "laplace", "dirac"])
 def test_packed_forward_equals_per_mesh_forwards(name, patches):
     torch.manual_seed(0)
-    net = SurfaceNetwork(name, 6, 12, depth=4, width=16)
+    net = shipped_network(name, 6, 12, depth=4, width=16)
     operators = net.required_operators
     # Train one step on the packed batch so BatchNorm running stats are not trivial.
     packed = _batch(patches, operators)
@@ -80,7 +81,7 @@ def test_batchnorm_statistics_cover_exactly_the_real_vertices(patches):
     """The first BatchNorm sees [x, mean_mesh(x)] over the packed vertices: its batch
     mean must be the mean over all real vertices (there are no padding rows)."""
     torch.manual_seed(0)
-    net = SurfaceNetwork("pointcloud", 6, 3, depth=1, width=8)
+    net = shipped_network("pointcloud", 6, 3, depth=1, width=8)
     packed = _batch(patches, ())
     inputs = torch.randn(packed.num_vertices, 6)
     block = net.blocks[0]
@@ -227,7 +228,7 @@ def test_backbone_on_per_mesh_input_parts_equals_the_broadcast_concatenation(pat
 
     torch.manual_seed(2)
     meshes = _batch(patches, ("laplacian",))
-    net = SurfaceNetwork("laplace", 2 + 6, 3, depth=2, width=8)
+    net = shipped_network("laplace", 2 + 6, 3, depth=2, width=8)
     xy = torch.randn(meshes.num_vertices, 2, requires_grad=True)
     latent = torch.randn(meshes.num_meshes, 6, requires_grad=True)
     out = net([xy, PerMesh(latent, meshes)], meshes)
@@ -326,9 +327,29 @@ def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
 
 
 def test_face_update_is_checked_and_defaults_to_eq_3():
-    assert {b.face_update for b in SurfaceNetwork("dirac", 6, 120, depth=3, width=8).blocks} == {"replace"}
+    assert {b.face_update for b in shipped_network("dirac", 6, 120, depth=3, width=8).blocks} == {"replace"}
     with pytest.raises(ValueError, match="model.face_update='sum'"):
-        SurfaceNetwork("dirac", 6, 120, depth=3, width=8, face_update="sum")
+        shipped_network("dirac", 6, 120, depth=3, width=8, face_update="sum")
+
+
+def test_an_operator_whose_parts_break_its_widen_is_named_with_its_half(patches):
+    from sn.nn.operators import OPERATORS, Operator
+
+    class Thrice(Operator):
+        """x -> [x, x, x] while declaring the default widen 2: against the contract."""
+
+        name = "test_thrice"
+
+        def mix(self, x, meshes):
+            return [x, x, x]
+
+    try:
+        block = SurfaceBlock(8, "test_thrice")
+        meshes = _batch(patches[:1], ())
+        with pytest.raises(ValueError, match=r"operator 'test_thrice': its first half returned parts of \[8, 8, 8\]"):
+            block(torch.randn(meshes.num_vertices, 8), None, meshes)
+    finally:
+        del OPERATORS["test_thrice"]
 
 
 def test_each_block_owns_its_operator_module_and_what_it_learns():
@@ -363,8 +384,8 @@ def test_each_block_owns_its_operator_module_and_what_it_learns():
 
 def test_the_four_models_operators_hold_no_parameters_and_their_state_keeps_its_names():
     # Checkpoints of runs trained before operators were modules load unchanged.
-    for name in MODELS:
-        net = SurfaceNetwork(name, 6, 120, depth=3, width=8)
+    for name in TABLE_1:
+        net = shipped_network(name, 6, 120, depth=3, width=8)
         assert not [key for key in net.state_dict() if ".operator." in key]
         assert all(not list(block.operator.parameters()) for block in net.blocks)
 
@@ -376,5 +397,5 @@ def test_a_model_of_its_own_is_a_pattern_of_operators():
     assert SurfaceNetwork("mine", 6, 120, depth=3, width=8, pattern=["average"]).receptive_field is None
     with pytest.raises(ValueError, match=r"model.pattern=\['gcn'\]: name operators of \['average'"):
         SurfaceNetwork("mine", 6, 120, pattern=["gcn"])
-    with pytest.raises(ValueError, match="or give model.pattern"):
+    with pytest.raises(ValueError, match="has no model.pattern: give its operators"):
         SurfaceNetwork("mine", 6, 120)

@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import smoke_run
+from conftest import shipped_network, smoke_run
 
 from sn.data.collate import pack_meshes
 from sn.data.operators import mesh_operators
@@ -17,10 +17,9 @@ from sn.nn import SurfaceNetwork, count_parameters
 from sn.nn.blocks import NormLinear
 from sn.nn.norms import GraphNorm
 from sn.nn.operators import PerMesh
-from sn.train import build_task, load_config, task_names
+from sn.config import build_task, load_config, task_names
 
 MODELS = ["mlp", "pointcloud", "laplace", "dirac", "learned"]
-PATTERNS = {"learned": ["learned", "average"]}
 
 
 def _batch(patches, operators):
@@ -31,7 +30,7 @@ def _batch(patches, operators):
 
 def _network(model: str, norm: str) -> SurfaceNetwork:
     torch.manual_seed(0)
-    return SurfaceNetwork(model, 6, 12, depth=4, width=16, norm=norm, pattern=PATTERNS.get(model))
+    return shipped_network(model, 6, 12, depth=4, width=16, norm=norm)
 
 
 def _graph_norm_reference(x: np.ndarray, counts, gamma, beta, alpha, eps=1e-5) -> np.ndarray:
@@ -144,14 +143,14 @@ def test_every_parameter_of_a_norm_gets_a_gradient(model, norm, patches):
 @pytest.mark.parametrize(("norm", "extra"), [("batch", 0), ("layer", 0), ("graph", 1)])
 @pytest.mark.parametrize(("model", "counted"), [("mlp", 519_672), ("dirac", 1_018_872)])
 def test_parameter_counts_are_table_1s_but_for_graph_norms_shift(model, counted, norm, extra):
-    net = SurfaceNetwork(model, 6, 120, depth=15, width=128, norm=norm)
+    net = shipped_network(model, 6, 120, depth=15, width=128, norm=norm)
     normalised = sum(block.half1.linear.in_features + block.half2.linear.in_features for block in net.blocks) + 128
     assert count_parameters(net) == counted + extra * normalised
 
 
 def test_an_unknown_norm_is_refused_naming_the_key():
     with pytest.raises(ConfigError, match="model.norm='instance'"):
-        SurfaceNetwork("mlp", 6, 12, depth=1, width=8, norm="instance")
+        shipped_network("mlp", 6, 12, depth=1, width=8, norm="instance")
 
 
 SMOKE = ["experiment=smoke", "model=dirac", "model.depth=2", "model.width=8"]

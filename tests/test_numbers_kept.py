@@ -17,7 +17,7 @@ is covered by the classification tests."""
 import pytest
 import torch
 
-from sn.train import build_data, build_task, load_config
+from sn.config import build_data, build_task, load_config
 
 # task/model: (parameters, first-batch loss, its gradient's norm)
 RECORDED = {

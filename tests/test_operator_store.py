@@ -22,7 +22,7 @@ from sn.data.operators import (
     operator_store_path,
 )
 from sn.nn import OPERATORS
-from sn.train import build_data, build_task, load_config
+from sn.config import build_data, build_task, load_config
 
 
 def _refuse(*args, **kwargs):

@@ -4,6 +4,7 @@ correspondence labels follow by location."""
 
 import igl
 import numpy as np
+from conftest import shipped_network
 import pytest
 import torch
 from test_temporal_data import _module as temporal_module
@@ -15,7 +16,6 @@ from sn.evaluate import parse_overrides, perturbation
 from sn.geometry.correspondence import geodesic_distances
 from sn.geometry.mesh import mean_edge_length
 from sn.geometry.perturb import Decimate, Noise, Remesh, Rotation
-from sn.nn import SurfaceNetwork
 from sn.stability import calibrate
 
 
@@ -108,8 +108,8 @@ def test_a_turned_fall_moves_its_ground_truth_and_leaves_a_laplace_network_on_a_
     assert np.abs(a @ R.T - b).max() < 1e-4 * np.abs(a).max()
     assert np.allclose(falls[0].datasets["train"][0]["inputs"], falls[1].datasets["train"][0]["inputs"])
     torch.manual_seed(0)
-    network = SurfaceNetwork("laplace", 3, 8, depth=3, width=8).eval()
-    mlp = SurfaceNetwork("mlp", 6, 8, depth=3, width=8).eval()
+    network = shipped_network("laplace", 3, 8, depth=3, width=8).eval()
+    mlp = shipped_network("mlp", 6, 8, depth=3, width=8).eval()
     # An input of the vertex alone, not of its position (as a heat kernel signature is): fixed noise.
     signal = torch.from_numpy(np.random.default_rng(0).standard_normal((n, 3)).astype(np.float32))
     last = clean["last_frame"].astype(np.float64)
@@ -118,7 +118,7 @@ def test_a_turned_fall_moves_its_ground_truth_and_leaves_a_laplace_network_on_a_
         outputs = {}
         for name, sample in (("clean", clean), ("turned", turned)):
             meshes = collate_temporal([sample]).meshes
-            outputs[name] = (network(signal, meshes), mlp(torch.from_numpy(sample["inputs"].copy()), meshes))
+            outputs[name] = (shipped_network(signal, meshes), mlp(torch.from_numpy(sample["inputs"].copy()), meshes))
     (laplace_clean, mlp_clean), (laplace_turned, mlp_turned) = outputs["clean"], outputs["turned"]
     assert torch.allclose(laplace_clean, laplace_turned, atol=1e-4 * laplace_clean.abs().max().item())
     assert not torch.allclose(mlp_clean, mlp_turned, atol=1e-2)  # the positions did move
@@ -134,7 +134,7 @@ def test_a_data_module_that_does_not_perturb_refuses_naming_the_perturbation(tmp
 @pytest.fixture(scope="module")
 def shapes(cache_dir):
     """The correspondence smoke data, clean and with its test shapes remeshed and turned."""
-    from sn.train import build_data, build_task, load_config
+    from sn.config import build_data, build_task, load_config
 
     cfg = load_config(["task=correspondence", "model=laplace", "experiment=smoke", f"data.cache_dir={cache_dir}"])
     task = build_task(cfg)

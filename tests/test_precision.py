@@ -15,9 +15,9 @@ import sn.nn.fused
 import sn.nn.sparse
 from sn.data.collate import pack_meshes
 from sn.data.operators import mesh_operators
-from sn.nn import MODELS
+from sn.nn import TABLE_1
 
-from sn.train import build_task, load_config, model_names, task_names
+from sn.config import build_task, load_config, model_names, task_names
 
 TASKS = task_names()
 # One step of a fresh network at width 32, depth 4, on 8 real patches: bfloat16's 8-bit mantissa
@@ -141,7 +141,7 @@ def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches
     # The stream is bfloat16 everywhere else.
     outside = [cast for cast in counter.casts if not cast[3]]
     assert len(outside) == 3, outside
-    if model in MODELS:
+    if model in TABLE_1:
         # The paper's operators, exactly: each sparse product's features to float32 and back,
         # forward and backward; each fused BatchNorm-GEMM's rows to float32 and back, to be centred.
         products = sum(2 for block in net.backbone.blocks if block.operator.fields)
@@ -162,12 +162,12 @@ def test_bf16_mixed_on_a_cpu_without_bf16_units_is_warned_of_naming_the_flags_an
 
 def test_a_bf16_mixed_smoke_run_writes_finite_results(tmp_path, cache_dir, caplog):
     from sn.hardware import cpu_name_and_bf16_flags
-    from sn.train import warn_of_slow_bf16
+    from sn.quiet import warn_of_slow_bf16
 
     warn_of_slow_bf16.cache_clear()
     overrides = ["task=temporal", "model=dirac", "experiment=smoke", "model.depth=2", "model.width=8"]
     overrides.append("trainer.precision=bf16-mixed")
-    with caplog.at_level("WARNING", logger="sn.train"):
+    with caplog.at_level("WARNING", logger="sn.quiet"):
         run = smoke_run(tmp_path / "bf16", overrides, cache_dir)
     warned = [r for r in caplog.records if "trainer.precision=bf16-mixed on a CPU without" in r.getMessage()]
     assert len(warned) == (0 if cpu_name_and_bf16_flags()["cpu_bf16_flags"] else 1)

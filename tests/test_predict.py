@@ -8,7 +8,8 @@ import trimesh
 
 from sn import predict
 from sn.errors import ConfigError
-from sn.train import load_config, train
+from sn.config import load_config
+from sn.train import train
 
 
 @pytest.fixture(scope="module")

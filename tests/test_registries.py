@@ -1,5 +1,5 @@
 """The tests take their task and model lists from the registries (the conf/task and conf/model
-groups, sn.train.task_names and model_names), so that a new task or model is tested without
+groups, sn.config.task_names and model_names), so that a new task or model is tested without
 editing a test file; and every registered task keeps the Task core and the capabilities it
 declares (sn.tasks.capabilities)."""
 
@@ -15,7 +15,7 @@ from hydra.utils import get_class
 from sn.errors import ConfigError
 from sn.tasks.base import Task
 from sn.tasks.capabilities import CAPABILITIES, Diagnoses, Exports, NoLearning, require
-from sn.train import load_config, model_names, task_names
+from sn.config import load_config, model_names, task_names
 
 ROOT = Path(__file__).resolve().parent.parent
 # Files whose tests are parametrised by every model or every task (tests/test_stability.py also

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from sn.train import load_config, train
+from sn.config import load_config
+from sn.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -218,7 +219,7 @@ def test_stores_follow_the_umask_and_the_default_cache_is_the_users(tmp_path, mo
     assert stat.S_IMODE((tmp_path / "store" / "a.npy").stat().st_mode) == 0o644
     assert read_store(tmp_path / "store", 1)[0]["a"].tolist() == [0, 1, 2]
 
-    from sn.train import build_data, build_task
+    from sn.config import build_data, build_task
 
     cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke"])
     assert cfg.data.cache_dir is None
@@ -230,7 +231,7 @@ def test_stores_follow_the_umask_and_the_default_cache_is_the_users(tmp_path, mo
 
 
 def test_sweep_runs_are_named_by_what_varies_short_and_safe():
-    from sn.train import MAX_RUN_NAME, sweep_run_name
+    from sn.names import MAX_RUN_NAME, sweep_run_name
 
     sources = "[" + ",".join(f"mesh_number_{k}" for k in range(40)) + "]"
     argv = [
@@ -434,7 +435,7 @@ def test_checkpoints_are_replaced_whole_or_not_at_all(tmp_path, cache_dir, monke
     trainer's checkpoint IO writes through an fsspec transaction: a temporary file, renamed)."""
     import fsspec.implementations.local as local
 
-    from sn.train import CHECKPOINT, load_checkpoint
+    from sn.checkpoints import CHECKPOINT, load_checkpoint
 
     smoke = ["model=mlp", "model.depth=1", "model.width=8", "experiment=smoke", f"data.cache_dir={cache_dir}"]
     run = tmp_path / "run"

@@ -10,7 +10,7 @@ import torch
 
 from sn.data.correspondence import collate_pairs
 from sn.geometry.correspondence import random_rotation, rotate_about_centroid
-from sn.train import build_task, load_config
+from sn.config import build_task, load_config
 
 INVARIANT = ("mlp", "pointcloud", "laplace")
 NOT_INVARIANT = ("dirac", "learned")

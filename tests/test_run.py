@@ -21,7 +21,9 @@ from sn.data.operators import mesh_operators
 from sn.geometry.patches import PatchParams
 from sn.tasks.temporal import TemporalPredictor, per_frame_errors
 from sn.errors import ConfigError
-from sn.train import build_data, build_loggers, build_task, load_checkpoint, load_config, train
+from sn.checkpoints import load_checkpoint
+from sn.config import build_data, build_task, load_config
+from sn.train import build_loggers, train
 
 ROOT = Path(__file__).resolve().parents[1]
 REQUIRED = {
@@ -453,7 +455,8 @@ def test_a_run_with_loader_workers_prints_none_of_the_known_third_party_noise(tm
 
 def test_the_no_learning_rows_are_computed_once_per_test_set(cache_dir, monkeypatch):
     from sn.tasks.temporal import TemporalPredictor
-    from sn.train import build_data, build_task, load_config, no_learning
+    from sn.config import build_data, build_task, load_config
+    from sn.train import no_learning
 
     def prepared(*overrides):
         cfg = load_config(["task=temporal", "model=mlp", "experiment=smoke", f"data.cache_dir={cache_dir}", *overrides])

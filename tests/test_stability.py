@@ -10,10 +10,10 @@ import torch
 
 from sn.geometry.deformation import axis_stretch, bend, bulge, deformation_measures, rigidly_aligned
 from sn.geometry.mesh import grid_mesh, write_mesh
-from sn.nn import SurfaceNetwork, model_label
-from sn.train import backbone_constructor, model_names
+from sn.nn import model_label
+from sn.config import backbone_constructor, model_names
 from sn.stability import Network, Study, _operators, _packed, calibrate, fits, fixed_signal, main, measure
-from conftest import smoke_run, tensorboard_images
+from conftest import shipped_network, smoke_run, tensorboard_images
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +111,7 @@ def test_calibration_gives_every_batchnorm_channel_a_spread(sheet):
         return min(float(m.running_var.min()) for m in calibrated.modules() if isinstance(m, torch.nn.BatchNorm1d))
 
     torch.manual_seed(0)
-    network = SurfaceNetwork("laplace", 3, 8, depth=4, width=16)
+    network = shipped_network("laplace", 3, 8, depth=4, width=16)
     operators = _operators(V, F, network.required_operators)
     alone = copy.deepcopy(network)
     for norm in (m for m in alone.modules() if isinstance(m, torch.nn.BatchNorm1d)):
@@ -183,7 +183,7 @@ def test_a_trained_run_is_measured_on_its_own_test_meshes_with_its_weights_untou
     assert changes["Laplace backbone (run), trained"] != changes["Laplace backbone (run), random"]
     # The trained network is the checkpoint's backbone, untouched by the re-initialised copies.
     from sn.stability import run_studies
-    from sn.train import CHECKPOINT, load_checkpoint
+    from sn.checkpoints import CHECKPOINT, load_checkpoint
 
     [study] = run_studies([run], [], count=1, inits=1, seed=0)
     trained, random = (next(n.module for n in study.networks if n.weights == w) for w in ("trained", "random"))

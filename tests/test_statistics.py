@@ -14,7 +14,7 @@ from sn.evaluate import evaluate_run
 from sn.predict import predict
 from sn.report import logged_losses
 from sn.tasks.statistics import PreciseBatchNorm, batch_norms, recompute_running_statistics
-from sn.train import load_checkpoint
+from sn.checkpoints import load_checkpoint
 
 
 class StaleStatistics(L.Callback):
@@ -203,7 +203,8 @@ def test_batch_statistics_normalise_by_the_batch_and_leave_the_network_as_it_was
     ],
 )
 def test_a_statistics_protocol_that_cannot_be_carried_out_is_refused_naming_the_key(overrides, named, tmp_path):
-    from sn.train import load_config, train
+    from sn.config import load_config
+    from sn.train import train
 
     with pytest.raises(ConfigError, match=named):
         train(load_config(SMOKE + overrides), tmp_path / "run")
@@ -277,7 +278,8 @@ def test_validations_between_training_steps_leave_a_sampling_task_trained_as_wit
 def test_a_run_from_before_precise_batchnorm_resumes_in_place_with_it(tmp_path):
     from omegaconf import OmegaConf
 
-    from sn.train import check_same_config, load_config
+    from sn.config import load_config
+    from sn.resume import check_same_config
 
     cfg = load_config(SMOKE)
     older = OmegaConf.to_container(cfg, resolve=False)
@@ -291,7 +293,8 @@ def test_a_run_from_before_precise_batchnorm_resumes_in_place_with_it(tmp_path):
 
 
 def test_a_resume_in_place_that_changes_precise_batchnorm_records_each_setting_from_its_step(tmp_path, cache_dir):
-    from sn.train import load_config, train
+    from sn.config import load_config
+    from sn.train import train
 
     run = smoke_run(tmp_path / "run", SMOKE + ["trainer.max_steps=4"], cache_dir)
     first = json.loads((run / "results.json").read_text())["batchnorm"]["settings"]

@@ -15,7 +15,7 @@ from sn.data.collate import pack_meshes
 from sn.nn import count_parameters
 from sn.tasks.base import Task, sample_statistics
 from sn.errors import ConfigError
-from sn.train import load_config, model_names, task_names
+from sn.config import load_config, model_names, task_names
 
 
 class EncoderDecoder(Task):

@@ -11,7 +11,10 @@ import torch
 
 from sn import predict
 from sn.errors import ConfigError, UserError
-from sn.train import CHECKPOINT, CheckpointError, build_data, load_config, safe_path_part, task_names, train
+from sn.checkpoints import CHECKPOINT, CheckpointError
+from sn.config import build_data, load_config, task_names
+from sn.names import safe_path_part
+from sn.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
 # The smallest temporal run of this file's tests (its data in the shared smoke cache).
@@ -616,7 +619,7 @@ def test_a_resume_must_train_on_and_its_wall_time_covers_every_segment(shared_ru
     import time
 
     before = torch.load(run / CHECKPOINT, weights_only=True)["callbacks"]["WallClock"]["wall_s"]
-    # results.json rounds wall_s to 0.01 s (sn/train.py); rounding is monotone, so the checkpoint's
+    # results.json rounds wall_s to 0.01 s (sn/train.py, train); rounding is monotone, so the checkpoint's
     # clock, rounded alike, is at most the whole run's.
     assert 0 < round(before, 2) <= first["wall_s"]
     started = time.perf_counter()
@@ -672,7 +675,7 @@ def test_a_sweep_whose_runs_fail_on_user_errors_runs_each_and_ends_with_one_line
 
 def test_prediction_folders_of_long_mesh_names_are_shortened_by_a_hash(shared_run, tmp_path):
     from sn.geometry.mesh import write_mesh
-    from sn.train import MAX_RUN_NAME
+    from sn.names import MAX_RUN_NAME
 
     run = _copy(shared_run, tmp_path / "run")
     cfg, task = predict.load_run(run)[:2]

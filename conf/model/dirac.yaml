@@ -1,7 +1,13 @@
-# A backbone constructor: the task calls it with in_channels and out_channels.
+# A backbone constructor: the task calls it with in_channels and out_channels. `model=<name>` picks
+# a file of this group: the model is its file, its `pattern` the operator of each block
+# (sn.nn.operators), repeated over the depth.
 _target_: sn.nn.SurfaceNetwork
 _partial_: true
 name: dirac
+label: Dirac               # in tables and figures
+# Dirac blocks alternate with average pooling blocks, starting and ending with Dirac (Sec. 6.2):
+# 8 of 15 blocks, Table 1's receptive field 8.
+pattern: [dirac, average]
 depth: 15
 width: 128
 # Eq. 3: each Dirac block's face features replace the incoming ones (only the vertex

@@ -2,11 +2,12 @@
 # with its operator learned from local geometry (sn/nn/operators/learned.py): Dirac's wiring, each
 # face corner's quaternion coefficient computed by a small network of the block's own, from the
 # corner's edges and the face's normal. The paper's conclusion (Sec. 7) asks whether Dirac is
-# recovered; pattern, depth and width are the Dirac model's (sn.nn.MODELS: its blocks alternate
-# with average pooling), so that the two differ only in the operator.
+# recovered; pattern, depth and width are the Dirac model's (conf/model/dirac.yaml: its blocks
+# alternate with average pooling), so that the two differ only in the operator.
 _target_: sn.nn.SurfaceNetwork
 _partial_: true
 name: learned
+label: learned           # in tables and figures
 pattern: [learned, average]
 depth: 15
 width: 128

@@ -1,9 +1,12 @@
-# A backbone constructor: the task calls it with in_channels and out_channels. One file per model,
-# though they differ only in `name`: `model=<name>` picks a file of this group (dirac.yaml adds
-# face_update), and sn.nn.MODELS holds what each name builds.
+# A backbone constructor: the task calls it with in_channels and out_channels. `model=<name>` picks
+# a file of this group: the model is its file, its `pattern` the operator of each block
+# (sn.nn.operators), repeated over the depth.
 _target_: sn.nn.SurfaceNetwork
 _partial_: true
 name: pointcloud
+label: PointCloud               # in tables and figures
+# Every block pools over its whole mesh (Table 1's receptive field "-").
+pattern: [average]
 depth: 15
 width: 128
 # Before each 1x1 linear layer: batch (BatchNorm, the paper's), graph (GraphNorm, per mesh, no

@@ -162,6 +162,52 @@ def faust_registrations(folder: str | Path) -> list[np.ndarray]:
     return paths
 
 
+def _check_generated(shapes, holdout: str, subjects: int, test_subjects: int, poses: int, test_poses: int, test_shapes):
+    if not shapes:
+        raise ConfigError("data.shapes must name at least one mesh")
+    if holdout == "subjects":
+        _check_split("subjects", subjects, test_subjects, poses, "data.poses")
+    if holdout == "poses":
+        _check_split("poses", poses, test_poses, subjects, "data.subjects")
+    if holdout == "shapes" and (not test_shapes or not set(test_shapes) < set(shapes)):
+        raise ConfigError(
+            f"data.holdout=shapes needs data.test_shapes, a proper subset of data.shapes "
+            f"{list(shapes)}; got {list(test_shapes)}"
+        )
+
+
+def _check_faust(holdout: str, faust_train: int, test_poses: int) -> None:
+    if not 2 <= faust_train <= FAUST_SHAPES - 2:
+        raise ConfigError(f"data.faust_train={faust_train} must leave at least two shapes on each side")
+    if holdout == "subjects" and faust_train % FAUST_POSES:
+        raise ConfigError(
+            f"data.faust_train={faust_train} with data.holdout=subjects would split subject "
+            f"{faust_train // FAUST_POSES} between training and test; give a multiple of "
+            f"{FAUST_POSES} (the paper's: 80)"
+        )
+    if holdout == "shapes":
+        raise ConfigError(
+            f"data.holdout=shapes with {FAUST_KEY}: MPI-FAUST is one shape family; hold out subjects or poses"
+        )
+    if holdout == "poses":
+        _check_split("poses", FAUST_POSES, test_poses, FAUST_SHAPES // FAUST_POSES, None)
+
+
+def _augment_rotation(augment) -> str:
+    """data.augment's one key, rotation, checked."""
+    if augment is not None and not isinstance(augment, Mapping):
+        raise ConfigError(
+            f"data.augment={augment!r}: it is a group of keys; set data.augment.rotation=so3 (or vertical, none)"
+        )
+    augment = dict(augment or {})
+    unknown = set(augment) - {"rotation"}
+    if unknown:
+        raise ConfigError(f"data.augment: unknown keys {sorted(unknown)}; the only one is rotation")
+    rotation = augment.get("rotation", "none")
+    _check_rotation("data.augment.rotation", rotation)
+    return rotation
+
+
 def _check_remeshed(faust: str | None, holdout: str, train: int) -> None:
     if faust is not None:
         raise ConfigError(
@@ -267,48 +313,16 @@ class CorrespondenceDataModule(MeshDataModule):
         if remeshed is not None:
             _check_remeshed(faust, holdout, remeshed_train)
         elif faust is None:
-            if not shapes:
-                raise ConfigError("data.shapes must name at least one mesh")
-            if holdout == "subjects":
-                _check_split("subjects", subjects, test_subjects, poses, "data.poses")
-            if holdout == "poses":
-                _check_split("poses", poses, test_poses, subjects, "data.subjects")
-            if holdout == "shapes" and (not test_shapes or not set(test_shapes) < set(shapes)):
-                raise ConfigError(
-                    f"data.holdout=shapes needs data.test_shapes, a proper subset of data.shapes "
-                    f"{list(shapes)}; got {list(test_shapes)}"
-                )
+            _check_generated(shapes, holdout, subjects, test_subjects, poses, test_poses, test_shapes)
         else:
-            if not 2 <= faust_train <= FAUST_SHAPES - 2:
-                raise ConfigError(f"data.faust_train={faust_train} must leave at least two shapes on each side")
-            if holdout == "subjects" and faust_train % FAUST_POSES:
-                raise ConfigError(
-                    f"data.faust_train={faust_train} with data.holdout=subjects would split subject "
-                    f"{faust_train // FAUST_POSES} between training and test; give a multiple of "
-                    f"{FAUST_POSES} (the paper's: 80)"
-                )
-            if holdout == "shapes":
-                raise ConfigError(
-                    f"data.holdout=shapes with {FAUST_KEY}: MPI-FAUST is one shape family; hold out subjects or poses"
-                )
-            if holdout == "poses":
-                _check_split("poses", FAUST_POSES, test_poses, FAUST_SHAPES // FAUST_POSES, None)
+            _check_faust(holdout, faust_train, test_poses)
         if vertices < 100:
             raise ConfigError(f"data.vertices={vertices}: remesh to at least 100 vertices")
         if label_tolerance <= 0:
             raise ConfigError(
                 f"data.label_tolerance must be positive (in target mean edge lengths), got {label_tolerance}"
             )
-        if augment is not None and not isinstance(augment, Mapping):
-            raise ConfigError(
-                f"data.augment={augment!r}: it is a group of keys; set data.augment.rotation=so3 (or vertical, none)"
-            )
-        augment = dict(augment or {})
-        unknown = set(augment) - {"rotation"}
-        if unknown:
-            raise ConfigError(f"data.augment: unknown keys {sorted(unknown)}; the only one is rotation")
-        self.augment_rotation = augment.get("rotation", "none")
-        _check_rotation("data.augment.rotation", self.augment_rotation)
+        self.augment_rotation = _augment_rotation(augment)
         _check_rotation("data.test_rotation", test_rotation)
         if up_axis not in AXES:
             raise ConfigError(f"data.up_axis={up_axis!r}: choose one of {', '.join(AXES)}")

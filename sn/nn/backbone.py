@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+import importlib.resources
+import re
 from collections.abc import Sequence
-from typing import NamedTuple
+
+import yaml
 
 import torch
 from torch import nn
@@ -16,31 +20,39 @@ from sn.nn.fused import elu, widened
 from sn.nn.norms import check_norm, row_norm
 
 
-class ModelKind(NamedTuple):
-    label: str  # in tables and figures
-    pattern: tuple[str, ...]  # the operator of each block, repeated over the depth
+# Table 1's rows, in its order: tables and figures list these models first. Each model is its
+# conf/model/<name>.yaml, which gives its label and its pattern of operators.
+TABLE_1 = ("mlp", "pointcloud", "laplace", "dirac")
+MODEL_CONFIGS = ("sn.conf", "model")  # the package folder of the shipped model configs
+_MODEL_NAME = re.compile(r"[A-Za-z0-9_-]+")
 
 
-# The paper's models, in its order (Table 1's rows). Laplace and Dirac blocks alternate with
-# average pooling blocks, starting and ending with the local operator (Sec. 6.2); with 15 blocks
-# that is 8 local blocks, giving Table 1's receptive fields 16 and 8. Another model is a
-# conf/model/<name>.yaml that gives its own `pattern` of operators (sn.nn.operators).
-MODELS = {
-    "mlp": ModelKind("MLP", ("identity",)),
-    "pointcloud": ModelKind("PointCloud", ("average",)),
-    "laplace": ModelKind("Laplace", ("laplace", "average")),
-    "dirac": ModelKind("Dirac", ("dirac", "average")),
-}
+@functools.cache
+def shipped_model(name: str) -> dict | None:
+    """conf/model/<name>.yaml as shipped with sn (None for a name it does not ship)."""
+    if not isinstance(name, str) or not _MODEL_NAME.fullmatch(name):  # a run folder's name is untrusted
+        return None
+    path = importlib.resources.files(MODEL_CONFIGS[0]).joinpath(MODEL_CONFIGS[1], f"{name}.yaml")
+    return yaml.safe_load(path.read_text()) if path.is_file() else None
 
 
 def model_label(name: str) -> str:
-    """A model's label in tables and figures (a name outside MODELS as it is)."""
-    return MODELS[name].label if name in MODELS else name
+    """A model's label in tables and figures: its shipped config's `label`, else the name."""
+    return (shipped_model(name) or {}).get("label", name)
 
 
 def paper_rank(name: str) -> int:
-    """A model's place in the paper's order; other models after them."""
-    return list(MODELS).index(name) if name in MODELS else len(MODELS)
+    """A model's place in Table 1's order (TABLE_1); other models after them."""
+    return TABLE_1.index(name) if name in TABLE_1 else len(TABLE_1)
+
+
+def with_declared_pattern(model: dict) -> dict:
+    """A model config as sn reads it now: one from before the models were configs (its name, no
+    `pattern`) takes its shipped config's pattern and label, which built the same network."""
+    shipped = shipped_model(model.get("name"))
+    if "pattern" in model or shipped is None:
+        return model
+    return {**model, "pattern": shipped["pattern"], "label": shipped["label"]}
 
 
 class SurfaceNetwork(nn.Module):
@@ -61,21 +73,22 @@ class SurfaceNetwork(nn.Module):
         face_update: str = "replace",
         pattern: Sequence[str] | None = None,
         norm: str = "batch",
+        label: str | None = None,
     ):
         super().__init__()
-        if pattern is None and name not in MODELS:
+        if pattern is None:
             raise ConfigError(
-                f"unknown model {name!r}; choose one of {list(MODELS)}, or give model.pattern, its "
-                f"operators (of {sorted(OPERATORS)}) repeated over the depth"
+                f"model {name!r} has no model.pattern: give its operators (of {sorted(OPERATORS)}), repeated "
+                "over the depth, as conf/model/*.yaml do"
             )
         if depth < 1 or width < 1:
             raise ConfigError(f"model.depth and model.width must be positive, got depth={depth}, width={width}")
-        pattern = MODELS[name].pattern if pattern is None else tuple(pattern)
+        pattern = tuple(pattern)
         unknown = sorted(set(pattern) - set(OPERATORS))
         if not pattern or unknown:
             raise ConfigError(f"model.pattern={list(pattern)}: name operators of {sorted(OPERATORS)}")
         operators = [OPERATORS[pattern[i % len(pattern)]] for i in range(depth)]
-        self.name = name
+        self.name, self.label = name, label or name
         self.width = width
         self.input = nn.Linear(in_channels, width)
         self.norm = check_norm(norm)

@@ -154,13 +154,24 @@ class SurfaceBlock(nn.Module):
         a = elu(x)
         per_mesh = self.half1.kind == "graph"  # only GraphNorm reads whose rows are whose
         first_rows = meshes.segments(self.first_rows) if per_mesh else None
-        h = self.half1(self.operator.first(a, faces, meshes), rows=first_rows)
+        h = self.half1(self._checked(self.operator.first(a, faces, meshes), "first"), rows=first_rows)
         activated = elu(h)
         rows = meshes.segments("vertices") if per_mesh else None
-        x = self.half2(self.operator.second(activated, a, meshes), residual=x, rows=rows)
+        x = self.half2(self._checked(self.operator.second(activated, a, meshes), "second"), residual=x, rows=rows)
         if self.operator.carries_faces:
             faces = FaceStream(h, activated) if self.face_update == "replace" else FaceStream.of(faces.values + h)
         return x, faces
+
+    def _checked(self, parts: list, half: str) -> list:
+        """`parts` when their channels add up to the operator's `widen` × width (Operator's contract)."""
+        channels = [part.shape[1] for part in parts]
+        if sum(channels) != self.half1.linear.in_features:
+            raise ValueError(
+                f"operator {self.operator.name!r}: its {half} half returned parts of {channels} channels, "
+                f"{sum(channels)} in all; its widen ({self.operator.widen}) × width ({self.half1.linear.out_features}) "
+                f"is {self.half1.linear.in_features}"
+            )
+        return parts
 
     def extra_repr(self) -> str:
         faces = f", face_update={self.face_update}" if self.operator.carries_faces else ""

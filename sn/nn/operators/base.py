@@ -32,7 +32,10 @@ class PerMesh:
 
 class FaceStream(NamedTuple):
     """Face features between face-carrying blocks, with their ELU: the block that writes them
-    computes it for its own second half, and the next such block's first half reuses it."""
+    computes it for its own second half, and the next such block's first half reuses it.
+
+    values     (F, width): the packed faces of the batch (MeshBatch.num_faces rows), before ELU;
+    activated  (F, width): elu(values)."""
 
     values: torch.Tensor
     activated: torch.Tensor
@@ -47,6 +50,15 @@ class Operator(nn.Module):
     parts of each half's input, which the block treats as concatenated (by default both halves
     `mix` their own input). Each block builds its own instance for its width, so parameters that
     an operator learns are that block's.
+
+    The contract, with N the batch's packed vertices, F its packed faces and W the width:
+      - every tensor a half receives is (rows, W), after ELU;
+      - each half returns a list of parts: dense (rows, c) tensors, or PerMesh parts of
+        (meshes, c) rows that stand for every vertex of their mesh;
+      - the parts' channels c add up to `widen` × W (SurfaceBlock refuses other sums, naming the
+        operator and the half);
+      - the first half's rows are F when the operator `carries_faces` (it writes the face
+        stream), else N; the second half's rows are always N, the block's output.
 
     A subclass states everything else about itself as class attributes:
       name           its key in OPERATORS, which a model's `pattern` names;
@@ -83,12 +95,18 @@ class Operator(nn.Module):
         """A ConfigError when this operator cannot work at `width` (none by default)."""
 
     def first(self, a: torch.Tensor, faces: FaceStream | None, meshes: MeshBatch) -> list[torch.Tensor | PerMesh]:
+        """The first half's parts, from the block's input `a` (N, W) and, for a face-carrying
+        operator, the incoming face stream (None before the first such block): (F, ·) parts when
+        the operator carries faces, else (N, ·)."""
         return self.mix(a, meshes)
 
     def second(self, b: torch.Tensor, a: torch.Tensor, meshes: MeshBatch) -> list[torch.Tensor | PerMesh]:
+        """The second half's (N, ·) parts, from the first half's output `b` (after ELU: (F, W) for a
+        face-carrying operator, else (N, W)) and the block's input `a` (N, W)."""
         return self.mix(b, meshes)
 
     def mix(self, x: torch.Tensor, meshes: MeshBatch) -> list[torch.Tensor | PerMesh]:
+        """Both halves' parts for an operator that treats them alike: from x (N, W), (N, ·) parts."""
         raise NotImplementedError(f"{type(self).__name__} defines neither mix nor first and second")
 
     def extra_repr(self) -> str:
@@ -96,8 +114,9 @@ class Operator(nn.Module):
 
 
 class QuaternionOperator(Operator):
-    """An operator on quaternion features (channel a·q + k is component a of quaternion k, as
-    sn.nn.sparse.apply_quaternion_operator reads them), so its width is a multiple of 4."""
+    """An operator on quaternion features: a (rows, W) tensor holds W / 4 quaternions per row,
+    channel a·(W/4) + k being component a (real, i, j, k) of quaternion k, as
+    sn.nn.sparse.apply_quaternion_operator reads them; so the width is a multiple of 4."""
 
     @classmethod
     def check_width(cls, width: int) -> None:

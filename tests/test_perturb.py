@@ -118,7 +118,7 @@ def test_a_turned_fall_moves_its_ground_truth_and_leaves_a_laplace_network_on_a_
         outputs = {}
         for name, sample in (("clean", clean), ("turned", turned)):
             meshes = collate_temporal([sample]).meshes
-            outputs[name] = (shipped_network(signal, meshes), mlp(torch.from_numpy(sample["inputs"].copy()), meshes))
+            outputs[name] = (network(signal, meshes), mlp(torch.from_numpy(sample["inputs"].copy()), meshes))
     (laplace_clean, mlp_clean), (laplace_turned, mlp_turned) = outputs["clean"], outputs["turned"]
     assert torch.allclose(laplace_clean, laplace_turned, atol=1e-4 * laplace_clean.abs().max().item())
     assert not torch.allclose(mlp_clean, mlp_turned, atol=1e-2)  # the positions did move

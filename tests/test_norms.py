@@ -17,9 +17,9 @@ from sn.nn import SurfaceNetwork, count_parameters
 from sn.nn.blocks import NormLinear
 from sn.nn.norms import GraphNorm
 from sn.nn.operators import PerMesh
-from sn.config import build_task, load_config, task_names
+from sn.config import build_task, load_config, model_names, task_names
 
-MODELS = ["mlp", "pointcloud", "laplace", "dirac", "learned"]
+MODELS = model_names()  # every model of conf/model
 
 
 def _batch(patches, operators):

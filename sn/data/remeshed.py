@@ -74,8 +74,8 @@ class ReferencedShapeStore(StoredShapes):
     """Stored shapes whose ground truth is their reference points: vertex references[a, i] of shape a
     is vertex references[b, i] of shape b, and no other vertex has any."""
 
-    def __init__(self, arrays, geodesics=None, hks=None, key=None):
-        super().__init__(arrays, geodesics, hks, key)
+    def __init__(self, arrays: dict[str, np.ndarray], *stores, **named):
+        super().__init__(arrays, *stores, **named)
         self.references = arrays["references"].astype(np.int64)
 
     def labels(

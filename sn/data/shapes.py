@@ -348,14 +348,8 @@ class ShapeStore(StoredShapes):
     """A published ShapeSet: the ground truth between two shapes of a family is where their
     vertices lie on the family's shared connectivity."""
 
-    def __init__(
-        self,
-        arrays: dict[str, np.ndarray],
-        geodesics: dict[str, np.ndarray] | None = None,
-        hks: np.ndarray | None = None,
-        key: str | None = None,
-    ):
-        super().__init__(arrays, geodesics, hks, key)
+    def __init__(self, arrays: dict[str, np.ndarray], *stores, **named):
+        super().__init__(arrays, *stores, **named)
         self.posed_vertices = Ragged.of(arrays, "posed", "posed_offsets")
         self.family_faces = Ragged.of(arrays, "family_faces", "family_face_offsets")
         self.location_face = Ragged.of(arrays, "location_face", "vertex_offsets")

@@ -20,7 +20,7 @@ from hydra.utils import get_class
 from sn.errors import UserError
 from sn.tasks.capabilities import Diagnoses, require
 from sn.checkpoints import load_checkpoint
-from sn.config import instantiate, load_config
+from sn.config import build_task, instantiate, load_config
 
 
 def diagnose(overrides: list[str], checkpoints: list[str], figure: str | None = None) -> dict:
@@ -35,7 +35,11 @@ def diagnosis(overrides: list[str], checkpoints: list[str], figure: str | None =
     for path in checkpoints:  # read by sn's weights-only reader first: a crafted one is its one message
         if Path(path).is_file():
             load_checkpoint(path, mmap=True)
-    return task, task.diagnose(instantiate(cfg.data, "data"), checkpoints, figure)
+    datamodule = instantiate(cfg.data, "data")
+    # The inputs the configured task reads (a correspondence task's heat kernel signature), so that
+    # the predictors that need them are measured too.
+    datamodule.request_inputs(build_task(cfg).required_inputs)
+    return task, task.diagnose(datamodule, checkpoints, figure)
 
 
 def main(argv=None) -> None:

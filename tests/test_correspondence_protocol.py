@@ -232,6 +232,13 @@ def test_diagnose_prints_the_matchers_that_need_no_learning(tmp_path):
         aligned
     )
     assert "| nearest_position |" in SiameseCorrespondence.diagnosis_text(report)
+    # With the signature as the task's input, its matcher too: unchanged by the test rotations.
+    signatures = [diagnose([*overrides, "task.inputs=hks", f"data.test_rotation={r}"], []) for r in ("none", "so3")]
+    clean, rotated = (report["matchers"]["nearest_hks"] for report in signatures)
+    assert (
+        clean["mean"] == pytest.approx(rotated["mean"]) and clean["accuracy_0.05"] > matchers["random"]["accuracy_0.05"]
+    )
+    assert "| nearest_hks |" in SiameseCorrespondence.diagnosis_text(signatures[0])
     diagnose(overrides, [], figure=str(tmp_path / "family.png"))
     from matplotlib.image import imread
 

@@ -305,11 +305,12 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
         lines = [
             f"{report['test_pairs']} test pairs, holdout={report['holdout']}, test_rotation={report['test_rotation']}",
             "",
-            "| matcher | " + " | ".join(terms) + " | mean error |",
-            "|---" * (len(terms) + 2) + "|",
+            "| matcher | " + " | ".join(terms) + " | mean error / diameter | mean error / √area ×100 |",
+            "|---" * (len(terms) + 3) + "|",
         ]
         for name, values in report["matchers"].items():
-            lines.append(f"| {name} | " + " | ".join(f"{values[t]:.3f}" for t in terms) + f" | {values['mean']:.4f} |")
+            cells = " | ".join(f"{values[t]:.3f}" for t in terms)
+            lines.append(f"| {name} | {cells} | {values['mean']:.4f} | {100 * values[SQRT_AREA_TERM]:.2f} |")
         lines += ["", *(f"{name}: {what}" for name, (_, what) in NO_LEARNING_MATCHERS.items())]
         return "\n".join(lines)
 

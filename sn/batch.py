@@ -151,12 +151,6 @@ class MeshBatch(TensorFields):
     def num_faces(self) -> int:
         return sum(self.face_counts)
 
-    def vertex_mesh(self) -> torch.Tensor:
-        """The mesh of each packed vertex, (num_vertices,), computed when asked for."""
-        return torch.repeat_interleave(
-            torch.arange(self.num_meshes, device=self.faces.device), self.vertex_count_tensor
-        )
-
     def segments(self, stream: str) -> Segments:
         """Which rows of `stream` ("vertices" or "faces") are whose: the face counts' tensor is made
         once per batch (MeshBatch.derived), so that a per-mesh norm in every block copies it once."""

@@ -98,7 +98,8 @@ def test_batches_pack_inputs_targets_and_operators(prepared):
     # The packed laplacian is block-diagonal: no entry couples two meshes.
     rows = torch.repeat_interleave(torch.arange(n), torch.diff(meshes.operator("laplacian").matrix.crow_indices()))
     cols = meshes.operator("laplacian").matrix.col_indices()
-    assert torch.equal(meshes.vertex_mesh()[rows], meshes.vertex_mesh()[cols])
+    mesh_of_vertex = torch.repeat_interleave(torch.arange(meshes.num_meshes), torch.tensor(meshes.vertex_counts))
+    assert torch.equal(mesh_of_vertex[rows], mesh_of_vertex[cols])
 
 
 def test_cache_is_reused_and_a_changed_config_never_is(prepared):

@@ -112,9 +112,9 @@ class Reported(abc.ABC):
     report_columns: ClassVar[tuple[Column, ...]] = (PARAMETERS,)
 
     @classmethod
+    @abc.abstractmethod
     def report_figure(cls, runs: FinishedRuns) -> np.ndarray | None:
-        """The models side by side (RGB), or None."""
-        return None
+        """The models side by side (RGB), or None where the runs recorded nothing to draw."""
 
 
 def report_columns_of(task: type) -> tuple[Column, ...]:

@@ -201,11 +201,11 @@ def measure(
         channels = {n.module.input.in_features for n in study.networks}
         signals = {c: torch.from_numpy(fixed_signal(V, c, signal, seed + index)) for c in channels}
         scale = {c: rms(x.numpy()) for c, x in signals.items()}
-        operators = _operators(V, F, names)
+        operators = operators_of(V, F, names)
         for network in study.networks:
             if network.weights == "random":
                 calibrate(network.module, V, F, operators, seed + 7919 * (index + 1))
-        meshes = _packed(F, len(V), operators)
+        meshes = packed_copies(F, len(V), operators)
         before = [_outputs(n.module, signals, meshes) for n in study.networks]
         for family, kind, deform, magnitude in _deformations(families):
             for draw in range(draws):
@@ -226,7 +226,7 @@ def measure(
                 summary = {"quality_min": float(triangle_quality(moved, F).min())} | {
                     f"{k}_{stat}": float(getattr(v, stat)()) for k, v in measures.items() for stat in ("max", "mean")
                 }
-                deformed = _packed(F, len(V), _operators(moved, F, names))
+                deformed = packed_copies(F, len(V), operators_of(moved, F, names))
                 for network, output in zip(study.networks, before):
                     change = _outputs(network.module, signals, deformed) - output
                     points.append(
@@ -254,11 +254,12 @@ def _deformations(families):
                 yield family, kind, deform, magnitude
 
 
-def _operators(V, F, names) -> dict:
+def operators_of(V, F, names) -> dict:
+    """The mesh's operators of `names` (none for a backbone that reads none)."""
     return mesh_operators(V, F, names) if names else {}
 
 
-def _packed(F, vertices: int, operators: dict, copies: int = 1):
+def packed_copies(F, vertices: int, operators: dict, copies: int = 1):
     """`copies` of one mesh packed in a batch, with its operators."""
     return pack_meshes([F] * copies, [vertices] * copies, [operators] * copies if operators else ())
 
@@ -276,7 +277,7 @@ def calibrate(module: torch.nn.Module, V: np.ndarray, F: np.ndarray, operators: 
     (V, F) with its `operators`, packed in one batch, each with its own Gaussian signal."""
     channels = module.input.in_features
     signals = [fixed_signal(V, channels, "noise", seed + k) for k in range(CALIBRATION_SIGNALS)]
-    meshes = _packed(F, len(V), operators, CALIBRATION_SIGNALS)
+    meshes = packed_copies(F, len(V), operators, CALIBRATION_SIGNALS)
     for norm in batch_norms(module):
         norm.reset_running_stats()
         norm.momentum = None  # a cumulative average: after one pass, that pass's statistics

@@ -116,3 +116,49 @@ def shipped_network(name: str, in_channels: int, out_channels: int, **settings):
 
     shipped = {k: v for k, v in shipped_model(name).items() if k in ("pattern", "label", "face_update")}
     return SurfaceNetwork(name, in_channels, out_channels, **{**shipped, **settings})
+
+
+# How near a bf16-mixed step must come to the float32 one (tests/test_precision.py, tests/test_cuda.py).
+LOSS_TOLERANCE = 1e-2
+GRADIENT_COSINE = 0.99
+
+
+def net_and_batch(task: str, model: str, patches, meshes: int = 8):
+    """A fresh network of `task` and a random batch of it on `meshes` real patches (the three of
+    conftest in turn: 120 to 330 vertices)."""
+    import torch
+
+    from sn.config import build_task, load_config
+    from sn.data.collate import pack_meshes
+    from sn.data.operators import mesh_operators
+
+    torch.manual_seed(0)
+    net = build_task(load_config([f"task={task}", f"model={model}", "model.width=32", "model.depth=4"]))
+    patches = [patches[k % len(patches)][:2] for k in range(meshes)]
+    ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
+    packed = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
+    return net, net.random_batch(packed), packed
+
+
+def temporal_module(cache_dir, **overrides):
+    """A small TemporalDataModule (camel to train, dino to test, 42 frames) computing the three operators."""
+    from sn.data.temporal import TemporalDataModule
+
+    settings = dict(
+        train_sources=["camel"],
+        test_sources=["dino"],
+        condition_frames=2,
+        predict_frames=40,
+        train_sequences=6,
+        test_sequences=2,
+        val_fraction=0.34,
+        batch_size=2,
+        num_workers=0,
+        generation_workers=2,
+        simulation={"frames": 42},
+        cache_dir=str(cache_dir),
+    )
+    settings.update(overrides)
+    dm = TemporalDataModule(**settings)
+    dm.request_operators(("laplacian", "dirac", "dirac_adj"))
+    return dm

@@ -86,11 +86,11 @@ def test_a_training_step_on_cuda_matches_the_cpu(task, model, monkeypatch):
 @pytest.mark.parametrize("task", TASKS)
 def test_a_bf16_mixed_step_on_cuda_gives_the_float32_loss_and_gradient(task, model, monkeypatch, patches):
     """tests/test_precision.py's step test, on CUDA: bf16 autocast against float32 on the GPU."""
-    from test_precision import GRADIENT_COSINE, LOSS_TOLERANCE, _net_and_batch
+    from conftest import GRADIENT_COSINE, LOSS_TOLERANCE, net_and_batch
 
     cpu_normal = torch.randn_like
     monkeypatch.setattr(torch, "randn_like", lambda x: cpu_normal(x, device="cpu").to(x.device))
-    net, batch, _ = _net_and_batch(task, model, patches)
+    net, batch, _ = net_and_batch(task, model, patches)
     net, batch = net.cuda(), batch.to("cuda")
     found = {}
     for bf16 in (False, True):

@@ -4,10 +4,9 @@ correspondence labels follow by location."""
 
 import igl
 import numpy as np
-from conftest import shipped_network
+from conftest import shipped_network, temporal_module
 import pytest
 import torch
-from test_temporal_data import _module as temporal_module
 
 from sn.data.operators import mesh_operators
 from sn.data.temporal import collate_temporal

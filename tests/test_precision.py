@@ -6,37 +6,22 @@ import math
 
 import pytest
 import torch
-from conftest import smoke_run
+from conftest import GRADIENT_COSINE, LOSS_TOLERANCE, net_and_batch, smoke_run
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import sn.batch
 import sn.nn.blocks
 import sn.nn.fused
 import sn.nn.sparse
-from sn.data.collate import pack_meshes
-from sn.data.operators import mesh_operators
 from sn.nn import TABLE_1
 
-from sn.config import build_task, load_config, model_names, task_names
+from sn.config import model_names, task_names
 
 TASKS = task_names()
+
+
 # One step of a fresh network at width 32, depth 4, on 8 real patches: bfloat16's 8-bit mantissa
 # moves the loss by well under 1 %.
-LOSS_TOLERANCE = 1e-2
-GRADIENT_COSINE = 0.99
-
-
-def _net_and_batch(task: str, model: str, patches, meshes: int = 8):
-    """A fresh network of `task` and a random batch of it on `meshes` real patches (the three of
-    conftest in turn: 120 to 330 vertices)."""
-    torch.manual_seed(0)
-    net = build_task(load_config([f"task={task}", f"model={model}", "model.width=32", "model.depth=4"]))
-    patches = [patches[k % len(patches)][:2] for k in range(meshes)]
-    ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
-    packed = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
-    return net, net.random_batch(packed), packed
-
-
 def _step(net, batch, bf16: bool) -> tuple[float, torch.Tensor]:
     net.zero_grad(set_to_none=True)
     torch.manual_seed(1)  # the VAE's posterior sample
@@ -52,7 +37,7 @@ def _step(net, batch, bf16: bool) -> tuple[float, torch.Tensor]:
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("model", model_names())
 def test_a_bf16_mixed_step_gives_the_float32_loss_and_gradient(task, model, patches):
-    net, batch, _ = _net_and_batch(task, model, patches)
+    net, batch, _ = net_and_batch(task, model, patches)
     loss32, grad32 = _step(net, batch, bf16=False)
     loss16, grad16 = _step(net, batch, bf16=True)
     assert math.isfinite(loss16) and abs(loss16 / loss32 - 1) < LOSS_TOLERANCE
@@ -62,7 +47,7 @@ def test_a_bf16_mixed_step_gives_the_float32_loss_and_gradient(task, model, patc
 
 @pytest.mark.parametrize(("task", "head"), [("vae", "posterior"), ("classification", "head")])
 def test_the_per_mesh_heads_run_in_float32_with_autocast_off_in_a_bf16_mixed_step(task, head, patches):
-    net, batch, _ = _net_and_batch(task, "mlp", patches)
+    net, batch, _ = net_and_batch(task, "mlp", patches)
     seen = []
     getattr(net, head).register_forward_hook(
         lambda module, inputs, output: seen.append((torch.is_autocast_enabled("cpu"), inputs[0].dtype, output.dtype))
@@ -81,7 +66,7 @@ def test_the_sparse_products_compute_in_float32_under_autocast(monkeypatch, patc
 
     monkeypatch.setattr(sn.nn.sparse, "csr_product", recording)
     for model in ("laplace", "dirac"):
-        net, batch, _ = _net_and_batch("temporal", model, patches, meshes=4)
+        net, batch, _ = net_and_batch("temporal", model, patches, meshes=4)
         _step(net, batch, bf16=True)
     assert len(seen) == 2 * 2 * 4  # per model: 2 blocks of its operator, 2 products each, forward and backward
     assert set(seen) == {(torch.float32, torch.float32)}
@@ -123,7 +108,7 @@ class _RowCasts(TorchDispatchMode):
 
 @pytest.mark.parametrize("model", model_names())
 def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches, monkeypatch):
-    net, batch, packed = _net_and_batch("temporal", model, patches, meshes=4)
+    net, batch, packed = net_and_batch("temporal", model, patches, meshes=4)
     n, f = packed.num_vertices, packed.num_faces
     fused_parts = []
     folded = sn.nn.blocks.folded_norm_linear

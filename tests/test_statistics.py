@@ -221,9 +221,9 @@ BATCHES = 3
 
 
 def _net_and_batches(patches):
-    from test_precision import _net_and_batch
+    from conftest import net_and_batch
 
-    net, _, packed = _net_and_batch("temporal", "dirac", patches, meshes=4)
+    net, _, packed = net_and_batch("temporal", "dirac", patches, meshes=4)
     torch.manual_seed(7)
     return net, [net.random_batch(packed) for _ in range(BATCHES)]
 

@@ -140,9 +140,9 @@ class _TensorsFromPythonData(TorchDispatchMode):
 def test_a_training_step_makes_no_tensor_from_python_data(task, model, patches):
     # On CUDA each such tensor is a blocking host-to-device copy, which waits for the stream: the
     # per-mesh counts that broadcasting and the per-mesh BatchNorm need travel with the batch.
-    from test_precision import _net_and_batch
+    from conftest import net_and_batch
 
-    net, batch, _ = _net_and_batch(task, model, patches, meshes=4)
+    net, batch, _ = net_and_batch(task, model, patches, meshes=4)
     made = _TensorsFromPythonData()
     with made:
         net.loss(batch).mean().backward()

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from conftest import temporal_module
 
 import sn.data.falls
 import sn.data.sources
@@ -12,31 +13,10 @@ from sn.geometry.patches import PatchParams
 from sn.geometry.simulate import FallParams, fall_sequence
 
 
-def _module(cache_dir, **overrides):
-    settings = dict(
-        train_sources=["camel"],
-        test_sources=["dino"],
-        condition_frames=2,
-        predict_frames=40,
-        train_sequences=6,
-        test_sequences=2,
-        val_fraction=0.34,
-        batch_size=2,
-        num_workers=0,
-        generation_workers=2,
-        simulation={"frames": 42},
-        cache_dir=str(cache_dir),
-    )
-    settings.update(overrides)
-    dm = TemporalDataModule(**settings)
-    dm.request_operators(("laplacian", "dirac", "dirac_adj"))
-    return dm
-
-
 @pytest.fixture(scope="module")
 def prepared(tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
-    dm = _module(cache)
+    dm = temporal_module(cache)
     dm.prepare_data()
     dm.setup()
     return dm, cache
@@ -65,7 +45,7 @@ def test_operators_are_requested_before_setup(prepared, tmp_path):
     with pytest.raises(RuntimeError, match="before setup"):
         dm.request_operators(("laplacian",))
     with pytest.raises(ValueError, match="unknown operators"):
-        _module(tmp_path).request_operators(("gradient",))
+        temporal_module(tmp_path).request_operators(("gradient",))
 
 
 def test_batches_pack_inputs_targets_and_operators(prepared):
@@ -106,7 +86,7 @@ def test_cache_is_reused_and_a_changed_config_never_is(prepared):
     dm, cache = prepared
     path = dm.split("train").path
     stamp = (path / "manifest.json").stat().st_mtime_ns
-    again = _module(cache)
+    again = temporal_module(cache)
     again.prepare_data()
     assert (path / "manifest.json").stat().st_mtime_ns == stamp
     for change in (
@@ -117,7 +97,7 @@ def test_cache_is_reused_and_a_changed_config_never_is(prepared):
         {"train_sources": ["bull"]},
         {"source_edge_length": 0.02},
     ):
-        other = _module(cache, **change)
+        other = temporal_module(cache, **change)
         assert other.split("train").path != path, change
 
 
@@ -129,12 +109,12 @@ def test_each_store_has_its_own_format_version(prepared, monkeypatch):
     stamps = [(p / "manifest.json").stat().st_mtime_ns for p in sources]
     path = dm.split("train").path
     monkeypatch.setattr(sn.data.falls, "FORMAT_VERSION", sn.data.falls.FORMAT_VERSION + 1)
-    bumped = _module(cache)
+    bumped = temporal_module(cache)
     assert bumped.split("train").path != path
     assert sorted((cache / "sources").iterdir()) == sources
     assert [(p / "manifest.json").stat().st_mtime_ns for p in sources] == stamps
     monkeypatch.setattr(sn.data.sources, "FORMAT_VERSION", sn.data.sources.FORMAT_VERSION + 1)
-    _module(cache).sources("test")
+    temporal_module(cache).sources("test")
     assert len(list((cache / "sources").iterdir())) == len(sources) + 1
 
 
@@ -148,7 +128,7 @@ def test_corrupted_cache_is_refused_with_the_fix(prepared, tmp_path):
         data[-3] ^= 0x55
         frames.write_bytes(bytes(data))
         with pytest.raises(CacheError, match=f"delete {path}"):
-            _module(cache).setup()
+            temporal_module(cache).setup()
     finally:
         frames.write_bytes(original)
 
@@ -158,7 +138,7 @@ def test_user_mesh_folder_replaces_the_cgal_archive(tmp_path):
     folder.mkdir()
     trimesh.creation.icosphere(subdivisions=4).export(folder / "ball.obj")
     trimesh.creation.capsule(height=1.0, radius=0.4, count=[48, 48]).export(folder / "pill.ply")
-    dm = _module(
+    dm = temporal_module(
         tmp_path / "cache",
         source_folder=str(folder),
         train_sources=["ball"],
@@ -170,7 +150,7 @@ def test_user_mesh_folder_replaces_the_cgal_archive(tmp_path):
     batch = next(iter(dm.test_dataloader()))
     assert batch.inputs.shape[1] == 6 and 60 <= batch.meshes.vertex_counts[0] <= 160
     with pytest.raises(MeshError, match="no mesh named 'cube'"):
-        _module(
+        temporal_module(
             tmp_path / "cache", source_folder=str(folder), train_sources=["cube"], test_sources=["pill"]
         ).prepare_data()
 
@@ -185,16 +165,16 @@ def test_swapping_two_source_files_never_reuses_the_prepared_sources(tmp_path):
     settings = dict(
         source_folder=str(folder), train_sources=["ball", "pill"], test_sources=["box"], source_edge_length=None
     )
-    before = _module(tmp_path / "cache", **settings).split("train").path
+    before = temporal_module(tmp_path / "cache", **settings).split("train").path
     contents = ball.read_bytes(), pill.read_bytes()
     ball.write_bytes(contents[1])
     pill.write_bytes(contents[0])
-    assert _module(tmp_path / "cache", **settings).split("train").path != before
+    assert temporal_module(tmp_path / "cache", **settings).split("train").path != before
 
 
 def test_overlapping_sources_are_refused(tmp_path):
     with pytest.raises(ValueError, match="disjoint"):
-        _module(tmp_path, train_sources=["camel", "dino"], test_sources=["dino"])
+        temporal_module(tmp_path, train_sources=["camel", "dino"], test_sources=["dino"])
 
 
 def _turning_sequences(patches, frames: int) -> dict[str, np.ndarray]:
@@ -258,7 +238,7 @@ def _unpacked(arrays):
 
 
 def test_window_offsets_start_training_at_every_offset_and_test_window_k_at_k_mod_offsets(prepared):
-    dm = _module(prepared[1], predict_frames=10, window_offsets=8)
+    dm = temporal_module(prepared[1], predict_frames=10, window_offsets=8)
     dm.prepare_data()
     dm.setup()
     train, val, test = (dm.datasets[s] for s in ("train", "val", "test"))
@@ -281,7 +261,7 @@ def test_window_offsets_that_do_not_fit_are_refused_naming_the_key(prepared, ove
     from sn.errors import ConfigError
 
     with pytest.raises(ConfigError, match=named):
-        dm = _module(prepared[1], **overrides)
+        dm = temporal_module(prepared[1], **overrides)
         dm.setup()
 
 

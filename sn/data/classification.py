@@ -86,7 +86,7 @@ class ClassificationDataModule(MeshDataModule):
 
     perturbs_test = True
     collate = staticmethod(collate_shapes)
-    TRAINING_ONLY_KEYS = ("augment", "val_fraction")
+    TRAINING_ONLY_KEYS = ("augment",)
     CHECKPOINT_KEYS = ("shapes",)  # the classes, in the order of the classifier's outputs
 
     def __init__(
@@ -113,7 +113,7 @@ class ClassificationDataModule(MeshDataModule):
         seed: int = 0,
         verify_cache: bool = True,
     ):
-        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
+        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache, generation_workers)
         if len(shapes) < 2 or len(set(shapes)) < len(shapes):
             raise ConfigError(f"data.shapes={list(shapes)}: name at least two different meshes, one class each")
         if holdout not in HOLDOUTS:
@@ -152,7 +152,6 @@ class ClassificationDataModule(MeshDataModule):
             parameters(SubjectParams, subject, "data.subject"),
         )
         self.source_folder, self.cgal_archive, self.source_edge_length = source_folder, cgal_archive, source_edge_length
-        self.generation_workers = generation_workers
         self._shape_set = None
         self.store: ShapeStore | None = None
 
@@ -190,9 +189,7 @@ class ClassificationDataModule(MeshDataModule):
         if not shape_set.path.exists():
             shape_set.generate(self.generation_workers)
 
-    def setup(self, stage: str | None = None) -> None:
-        if self.datasets:
-            return
+    def build_datasets(self) -> dict:
         self.store = ShapeStore(
             read_store(self.shape_set().path, FORMAT_VERSION, self.verify_cache)[0], key=self.shape_set().key
         )
@@ -206,12 +203,11 @@ class ClassificationDataModule(MeshDataModule):
         if self.test_perturbation is not None:  # the label, a family, needs no carrying
             seeds = self.perturbation_seeds(len(self.store))
             test_store = PerturbedShapes(self.store, splits["test"], self.test_perturbation, seeds, self.up_axis)
-        self.datasets = {
+        return {
             "train": shapes(splits["train"][train], rotation=self.augment_rotation),
             "val": shapes(splits["train"][val]),
             "test": shapes(splits["test"], test_store),
         }
-        self.store_fixed_operators()
 
     def summary(self) -> dict:
         """What results.json records of the data: classes, shapes per split, mean vertex count."""

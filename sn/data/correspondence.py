@@ -267,7 +267,7 @@ class CorrespondenceDataModule(MeshDataModule):
 
     collate = staticmethod(collate_pairs)
     perturbs_test = True
-    TRAINING_ONLY_KEYS = ("augment", "val_fraction")
+    TRAINING_ONLY_KEYS = ("augment",)
 
     def __init__(
         self,
@@ -301,7 +301,7 @@ class CorrespondenceDataModule(MeshDataModule):
         seed: int = 0,
         verify_cache: bool = True,
     ):
-        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
+        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache, generation_workers)
         if holdout not in HOLDOUTS:
             raise ConfigError(
                 f"data.holdout={holdout!r}: choose 'subjects' (test on held-out subjects, the "
@@ -338,7 +338,6 @@ class CorrespondenceDataModule(MeshDataModule):
         self.test_rotation, self.up_axis = test_rotation, up_axis
         self.source_folder, self.cgal_archive = source_folder, cgal_archive
         self.source_edge_length = source_edge_length
-        self.generation_workers = generation_workers
         self.hks_params: HKSParams | None = None
         self._shape_set: ShapeSet | RemeshedBenchmark | None = None
         self.store: StoredShapes | PerturbedShapes | None = None
@@ -450,9 +449,7 @@ class CorrespondenceDataModule(MeshDataModule):
             int(k): random_rotation(np.random.default_rng(seeds[k]), self.test_rotation, self.up_axis) for k in shapes
         }
 
-    def setup(self, stage: str | None = None) -> None:
-        if self.datasets:
-            return
+    def build_datasets(self) -> dict:
         shape_set, splits = self.shape_set(), self.split_shapes()
         arrays = read_store(shape_set.path, FORMAT_VERSION, self.verify_cache)[0]
         geodesics = read_store(shape_set.geodesics_path(splits["test"]), FORMAT_VERSION, self.verify_cache)[0]
@@ -483,12 +480,11 @@ class CorrespondenceDataModule(MeshDataModule):
                 **kw,
             )
 
-        self.datasets = {
+        return {
             "train": pairs(train_pairs[train], rotation=self.augment_rotation),
             "val": pairs(train_pairs[val]),
             "test": pairs(test_pairs, self.store, fixed_rotations=self.test_rotations(splits["test"])),
         }
-        self.store_fixed_operators()
 
     def perturbed(self, store: ShapeStore, test: np.ndarray) -> PerturbedShapes:
         """The store with its test shapes perturbed (perturb_test), each drawn from its own seed."""

@@ -205,7 +205,7 @@ class MeshMNISTDataModule(MeshDataModule):
 
     collate = staticmethod(collate_height_fields)
 
-    TRAINING_ONLY_KEYS = ("val_fraction", "train_images", "train_triangulations", "resample")
+    TRAINING_ONLY_KEYS = ("train_images", "train_triangulations", "resample")
 
     def __init__(
         self,
@@ -225,7 +225,7 @@ class MeshMNISTDataModule(MeshDataModule):
         seed: int = 0,
         verify_cache: bool = True,
     ):
-        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
+        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache, generation_workers)
         if height <= 0:
             raise ConfigError(f"data.height must be positive (z = height · grey value), got {height}")
         for key, value in (
@@ -243,7 +243,6 @@ class MeshMNISTDataModule(MeshDataModule):
             raise ConfigError(f"data.triangulation: {err}; its keys are those of TriangulationParams") from None
         self.bank_sizes = {"train": train_triangulations, "test": test_triangulations}
         self.resample = resample
-        self.generation_workers = generation_workers
 
     def images(self, split: str) -> tuple[np.ndarray, np.ndarray]:
         """The split's (images, labels), cut to the configured count."""
@@ -277,9 +276,7 @@ class MeshMNISTDataModule(MeshDataModule):
         if missing:
             generate_banks(missing, self.generation_workers)
 
-    def setup(self, stage: str | None = None) -> None:
-        if self.datasets:
-            return
+    def build_datasets(self) -> dict:
         (train_images, train_labels), (test_images, test_labels) = self.images("train"), self.images("test")
         train_bank, test_bank = (self.bank(split).read(self.verify_cache) for split in ("train", "test"))
         train, val = self.split_validation(len(train_images))
@@ -299,7 +296,7 @@ class MeshMNISTDataModule(MeshDataModule):
                 bank_key=self.bank(split).path.name,
             )
 
-        self.datasets = {
+        return {
             "train": dataset(
                 train_images[train],
                 train_labels[train],
@@ -312,4 +309,3 @@ class MeshMNISTDataModule(MeshDataModule):
             ),
             "test": dataset(test_images, test_labels, test_bank, fixed("test", len(test_images), test_bank), "test"),
         }
-        self.store_fixed_operators()

@@ -70,12 +70,11 @@ class TrainingOrder(RandomSampler):
 
 
 class MeshDataModule(L.LightningDataModule):
-    """Subclasses generate and cache their data in `prepare_data`, fill `self.datasets`
-    ("train", "val", "test") in `setup` and end it with `store_fixed_operators()`, and set
-    `collate` to their batch's collate function."""
+    """Subclasses generate and cache their data in `prepare_data`, return the datasets ("train",
+    "val", "test") from `build_datasets`, which `setup` calls once, and set `collate` to their
+    batch's collate function. Their TRAINING_ONLY_KEYS add to this class's."""
 
     collate: Callable[[list], object]
-    generation_workers: int | None = None
     # Keys that change how the data loads, never what a split holds.
     LOADING_KEYS: tuple[str, ...] = ("batch_size", "num_workers", "generation_workers", "cache_dir", "verify_cache")
     # Keys that change what training sees and never the test: sn.evaluate refuses them (an evaluation
@@ -84,6 +83,11 @@ class MeshDataModule(L.LightningDataModule):
     # Keys that the checkpoint's outputs are defined by (a classifier's class list): sn.evaluate
     # refuses a change, which would score the outputs against other meanings.
     CHECKPOINT_KEYS: tuple[str, ...] = ()
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__.get("TRAINING_ONLY_KEYS", ())
+        cls.TRAINING_ONLY_KEYS = tuple(dict.fromkeys((*MeshDataModule.TRAINING_ONLY_KEYS, *own)))
 
     @classmethod
     def test_data_config(cls, data: dict) -> dict:
@@ -107,6 +111,7 @@ class MeshDataModule(L.LightningDataModule):
         cache_dir: str | None,
         seed: int,
         verify_cache: bool = True,
+        generation_workers: int | None = None,
     ):
         super().__init__()
         if batch_size < 1:
@@ -122,12 +127,24 @@ class MeshDataModule(L.LightningDataModule):
                 f"data.cache_dir={cache_dir} is a file; give a folder for the data cache, or null for the default"
             )
         self.seed, self.verify_cache = seed, verify_cache
+        self.generation_workers = generation_workers  # None: all cores
         self.operators: tuple[str, ...] = ()
         self.datasets: dict[str, Dataset] = {}
         self.test_perturbation: Perturbation | None = None
         self.splits_used: tuple[str, ...] = ("train", "test")
         self._training_order: TrainingOrder | None = None
         self._continue_order: tuple[int, int] | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        # Lightning calls setup again for trainer.test; the stores are read and verified once.
+        if self.datasets:
+            return
+        self.datasets = self.build_datasets()
+        self.store_fixed_operators()
+
+    def build_datasets(self) -> dict[str, Dataset]:
+        """The splits ("train", "val", "test"), from the data that prepare_data cached."""
+        raise NotImplementedError(f"{type(self).__name__} builds no datasets")
 
     def test_only(self) -> None:
         """Prepare and set up the test split alone: an evaluation reads no training data, so it needs

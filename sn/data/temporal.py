@@ -160,7 +160,7 @@ class TemporalDataModule(MeshDataModule):
     collate = staticmethod(collate_temporal)
     perturbs_test = True
 
-    TRAINING_ONLY_KEYS = ("val_fraction", "train_sources", "train_sequences")
+    TRAINING_ONLY_KEYS = ("train_sources", "train_sequences")
 
     def __init__(
         self,
@@ -184,7 +184,7 @@ class TemporalDataModule(MeshDataModule):
         seed: int = 0,
         verify_cache: bool = True,
     ):
-        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache)
+        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache, generation_workers)
         if not train_sources or not test_sources:
             raise ConfigError("data.train_sources and data.test_sources must both name at least one mesh")
         overlap = set(train_sources) & set(test_sources)
@@ -219,7 +219,6 @@ class TemporalDataModule(MeshDataModule):
             )
         self.condition, self.predict = condition_frames, predict_frames
         self.window_offsets = window_offsets
-        self.generation_workers = generation_workers
         self._sources: dict[str, list[SourceMesh]] = {}
 
     def sources(self, split: str) -> list[SourceMesh]:
@@ -252,22 +251,21 @@ class TemporalDataModule(MeshDataModule):
         if missing:
             generate_falls(missing, self.generation_workers)
 
-    def setup(self, stage: str | None = None) -> None:
-        if self.datasets:  # Lightning calls setup again for trainer.test; the stores are verified once
-            return
+    def build_datasets(self) -> dict:
         stores = {
             split: read_store(self.split(split).path, FORMAT_VERSION, self.verify_cache) for split in self.splits_used
         }
+        datasets = {}
         if "train" in stores:
             train, train_meta = stores["train"]
             train_indices, val_indices = self.split_validation(len(train["seeds"]))
-            self.datasets = {
+            datasets = {
                 "train": self._dataset(train, train_meta, *self.every_window(train_indices)),
                 "val": self._dataset(train, train_meta, *self.one_window_each(val_indices)),
             }
         test, test_meta = stores["test"]
         test_indices, test_starts = self.one_window_each(np.arange(len(test["seeds"])))
-        self.datasets |= {
+        return datasets | {
             "test": (
                 self._dataset(test, test_meta, test_indices, test_starts)
                 if self.test_perturbation is None
@@ -282,7 +280,6 @@ class TemporalDataModule(MeshDataModule):
                 )
             ),
         }
-        self.store_fixed_operators()
 
     def perturbed(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The test sequences, each perturbed as planned on its first frame (the patch at rest) and

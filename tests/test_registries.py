@@ -85,3 +85,15 @@ def test_a_task_that_declares_a_capability_without_its_members_cannot_be_built()
     with pytest.raises(ConfigError, match=r"sn.diagnose: the vae task \(HeightFieldVAE\) does not offer Diagnoses"):
         require(_task_class("vae"), Diagnoses)
     require(TemporalPredictor, Diagnoses)
+
+
+@pytest.mark.parametrize("task", task_names())
+def test_every_data_module_builds_its_splits_through_the_base_class(task):
+    from sn.data.module import MeshDataModule
+
+    kind = get_class(load_config([f"task={task}"]).data._target_)
+    assert issubclass(kind, MeshDataModule) and "build_datasets" in vars(kind)
+    assert "setup" not in vars(kind), "MeshDataModule.setup builds the splits once and stores their operators"
+    assert "val_fraction" in kind.TRAINING_ONLY_KEYS and len(set(kind.TRAINING_ONLY_KEYS)) == len(
+        kind.TRAINING_ONLY_KEYS
+    )

@@ -6,8 +6,7 @@ from __future__ import annotations
 # AMX and AVX-512 BF16 multiply bf16 matrices in hardware; without either, bf16 GEMMs are emulated
 # in float32 units.
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")
-# Measured in docs/results/performance.md: a bf16-mixed training step on a 2-core AMD EPYC with AVX2 only.
-SLOW_BF16 = "10 to 13.5 times as long as a float32 step on a 2-core AVX2-only AMD EPYC (docs/results/performance.md)"
+SLOW_BF16 = "an order of magnitude longer than a float32 step (docs/results/performance.md measures it)"
 
 
 def cpu_name_and_bf16_flags() -> dict:

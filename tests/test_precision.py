@@ -138,7 +138,10 @@ def test_bf16_mixed_on_a_cpu_without_bf16_units_is_warned_of_naming_the_flags_an
 
     without = {"cpu": "AMD EPYC", "cpu_bf16_flags": []}
     message = slow_bf16_warning("bf16-mixed", "cpu", without)
-    assert "without amx_bf16 or avx512_bf16 (AMD EPYC)" in message and "10 to 13.5 times" in message
+    assert (
+        "without amx_bf16 or avx512_bf16 (AMD EPYC)" in message
+        and "an order of magnitude longer than a float32 step" in message
+    )
     assert message.endswith("trainer.precision=32-true is the fast choice here")
     assert slow_bf16_warning("bf16-mixed", "cpu", {"cpu": "Xeon", "cpu_bf16_flags": ["amx_bf16"]}) is None
     assert slow_bf16_warning("bf16-mixed", "cuda", without) is None

@@ -1,4 +1,4 @@
-"""What "stopped improving" means (issue 33), and the callback that stops training by it.
+"""What "stopped improving" means, and the callback that stops training by it.
 
 A run has stopped improving when, over the last fifth of its steps, the fitted line of its
 training loss shows no trend (scipy's linregress, two-sided, p >= SIGNIFICANCE) and the fitted
@@ -7,8 +7,8 @@ improving?" table applies it to a finished run's logged curves; `StopWhenStopped
 applies the same function at each validation to the curves so far, so that a run it stops is one
 the report calls stopped.
 
-Why the validation set does not carry the test of the slope: it is small (40 temporal
-sequences, validated every few hundred steps), while the training loss is logged every few
+Why the validation set does not carry the test of the slope: it is small (a few dozen
+samples, validated every few hundred steps), while the training loss is logged every few
 steps. Why the median and not the mean: one validation sample that blows up can move the mean
 against the rest (docs/results/temporal-diagnosis.md)."""
 

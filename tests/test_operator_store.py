@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import sn.data.meshmnist
 import sn.data.operators
 import sn.data.shapes
 import sn.data.temporal
@@ -22,7 +23,7 @@ from sn.data.operators import (
     operator_store_path,
 )
 from sn.nn import OPERATORS
-from sn.config import build_data, build_task, load_config
+from sn.config import build_data, build_task, load_config, task_names
 
 
 def _refuse(*args, **kwargs):
@@ -140,11 +141,28 @@ def _shapes_operators(sample):
     ]
 
 
+def _height_field_operators(sample):
+    return [
+        (sample["positions"], sample["faces"], sample["surface_operators"]),
+        (sample["flat_positions"], sample["faces"], sample["flat_operators"]),
+    ]
+
+
 READS = {  # task: (how a sample's meshes and operators are read, the splits whose draws are fixed)
     "temporal": (lambda s: [(s["last_frame"], s["faces"], s["operators"])], ("train", "val", "test")),
     "correspondence": (_shapes_operators, ("val", "test")),
     "classification": (_shapes_operators, ("train", "val", "test")),
+    # Training draws a new triangulation of each image (data.resample): its operators are computed.
+    "vae": (_height_field_operators, ("val", "test")),
 }
+# How near the stored operators come to ones computed here from the sample's float32 positions: the
+# height fields' stores are computed from their float64 heights, which float32 rounds by up to 1.3e-6
+# of the largest entry.
+TOLERANCE = {"vae": 5e-6}
+
+
+def test_the_stored_operators_test_covers_every_task():
+    assert set(READS) == set(task_names()), "add the new task's reader to READS"
 
 
 @pytest.mark.parametrize("task", sorted(READS))
@@ -157,14 +175,16 @@ def test_every_fixed_mesh_of_a_task_reads_its_stored_operators(task, cache_dir, 
     datamodule.prepare_data()
     datamodule.setup()
     read, fixed = READS[task]
-    for module in (sn.data.temporal, sn.data.shapes):
+    for module in (sn.data.temporal, sn.data.shapes, sn.data.meshmnist):
         monkeypatch.setattr(module, "mesh_operators", _refuse)
     for split in fixed:
         sample = datamodule.datasets[split][0]
         for V, F, operators in read(sample):
             fresh = sn.data.operators.mesh_operators(V.astype(np.float64), F, operators)
             assert operators.keys() == {"dirac", "dirac_adj"}
-            assert all(abs(operators[n] - fresh[n]).max() <= 1e-6 * abs(fresh[n]).max() for n in operators)
+            assert all(
+                abs(operators[n] - fresh[n]).max() <= TOLERANCE.get(task, 1e-6) * abs(fresh[n]).max() for n in operators
+            )
     if task == "correspondence":  # each training draw turns the shapes anew: it computes their operators
         with pytest.raises(RuntimeError, match="computed"):
             datamodule.datasets["train"][0]

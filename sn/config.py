@@ -147,15 +147,17 @@ def check_arguments(node, key: str) -> None:
 
 def instantiate(node, key: str | None = None, **kwargs):
     """hydra.utils.instantiate, re-raising a constructor's own error (which names the
-    config key and the fix) instead of Hydra's wrapper around it. With `key`, the config node's
+    config key and the fix) instead of Hydra's wrapper around it, and a SIGTERM that arrived
+    while it ran (sn.signals.sigterm_raises) as the command's own. With `key`, the config node's
     name, its entries are checked against the constructor first (check_arguments)."""
     if key is not None and "_target_" in node:
         check_arguments(node, key)
     try:
         return hydra_instantiate(node, **kwargs)
     except InstantiationException as err:
-        if isinstance(err.__cause__, (ValueError, TypeError, OSError)):
-            raise err.__cause__ from None
+        cause = err.__cause__
+        if isinstance(cause, (ValueError, TypeError, OSError)) or getattr(cause, "from_sigterm", False):
+            raise cause from None
         raise
 
 

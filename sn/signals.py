@@ -24,7 +24,9 @@ def sigterm_raises(exception: type[BaseException]):
         return
 
     def raise_it(signum, frame):
-        raise exception(f"SIGTERM (signal {signum})")
+        error = exception(f"SIGTERM (signal {signum})")
+        error.from_sigterm = True  # whatever wraps it (Hydra's instantiate) passes it on as it is
+        raise error
 
     previous = signal.signal(signal.SIGTERM, raise_it)
     try:

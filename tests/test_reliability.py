@@ -454,3 +454,25 @@ def test_checkpoints_are_replaced_whole_or_not_at_all(tmp_path, cache_dir, monke
     monkeypatch.undo()
     assert (run / CHECKPOINT).read_bytes() == before
     assert [p.name for p in (run / CHECKPOINT).parent.iterdir()] == ["last.ckpt"]
+
+
+def test_a_sigterm_while_a_config_node_is_built_is_the_commands_own_exception():
+    """Hydra wraps whatever a constructor raises; a SIGTERM that lands there must still reach the
+    command as the exception it handles (sn.evaluate's Terminated), with no Hydra traceback."""
+    import os
+    import signal
+    import threading
+
+    from hydra.errors import InstantiationException
+
+    from sn.config import instantiate
+    from sn.signals import sigterm_raises
+
+    class Stopped(Exception):
+        pass
+
+    timer = threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGTERM))
+    with pytest.raises(Stopped, match="SIGTERM") as caught, sigterm_raises(Stopped):
+        timer.start()
+        instantiate({"_target_": "time.sleep", "_args_": [5]})
+    assert not isinstance(caught.value, InstantiationException)

@@ -1,4 +1,4 @@
-"""Packed mesh batches: meshes concatenated along the vertex/face axis, operators
+"""Packed mesh batches: meshes concatenated along the vertex/face axis, sparse mesh fields
 block-diagonal, no padding. Torch only; `sn.nn` and `sn.data` both build on it."""
 
 from __future__ import annotations
@@ -6,15 +6,18 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field, fields, replace
+import dataclasses
+from dataclasses import dataclass, replace
 
+import numpy as np
+import scipy.sparse as sp
 import torch
 
 
 @contextmanager
 def quiet_sparse_csr_warnings() -> Iterator[None]:
     """Silence torch's beta and invariant-check warnings about the CSR tensors that packing
-    builds (once per process, so once in every DataLoader worker): the operators are valid
+    builds (once per process, so once in every DataLoader worker): the matrices are valid
     CSR by construction."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
@@ -32,27 +35,50 @@ def quiet_sparse_csr_transport_warnings() -> None:
 
 
 @dataclass
-class SparseOperator:
+class SparseMatrix:
     """A sparse CSR matrix kept with its transpose, so both the forward product and
     the backward product (gradient w.r.t. the dense input) are plain CSR matmuls."""
 
     matrix: torch.Tensor
     transpose: torch.Tensor
 
+    @classmethod
+    def of(cls, matrix: sp.spmatrix) -> "SparseMatrix":
+        """A scipy matrix and its transpose as float32 torch CSR tensors."""
+        matrix = sp.csr_matrix(matrix)
+        return cls(csr_tensor(matrix), csr_tensor(matrix.T.tocsr()))
+
     @property
     def shape(self) -> torch.Size:
         return self.matrix.shape
 
-    def to(self, *args, **kwargs) -> "SparseOperator":
+    def to(self, *args, **kwargs) -> "SparseMatrix":
         with quiet_sparse_csr_warnings():
-            return SparseOperator(self.matrix.to(*args, **kwargs), self.transpose.to(*args, **kwargs))
+            return SparseMatrix(self.matrix.to(*args, **kwargs), self.transpose.to(*args, **kwargs))
 
-    def pin_memory(self) -> "SparseOperator":
+    def pin_memory(self) -> "SparseMatrix":
         # torch has no pin_memory for sparse CSR: pin its three component arrays.
-        return SparseOperator(_pin_csr(self.matrix), _pin_csr(self.transpose))
+        return SparseMatrix(_pin_csr(self.matrix), _pin_csr(self.transpose))
 
     def dense(self) -> torch.Tensor:
         return self.matrix.to_dense()
+
+
+def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
+    matrix = sp.csr_matrix(matrix)
+    matrix.sort_indices()
+    # 32-bit indices where they fit: with 64-bit ones, torch's CPU product (MKL's, 32-bit) copies
+    # the indices and values on every call (docs/results/performance.md, design measurements).
+    index = np.int32 if matrix.nnz < 2**31 and max(matrix.shape) < 2**31 else np.int64
+    # scipy already guarantees a valid CSR layout, so torch's checks are skipped.
+    with quiet_sparse_csr_warnings():
+        return torch.sparse_csr_tensor(
+            torch.from_numpy(matrix.indptr.astype(index)),
+            torch.from_numpy(matrix.indices.astype(index)),
+            torch.from_numpy(matrix.data.astype(np.float32)),
+            size=matrix.shape,
+            check_invariants=False,
+        )
 
 
 def _pin_csr(m: torch.Tensor) -> torch.Tensor:
@@ -67,14 +93,16 @@ class TensorFields:
     (Lightning moves any object with a `to` method), nested batches included."""
 
     def to(self, *args, **kwargs):
-        return replace(self, **{f.name: _move(getattr(self, f.name), "to", *args, **kwargs) for f in fields(self)})
+        return replace(
+            self, **{f.name: _move(getattr(self, f.name), "to", *args, **kwargs) for f in dataclasses.fields(self)}
+        )
 
     def pin_memory(self):
-        return replace(self, **{f.name: _move(getattr(self, f.name), "pin_memory") for f in fields(self)})
+        return replace(self, **{f.name: _move(getattr(self, f.name), "pin_memory") for f in dataclasses.fields(self)})
 
 
 def _move(value, method, *args, **kwargs):
-    if isinstance(value, (torch.Tensor, SparseOperator, TensorFields)):
+    if isinstance(value, (torch.Tensor, SparseMatrix, TensorFields)):
         return getattr(value, method)(*args, **kwargs)
     if isinstance(value, dict):
         return {key: _move(item, method, *args, **kwargs) for key, item in value.items()}
@@ -110,25 +138,25 @@ class MeshBatch(TensorFields):
     as Python tuples so pooling needs no device sync, and once more as a tensor that moves with
     the batch (`vertex_count_tensor`), so that broadcasting needs no host-to-device copy, which
     on CUDA waits for the stream, in every block; `faces` index the packed vertices.
-    `operators` holds, by name, what the model's blocks ask for (their `fields`), and only that:
-    block-diagonal sparse operators, and dense per-face or per-vertex geometry (sn.data.operators)
-    with the packed faces' or vertices' rows.
+    `fields` holds, by name, the mesh fields (sn.geometry.fields) that the model's operators read
+    (their `fields`), and only those: sparse ones block-diagonal, dense per-face or per-vertex
+    ones with the packed faces' or vertices' rows.
     """
 
     vertex_counts: tuple[int, ...]
     face_counts: tuple[int, ...]
     faces: torch.Tensor
     vertex_count_tensor: torch.Tensor  # vertex_counts, int64, on the batch's device
-    operators: dict[str, SparseOperator | torch.Tensor] = field(default_factory=dict)
+    fields: dict[str, SparseMatrix | torch.Tensor] = dataclasses.field(default_factory=dict)
 
-    def operator(self, name: str) -> SparseOperator | torch.Tensor:
-        """The packed operator or geometry `name`, or a KeyError that says which ones the batch carries."""
-        if name not in self.operators:
+    def field(self, name: str) -> SparseMatrix | torch.Tensor:
+        """The packed mesh field `name`, or a KeyError that says which ones the batch carries."""
+        if name not in self.fields:
             raise KeyError(
-                f"this batch carries no {name!r} field, only {sorted(self.operators)}: the data module "
+                f"this batch carries no {name!r} field, only {sorted(self.fields)}: the data module "
                 "computes what the task's backbones name in their operators' `fields`"
             )
-        return self.operators[name]
+        return self.fields[name]
 
     def derived(self, key, compute: Callable[[], object]):
         """compute(), once per batch under `key`: what an operator derives from the batch's fields

@@ -1,4 +1,4 @@
-"""Benchmarks: `python -m sn.bench {step,operators,data,statistics} [--json]`.
+"""Benchmarks: `python -m sn.bench {step,fields,data,statistics} [--json]`.
 
 Every figure that is compared is measured side by side in the same process, with
 the measurements interleaved, because absolute times on shared machines drift.
@@ -21,7 +21,7 @@ import torch
 from hydra.utils import get_class
 
 from sn.data.collate import pack_meshes
-from sn.data.operators import FAMILIES, mesh_operators
+from sn.geometry.fields import field_families, mesh_fields
 from sn.geometry.mesh import grid_mesh
 from sn.nn import count_parameters
 from sn.nn.blocks import NormLinear
@@ -72,7 +72,7 @@ class _StepBench:
     def __init__(self, task: str, model: str, patches, width: int, depth: int | None, device, precisions):
         overrides = [f"task={task}", f"model={model}", f"model.width={width}"]
         self.net = net = build_task(load_config(overrides + ([f"model.depth={depth}"] if depth else []))).to(device)
-        ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
+        ops = [mesh_fields(V, F, net.required_fields) for V, F in patches]
         self.meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
         self.data = net.random_batch(self.meshes).to(device)
         self.optimizer = net.configure_optimizers()["optimizer"]
@@ -232,7 +232,7 @@ def bench_step(
         "task": task,
         "model": model,
         "params": count_parameters(net),
-        "operators": list(net.required_operators),
+        "fields": list(net.required_fields),
         "batch": batch,
         "rows": meshes.num_vertices,
         "faces": meshes.num_faces,
@@ -263,15 +263,16 @@ def bumpy_grid(vertices: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return grid_mesh(side, 0.05 * np.sin(6 * u) * np.cos(5 * v) + 0.002 * rng.standard_normal(u.shape))
 
 
-def bench_operators(vertices: int, repeats: int) -> dict:
-    """The median time of each operator family's computation (sn.data.operators.FAMILIES, named by
-    its first operator) on a bumpy grid, the families interleaved."""
+def bench_fields(vertices: int, repeats: int) -> dict:
+    """The median time of each mesh-field family's computation (sn.geometry.fields, named by its
+    first field) on a bumpy grid, the families interleaved."""
     V, F = bumpy_grid(vertices)
-    times = {family.names[0]: [] for family in FAMILIES}
-    for family in FAMILIES:  # warm-up
+    families = field_families()
+    times = {family.names[0]: [] for family in families}
+    for family in families:  # warm-up
         family.compute(V, F)
     for _ in range(repeats):
-        for family in FAMILIES:
+        for family in families:
             start = time.perf_counter()
             family.compute(V, F)
             times[family.names[0]].append(time.perf_counter() - start)
@@ -455,7 +456,7 @@ def main(argv=None) -> None:
         choices=PRECISIONS,
         help="one or more, timed side by side (e.g. --precision 32-true bf16-mixed); the first is the reference",
     )
-    ops = sub.add_parser("operators", help="time each operator family's computation on a mesh of about N vertices")
+    ops = sub.add_parser("fields", help="time each mesh-field family's computation on a mesh of about N vertices")
     ops.add_argument("--vertices", type=int, default=6890)
     ops.add_argument("--repeats", type=int, default=5)
     data = sub.add_parser("data", help="the training loop's wait for the task's data loader")
@@ -493,8 +494,8 @@ def main(argv=None) -> None:
                 args.precision,
                 args.against,
             )
-        elif args.command == "operators":
-            result = bench_operators(args.vertices, args.repeats)
+        elif args.command == "fields":
+            result = bench_fields(args.vertices, args.repeats)
         elif args.command == "statistics":
             result = bench_statistics(args.task, args.model, args.experiment, args.steps, args.overrides)
         else:

@@ -176,11 +176,11 @@ def build_task(cfg: DictConfig) -> Task:
 
 
 def build_data(cfg: DictConfig, task: Task) -> MeshDataModule:
-    """The data module of cfg.data, computing the operators that the task's backbones use and the
+    """The data module of cfg.data, computing the mesh fields that the task's backbones read and the
     input features that the task reads."""
     datamodule = instantiate(cfg.data, "data")
     task.check_data(datamodule)
-    datamodule.request_operators(task.required_operators)
+    datamodule.request_fields(task.required_fields)
     datamodule.request_inputs(task.required_inputs)
     return datamodule
 

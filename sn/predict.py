@@ -12,7 +12,7 @@ refused without `--force`. An earlier call's folder is never overwritten without
 written is printed.
 
 A mesh may have at most 1,000,000 vertices (MAX_MESH_VERTICES); on meshes of over 50,000 vertices
-each stage (operators, prediction, files) is reported on stderr as it starts, with the time so far.
+each stage (mesh fields, prediction, files) is reported on stderr as it starts, with the time so far.
 """
 
 from __future__ import annotations
@@ -141,7 +141,7 @@ def check_familiar(task, sample: dict, datamodule, names: str) -> None:
 
 
 # The largest mesh that sn.predict takes: a choice, where a feature tensor at width 128 is 0.5 GB and
-# a prediction holds several, and its operators take about a minute on 2 cores.
+# a prediction holds several, and its mesh fields take about a minute on 2 cores.
 MAX_MESH_VERTICES = 1_000_000
 # Meshes above this many vertices have each stage of their prediction reported as it starts.
 PROGRESS_FROM_VERTICES = 50_000
@@ -196,9 +196,9 @@ def _predict(cfg, task, checkpoint, steps, sample, meshes, test, force, fresh) -
         loaded = [_flag_mesh(path) for path in meshes]
         vertices = sum(len(mesh[0]) for mesh in loaded)
         progress = Progress(vertices)
-        progress(f"{', '.join(map(str, meshes))}: {vertices:,} vertices; computing the operators")
+        progress(f"{', '.join(map(str, meshes))}: {vertices:,} vertices; computing the mesh fields")
         try:
-            sample = task.sample_from_meshes(loaded, task.required_operators)
+            sample = task.sample_from_meshes(loaded, task.required_fields)
         except MeshError as err:
             raise MeshError(f"{', '.join(map(str, meshes))}: {err}") from None
         if not force:

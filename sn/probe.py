@@ -37,7 +37,7 @@ from sn.errors import ConfigError, UserError
 from sn.nn.blocks import SurfaceBlock
 from sn.nn.fused import elu
 from sn.nn.operators.learned import Learned
-from sn.nn.sparse import apply_operator, apply_quaternion_operator
+from sn.nn.sparse import sparse_matmul, quaternion_matmul
 from sn.predict import evaluation_trainer, load_run
 from sn.runs import run_config
 from sn.tasks.statistics import recompute_running_statistics
@@ -54,14 +54,14 @@ def block_features(operator: Learned, a: torch.Tensor, meshes) -> dict[str, torc
     """For one block's input `a` (after its ELU): the learned stages' outputs and the fixed
     operators' features that they are compared with, in float64 on the CPU."""
     faces = operator.vertices_to_faces(a, meshes)
-    dirac = apply_quaternion_operator(meshes.operator("dirac"), a)
+    dirac = quaternion_matmul(meshes.field("dirac"), a)
     features = {
         "faces": faces,
         "D a": dirac,
         "vertices": operator.faces_to_vertices(faces, meshes),
         "a": a,
-        "[a, Δa]": torch.cat([a, apply_operator(meshes.operator("laplacian"), a)], dim=1),
-        "D_adj D a": apply_quaternion_operator(meshes.operator("dirac_adj"), dirac),
+        "[a, Δa]": torch.cat([a, sparse_matmul(meshes.field("laplacian"), a)], dim=1),
+        "D_adj D a": quaternion_matmul(meshes.field("dirac_adj"), dirac),
     }
     return {name: value.detach().double().cpu() for name, value in features.items()}
 
@@ -215,7 +215,7 @@ def probe(run: Path, batches: int = 4) -> dict:
     L.seed_everything(int(cfg.seed), verbose=False)
     initial = build_task(cfg)  # the run's own initial weights, as sn.train builds them from its seed
     datamodule = build_data(cfg, trained)
-    datamodule.request_operators(tuple(sorted(set(trained.required_operators) | set(REFERENCES))))
+    datamodule.request_fields(tuple(sorted(set(trained.required_fields) | set(REFERENCES))))
     datamodule.prepare_data()
     datamodule.setup()
     if len(datamodule.test_dataloader()) < batches:

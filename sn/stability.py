@@ -16,7 +16,7 @@ their change must be 0, a control of the measurement.
 Norms are root-mean-squares over vertices and channels. x is the undeformed mesh's coordinates,
 standardised per axis and repeated to the backbone's input width (a fixed signal, as the theorem
 asks; any x would do). Networks run in eval mode: BatchNorm applies its running statistics, a
-fixed map. A randomly initialised network has none yet, and the cotangent operators' entries grow as
+fixed map. A randomly initialised network has none yet, and the entries of Δ grow as
 1/h², so without them its outputs grow by orders of magnitude per block. Its statistics are set by
 one pass in training mode over CALIBRATION_SIGNALS copies of the undeformed mesh, each with its own
 Gaussian signal, as training sets them on a batch of its data: a single mesh would give the
@@ -46,7 +46,7 @@ from matplotlib.ticker import NullFormatter
 from scipy.stats import spearmanr
 
 from sn.data.collate import pack_meshes
-from sn.data.operators import mesh_operators
+from sn.geometry.fields import mesh_fields
 from sn.errors import ConfigError, UserError
 from sn.geometry.correspondence import benchmark_shapes
 from sn.geometry.deformation import DEFORMATIONS, deformation_measures, rigidly_aligned
@@ -194,18 +194,18 @@ def measure(
 ) -> tuple[list[dict], list[str]]:
     """Every (mesh, deformation, magnitude, draw, network) point of the study, and the deformations
     skipped because the deformed mesh was invalid (each named)."""
-    names = sorted({name for n in study.networks for name in n.module.required_operators})
+    names = sorted({name for n in study.networks for name in n.module.required_fields})
     points, skipped = [], []
     for index, (mesh, V, F) in enumerate(study.meshes):
         V = np.asarray(V, dtype=np.float64)
         channels = {n.module.input.in_features for n in study.networks}
         signals = {c: torch.from_numpy(fixed_signal(V, c, signal, seed + index)) for c in channels}
         scale = {c: rms(x.numpy()) for c, x in signals.items()}
-        operators = operators_of(V, F, names)
+        fields = fields_of(V, F, names)
         for network in study.networks:
             if network.weights == "random":
-                calibrate(network.module, V, F, operators, seed + 7919 * (index + 1))
-        meshes = packed_copies(F, len(V), operators)
+                calibrate(network.module, V, F, fields, seed + 7919 * (index + 1))
+        meshes = packed_copies(F, len(V), fields)
         before = [_outputs(n.module, signals, meshes) for n in study.networks]
         for family, kind, deform, magnitude in _deformations(families):
             for draw in range(draws):
@@ -226,7 +226,7 @@ def measure(
                 summary = {"quality_min": float(triangle_quality(moved, F).min())} | {
                     f"{k}_{stat}": float(getattr(v, stat)()) for k, v in measures.items() for stat in ("max", "mean")
                 }
-                deformed = packed_copies(F, len(V), operators_of(moved, F, names))
+                deformed = packed_copies(F, len(V), fields_of(moved, F, names))
                 for network, output in zip(study.networks, before):
                     change = _outputs(network.module, signals, deformed) - output
                     points.append(
@@ -254,14 +254,14 @@ def _deformations(families):
                 yield family, kind, deform, magnitude
 
 
-def operators_of(V, F, names) -> dict:
-    """The mesh's operators of `names` (none for a backbone that reads none)."""
-    return mesh_operators(V, F, names) if names else {}
+def fields_of(V, F, names) -> dict:
+    """The mesh's fields of `names` (none for a backbone that reads none)."""
+    return mesh_fields(V, F, names) if names else {}
 
 
-def packed_copies(F, vertices: int, operators: dict, copies: int = 1):
-    """`copies` of one mesh packed in a batch, with its operators."""
-    return pack_meshes([F] * copies, [vertices] * copies, [operators] * copies if operators else ())
+def packed_copies(F, vertices: int, fields: dict, copies: int = 1):
+    """`copies` of one mesh packed in a batch, with its fields."""
+    return pack_meshes([F] * copies, [vertices] * copies, [fields] * copies if fields else ())
 
 
 def _outputs(module, signals, meshes) -> np.ndarray:
@@ -272,12 +272,12 @@ def _outputs(module, signals, meshes) -> np.ndarray:
 CALIBRATION_SIGNALS = 8
 
 
-def calibrate(module: torch.nn.Module, V: np.ndarray, F: np.ndarray, operators: dict, seed: int) -> None:
+def calibrate(module: torch.nn.Module, V: np.ndarray, F: np.ndarray, fields: dict, seed: int) -> None:
     """Set `module`'s BatchNorm statistics to those of one pass over CALIBRATION_SIGNALS copies of
-    (V, F) with its `operators`, packed in one batch, each with its own Gaussian signal."""
+    (V, F) with its `fields`, packed in one batch, each with its own Gaussian signal."""
     channels = module.input.in_features
     signals = [fixed_signal(V, channels, "noise", seed + k) for k in range(CALIBRATION_SIGNALS)]
-    meshes = packed_copies(F, len(V), operators, CALIBRATION_SIGNALS)
+    meshes = packed_copies(F, len(V), fields, CALIBRATION_SIGNALS)
     for norm in batch_norms(module):
         norm.reset_running_stats()
         norm.momentum = None  # a cumulative average: after one pass, that pass's statistics

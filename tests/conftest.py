@@ -130,12 +130,12 @@ def net_and_batch(task: str, model: str, patches, meshes: int = 8):
 
     from sn.config import build_task, load_config
     from sn.data.collate import pack_meshes
-    from sn.data.operators import mesh_operators
+    from sn.geometry.fields import mesh_fields
 
     torch.manual_seed(0)
     net = build_task(load_config([f"task={task}", f"model={model}", "model.width=32", "model.depth=4"]))
     patches = [patches[k % len(patches)][:2] for k in range(meshes)]
-    ops = [mesh_operators(V, F, net.required_operators) for V, F in patches]
+    ops = [mesh_fields(V, F, net.required_fields) for V, F in patches]
     packed = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
     return net, net.random_batch(packed), packed
 
@@ -160,5 +160,5 @@ def temporal_module(cache_dir, **overrides):
     )
     settings.update(overrides)
     dm = TemporalDataModule(**settings)
-    dm.request_operators(("laplacian", "dirac", "dirac_adj"))
+    dm.request_fields(("laplacian", "dirac", "dirac_adj"))
     return dm

@@ -21,7 +21,7 @@ def test_step_benchmark_builds_the_task_as_a_run_does():
     assert result["step_s"] > 0 and result["gemm_bound_s"] > 0 and len(result["step_s_all"]) == 2
     # The temporal task's backbone: 3 x 2 frames in, 3 x 40 out.
     assert result["params"] == count_parameters(shipped_network("dirac", 6, 120, depth=3, width=8))
-    assert result["operators"] == ["dirac", "dirac_adj"]
+    assert result["fields"] == ["dirac", "dirac_adj"]
 
 
 @pytest.mark.slow  # 16-18 s on 2 cores: keeps the default suite under 10 min
@@ -37,16 +37,16 @@ def test_step_benchmark_of_the_vae_runs_encoder_and_decoder():
     # Per backbone: input + head Linear and two halves per block, less the decoder's input layer
     # (applied to its parts by slices, not called as a module); then the posterior's Linear.
     assert result["linear_calls"] == 2 * (2 + 2 * 5) - 1 + 1
-    assert result["operators"] == ["laplacian"]
+    assert result["fields"] == ["laplacian"]
 
 
-def test_operator_benchmark_on_a_grid(capsys):
-    bench.main(["operators", "--vertices", "400", "--repeats", "2", "--json"])
+def test_field_benchmark_on_a_grid(capsys):
+    bench.main(["fields", "--vertices", "400", "--repeats", "2", "--json"])
     result = json.loads(capsys.readouterr().out)
     assert result["vertices"] == 400 and result["faces"] == 2 * 19 * 19
-    from sn.data.operators import FAMILIES
+    from sn.geometry.fields import field_families
 
-    families = {f"{family.names[0]}_s" for family in FAMILIES}  # each family of the registry, timed
+    families = {f"{family.names[0]}_s" for family in field_families()}  # each family of the registry, timed
     assert {"laplacian_s", "dirac_s", "corner_edges_s"} <= families
     assert set(result) == {"vertices", "faces"} | families
 
@@ -137,7 +137,7 @@ def test_statistics_benchmark_times_the_recomputations_of_the_config_beside_a_st
     [
         (["step", "--task", "bogus"], "task"),
         (["step", "--repeats", "0"], "--repeats 0: give 1 or more"),
-        (["operators", "--vertices", "-5"], "--vertices -5: give 16 or more"),
+        (["fields", "--vertices", "-5"], "--vertices -5: give 16 or more"),
         (["data", "--workers", "-1"], "--workers -1: give 0 or more"),
         pytest.param(
             ["step", "--device", "cuda"],
@@ -174,4 +174,4 @@ def test_step_benchmark_times_a_second_model_on_the_same_meshes_interleaved():
     assert result["against"] == "dirac" and result["against_params"] == alone["params"] != result["params"]
     assert result["step_over_against"] == result["step_s"] / result["against_step_s"]
     assert result["against_ratio"] == result["against_step_s"] / result["against_gemm_bound_s"]
-    assert result["operators"] == ["corner_edges", "corner_incidence", "face_areas", "face_normals", "vertex_areas"]
+    assert result["fields"] == ["corner_edges", "corner_incidence", "face_areas", "face_normals", "vertex_areas"]

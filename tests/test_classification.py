@@ -37,7 +37,7 @@ def test_labels_are_the_families_and_test_subjects_are_never_trained_on(smoke):
     assert len(test) == 3 * 1 * 2 and not seen & {store.subject(int(k)) for k in test.shapes}
     assert sorted(test.labels().tolist()) == [0, 0, 1, 1, 2, 2]
     sample = test[0]
-    assert sample["label"] == store.family(int(test.shapes[0])) and "dirac" in sample["operators"]
+    assert sample["label"] == store.family(int(test.shapes[0])) and "dirac" in sample["fields"]
     with pytest.raises(ConfigError, match="data.test_subjects=2 of data.subjects=2"):
         build_data(load_config([*SMOKE, "data.test_subjects=2"]), task)
     with pytest.raises(ConfigError, match="data.subjects=1: give 2 or more"):

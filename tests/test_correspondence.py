@@ -14,7 +14,7 @@ import torch
 import trimesh
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sn.data.operators import mesh_operators
+from sn.geometry.fields import mesh_fields
 from sn.data.correspondence import CorrespondenceDataModule, collate_pairs, family_pairs
 from sn.geometry.correspondence import (
     PoseParams,
@@ -120,7 +120,7 @@ def test_chunked_cross_entropy_equals_the_direct_softmax():
         correspondence_cross_entropy(E1, E2, torch.full((57,), -1))
 
 
-def _pairs_batch(patches, operators, labelled=0.7, seed=0):
+def _pairs_batch(patches, fields, labelled=0.7, seed=0):
     rng = np.random.default_rng(seed)
     shapes = [patches[0], patches[1], patches[2], patches[0]]
     samples = []
@@ -133,12 +133,12 @@ def _pairs_batch(patches, operators, labelled=0.7, seed=0):
                 "source": {
                     "positions": V1.astype(np.float32),
                     "faces": F1,
-                    "operators": mesh_operators(V1, F1, operators),
+                    "fields": mesh_fields(V1, F1, fields),
                 },
                 "target": {
                     "positions": V2.astype(np.float32),
                     "faces": F2,
-                    "operators": mesh_operators(V2, F2, operators),
+                    "fields": mesh_fields(V2, F2, fields),
                 },
                 "labels": labels,
                 "shapes": (2 * p, 2 * p + 1),
@@ -149,8 +149,8 @@ def _pairs_batch(patches, operators, labelled=0.7, seed=0):
 
 def _double(batch):
     meshes = batch.meshes
-    operators = {name: operator.to(torch.float64) for name, operator in meshes.operators.items()}
-    return replace(batch, positions=batch.positions.double(), meshes=replace(meshes, operators=operators))
+    fields = {name: field.to(torch.float64) for name, field in meshes.fields.items()}
+    return replace(batch, positions=batch.positions.double(), meshes=replace(meshes, fields=fields))
 
 
 @pytest.mark.parametrize("model", ["pointcloud", "dirac"])
@@ -159,7 +159,7 @@ def test_a_batch_of_pairs_gives_the_losses_and_gradients_of_the_pairs_one_at_a_t
         ["task=correspondence", f"model={model}", "model.width=8", "model.depth=3", "task.features=6", "task.chunk=50"]
     )
     task = build_task(cfg).double()
-    samples = _pairs_batch(patches, task.required_operators)
+    samples = _pairs_batch(patches, task.required_fields)
     batch = _double(collate_pairs(samples))
     with torch.no_grad():  # running statistics of this data, so that activations are of order 1
         for _ in range(30):

@@ -194,8 +194,8 @@ def test_rotated_shapes_carry_their_own_dirac_operator_and_unchanged_labels(tmp_
         assert np.abs(R - np.eye(3)).max() > 0.1, "the shape was turned"
         # Against D recomputed on the moved mesh, relative to its largest entry (stored in float32).
         D, _ = dirac(moved, F)
-        assert abs(sample["source"]["operators"]["dirac"] - D).max() / abs(D).max() < 1e-6
-        assert abs(sample["source"]["operators"]["dirac"] - dirac(V, F)[0]).max() > 1e-3, "D depends on the frame"
+        assert abs(sample["source"]["fields"]["dirac"] - D).max() / abs(D).max() < 1e-6
+        assert abs(sample["source"]["fields"]["dirac"] - dirac(V, F)[0]).max() > 1e-3, "D depends on the frame"
         np.testing.assert_array_equal(sample["labels"], store.labels(*sample["shapes"], datamodule.label_tolerance))
     test, train = datamodule.datasets["test"], datamodule.datasets["train"]
     # Each read draws anew in training, never in test.

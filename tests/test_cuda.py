@@ -1,13 +1,13 @@
-"""The CUDA branches (packed operators, the fused BatchNorm-GEMM, every backbone's step) against
+"""The CUDA branches (packed fields, the fused BatchNorm-GEMM, every backbone's step) against
 the CPU. Marked `gpu`; skipped where torch sees no CUDA device (run with `pytest -m gpu`)."""
 
 import pytest
 import torch
 
 from sn.data.collate import pack_meshes
-from sn.data.operators import OPERATOR_NAMES, mesh_operators
+from sn.geometry.fields import FIELD_FAMILIES, mesh_fields
 
-from sn.nn.sparse import apply_operator, apply_quaternion_operator
+from sn.nn.sparse import sparse_matmul, quaternion_matmul
 from sn.config import build_task, load_config, model_names, task_names
 
 pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")]
@@ -28,11 +28,11 @@ def _close(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.detach().cpu() - b.detach().cpu()).abs().max() / b.detach().cpu().abs().max().clamp_min(1e-12))
 
 
-def test_packed_operators_and_their_gradients_on_cuda_match_the_cpu(patches):
+def test_packed_fields_and_their_gradients_on_cuda_match_the_cpu(patches):
     meshes = pack_meshes(
         [F for _, F in patches],
         [len(V) for V, _ in patches],
-        [mesh_operators(V, F, OPERATOR_NAMES) for V, F in patches],
+        [mesh_fields(V, F, tuple(FIELD_FAMILIES)) for V, F in patches],
     )
     on_cuda = meshes.to("cuda")
     torch.manual_seed(0)
@@ -40,9 +40,9 @@ def test_packed_operators_and_their_gradients_on_cuda_match_the_cpu(patches):
     x_faces = torch.randn(meshes.num_faces, 4 * 8, requires_grad=True)
     x_quaternions = torch.randn(meshes.num_vertices, 4 * 8, requires_grad=True)
     cases = [
-        (lambda m, x: apply_operator(m.operator("laplacian"), x), x_vertices),
-        (lambda m, x: apply_quaternion_operator(m.operator("dirac"), x), x_quaternions),
-        (lambda m, x: apply_quaternion_operator(m.operator("dirac_adj"), x), x_faces),
+        (lambda m, x: sparse_matmul(m.field("laplacian"), x), x_vertices),
+        (lambda m, x: quaternion_matmul(m.field("dirac"), x), x_quaternions),
+        (lambda m, x: quaternion_matmul(m.field("dirac_adj"), x), x_faces),
     ]
     for apply, x in cases:
         cpu = apply(meshes, x)
@@ -65,7 +65,7 @@ def test_a_training_step_on_cuda_matches_the_cpu(task, model, monkeypatch):
     meshes = pack_meshes(
         [F for _, F in patches],
         [len(V) for V, _ in patches],
-        [mesh_operators(V, F, net.required_operators) for V, F in patches],
+        [mesh_fields(V, F, net.required_fields) for V, F in patches],
     )
     batch = net.random_batch(meshes)
     torch.manual_seed(1)

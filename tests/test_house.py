@@ -65,3 +65,59 @@ def test_no_function_in_sn_runs_over_80_lines():
                 if lines > LONGEST_FUNCTION:
                     long.append(f"{module}.{node.name}: {lines} lines")
     assert not long, long
+
+
+def _data_module_reads(path: Path) -> set[str]:
+    """The attributes that `path` reads of a data module: of a name `datamodule`, or of `self.data`."""
+    reads = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not isinstance(node, ast.Attribute):
+            continue
+        owner = node.value
+        if isinstance(owner, ast.Name) and owner.id == "datamodule":
+            reads.add(node.attr)
+        elif isinstance(owner, ast.Attribute) and owner.attr == "data" and getattr(owner.value, "id", None) == "self":
+            reads.add(node.attr)
+    return reads
+
+
+def _task_classes() -> list[type]:
+    from hydra.utils import get_class
+
+    from sn.config import load_config, task_names
+
+    return [get_class(load_config([f"task={name}"]).task._target_) for name in task_names()]
+
+
+@pytest.mark.parametrize("task", _task_classes(), ids=lambda cls: cls.name)
+def test_a_task_reads_its_data_module_only_through_its_declared_contract(task):
+    import inspect
+
+    from sn.tasks.base import TaskData, interface_names
+
+    # The data module's own Lightning hooks, which every task may call when it builds data itself.
+    hooks = {"prepare_data", "setup"}
+    declared = set(interface_names(task.data_interface)) | hooks
+    assert getattr(task.data_interface, "_is_runtime_protocol", False), (
+        f"{task.data_interface} is not runtime_checkable"
+    )
+    undeclared = _data_module_reads(Path(inspect.getfile(task))) - declared
+    assert not undeclared, (
+        f"{task.__name__} reads {sorted(undeclared)} of its data module: declare them in {task.data_interface.__name__}"
+    )
+    assert _data_module_reads(SN / "tasks" / "base.py") <= set(interface_names(TaskData)) | hooks
+
+
+def test_the_contract_check_is_the_protocols_own_and_names_what_is_missing():
+    from sn.errors import ConfigError
+    from sn.tasks.temporal import FallData, TemporalPredictor
+
+    class Partial:
+        datasets, condition, predict = {}, 2, 40
+
+    assert not isinstance(Partial(), FallData)
+    with pytest.raises(ConfigError, match="the temporal task reads params of its data module, and Partial has none"):
+        TemporalPredictor.check_data(Partial())
+    Partial.params = None
+    assert isinstance(Partial(), FallData)
+    TemporalPredictor.check_data(Partial())

@@ -1,5 +1,5 @@
 """The learned operator (sn/nn/operators/learned.py): its coefficient family holds D, D's adjoint
-and, composed, the cotangent Laplacian, checked against sn.geometry's operators; a block of it
+and, composed, the cotangent Laplacian, checked against sn.geometry's Δ and D; a block of it
 with D's coefficients is a Dirac block; and it has the invariances its docstring claims."""
 
 import json
@@ -10,14 +10,14 @@ import torch
 import trimesh
 
 from sn.data.collate import pack_meshes
-from sn.data.operators import mesh_operators
+from sn.geometry.fields import mesh_fields
 from sn.geometry import laplacian
 from sn.geometry.mesh import grid_mesh
 from sn.nn import SurfaceNetwork
 from sn.nn.blocks import SurfaceBlock
 from sn.nn.operators import FaceStream
 from sn.nn.operators.learned import CornerCoefficients, Learned
-from sn.nn.sparse import apply_quaternion_operator
+from sn.nn.sparse import quaternion_matmul
 
 NAMES = sorted(set(Learned.fields) | {"dirac", "dirac_adj", "laplacian"})
 # ELU is the identity above 0: hidden units offset by this much pass the edge through unchanged.
@@ -32,7 +32,7 @@ def _meshes():
 
 def _batch(meshes, names=NAMES):
     return pack_meshes(
-        [F for _, F in meshes], [len(V) for V, _ in meshes], [mesh_operators(V, F, names) for V, F in meshes]
+        [F for _, F in meshes], [len(V) for V, _ in meshes], [mesh_fields(V, F, names) for V, F in meshes]
     )
 
 
@@ -68,11 +68,11 @@ def test_dirac_and_its_adjoint_are_learned_operators(meshes):
     operator = _as_dirac(Learned(8)).double()
     x = torch.randn(sum(len(V) for V, _ in meshes), 8, dtype=torch.float64)
     faces = operator.vertices_to_faces(x, batch)
-    torch.testing.assert_close(faces, apply_quaternion_operator(batch.operator("dirac"), x), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(faces, quaternion_matmul(batch.field("dirac"), x), rtol=1e-5, atol=1e-5)
     y = torch.randn(len(batch.faces), 8, dtype=torch.float64)
     torch.testing.assert_close(
         operator.faces_to_vertices(y, batch),
-        apply_quaternion_operator(batch.operator("dirac_adj"), y),
+        quaternion_matmul(batch.field("dirac_adj"), y),
         rtol=1e-5,
         atol=1e-5,
     )
@@ -125,7 +125,7 @@ def test_it_ignores_translation_scales_as_a_first_order_operator_and_feels_rotat
 def test_each_block_trains_its_own_coefficient_networks(meshes):
     torch.manual_seed(0)
     net = SurfaceNetwork(in_channels=3, out_channels=2, name="learned", pattern=["learned"], depth=3, width=8)
-    batch = _batch(meshes, net.required_operators)
+    batch = _batch(meshes, net.required_fields)
     net(torch.randn(batch.num_vertices, 3), batch).square().sum().backward()
     networks = [p for name, p in net.named_parameters() if ".operator." in name]
     assert len(networks) == 3 * 2 * 4  # 3 blocks, 2 networks, 2 layers' weight and bias

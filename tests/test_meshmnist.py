@@ -15,7 +15,7 @@ import torch
 from scipy.spatial.distance import pdist
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sn.data.operators import mesh_operators
+from sn.geometry.fields import mesh_fields
 import sn.data.meshmnist
 from sn.data import idx
 from sn.data.generation import sample_seeds
@@ -221,22 +221,22 @@ def test_data_module_pairs_images_with_triangulations(idx_folder, tmp_path, monk
     assert batch.surface.faces.equal(batch.flat.faces)
     assert (batch.flat_positions[:, 2] == 0).all() and batch.positions[:, 2].max() > 0.5
     np.testing.assert_array_equal(batch.positions[:, :2], batch.flat_positions[:, :2])
-    # The encoder's operators are those of the 3D mesh, the decoder's those of the flat one.
+    # The encoder's fields are those of the 3D mesh, the decoder's those of the flat one.
     n, m = batch.surface.vertex_counts[0], batch.surface.face_counts[0]
     sample = test[0]
-    expected = mesh_operators(sample["positions"].astype(np.float64), sample["faces"], ["dirac"])["dirac"]
-    flat = mesh_operators(sample["flat_positions"].astype(np.float64), sample["faces"], ["dirac"])["dirac"]
-    surface, flat_dirac = batch.surface.operator("dirac").dense(), batch.flat.operator("dirac").dense()
+    expected = mesh_fields(sample["positions"].astype(np.float64), sample["faces"], ["dirac"])["dirac"]
+    flat = mesh_fields(sample["flat_positions"].astype(np.float64), sample["faces"], ["dirac"])["dirac"]
+    surface, flat_dirac = batch.surface.field("dirac").dense(), batch.flat.field("dirac").dense()
     np.testing.assert_allclose(surface[: 4 * m, : 4 * n].numpy(), expected.toarray(), atol=1e-5)
     np.testing.assert_allclose(flat_dirac[: 4 * m, : 4 * n].numpy(), flat.toarray(), atol=1e-5)
     assert np.abs(expected - flat).max() > 1e-2
-    # Fixed meshes read their operators from a store: every test mesh and every flat triangulation.
+    # Fixed meshes read their fields from a store: every test mesh and every flat triangulation.
     computed = []
-    monkeypatch.setattr(sn.data.meshmnist, "mesh_operators", lambda V, F, names: computed.append(len(V)))
+    monkeypatch.setattr(sn.data.meshmnist, "mesh_fields", lambda V, F, names: computed.append(len(V)))
     test[1], datamodule.datasets["val"][0]
     assert computed == []
     datamodule.datasets["train"][0]
-    assert len(computed) == 1, "a training draw computes its new 3D mesh's operators, and only those"
+    assert len(computed) == 1, "a training draw computes its new 3D mesh's fields, and only those"
     monkeypatch.undo()
     # Test meshes are fixed; training images meet fresh triangulations unless data.resample=false.
     bank = test.bank

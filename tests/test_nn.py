@@ -1,20 +1,22 @@
 import numpy as np
 import pytest
+
+from sn.errors import ConfigError
 from conftest import shipped_network
 import torch
 from quaternions import hamilton
 
-from sn.data.collate import block_operator, pack_meshes
-from sn.data.operators import mesh_operators
+from sn.data.collate import block_matrix, pack_meshes
+from sn.geometry.fields import mesh_fields
 from sn.geometry import dirac
 from sn.nn import TABLE_1, SurfaceNetwork, count_parameters
 from sn.nn.blocks import NormLinear, SurfaceBlock
-from sn.nn.sparse import apply_operator, apply_quaternion_operator
+from sn.nn.sparse import sparse_matmul, quaternion_matmul
 
 
-def _batch(patches, operators):
+def _batch(patches, fields):
     return pack_meshes(
-        [F for _, F in patches], [len(V) for V, _ in patches], [mesh_operators(V, F, operators) for V, F in patches]
+        [F for _, F in patches], [len(V) for V, _ in patches], [mesh_fields(V, F, fields) for V, F in patches]
     )
 
 
@@ -64,16 +66,16 @@ def test_a_model_without_a_pattern_is_refused():
 def test_packed_forward_equals_per_mesh_forwards(name, patches):
     torch.manual_seed(0)
     net = shipped_network(name, 6, 12, depth=4, width=16)
-    operators = net.required_operators
+    fields = net.required_fields
     # Train one step on the packed batch so BatchNorm running stats are not trivial.
-    packed = _batch(patches, operators)
+    packed = _batch(patches, fields)
     inputs = [torch.randn(len(V), 6) for V, _ in patches]
     net.train()
     net(torch.cat(inputs), packed).square().mean().backward()
     net.eval()
     with torch.no_grad():
         together = net(torch.cat(inputs), packed)
-        alone = torch.cat([net(x, _batch([p], operators)) for x, p in zip(inputs, patches)])
+        alone = torch.cat([net(x, _batch([p], fields)) for x, p in zip(inputs, patches)])
     torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-5)
 
 
@@ -96,16 +98,16 @@ def test_batchnorm_statistics_cover_exactly_the_real_vertices(patches):
     torch.testing.assert_close(block.half1.norm.running_mean, expected.detach(), rtol=1e-5, atol=1e-6)
 
 
-def test_quaternion_operator_is_the_hamilton_product(patches):
-    """apply_quaternion_operator with D equals sum_j D_fj * x_j in quaternion algebra,
+def test_quaternion_matmul_is_the_hamilton_product(patches):
+    """quaternion_matmul with D equals sum_j D_fj * x_j in quaternion algebra,
     with channel a*q + k holding component a of quaternion k."""
     V, F = patches[0]
     D, _ = dirac(V, F)
     q = 3
     x = np.random.default_rng(0).standard_normal((len(V), 4 * q))
-    op = block_operator([D])
+    op = block_matrix([D])
     op_double = type(op)(op.matrix.to(torch.float64), op.transpose.to(torch.float64))
-    got = apply_quaternion_operator(op_double, torch.from_numpy(x)).numpy()
+    got = quaternion_matmul(op_double, torch.from_numpy(x)).numpy()
 
     Dd = D.toarray()
     for f in (0, len(F) // 2, len(F) - 1):
@@ -118,13 +120,13 @@ def test_quaternion_operator_is_the_hamilton_product(patches):
             np.testing.assert_allclose(got[f, k::q], total, rtol=1e-5, atol=1e-4)
 
 
-def test_sparse_operator_gradient_matches_dense(patches):
+def test_sparse_matmul_gradient_matches_dense(patches):
     V, F = patches[1]
-    L = mesh_operators(V, F, ("laplacian",))["laplacian"]
-    op = block_operator([L])
+    L = mesh_fields(V, F, ("laplacian",))["laplacian"]
+    op = block_matrix([L])
     x = torch.randn(len(V), 5, requires_grad=True)
     w = torch.randn(len(V), 5)
-    (apply_operator(op, x) * w).sum().backward()
+    (sparse_matmul(op, x) * w).sum().backward()
     dense = torch.from_numpy(L.toarray())
     torch.testing.assert_close(x.grad, dense.T @ w, rtol=1e-4, atol=1e-5)
 
@@ -135,7 +137,7 @@ def test_csr_product_ignores_the_contents_of_its_output(patches):
     from sn.nn.sparse import csr_product
 
     V, F = patches[1]
-    L = block_operator([mesh_operators(V, F, ("laplacian",))["laplacian"]]).matrix
+    L = block_matrix([mesh_fields(V, F, ("laplacian",))["laplacian"]]).matrix
     x = torch.randn(len(V), 5)
     poisoned = torch.full((len(V), 5), float("nan"))
     clean = csr_product(L, x)
@@ -305,7 +307,7 @@ def test_dirac_block_face_update_follows_eq_3_or_adds(face_update, patches):
     with torch.no_grad():
         _, new_faces = block(x, FaceStream.of(faces), meshes)
         # The quaternion operator acts on the (4 rows a vertex, width / 4) view of the features.
-        Dx = (meshes.operator("dirac").dense() @ torch.nn.functional.elu(x).reshape(-1, width // 4)).reshape(-1, width)
+        Dx = (meshes.field("dirac").dense() @ torch.nn.functional.elu(x).reshape(-1, width // 4)).reshape(-1, width)
         normed = torch.nn.functional.batch_norm(
             torch.cat([Dx, torch.nn.functional.elu(faces)], 1),
             norm.running_mean,
@@ -332,7 +334,7 @@ def test_face_update_is_checked_and_defaults_to_eq_3():
         shipped_network("dirac", 6, 120, depth=3, width=8, face_update="sum")
 
 
-def test_an_operator_whose_parts_break_its_widen_is_named_with_its_half(patches):
+def test_an_operator_whose_parts_break_its_widen_is_refused_when_its_block_is_built():
     from sn.nn.operators import OPERATORS, Operator
 
     class Thrice(Operator):
@@ -343,13 +345,24 @@ def test_an_operator_whose_parts_break_its_widen_is_named_with_its_half(patches)
         def mix(self, x, meshes):
             return [x, x, x]
 
+    class Lopsided(Operator):
+        """Its first half keeps the contract, its second does not."""
+
+        name = "test_lopsided"
+
+        def first(self, a, faces, meshes):
+            return [a, a]
+
+        def second(self, b, a, meshes):
+            return [b]
+
     try:
-        block = SurfaceBlock(8, "test_thrice")
-        meshes = _batch(patches[:1], ())
-        with pytest.raises(ValueError, match=r"operator 'test_thrice': its first half returned parts of \[8, 8, 8\]"):
-            block(torch.randn(meshes.num_vertices, 8), None, meshes)
+        with pytest.raises(ConfigError, match=r"operator 'test_thrice': its first half returns parts of \[8, 8, 8\]"):
+            SurfaceBlock(8, "test_thrice")  # refused when built, before any batch
+        with pytest.raises(ConfigError, match=r"operator 'test_lopsided': its second half returns parts of \[8\]"):
+            SurfaceBlock(8, "test_lopsided")
     finally:
-        del OPERATORS["test_thrice"]
+        del OPERATORS["test_thrice"], OPERATORS["test_lopsided"]
 
 
 def test_each_block_owns_its_operator_module_and_what_it_learns():
@@ -393,7 +406,7 @@ def test_the_four_models_operators_hold_no_parameters_and_their_state_keeps_its_
 def test_a_model_of_its_own_is_a_pattern_of_operators():
     net = SurfaceNetwork("mine", 6, 120, depth=5, width=8, pattern=["laplace", "laplace", "average"])
     assert [b.operator.name for b in net.blocks] == ["laplace", "laplace", "average", "laplace", "laplace"]
-    assert net.receptive_field == 8 and net.required_operators == ("laplacian",)
+    assert net.receptive_field == 8 and net.required_fields == ("laplacian",)
     assert SurfaceNetwork("mine", 6, 120, depth=3, width=8, pattern=["average"]).receptive_field is None
     with pytest.raises(ValueError, match=r"model.pattern=\['gcn'\]: name operators of \['average'"):
         SurfaceNetwork("mine", 6, 120, pattern=["gcn"])

@@ -11,7 +11,7 @@ import torch
 from conftest import shipped_network, smoke_run
 
 from sn.data.collate import pack_meshes
-from sn.data.operators import mesh_operators
+from sn.geometry.fields import mesh_fields
 from sn.errors import ConfigError
 from sn.nn import SurfaceNetwork, count_parameters
 from sn.nn.blocks import NormLinear
@@ -22,9 +22,9 @@ from sn.config import build_task, load_config, model_names, task_names
 MODELS = model_names()  # every model of conf/model
 
 
-def _batch(patches, operators):
+def _batch(patches, fields):
     return pack_meshes(
-        [F for _, F in patches], [len(V) for V, _ in patches], [mesh_operators(V, F, operators) for V, F in patches]
+        [F for _, F in patches], [len(V) for V, _ in patches], [mesh_fields(V, F, fields) for V, F in patches]
     )
 
 
@@ -102,11 +102,11 @@ def test_graph_norm_needs_the_rows_meshes(patches):
 @pytest.mark.parametrize("model", MODELS)
 def test_a_mesh_gives_the_same_output_in_two_different_batches_in_training_and_eval(model, norm, patches):
     net = _network(model, norm)
-    operators = net.required_operators
+    fields = net.required_fields
     inputs = [torch.randn(len(V), 6) for V, _ in patches]
     batches = {
-        "all three": (_batch(patches, operators), torch.cat(inputs)),
-        "with the first only": (_batch([patches[2], patches[0]], operators), torch.cat([inputs[2], inputs[0]])),
+        "all three": (_batch(patches, fields), torch.cat(inputs)),
+        "with the first only": (_batch([patches[2], patches[0]], fields), torch.cat([inputs[2], inputs[0]])),
     }
     first = len(patches[0][0])  # the first mesh's rows: first in one batch, last in the other
     for mode in ("train", "eval"):
@@ -120,11 +120,11 @@ def test_a_mesh_gives_the_same_output_in_two_different_batches_in_training_and_e
 def test_the_same_mesh_in_two_batches_differs_under_batchnorm_in_training(patches):
     """The control of the test above: BatchNorm's batch statistics make the output the batch's."""
     net = _network("laplace", "batch")
-    operators = net.required_operators
+    fields = net.required_fields
     inputs = [torch.randn(len(V), 6) for V, _ in patches]
     with torch.no_grad():
-        together = net(torch.cat(inputs), _batch(patches, operators))[: len(patches[0][0])]
-        alone = net(inputs[0], _batch(patches[:1], operators))
+        together = net(torch.cat(inputs), _batch(patches, fields))[: len(patches[0][0])]
+        alone = net(inputs[0], _batch(patches[:1], fields))
     assert (together - alone).abs().max() > 1e-2
 
 
@@ -133,7 +133,7 @@ def test_the_same_mesh_in_two_batches_differs_under_batchnorm_in_training(patche
 def test_every_parameter_of_a_norm_gets_a_gradient(model, norm, patches):
     """DDP (with find_unused_parameters off, Lightning's default) refuses a parameter that no loss reaches."""
     net = _network(model, norm)
-    meshes = _batch(patches, net.required_operators)
+    meshes = _batch(patches, net.required_fields)
     net(torch.randn(meshes.num_vertices, 6), meshes).square().mean().backward()
     silent = [name for name, p in net.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not silent
@@ -198,7 +198,7 @@ def test_a_bf16_mixed_step_of_a_per_mesh_norm_gives_the_float32_loss_and_gradien
     torch.manual_seed(0)
     overrides = [f"task={task}", "model=dirac", "model.width=32", "model.depth=4", f"model.norm={norm}"]
     net = build_task(load_config(overrides))
-    meshes = _batch([patches[k % 3] for k in range(8)], net.required_operators)
+    meshes = _batch([patches[k % 3] for k in range(8)], net.required_fields)
     batch = net.random_batch(meshes)
     steps = []
     for bf16 in (False, True):

@@ -207,7 +207,7 @@ def test_prepare_source_evens_out_uneven_sampling():
     assert ratio(Vp, Fp) > 0.3
 
 
-def test_patch_operators_of_train_and_test_sources_share_one_range(camel):
+def test_patch_fields_of_train_and_test_sources_share_one_range(camel):
     """The largest |D| entry of 15-ring patches (∝ 1/shortest edge) of the held-out bull, whose
     raw edge lengths vary most among the CGAL sources, matches the camel's within 25 %."""
 

@@ -8,7 +8,7 @@ from conftest import shipped_network, temporal_module
 import pytest
 import torch
 
-from sn.data.operators import mesh_operators
+from sn.geometry.fields import mesh_fields
 from sn.data.temporal import collate_temporal
 from sn.errors import ConfigError
 from sn.evaluate import parse_overrides, perturbation
@@ -112,7 +112,7 @@ def test_a_turned_fall_moves_its_ground_truth_and_leaves_a_laplace_network_on_a_
     # An input of the vertex alone, not of its position (as a heat kernel signature is): fixed noise.
     signal = torch.from_numpy(np.random.default_rng(0).standard_normal((n, 3)).astype(np.float32))
     last = clean["last_frame"].astype(np.float64)
-    calibrate(network, last, clean["faces"], mesh_operators(last, clean["faces"], network.required_operators), 0)
+    calibrate(network, last, clean["faces"], mesh_fields(last, clean["faces"], network.required_fields), 0)
     with torch.no_grad():
         outputs = {}
         for name, sample in (("clean", clean), ("turned", turned)):

@@ -67,8 +67,9 @@ def test_the_sparse_products_compute_in_float32_under_autocast(monkeypatch, patc
     monkeypatch.setattr(sn.nn.sparse, "csr_product", recording)
     for model in ("laplace", "dirac"):
         net, batch, _ = net_and_batch("temporal", model, patches, meshes=4)
+        seen_building = len(seen)  # each block tries its operator once when it is built, in float32
         _step(net, batch, bf16=True)
-    assert len(seen) == 2 * 2 * 4  # per model: 2 blocks of its operator, 2 products each, forward and backward
+        assert len(seen) - seen_building == 2 * 4  # 2 blocks of its operator, 2 products each, forward and backward
     assert set(seen) == {(torch.float32, torch.float32)}
 
 

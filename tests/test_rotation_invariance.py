@@ -34,7 +34,7 @@ def embeddings(model: str, meshes) -> list[torch.Tensor]:
     task = build_task(cfg).train()
     outputs = []
     for V, F in meshes:
-        batch = collate_pairs([task.sample_from_meshes([(V, F), (V, F)], task.required_operators)])
+        batch = collate_pairs([task.sample_from_meshes([(V, F), (V, F)], task.required_fields)])
         with torch.no_grad():
             outputs.append(task.backbone(task.inputs(batch), batch.meshes))
     return outputs

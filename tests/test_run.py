@@ -17,7 +17,7 @@ from omegaconf import open_dict
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sn.data.collate import pack_meshes
-from sn.data.operators import mesh_operators
+from sn.geometry.fields import mesh_fields
 from sn.geometry.patches import PatchParams
 from sn.tasks.temporal import TemporalPredictor, per_frame_errors
 from sn.errors import ConfigError
@@ -180,7 +180,7 @@ def test_checkpoint_rebuilds_the_task_without_the_config(tmp_path, cache_dir, pa
     train(cfg, tmp_path)
     loaded = TemporalPredictor.load_from_checkpoint(tmp_path / "checkpoints" / "last.ckpt")
     fresh = build_task(cfg)
-    assert loaded.hparams.model["name"] == "laplace" and loaded.required_operators == ("laplacian",)
+    assert loaded.hparams.model["name"] == "laplace" and loaded.required_fields == ("laplacian",)
     assert loaded.summary() == fresh.summary()
     trained = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
     for key, value in loaded.state_dict().items():
@@ -189,7 +189,7 @@ def test_checkpoint_rebuilds_the_task_without_the_config(tmp_path, cache_dir, pa
     meshes = pack_meshes(
         [F for _, F in patches],
         [len(V) for V, _ in patches],
-        [mesh_operators(V, F, loaded.required_operators) for V, F in patches],
+        [mesh_fields(V, F, loaded.required_fields) for V, F in patches],
     )
     batch = loaded.random_batch(meshes)
     loaded.eval()
@@ -244,7 +244,7 @@ def test_paper_defaults_are_composed():
     datamodule = build_data(cfg, task)
     assert (datamodule.condition, datamodule.predict) == (2, 40)
     assert datamodule.patch == PatchParams() and datamodule.patch.rings == 15
-    assert datamodule.operators == ("dirac", "dirac_adj")
+    assert datamodule.fields == ("dirac", "dirac_adj")
 
 
 def test_presets_are_the_tasks_own():

@@ -15,7 +15,7 @@ from sn.errors import ConfigError
 from sn.geometry import spectral
 from sn.geometry.correspondence import PoseParams, arap_pose, remesh
 from sn.geometry.mesh import MeshError
-from sn.geometry.operators import vertex_areas
+from sn.geometry.differential import vertex_areas
 from sn.geometry.spectral import HKSParams, diffusion_times, heat_kernel_signature, laplace_eigenpairs
 
 # The poses these checks were written for: 25 degrees, near-isometric (the data's default is stronger).

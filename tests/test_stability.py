@@ -12,7 +12,7 @@ from sn.geometry.deformation import axis_stretch, bend, bulge, deformation_measu
 from sn.geometry.mesh import grid_mesh, write_mesh
 from sn.nn import model_label
 from sn.config import backbone_constructor, model_names
-from sn.stability import Network, Study, calibrate, fits, fixed_signal, main, measure, operators_of, packed_copies
+from sn.stability import Network, Study, calibrate, fits, fixed_signal, main, measure, fields_of, packed_copies
 from conftest import shipped_network, smoke_run, tensorboard_images
 
 
@@ -112,13 +112,13 @@ def test_calibration_gives_every_batchnorm_channel_a_spread(sheet):
 
     torch.manual_seed(0)
     network = shipped_network("laplace", 3, 8, depth=4, width=16)
-    operators = operators_of(V, F, network.required_operators)
+    fields = fields_of(V, F, network.required_fields)
     alone = copy.deepcopy(network)
     for norm in (m for m in alone.modules() if isinstance(m, torch.nn.BatchNorm1d)):
         norm.momentum = None
     with torch.no_grad():
-        alone(torch.from_numpy(fixed_signal(V, 3, "noise")), packed_copies(F, len(V), operators))
-    calibrate(network, V, F, operators, seed=0)
+        alone(torch.from_numpy(fixed_signal(V, 3, "noise")), packed_copies(F, len(V), fields))
+    calibrate(network, V, F, fields, seed=0)
     assert not network.training
     assert smallest_variance(alone) < 1e-6 and smallest_variance(network) > 1e-5
     x = fixed_signal(V, 6)

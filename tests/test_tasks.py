@@ -39,7 +39,7 @@ def _configs(model="laplace", *overrides):
     return dict(model=plain(cfg.model), optimizer=plain(cfg.optimizer), schedule=plain(cfg.schedule))
 
 
-def test_two_backbones_are_counted_and_share_their_operators():
+def test_two_backbones_are_counted_and_share_their_fields():
     task = EncoderDecoder(code=5, **_configs())
     summary = task.summary()
     encoder, decoder = count_parameters(task.encoder), count_parameters(task.decoder)
@@ -47,7 +47,7 @@ def test_two_backbones_are_counted_and_share_their_operators():
     assert summary["backbones"] == {"encoder": encoder, "decoder": decoder}
     assert summary["params"] == encoder + decoder == count_parameters(task)
     assert (summary["model"], summary["depth"], summary["width"], summary["receptive_field"]) == ("laplace", 3, 8, 4)
-    assert task.required_operators == ("laplacian",)
+    assert task.required_fields == ("laplacian",)
     assert task.hparams.code == 5 and task.hparams.model["name"] == "laplace"
 
 
@@ -90,12 +90,12 @@ def test_sparse_warnings_are_silenced_only_where_they_arise(tmp_path):
         "import warnings\n"
         "import torch\n"
         "from sn.data.collate import pack_meshes\n"
-        "from sn.data.operators import mesh_operators\n"
+        "from sn.geometry.fields import mesh_fields\n"
         "from sn.geometry.mesh import grid_mesh\n"
         "assert not [f for f in warnings.filters if f[1] is not None and 'Sparse' in f[1].pattern]\n"
         "before = list(warnings.filters)\n"
         "V, F = grid_mesh(6)\n"
-        "pack_meshes([F], [len(V)], [mesh_operators(V, F, ('laplacian', 'dirac'))]).to(torch.float64)\n"
+        "pack_meshes([F], [len(V)], [mesh_fields(V, F, ('laplacian', 'dirac'))]).to(torch.float64)\n"
         "assert warnings.filters == before, 'packing changed the warning filters'\n"
         "torch.sparse_csr_tensor(torch.tensor([0, 1]), torch.tensor([0]), torch.tensor([1.0]), (1, 1))\n"
     )

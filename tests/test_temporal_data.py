@@ -40,15 +40,15 @@ def test_splits_are_disjoint_and_test_uses_held_out_sources(prepared):
         np.testing.assert_array_equal(arrays["frames"][v0:], frames.transpose(1, 0, 2))
 
 
-def test_operators_are_requested_before_setup(prepared, tmp_path):
+def test_fields_are_requested_before_setup(prepared, tmp_path):
     dm, _ = prepared
     with pytest.raises(RuntimeError, match="before setup"):
-        dm.request_operators(("laplacian",))
-    with pytest.raises(ValueError, match="unknown operators"):
-        temporal_module(tmp_path).request_operators(("gradient",))
+        dm.request_fields(("laplacian",))
+    with pytest.raises(ValueError, match="unknown mesh fields"):
+        temporal_module(tmp_path).request_fields(("gradient",))
 
 
-def test_batches_pack_inputs_targets_and_operators(prepared):
+def test_batches_pack_inputs_targets_and_fields(prepared):
     dm, _ = prepared
     batch = next(iter(dm.train_dataloader()))
     sample = dm.datasets["train"]
@@ -57,11 +57,11 @@ def test_batches_pack_inputs_targets_and_operators(prepared):
     assert meshes.num_meshes == 2
     n = meshes.num_vertices
     assert batch.inputs.shape == (n, 6) and batch.targets.shape == (n, 120)
-    assert meshes.operator("laplacian").shape == (n, n)
-    assert meshes.operator("dirac").shape == (4 * meshes.num_faces, 4 * n)
-    assert meshes.operator("dirac_adj").shape == (4 * n, 4 * meshes.num_faces)
+    assert meshes.field("laplacian").shape == (n, n)
+    assert meshes.field("dirac").shape == (4 * meshes.num_faces, 4 * n)
+    assert meshes.field("dirac_adj").shape == (4 * n, 4 * meshes.num_faces)
     # 32-bit indices: with 64-bit ones torch's CPU product copies them and the values every call.
-    for op in (meshes.operator("laplacian"), meshes.operator("dirac"), meshes.operator("dirac_adj")):
+    for op in (meshes.field("laplacian"), meshes.field("dirac"), meshes.field("dirac_adj")):
         for m in (op.matrix, op.transpose):
             assert m.crow_indices().dtype == m.col_indices().dtype == torch.int32
     # Targets are offsets of frames 2..41 from frame 1; inputs are frames 0 and 1.
@@ -72,12 +72,12 @@ def test_batches_pack_inputs_targets_and_operators(prepared):
     np.testing.assert_allclose(one["targets"].reshape(-1, 40, 3), frames[:, 2:42] - frames[:, 1:2], atol=1e-6)
     # Operators are those of the last conditioning frame.
     L = laplacian(frames[:, 1].astype(np.float64), one["faces"])
-    np.testing.assert_allclose(one["operators"]["laplacian"].toarray(), L.toarray(), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(one["fields"]["laplacian"].toarray(), L.toarray(), rtol=1e-5, atol=1e-3)
     D, _ = dirac(frames[:, 1].astype(np.float64), one["faces"])
-    np.testing.assert_allclose(one["operators"]["dirac"].toarray(), D.toarray(), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(one["fields"]["dirac"].toarray(), D.toarray(), rtol=1e-5, atol=1e-3)
     # The packed laplacian is block-diagonal: no entry couples two meshes.
-    rows = torch.repeat_interleave(torch.arange(n), torch.diff(meshes.operator("laplacian").matrix.crow_indices()))
-    cols = meshes.operator("laplacian").matrix.col_indices()
+    rows = torch.repeat_interleave(torch.arange(n), torch.diff(meshes.field("laplacian").matrix.crow_indices()))
+    cols = meshes.field("laplacian").matrix.col_indices()
     mesh_of_vertex = torch.repeat_interleave(torch.arange(meshes.num_meshes), torch.tensor(meshes.vertex_counts))
     assert torch.equal(mesh_of_vertex[rows], mesh_of_vertex[cols])
 
@@ -179,7 +179,7 @@ def test_overlapping_sources_are_refused(tmp_path):
 
 def _turning_sequences(patches, frames: int) -> dict[str, np.ndarray]:
     """Stored-sequence arrays of the patches, each turning about x a little more every frame, so
-    that every frame has its own world-frame operators."""
+    that every frame has its own world-frame fields."""
     from sn.data.ragged import Ragged
     from sn.geometry.simulate import random_rotation
 
@@ -195,21 +195,24 @@ def _turning_sequences(patches, frames: int) -> dict[str, np.ndarray]:
     }
 
 
-def test_a_window_from_a_later_start_reads_that_start_s_frames_and_operators(patches, tmp_path):
+def test_a_window_from_a_later_start_reads_that_start_s_frames_and_fields(patches, tmp_path):
     """data.window_offsets: item k is sequence indices[k] from frame starts[k]. Its inputs, targets and
-    its stored operators are those of that window, the same as the operators computed on the
+    its stored fields are those of that window, the same as the fields computed on the
     window's last conditioning frame at the read."""
-    from sn.data.operators import OPERATOR_NAMES, fixed_mesh_operators, operator_store_path
+    from sn.data.field_store import field_store_path, fixed_mesh_fields
+    from sn.geometry.fields import FIELD_FAMILIES
+
+    FIELD_NAMES = tuple(FIELD_FAMILIES)
     from sn.data.temporal import TemporalSequences
 
     arrays = _turning_sequences(patches, frames=12)
     sequences, starts = np.repeat(np.arange(3), 4), np.tile(np.arange(4), 3)
-    per_read = TemporalSequences(arrays, sequences, 2, 5, OPERATOR_NAMES, None, starts, window_offsets=4)
-    stored = TemporalSequences(arrays, sequences, 2, 5, OPERATOR_NAMES, "turning", starts, window_offsets=4)
+    per_read = TemporalSequences(arrays, sequences, 2, 5, FIELD_NAMES, None, starts, window_offsets=4)
+    stored = TemporalSequences(arrays, sequences, 2, 5, FIELD_NAMES, "turning", starts, window_offsets=4)
     ((kind, meshes),) = stored.fixed_meshes().items()
     assert meshes.count == 3 * 4
-    stored.use_stored_operators(
-        kind, fixed_mesh_operators(operator_store_path(tmp_path, meshes, OPERATOR_NAMES), meshes, OPERATOR_NAMES, kind)
+    stored.use_stored_fields(
+        kind, fixed_mesh_fields(field_store_path(tmp_path, meshes, FIELD_NAMES), meshes, FIELD_NAMES, kind)
     )
     frames = _unpacked(arrays)
     for item in range(len(stored)):
@@ -220,13 +223,13 @@ def test_a_window_from_a_later_start_reads_that_start_s_frames_and_operators(pat
         np.testing.assert_allclose(
             sample["targets"], (full[:, start + 2 : start + 7] - full[:, start + 1 : start + 2]).reshape(len(full), -1)
         )
-        for name in OPERATOR_NAMES:
-            a, b = sample["operators"][name], fresh["operators"][name]
+        for name in FIELD_NAMES:
+            a, b = sample["fields"][name], fresh["fields"][name]
             a, b = (a.toarray(), b.toarray()) if hasattr(a, "toarray") else (a, b)
             np.testing.assert_allclose(a, b, atol=1e-6, err_msg=f"{name} of window {item}")
-    # The frames turn, so the operators of a sequence's first window are not those of its second:
+    # The frames turn, so the fields of a sequence's first window are not those of its second:
     # a store read at the sequence alone would fail above.
-    second, first = (per_read[k]["operators"]["dirac_adj"].toarray() for k in (1, 0))
+    second, first = (per_read[k]["fields"]["dirac_adj"].toarray() for k in (1, 0))
     assert np.abs(second - first).max() > 1e-3
 
 

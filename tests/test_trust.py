@@ -1202,7 +1202,7 @@ def test_sn_predict_reports_each_stage_of_a_large_mesh_and_refuses_one_beyond_it
     monkeypatch.setattr(predict, "PROGRESS_FROM_VERTICES", 100)
     written = predict.predict(run, meshes=[mesh], force=True)
     stages = [line for line in capsys.readouterr().err.splitlines() if line.startswith("[")]
-    assert "162 vertices; computing the operators" in stages[0] and stages[-1].endswith(f"done: {len(written)} files")
+    assert "162 vertices; computing the mesh fields" in stages[0] and stages[-1].endswith(f"done: {len(written)} files")
     monkeypatch.setattr(predict, "MAX_MESH_VERTICES", 161)
     with pytest.raises(MeshError, match=r"sphere.off: 162 vertices, more than sn.predict takes \(161\)"):
         predict.predict(run, meshes=[mesh], force=True, out=tmp_path / "other")

@@ -47,7 +47,7 @@ class ClassificationBatch(TensorFields):
 
 def collate_shapes(samples: list[dict]) -> ClassificationBatch:
     meshes = pack_meshes(
-        [s["faces"] for s in samples], [len(s["positions"]) for s in samples], [s["operators"] for s in samples]
+        [s["faces"] for s in samples], [len(s["positions"]) for s in samples], [s["fields"] for s in samples]
     )
     positions = torch.from_numpy(np.concatenate([s["positions"] for s in samples]))
     return ClassificationBatch(
@@ -61,8 +61,8 @@ def collate_shapes(samples: list[dict]) -> ClassificationBatch:
 class LabelledShapes(TurnedShapes, Dataset):
     """Stored shapes with their family as label, each turned as TurnedShapes says."""
 
-    def __init__(self, store: ShapeStore, shapes: np.ndarray, operators=(), rotation: str = "none", up_axis: str = "y"):
-        super().__init__(store, operators, rotation, up_axis, None)
+    def __init__(self, store: ShapeStore, shapes: np.ndarray, fields=(), rotation: str = "none", up_axis: str = "y"):
+        super().__init__(store, fields, rotation, up_axis, None)
         self.shapes = np.asarray(shapes, dtype=np.int64)
 
     def __len__(self) -> int:
@@ -197,7 +197,7 @@ class ClassificationDataModule(MeshDataModule):
         train, val = self.split_validation(len(splits["train"]))
 
         def shapes(chosen, store=self.store, **kw):
-            return LabelledShapes(store, chosen, self.operators, up_axis=self.up_axis, **kw)
+            return LabelledShapes(store, chosen, self.fields, up_axis=self.up_axis, **kw)
 
         test_store = self.store
         if self.test_perturbation is not None:  # the label, a family, needs no carrying

@@ -8,24 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from sn.batch import MeshBatch, SparseOperator, quiet_sparse_csr_warnings
-
-
-def csr_tensor(matrix: sp.spmatrix) -> torch.Tensor:
-    matrix = sp.csr_matrix(matrix)
-    matrix.sort_indices()
-    # 32-bit indices where they fit: with 64-bit ones, torch's CPU product (MKL's, 32-bit) copies
-    # the indices and values on every call (docs/results/performance.md, design measurements).
-    index = np.int32 if matrix.nnz < 2**31 and max(matrix.shape) < 2**31 else np.int64
-    # scipy already guarantees a valid CSR layout, so torch's checks are skipped.
-    with quiet_sparse_csr_warnings():
-        return torch.sparse_csr_tensor(
-            torch.from_numpy(matrix.indptr.astype(index)),
-            torch.from_numpy(matrix.indices.astype(index)),
-            torch.from_numpy(matrix.data.astype(np.float32)),
-            size=matrix.shape,
-            check_invariants=False,
-        )
+from sn.batch import MeshBatch, SparseMatrix
 
 
 def block_diagonal(blocks: Sequence[sp.spmatrix]) -> sp.csr_matrix:
@@ -44,35 +27,34 @@ def block_diagonal(blocks: Sequence[sp.spmatrix]) -> sp.csr_matrix:
     return packed
 
 
-def block_operator(blocks: Sequence[sp.spmatrix]) -> SparseOperator:
-    packed = block_diagonal(blocks)
-    return SparseOperator(csr_tensor(packed), csr_tensor(packed.T.tocsr()))
+def block_matrix(blocks: Sequence[sp.spmatrix]) -> SparseMatrix:
+    return SparseMatrix.of(block_diagonal(blocks))
 
 
-def _packed(parts: Sequence[sp.spmatrix | np.ndarray]) -> SparseOperator | torch.Tensor:
+def _packed(parts: Sequence[sp.spmatrix | np.ndarray]) -> SparseMatrix | torch.Tensor:
     if isinstance(parts[0], np.ndarray):
         return torch.from_numpy(np.concatenate(parts).astype(np.float32, copy=False))
-    return block_operator(parts)
+    return block_matrix(parts)
 
 
 def pack_meshes(
     faces: Sequence[np.ndarray],
     vertex_counts: Sequence[int],
-    operators: Sequence[dict[str, sp.spmatrix | np.ndarray]] = (),
+    fields: Sequence[dict[str, sp.spmatrix | np.ndarray]] = (),
 ) -> MeshBatch:
-    """Concatenate meshes: faces are offset into the packed vertex range, every sparse operator
+    """Concatenate meshes: faces are offset into the packed vertex range, every sparse field
     becomes block-diagonal in the meshes' order, and every dense per-face or per-vertex array is
     concatenated in that order (the packed faces' or vertices' rows)."""
     vertex_counts = np.asarray(vertex_counts, dtype=np.int64)
     face_counts = np.array([len(f) for f in faces], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(vertex_counts)[:-1]])
     packed_faces = np.concatenate([f + o for f, o in zip(faces, offsets)])
-    names = operators[0].keys() if len(operators) else ()
-    ops = {name: _packed([per_mesh[name] for per_mesh in operators]) for name in names}
+    names = fields[0].keys() if len(fields) else ()
+    ops = {name: _packed([per_mesh[name] for per_mesh in fields]) for name in names}
     return MeshBatch(
         vertex_counts=tuple(int(n) for n in vertex_counts),
         face_counts=tuple(int(n) for n in face_counts),
         faces=torch.from_numpy(packed_faces.astype(np.int64)),
         vertex_count_tensor=torch.from_numpy(vertex_counts),
-        operators=ops,
+        fields=ops,
     )

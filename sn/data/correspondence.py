@@ -83,13 +83,13 @@ class ShapePairs(TurnedShapes, Dataset):
         store: StoredShapes | PerturbedShapes,
         pairs: np.ndarray,
         tolerance: float,
-        operators=(),
+        fields=(),
         rotation: str = "none",
         up_axis: str = "y",
         fixed_rotations: dict[int, np.ndarray] | None = None,
         hks: bool = False,
     ):
-        super().__init__(store, operators, rotation, up_axis, fixed_rotations)
+        super().__init__(store, fields, rotation, up_axis, fixed_rotations)
         self.pairs, self.tolerance = np.asarray(pairs, dtype=np.int64), tolerance
         self.with_hks = hks
 
@@ -121,7 +121,7 @@ class ShapePairs(TurnedShapes, Dataset):
 def collate_pairs(samples: list[dict]) -> CorrespondenceBatch:
     shapes = [shape for s in samples for shape in (s["source"], s["target"])]
     meshes = pack_meshes(
-        [s["faces"] for s in shapes], [len(s["positions"]) for s in shapes], [s["operators"] for s in shapes]
+        [s["faces"] for s in shapes], [len(s["positions"]) for s in shapes], [s["fields"] for s in shapes]
     )
     hks = torch.from_numpy(np.concatenate([s["hks"] for s in shapes])) if "hks" in shapes[0] else None
     positions = torch.from_numpy(np.concatenate([s["positions"] for s in shapes]))
@@ -442,7 +442,7 @@ class CorrespondenceDataModule(MeshDataModule):
         """Each test shape's fixed rigid motion (data.test_rotation), drawn from data.seed and the
         shape's index alone, so that every run and matcher sees the same moved shapes."""
         if self.test_rotation == "none":
-            # Perturbed shapes are fixed meshes of this set alone: identity turns store their operators apart.
+            # Perturbed shapes are fixed meshes of this set alone: identity turns store their fields apart.
             return None if self.test_perturbation is None else {int(k): np.eye(3) for k in shapes}
         seeds = sample_seeds(self.seed, "test_rotation", int(max(shapes)) + 1)
         return {
@@ -474,7 +474,7 @@ class CorrespondenceDataModule(MeshDataModule):
                 store,
                 chosen,
                 self.label_tolerance,
-                self.operators,
+                self.fields,
                 up_axis=self.up_axis,
                 hks=hks is not None,
                 **kw,

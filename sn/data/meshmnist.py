@@ -3,7 +3,7 @@ triangulations; the batch, the dataset and the LightningDataModule.
 
 The triangulations do not depend on the images (the paper's sampling process p(M̃) is a
 Poisson process on the square), so each split stores one bank of flat triangulations and
-pairs them with images when a sample is read: heights and operators are computed then.
+pairs them with images when a sample is read: heights and fields are computed then.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ from torch.utils.data import Dataset
 from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import content_key, read_store, write_store
 from sn.data.collate import pack_meshes
-from sn.data.operators import FixedMeshes, FixedMeshList, StoredOperators, mesh_operators
+from sn.data.field_store import FixedMeshes, FixedMeshList, StoredFields
+from sn.geometry.fields import mesh_fields
 from sn.data.generation import GenerationPool, sample_seeds, split_entropy
 from sn.data.idx import FASHION_MNIST, load_idx_split
 from sn.data.module import MeshDataModule
@@ -54,7 +55,7 @@ class TriangulationBank:
         return self.directory / f"{self.split}-triangulations-{content_key(FORMAT_VERSION, self.meta())}"
 
     def read(self, verify: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
-        """[(V (n, 3), F (m, 3))]: points float64, as the operators are computed from them."""
+        """[(V (n, 3), F (m, 3))]: points float64, as the fields are computed from them."""
         arrays = read_store(self.path, FORMAT_VERSION, verify)[0]
         vertices, faces = Ragged.of(arrays, "vertices", "vertex_offsets"), Ragged.of(arrays, "faces", "face_offsets")
         return [(vertices[k], faces[k]) for k in range(self.count)]
@@ -75,7 +76,7 @@ def generate_banks(banks: list[TriangulationBank], workers: int | None = None) -
 
 @dataclass
 class HeightFieldBatch(TensorFields):
-    """Packed height-field meshes: `surface` carries the operators of the 3D meshes (for the
+    """Packed height-field meshes: `surface` carries the fields of the 3D meshes (for the
     encoder), `flat` those of the same triangulations at z = 0 (for the decoder)."""
 
     surface: MeshBatch
@@ -93,7 +94,7 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
     (`assignment[i]`), or, with `assignment` None, a fresh draw from the bank every time the
     image is read. A pairing whose 3D mesh has a sliver (quality below `min_quality`) moves to
     the bank's next triangulation. The flat triangulations are fixed meshes, and so are the 3D
-    meshes of a fixed assignment: their operators are read from stores once given."""
+    meshes of a fixed assignment: their fields are read from stores once given."""
 
     def __init__(
         self,
@@ -102,15 +103,15 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
         bank: list,
         height: float,
         min_quality: float,
-        operators=(),
+        fields=(),
         assignment: np.ndarray | None = None,
         bank_key: str | None = None,
     ):
         self.images, self.labels, self.bank = images, labels, bank
         self.height, self.min_quality = height, min_quality
-        self.operators = tuple(operators)
+        self.fields = tuple(fields)
         self.assignment, self.bank_key = assignment, bank_key
-        self.stored: dict[str, StoredOperators] = {}
+        self.stored: dict[str, StoredFields] = {}
 
     def __len__(self) -> int:
         return len(self.images)
@@ -148,24 +149,24 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
             )
         return meshes
 
-    def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
-        self.stored[kind] = operators
+    def use_stored_fields(self, kind: str, fields: StoredFields) -> None:
+        self.stored[kind] = fields
 
-    def flat_operators(self, triangulation: int, V_flat: np.ndarray, faces: np.ndarray) -> dict:
+    def flat_fields(self, triangulation: int, V_flat: np.ndarray, faces: np.ndarray) -> dict:
         if "flat triangulations" in self.stored:
             return self.stored["flat triangulations"][triangulation]
-        return mesh_operators(V_flat, faces, self.operators)
+        return mesh_fields(V_flat, faces, self.fields)
 
     def flat_sample(self, triangulation: int) -> dict:
         """The bank's triangulation alone, as a sample at z = 0 (for decoding onto it)."""
         V_flat, faces = self.bank[triangulation][0], self.bank[triangulation][1].astype(np.int64)
-        flat_operators = self.flat_operators(triangulation, V_flat, faces)
+        flat_fields = self.flat_fields(triangulation, V_flat, faces)
         return {
             "positions": V_flat.astype(np.float32),
             "flat_positions": V_flat.astype(np.float32),
             "faces": faces,
-            "surface_operators": flat_operators,
-            "flat_operators": flat_operators,
+            "surface_fields": flat_fields,
+            "flat_fields": flat_fields,
             "label": -1,
         }
 
@@ -173,13 +174,13 @@ class HeightFieldMeshes(FixedMeshes, Dataset):
         """Image `item` on the bank's triangulation `triangulation` (or the next sliver-free one)."""
         V, V_flat, faces, used = self.mesh(item, triangulation)
         stored = "height fields" in self.stored and triangulation == self.assignment[item]
-        surface = self.stored["height fields"][item] if stored else mesh_operators(V, faces, self.operators)
+        surface = self.stored["height fields"][item] if stored else mesh_fields(V, faces, self.fields)
         return {
             "positions": V.astype(np.float32),
             "flat_positions": V_flat.astype(np.float32),
             "faces": faces,
-            "surface_operators": surface,
-            "flat_operators": self.flat_operators(used, V_flat, faces),
+            "surface_fields": surface,
+            "flat_fields": self.flat_fields(used, V_flat, faces),
             "label": int(self.labels[item]),
         }
 
@@ -189,8 +190,8 @@ def collate_height_fields(samples: list[dict]) -> HeightFieldBatch:
     counts = [len(s["positions"]) for s in samples]
     cat = lambda key: torch.from_numpy(np.concatenate([s[key] for s in samples]))  # noqa: E731
     return HeightFieldBatch(
-        surface=pack_meshes(faces, counts, [s["surface_operators"] for s in samples]),
-        flat=pack_meshes(faces, counts, [s["flat_operators"] for s in samples]),
+        surface=pack_meshes(faces, counts, [s["surface_fields"] for s in samples]),
+        flat=pack_meshes(faces, counts, [s["flat_fields"] for s in samples]),
         positions=cat("positions"),
         flat_positions=cat("flat_positions"),
         labels=torch.tensor([s["label"] for s in samples]),
@@ -291,7 +292,7 @@ class MeshMNISTDataModule(MeshDataModule):
                 bank,
                 self.height,
                 self.params.min_quality,
-                self.operators,
+                self.fields,
                 assignment,
                 bank_key=self.bank(split).path.name,
             )

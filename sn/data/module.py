@@ -1,10 +1,10 @@
-"""What every task's LightningDataModule shares: the operators to compute, the
+"""What every task's LightningDataModule shares: the fields to compute, the
 train/validation split, and the loaders over packed batches."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import fields
+import dataclasses
 from pathlib import Path
 
 import lightning as L
@@ -16,7 +16,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSamp
 from sn.batch import quiet_sparse_csr_transport_warnings
 from sn.data.cache import user_cache_dir
 from sn.data.generation import sample_seeds
-from sn.data.operators import FixedMeshes, check_operator_names, fixed_mesh_operators, operator_store_path
+from sn.data.field_store import FixedMeshes, field_store_path, fixed_mesh_fields
+from sn.geometry.fields import check_field_names
 from sn.errors import ConfigError
 from sn.geometry.perturb import Perturbation
 
@@ -27,7 +28,7 @@ def parameters(kind, given: Mapping | None, key: str):
     bool a boolean)."""
     import typing
 
-    names = [f.name for f in fields(kind)]
+    names = [f.name for f in dataclasses.fields(kind)]
     if given is not None and not isinstance(given, Mapping):
         raise ConfigError(f"{key}={given!r}: give a mapping of its settings, {{{', '.join(names)}}}")
     unknown = sorted(set(given or {}) - set(names))
@@ -128,7 +129,7 @@ class MeshDataModule(L.LightningDataModule):
             )
         self.seed, self.verify_cache = seed, verify_cache
         self.generation_workers = generation_workers  # None: all cores
-        self.operators: tuple[str, ...] = ()
+        self.fields: tuple[str, ...] = ()
         self.datasets: dict[str, Dataset] = {}
         self.test_perturbation: Perturbation | None = None
         self.splits_used: tuple[str, ...] = ("train", "test")
@@ -140,7 +141,7 @@ class MeshDataModule(L.LightningDataModule):
         if self.datasets:
             return
         self.datasets = self.build_datasets()
-        self.store_fixed_operators()
+        self.store_fixed_fields()
 
     def build_datasets(self) -> dict[str, Dataset]:
         """The splits ("train", "val", "test"), from the data that prepare_data cached."""
@@ -173,13 +174,13 @@ class MeshDataModule(L.LightningDataModule):
         """One seed per test mesh for the perturbation's draws, from its seed and name alone."""
         return sample_seeds(self.test_perturbation.seed, f"perturb {self.test_perturbation.name}", count)
 
-    def request_operators(self, names: Sequence[str]) -> None:
-        """Compute these operators (of sn.data.operators.OPERATOR_NAMES) for every sample: the
+    def request_fields(self, names: Sequence[str]) -> None:
+        """Compute these fields (of sn.geometry.fields) for every sample: the
         ones the task's backbones need. Call before setup."""
-        check_operator_names(names)
+        check_field_names(names)
         if self.datasets:
-            raise RuntimeError("request_operators must come before setup: the datasets are already built")
-        self.operators = tuple(names)
+            raise RuntimeError("request_fields must come before setup: the datasets are already built")
+        self.fields = tuple(names)
 
     def request_inputs(self, inputs: dict) -> None:
         """Per-vertex input features beyond positions that the task needs ({name: parameters});
@@ -199,22 +200,22 @@ class MeshDataModule(L.LightningDataModule):
             )
         return np.sort(order[n_val:]), np.sort(order[:n_val])
 
-    def store_fixed_operators(self) -> None:
-        """Give every dataset the stored operators of its fixed meshes, computed into the cache the
+    def store_fixed_fields(self) -> None:
+        """Give every dataset the stored fields of its fixed meshes, computed into the cache the
         first time. (Under DDP each rank reads them; ranks that find none compute the same store,
         and write_store keeps the first one published.)"""
-        if not self.operators:
+        if not self.fields:
             return
         opened = {}  # splits that share a store (training and validation, unturned shapes) read it once
         for split, dataset in self.datasets.items():
             if isinstance(dataset, FixedMeshes):
                 for kind, meshes in dataset.fixed_meshes().items():
-                    path = operator_store_path(self.cache_dir / "operators", meshes, self.operators)
+                    path = field_store_path(self.cache_dir, meshes, self.fields)
                     if path not in opened:
-                        opened[path] = fixed_mesh_operators(
-                            path, meshes, self.operators, f"{split} {kind}", self.generation_workers, self.verify_cache
+                        opened[path] = fixed_mesh_fields(
+                            path, meshes, self.fields, f"{split} {kind}", self.generation_workers, self.verify_cache
                         )
-                    dataset.use_stored_operators(kind, opened[path])
+                    dataset.use_stored_fields(kind, opened[path])
 
     def summary(self) -> dict:
         """What results.json records of the data (after setup): nothing by default."""

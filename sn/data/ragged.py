@@ -1,5 +1,5 @@
 """Variable-length arrays stored back to back, with offsets: how every store here keeps its meshes,
-sequences and operators without padding."""
+sequences and mesh fields without padding."""
 
 from __future__ import annotations
 

@@ -21,7 +21,8 @@ import scipy.sparse as sp
 import torch
 
 from sn.data.cache import content_key, write_store
-from sn.data.operators import FixedMeshes, FixedMeshList, StoredOperators, mesh_operators
+from sn.data.field_store import FixedMeshes, FixedMeshList, StoredFields
+from sn.geometry.fields import mesh_fields
 from sn.data.generation import GenerationPool, sample_seeds, shared
 from sn.data.ragged import Ragged
 from sn.geometry.correspondence import (
@@ -486,12 +487,10 @@ class PerturbedShapes:
         return StoredShapes.matches(self, source, target, labels)
 
 
-def shape_sample(
-    V: np.ndarray, F: np.ndarray, operators: dict[str, sp.csr_matrix], hks: np.ndarray | None = None
-) -> dict:
-    """One shape as collate_pairs and collate_shapes take it: positions, faces and the operators of
+def shape_sample(V: np.ndarray, F: np.ndarray, fields: dict[str, sp.csr_matrix], hks: np.ndarray | None = None) -> dict:
+    """One shape as collate_pairs and collate_shapes take it: positions, faces and the fields of
     these positions."""
-    sample = {"positions": V.astype(np.float32), "faces": F, "operators": operators}
+    sample = {"positions": V.astype(np.float32), "faces": F, "fields": fields}
     if hks is not None:
         sample["hks"] = np.asarray(hks, dtype=np.float32)
     return sample
@@ -506,20 +505,20 @@ def drawn_rotation(rotation: str, up_axis: str) -> np.ndarray:
 class TurnedShapes(FixedMeshes):
     """Stored shapes, each turned about its centroid: by `fixed_rotations[shape]` when given (a
     test set's fixed motions), else by a new `rotation` draw (none, vertical, so3) every time it is
-    read. Unless every draw turns them anew, the shapes are fixed meshes, and their operators are
-    read from a store (the Dirac operator follows a rotation, so turned draws compute theirs)."""
+    read. Unless every draw turns them anew, the shapes are fixed meshes, and their fields are
+    read from a store (the Dirac field follows a rotation, so turned draws compute theirs)."""
 
     def __init__(
         self,
         store: ShapeStore,
-        operators: Sequence[str],
+        fields: Sequence[str],
         rotation: str,
         up_axis: str,
         fixed_rotations: dict[int, np.ndarray] | None,
     ):
-        self.store, self.operators = store, tuple(operators)
+        self.store, self.fields = store, tuple(fields)
         self.rotation, self.up_axis, self.fixed_rotations = rotation, up_axis, fixed_rotations
-        self._stored: tuple[dict[int, int], StoredOperators] | None = None
+        self._stored: tuple[dict[int, int], StoredFields] | None = None
 
     def positions(self, k: int, V: np.ndarray | None = None) -> np.ndarray:
         """Shape k's vertex positions (`V` if already read), turned as this set turns them."""
@@ -531,15 +530,15 @@ class TurnedShapes(FixedMeshes):
         return rotate_about_centroid(V, drawn_rotation(self.rotation, self.up_axis))
 
     def turned_shape(self, k: int, mesh: tuple[np.ndarray, np.ndarray] | None = None, hks: bool = False) -> dict:
-        """Shape k (`mesh` if already read) as shape_sample gives it, turned and with its operators."""
+        """Shape k (`mesh` if already read) as shape_sample gives it, turned and with its fields."""
         V, F = self.store.mesh(k) if mesh is None else mesh
         V = self.positions(k, V)
         if self._stored is None:
-            operators = mesh_operators(V, F, self.operators)
+            fields = mesh_fields(V, F, self.fields)
         else:
             rows, stored = self._stored
-            operators = stored[rows[k]]
-        return shape_sample(V, F, operators, self.store.hks(k) if hks else None)
+            fields = stored[rows[k]]
+        return shape_sample(V, F, fields, self.store.hks(k) if hks else None)
 
     def _fixed_shapes(self) -> list[int]:
         # Unturned, every stored shape: the splits share one store. Turned once, this set's own.
@@ -558,5 +557,5 @@ class TurnedShapes(FixedMeshes):
             )
         }
 
-    def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
-        self._stored = ({k: row for row, k in enumerate(self._fixed_shapes())}, operators)
+    def use_stored_fields(self, kind: str, fields: StoredFields) -> None:
+        self._stored = ({k: row for row, k in enumerate(self._fixed_shapes())}, fields)

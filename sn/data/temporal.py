@@ -12,7 +12,8 @@ from torch.utils.data import Dataset
 from sn.batch import MeshBatch, TensorFields
 from sn.data.cache import read_store, store_key
 from sn.data.collate import pack_meshes
-from sn.data.operators import FixedMeshes, FixedMeshList, StoredOperators, mesh_operators
+from sn.data.field_store import FixedMeshes, FixedMeshList, StoredFields
+from sn.geometry.fields import mesh_fields
 from sn.data.falls import FORMAT_VERSION, FallSplit, generate_falls
 from sn.data.module import MeshDataModule, parameters
 from sn.data.ragged import Ragged
@@ -44,8 +45,8 @@ class TemporalSequences(FixedMeshes, Dataset):
 
     Inputs are the conditioning frames' coordinates (n, 3·condition); targets are
     offsets of the predicted frames from the last conditioning frame
-    (n, 3·predict); operators are those of the last conditioning frame, a fixed mesh per
-    sequence and start (read from a store once use_stored_operators has given one).
+    (n, 3·predict); fields are those of the last conditioning frame, a fixed mesh per
+    sequence and start (read from a store once use_stored_fields has given one).
     """
 
     def __init__(
@@ -54,7 +55,7 @@ class TemporalSequences(FixedMeshes, Dataset):
         indices: Sequence[int],
         condition: int,
         predict: int,
-        operators: Sequence[str] = (),
+        fields: Sequence[str] = (),
         store_key: str | None = None,
         starts: Sequence[int] | None = None,
         window_offsets: int = 1,
@@ -77,8 +78,8 @@ class TemporalSequences(FixedMeshes, Dataset):
             raise ValueError(f"starts must give each window a frame in [0, {window_offsets})")
         self.window_offsets = window_offsets
         self.condition, self.predict = condition, predict
-        self.operators, self.store_key = tuple(operators), store_key
-        self.stored_operators: StoredOperators | None = None
+        self.fields, self.store_key = tuple(fields), store_key
+        self.stored_fields: StoredFields | None = None
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -88,7 +89,7 @@ class TemporalSequences(FixedMeshes, Dataset):
         return self.frames[self.indices[item]][:, self.starts[item] :].astype(np.float32, copy=False)
 
     def last_condition_frame(self, sequence: int, start: int) -> tuple[np.ndarray, np.ndarray]:
-        """(V float64, F int64): the mesh the operators of stored sequence `sequence`'s window from
+        """(V float64, F int64): the mesh the fields of stored sequence `sequence`'s window from
         frame `start` are computed on."""
         V = self.frames[sequence][:, start + self.condition - 1].astype(np.float64)
         return V, self.faces[sequence].astype(np.int64)
@@ -107,17 +108,17 @@ class TemporalSequences(FixedMeshes, Dataset):
             )
         }
 
-    def use_stored_operators(self, kind: str, operators: StoredOperators) -> None:
-        self.stored_operators = operators
+    def use_stored_fields(self, kind: str, fields: StoredFields) -> None:
+        self.stored_fields = fields
 
-    def with_operators(self, operators: Sequence[str]) -> "TemporalSequences":
-        """The same sequences with other mesh operators (another model's)."""
+    def with_fields(self, fields: Sequence[str]) -> "TemporalSequences":
+        """The same sequences with other mesh fields (another model's)."""
         return TemporalSequences(
             self.arrays,
             self.indices,
             self.condition,
             self.predict,
-            operators,
+            fields,
             self.store_key,
             self.starts,
             self.window_offsets,
@@ -134,17 +135,17 @@ class TemporalSequences(FixedMeshes, Dataset):
             "targets": future.reshape(len(frames), -1),
             "last_frame": last,
             "faces": faces,
-            "operators": (
-                mesh_operators(last.astype(np.float64), faces, self.operators)
-                if self.stored_operators is None
-                else self.stored_operators[sequence * self.window_offsets + self.starts[item]]
+            "fields": (
+                mesh_fields(last.astype(np.float64), faces, self.fields)
+                if self.stored_fields is None
+                else self.stored_fields[sequence * self.window_offsets + self.starts[item]]
             ),
         }
 
 
 def collate_temporal(samples: list[dict]) -> TemporalBatch:
     meshes = pack_meshes(
-        [s["faces"] for s in samples], [len(s["inputs"]) for s in samples], [s["operators"] for s in samples]
+        [s["faces"] for s in samples], [len(s["inputs"]) for s in samples], [s["fields"] for s in samples]
     )
     cat = lambda key: torch.from_numpy(np.concatenate([s[key] for s in samples]))  # noqa: E731
     return TemporalBatch(meshes=meshes, inputs=cat("inputs"), targets=cat("targets"), last_frame=cat("last_frame"))
@@ -274,7 +275,7 @@ class TemporalDataModule(MeshDataModule):
                     test_indices,
                     self.condition,
                     self.predict,
-                    self.operators,
+                    self.fields,
                     starts=test_starts,
                     window_offsets=self.window_offsets,
                 )
@@ -285,7 +286,7 @@ class TemporalDataModule(MeshDataModule):
         """The test sequences, each perturbed as planned on its first frame (the patch at rest) and
         alike in every frame: one connectivity, one rigid motion, noise moving with the material.
         The targets are the perturbed later frames, so the ground truth follows by location. Held in
-        memory, with operators computed per read (no operator store: these meshes are not cached)."""
+        memory, with fields computed per read (no field store: these meshes are not cached)."""
         frames, faces = Ragged.of(arrays, "frames", "vertex_offsets"), Ragged.of(arrays, "faces", "face_offsets")
         seeds = self.perturbation_seeds(len(frames))
         new_frames, new_faces = [], []
@@ -315,5 +316,5 @@ class TemporalDataModule(MeshDataModule):
     def _dataset(self, arrays, meta, indices, starts) -> TemporalSequences:
         # The store's manifest holds its arrays' checksums: a content key without reading them.
         return TemporalSequences(
-            arrays, indices, self.condition, self.predict, self.operators, store_key(meta), starts, self.window_offsets
+            arrays, indices, self.condition, self.predict, self.fields, store_key(meta), starts, self.window_offsets
         )

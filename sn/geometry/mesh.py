@@ -203,7 +203,7 @@ def validate_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh", min_area: fl
     if (counts > 2).any():
         raise MeshError(
             f"{name}: {int((counts > 2).sum())} edges are shared by more than two faces "
-            "(non-manifold); the operators need an edge-manifold mesh"
+            "(non-manifold); Δ and D need an edge-manifold mesh"
         )
 
 

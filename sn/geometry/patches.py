@@ -23,7 +23,7 @@ class PatchParams:
     min_vertices: int = 300
     """Smaller rings (thin limbs, coarse sources) are redrawn."""
     min_quality: float = 0.1
-    """Patches with a sliver (triangle_quality below this) are redrawn: a sliver's operator
+    """Patches with a sliver (triangle_quality below this) are redrawn: a sliver's Δ and D
     entries lie beyond the training range (docs/results/performance.md, design measurements)."""
 
 

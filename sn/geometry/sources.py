@@ -87,9 +87,9 @@ def prepare_source(
     `edge_length=None` the mesh keeps its own sampling (e.g. FAUST's, which is already even).
 
     The paper's FAUST meshes are evenly sampled at one resolution; the CGAL meshes are not.
-    Since |D| grows as 1/h and |Δ| as 1/h², uneven sources gave held-out patches whose operators
-    lay beyond the training range, where BatchNorm's running statistics amplified them block
-    after block. One edge length keeps every source's operators in one range; 0.01 gives about
+    Since |D| grows as 1/h and |Δ| as 1/h², uneven sources gave held-out patches whose Δ and D
+    entries lay beyond the training range, where BatchNorm's running statistics amplified them block
+    after block. One edge length keeps every source's Δ and D in one range; 0.01 gives about
     FAUST's vertex count (docs/results/performance.md, design measurements).
     """
     if edge_length is not None and not 0 < edge_length < 0.5:

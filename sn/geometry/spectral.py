@@ -12,7 +12,7 @@ import scipy.sparse.linalg as spla
 
 from sn.errors import ConfigError
 from sn.geometry.mesh import MeshError
-from sn.geometry.operators import laplacian, vertex_areas
+from sn.geometry.differential import laplacian, vertex_areas
 
 # A fixed Lanczos start vector: ARPACK's own is random, which would let near-degenerate eigenvectors (and
 # so the signature, slightly) differ between runs of one mesh.

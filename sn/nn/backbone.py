@@ -95,7 +95,7 @@ class SurfaceNetwork(nn.Module):
         self.blocks = nn.ModuleList(SurfaceBlock(width, op.name, face_update, norm) for op in operators)
         self.head_norm = row_norm(norm, width)
         self.head = nn.Linear(width, out_channels)
-        self.required_operators = tuple(sorted({field for op in operators for field in op.fields}))
+        self.required_fields = tuple(sorted({field for op in operators for field in op.fields}))
         self.carries_faces = any(op.carries_faces for op in operators)
 
     @property

@@ -13,11 +13,14 @@ faces) each half writes:
 
 from __future__ import annotations
 
+import numpy as np
+import scipy.sparse as sp
 import torch
 from torch import nn
 
-from sn.batch import MeshBatch, Segments
+from sn.batch import MeshBatch, Segments, SparseMatrix
 from sn.errors import ConfigError
+from sn.geometry.fields import mesh_fields
 from sn.nn.fused import elu, folded_norm_linear, widened
 from sn.nn.norms import check_norm, row_norm
 from sn.nn.operators import OPERATORS, FaceStream, PerMesh
@@ -126,6 +129,23 @@ class NormLinear(nn.Module):
 
 FACE_UPDATES = ("replace", "residual")
 
+# A closed octahedron, ccw from outside: the mesh on which a block tries its operator's halves when
+# it is built (every field is defined on it, and it is small enough to cost nothing).
+OCTAHEDRON = (
+    np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64),
+    np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]]),
+)
+
+
+def trial_mesh(fields: tuple[str, ...]) -> MeshBatch:
+    """The octahedron as a batch of one mesh carrying `fields`."""
+    V, F = OCTAHEDRON
+    packed = {
+        name: SparseMatrix.of(value) if sp.issparse(value) else torch.from_numpy(value)
+        for name, value in mesh_fields(V, F, fields).items()
+    }
+    return MeshBatch((len(V),), (len(F),), torch.from_numpy(F), torch.tensor([len(V)]), packed)
+
 
 class SurfaceBlock(nn.Module):
     """ResNet-v2 block of `width` features with the given operator.
@@ -149,29 +169,40 @@ class SurfaceBlock(nn.Module):
         self.half2 = NormLinear(self.operator.widen * width, width, norm)
         # The stream whose rows the first half's parts are: faces where the operator writes them.
         self.first_rows = "faces" if self.operator.carries_faces else "vertices"
+        self._check_channels(width)
 
     def forward(self, x: torch.Tensor, faces: FaceStream | None, meshes: MeshBatch):
         a = elu(x)
         per_mesh = self.half1.kind == "graph"  # only GraphNorm reads whose rows are whose
         first_rows = meshes.segments(self.first_rows) if per_mesh else None
-        h = self.half1(self._checked(self.operator.first(a, faces, meshes), "first"), rows=first_rows)
+        h = self.half1(self.operator.first(a, faces, meshes), rows=first_rows)
         activated = elu(h)
         rows = meshes.segments("vertices") if per_mesh else None
-        x = self.half2(self._checked(self.operator.second(activated, a, meshes), "second"), residual=x, rows=rows)
+        x = self.half2(self.operator.second(activated, a, meshes), residual=x, rows=rows)
         if self.operator.carries_faces:
             faces = FaceStream(h, activated) if self.face_update == "replace" else FaceStream.of(faces.values + h)
         return x, faces
 
-    def _checked(self, parts: list, half: str) -> list:
-        """`parts` when their channels add up to the operator's `widen` × width (Operator's contract)."""
-        channels = [part.shape[1] for part in parts]
-        if sum(channels) != self.half1.linear.in_features:
-            raise ValueError(
-                f"operator {self.operator.name!r}: its {half} half returned parts of {channels} channels, "
-                f"{sum(channels)} in all; its widen ({self.operator.widen}) × width ({self.half1.linear.out_features}) "
-                f"is {self.half1.linear.in_features}"
-            )
-        return parts
+    def _check_channels(self, width: int) -> None:
+        """A ConfigError unless each half's parts add up to the operator's `widen` × width (Operator's
+        contract), tried once on the trial mesh: here, rather than at the first batch."""
+        meshes = trial_mesh(self.operator.fields)
+        a = torch.zeros(meshes.num_vertices, width)
+        first_rows = meshes.num_faces if self.operator.carries_faces else meshes.num_vertices
+        faces = FaceStream.of(torch.zeros(meshes.num_faces, width)) if self.operator.carries_faces else None
+        with torch.no_grad():
+            halves = {
+                "first": self.operator.first(a, faces, meshes),
+                "second": self.operator.second(torch.zeros(first_rows, width), a, meshes),
+            }
+        for half, parts in halves.items():
+            channels = [part.shape[1] for part in parts]
+            if sum(channels) != self.operator.widen * width:
+                raise ConfigError(
+                    f"operator {self.operator.name!r}: its {half} half returns parts of {channels} channels, "
+                    f"{sum(channels)} in all, where its widen ({self.operator.widen}) × width ({width}) is "
+                    f"{self.operator.widen * width}: return parts that add up to it, or set the operator's widen"
+                )
 
     def extra_repr(self) -> str:
         faces = f", face_update={self.face_update}" if self.operator.carries_faces else ""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from sn.batch import SparseOperator
+from sn.batch import SparseMatrix
 
 
 def csr_product(matrix: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -42,13 +42,13 @@ class _SparseProduct(torch.autograd.Function):
             return csr_product(transpose.to(compute), grad.to(compute).contiguous()).to(ctx.dtype), None, None
 
 
-def apply_operator(op: SparseOperator, x: torch.Tensor) -> torch.Tensor:
+def sparse_matmul(op: SparseMatrix, x: torch.Tensor) -> torch.Tensor:
     """op.matrix @ x with the gradient taken through the stored transpose (the
     operators are constants; only x receives a gradient)."""
     return _SparseProduct.apply(x.contiguous(), op.matrix, op.transpose)
 
 
-def apply_quaternion_operator(op: SparseOperator, x: torch.Tensor) -> torch.Tensor:
+def quaternion_matmul(op: SparseMatrix, x: torch.Tensor) -> torch.Tensor:
     """Apply a (4R, 4C) real-block quaternion operator to features x of shape (C, 4q).
 
     Channels are read component-major: channel a·q + k is component a of quaternion
@@ -60,5 +60,5 @@ def apply_quaternion_operator(op: SparseOperator, x: torch.Tensor) -> torch.Tens
     if channels % 4:
         raise ValueError(f"quaternion features need a multiple of 4 channels, got {channels}")
     q = channels // 4
-    out = apply_operator(op, x.reshape(rows * 4, q))
+    out = sparse_matmul(op, x.reshape(rows * 4, q))
     return out.reshape(op.shape[0] // 4, channels)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Mapping
-from typing import ClassVar, Protocol
+from typing import ClassVar, Protocol, runtime_checkable
 
 import lightning as L
 import numpy as np
@@ -14,6 +14,7 @@ import torch
 from hydra.utils import instantiate
 from torch import nn
 from torch.optim.lr_scheduler import ReduceLROnPlateau
+from torch.utils.data import Dataset
 
 from sn.errors import ConfigError, DivergedError
 from sn.nn import count_parameters
@@ -40,11 +41,14 @@ def spread_indices(count: int, length: int) -> np.ndarray:
     return np.unique(np.linspace(0, length - 1, count).round().astype(int))
 
 
+@runtime_checkable
 class TaskData(Protocol):
-    """What a task reads of its data module beyond the loaders; a task whose data module must
-    offer more names a subclass as its `data_interface` (Task.check_data checks it)."""
+    """What a task reads of its data module beyond the loaders and prepare_data/setup: a task
+    whose data module must offer more names a runtime-checkable subclass, with the types it reads,
+    as its `data_interface`. Task.check_data checks it with one isinstance; a task reads its data
+    module only through it (tests/test_house.py reads the task files for that)."""
 
-    datasets: dict  # "train", "val", "test": the split datasets
+    datasets: dict[str, Dataset]  # "train", "val", "test": the split datasets
 
 
 def interface_names(interface: type) -> list[str]:
@@ -86,8 +90,8 @@ class Task(L.LightningModule, abc.ABC):
     @classmethod
     def check_data(cls, datamodule) -> None:
         """ConfigError unless `datamodule` offers all that data_interface names."""
-        missing = [name for name in interface_names(cls.data_interface) if not hasattr(datamodule, name)]
-        if missing:
+        if not isinstance(datamodule, cls.data_interface):
+            missing = [name for name in interface_names(cls.data_interface) if not hasattr(datamodule, name)]
             raise ConfigError(
                 f"data: the {cls.name} task reads {', '.join(missing)} of its data module, and "
                 f"{type(datamodule).__name__} has none; give the task its own data (data=<the "
@@ -112,9 +116,9 @@ class Task(L.LightningModule, abc.ABC):
         return tuple(self._backbones)
 
     @property
-    def required_operators(self) -> tuple[str, ...]:
-        """The mesh operators that the task's backbones use, for the data module to compute."""
-        return tuple(sorted({name for backbone in self._backbones for name in backbone.required_operators}))
+    def required_fields(self) -> tuple[str, ...]:
+        """The mesh fields that the task's backbones read, for the data module to compute."""
+        return tuple(sorted({name for backbone in self._backbones for name in backbone.required_fields}))
 
     @property
     def required_inputs(self) -> dict:

@@ -69,9 +69,9 @@ class Exports(abc.ABC):
     """sn.predict: the model run on one sample, its predictions written as mesh files."""
 
     @abc.abstractmethod
-    def sample_from_meshes(self, meshes: list[tuple[np.ndarray, np.ndarray]], operators) -> dict:
+    def sample_from_meshes(self, meshes: list[tuple[np.ndarray, np.ndarray]], fields) -> dict:
         """A sample built from a user's meshes [(V, F)], as `export` takes it, with the
-        operators (names of sn.data.operators) that the backbones read."""
+        fields (names of sn.data.fields) that the backbones read."""
 
     @abc.abstractmethod
     def export(self, sample: dict, folder: Path, datamodule) -> list[Path]:

@@ -7,7 +7,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -17,9 +17,9 @@ from torch import nn
 from torch.nn import functional as F
 
 from sn.batch import MeshBatch
-from sn.data.classification import ClassificationBatch, collate_shapes
-from sn.data.operators import mesh_operators
-from sn.data.shapes import shape_sample
+from sn.data.classification import ClassificationBatch, LabelledShapes, collate_shapes
+from sn.geometry.fields import mesh_fields
+from sn.data.shapes import ShapeStore, shape_sample
 from sn.errors import ConfigError
 from sn.geometry.correspondence import benchmark_shapes
 from sn.geometry.mesh import mean_edge_length, normalise, write_mesh
@@ -91,11 +91,13 @@ def confusion_figure(matrices: dict[str, np.ndarray], class_names: list[str], ti
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
+@runtime_checkable
 class LabelledShapeData(TaskData, Protocol):
     """What the classification task reads of its data module."""
 
-    store: object  # sn.data.shapes.ShapeStore
-    class_names: list  # the label of class k is class_names[k]
+    datasets: dict[str, LabelledShapes]
+    store: ShapeStore
+    class_names: list[str]  # the label of class k is class_names[k]
 
 
 class ShapeClassifier(Task, Exports, NoLearning, Reported, Diagnoses, Benchmarked):
@@ -186,17 +188,17 @@ class ShapeClassifier(Task, Exports, NoLearning, Reported, Diagnoses, Benchmarke
         colours = np.repeat(np.asarray(ERROR_COLOURS(1 - probability))[None, :3], len(sample["positions"]), axis=0)
         return {f"test_shape_{index}": (sample["positions"], sample["faces"], colours)}
 
-    def sample_from_meshes(self, meshes, operators) -> dict:
+    def sample_from_meshes(self, meshes, fields) -> dict:
         """A user's mesh, centred and scaled to the unit bounding-box diagonal as the sources are."""
         if len(meshes) != 1:
             raise ConfigError(f"the classification task takes one mesh file, got {len(meshes)}")
         V, faces = meshes[0]
         V = normalise(np.asarray(V, dtype=np.float64), faces)
-        return {**shape_sample(V, faces, mesh_operators(V, faces, operators)), "label": -1, "shape": -1}
+        return {**shape_sample(V, faces, mesh_fields(V, faces, fields)), "label": -1, "shape": -1}
 
     def input_measures(self, sample: dict) -> dict[str, float]:
         """The mean edge length at unit diagonal: |Δ| grows as 1/h² and |D| as 1/h, so a mesh much
-        finer or coarser than the training shapes feeds the operators values they never saw."""
+        finer or coarser than the training shapes feeds the fields values they never saw."""
         return {"mean edge length (unit diagonal)": mean_edge_length(sample["positions"], sample["faces"])}
 
     def export(self, sample: dict, folder: Path, datamodule) -> list[Path]:

@@ -7,16 +7,16 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from matplotlib.image import imsave
 
 from sn.batch import MeshBatch
-from sn.data.operators import mesh_operators
-from sn.data.correspondence import CorrespondenceBatch, collate_pairs
-from sn.data.shapes import shape_sample
+from sn.geometry.fields import mesh_fields
+from sn.data.correspondence import CorrespondenceBatch, ShapePairs, collate_pairs
+from sn.data.shapes import ShapeFiles, StoredShapes, shape_sample
 from sn.data.module import parameters
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
 from sn.geometry.correspondence import (
@@ -203,17 +203,19 @@ def benchmark_picture(datamodule) -> np.ndarray:
     )
 
 
+@runtime_checkable
 class ShapePairData(TaskData, Protocol):
     """What the correspondence task reads of its data module."""
 
-    store: object  # sn.data.shapes.StoredShapes: the shapes, their labels and test geodesics
+    datasets: dict[str, ShapePairs]
+    store: StoredShapes  # the shapes, their labels and test geodesics
     holdout: str
     test_rotation: str
     remeshed: str | None  # a remeshed benchmark's folder, or None
 
-    def split_shapes(self) -> dict: ...
+    def split_shapes(self) -> dict[str, np.ndarray]: ...
 
-    def shape_set(self) -> object: ...
+    def shape_set(self) -> ShapeFiles: ...
 
 
 class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benchmarked):
@@ -451,12 +453,12 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
             hks=hks,
         )
 
-    def sample_from_meshes(self, meshes, operators) -> dict:
+    def sample_from_meshes(self, meshes, fields) -> dict:
         """A pair of the user's meshes, source then target, without ground truth."""
         if len(meshes) != 2:
             raise ConfigError(f"the correspondence task takes two mesh files (source, target), got {len(meshes)}")
         signature = lambda V, F: None if self.hks_params is None else heat_kernel_signature(V, F, self.hks_params)  # noqa: E731
-        shape = lambda V, F: shape_sample(V, F, mesh_operators(V, F, operators), signature(V, F))  # noqa: E731
+        shape = lambda V, F: shape_sample(V, F, mesh_fields(V, F, fields), signature(V, F))  # noqa: E731
         return {
             "source": shape(*meshes[0]),
             "target": shape(*meshes[1]),

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from matplotlib.image import imsave
@@ -12,11 +12,12 @@ import torch
 from torch.nn import functional as F
 
 from sn.batch import MeshBatch
-from sn.data.operators import mesh_operators
-from sn.data.temporal import TemporalBatch, collate_temporal
+from sn.geometry.fields import mesh_fields
+from sn.data.temporal import TemporalBatch, TemporalSequences, collate_temporal
 from sn.errors import ConfigError
 from sn.geometry.mesh import mean_edge_length, write_mesh
 from sn.geometry.rigid import rigid_fits
+from sn.geometry.simulate import FallParams
 from sn.nn import model_label
 from sn.render import ERROR_COLOURS, error_per_frame, prediction_columns, prediction_strip
 from sn.tasks.base import Task, TaskData, sample_statistics
@@ -126,11 +127,14 @@ def per_sequence_smooth_l1(pred: torch.Tensor, batch: TemporalBatch) -> torch.Te
     return batch.meshes.vertex_sum(per_vertex).squeeze(1)
 
 
+@runtime_checkable
 class FallData(TaskData, Protocol):
     """What the temporal task reads of its data module."""
 
+    datasets: dict[str, TemporalSequences]
     condition: int  # frames in
     predict: int  # frames out
+    params: FallParams  # the falls' simulation, for the no-learning rows
 
 
 class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmarked):
@@ -201,7 +205,7 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
             last_frame=torch.zeros(n, 3),
         )
 
-    def sample_from_meshes(self, meshes, operators) -> dict:
+    def sample_from_meshes(self, meshes, fields) -> dict:
         """The conditioning frames from mesh files of one connectivity: task.condition_frames of
         them, or one (a patch at rest, every conditioning frame the same)."""
         condition = self.hparams.condition_frames
@@ -219,7 +223,7 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
             "targets": None,
             "last_frame": last.astype(np.float32),
             "faces": faces,
-            "operators": mesh_operators(last, faces, operators),
+            "fields": mesh_fields(last, faces, fields),
         }
 
     def input_measures(self, sample: dict) -> dict[str, float]:
@@ -357,7 +361,7 @@ class TemporalPredictor(Task, Exports, NoLearning, Reported, Diagnoses, Benchmar
                     f"{path} was trained on {window[0]} frames in, {window[1]} out; pass "
                     f"task.condition_frames={window[0]} task.predict_frames={window[1]} to diagnose it"
                 )
-            errors = per_frame_errors(task, datamodule.datasets["test"].with_operators(task.required_operators))
+            errors = per_frame_errors(task, datamodule.datasets["test"].with_fields(task.required_fields))
             curves[f"{model_label(task.hparams.model['name'])} ({Path(path).parent.parent.name})"] = errors.mean(0)
             report["models"][path] = {
                 "model": task.hparams.model["name"],

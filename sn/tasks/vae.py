@@ -6,15 +6,15 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from torch import nn
 
 from sn.batch import MeshBatch
-from sn.data.operators import mesh_operators
-from sn.data.meshmnist import HeightFieldBatch, collate_height_fields
+from sn.geometry.fields import mesh_fields
+from sn.data.meshmnist import HeightFieldBatch, HeightFieldMeshes, collate_height_fields
 from sn.geometry.heightfield import TriangulationParams
 from sn.geometry.mesh import MeshError, write_mesh
 from sn.nn.operators import PerMesh
@@ -26,9 +26,11 @@ from sn.tasks.capabilities import Benchmarked, Column, Exports, PARAMETERS, Repo
 from sn.errors import ConfigError
 
 
+@runtime_checkable
 class HeightFieldData(TaskData, Protocol):
     """What the VAE reads of its data module."""
 
+    datasets: dict[str, HeightFieldMeshes]
     height: float  # z = height · grey value: the pictures' and decodings' scale
 
 
@@ -138,7 +140,7 @@ class HeightFieldVAE(Task, Exports, Reported, Benchmarked):
             labels=torch.zeros(meshes.num_meshes, dtype=torch.int64),
         )
 
-    def sample_from_meshes(self, meshes, operators) -> dict:
+    def sample_from_meshes(self, meshes, fields) -> dict:
         """A height-field mesh of the user's (z up), decoded on its own flat triangulation."""
         if len(meshes) != 1:
             raise ConfigError(f"the vae task takes one height-field mesh file, got {len(meshes)}")
@@ -157,8 +159,8 @@ class HeightFieldVAE(Task, Exports, Reported, Benchmarked):
             "positions": V.astype(np.float32),
             "flat_positions": flat.astype(np.float32),
             "faces": F,
-            "surface_operators": mesh_operators(V, F, operators),
-            "flat_operators": mesh_operators(flat, F, operators),
+            "surface_fields": mesh_fields(V, F, fields),
+            "flat_fields": mesh_fields(flat, F, fields),
             "label": -1,
         }
 

@@ -11,6 +11,7 @@ from torch import nn
 
 from sn.batch import MeshBatch
 from sn.errors import ConfigError
+from sn.geometry.fields import FIELD_FAMILIES
 from sn.nn.fused import elu
 
 
@@ -55,16 +56,18 @@ class Operator(nn.Module):
       - every tensor a half receives is (rows, W), after ELU;
       - each half returns a list of parts: dense (rows, c) tensors, or PerMesh parts of
         (meshes, c) rows that stand for every vertex of their mesh;
-      - the parts' channels c add up to `widen` × W (SurfaceBlock refuses other sums, naming the
+      - the parts' channels c add up to `widen` × W (SurfaceBlock tries both halves on an
+        octahedron when it is built, and refuses other sums with a ConfigError naming the
         operator and the half);
       - the first half's rows are F when the operator `carries_faces` (it writes the face
         stream), else N; the second half's rows are always N, the block's output.
 
     A subclass states everything else about itself as class attributes:
       name           its key in OPERATORS, which a model's `pattern` names;
-      fields         what it reads from the batch (MeshBatch.operators): packed sparse operators
-                     and per-face or per-vertex geometry, which the data computes once per mesh by
-                     those names (sn.data.operators.FAMILIES);
+      fields         the mesh fields it reads from the batch (`meshes.field(name)`): sparse
+                     matrices and per-face or per-vertex arrays, computed once per mesh by the
+                     data. A field is registered by a file of sn.geometry.fields; an operator that
+                     needs a new one adds that file beside its own (docs/architecture.md);
       widen          each half's input channels, as a multiple of the width;
       rings          mesh rings one block reaches (Table 1's receptive field sums them);
       pools_globally it reads every vertex of the mesh (a model with no ring-reaching operator
@@ -82,6 +85,12 @@ class Operator(nn.Module):
     def __init_subclass__(cls, **kwargs) -> None:
         super().__init_subclass__(**kwargs)
         if "name" in cls.__dict__:
+            unknown = set(cls.fields) - set(FIELD_FAMILIES)
+            if unknown:
+                raise TypeError(
+                    f"operator {cls.name!r} reads mesh fields {sorted(unknown)} that no family computes: "
+                    f"register them (sn.geometry.fields.register_fields) before defining the operator"
+                )
             if cls.name in OPERATORS:
                 raise TypeError(f"two operators are named {cls.name!r}: {OPERATORS[cls.name]} and {cls}")
             OPERATORS[cls.name] = cls
@@ -116,7 +125,7 @@ class Operator(nn.Module):
 class QuaternionOperator(Operator):
     """An operator on quaternion features: a (rows, W) tensor holds W / 4 quaternions per row,
     channel a·(W/4) + k being component a (real, i, j, k) of quaternion k, as
-    sn.nn.sparse.apply_quaternion_operator reads them; so the width is a multiple of 4."""
+    sn.nn.sparse.quaternion_matmul reads them; so the width is a multiple of 4."""
 
     @classmethod
     def check_width(cls, width: int) -> None:

@@ -1,7 +1,7 @@
 """The Dirac network's operator (Eqs. 3-4)."""
 
 from sn.nn.operators.base import QuaternionOperator
-from sn.nn.sparse import apply_quaternion_operator
+from sn.nn.sparse import quaternion_matmul
 
 
 class Dirac(QuaternionOperator):
@@ -12,7 +12,7 @@ class Dirac(QuaternionOperator):
     name, rings, fields, carries_faces = "dirac", 1, ("dirac", "dirac_adj"), True
 
     def first(self, a, faces, meshes):
-        return [apply_quaternion_operator(meshes.operator("dirac"), a), faces.activated]
+        return [quaternion_matmul(meshes.field("dirac"), a), faces.activated]
 
     def second(self, b, a, meshes):
-        return [apply_quaternion_operator(meshes.operator("dirac_adj"), b), a]
+        return [quaternion_matmul(meshes.field("dirac_adj"), b), a]

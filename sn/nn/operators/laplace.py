@@ -1,7 +1,7 @@
 """The Laplace network's operator (Eq. 1)."""
 
 from sn.nn.operators.base import Operator
-from sn.nn.sparse import apply_operator
+from sn.nn.sparse import sparse_matmul
 
 
 class Laplace(Operator):
@@ -11,4 +11,4 @@ class Laplace(Operator):
     name, rings, fields = "laplace", 2, ("laplacian",)
 
     def mix(self, x, meshes):
-        return [x, apply_operator(meshes.operator("laplacian"), x)]
+        return [x, sparse_matmul(meshes.field("laplacian"), x)]

@@ -5,13 +5,13 @@ corner's coefficient computed from that corner's geometry by a small network of 
 import torch
 from torch import nn
 
-from sn.batch import SparseOperator, quiet_sparse_csr_warnings
+from sn.batch import SparseMatrix, quiet_sparse_csr_warnings
 from sn.nn.fused import elu
 from sn.nn.operators.base import QuaternionOperator
-from sn.nn.sparse import apply_operator
+from sn.nn.sparse import sparse_matmul
 
 # Left multiplication by a quaternion q = (a, b, c, d) as a 4x4 block: entry (r, s) is
-# SIGN[r, s] * q[COMPONENT[r, s]] (as sn.geometry.operators lays out D); as a linear map of q,
+# SIGN[r, s] * q[COMPONENT[r, s]] (as sn.geometry.differential lays out D); as a linear map of q,
 # the 16 entries are q @ LEFT_MULTIPLICATION (a 4 x 16 matrix of signed ones), a small GEMM whose
 # backward is one too (indexing q would scatter its gradient).
 COMPONENT = torch.tensor([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
@@ -75,22 +75,22 @@ class Learned(QuaternionOperator):
         return [self.faces_to_vertices(b, meshes), a]
 
     @staticmethod
-    def corner_geometry(meshes, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, SparseOperator]:
+    def corner_geometry(meshes, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, SparseMatrix]:
         """Per corner its 12 input features (m, 3, 12) and per face A_f^(1/2) (m, 1, 1), in `dtype`
         (the stream's), and the incidence weighted by 1 / m_v (vertices x corners, float32, as the
         sparse products take it): computed once per batch (MeshBatch.derived)."""
 
         def compute():
-            root_area = meshes.operator("face_areas").sqrt()
-            edges = meshes.operator("corner_edges").view(-1, 3, 3) / root_area[:, :, None]
+            root_area = meshes.field("face_areas").sqrt()
+            edges = meshes.field("corner_edges").view(-1, 3, 3) / root_area[:, :, None]
             following = torch.stack([edges, edges.roll(-1, dims=1), edges.roll(-2, dims=1)], dim=2).flatten(2)
-            normals = meshes.operator("face_normals")[:, None, :].expand(-1, 3, -1)
+            normals = meshes.field("face_normals")[:, None, :].expand(-1, 3, -1)
             features = torch.cat([following, normals], dim=2)
-            incidence, inverse_mass = meshes.operator("corner_incidence"), meshes.operator("vertex_areas")[:, 0] ** -1
+            incidence, inverse_mass = meshes.field("corner_incidence"), meshes.field("vertex_areas")[:, 0] ** -1
             by_vertex, by_corner = incidence.matrix, incidence.transpose
             rows = inverse_mass.repeat_interleave(by_vertex.crow_indices().diff(), output_size=by_corner.shape[0])
             with quiet_sparse_csr_warnings():  # the incidence's own layout, with other values
-                weighted = SparseOperator(
+                weighted = SparseMatrix(
                     torch.sparse_csr_tensor(
                         by_vertex.crow_indices(), by_vertex.col_indices(), rows, by_vertex.shape, check_invariants=False
                     ),
@@ -108,9 +108,9 @@ class Learned(QuaternionOperator):
 
     def vertices_to_faces(self, x: torch.Tensor, meshes) -> torch.Tensor:
         features, root_area, _ = self.corner_geometry(meshes, x.dtype)
-        incidence = meshes.operator("corner_incidence")
+        incidence = meshes.field("corner_incidence")
         # Each corner's vertex features (3m, C), gathered by the incidence's transpose.
-        corners = apply_operator(SparseOperator(incidence.transpose, incidence.matrix), x)
+        corners = sparse_matmul(SparseMatrix(incidence.transpose, incidence.matrix), x)
         q = left_multiplication(self.to_faces(features) / root_area)  # (m, 3, 4, 4), A_f^(-1/2) folded in
         y = torch.einsum("mjab,mjbk->mak", q, corners.view(-1, 3, 4, x.shape[1] // 4))
         return y.reshape(-1, x.shape[1])
@@ -119,4 +119,4 @@ class Learned(QuaternionOperator):
         features, root_area, weighted_incidence = self.corner_geometry(meshes, y.dtype)
         p = left_multiplication(self.to_vertices(features) * root_area)  # (m, 3, 4, 4), A_f^(1/2) folded in
         messages = torch.einsum("mjab,mbk->mjak", p, y.view(-1, 4, y.shape[1] // 4))
-        return apply_operator(weighted_incidence, messages.reshape(-1, y.shape[1]))
+        return sparse_matmul(weighted_incidence, messages.reshape(-1, y.shape[1]))

@@ -46,7 +46,7 @@ def _barycentric_masses(F: np.ndarray, areas: np.ndarray, n_vertices: int) -> np
     return np.bincount(F.ravel(), weights=np.repeat(areas / 3.0, 3), minlength=n_vertices)
 
 
-def _index_dtype(count: int) -> type:
+def index_dtype(count: int) -> type:
     # scipy copies int64 indices down to int32 whenever they fit; building them as int32 saves that pass.
     return np.int32 if count < np.iinfo(np.int32).max else np.int64
 
@@ -56,8 +56,9 @@ def vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return _barycentric_masses(F, face_areas(V, F), len(V))
 
 
-def _checked_geometry(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Opposite edges, face areas and vertex masses; MeshError where the operators would be inf/NaN."""
+def checked_geometry(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Opposite edges (m, 3, 3: _opposite_edges), face areas (m,) and vertex masses (n,), float64;
+    MeshError where Δ or D would be inf/NaN."""
     edges = _opposite_edges(V, F)
     areas = _areas_from_edges(edges)
     check_face_areas(V, areas)
@@ -72,13 +73,13 @@ def laplacian(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
     W_ij = ½(cot α_ij + cot β_ij), U = diag(W·1), M = diag(vertex_areas); Δ is positive
     semi-definite in the M inner product and equals −M⁻¹ igl.cotmatrix(V, F).
     """
-    edges, areas, masses = _checked_geometry(V, F)
+    edges, areas, masses = checked_geometry(V, F)
     # Edge (v_j, v_{j+1}) lies opposite corner j+2, whose angle is spanned by −e_j and e_{j+1}
     # (e_j: the ccw edge opposite v_j), so its weight is ½cot = −(e_j·e_{j+1}) / (4 area).
     half_cot = np.einsum("mjk,mjk->mj", edges, edges[:, [1, 2, 0]])
     half_cot *= (-0.25 / areas)[:, None]
     half_cot = half_cot.ravel()
-    F = F.astype(_index_dtype(6 * len(F) + len(V)))
+    F = F.astype(index_dtype(6 * len(F) + len(V)))
     tails, heads = F.ravel(), F[:, [1, 2, 0]].ravel()
     degrees = np.bincount(tails, half_cot, len(V)) + np.bincount(heads, half_cot, len(V))  # U = diag(W·1)
     diagonal = np.arange(len(V), dtype=F.dtype)
@@ -101,16 +102,16 @@ def dirac(V: np.ndarray, F: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     highest = np.maximum(np.maximum(F[:, 0], F[:, 1]), F[:, 2])
     reversed_faces = (F[:, 0] > F[:, 1]) ^ (F[:, 0] > F[:, 2]) ^ (F[:, 1] > F[:, 2])
     F = np.stack([lowest, F.sum(axis=1) - lowest - highest, highest], axis=1)
-    edges, areas, masses = _checked_geometry(V, F)
+    edges, areas, masses = checked_geometry(V, F)
     imaginary_parts = (edges * (np.where(reversed_faces, 0.5, -0.5) / areas)[:, None, None]).reshape(len(F), 9)
     values = np.take(imaginary_parts, _D_SOURCE, axis=1)  # (m, 36), already in CSR order
     values *= _D_SIGN
-    index_dtype = _index_dtype(max(values.size, 4 * len(V)))
+    indices = index_dtype(max(values.size, 4 * len(V)))
     # (block row, corner, entry) = 4·vertex of the corner + the entry's block column; repeat and
     # tile lay the corners out in that order faster than a fancy take or a 4-D broadcast.
-    columns = np.tile(np.repeat(4 * F.astype(index_dtype), 3, axis=1), 4)
-    columns += _D_BLOCK_COLUMN.astype(index_dtype)
-    row_starts = np.arange(0, values.size + 1, 9, dtype=index_dtype)
+    columns = np.tile(np.repeat(4 * F.astype(indices), 3, axis=1), 4)
+    columns += _D_BLOCK_COLUMN.astype(indices)
+    row_starts = np.arange(0, values.size + 1, 9, dtype=indices)
     shape = (4 * len(F), 4 * len(V))
     D = sp.csr_matrix((values.ravel(), columns.ravel(), row_starts), shape=shape)
     D.has_sorted_indices = True
@@ -119,27 +120,3 @@ def dirac(V: np.ndarray, F: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     adjoint_values = (values.reshape(-1, 4, 3, 3) * (areas[:, None] / masses[F])[:, None, :, None]).reshape(-1, 36)
     D_adj = sp.csc_matrix((adjoint_values.ravel(), columns.ravel(), row_starts), shape=shape[::-1]).tocsr()
     return D, D_adj
-
-
-def corner_geometry(
-    V: np.ndarray, F: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, sp.csr_matrix]:
-    """What an operator learned from local geometry reads, per face corner and per vertex (float64):
-
-    corner_edges      (m, 9): for corner j of each face, its ccw opposite edge (from j+1 to j+2),
-                      3 components per corner, so that D_fj = −corner_edges_fj / (2 face_areas_f);
-    face_normals      (m, 3): unit normals, oriented by the faces' ccw order;
-    face_areas        (m, 1);
-    vertex_areas      (n, 1): barycentric masses, the M_V of D_adj = M_V⁻¹ Dᵀ M_F;
-    corner_incidence  (n, 3m) CSR: 1 where vertex i is corner j of face f (column 3f + j), so
-                      that it sums per-corner rows onto vertices, and its transpose gathers.
-    """
-    edges, areas, masses = _checked_geometry(V, F)
-    normals = cross_rows(edges[:, 0], edges[:, 1]) / (2 * areas)[:, None]
-    corners = 3 * len(F)
-    index_dtype = _index_dtype(corners)
-    incidence = sp.csr_matrix(
-        (np.ones(corners), (F.ravel().astype(index_dtype), np.arange(corners, dtype=index_dtype))),
-        shape=(len(V), corners),
-    )
-    return edges.reshape(len(F), 9), normals, areas[:, None], masses[:, None], incidence

@@ -1,4 +1,4 @@
-"""Cotangent Laplacian and quaternionic Dirac operator (sn.geometry.operators)."""
+"""Cotangent Laplacian and quaternionic Dirac operator (sn.geometry.differential)."""
 
 import igl
 import numpy as np
@@ -7,7 +7,8 @@ import scipy.sparse as sp
 import trimesh
 
 from quaternions import hamilton
-from sn.geometry import MeshError, corner_geometry, dirac, face_areas, laplacian, load_cgal_mesh, vertex_areas
+from sn.geometry import MeshError, dirac, face_areas, laplacian, load_cgal_mesh, vertex_areas
+from sn.geometry.fields.corner_geometry import corner_geometry
 from sn.geometry.mesh import grid_mesh
 
 

@@ -1,5 +1,6 @@
 """Packed mesh batches: meshes concatenated along the vertex/face axis, sparse mesh fields
-block-diagonal, no padding. Torch only; `sn.nn` and `sn.data` both build on it."""
+block-diagonal, no padding. Torch, and scipy for the matrices it converts; `sn.nn` and `sn.data` both
+build on it."""
 
 from __future__ import annotations
 

@@ -116,13 +116,20 @@ def check_arguments(node, key: str) -> None:
     from hydra.utils import get_object
 
     target = get_object(node["_target_"])
-    function = target.__init__ if inspect.isclass(target) else target
-    parameters = inspect.signature(function).parameters
-    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
-    try:
-        hints = typing.get_type_hints(function)
-    except Exception:  # noqa: BLE001 - a hint that cannot be evaluated: check the names only
-        hints = {}
+    parameters, hints, takes_any = {}, {}, False
+    # A constructor's **kwargs go on to its base's (a data module's loading arguments): follow them.
+    for function in (
+        [c.__init__ for c in target.__mro__ if "__init__" in vars(c)] if inspect.isclass(target) else [target]
+    ):
+        own = inspect.signature(function).parameters
+        parameters.update({n: p for n, p in own.items() if p.kind is not inspect.Parameter.VAR_KEYWORD})
+        try:
+            hints = {**typing.get_type_hints(function), **hints}
+        except Exception:  # noqa: BLE001 - a hint that cannot be evaluated: check the names only
+            pass
+        takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in own.values())
+        if not takes_any:
+            break
     for name, value in node.items():
         if str(name).startswith("_"):
             continue

@@ -210,14 +210,18 @@ def run_overrides(path: Path, damage: list[str]) -> list[str]:
 
 
 def _cell(values: list, column: Column) -> str:
-    if None in values:
+    """The runs' value (mean and sample std where the column spreads), over the runs that have one:
+    a run recorded before a column existed lacks it, and the cell then says how many have it."""
+    present = [value for value in values if value is not None]
+    if not present:
         return "-"
-    if not column.spread or isinstance(values[0], str):
-        return str(values[0])
-    mean = statistics.fmean(values)
-    if len(values) == 1:
-        return f"{mean:.{column.digits}f}"
-    return f"{mean:.{column.digits}f} ({statistics.stdev(values):.{column.digits}f})"
+    some = f" [{len(present)} of {len(values)} runs]" if len(present) < len(values) else ""
+    if not column.spread or isinstance(present[0], str):
+        return str(present[0]) + some
+    mean = statistics.fmean(present)
+    if len(present) == 1:
+        return f"{mean:.{column.digits}f}{some}"
+    return f"{mean:.{column.digits}f} ({statistics.stdev(present):.{column.digits}f}){some}"
 
 
 # Whether a run had stopped improving, by sn.tasks.stopping's criterion, read from its logged curves.

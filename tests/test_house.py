@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from sn.config import load_config, task_names
+
 SN = Path(__file__).parents[1] / "sn"
 LONGEST_FUNCTION = 80
 # The modules beside the layers: any layer may import them.
@@ -81,19 +83,15 @@ def _data_module_reads(path: Path) -> set[str]:
     return reads
 
 
-def _task_classes() -> list[type]:
-    from hydra.utils import get_class
-
-    from sn.config import load_config, task_names
-
-    return [get_class(load_config([f"task={name}"]).task._target_) for name in task_names()]
-
-
-@pytest.mark.parametrize("task", _task_classes(), ids=lambda cls: cls.name)
-def test_a_task_reads_its_data_module_only_through_its_declared_contract(task):
+@pytest.mark.parametrize("name", task_names())
+def test_a_task_reads_its_data_module_only_through_its_declared_contract(name):
     import inspect
 
+    from hydra.utils import get_class
+
     from sn.tasks.base import TaskData, interface_names
+
+    task = get_class(load_config([f"task={name}"]).task._target_)
 
     # The data module's own Lightning hooks, which every task may call when it builds data itself.
     hooks = {"prepare_data", "setup"}
@@ -121,3 +119,35 @@ def test_the_contract_check_is_the_protocols_own_and_names_what_is_missing():
     Partial.params = None
     assert isinstance(Partial(), FallData)
     TemporalPredictor.check_data(Partial())
+
+
+def _data_module_classes() -> list[type]:
+    from hydra.utils import get_class
+
+    from sn.config import config_group
+
+    return [get_class(load_config([f"data={name}"]).data._target_) for name in config_group("data")]
+
+
+@pytest.mark.parametrize("data_module", _data_module_classes(), ids=lambda cls: cls.__name__)
+def test_a_data_module_takes_the_loading_arguments_from_its_base_alone(data_module):
+    import inspect
+
+    from sn.data.module import MeshDataModule
+
+    loading = set(inspect.signature(MeshDataModule.__init__).parameters) - {"self"}
+    own = inspect.signature(data_module.__init__).parameters
+    assert not loading & set(own), f"{data_module.__name__} lists {sorted(loading & set(own))} again"
+    assert any(p.kind is inspect.Parameter.VAR_KEYWORD for p in own.values())
+
+
+def test_a_config_key_is_checked_against_the_constructor_and_the_base_it_passes_kwargs_to():
+    from sn.config import check_arguments
+    from sn.errors import ConfigError
+
+    target = {"_target_": "sn.data.temporal.TemporalDataModule"}
+    with pytest.raises(ConfigError, match="data.batch_size='abc' is not of type int"):
+        check_arguments({**target, "batch_size": "abc"}, "data")
+    with pytest.raises(ConfigError, match="data.batchsize is not a setting of data .*train_sources.*batch_size"):
+        check_arguments({**target, "batchsize": 4}, "data")
+    check_arguments({**target, "batch_size": 4, "train_sources": ["camel"]}, "data")

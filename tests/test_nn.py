@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from sn.config import model_names
 from sn.errors import ConfigError
 from conftest import shipped_network
 import torch
@@ -62,7 +63,7 @@ def test_a_model_without_a_pattern_is_refused():
         SurfaceNetwork("gcn", 6, 120)
 
 
-@pytest.mark.parametrize("name", ["mlp", "pointcloud", "laplace", "dirac"])
+@pytest.mark.parametrize("name", model_names())
 def test_packed_forward_equals_per_mesh_forwards(name, patches):
     torch.manual_seed(0)
     net = shipped_network(name, 6, 12, depth=4, width=16)

@@ -170,7 +170,7 @@ def test_a_bf16_mixed_smoke_run_writes_finite_results(tmp_path, cache_dir, caplo
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["correspondence", "vae", "classification"])
+@pytest.mark.parametrize("task", [task for task in task_names() if task != "temporal"])  # temporal: above
 def test_a_bf16_mixed_smoke_run_of_every_other_task_writes_finite_results(task, tmp_path, cache_dir):
     overrides = [f"task={task}", "model=dirac", "experiment=smoke", "trainer.precision=bf16-mixed"]
     run = smoke_run(tmp_path / "bf16", overrides, cache_dir)

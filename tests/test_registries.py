@@ -20,8 +20,23 @@ from sn.config import load_config, model_names, task_names
 ROOT = Path(__file__).resolve().parent.parent
 # Files whose tests are parametrised by every model or every task (tests/test_stability.py also
 # studies every model, in a loop over model_names() inside its tests, which collection cannot show).
-COVER_EVERY_MODEL = ["test_tasks.py", "test_precision.py", "test_cuda.py", "test_norms.py", "test_models.py"]
-COVER_EVERY_TASK = ["test_tasks.py", "test_precision.py", "test_cuda.py", "test_trust.py", "test_registries.py"]
+COVER_EVERY_MODEL = [
+    "test_tasks.py",
+    "test_precision.py",
+    "test_cuda.py",
+    "test_norms.py",
+    "test_models.py",
+    "test_nn.py",
+]
+COVER_EVERY_TASK = [
+    "test_tasks.py",
+    "test_precision.py",
+    "test_cuda.py",
+    "test_trust.py",
+    "test_registries.py",
+    "test_run.py",
+    "test_house.py",
+]
 
 
 @pytest.mark.slow  # 15-40 s on 2 cores: pytest collects the whole suite in a subprocess

@@ -16,7 +16,7 @@ from sn.errors import ConfigError
 from sn.geometry.correspondence import PoseParams, arap_pose, remesh
 from sn.geometry.mesh import MeshError, face_areas
 from sn.geometry.remeshed import reference_labels
-from sn.tasks.correspondence import SiameseCorrespondence, pair_errors, pair_metrics
+from sn.tasks.correspondence import PairErrors, SiameseCorrespondence, pair_errors, pair_metrics
 
 REFERENCE_POINTS = 120
 
@@ -212,6 +212,9 @@ def test_error_over_sqrt_area_matches_closed_form_geodesics_on_a_sphere():
 def test_a_vertex_at_two_reference_points_takes_the_first():
     labels = reference_labels(np.array([2, 0, 2]), np.array([5, 6, 7]), 4)
     np.testing.assert_array_equal(labels, [6, -1, 5, -1])
+    # The error drawn at such a vertex is its first reference point's too.
+    errors = PairErrors(np.array([2, 0, 2]), np.array([0.1, 0.2, 0.3]), np.array([1.0, 2.0, 3.0]))
+    np.testing.assert_array_equal(errors.per_vertex(4), [0.2, np.nan, 0.1, np.nan])
 
 
 def test_bad_benchmark_folders_name_the_file_and_the_fix(tmp_path, poses):

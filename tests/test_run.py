@@ -22,7 +22,7 @@ from sn.geometry.patches import PatchParams
 from sn.tasks.temporal import TemporalPredictor, per_frame_errors
 from sn.errors import ConfigError
 from sn.checkpoints import load_checkpoint
-from sn.config import build_data, build_task, load_config
+from sn.config import build_data, build_task, load_config, task_names
 from sn.train import build_loggers, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -513,7 +513,7 @@ def test_the_closing_lines_show_what_each_row_has():
 
 
 @pytest.mark.slow  # three sn.run processes on smoke data
-@pytest.mark.parametrize("task", ["correspondence", "vae", "classification"])
+@pytest.mark.parametrize("task", [task for task in task_names() if task != "temporal"])  # temporal: above
 def test_every_other_tasks_run_ends_with_its_closing_lines(task, tmp_path, cache_dir):
     done = subprocess.run(
         [sys.executable, "-m", "sn.run", f"task={task}", "model=mlp", "experiment=smoke"]

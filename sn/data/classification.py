@@ -105,15 +105,9 @@ class ClassificationDataModule(MeshDataModule):
         source_folder: str | None = None,
         cgal_archive: str = CGAL_ARCHIVE,
         source_edge_length: float = 0.01,
-        val_fraction: float = 0.1,
-        batch_size: int = 8,
-        num_workers: int = 0,
-        generation_workers: int | None = None,
-        cache_dir: str | None = None,
-        seed: int = 0,
-        verify_cache: bool = True,
+        **loading,  # MeshDataModule's loading arguments
     ):
-        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache, generation_workers)
+        super().__init__(**loading)
         if len(shapes) < 2 or len(set(shapes)) < len(shapes):
             raise ConfigError(f"data.shapes={list(shapes)}: name at least two different meshes, one class each")
         if holdout not in HOLDOUTS:

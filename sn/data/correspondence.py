@@ -293,15 +293,9 @@ class CorrespondenceDataModule(MeshDataModule):
         source_folder: str | None = None,
         cgal_archive: str = CGAL_ARCHIVE,
         source_edge_length: float = 0.01,
-        val_fraction: float = 0.05,
-        batch_size: int = 4,
-        num_workers: int = 2,
-        generation_workers: int | None = None,
-        cache_dir: str | None = None,
-        seed: int = 0,
-        verify_cache: bool = True,
+        **loading,  # MeshDataModule's loading arguments
     ):
-        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache, generation_workers)
+        super().__init__(**loading)
         if holdout not in HOLDOUTS:
             raise ConfigError(
                 f"data.holdout={holdout!r}: choose 'subjects' (test on held-out subjects, the "

@@ -218,15 +218,9 @@ class MeshMNISTDataModule(MeshDataModule):
         train_triangulations: int = 10000,
         test_triangulations: int = 2000,
         resample: bool = True,
-        val_fraction: float = 0.05,
-        batch_size: int = 32,
-        num_workers: int = 2,
-        generation_workers: int | None = None,
-        cache_dir: str | None = None,
-        seed: int = 0,
-        verify_cache: bool = True,
+        **loading,  # MeshDataModule's loading arguments
     ):
-        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache, generation_workers)
+        super().__init__(**loading)
         if height <= 0:
             raise ConfigError(f"data.height must be positive (z = height · grey value), got {height}")
         for key, value in (

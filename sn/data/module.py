@@ -99,21 +99,28 @@ class MeshDataModule(L.LightningDataModule):
 
         defaults = {
             name: parameter.default
-            for name, parameter in inspect.signature(cls.__init__).parameters.items()
+            for init in (MeshDataModule.__init__, cls.__init__)  # the loading arguments, then the subclass's
+            for name, parameter in inspect.signature(init).parameters.items()
             if parameter.default is not inspect.Parameter.empty
         }
         return {k: v for k, v in {**defaults, **data}.items() if k not in (*cls.TRAINING_ONLY_KEYS, *cls.LOADING_KEYS)}
 
     def __init__(
         self,
-        batch_size: int,
-        num_workers: int,
-        val_fraction: float,
-        cache_dir: str | None,
-        seed: int,
+        *,
+        batch_size: int = 32,
+        num_workers: int = 2,
+        val_fraction: float = 0.05,
+        cache_dir: str | None = None,
+        seed: int = 0,
         verify_cache: bool = True,
         generation_workers: int | None = None,
     ):
+        """The arguments that every data module takes (a subclass passes them on as `**loading`),
+        each task's values in its conf/data file: samples per batch; DataLoader worker processes;
+        the fraction of training held out for validation; the cache folder (None: the user's);
+        the seed of the data's own draws; whether stores are checked against their checksums; and
+        the processes that generate data (None: all cores)."""
         super().__init__()
         if batch_size < 1:
             raise ConfigError(f"data.batch_size must be positive, got {batch_size}")

@@ -174,18 +174,12 @@ class TemporalDataModule(MeshDataModule):
         source_edge_length: float | None = 0.01,
         train_sequences: int = 8000,
         test_sequences: int = 2000,
-        val_fraction: float = 0.05,
         window_offsets: int = 1,
         patch: dict | None = None,
         simulation: dict | None = None,
-        batch_size: int = 32,
-        num_workers: int = 2,
-        generation_workers: int | None = None,
-        cache_dir: str | None = None,
-        seed: int = 0,
-        verify_cache: bool = True,
+        **loading,  # MeshDataModule's loading arguments
     ):
-        super().__init__(batch_size, num_workers, val_fraction, cache_dir, seed, verify_cache, generation_workers)
+        super().__init__(**loading)
         if not train_sources or not test_sources:
             raise ConfigError("data.train_sources and data.test_sources must both name at least one mesh")
         overlap = set(train_sources) & set(test_sources)

@@ -26,6 +26,7 @@ from sn.geometry.correspondence import (
     nearest_signature_map,
 )
 from sn.geometry.mesh import write_mesh
+from sn.geometry.remeshed import first_at_each_vertex
 from sn.geometry.spectral import HKSParams, heat_kernel_signature
 from sn.render import (
     accuracy_curves,
@@ -70,10 +71,7 @@ class PairErrors:
 
     def per_vertex(self, count: int) -> np.ndarray:
         """The error over the diameter at each of `count` source vertices, its first match's (NaN: none)."""
-        error = np.full(count, np.nan)
-        first = np.unique(self.source_vertices, return_index=True)[1]
-        error[self.source_vertices[first]] = self.diameter[first]
-        return error
+        return first_at_each_vertex(self.source_vertices, self.diameter, count, np.nan)
 
 
 def pair_errors(store, source: int, target: int, labels: np.ndarray, guess: np.ndarray) -> PairErrors:
@@ -258,10 +256,10 @@ class SiameseCorrespondence(Task, Exports, NoLearning, Reported, Diagnoses, Benc
         for key, normalisation in zip(CURVES, NORMALISATIONS.values()):
             lines, thresholds = {}, None
             for model, results in runs.results().items():
-                curves = [np.array(r["test"][key]["correct"]) for r in results if r["test"].get(key)]
-                if curves:
-                    thresholds = np.array(next(r for r in results if r["test"].get(key))["test"][key]["thresholds"])
-                    lines[model_label(model)] = np.mean(curves, axis=0)
+                recorded = [r["test"][key] for r in results if r["test"].get(key)]
+                if recorded:
+                    thresholds = np.array(recorded[0]["thresholds"])
+                    lines[model_label(model)] = np.mean([np.array(curve["correct"]) for curve in recorded], axis=0)
             if not lines:
                 continue
             baselines = {

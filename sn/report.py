@@ -209,7 +209,7 @@ def run_overrides(path: Path, damage: list[str]) -> list[str]:
     return found
 
 
-def _cell(values: list, column: Column) -> str:
+def table_cell(values: list, column: Column) -> str:
     """The runs' value (mean and sample std where the column spreads), over the runs that have one:
     a run recorded before a column existed lacks it, and the cell then says how many have it."""
     present = [value for value in values if value is not None]
@@ -469,12 +469,12 @@ def task_table(runs: ReportRuns) -> str:
     baselines, omitted = runs.no_learning_and_why()
     for name, results in baselines.items():
         label = f"{no_learning_of(runs.task)[name][0]}, no learning"
-        lines.append(f"| {label} | " + " | ".join(_cell([c.value(results)], c) for c in columns) + " | - | | |")
+        lines.append(f"| {label} | " + " | ".join(table_cell([c.value(results)], c) for c in columns) + " | - | | |")
     above = median_above = None
     ordered = sorted(groups.values(), key=_row_order)
     for group in ordered:
         label = configuration_label(group[0].model, group[0].group, shared)
-        cells = [_cell([c.value(r.results) for r in group], c) for c in columns]
+        cells = [table_cell([c.value(r.results) for r in group], c) for c in columns]
         metric = [r.results["test"]["mean"] for r in group]
         # The median per sample, tested too: a mean carried by a few blow-up samples (Laplace's on
         # temporal) can hide a difference in the typical error, or make one up.

@@ -361,11 +361,11 @@ def test_runs_that_differ_only_in_how_they_were_shown_or_run_pool_into_one_row(t
 
 
 def test_a_cell_is_taken_over_the_runs_that_recorded_its_value_and_says_how_many_did():
-    from sn.report import _cell
+    from sn.report import table_cell
     from sn.tasks.capabilities import Column
 
     column = Column("error", lambda r: r, digits=1)
-    assert _cell([1.0, 3.0], column) == "2.0 (1.4)"
-    assert _cell([1.0, None, 3.0], column) == "2.0 (1.4) [2 of 3 runs]"
-    assert _cell([None, 5.0], column) == "5.0 [1 of 2 runs]"
-    assert _cell([None, None], column) == "-"
+    assert table_cell([1.0, 3.0], column) == "2.0 (1.4)"
+    assert table_cell([1.0, None, 3.0], column) == "2.0 (1.4) [2 of 3 runs]"
+    assert table_cell([None, 5.0], column) == "5.0 [1 of 2 runs]"
+    assert table_cell([None, None], column) == "-"

@@ -20,7 +20,7 @@ from sn.tasks.base import Task
 from sn.tasks.statistics import STATISTICS_KEYS, check_protocol
 
 # The precisions that sn trains and tests in (Lightning's names): the float32 reference, and bf16
-# autocast with the operators' float32 islands. Lightning's others fail here: 64-true after training
+# autocast with the sparse products' float32 islands. Lightning's others fail here: 64-true after training
 # starts, bf16-true in a sparse kernel that torch lacks, 16-mixed untested.
 PRECISIONS = ("32-true", "bf16-mixed")
 

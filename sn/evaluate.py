@@ -25,7 +25,7 @@ task's predictors that need no learning on the same perturbed test set.
 running ones learnt in training (named `batch-statistics` among the evaluations), as a run of
 `test_statistics=batch` tests and the authors' code tests Table 1 (one implementation,
 sn.tasks.statistics.batch_statistics): where it helps much, the test error comes from the running
-statistics, e.g. a vertex whose operator entries lie far outside the training batches', not from
+statistics, e.g. a vertex whose Δ or D entries lie far outside the training batches', not from
 the weights. An evaluation without flags tests as the run did, by its own test_statistics.
 
     python -m sn.evaluate <run> --recomputed-statistics 100

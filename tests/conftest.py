@@ -141,7 +141,7 @@ def net_and_batch(task: str, model: str, patches, meshes: int = 8):
 
 
 def temporal_module(cache_dir, **overrides):
-    """A small TemporalDataModule (camel to train, dino to test, 42 frames) computing the three operators."""
+    """A small TemporalDataModule (camel to train, dino to test, 42 frames) computing Δ, D and D*."""
     from sn.data.temporal import TemporalDataModule
 
     settings = dict(

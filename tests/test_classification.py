@@ -125,7 +125,7 @@ def test_a_smoke_run_through_report_diagnose_and_predict(tmp_path, cache_dir):
     assert prediction["class"] in ("man", "homer", "camel")
     assert sum(prediction["probabilities"].values()) == pytest.approx(1, abs=1e-4)
     assert prediction["probability"] == pytest.approx(max(prediction["probabilities"].values()), abs=1e-6)
-    # Ten times finer than the training shapes: refused, since the operators scale with the edge length.
+    # Ten times finer than the training shapes: refused, since Δ and D scale with the edge length.
     import trimesh
 
     trimesh.creation.icosphere(subdivisions=6).export(tmp_path / "fine.off")

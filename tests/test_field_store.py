@@ -25,7 +25,7 @@ FIELD_NAMES = tuple(FIELD_FAMILIES)
 
 
 def _refuse(*args, **kwargs):
-    raise RuntimeError("an field was computed")
+    raise RuntimeError("a field was computed")
 
 
 def _same(a, b) -> bool:

@@ -3,6 +3,7 @@ import pytest
 
 from sn.config import model_names
 from sn.errors import ConfigError
+from sn.geometry.mesh import MeshError
 from conftest import shipped_network
 import torch
 from quaternions import hamilton
@@ -117,7 +118,7 @@ def test_quaternion_matmul_is_the_hamilton_product(patches):
             for j in F[f]:
                 entry = Dd[4 * f : 4 * f + 4, 4 * j]  # first column of the block is the quaternion
                 total += hamilton(entry, x[j, k::q])
-            # The packed operator stores float32 values, hence the tolerance.
+            # The packed D stores float32 values, hence the tolerance.
             np.testing.assert_allclose(got[f, k::q], total, rtol=1e-5, atol=1e-4)
 
 
@@ -364,6 +365,39 @@ def test_an_operator_whose_parts_break_its_widen_is_refused_when_its_block_is_bu
             SurfaceBlock(8, "test_lopsided")
     finally:
         del OPERATORS["test_thrice"], OPERATORS["test_lopsided"]
+
+
+def _needs_ten_vertices(V, F):
+    """A field that small meshes cannot carry, as a spectral one whose eigenpairs outnumber them."""
+    if len(V) < 10:
+        raise MeshError(f"{len(V)} vertices: this field needs 10 or more")
+    return np.ones((len(V), 1))
+
+
+def test_an_operator_whose_fields_the_trial_mesh_cannot_carry_is_checked_at_its_first_batch(patches):
+    from sn.geometry.fields import FIELD_FAMILIES, FieldFamily, register_fields
+    from sn.nn.operators import OPERATORS, Operator
+
+    families = dict(FIELD_FAMILIES)
+    register_fields(FieldFamily(("test_large_only",), _needs_ten_vertices))
+
+    class Thrice(Operator):
+        name, fields = "test_large_thrice", ("test_large_only",)
+
+        def mix(self, x, meshes):
+            return [x, x, meshes.field("test_large_only") * x]
+
+    try:
+        block = SurfaceBlock(8, "test_large_thrice")  # built: the octahedron cannot carry its field
+        meshes = _batch(patches[:1], ("test_large_only",))
+        with pytest.raises(
+            ConfigError, match=r"operator 'test_large_thrice': its first half returns parts of \[8, 8, 8\]"
+        ):
+            block(torch.randn(meshes.num_vertices, 8), None, meshes)
+    finally:
+        del OPERATORS["test_large_thrice"]
+        FIELD_FAMILIES.clear()
+        FIELD_FAMILIES.update(families)
 
 
 def test_each_block_owns_its_operator_module_and_what_it_learns():

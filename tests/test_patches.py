@@ -199,7 +199,7 @@ def test_random_patch_redraws_slivers_of_the_triceratops():
 
 def test_prepare_source_evens_out_uneven_sampling():
     """dino's shortest edges are 4 % of its median edge, and patches of unevenly sampled held-out
-    sources had operators far beyond the training sources' range."""
+    sources had Δ and D entries far beyond the training sources' range."""
     V, F = load_cgal_mesh("dino")
     ratio = lambda V, F: (lambda e: e.min() / np.median(e))(edge_lengths(V, F))  # noqa: E731
     assert ratio(V, F) < 0.05

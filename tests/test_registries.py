@@ -108,7 +108,7 @@ def test_every_data_module_builds_its_splits_through_the_base_class(task):
 
     kind = get_class(load_config([f"task={task}"]).data._target_)
     assert issubclass(kind, MeshDataModule) and "build_datasets" in vars(kind)
-    assert "setup" not in vars(kind), "MeshDataModule.setup builds the splits once and stores their operators"
+    assert "setup" not in vars(kind), "MeshDataModule.setup builds the splits once and stores their mesh fields"
     assert "val_fraction" in kind.TRAINING_ONLY_KEYS and len(set(kind.TRAINING_ONLY_KEYS)) == len(
         kind.TRAINING_ONLY_KEYS
     )

@@ -70,7 +70,7 @@ def test_batches_pack_inputs_targets_and_fields(prepared):
     frames = np.asarray(sample.arrays["frames"][v0:v1])
     np.testing.assert_allclose(one["inputs"], np.concatenate([frames[:, 0], frames[:, 1]], axis=1))
     np.testing.assert_allclose(one["targets"].reshape(-1, 40, 3), frames[:, 2:42] - frames[:, 1:2], atol=1e-6)
-    # Operators are those of the last conditioning frame.
+    # The fields are those of the last conditioning frame.
     L = laplacian(frames[:, 1].astype(np.float64), one["faces"])
     np.testing.assert_allclose(one["fields"]["laplacian"].toarray(), L.toarray(), rtol=1e-5, atol=1e-3)
     D, _ = dirac(frames[:, 1].astype(np.float64), one["faces"])

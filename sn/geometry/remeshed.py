@@ -89,13 +89,13 @@ def reference_labels(source: np.ndarray, target: np.ndarray, source_vertices: in
     """Each source vertex's corresponding target vertex through the reference points (-1: none):
     vertex source[i] takes target[i]. A vertex at several reference points takes the first one's
     (the metric still runs over every reference point)."""
-    return first_at_each_vertex(source, target, source_vertices, -1)
+    return first_at_each_vertex(source, target, source_vertices, -1, np.int64)
 
 
-def first_at_each_vertex(vertices: np.ndarray, values: np.ndarray, count: int, fill) -> np.ndarray:
-    """(count,): at each vertex that `vertices` names, the value of its first occurrence in
-    `values` (vertices[i] takes values[i]); `fill` at the others."""
-    out = np.full(count, fill, dtype=np.result_type(values, np.asarray(fill)))
+def first_at_each_vertex(vertices: np.ndarray, values: np.ndarray, count: int, fill, dtype) -> np.ndarray:
+    """(count,) of `dtype`: at each vertex that `vertices` names, the value of its first occurrence
+    in `values` (vertices[i] takes values[i]); `fill` at the others."""
+    out = np.full(count, fill, dtype=dtype)
     first = np.unique(vertices, return_index=True)[1]
     out[vertices[first]] = values[first]
     return out

@@ -21,6 +21,7 @@ from torch import nn
 from sn.batch import MeshBatch, Segments, SparseMatrix
 from sn.errors import ConfigError
 from sn.geometry.fields import mesh_fields
+from sn.geometry.mesh import MeshError
 from sn.nn.fused import elu, folded_norm_linear, widened
 from sn.nn.norms import check_norm, row_norm
 from sn.nn.operators import OPERATORS, FaceStream, PerMesh
@@ -169,40 +170,57 @@ class SurfaceBlock(nn.Module):
         self.half2 = NormLinear(self.operator.widen * width, width, norm)
         # The stream whose rows the first half's parts are: faces where the operator writes them.
         self.first_rows = "faces" if self.operator.carries_faces else "vertices"
-        self._check_channels(width)
+        # Checked on the trial mesh now, or at the first batch for an operator whose fields the
+        # octahedron cannot carry (a spectral field needs more eigenpairs than its 6 vertices give).
+        self.channels_unchecked = not self._check_channels_on_trial_mesh(width)
 
     def forward(self, x: torch.Tensor, faces: FaceStream | None, meshes: MeshBatch):
         a = elu(x)
         per_mesh = self.half1.kind == "graph"  # only GraphNorm reads whose rows are whose
         first_rows = meshes.segments(self.first_rows) if per_mesh else None
-        h = self.half1(self.operator.first(a, faces, meshes), rows=first_rows)
+        h = self.half1(self._checked(self.operator.first(a, faces, meshes), "first"), rows=first_rows)
         activated = elu(h)
         rows = meshes.segments("vertices") if per_mesh else None
-        x = self.half2(self.operator.second(activated, a, meshes), residual=x, rows=rows)
+        x = self.half2(self._checked(self.operator.second(activated, a, meshes), "second"), residual=x, rows=rows)
         if self.operator.carries_faces:
             faces = FaceStream(h, activated) if self.face_update == "replace" else FaceStream.of(faces.values + h)
         return x, faces
 
-    def _check_channels(self, width: int) -> None:
-        """A ConfigError unless each half's parts add up to the operator's `widen` × width (Operator's
-        contract), tried once on the trial mesh: here, rather than at the first batch."""
-        meshes = trial_mesh(self.operator.fields)
+    def _check_channels_on_trial_mesh(self, width: int) -> bool:
+        """Both halves tried once on the trial mesh, in eval mode and without gradients (nothing
+        that the operator keeps changes): False where its fields cannot be computed there."""
+        try:
+            meshes = trial_mesh(self.operator.fields)
+        except MeshError:
+            return False
         a = torch.zeros(meshes.num_vertices, width)
         first_rows = meshes.num_faces if self.operator.carries_faces else meshes.num_vertices
         faces = FaceStream.of(torch.zeros(meshes.num_faces, width)) if self.operator.carries_faces else None
+        training = self.operator.training
+        self.operator.eval()
         with torch.no_grad():
-            halves = {
-                "first": self.operator.first(a, faces, meshes),
-                "second": self.operator.second(torch.zeros(first_rows, width), a, meshes),
-            }
-        for half, parts in halves.items():
-            channels = [part.shape[1] for part in parts]
-            if sum(channels) != self.operator.widen * width:
-                raise ConfigError(
-                    f"operator {self.operator.name!r}: its {half} half returns parts of {channels} channels, "
-                    f"{sum(channels)} in all, where its widen ({self.operator.widen}) × width ({width}) is "
-                    f"{self.operator.widen * width}: return parts that add up to it, or set the operator's widen"
-                )
+            self._check_parts(self.operator.first(a, faces, meshes), "first")
+            self._check_parts(self.operator.second(torch.zeros(first_rows, width), a, meshes), "second")
+        self.operator.train(training)
+        return True
+
+    def _checked(self, parts: list, half: str) -> list:
+        """`parts`, checked at the first batch where the trial mesh could not check them."""
+        if self.channels_unchecked:
+            self._check_parts(parts, half)
+            self.channels_unchecked = half == "first"
+        return parts
+
+    def _check_parts(self, parts: list, half: str) -> None:
+        """A ConfigError unless the half's parts add up to the operator's `widen` × width (Operator's contract)."""
+        width = self.half1.linear.out_features
+        channels = [part.shape[1] for part in parts]
+        if sum(channels) != self.operator.widen * width:
+            raise ConfigError(
+                f"operator {self.operator.name!r}: its {half} half returns parts of {channels} channels, "
+                f"{sum(channels)} in all, where its widen ({self.operator.widen}) × width ({width}) is "
+                f"{self.operator.widen * width}: return parts that add up to it, or set the operator's widen"
+            )
 
     def extra_repr(self) -> str:
         faces = f", face_update={self.face_update}" if self.operator.carries_faces else ""

@@ -1,4 +1,4 @@
-"""Products of packed sparse operators with dense features."""
+"""Products of packed sparse mesh fields (Δ, D, incidences) with dense features."""
 
 from __future__ import annotations
 
@@ -20,10 +20,10 @@ def csr_product(matrix: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None 
 
 
 class _SparseProduct(torch.autograd.Function):
-    """An fp32 island under mixed precision: the operators are stored in float32 and torch has no
+    """An fp32 island under mixed precision: the sparse fields are stored in float32 and torch has no
     bfloat16 or half sparse CSR product on CPU (MKL's addmm_out_sparse_csr_impl_mkl) nor on several
     CUDA backends (PyTorch issue 56231). The product is in the wider of the features' and the
-    operator's dtypes (float64 features, in the gradient checks, widen the operator); narrower
+    matrix's dtypes (float64 features, in the gradient checks, widen the matrix); narrower
     features are cast for it and the result back, forward and backward: two casts each way."""
 
     @staticmethod
@@ -44,12 +44,12 @@ class _SparseProduct(torch.autograd.Function):
 
 def sparse_matmul(op: SparseMatrix, x: torch.Tensor) -> torch.Tensor:
     """op.matrix @ x with the gradient taken through the stored transpose (the
-    operators are constants; only x receives a gradient)."""
+    matrices are constants; only x receives a gradient)."""
     return _SparseProduct.apply(x.contiguous(), op.matrix, op.transpose)
 
 
 def quaternion_matmul(op: SparseMatrix, x: torch.Tensor) -> torch.Tensor:
-    """Apply a (4R, 4C) real-block quaternion operator to features x of shape (C, 4q).
+    """Apply a (4R, 4C) real-block quaternion matrix to features x of shape (C, 4q).
 
     Channels are read component-major: channel a·q + k is component a of quaternion
     k. Then the row-major view (4C, q) has row 4j + a = component a at element j,

@@ -71,7 +71,7 @@ class Exports(abc.ABC):
     @abc.abstractmethod
     def sample_from_meshes(self, meshes: list[tuple[np.ndarray, np.ndarray]], fields) -> dict:
         """A sample built from a user's meshes [(V, F)], as `export` takes it, with the
-        fields (names of sn.data.fields) that the backbones read."""
+        mesh fields (names of sn.geometry.fields) that the backbones read."""
 
     @abc.abstractmethod
     def export(self, sample: dict, folder: Path, datamodule) -> list[Path]:

@@ -16,7 +16,7 @@ from matplotlib.image import imsave
 from sn.batch import MeshBatch
 from sn.geometry.fields import mesh_fields
 from sn.data.correspondence import CorrespondenceBatch, ShapePairs, collate_pairs
-from sn.data.shapes import ShapeFiles, StoredShapes, shape_sample
+from sn.data.shapes import PerturbedShapes, ShapeFiles, StoredShapes, shape_sample
 from sn.data.module import parameters
 from sn.nn.similarity import correspondence_cross_entropy, most_similar
 from sn.geometry.correspondence import (
@@ -71,7 +71,7 @@ class PairErrors:
 
     def per_vertex(self, count: int) -> np.ndarray:
         """The error over the diameter at each of `count` source vertices, its first match's (NaN: none)."""
-        return first_at_each_vertex(self.source_vertices, self.diameter, count, np.nan)
+        return first_at_each_vertex(self.source_vertices, self.diameter, count, np.nan, np.float64)
 
 
 def pair_errors(store, source: int, target: int, labels: np.ndarray, guess: np.ndarray) -> PairErrors:
@@ -206,7 +206,7 @@ class ShapePairData(TaskData, Protocol):
     """What the correspondence task reads of its data module."""
 
     datasets: dict[str, ShapePairs]
-    store: StoredShapes  # the shapes, their labels and test geodesics
+    store: StoredShapes | PerturbedShapes  # the shapes, their labels and test geodesics (perturbed: sn.evaluate)
     holdout: str
     test_rotation: str
     remeshed: str | None  # a remeshed benchmark's folder, or None

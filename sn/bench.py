@@ -1,4 +1,4 @@
-"""Benchmarks: `python -m sn.bench {step,fields,data,statistics} [--json]`.
+"""Benchmarks: `python -m sn.bench {step,profile,fields,data,statistics} [--json]`.
 
 Every figure that is compared is measured side by side in the same process, with
 the measurements interleaved, because absolute times on shared machines drift.
@@ -390,9 +390,98 @@ def bench_statistics(task: str, model: str, experiment: str, steps: int, overrid
     }
 
 
+def bench_profile(
+    task: str,
+    model: str,
+    batch: int | None,
+    vertices: int | None,
+    depth: int | None,
+    width: int,
+    device: str,
+    repeats: int,
+    warmup: int,
+    precisions: Sequence[str] = ("32-true", "bf16-mixed"),
+    top: int = 20,
+) -> dict:
+    """Where a training step's time goes, per operation (torch.profiler's self time, so that nested
+    calls are not counted twice), for each of `precisions` side by side: the same step as
+    bench_step's, the precisions' steps interleaved over `repeats` rounds after `warmup`. The `top`
+    operations by the first precision's time are listed, the rest summed as "other"; times are
+    per step, in ms, and the profiler's overhead is in them, so compare rows, not these to step_s."""
+    from torch.profiler import ProfilerActivity, profile
+
+    unknown = set(precisions) - set(PRECISIONS)
+    if unknown or not precisions:
+        raise ValueError(f"--precision {' '.join(precisions)}: choose from {', '.join(PRECISIONS)}")
+    device = bench_device(device)
+    torch.manual_seed(0)
+    kind = task_class(task)
+    require(kind, Benchmarked)
+    batch, vertices = batch or kind.bench_batch[0], vertices or kind.bench_batch[1]
+    bench = _StepBench(task, model, kind.bench_meshes(batch, vertices), width, depth, device, precisions)
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    for _ in range(warmup):
+        for precision in precisions:
+            bench.step(precision)
+    times = {p: {} for p in precisions}  # precision: {operation: total self time, µs}
+    for _ in range(repeats):
+        for precision in precisions:
+            with profile(activities=activities) as profiled:
+                bench.step(precision)
+                _sync(device)
+            for event in profiled.key_averages():
+                own = event.self_cpu_time_total + getattr(event, "self_device_time_total", 0)
+                times[precision][event.key] = times[precision].get(event.key, 0.0) + own
+    first = times[precisions[0]]
+    listed = sorted(first, key=first.get, reverse=True)[:top]
+    per_step = {p: {op: t / repeats / 1e3 for op, t in times[p].items()} for p in precisions}
+    operations = [{"operation": op, **{f"ms_{p}": per_step[p].get(op, 0.0) for p in precisions}} for op in listed]
+    return {
+        "task": task,
+        "model": model,
+        "rows": bench.meshes.num_vertices,
+        "depth": bench.net.summary()["depth"],
+        "width": width,
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        **(cpu_name_and_bf16_flags() if device.type == "cpu" else {"gpu": torch.cuda.get_device_name(device)}),
+        "precisions": list(precisions),
+        "repeats": repeats,
+        "operations": operations,
+        **{f"other_ms_{p}": sum(t for op, t in per_step[p].items() if op not in listed) for p in precisions},
+        **{f"total_ms_{p}": sum(per_step[p].values()) for p in precisions},
+    }
+
+
+def _print_profile(result: dict) -> None:
+    precisions = result["precisions"]
+    ratio = len(precisions) > 1
+    header = ["operation", *(f"{p} ms" for p in precisions)] + ([f"{precisions[1]} / {precisions[0]}"] if ratio else [])
+    machine = f"{result['device']} ({result.get('cpu') or result.get('gpu')}), {result['threads']} threads"
+    print(
+        f"{result['task']} / {result['model']}: {result['rows']} rows, depth {result['depth']}, width "
+        f"{result['width']}, {machine}; self time per step over {result['repeats']} steps each"
+    )
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    rows = [(r["operation"], [r[f"ms_{p}"] for p in precisions]) for r in result["operations"]]
+    rows += [
+        ("other", [result[f"other_ms_{p}"] for p in precisions]),
+        ("total", [result[f"total_ms_{p}"] for p in precisions]),
+    ]
+    for name, values in rows:
+        cells = [f"{v:.2f}" for v in values]
+        if ratio:
+            cells.append(f"{values[1] / values[0]:.2f}" if values[0] else "-")
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+
 def _print(result: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(result))
+        return
+    if "operations" in result:
+        _print_profile(result)
         return
     width = max(map(len, result))
     for key, value in result.items():
@@ -406,7 +495,7 @@ def _print(result: dict, as_json: bool) -> None:
 # The least of each count flag that measures something (None: the flag is not set). A choice for
 # --vertices: a grid or patch of fewer than 16 vertices has almost no interior, so its timing
 # measures the call's overhead and not the operator.
-LEAST = {"batch": 1, "vertices": 16, "depth": 1, "width": 1, "repeats": 1, "warmup": 0, "steps": 1}
+LEAST = {"batch": 1, "vertices": 16, "depth": 1, "width": 1, "repeats": 1, "warmup": 0, "steps": 1, "top": 1}
 LEAST |= {"workers": 0, "threads": 1}
 
 
@@ -434,28 +523,36 @@ def check_counts(args) -> None:
             raise ConfigError(f"--{name} {value}: give {least} or more")
 
 
-def main(argv=None) -> None:
+def _add_step_arguments(parser: argparse.ArgumentParser, precisions: list[str]) -> None:
+    """The arguments that build a training step to time or profile, as `step` and `profile` take them."""
+    parser.add_argument("--task", default="temporal", help="a task config of conf/task")
+    parser.add_argument("--model", default="dirac", choices=model_names())
+    parser.add_argument("--batch", type=int, default=None, help="meshes (default: the task's bench_batch)")
+    parser.add_argument("--vertices", type=int, default=None, help="per mesh (default: the task's bench_batch)")
+    parser.add_argument("--depth", type=int, default=None, help="blocks per backbone (default: the paper's)")
+    parser.add_argument("--width", type=int, default=128)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument(
+        "--precision",
+        nargs="+",
+        default=precisions,
+        choices=PRECISIONS,
+        help="one or more, side by side (e.g. --precision 32-true bf16-mixed); the first is the reference",
+    )
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sn.bench", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     step = sub.add_parser("step", help="training-step time against the Linear layers' GEMM time")
-    step.add_argument("--task", default="temporal", help="a task config of conf/task")
-    step.add_argument("--model", default="dirac", choices=model_names())
+    _add_step_arguments(step, ["32-true"])
     step.add_argument("--against", choices=model_names(), help="a second model, timed interleaved with the first")
-    step.add_argument("--batch", type=int, default=None, help="meshes (default: the task's bench_batch)")
-    step.add_argument("--vertices", type=int, default=None, help="per mesh (default: the task's bench_batch)")
-    step.add_argument("--depth", type=int, default=None, help="blocks per backbone (default: the paper's)")
-    step.add_argument("--width", type=int, default=128)
-    step.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    step.add_argument("--repeats", type=int, default=5)
-    step.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    step.add_argument("--warmup", type=int, default=2)
-    step.add_argument(
-        "--precision",
-        nargs="+",
-        default=["32-true"],
-        choices=PRECISIONS,
-        help="one or more, timed side by side (e.g. --precision 32-true bf16-mixed); the first is the reference",
-    )
+    profiled = sub.add_parser("profile", help="a training step's self time per operation, precisions side by side")
+    _add_step_arguments(profiled, ["32-true", "bf16-mixed"])
+    profiled.add_argument("--top", type=int, default=20, help="operations listed (the rest: other)")
     ops = sub.add_parser("fields", help="time each mesh-field family's computation on a mesh of about N vertices")
     ops.add_argument("--vertices", type=int, default=6890)
     ops.add_argument("--repeats", type=int, default=5)
@@ -473,35 +570,32 @@ def main(argv=None) -> None:
     stats.add_argument("--experiment", default="quick", help="the preset whose data and config to use")
     stats.add_argument("--steps", type=int, default=10, help="training steps timed")
     stats.add_argument("overrides", nargs="*", help="config overrides, as for python -m sn.run")
-    for p in (step, ops, data, stats):
+    for p in (step, profiled, ops, data, stats):
         p.add_argument("--json", action="store_true", help="print one JSON object")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _run(args) -> dict:
+    if args.command in ("step", "profile"):
+        built = (args.task, args.model, args.batch, args.vertices, args.depth, args.width, args.device)
+        timing = (args.repeats, args.warmup, args.precision)
+        if args.command == "step":
+            return bench_step(*built, *timing, args.against)
+        return bench_profile(*built, *timing, args.top)
+    if args.command == "fields":
+        return bench_fields(args.vertices, args.repeats)
+    if args.command == "statistics":
+        return bench_statistics(args.task, args.model, args.experiment, args.steps, args.overrides)
+    return bench_data(args.task, args.model, args.experiment, args.batch, args.steps, args.workers, args.overrides)
+
+
+def main(argv=None) -> None:
+    args = _parser().parse_args(argv)
     try:
         check_counts(args)
         if getattr(args, "threads", None):
             torch.set_num_threads(args.threads)
-        if args.command == "step":
-            result = bench_step(
-                args.task,
-                args.model,
-                args.batch,
-                args.vertices,
-                args.depth,
-                args.width,
-                args.device,
-                args.repeats,
-                args.warmup,
-                args.precision,
-                args.against,
-            )
-        elif args.command == "fields":
-            result = bench_fields(args.vertices, args.repeats)
-        elif args.command == "statistics":
-            result = bench_statistics(args.task, args.model, args.experiment, args.steps, args.overrides)
-        else:
-            result = bench_data(
-                args.task, args.model, args.experiment, args.batch, args.steps, args.workers, args.overrides
-            )
+        result = _run(args)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)

@@ -40,6 +40,28 @@ def test_step_benchmark_of_the_vae_runs_encoder_and_decoder():
     assert result["fields"] == ["laplacian"]
 
 
+def test_the_profile_splits_each_precisions_step_by_operation_side_by_side(capsys):
+    tiny = ["--depth", "1", "--width", "8", "--batch", "2", "--vertices", "120", "--repeats", "1", "--warmup", "0"]
+    bench.main(["profile", *tiny, "--top", "40", "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert result["precisions"] == ["32-true", "bf16-mixed"] and (result["task"], result["model"]) == (
+        "temporal",
+        "dirac",
+    )
+    operations = [row["operation"] for row in result["operations"]]
+    # Dirac's sparse products are there, as the autograd function that carries them (sn.nn.sparse).
+    assert "_SparseProduct" in operations and len(operations) <= 40
+    first = [row["ms_32-true"] for row in result["operations"]]
+    assert first == sorted(first, reverse=True), "listed by the reference precision's time"
+    for precision in result["precisions"]:
+        listed = sum(row[f"ms_{precision}"] for row in result["operations"])
+        assert listed + result[f"other_ms_{precision}"] == pytest.approx(result[f"total_ms_{precision}"])
+        assert result[f"total_ms_{precision}"] > 0
+    bench.main(["profile", *tiny, "--precision", "32-true"])
+    table = capsys.readouterr().out.splitlines()
+    assert table[1] == "| operation | 32-true ms |" and table[-1].startswith("| total | ")
+
+
 def test_field_benchmark_on_a_grid(capsys):
     bench.main(["fields", "--vertices", "400", "--repeats", "2", "--json"])
     result = json.loads(capsys.readouterr().out)
@@ -138,6 +160,7 @@ def test_statistics_benchmark_times_the_recomputations_of_the_config_beside_a_st
         (["step", "--task", "bogus"], "task"),
         (["step", "--repeats", "0"], "--repeats 0: give 1 or more"),
         (["fields", "--vertices", "-5"], "--vertices -5: give 16 or more"),
+        (["profile", "--top", "0"], "--top 0: give 1 or more"),
         (["data", "--workers", "-1"], "--workers -1: give 0 or more"),
         pytest.param(
             ["step", "--device", "cuda"],

@@ -177,6 +177,29 @@ def _by_precision(precisions: Sequence[str], medians: list[tuple[float, float]])
     return found
 
 
+def _check_precisions(precisions: Sequence[str]) -> None:
+    unknown = set(precisions) - set(PRECISIONS)
+    if unknown or not precisions:
+        raise ValueError(f"--precision {' '.join(precisions)}: choose from {', '.join(PRECISIONS)}")
+
+
+def _bench_patches(task: str, batch: int | None, vertices: int | None) -> tuple[int, list]:
+    """The task's meshes for a step: `batch` of about `vertices` vertices (None: its bench_batch)."""
+    kind = task_class(task)
+    require(kind, Benchmarked)
+    batch, vertices = batch or kind.bench_batch[0], vertices or kind.bench_batch[1]
+    return batch, kind.bench_meshes(batch, vertices)
+
+
+def _machine(device: torch.device) -> dict:
+    """What a timing ran on: the device, torch's threads, and the CPU with its bf16 flags or the GPU."""
+    return {
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        **(cpu_name_and_bf16_flags() if device.type == "cpu" else {"gpu": torch.cuda.get_device_name(device)}),
+    }
+
+
 def bench_step(
     task: str,
     model: str,
@@ -200,16 +223,11 @@ def bench_step(
     own products in float32, where the step keeps them (sn.nn.similarity). With `against`, a second
     model's step on the same meshes is timed interleaved with the first (at the first precision), and
     the result adds its times and the ratio of the two steps."""
-    unknown = set(precisions) - set(PRECISIONS)
-    if unknown or not precisions:
-        raise ValueError(f"--precision {' '.join(precisions)}: choose from {', '.join(PRECISIONS)}")
+    _check_precisions(precisions)
     device = bench_device(device)
     torch.manual_seed(0)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    kind = task_class(task)
-    require(kind, Benchmarked)
-    batch, vertices = batch or kind.bench_batch[0], vertices or kind.bench_batch[1]
-    patches = kind.bench_meshes(batch, vertices)
+    batch, patches = _bench_patches(task, batch, vertices)
     bench = _StepBench(task, model, patches, width, depth, device, precisions)
     net, meshes = bench.net, bench.meshes
     depth = net.summary()["depth"]
@@ -238,9 +256,7 @@ def bench_step(
         "faces": meshes.num_faces,
         "depth": depth,
         "width": width,
-        "device": str(device),
-        "threads": torch.get_num_threads(),
-        **(cpu_name_and_bf16_flags() if device.type == "cpu" else {"gpu": torch.cuda.get_device_name(device)}),
+        **_machine(device),
         "precision": precisions[0],
         "step_s": step_s,
         "gemm_bound_s": bound_s,
@@ -410,15 +426,10 @@ def bench_profile(
     per step, in ms, and the profiler's overhead is in them, so compare rows, not these to step_s."""
     from torch.profiler import ProfilerActivity, profile
 
-    unknown = set(precisions) - set(PRECISIONS)
-    if unknown or not precisions:
-        raise ValueError(f"--precision {' '.join(precisions)}: choose from {', '.join(PRECISIONS)}")
+    _check_precisions(precisions)
     device = bench_device(device)
     torch.manual_seed(0)
-    kind = task_class(task)
-    require(kind, Benchmarked)
-    batch, vertices = batch or kind.bench_batch[0], vertices or kind.bench_batch[1]
-    bench = _StepBench(task, model, kind.bench_meshes(batch, vertices), width, depth, device, precisions)
+    bench = _StepBench(task, model, _bench_patches(task, batch, vertices)[1], width, depth, device, precisions)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     for _ in range(warmup):
         for precision in precisions:
@@ -442,9 +453,7 @@ def bench_profile(
         "rows": bench.meshes.num_vertices,
         "depth": bench.net.summary()["depth"],
         "width": width,
-        "device": str(device),
-        "threads": torch.get_num_threads(),
-        **(cpu_name_and_bf16_flags() if device.type == "cpu" else {"gpu": torch.cuda.get_device_name(device)}),
+        **_machine(device),
         "precisions": list(precisions),
         "repeats": repeats,
         "operations": operations,

@@ -22,6 +22,21 @@ def patches(camel):
     ]
 
 
+@pytest.fixture
+def scratch_registries():
+    """The operator and mesh-field registries as they are, restored after the test: for a test that
+    defines an operator or registers a field of its own."""
+    from sn.geometry.fields import FIELD_FAMILIES
+    from sn.nn.operators import OPERATORS
+
+    operators, families = dict(OPERATORS), dict(FIELD_FAMILIES)
+    yield
+    OPERATORS.clear()
+    OPERATORS.update(operators)
+    FIELD_FAMILIES.clear()
+    FIELD_FAMILIES.update(families)
+
+
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory):
     """One data cache for the runs of all test files (the smoke data is generated once)."""

@@ -202,13 +202,12 @@ def _vertex_degrees(V, F):
 
 
 @pytest.fixture
-def degree_operator():
+def degree_operator(scratch_registries):
     """An operator with a field of its own, added as a newcomer's two files would add it: a family
     registered (as a file of sn.geometry.fields does) and an Operator subclass (as a file of
     sn.nn.operators does). Both registries are restored afterwards."""
     from sn.nn.operators import Operator
 
-    operators, families = dict(OPERATORS), dict(FIELD_FAMILIES)
     register_fields(FieldFamily(("test_vertex_degrees",), _vertex_degrees))
 
     class Degrees(Operator):
@@ -217,11 +216,7 @@ def degree_operator():
         def mix(self, x, meshes):
             return [x, meshes.field("test_vertex_degrees") * x]
 
-    yield Degrees
-    OPERATORS.clear()
-    OPERATORS.update(operators)
-    FIELD_FAMILIES.clear()
-    FIELD_FAMILIES.update(families)
+    return Degrees
 
 
 def test_an_operator_with_a_field_of_its_own_trains_from_its_own_files(degree_operator, cache_dir):
@@ -243,15 +238,10 @@ def test_an_operator_with_a_field_of_its_own_trains_from_its_own_files(degree_op
     assert torch.isfinite(loss)
 
 
-def test_an_operator_that_reads_an_unregistered_field_is_refused_when_defined():
+def test_an_operator_that_reads_an_unregistered_field_is_refused_when_defined(scratch_registries):
     from sn.nn.operators import Operator
 
-    operators = dict(OPERATORS)
-    try:
-        with pytest.raises(TypeError, match="operator 'test_typo' reads mesh fields \\['laplacan'\\] that no family"):
+    with pytest.raises(TypeError, match="operator 'test_typo' reads mesh fields \\['laplacan'\\] that no family"):
 
-            class Typo(Operator):
-                name, fields = "test_typo", ("laplacan",)
-    finally:
-        OPERATORS.clear()
-        OPERATORS.update(operators)
+        class Typo(Operator):
+            name, fields = "test_typo", ("laplacan",)

@@ -336,8 +336,8 @@ def test_face_update_is_checked_and_defaults_to_eq_3():
         shipped_network("dirac", 6, 120, depth=3, width=8, face_update="sum")
 
 
-def test_an_operator_whose_parts_break_its_widen_is_refused_when_its_block_is_built():
-    from sn.nn.operators import OPERATORS, Operator
+def test_an_operator_whose_parts_break_its_widen_is_refused_when_its_block_is_built(scratch_registries):
+    from sn.nn.operators import Operator
 
     class Thrice(Operator):
         """x -> [x, x, x] while declaring the default widen 2: against the contract."""
@@ -358,13 +358,10 @@ def test_an_operator_whose_parts_break_its_widen_is_refused_when_its_block_is_bu
         def second(self, b, a, meshes):
             return [b]
 
-    try:
-        with pytest.raises(ConfigError, match=r"operator 'test_thrice': its first half returns parts of \[8, 8, 8\]"):
-            SurfaceBlock(8, "test_thrice")  # refused when built, before any batch
-        with pytest.raises(ConfigError, match=r"operator 'test_lopsided': its second half returns parts of \[8\]"):
-            SurfaceBlock(8, "test_lopsided")
-    finally:
-        del OPERATORS["test_thrice"], OPERATORS["test_lopsided"]
+    with pytest.raises(ConfigError, match=r"operator 'test_thrice': its first half returns parts of \[8, 8, 8\]"):
+        SurfaceBlock(8, "test_thrice")  # refused when built, before any batch
+    with pytest.raises(ConfigError, match=r"operator 'test_lopsided': its second half returns parts of \[8\]"):
+        SurfaceBlock(8, "test_lopsided")
 
 
 def _needs_ten_vertices(V, F):
@@ -374,11 +371,12 @@ def _needs_ten_vertices(V, F):
     return np.ones((len(V), 1))
 
 
-def test_an_operator_whose_fields_the_trial_mesh_cannot_carry_is_checked_at_its_first_batch(patches):
-    from sn.geometry.fields import FIELD_FAMILIES, FieldFamily, register_fields
-    from sn.nn.operators import OPERATORS, Operator
+def test_an_operator_whose_fields_the_trial_mesh_cannot_carry_is_checked_at_its_first_batch(
+    patches, scratch_registries
+):
+    from sn.geometry.fields import FieldFamily, register_fields
+    from sn.nn.operators import Operator
 
-    families = dict(FIELD_FAMILIES)
     register_fields(FieldFamily(("test_large_only",), _needs_ten_vertices))
 
     class Thrice(Operator):
@@ -387,17 +385,10 @@ def test_an_operator_whose_fields_the_trial_mesh_cannot_carry_is_checked_at_its_
         def mix(self, x, meshes):
             return [x, x, meshes.field("test_large_only") * x]
 
-    try:
-        block = SurfaceBlock(8, "test_large_thrice")  # built: the octahedron cannot carry its field
-        meshes = _batch(patches[:1], ("test_large_only",))
-        with pytest.raises(
-            ConfigError, match=r"operator 'test_large_thrice': its first half returns parts of \[8, 8, 8\]"
-        ):
-            block(torch.randn(meshes.num_vertices, 8), None, meshes)
-    finally:
-        del OPERATORS["test_large_thrice"]
-        FIELD_FAMILIES.clear()
-        FIELD_FAMILIES.update(families)
+    block = SurfaceBlock(8, "test_large_thrice")  # built: the octahedron cannot carry its field
+    meshes = _batch(patches[:1], ("test_large_only",))
+    with pytest.raises(ConfigError, match=r"operator 'test_large_thrice': its first half returns parts of \[8, 8, 8\]"):
+        block(torch.randn(meshes.num_vertices, 8), None, meshes)
 
 
 def test_each_block_owns_its_operator_module_and_what_it_learns():

@@ -431,22 +431,36 @@ def bench_profile(
     torch.manual_seed(0)
     bench = _StepBench(task, model, _bench_patches(task, batch, vertices)[1], width, depth, device, precisions)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    sn_functions = _sn_autograd_functions()  # after the task's build has imported every one it uses
     for _ in range(warmup):
         for precision in precisions:
             bench.step(precision)
-    times = {p: {} for p in precisions}  # precision: {operation: total self time, µs}
+    # precision: {operation, region or (region, operation): total self time, µs}
+    times, region_times, pair_times = ({p: {} for p in precisions} for _ in range(3))
     for _ in range(repeats):
         for precision in precisions:
             with profile(activities=activities) as profiled:
                 bench.step(precision)
                 _sync(device)
-            for event in profiled.key_averages():
+            for event in profiled.events():
                 own = event.self_cpu_time_total + getattr(event, "self_device_time_total", 0)
-                times[precision][event.key] = times[precision].get(event.key, 0.0) + own
-    first = times[precisions[0]]
-    listed = sorted(first, key=first.get, reverse=True)[:top]
-    per_step = {p: {op: t / repeats / 1e3 for op, t in times[p].items()} for p in precisions}
-    operations = [{"operation": op, **{f"ms_{p}": per_step[p].get(op, 0.0) for p in precisions}} for op in listed]
+                region = _region(event, sn_functions)
+                for table, key in ((times, event.name), (region_times, region), (pair_times, (region, event.name))):
+                    table[precision][key] = table[precision].get(key, 0.0) + own
+
+    def ranked(table: dict, label) -> tuple[list[dict], dict]:
+        """The `top` keys by the first precision's time, in ms per step, and the rest summed."""
+        first = table[precisions[0]]
+        listed = sorted(first, key=first.get, reverse=True)[:top]
+        per_step = {p: {key: t / repeats / 1e3 for key, t in table[p].items()} for p in precisions}
+        rows = [{**label(key), **{f"ms_{p}": per_step[p].get(key, 0.0) for p in precisions}} for key in listed]
+        rest = {p: sum(t for key, t in per_step[p].items() if key not in listed) for p in precisions}
+        return rows, rest
+
+    operations, other = ranked(times, lambda op: {"operation": op})
+    regions, other_regions = ranked(region_times, lambda region: {"region": region})
+    pairs, _ = ranked(pair_times, lambda key: {"region": key[0], "operation": key[1]})
+    total = {p: sum(times[p].values()) / repeats / 1e3 for p in precisions}
     return {
         "task": task,
         "model": model,
@@ -457,32 +471,87 @@ def bench_profile(
         "precisions": list(precisions),
         "repeats": repeats,
         "operations": operations,
-        **{f"other_ms_{p}": sum(t for op, t in per_step[p].items() if op not in listed) for p in precisions},
-        **{f"total_ms_{p}": sum(per_step[p].values()) for p in precisions},
+        **{f"other_ms_{p}": other[p] for p in precisions},
+        **{f"total_ms_{p}": total[p] for p in precisions},
+        "regions": regions,
+        **{f"other_regions_ms_{p}": other_regions[p] for p in precisions},
+        "region_operations": pairs,
     }
+
+
+# The autograd engine's frame around one backward node; the node's name follows the prefix.
+_BACKWARD_NODE = "autograd::engine::evaluate_function: "
+
+
+def _region(event, sn_functions: frozenset[str]) -> str:
+    """The part of the step that a profiled operation's time belongs to: its nearest enclosing sn
+    autograd function (its forward, named by its class, or its backward node), else its nearest
+    enclosing backward node, else its outermost caller (a top-level operation such as aten::linear,
+    or the optimiser's step). So a cast is charged to the sparse product or the norm that made it."""
+    outermost = event
+    while event is not None:
+        if event.name in sn_functions:
+            return event.name
+        if event.name.startswith(_BACKWARD_NODE):
+            return "backward: " + event.name.removeprefix(_BACKWARD_NODE)
+        outermost, event = event, event.cpu_parent
+    return outermost.name
+
+
+def _sn_autograd_functions() -> frozenset[str]:
+    """The class names of sn's own autograd functions (those imported so far), which torch's
+    profiler records by name."""
+    found, pending = set(), list(torch.autograd.Function.__subclasses__())
+    while pending:
+        cls = pending.pop()
+        pending += cls.__subclasses__()
+        if cls.__module__.startswith("sn."):
+            found.add(cls.__name__)
+    return frozenset(found)
+
 
 
 def _print_profile(result: dict) -> None:
     precisions = result["precisions"]
-    ratio = len(precisions) > 1
-    header = ["operation", *(f"{p} ms" for p in precisions)] + ([f"{precisions[1]} / {precisions[0]}"] if ratio else [])
     machine = f"{result['device']} ({result.get('cpu') or result.get('gpu')}), {result['threads']} threads"
     print(
         f"{result['task']} / {result['model']}: {result['rows']} rows, depth {result['depth']}, width "
         f"{result['width']}, {machine}; self time per step over {result['repeats']} steps each"
     )
+    totals = [("total", [result[f"total_ms_{p}"] for p in precisions])]
+    _print_times(
+        ["operation"],
+        precisions,
+        [((r["operation"],), [r[f"ms_{p}"] for p in precisions]) for r in result["operations"]],
+        [(("other",), [result[f"other_ms_{p}"] for p in precisions]), *(((n,), v) for n, v in totals)],
+    )
+    print("\nBy region: the sn autograd function, backward node or top-level call each operation ran in")
+    _print_times(
+        ["region"],
+        precisions,
+        [((r["region"],), [r[f"ms_{p}"] for p in precisions]) for r in result["regions"]],
+        [(("other",), [result[f"other_regions_ms_{p}"] for p in precisions]), *(((n,), v) for n, v in totals)],
+    )
+    print("\nBy region and operation")
+    _print_times(
+        ["region", "operation"],
+        precisions,
+        [((r["region"], r["operation"]), [r[f"ms_{p}"] for p in precisions]) for r in result["region_operations"]],
+        [],
+    )
+
+
+def _print_times(names: list[str], precisions: list[str], rows, footer) -> None:
+    """A markdown table of ms per precision, with the second precision's ratio to the first."""
+    ratio = len(precisions) > 1
+    header = [*names, *(f"{p} ms" for p in precisions)] + ([f"{precisions[1]} / {precisions[0]}"] if ratio else [])
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
-    rows = [(r["operation"], [r[f"ms_{p}"] for p in precisions]) for r in result["operations"]]
-    rows += [
-        ("other", [result[f"other_ms_{p}"] for p in precisions]),
-        ("total", [result[f"total_ms_{p}"] for p in precisions]),
-    ]
-    for name, values in rows:
-        cells = [f"{v:.2f}" for v in values]
+    for labels, values in [*rows, *((labels + ("",) * (len(names) - 1), v) for labels, v in footer)]:
+        cells = [*labels, *(f"{v:.2f}" for v in values)]
         if ratio:
             cells.append(f"{values[1] / values[0]:.2f}" if values[0] else "-")
-        print(f"| {name} | " + " | ".join(cells) + " |")
+        print("| " + " | ".join(cells) + " |")
 
 
 def _print(result: dict, as_json: bool) -> None:

@@ -59,7 +59,27 @@ def test_the_profile_splits_each_precisions_step_by_operation_side_by_side(capsy
         assert result[f"total_ms_{precision}"] > 0
     bench.main(["profile", *tiny, "--precision", "32-true"])
     table = capsys.readouterr().out.splitlines()
-    assert table[1] == "| operation | 32-true ms |" and table[-1].startswith("| total | ")
+    assert table[1] == "| operation | 32-true ms |" and "| total | " in table[table.index("") - 1]
+
+
+def test_the_profile_charges_each_operation_to_the_sn_function_or_backward_node_it_ran_in(capsys):
+    tiny = ["--depth", "1", "--width", "8", "--batch", "2", "--vertices", "120", "--repeats", "1", "--warmup", "0"]
+    bench.main(["profile", *tiny, "--top", "1000", "--json"])
+    result = json.loads(capsys.readouterr().out)
+    regions = {row["region"]: row for row in result["regions"]}
+    for precision in result["precisions"]:
+        in_regions = sum(row[f"ms_{precision}"] for row in result["regions"])
+        assert in_regions + result[f"other_regions_ms_{precision}"] == pytest.approx(result[f"total_ms_{precision}"])
+    assert {"_SparseProduct", "backward: _SparseProductBackward", "_FoldedNormLinear", "_ELU"} <= set(regions)
+    pairs = {(row["region"], row["operation"]): row for row in result["region_operations"]}
+    # The CSR product runs inside the sparse function, and under bf16-mixed so do the casts it
+    # makes (its products are float32, sn.nn.sparse); the Linear layers' GEMMs are not charged to it.
+    assert pairs["_SparseProduct", "aten::addmm"]["ms_32-true"] > 0
+    assert pairs["_SparseProduct", "aten::copy_"]["ms_bf16-mixed"] > 0
+    assert pairs["backward: _SparseProductBackward", "aten::addmm"]["ms_32-true"] > 0
+    assert ("aten::linear", "aten::addmm") in pairs
+    for (region, operation), row in pairs.items():
+        assert row["ms_32-true"] <= regions[region]["ms_32-true"] + 1e-9
 
 
 def test_field_benchmark_on_a_grid(capsys):

@@ -510,7 +510,6 @@ def _sn_autograd_functions() -> frozenset[str]:
     return frozenset(found)
 
 
-
 def _print_profile(result: dict) -> None:
     precisions = result["precisions"]
     machine = f"{result['device']} ({result.get('cpu') or result.get('gpu')}), {result['threads']} threads"

@@ -40,13 +40,17 @@ class _FoldedNormLinear(torch.autograd.Function):
     def forward(
         ctx, spans, training, momentum, eps, weight, bias, gamma, beta, running_mean, running_var, residual, *parts
     ):
-        # Mixed precision: the rows' dtype (bfloat16 under autocast) is the GEMMs'; the statistics,
-        # the folded weights and the shift are computed in the parameters' float32 and only the
-        # (k, m) folded weights, the shift and the centred rows are cast. Autocast is off inside:
-        # every dtype is explicit.
-        compute = parts[0].dtype
-        if any(x.dtype != compute for x in parts) or (residual is not None and residual.dtype != compute):
-            raise TypeError(f"NormLinear's parts and residual must share one dtype, got {[x.dtype for x in parts]}")
+        # Mixed precision: the narrowest part's dtype (bfloat16 under autocast) is the GEMMs'; a
+        # wider part (a sparse product's float32 result, sn.nn.sparse) is narrowed by the centring
+        # pass below, which narrow rows take anyway. The statistics, the folded weights and the shift
+        # are computed in the parameters' float32 and only the (k, m) folded weights, the shift and the
+        # centred rows are cast. Autocast is off inside: every dtype is explicit.
+        compute = gemm_dtype(parts)
+        if compute not in _NARROW and any(x.dtype != compute for x in parts):
+            dtypes = [x.dtype for x in parts]
+            raise TypeError(f"NormLinear's parts must share one dtype unless one is narrow, got {dtypes}")
+        if residual is not None and residual.dtype != compute:
+            raise TypeError(f"NormLinear's residual is {residual.dtype}, its GEMMs' rows {compute}")
         with torch.autocast(parts[0].device.type, enabled=False):
             return _FoldedNormLinear._forward(
                 ctx,
@@ -68,7 +72,7 @@ class _FoldedNormLinear(torch.autograd.Function):
     def _forward(
         ctx, spans, training, momentum, eps, weight, bias, gamma, beta, running_mean, running_var, residual, parts
     ):
-        compute = parts[0].dtype
+        compute = gemm_dtype(parts)
         shift = bias.clone()
         scaled_weights, stats, gemm_rows = [], [], []
         for (start, stop), x in zip(spans, parts):
@@ -85,7 +89,7 @@ class _FoldedNormLinear(torch.autograd.Function):
                 # Folding μ into the shift cancels x·Ŵ against μ·Ŵ, terms |μ|/σ times the output,
                 # which an 8-bit mantissa rounds away (2 % error at |μ| = 10σ); narrow rows are
                 # centred in float32 first, and the formulas below then see a mean of zero.
-                x = (x.to(mean.dtype) - mean).to(compute)
+                x = centred(x, mean, compute)
                 mean = torch.zeros_like(mean)
             gemm_rows.append(x)
             invstd = torch.rsqrt(var + eps)
@@ -155,6 +159,18 @@ class _FoldedNormLinear(torch.autograd.Function):
             grad_residual,
             *grad_parts,
         )
+
+
+def centred(x: torch.Tensor, mean: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """x − mean computed in float32 (mean's dtype) and rounded once into `dtype`, in one pass over
+    x: the subtraction promotes and writes the narrow result, where x.float() − mean and a cast back
+    would make three (docs/results/performance.md)."""
+    return torch.sub(x, mean, out=torch.empty(x.shape, dtype=dtype, device=x.device))
+
+
+def gemm_dtype(parts) -> torch.dtype:
+    """The dtype the folded GEMMs run in: the narrowest of the parts' (a narrow type has the fewest bits)."""
+    return min((x.dtype for x in parts), key=lambda dtype: dtype.itemsize)
 
 
 class _ELU(torch.autograd.Function):

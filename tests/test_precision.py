@@ -80,7 +80,7 @@ class _RowCasts(TorchDispatchMode):
 
     def __init__(self, rows: set[int], monkeypatch):
         super().__init__()
-        self.rows, self.casts, self.depth, self.widened_products = rows, [], 0, 0
+        self.rows, self.casts, self.depth = rows, [], 0
         for owner, name in (
             (sn.nn.sparse._SparseProduct, "forward"),
             (sn.nn.sparse._SparseProduct, "backward"),
@@ -89,13 +89,6 @@ class _RowCasts(TorchDispatchMode):
         ):
             monkeypatch.setattr(owner, name, staticmethod(self._island(getattr(owner, name))))
         monkeypatch.setattr(sn.batch.MeshBatch, "derived", self._island(sn.batch.MeshBatch.derived))
-        forward = sn.nn.sparse._SparseProduct.forward
-
-        def counted(ctx, x, matrix, transpose, widened):
-            self.widened_products += widened
-            return forward(ctx, x, matrix, transpose, widened)
-
-        monkeypatch.setattr(sn.nn.sparse._SparseProduct, "forward", staticmethod(counted))
 
     def _island(self, function):
         def inside(*args, **kwargs):
@@ -130,18 +123,16 @@ def test_a_bf16_mixed_step_casts_rows_only_at_its_float32_islands(model, patches
     with counter:
         _step(net, batch, bf16=True)
     assert fused_parts
-    # Outside the islands: the input to bfloat16, the output to float32 and its gradient back, and
-    # the gradient of each product that went to NormLinear widened (float32), which autograd casts
-    # from the bfloat16 that NormLinear's backward gives. The stream is bfloat16 everywhere else.
+    # Outside the islands: the input to bfloat16, the output to float32 and its gradient back.
+    # The stream is bfloat16 everywhere else.
     outside = [cast for cast in counter.casts if not cast[3]]
-    assert len(outside) == 3 + counter.widened_products, outside
+    assert len(outside) == 3, outside
     if model in TABLE_1:
-        # The paper's operators, exactly: each sparse product's features to float32 (forward and
-        # backward) and its gradient back; its result goes on in float32, to the fused BatchNorm-GEMM,
-        # which narrows every part in its centring pass without a cast of its own.
+        # The paper's operators, exactly: each sparse product's features to float32 and back,
+        # forward and backward. The fused BatchNorm-GEMMs centre their bfloat16 rows in bfloat16
+        # arithmetic, without a cast (sn.nn.fused.centred).
         products = sum(2 for block in net.backbone.blocks if block.operator.fields)
-        assert counter.widened_products == products
-        assert len(counter.casts) == 3 + 3 * products, counter.casts
+        assert len(counter.casts) == 3 + 4 * products, counter.casts
 
 
 def test_bf16_mixed_on_a_cpu_without_bf16_units_is_warned_of_naming_the_flags_and_the_fix():
@@ -237,44 +228,16 @@ def test_the_fused_batchnorm_gemm_in_bf16_is_as_accurate_when_channel_means_dwar
         assert error < 3.9e-3, f"{name}: relative error {error:.1e}"
 
 
-def test_a_widened_sparse_product_is_the_float32_product_that_the_narrow_one_rounds(patches):
-    _, _, packed = net_and_batch("temporal", "laplace", patches, meshes=2)
-    op = packed.field("laplacian")
-    x = torch.randn(packed.num_vertices, 8).to(torch.bfloat16)
-    narrow_x, wide_x = (x.clone().requires_grad_() for _ in range(2))
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        narrow = sn.nn.sparse.sparse_matmul(op, narrow_x)
-        wide = sn.nn.sparse.sparse_matmul(op, wide_x, widened=True)
-    assert (narrow.dtype, wide.dtype) == (torch.bfloat16, torch.float32)
-    assert torch.equal(wide.to(torch.bfloat16), narrow)
-    exact = op.matrix.to_dense().double() @ x.double()
-    assert float((wide - exact).abs().max()) < float((narrow - exact).abs().max())  # one rounding fewer
-    grad = torch.randn_like(wide)
-    narrow.backward(grad.to(torch.bfloat16))
-    wide.backward(grad.to(torch.bfloat16).float())
-    assert wide_x.grad.dtype == torch.bfloat16 and torch.equal(wide_x.grad, narrow_x.grad)
-
-
-def test_the_fused_batchnorm_gemm_narrows_a_float32_part_as_it_centres_it():
-    """A float32 part beside a bfloat16 one runs the GEMMs in bfloat16, and gives exactly what the
-    same values as a bfloat16 part give (the centring computes in float32 either way); its
-    gradient is that part's gradient in float32."""
-    from sn.nn.fused import folded_norm_linear
+def test_narrow_rows_are_centred_on_their_rounded_mean_with_one_rounding_and_keep_the_rest_of_it():
+    from sn.nn.fused import centred
 
     torch.manual_seed(0)
-    norm, linear = torch.nn.BatchNorm1d(16), torch.nn.Linear(16, 8)
-    values = [torch.randn(300, 8).add(3).to(torch.bfloat16) for _ in range(2)]
-    dout = torch.randn(300, 8).to(torch.bfloat16)
-    results = []
-    for first in (values[0], values[0].float()):
-        parts = [first.clone().requires_grad_(), values[1].clone().requires_grad_()]
-        norm.running_mean.zero_(), norm.running_var.fill_(1)
-        out = folded_norm_linear(parts, [(0, 8), (8, 16)], norm, linear, 0.1)
-        out.backward(dout)
-        results.append((out, parts[0].grad, parts[1].grad, norm.running_mean.clone()))
-    (narrow, *narrow_grads, narrow_mean), (mixed, *mixed_grads, mixed_mean) = results
-    assert mixed.dtype == torch.bfloat16 and torch.equal(mixed, narrow)
-    assert mixed_grads[0].dtype == torch.float32 and torch.equal(mixed_grads[0], narrow_grads[0].float())
-    assert torch.equal(mixed_grads[1], narrow_grads[1]) and torch.equal(mixed_mean, narrow_mean)
-    with pytest.raises(TypeError, match="share one dtype"):
-        folded_norm_linear([values[0].float(), values[1].double()], [(0, 8), (8, 16)], norm, linear, 0.1)
+    x = (torch.randn(500, 16) + 30 * torch.randn(16)).to(torch.bfloat16)
+    mean = x.float().mean(0)
+    rows, kept = centred(x, mean)
+    centre = mean.to(torch.bfloat16).float()
+    assert rows.dtype == torch.bfloat16 and kept.dtype == torch.float32
+    assert torch.equal(rows, (x.float() - centre).to(torch.bfloat16))  # each difference rounded once
+    assert torch.equal(kept, mean - centre)
+    assert float(kept.abs().max()) <= float(mean.abs().max()) * 2**-8
+    assert torch.allclose(rows.float().mean(0), kept, atol=2e-2)  # what the rows keep is their mean

@@ -22,7 +22,7 @@ from sn.batch import MeshBatch, Segments, SparseMatrix
 from sn.errors import ConfigError
 from sn.geometry.fields import mesh_fields
 from sn.geometry.mesh import MeshError
-from sn.nn.fused import elu, folded_norm_linear, gemm_dtype, widened
+from sn.nn.fused import elu, folded_norm_linear, widened
 from sn.nn.norms import check_norm, row_norm
 from sn.nn.operators import OPERATORS, FaceStream, PerMesh
 
@@ -87,10 +87,10 @@ class NormLinear(nn.Module):
         return out if per_mesh is None else out.add_(meshes.broadcast(per_mesh))
 
     def _unfused_norm_linear(self, parts, residual, rows):
-        """GraphNorm or LayerNorm, then the linear layer: the norm in float32, the GEMMs in the
-        narrowest rows' dtype (bfloat16 under mixed precision, as the fused path's)."""
+        """GraphNorm or LayerNorm, then the linear layer: the norm in float32, the GEMMs in the rows'
+        dtype (bfloat16 under mixed precision, as the fused path's)."""
         dense = [part for part in parts if not isinstance(part, PerMesh)]
-        compute = gemm_dtype(dense)
+        compute = dense[0].dtype
         weight, bias = self.linear.weight, self.linear.bias
         if self.kind == "layer":
             # Every channel of a row: per-mesh parts are broadcast onto their rows first.

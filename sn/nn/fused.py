@@ -40,17 +40,13 @@ class _FoldedNormLinear(torch.autograd.Function):
     def forward(
         ctx, spans, training, momentum, eps, weight, bias, gamma, beta, running_mean, running_var, residual, *parts
     ):
-        # Mixed precision: the narrowest part's dtype (bfloat16 under autocast) is the GEMMs'; a
-        # wider part (a sparse product's float32 result, sn.nn.sparse) is narrowed by the centring
-        # pass below, which narrow rows take anyway. The statistics, the folded weights and the shift
-        # are computed in the parameters' float32 and only the (k, m) folded weights, the shift and the
-        # centred rows are cast. Autocast is off inside: every dtype is explicit.
-        compute = gemm_dtype(parts)
-        if compute not in _NARROW and any(x.dtype != compute for x in parts):
-            dtypes = [x.dtype for x in parts]
-            raise TypeError(f"NormLinear's parts must share one dtype unless one is narrow, got {dtypes}")
-        if residual is not None and residual.dtype != compute:
-            raise TypeError(f"NormLinear's residual is {residual.dtype}, its GEMMs' rows {compute}")
+        # Mixed precision: the rows' dtype (bfloat16 under autocast) is the GEMMs'; the statistics,
+        # the folded weights and the shift are computed in the parameters' float32 and only the
+        # (k, m) folded weights, the shift and the centred rows are cast. Autocast is off inside:
+        # every dtype is explicit.
+        compute = parts[0].dtype
+        if any(x.dtype != compute for x in parts) or (residual is not None and residual.dtype != compute):
+            raise TypeError(f"NormLinear's parts and residual must share one dtype, got {[x.dtype for x in parts]}")
         with torch.autocast(parts[0].device.type, enabled=False):
             return _FoldedNormLinear._forward(
                 ctx,
@@ -72,7 +68,7 @@ class _FoldedNormLinear(torch.autograd.Function):
     def _forward(
         ctx, spans, training, momentum, eps, weight, bias, gamma, beta, running_mean, running_var, residual, parts
     ):
-        compute = gemm_dtype(parts)
+        compute = parts[0].dtype
         shift = bias.clone()
         scaled_weights, stats, gemm_rows = [], [], []
         for (start, stop), x in zip(spans, parts):
@@ -88,9 +84,8 @@ class _FoldedNormLinear(torch.autograd.Function):
             if compute in _NARROW:
                 # Folding μ into the shift cancels x·Ŵ against μ·Ŵ, terms |μ|/σ times the output,
                 # which an 8-bit mantissa rounds away (2 % error at |μ| = 10σ); narrow rows are
-                # centred in float32 first, and the formulas below then see a mean of zero.
-                x = centred(x, mean, compute)
-                mean = torch.zeros_like(mean)
+                # centred first, and the formulas below then see what mean the rows keep.
+                x, mean = centred(x, mean)
             gemm_rows.append(x)
             invstd = torch.rsqrt(var + eps)
             scale = gamma[start:stop] * invstd
@@ -161,16 +156,14 @@ class _FoldedNormLinear(torch.autograd.Function):
         )
 
 
-def centred(x: torch.Tensor, mean: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """x − mean computed in float32 (mean's dtype) and rounded once into `dtype`, in one pass over
-    x: the subtraction promotes and writes the narrow result, where x.float() − mean and a cast back
-    would make three (docs/results/performance.md)."""
-    return torch.sub(x, mean, out=torch.empty(x.shape, dtype=dtype, device=x.device))
-
-
-def gemm_dtype(parts) -> torch.dtype:
-    """The dtype the folded GEMMs run in: the narrowest of the parts' (a narrow type has the fewest bits)."""
-    return min((x.dtype for x in parts), key=lambda dtype: dtype.itemsize)
+def centred(x: torch.Tensor, mean: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Narrow rows x less c, for c the float32 `mean` rounded to x's dtype, and the mean they keep,
+    mean − c (under |mean|·2⁻⁸, so folding it into the shift cancels nothing that matters). One
+    pass: narrow arithmetic computes each difference in float32 and rounds it once, as centring in
+    float32 would, where subtracting the float32 mean promotes and takes three passes
+    (docs/results/performance.md)."""
+    centre = mean.to(x.dtype)
+    return x - centre, mean - centre.to(mean.dtype)
 
 
 class _ELU(torch.autograd.Function):

@@ -22,41 +22,34 @@ def csr_product(matrix: torch.Tensor, x: torch.Tensor, out: torch.Tensor | None 
 class _SparseProduct(torch.autograd.Function):
     """An fp32 island under mixed precision: the sparse fields are stored in float32 and torch has no
     bfloat16 or half sparse CSR product on CPU (MKL's addmm_out_sparse_csr_impl_mkl) nor on several
-    CUDA backends (PyTorch issue 56231); its COO product takes bfloat16 but measured 18x slower than
-    the float32 CSR one at the Dirac operator's size (docs/results/performance.md). The product is
-    in the wider of the features' and the matrix's dtypes (float64 features, in the gradient checks,
-    widen the matrix); narrower features are cast for it, and the result back unless `widened`,
-    forward and backward."""
+    CUDA backends (PyTorch issue 56231). The product is in the wider of the features' and the
+    matrix's dtypes (float64 features, in the gradient checks, widen the matrix); narrower
+    features are cast for it and the result back, forward and backward: two casts each way."""
 
     @staticmethod
-    def forward(ctx, x, matrix, transpose, widened):
+    def forward(ctx, x, matrix, transpose):
         ctx.save_for_backward(transpose)
         ctx.dtype = x.dtype
         compute = torch.promote_types(x.dtype, matrix.dtype)
         with torch.autocast(x.device.type, enabled=False):
-            product = csr_product(matrix.to(compute), x.to(compute))
-        return product if widened else product.to(x.dtype)
+            return csr_product(matrix.to(compute), x.to(compute)).to(x.dtype)
 
     @staticmethod
     def backward(ctx, grad):
         (transpose,) = ctx.saved_tensors
         compute = torch.promote_types(grad.dtype, transpose.dtype)
         with torch.autocast(grad.device.type, enabled=False):
-            product = csr_product(transpose.to(compute), grad.to(compute).contiguous())
-        return product.to(ctx.dtype), None, None, None
+            return csr_product(transpose.to(compute), grad.to(compute).contiguous()).to(ctx.dtype), None, None
 
 
-def sparse_matmul(op: SparseMatrix, x: torch.Tensor, widened: bool = False) -> torch.Tensor:
+def sparse_matmul(op: SparseMatrix, x: torch.Tensor) -> torch.Tensor:
     """op.matrix @ x with the gradient taken through the stored transpose (the
-    matrices are constants; only x receives a gradient); in x's dtype, or with `widened` in the
-    dtype the product was computed in (float32 for bfloat16 x): for a consumer that narrows its
-    inputs in a pass of its own, as NormLinear's centring does, which saves a cast of the result."""
-    return _SparseProduct.apply(x.contiguous(), op.matrix, op.transpose, widened)
+    matrices are constants; only x receives a gradient)."""
+    return _SparseProduct.apply(x.contiguous(), op.matrix, op.transpose)
 
 
-def quaternion_matmul(op: SparseMatrix, x: torch.Tensor, widened: bool = False) -> torch.Tensor:
-    """Apply a (4R, 4C) real-block quaternion matrix to features x of shape (C, 4q), in x's dtype
-    or `widened` (sparse_matmul).
+def quaternion_matmul(op: SparseMatrix, x: torch.Tensor) -> torch.Tensor:
+    """Apply a (4R, 4C) real-block quaternion matrix to features x of shape (C, 4q).
 
     Channels are read component-major: channel a·q + k is component a of quaternion
     k. Then the row-major view (4C, q) has row 4j + a = component a at element j,
@@ -67,5 +60,5 @@ def quaternion_matmul(op: SparseMatrix, x: torch.Tensor, widened: bool = False) 
     if channels % 4:
         raise ValueError(f"quaternion features need a multiple of 4 channels, got {channels}")
     q = channels // 4
-    out = sparse_matmul(op, x.reshape(rows * 4, q), widened)
+    out = sparse_matmul(op, x.reshape(rows * 4, q))
     return out.reshape(op.shape[0] // 4, channels)

@@ -119,5 +119,4 @@ class Learned(QuaternionOperator):
         features, root_area, weighted_incidence = self.corner_geometry(meshes, y.dtype)
         p = left_multiplication(self.to_vertices(features) * root_area)  # (m, 3, 4, 4), A_f^(1/2) folded in
         messages = torch.einsum("mjab,mbk->mjak", p, y.view(-1, 4, y.shape[1] // 4))
-        # Widened: the second half's part goes to NormLinear, which narrows it (sn.nn.sparse).
-        return sparse_matmul(weighted_incidence, messages.reshape(-1, y.shape[1]), widened=True)
+        return sparse_matmul(weighted_incidence, messages.reshape(-1, y.shape[1]))

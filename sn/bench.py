@@ -25,6 +25,7 @@ from sn.geometry.fields import field_families, mesh_fields
 from sn.geometry.mesh import grid_mesh
 from sn.nn import count_parameters
 from sn.nn.blocks import NormLinear
+from sn.nn.norms import NORMS
 from sn.errors import ConfigError, UserError
 from sn.hardware import cpu_name_and_bf16_flags
 from sn.tasks.base import Task
@@ -69,8 +70,8 @@ class _StepBench:
     """One model's training step on a batch of `patches`, built as `python -m sn.run` builds it,
     and the GEMM bound of that step: its Linear layers' GEMMs and the task's own products alone."""
 
-    def __init__(self, task: str, model: str, patches, width: int, depth: int | None, device, precisions):
-        overrides = [f"task={task}", f"model={model}", f"model.width={width}"]
+    def __init__(self, task: str, model: str, patches, width: int, depth: int | None, device, precisions, norm: str):
+        overrides = [f"task={task}", f"model={model}", f"model.width={width}", f"model.norm={norm}"]
         self.net = net = build_task(load_config(overrides + ([f"model.depth={depth}"] if depth else []))).to(device)
         ops = [mesh_fields(V, F, net.required_fields) for V, F in patches]
         self.meshes = pack_meshes([F for _, F in patches], [len(V) for V, _ in patches], ops)
@@ -212,6 +213,7 @@ def bench_step(
     warmup: int,
     precisions: Sequence[str] = ("32-true",),
     against: str | None = None,
+    norm: str = "batch",
 ) -> dict:
     """One training step of `task` with `model` (forward, backward, optimiser) on `batch` real
     meshes of about `vertices` vertices (Benchmarked.bench_meshes; None: Benchmarked.bench_batch),
@@ -222,16 +224,16 @@ def bench_step(
     Lightning's bf16-mixed does, and its bound has the Linear layers' GEMMs in bfloat16 and the task's
     own products in float32, where the step keeps them (sn.nn.similarity). With `against`, a second
     model's step on the same meshes is timed interleaved with the first (at the first precision), and
-    the result adds its times and the ratio of the two steps."""
+    the result adds its times and the ratio of the two steps. `norm` is model.norm, for both models."""
     _check_precisions(precisions)
     device = bench_device(device)
     torch.manual_seed(0)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     batch, patches = _bench_patches(task, batch, vertices)
-    bench = _StepBench(task, model, patches, width, depth, device, precisions)
+    bench = _StepBench(task, model, patches, width, depth, device, precisions, norm)
     net, meshes = bench.net, bench.meshes
     depth = net.summary()["depth"]
-    other = _StepBench(task, against, patches, width, depth, device, precisions[:1]) if against else None
+    other = _StepBench(task, against, patches, width, depth, device, precisions[:1], norm) if against else None
     timings = [(bench, p) for p in precisions] + ([(other, precisions[0])] if other else [])
     step_times, medians = _interleaved_medians(timings, warmup, repeats, device)
     step_s, bound_s = medians[0]
@@ -256,6 +258,7 @@ def bench_step(
         "faces": meshes.num_faces,
         "depth": depth,
         "width": width,
+        "norm": norm,
         **_machine(device),
         "precision": precisions[0],
         "step_s": step_s,
@@ -418,6 +421,7 @@ def bench_profile(
     warmup: int,
     precisions: Sequence[str] = ("32-true", "bf16-mixed"),
     top: int = 20,
+    norm: str = "batch",
 ) -> dict:
     """Where a training step's time goes, per operation (torch.profiler's self time, so that nested
     calls are not counted twice), for each of `precisions` side by side: the same step as
@@ -429,7 +433,7 @@ def bench_profile(
     _check_precisions(precisions)
     device = bench_device(device)
     torch.manual_seed(0)
-    bench = _StepBench(task, model, _bench_patches(task, batch, vertices)[1], width, depth, device, precisions)
+    bench = _StepBench(task, model, _bench_patches(task, batch, vertices)[1], width, depth, device, precisions, norm)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     sn_functions = _sn_autograd_functions()  # after the task's build has imported every one it uses
     for _ in range(warmup):
@@ -467,6 +471,7 @@ def bench_profile(
         "rows": bench.meshes.num_vertices,
         "depth": bench.net.summary()["depth"],
         "width": width,
+        "norm": norm,
         **_machine(device),
         "precisions": list(precisions),
         "repeats": repeats,
@@ -515,7 +520,8 @@ def _print_profile(result: dict) -> None:
     machine = f"{result['device']} ({result.get('cpu') or result.get('gpu')}), {result['threads']} threads"
     print(
         f"{result['task']} / {result['model']}: {result['rows']} rows, depth {result['depth']}, width "
-        f"{result['width']}, {machine}; self time per step over {result['repeats']} steps each"
+        f"{result['width']}, model.norm={result['norm']}, {machine}; self time per step over "
+        f"{result['repeats']} steps each"
     )
     totals = [("total", [result[f"total_ms_{p}"] for p in precisions])]
     _print_times(
@@ -608,6 +614,7 @@ def _add_step_arguments(parser: argparse.ArgumentParser, precisions: list[str]) 
     parser.add_argument("--vertices", type=int, default=None, help="per mesh (default: the task's bench_batch)")
     parser.add_argument("--depth", type=int, default=None, help="blocks per backbone (default: the paper's)")
     parser.add_argument("--width", type=int, default=128)
+    parser.add_argument("--norm", default="batch", choices=NORMS, help="model.norm (sn.nn.norms)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -657,8 +664,8 @@ def _run(args) -> dict:
         built = (args.task, args.model, args.batch, args.vertices, args.depth, args.width, args.device)
         timing = (args.repeats, args.warmup, args.precision)
         if args.command == "step":
-            return bench_step(*built, *timing, args.against)
-        return bench_profile(*built, *timing, args.top)
+            return bench_step(*built, *timing, args.against, args.norm)
+        return bench_profile(*built, *timing, args.top, args.norm)
     if args.command == "fields":
         return bench_fields(args.vertices, args.repeats)
     if args.command == "statistics":

@@ -24,6 +24,17 @@ def test_step_benchmark_builds_the_task_as_a_run_does():
     assert result["fields"] == ["dirac", "dirac_adj"]
 
 
+def test_step_benchmark_and_profile_take_the_models_norm(capsys):
+    tiny = ["--depth", "1", "--width", "8", "--batch", "2", "--vertices", "120", "--repeats", "1", "--warmup", "0"]
+    bench.main(["step", "--model", "laplace", "--norm", "graph", *tiny, "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert result["norm"] == "graph"
+    assert result["params"] == count_parameters(shipped_network("laplace", 6, 120, depth=1, width=8, norm="graph"))
+    assert result["params"] != count_parameters(shipped_network("laplace", 6, 120, depth=1, width=8))
+    bench.main(["profile", "--model", "laplace", "--norm", "layer", *tiny, "--precision", "32-true"])
+    assert "model.norm=layer" in capsys.readouterr().out.splitlines()[0]
+
+
 @pytest.mark.slow  # 16-18 s on 2 cores: keeps the default suite under 10 min
 def test_step_benchmark_of_the_vae_runs_encoder_and_decoder():
     result = bench.bench_step(

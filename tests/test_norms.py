@@ -212,3 +212,71 @@ def test_a_bf16_mixed_step_of_a_per_mesh_norm_gives_the_float32_loss_and_gradien
     (loss32, grad32), (loss16, grad16) = steps
     assert math.isfinite(loss16) and abs(loss16 / loss32 - 1) < 1e-2
     assert torch.nn.functional.cosine_similarity(grad32, grad16, dim=0) > 0.99
+
+
+def _graph_norm_linear_by_autograd(layer: NormLinear, parts, rows, residual):
+    """GraphNorm (the module, differentiated by autograd) then Linear, part by part."""
+    out, start = residual + layer.linear.bias, 0
+    for x in parts:
+        channels = slice(start, start + x.shape[1])
+        start = channels.stop
+        out = out + layer.norm(x, rows, channels) @ layer.linear.weight[:, channels].t()
+    return out
+
+
+def test_the_fused_graph_norm_gemm_has_graph_norms_gradients(patches):
+    """Forward and every gradient (input parts, residual, weight, bias, γ, β, α) against GraphNorm and
+    Linear differentiated by autograd, in float64 on face rows with means far from zero; and gradcheck."""
+    torch.manual_seed(2)
+    meshes = _batch(patches, ())
+    rows = meshes.segments("faces")
+    layer = NormLinear(7, 5, "graph").double()
+    with torch.no_grad():
+        for p in layer.norm.parameters():
+            p.copy_(torch.rand_like(p) + 0.5)
+    inputs = [torch.randn(meshes.num_faces, c, dtype=torch.float64) * 3 + 20 for c in (4, 3)]
+    residual = torch.randn(meshes.num_faces, 5, dtype=torch.float64)
+    dout = torch.randn(meshes.num_faces, 5, dtype=torch.float64)
+    results = []
+    for fused in (True, False):
+        leaves = [x.clone().requires_grad_() for x in inputs] + [residual.clone().requires_grad_()]
+        layer.zero_grad()
+        if fused:
+            out = layer(leaves[:2], residual=leaves[2], rows=rows)
+        else:
+            out = _graph_norm_linear_by_autograd(layer, leaves[:2], rows, leaves[2])
+        out.backward(dout)
+        results.append([out.detach()] + [t.grad for t in leaves] + [p.grad.clone() for p in layer.parameters()])
+    for fused, reference in zip(*results):
+        torch.testing.assert_close(fused, reference, rtol=1e-9, atol=1e-9)
+
+    small = _batch(patches[:2], ())
+    small_rows = small.segments("vertices")
+    tiny = NormLinear(3, 2, "graph").double()
+    x = torch.randn(small.num_vertices, 3, dtype=torch.float64, requires_grad=True)
+    parameters = list(tiny.parameters())
+
+    def function(x, *_):
+        return tiny([x], rows=small_rows)
+
+    assert torch.autograd.gradcheck(function, (x, *parameters))
+
+
+def test_the_fused_graph_norm_gemm_in_bf16_keeps_its_accuracy_when_means_dwarf_the_spread(patches):
+    """bfloat16 rows of channels at a mean of 30 σ, against float64 on the same rows: output and input
+    gradient within a few bfloat16 roundings (2⁻⁸), as the BatchNorm fold (tests/test_precision.py)."""
+    torch.manual_seed(3)
+    meshes = _batch(patches, ())
+    rows = meshes.segments("vertices")
+    layer = NormLinear(16, 8, "graph")
+    x = (torch.randn(meshes.num_vertices, 16) + 30).to(torch.bfloat16).requires_grad_()
+    dout = torch.randn(meshes.num_vertices, 8)
+    out = layer([x], rows=rows)
+    assert out.dtype == torch.bfloat16
+    out.backward(dout.to(torch.bfloat16))
+    x64 = x.detach().double().requires_grad_()
+    reference = _graph_norm_linear_by_autograd(layer.double(), [x64], rows, torch.zeros(1, dtype=torch.float64))
+    reference.backward(dout.double())
+    for value, exact in ((out, reference), (x.grad, x64.grad)):
+        error = float((value.detach().double() - exact.detach()).norm() / exact.detach().norm())
+        assert error < 3.9e-3, error

@@ -22,7 +22,7 @@ from sn.batch import MeshBatch, Segments, SparseMatrix
 from sn.errors import ConfigError
 from sn.geometry.fields import mesh_fields
 from sn.geometry.mesh import MeshError
-from sn.nn.fused import elu, folded_norm_linear, widened
+from sn.nn.fused import elu, folded_norm_linear, graph_norm_linear, widened
 from sn.nn.norms import check_norm, row_norm
 from sn.nn.operators import OPERATORS, FaceStream, PerMesh
 
@@ -32,10 +32,11 @@ class NormLinear(nn.Module):
     concatenation (sn.nn.norms: `norm` is batch, graph or layer).
 
     BatchNorm and GraphNorm are per channel, so each part is normalised with its slice of the
-    statistics and affine parameters, and W·[p1, p2] = W1·p1 + W2·p2; BatchNorm's normalisation of
-    dense parts is folded into their GEMMs (sn.nn.fused). LayerNorm reads a row's every channel, so
-    its parts are concatenated. tests/test_nn.py (BatchNorm) and tests/test_norms.py check each
-    against its norm + Linear on the concatenation.
+    statistics and affine parameters, and W·[p1, p2] = W1·p1 + W2·p2; both are fused with the GEMMs
+    of dense parts (sn.nn.fused: BatchNorm folded into the weights, GraphNorm's rows written once
+    before them). LayerNorm reads a row's every channel, so its parts are concatenated.
+    tests/test_nn.py (BatchNorm) and tests/test_norms.py check each against its norm + Linear on the
+    concatenation.
     """
 
     def __init__(self, in_channels: int, out_channels: int, norm: str = "batch"):
@@ -60,9 +61,11 @@ class NormLinear(nn.Module):
             )
         if self.kind == "batch":
             return self._batch_norm_linear(parts, residual)
-        if self.kind == "graph" and rows is None:
-            raise ValueError("GraphNorm normalises over each mesh's rows: pass `rows` (MeshBatch.segments)")
-        return self._unfused_norm_linear(parts, residual, rows)
+        if self.kind == "graph":
+            if rows is None:
+                raise ValueError("GraphNorm normalises over each mesh's rows: pass `rows` (MeshBatch.segments)")
+            return self._graph_norm_linear(parts, residual, rows)
+        return self._layer_norm_linear(parts, residual)
 
     def _batch_norm_linear(self, parts, residual):
         norm = self.norm
@@ -86,29 +89,33 @@ class NormLinear(nn.Module):
         # In place: the folded product's output is not saved for its backward.
         return out if per_mesh is None else out.add_(meshes.broadcast(per_mesh))
 
-    def _unfused_norm_linear(self, parts, residual, rows):
-        """GraphNorm or LayerNorm, then the linear layer: the norm in float32, the GEMMs in the rows'
-        dtype (bfloat16 under mixed precision, as the fused path's)."""
-        dense = [part for part in parts if not isinstance(part, PerMesh)]
-        compute = dense[0].dtype
-        weight, bias = self.linear.weight, self.linear.bias
-        if self.kind == "layer":
-            # Every channel of a row: per-mesh parts are broadcast onto their rows first.
-            full = torch.cat([p.meshes.broadcast(p.values) if isinstance(p, PerMesh) else p for p in parts], 1)
-            out = torch.addmm(bias.to(compute), self.norm(full).to(compute), weight.t().to(compute))
-            return out if residual is None else out + residual
-        out = bias.to(compute).expand(dense[0].shape[0], -1) if residual is None else residual + bias.to(compute)
-        per_mesh, meshes, start = None, None, 0
+    def _graph_norm_linear(self, parts, residual, rows):
+        """GraphNorm fused with the GEMMs for the dense parts (sn.nn.fused); a per-mesh part is
+        normalised on its few rows (GraphNorm.per_mesh) and its projection broadcast."""
+        dense, spans, per_mesh, meshes, start = [], [], None, None, 0
         for part in parts:
             channels = slice(start, start + part.shape[1])
             start = channels.stop
             if isinstance(part, PerMesh):
-                projected = self.norm.per_mesh(part.values, channels) @ weight[:, channels].t()
+                projected = self.norm.per_mesh(part.values, channels) @ self.linear.weight[:, channels].t()
                 per_mesh = projected if per_mesh is None else per_mesh + projected
                 meshes = part.meshes
             else:
-                out = out.addmm(self.norm(part, rows, channels).to(compute), weight[:, channels].t().to(compute))
-        return out if per_mesh is None else out + meshes.broadcast(per_mesh).to(compute)
+                dense.append(part)
+                spans.append((channels.start, channels.stop))
+        out = graph_norm_linear(dense, spans, rows.counts, self.norm, self.linear, residual)
+        return out if per_mesh is None else out.add_(meshes.broadcast(per_mesh).to(out.dtype))
+
+    def _layer_norm_linear(self, parts, residual):
+        """LayerNorm, then the linear layer: the norm in float32 over every channel of a row (per-mesh
+        parts broadcast onto their rows first), the GEMM in the rows' dtype (bfloat16 under mixed
+        precision, as the fused paths')."""
+        dense = [part for part in parts if not isinstance(part, PerMesh)]
+        compute = dense[0].dtype
+        weight, bias = self.linear.weight, self.linear.bias
+        full = torch.cat([p.meshes.broadcast(p.values) if isinstance(p, PerMesh) else p for p in parts], 1)
+        out = torch.addmm(bias.to(compute), self.norm(full).to(compute), weight.t().to(compute))
+        return out if residual is None else out + residual
 
     def _per_mesh_batch_norm(self, part: PerMesh, channels: slice, factor: float) -> torch.Tensor:
         """BatchNorm of the broadcast rows, computed on the per-mesh rows."""

@@ -20,6 +20,8 @@ rows are Σ dy = (Σ dout)·W and Σ(dy x̂) = Σ_m W ⊙ (s ⊙ (xᵀdout − �
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 
 
@@ -154,6 +156,152 @@ class _FoldedNormLinear(torch.autograd.Function):
             grad_residual,
             *grad_parts,
         )
+
+
+class _GraphNormLinear(torch.autograd.Function):
+    """out = residual + bias + Σ_p Linear_p(GraphNorm_p(x_p)) over dense parts x_p holding the
+    channel ranges `spans` of one GraphNorm (sn.nn.norms) and one linear layer, each mesh's rows
+    (`counts`, contiguous) normalised by their own statistics. Per mesh and channel, with μ, σ² the
+    rows' mean and biased variance, GraphNorm is y = γ·s·(x − αμ) + β, s = (σ² + ((1−α)μ)² + ε)^−½
+    (the mean square of x − αμ), so the forward pass is one statistics pass and one pass writing y
+    before the GEMM. The backward pass, with dy = dout·W and per mesh A = Σ dy, B = Σ dy ⊙ (x − αμ):
+
+        dx = γs·dy + (2/n)·dv·(x − αμ) − (α/n)·Σdc,   dv = −½ s³ γ B,   Σdc = γ s A + 2 dv (1−α) μ
+        dγ = Σ s·B,   dβ = Σ A,   dα = −Σ μ·Σdc
+
+    where n is the mesh's row count. Narrow rows (bfloat16 under autocast) are centred on their
+    rounded αμ first (as `centred` does), so that no large mean cancels in the narrow arithmetic.
+    tests/test_norms.py checks forward and gradients against GraphNorm then Linear, and by gradcheck."""
+
+    @staticmethod
+    def forward(ctx, spans, counts, eps, weight, bias, gamma, beta, alpha, residual, *parts):
+        compute = parts[0].dtype
+        if any(x.dtype != compute for x in parts) or (residual is not None and residual.dtype != compute):
+            raise TypeError(f"NormLinear's parts and residual must share one dtype, got {[x.dtype for x in parts]}")
+        with torch.autocast(parts[0].device.type, enabled=False):
+            rows = _mesh_rows(counts)
+            out = (
+                bias.to(compute).expand(parts[0].shape[0], -1).clone()
+                if residual is None
+                else residual + bias.to(compute)
+            )
+            saved = []
+            for (start, stop), x in zip(spans, parts):
+                g, b, a = gamma[start:stop], beta[start:stop], alpha[start:stop]
+                mean, var = _per_mesh_statistics(x, rows, gamma.dtype)
+                centre = a * mean
+                invstd = torch.rsqrt(var + ((1 - a) * mean).square() + eps)
+                scale = g * invstd
+                if compute in _NARROW:
+                    rounded = centre.to(compute)
+                    z = torch.empty_like(x)
+                    for m, r in enumerate(rows):
+                        torch.sub(x[r], rounded[m], out=z[r])
+                    offset = centre - rounded.to(centre.dtype)  # αμ − the centre z is taken from
+                else:
+                    z, offset = x, centre
+                shift = (b - scale * offset).to(compute)
+                y = torch.empty_like(z)
+                for m, r in enumerate(rows):
+                    torch.addcmul(shift[m], z[r], scale[m].to(compute), out=y[r])
+                out.addmm_(y, weight[:, start:stop].t().to(compute))
+                saved += [z, y, mean, invstd, offset]
+        ctx.spans, ctx.counts = spans, counts
+        ctx.save_for_backward(weight, gamma, alpha, *saved)
+        return out
+
+    @staticmethod
+    def backward(ctx, dout):
+        weight, gamma, alpha, *saved = ctx.saved_tensors
+        dout = dout.contiguous()
+        compute, exact = dout.dtype, torch.promote_types(dout.dtype, weight.dtype)
+        rows = _mesh_rows(ctx.counts)
+        n = torch.tensor(ctx.counts, dtype=exact, device=dout.device)[:, None]
+        grad_weight = torch.zeros_like(weight)
+        grads = {name: torch.zeros_like(gamma) for name in ("gamma", "beta", "alpha")}
+        grad_parts = []
+        for i, (start, stop) in enumerate(ctx.spans):
+            z, y, mean, invstd, offset = saved[5 * i : 5 * i + 5]
+            w, g, a = weight[:, start:stop], gamma[start:stop], alpha[start:stop]
+            grad_weight[:, start:stop] = (dout.t() @ y).to(exact)
+            dy = dout @ w.to(compute)
+            sum_dy = torch.stack([dy[r].sum(0, dtype=exact) for r in rows])
+            sum_dy_z = torch.stack([(dy[r] * z[r]).sum(0, dtype=exact) for r in rows])
+            sum_dy_centred = sum_dy_z - offset * sum_dy  # Σ dy ⊙ (x − αμ), as z = x − αμ + offset
+            grads["gamma"][start:stop] = (invstd * sum_dy_centred).sum(0)
+            grads["beta"][start:stop] = sum_dy.sum(0)
+            dv = -0.5 * invstd**3 * g * sum_dy_centred
+            sum_dc = invstd * g * sum_dy + 2 * dv * (1 - a) * mean
+            grads["alpha"][start:stop] = -(mean * sum_dc).sum(0)
+            if not ctx.needs_input_grad[_GRAPH_FIRST_PART_ARGUMENT + i]:
+                grad_parts.append(None)
+                continue
+            along_dy, along_z = (g * invstd).to(compute), (2 * dv / n).to(compute)
+            rest = (-(2 * dv / n) * offset - a * sum_dc / n).to(compute)
+            dx = torch.empty_like(z)
+            for m, r in enumerate(rows):
+                torch.addcmul(rest[m], z[r], along_z[m], out=dx[r]).addcmul_(dy[r], along_dy[m])
+            grad_parts.append(dx)
+        grad_residual = dout if ctx.needs_input_grad[_GRAPH_RESIDUAL_ARGUMENT] else None
+        return (
+            None,
+            None,
+            None,
+            grad_weight,
+            dout.sum(0, dtype=exact),
+            grads["gamma"],
+            grads["beta"],
+            grads["alpha"],
+            grad_residual,
+            *grad_parts,
+        )
+
+
+# _GraphNormLinear.forward's argument positions, as ctx.needs_input_grad indexes them.
+_GRAPH_RESIDUAL_ARGUMENT = 8
+_GRAPH_FIRST_PART_ARGUMENT = 9
+
+
+def _mesh_rows(counts: tuple[int, ...]) -> list[slice]:
+    """Each mesh's contiguous rows."""
+    ends = list(itertools.accumulate(counts))
+    return [slice(end - count, end) for count, end in zip(counts, ends)]
+
+
+def _per_mesh_statistics(x: torch.Tensor, rows: list[slice], dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each mesh's mean and biased variance per channel, (meshes, channels) in `dtype` (float32):
+    ATen's fused statistics kernel, given `dtype` buffers that momentum 0 leaves as they are, so that
+    narrow rows' statistics come back in `dtype` too."""
+    keep_mean, keep_var = (
+        torch.zeros(x.shape[1], dtype=dtype, device=x.device),
+        torch.ones(x.shape[1], dtype=dtype, device=x.device),
+    )
+    stats = [torch.batch_norm_update_stats(x[r], keep_mean, keep_var, 0.0) for r in rows]
+    return torch.stack([m for m, _ in stats]), torch.stack([v for _, v in stats])
+
+
+def graph_norm_linear(
+    parts: list[torch.Tensor],
+    spans: list[tuple[int, int]],
+    counts: tuple[int, ...],
+    norm: torch.nn.Module,
+    linear: torch.nn.Linear,
+    residual: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """residual + Linear(GraphNorm(concatenation of `parts`)) restricted to the channel ranges `spans`
+    of `norm` (sn.nn.norms.GraphNorm) and `linear`, each mesh's `counts` rows by their own statistics."""
+    return _GraphNormLinear.apply(
+        tuple(spans),
+        tuple(counts),
+        norm.eps,
+        linear.weight,
+        linear.bias,
+        norm.weight,
+        norm.bias,
+        norm.mean_scale,
+        residual,
+        *parts,
+    )
 
 
 def centred(x: torch.Tensor, mean: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,7 +35,9 @@ def check_norm(norm: str) -> str:
 
 class GraphNorm(nn.Module):
     """GraphNorm over the rows of each mesh (see the module's docstring), in float32 under mixed
-    precision. Its channels can be normalised in slices (`channels`), as NormLinear's parts are."""
+    precision. Its channels can be normalised in slices (`channels`). In the backbone NormLinear
+    fuses it with its GEMMs (sn.nn.fused.graph_norm_linear: 1.3-1.4x faster steps); this forward is
+    GraphNorm on its own, the form the fused one is tested against."""
 
     def __init__(self, channels: int, eps: float = 1e-5):
         super().__init__()

@@ -36,7 +36,7 @@ def check_norm(norm: str) -> str:
 class GraphNorm(nn.Module):
     """GraphNorm over the rows of each mesh (see the module's docstring), in float32 under mixed
     precision. Its channels can be normalised in slices (`channels`). In the backbone NormLinear
-    fuses it with its GEMMs (sn.nn.fused.graph_norm_linear: 1.3-1.4x faster steps); this forward is
+    fuses it with its GEMMs (sn.nn.fused.graph_norm_linear; docs/results/norms.md times it); this forward is
     GraphNorm on its own, the form the fused one is tested against."""
 
     def __init__(self, channels: int, eps: float = 1e-5):

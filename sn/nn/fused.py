@@ -46,9 +46,7 @@ class _FoldedNormLinear(torch.autograd.Function):
         # the folded weights and the shift are computed in the parameters' float32 and only the
         # (k, m) folded weights, the shift and the centred rows are cast. Autocast is off inside:
         # every dtype is explicit.
-        compute = parts[0].dtype
-        if any(x.dtype != compute for x in parts) or (residual is not None and residual.dtype != compute):
-            raise TypeError(f"NormLinear's parts and residual must share one dtype, got {[x.dtype for x in parts]}")
+        _shared_dtype(parts, residual)  # TypeError unless one dtype; _forward reads it again
         with torch.autocast(parts[0].device.type, enabled=False):
             return _FoldedNormLinear._forward(
                 ctx,
@@ -175,9 +173,7 @@ class _GraphNormLinear(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, spans, counts, eps, weight, bias, gamma, beta, alpha, residual, *parts):
-        compute = parts[0].dtype
-        if any(x.dtype != compute for x in parts) or (residual is not None and residual.dtype != compute):
-            raise TypeError(f"NormLinear's parts and residual must share one dtype, got {[x.dtype for x in parts]}")
+        compute = _shared_dtype(parts, residual)
         with torch.autocast(parts[0].device.type, enabled=False):
             rows = _mesh_rows(counts)
             out = (
@@ -260,6 +256,14 @@ class _GraphNormLinear(torch.autograd.Function):
 # _GraphNormLinear.forward's argument positions, as ctx.needs_input_grad indexes them.
 _GRAPH_RESIDUAL_ARGUMENT = 8
 _GRAPH_FIRST_PART_ARGUMENT = 9
+
+
+def _shared_dtype(parts, residual) -> torch.dtype:
+    """The one dtype of a fused NormLinear's parts and residual, which its GEMMs run in; TypeError otherwise."""
+    compute = parts[0].dtype
+    if any(x.dtype != compute for x in parts) or (residual is not None and residual.dtype != compute):
+        raise TypeError(f"NormLinear's parts and residual must share one dtype, got {[x.dtype for x in parts]}")
+    return compute
 
 
 def _mesh_rows(counts: tuple[int, ...]) -> list[slice]:
